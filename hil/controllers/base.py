@@ -1,0 +1,95 @@
+"""The controller step interface and the control stack (law + optional SMDO + compensation).
+
+Every law maps ``(t, measurement, reference)`` to the torque of its equation *without* observer
+compensation; :class:`ControlStack` subtracts the SMDO estimate. E1 (SPEC 9): the corrected
+compensation subtracts ``D_hat`` (a torque); the printed form of (45)/(53) subtracts
+``Ip^-1 D_hat``, kept selectable for comparison.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal, Protocol
+
+import numpy as np
+
+from hil.observer import SlidingModeDisturbanceObserver
+from hil.plants.base import Measurement
+from hil.references import ReferenceSample
+from hil.vectors import cross
+
+Compensation = Literal["corrected", "printed"]
+
+
+@dataclass
+class ControlOutput:
+    """Commanded torque and what a user wants to see beside it."""
+
+    torque: np.ndarray
+    disturbance_estimate: np.ndarray
+    bound: np.ndarray | None = None  # the law's prescribed bound per axis, if it has one
+    breached: np.ndarray | None = None  # per axis, True where the funnel clamped the error
+    diagnostics: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+class Controller(Protocol):
+    """A control law: explicit state (reset), one evaluation per control step."""
+
+    inertia: np.ndarray
+
+    def reset(self) -> None: ...
+
+    def compute(self, t: float, measurement: Measurement, reference: ReferenceSample) -> ControlOutput: ...
+
+
+def gyroscopic_torque(inertia: np.ndarray, rate: np.ndarray) -> np.ndarray:
+    """``x2 x (Ip x2)``, the feed-forward term common to (53)-(57)."""
+    return cross(rate, inertia @ rate)
+
+
+def finite_or_zero(torque: np.ndarray) -> np.ndarray:
+    """Last line of defence: a non-finite torque component becomes zero (never reaches a plant)."""
+    return np.where(np.isfinite(torque), torque, 0.0)
+
+
+class ControlStack:
+    """A control law with an optional SMDO, the E1 compensation form and an optional torque limit."""
+
+    def __init__(
+        self,
+        law: Controller,
+        observer: SlidingModeDisturbanceObserver | None = None,
+        compensation: Compensation = "corrected",
+        torque_limit_Nm: float | None = None,
+    ) -> None:
+        self.law = law
+        self.observer = observer
+        self.compensation = compensation
+        self.torque_limit = torque_limit_Nm
+        self.reset()
+
+    def reset(self) -> None:
+        self.law.reset()
+        if self.observer is not None:
+            self.observer.reset()
+        self._previous_torque = np.zeros(3)
+
+    def step(
+        self, t: float, measurement: Measurement, reference: ReferenceSample, dt: float
+    ) -> ControlOutput:
+        """One control step: update the observer, evaluate the law, compensate, limit."""
+        estimate = np.zeros(3)
+        if self.observer is not None:
+            estimate = self.observer.update(measurement.attitude_rate, self._previous_torque, dt)
+        output = self.law.compute(t, measurement, reference)
+        if self.observer is not None:
+            if self.compensation == "corrected":
+                output.torque = output.torque - estimate
+            else:
+                output.torque = output.torque - self.observer.inverse_inertia @ estimate
+        output.torque = finite_or_zero(output.torque)
+        if self.torque_limit is not None:
+            output.torque = np.clip(output.torque, -self.torque_limit, self.torque_limit)
+        output.disturbance_estimate = estimate
+        self._previous_torque = output.torque
+        return output
