@@ -56,7 +56,7 @@ class FaultSchedule:
         if index < 0:
             return np.ones(3), np.zeros(3)
         segment = self.segments[index]
-        efficiency = 1.0 + (segment.efficiency - 1.0) * self.axes_mask
+        efficiency = np.where(self.axes_mask > 0, segment.efficiency, 1.0)
         return efficiency, segment.bias(t) * self.axes_mask
 
 

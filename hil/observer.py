@@ -14,6 +14,11 @@ choice: a backward difference of ``e`` over one step, i.e. the measured rate's c
 (the mean acceleration under RK4 with the torque held). Then ``s_k = s1_{k-1} - Ip^-1 D + O(h)``,
 as SPEC's check ``s = s1 - Ip^-1 D`` requires, one step late. States are integrated by forward
 Euler at the control step.
+
+Measured property of this discrete form: the sign law makes ``s1`` chatter by about ``n h`` per
+step, so ``D_hat`` chatters by about ``n h Ip`` on every axis, disturbed or not (3.2e3 N m in yaw,
+1.1e4 N m in roll for the heavy set at ``n = 80``, ``h = 1 ms``), with no bias
+(tests/test_observer.py).
 """
 
 from __future__ import annotations

@@ -73,11 +73,20 @@ class ControlStack:
         if self.observer is not None:
             self.observer.reset()
         self._previous_torque = np.zeros(3)
+        self.rejected_measurements = 0
 
     def step(
         self, t: float, measurement: Measurement, reference: ReferenceSample, dt: float
     ) -> ControlOutput:
-        """One control step: update the observer, evaluate the law, compensate, limit."""
+        """One control step: update the observer, evaluate the law, compensate, limit.
+
+        A non-finite measurement is rejected: no state changes, the last torque is held, and
+        ``rejected_measurements`` counts it.
+        """
+        if not (np.isfinite(measurement.attitude).all() and np.isfinite(measurement.attitude_rate).all()):
+            self.rejected_measurements += 1
+            held = self.observer.estimate if self.observer is not None else np.zeros(3)
+            return ControlOutput(self._previous_torque.copy(), held, diagnostics={"rejected": np.ones(1)})
         estimate = np.zeros(3)
         if self.observer is not None:
             estimate = self.observer.update(measurement.attitude_rate, self._previous_torque, dt)
