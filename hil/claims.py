@@ -122,15 +122,23 @@ def evaluate_claims(run_list: list[dict], windows: dict[str, dict] | None = None
         _claim(
             "IV-B1-all-track",
             "Without faults, FPBSMC, BSMC and PBC all track the sinusoid (Fig. 7).",
-            "each controller's final error (max |e| over the last second) is below F_Tf",
+            "each controller's final error (max |e| over the last second) is below F_Tf, and its error after Tf never exceeds P0",
             _each(
                 runs,
                 [b1],
                 trio,
                 [False],
                 lambda sc, o, *rs: (
-                    all(r["final_error_rad"] < r["settle_band_rad"] for r in rs),
-                    {c: r["final_error_rad"] for c, r in zip(trio, rs, strict=True)}
+                    all(
+                        r["final_error_rad"] < r["settle_band_rad"]
+                        and r["peak_error_after_tf_rad"] < r["P0_rad"]
+                        for r in rs
+                    ),
+                    {f"{c}_final_rad": r["final_error_rad"] for c, r in zip(trio, rs, strict=True)}
+                    | {
+                        f"{c}_peak_after_tf_rad": r["peak_error_after_tf_rad"]
+                        for c, r in zip(trio, rs, strict=True)
+                    }
                     | {"band_rad": rs[0]["settle_band_rad"]},
                 ),
             ),

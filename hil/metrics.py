@@ -56,6 +56,8 @@ def compute_metrics(scenario: Scenario, result: SimulationResult) -> dict:
         "peak_error_rad": float(magnitude.max()),
         "fault_onset_s": onset,
         "peak_error_after_onset_rad": float(magnitude[after_onset].max()) if after_onset.any() else None,
+        "peak_error_after_tf_rad": float(magnitude[after_tf].max()) if after_tf.any() else None,
+        "P0_rad": scenario.gains.fpbsmc.P0,
         "rms_error_after_tf_rad": float(np.sqrt(np.mean(error[after_tf] ** 2))) if after_tf.any() else None,
         "final_error_rad": float(magnitude[window].max()),
         "settle_band_rad": band,
