@@ -14,6 +14,7 @@ from typing import Literal, Protocol
 import numpy as np
 
 from hil.observer import SlidingModeDisturbanceObserver
+from hil.performance import Funnel
 from hil.plants.base import Measurement
 from hil.references import ReferenceSample
 from hil.vectors import cross
@@ -40,6 +41,45 @@ class Controller(Protocol):
     def reset(self) -> None: ...
 
     def compute(self, t: float, measurement: Measurement, reference: ReferenceSample) -> ControlOutput: ...
+
+
+class TrackingLaw:
+    """Shell shared by the four laws: gains, the controller's ``Ip``, a funnel when the gains
+    define a performance function, and the tracking error ``e = x1 - x1d`` with its rate.
+
+    A subclass implements :meth:`law` for its equation.
+    """
+
+    name = ""
+
+    def __init__(self, gains, inertia: np.ndarray) -> None:
+        self.gains = gains
+        self.inertia = np.asarray(inertia, dtype=float)
+        profile = getattr(gains, "performance", None)
+        self.funnel = (
+            Funnel(profile, gains.sigma, gains.breach_margin, gains.breach_policy)
+            if profile is not None
+            else None
+        )
+
+    def reset(self) -> None:
+        if self.funnel is not None:
+            self.funnel.reset()
+
+    def compute(self, t: float, measurement: Measurement, reference: ReferenceSample) -> ControlOutput:
+        error = measurement.attitude - reference.attitude
+        error_rate = measurement.attitude_rate - reference.rate
+        return self.law(t, measurement.attitude_rate, error, error_rate, reference)
+
+    def law(
+        self,
+        t: float,
+        rate: np.ndarray,
+        error: np.ndarray,
+        error_rate: np.ndarray,
+        reference: ReferenceSample,
+    ) -> ControlOutput:
+        raise NotImplementedError
 
 
 def gyroscopic_torque(inertia: np.ndarray, rate: np.ndarray) -> np.ndarray:

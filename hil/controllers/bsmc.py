@@ -15,8 +15,7 @@ import numpy as np
 from annotated_types import Ge, Gt
 from pydantic import ConfigDict
 
-from hil.controllers.base import ControlOutput, gyroscopic_torque
-from hil.plants.base import Measurement
+from hil.controllers.base import ControlOutput, TrackingLaw, gyroscopic_torque
 from hil.references import ReferenceSample
 
 
@@ -32,21 +31,19 @@ class BsmcGains:
     l1: Annotated[float, Gt(0)] = 50.0
 
 
-class BacksteppingSlidingMode:
+class BacksteppingSlidingMode(TrackingLaw):
     name = "bsmc"
 
-    def __init__(self, gains: BsmcGains, inertia: np.ndarray) -> None:
-        self.gains = gains
-        self.inertia = np.asarray(inertia, dtype=float)
-
-    def reset(self) -> None:
-        pass
-
-    def compute(self, t: float, measurement: Measurement, reference: ReferenceSample) -> ControlOutput:
+    def law(
+        self,
+        t: float,
+        rate: np.ndarray,
+        error: np.ndarray,
+        error_rate: np.ndarray,
+        reference: ReferenceSample,
+    ) -> ControlOutput:
         g = self.gains
-        x2 = measurement.attitude_rate
-        e3 = measurement.attitude - reference.attitude
-        de3 = x2 - reference.rate
+        x2, e3, de3 = rate, error, error_rate
         virtual_rate = -g.k1 * e3 + reference.rate
         s3 = g.l1 * e3 + (x2 - virtual_rate)
         inner = -g.k2 * s3 - g.k3 * np.sign(s3) - (g.k1 + g.l1) * de3 + reference.acceleration - e3

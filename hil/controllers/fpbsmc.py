@@ -21,9 +21,8 @@ import numpy as np
 from annotated_types import Gt, Interval
 from pydantic import ConfigDict
 
-from hil.controllers.base import ControlOutput, gyroscopic_torque
-from hil.performance import BreachPolicy, FiniteTimePerformance, Funnel
-from hil.plants.base import Measurement
+from hil.controllers.base import ControlOutput, TrackingLaw, gyroscopic_torque
+from hil.performance import BreachPolicy, FiniteTimePerformance
 from hil.references import ReferenceSample
 from hil.switching import saturation, sig_power
 
@@ -63,24 +62,21 @@ class FpbsmcGains:
         return FiniteTimePerformance(self.P0, self.P_Tf, self.Tf, self.v)
 
 
-class PrescribedPerformanceBacksteppingSlidingMode:
+class PrescribedPerformanceBacksteppingSlidingMode(TrackingLaw):
     """FPBSMC law (53) on a :class:`~hil.performance.Funnel` of ``F(t)`` (26)."""
 
     name = "fpbsmc"
 
-    def __init__(self, gains: FpbsmcGains, inertia: np.ndarray) -> None:
-        self.gains = gains
-        self.inertia = np.asarray(inertia, dtype=float)
-        self.funnel = Funnel(gains.performance, gains.sigma, gains.breach_margin, gains.breach_policy)
-
-    def reset(self) -> None:
-        self.funnel.reset()
-
-    def compute(self, t: float, measurement: Measurement, reference: ReferenceSample) -> ControlOutput:
+    def law(
+        self,
+        t: float,
+        rate: np.ndarray,
+        error: np.ndarray,
+        error_rate: np.ndarray,
+        reference: ReferenceSample,
+    ) -> ControlOutput:
         g = self.gains
-        x2 = measurement.attitude_rate
-        e1 = measurement.attitude - reference.attitude
-        de1 = x2 - reference.rate
+        x2, e1, de1 = rate, error, error_rate
         tr, width = self.funnel.evaluate(t, e1, de1)
         eps1, deps1, kappa, gamma = tr.epsilon, tr.epsilon_rate, tr.kappa, tr.gamma
         exponent = g.p2 / g.q2

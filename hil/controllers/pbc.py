@@ -19,9 +19,8 @@ import numpy as np
 from annotated_types import Gt, Interval
 from pydantic import ConfigDict
 
-from hil.controllers.base import ControlOutput, gyroscopic_torque
-from hil.performance import BreachPolicy, ExponentialPerformance, Funnel
-from hil.plants.base import Measurement
+from hil.controllers.base import ControlOutput, TrackingLaw, gyroscopic_torque
+from hil.performance import BreachPolicy, ExponentialPerformance
 from hil.references import ReferenceSample
 
 
@@ -45,22 +44,19 @@ class PbcGains:
         return ExponentialPerformance(self.rho0, self.rho_inf, self.l2)
 
 
-class PrescribedPerformanceBackstepping:
+class PrescribedPerformanceBackstepping(TrackingLaw):
     name = "pbc"
 
-    def __init__(self, gains: PbcGains, inertia: np.ndarray) -> None:
-        self.gains = gains
-        self.inertia = np.asarray(inertia, dtype=float)
-        self.funnel = Funnel(gains.performance, gains.sigma, gains.breach_margin, gains.breach_policy)
-
-    def reset(self) -> None:
-        self.funnel.reset()
-
-    def compute(self, t: float, measurement: Measurement, reference: ReferenceSample) -> ControlOutput:
+    def law(
+        self,
+        t: float,
+        rate: np.ndarray,
+        error: np.ndarray,
+        error_rate: np.ndarray,
+        reference: ReferenceSample,
+    ) -> ControlOutput:
         g = self.gains
-        x2 = measurement.attitude_rate
-        e4 = measurement.attitude - reference.attitude
-        de4 = x2 - reference.rate
+        x2, e4, de4 = rate, error, error_rate
         tr, width = self.funnel.evaluate(t, e4, de4)
         eps, kappa, gamma = tr.epsilon, tr.kappa, tr.gamma
         virtual_rate = reference.rate + gamma * e4 - g.k4 * eps / kappa

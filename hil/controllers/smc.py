@@ -13,8 +13,7 @@ import numpy as np
 from annotated_types import Ge, Gt
 from pydantic import ConfigDict
 
-from hil.controllers.base import ControlOutput, gyroscopic_torque
-from hil.plants.base import Measurement
+from hil.controllers.base import ControlOutput, TrackingLaw, gyroscopic_torque
 from hil.references import ReferenceSample
 
 
@@ -29,21 +28,19 @@ class SmcGains:
     k_switch: Annotated[float, Ge(0)] = 1.0  # k'
 
 
-class SlidingMode:
+class SlidingMode(TrackingLaw):
     name = "smc"
 
-    def __init__(self, gains: SmcGains, inertia: np.ndarray) -> None:
-        self.gains = gains
-        self.inertia = np.asarray(inertia, dtype=float)
-
-    def reset(self) -> None:
-        pass
-
-    def compute(self, t: float, measurement: Measurement, reference: ReferenceSample) -> ControlOutput:
+    def law(
+        self,
+        t: float,
+        rate: np.ndarray,
+        error: np.ndarray,
+        error_rate: np.ndarray,
+        reference: ReferenceSample,
+    ) -> ControlOutput:
         g = self.gains
-        x2 = measurement.attitude_rate
-        e2 = measurement.attitude - reference.attitude
-        de2 = x2 - reference.rate
+        x2, e2, de2 = rate, error, error_rate
         s2 = g.w * e2 + de2
         inner = -g.k * s2 - g.k_switch * np.sign(s2) - g.w * de2 + reference.acceleration
         torque = self.inertia @ inner + gyroscopic_torque(self.inertia, x2)
