@@ -64,7 +64,7 @@ class ScenarioInfo:
 @dataclass(frozen=True)
 class PlantConfig:
     __pydantic_config__ = _STRICT
-    model: Literal["second_order", "nine_dof"] = "second_order"
+    model: Literal["second_order"] = "second_order"  # the 9-DOF model comes with issue 3
     parameter_set: str = "heavy"
     # Ip of the second-order plant: from the parameter set's effective parafoil inertia unless given.
     inertia_kg_m2: Vector3 | None = None
@@ -243,10 +243,6 @@ def build_control(scenario: Scenario, controller: str, observer_enabled: bool) -
 
 
 def build_plant(scenario: Scenario) -> SecondOrderPlant:
-    if scenario.plant.model != "second_order":
-        from hil.parafoil.nine_dof import build_nine_dof_plant  # noqa: PLC0415  (heavier import)
-
-        return build_nine_dof_plant(scenario)
     return SecondOrderPlant(
         scenario.plant_inertia(), scenario.plant.initial_attitude_rad, scenario.plant.initial_rate_rad_s
     )
