@@ -80,6 +80,16 @@ def evaluate_claims(run_list: list[dict], windows: dict[str, dict] | None = None
     b2 = [f"iv_b2_fault_{f}" for f in FAULTS]
     claims = []
 
+    def compare(key: str, settle: bool = False):
+        def fn(sc, o, f, b, p):
+            value = _settle if settle else (lambda r: r[key])
+            return (
+                value(f) < min(value(b), value(p)),
+                {"scenario": sc, "smdo": o, "fpbsmc": f[key], "bsmc": b[key], "pbc": p[key]},
+            )
+
+        return fn
+
     a2 = runs.get("iv_a2_fault_model", "smc", False)
     w = (windows or {}).get("iv_a2_fault_model")
     claims.append(
@@ -149,20 +159,7 @@ def evaluate_claims(run_list: list[dict], windows: dict[str, dict] | None = None
             "IV-B1-faster",
             "FPBSMC converges faster than BSMC and PBC (Fig. 7b).",
             "FPBSMC's settling time into the F_Tf band is shorter than both baselines'",
-            _each(
-                runs,
-                [b1],
-                trio,
-                [False],
-                lambda sc, o, f, b, p: (
-                    _settle(f) < min(_settle(b), _settle(p)),
-                    {
-                        "fpbsmc_s": f["settling_time_s"],
-                        "bsmc_s": b["settling_time_s"],
-                        "pbc_s": p["settling_time_s"],
-                    },
-                ),
-            ),
+            _each(runs, [b1], trio, [False], compare("settling_time_s", settle=True)),
         )
     )
     claims.append(
@@ -187,32 +184,9 @@ def evaluate_claims(run_list: list[dict], windows: dict[str, dict] | None = None
             "IV-B1-final",
             "FPBSMC's final error is smaller than BSMC's and PBC's (Fig. 7b).",
             "FPBSMC's final error is below both baselines'",
-            _each(
-                runs,
-                [b1],
-                trio,
-                [False],
-                lambda sc, o, f, b, p: (
-                    f["final_error_rad"] < min(b["final_error_rad"], p["final_error_rad"]),
-                    {
-                        "fpbsmc_rad": f["final_error_rad"],
-                        "bsmc_rad": b["final_error_rad"],
-                        "pbc_rad": p["final_error_rad"],
-                    },
-                ),
-            ),
+            _each(runs, [b1], trio, [False], compare("final_error_rad")),
         )
     )
-
-    def compare(key: str, settle: bool = False):
-        def fn(sc, o, f, b, p):
-            value = _settle if settle else (lambda r: r[key])
-            return (
-                value(f) < min(value(b), value(p)),
-                {"scenario": sc, "smdo": o, "fpbsmc": f[key], "bsmc": b[key], "pbc": p[key]},
-            )
-
-        return fn
 
     claims.append(
         _claim(

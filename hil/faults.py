@@ -46,13 +46,14 @@ class FaultSchedule:
     axes_mask: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]))
 
     def __post_init__(self) -> None:
-        starts = [s.start_s for s in self.segments]
-        if starts != sorted(starts):
+        starts = tuple(s.start_s for s in self.segments)
+        if list(starts) != sorted(starts):
             raise ValueError("fault segments must be in order of start time")
+        object.__setattr__(self, "_starts", starts)  # looked up every step: computed once
 
     def at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """``(eta, T'_e)`` per axis at time ``t``."""
-        index = bisect_right([s.start_s for s in self.segments], t) - 1
+        index = bisect_right(self._starts, t) - 1
         if index < 0:
             return np.ones(3), np.zeros(3)
         segment = self.segments[index]
