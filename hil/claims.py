@@ -90,6 +90,20 @@ def evaluate_claims(run_list: list[dict], windows: dict[str, dict] | None = None
 
         return fn
 
+    model_check = (windows or {}).get("iv_a1_model_check")
+    for kind, reading in (
+        ("open_loop", "open loop, the paper's wording: the same torque doublet on both models"),
+        ("closed_loop", "closed loop: FPBSMC + SMDO tracking the same reference on both models"),
+    ):
+        claims.append(
+            _claim(
+                f"IV-A1-{kind.replace('_', '-')}",
+                "The yaw outputs of the 9-DOF model and the second-order model remain consistent (Fig. 5).",
+                f"{reading}; RMS yaw difference at most 10 % of the second-order model's peak yaw",
+                None if model_check is None else [(model_check[kind]["consistent"], dict(model_check[kind]))],
+            )
+        )
+
     a2 = runs.get("iv_a2_fault_model", "smc", False)
     w = (windows or {}).get("iv_a2_fault_model")
     claims.append(

@@ -80,6 +80,48 @@ def _cmd_scenarios(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_model_check(args: argparse.Namespace) -> int:
+    from hil.model_check import trim_report
+
+    report = trim_report(args.params, args.panels, tuple(args.brakes))
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return 0
+    g = report["glide"]
+    aero = f"{report['panels']} panels" if report["panels"] else "single point"
+    print(f"9-DOF trim of parameter set {args.params!r} ({aero})")
+    print(f"  {'':24s} {'simulated':>10s} {'analytic':>10s}")
+    print(f"  {'airspeed (m/s)':24s} {g['airspeed_m_s']:10.3f} {g['analytic_airspeed_m_s']:10.3f}")
+    print(f"  {'sink rate (m/s)':24s} {g['sink_rate_m_s']:10.3f} {g['analytic_sink_rate_m_s']:10.3f}")
+    print(f"  {'glide ratio':24s} {g['glide_ratio']:10.3f} {g['analytic_glide_ratio']:10.3f}")
+    print(f"  {'angle of attack (deg)':24s} {g['alpha_canopy_deg']:10.3f}")
+    print(f"  {'relative yaw (deg)':24s} {g['relative_yaw_deg']:10.3f}")
+    print(f"  residual |dv/dt|, |dw/dt| at trim: {report['glide_residual']:.2e}")
+    print("  steady right turns: brake  turn rate (deg/s)  g tan(phi)/V (deg/s)  substage roll (deg)")
+    for t in report["turns"]:
+        print(
+            f"    {t['right_brake']:22.2f} {t['turn_rate_deg_s']:18.3f}"
+            f" {t['coordinated_turn_rate_deg_s']:21.3f}"
+            f" {t['roll_substage_deg']:20.2f}"
+        )
+    return 0
+
+
+def _cmd_model_compare(args: argparse.Namespace) -> int:
+    from hil.model_check import compare_models, model_check_figure
+    from hil.scenario import load_scenario
+
+    scenario = load_scenario(args.scenario)
+    if args.duration:
+        scenario = scenario.with_duration(args.duration)
+    comparison = compare_models(scenario)
+    numbers = comparison["numbers"]
+    if args.plot:
+        model_check_figure(scenario, comparison, Path(args.plot))
+    print(json.dumps(numbers, indent=2))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hil", description="parafoil-hil: FPBSMC + SMDO testbench")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -98,6 +140,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="shorter runs (each scenario's quick_duration_s)")
     p.add_argument("--jobs", type=int, help="worker processes (default: one per core)")
     p.set_defaults(func=_cmd_paper)
+
+    p = sub.add_parser("model", help="the 9-DOF model: trim check, comparison with the second-order model")
+    model_sub = p.add_subparsers(dest="model_command", required=True)
+    q = model_sub.add_parser(
+        "check", help="steady glide and turns of the 9-DOF model, with the analytic glide"
+    )
+    q.add_argument("--params", default="heavy", help="parameter set name or .toml path (default heavy)")
+    q.add_argument("--panels", type=int, help="multi-panel aerodynamics with N panels (default: the set's)")
+    q.add_argument("--brakes", type=float, nargs="+", default=[0.1, 0.25, 0.5], help="right-brake settings")
+    q.add_argument("--json", action="store_true", help="print JSON")
+    q.set_defaults(func=_cmd_model_check)
+    q = model_sub.add_parser("compare", help="IV-A1 (Fig. 5): 9-DOF vs second-order yaw, same inputs")
+    q.add_argument("scenario", nargs="?", default="iv_a1_model_check")
+    q.add_argument("--duration", type=float)
+    q.add_argument("--plot", help="write the figure to this PNG")
+    q.set_defaults(func=_cmd_model_compare)
 
     p = sub.add_parser("scenarios", help="list the scenarios")
     p.set_defaults(func=_cmd_scenarios)

@@ -16,11 +16,13 @@ import numpy as np
 
 from hil.claims import evaluate_claims
 from hil.metrics import compute_metrics
+from hil.model_check import compare_models, model_check_figure
 from hil.provenance import git_revision, package_versions
 from hil.scenario import Scenario, cases, load_scenario
 from hil.simulator import SimulationResult, simulate
 
 PAPER_SCENARIOS = (
+    "iv_a1_model_check",
     "iv_a2_fault_model",
     "iv_b1_no_faults",
     "iv_b2_fault_a",
@@ -38,9 +40,12 @@ def _prepare(name: str, quick: bool) -> Scenario:
     return scenario
 
 
-def _run_scenario(name: str, quick: bool) -> tuple[str, list[SimulationResult], float]:
+def _run_scenario(name: str, quick: bool):
+    """Run every case of a scenario; a ``[model_check]`` scenario runs the IV-A1 comparison instead."""
     scenario = _prepare(name, quick)
     start = time.perf_counter()
+    if scenario.model_check is not None:
+        return name, compare_models(scenario), time.perf_counter() - start
     results = [simulate(scenario, c, o) for c, o in cases(scenario)]
     return name, results, time.perf_counter() - start
 
@@ -66,6 +71,11 @@ def run_paper(
             name, results, seconds = future.result()
             scenario = _prepare(name, quick)
             timing[name] = seconds
+            if scenario.model_check is not None:
+                windows[name] = results["numbers"]
+                figures[name] = model_check_figure(scenario, results, out / f"{name}.png").name
+                log(f"  {name}: model comparison in {seconds:.1f} s")
+                continue
             for result in results:
                 runs.append(compute_metrics(scenario, result))
             if name == "iv_a2_fault_model":
@@ -83,6 +93,7 @@ def run_paper(
         "wall_time_s": time.perf_counter() - started,
         "scenario_time_s": timing,
         "runs": runs,
+        "model_check": windows.get("iv_a1_model_check"),
         "claims": claims,
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
@@ -154,6 +165,22 @@ def render_report(summary: dict, figures: dict[str, str]) -> str:
                 d=_fmt(r["fault_estimate_relative_error"]),
             )
         )
+    model_check = summary.get("model_check")
+    if model_check:
+        lines += [
+            "",
+            "## IV-A1: 9-DOF against second-order yaw (Fig. 5)",
+            "",
+            "Heavy parameter set, trimmed glide. Yaw relative to its initial value, in rad.",
+            "",
+            "| comparison | RMS difference | max difference | second-order peak | 9-DOF peak | consistent |",
+            "|---|---|---|---|---|---|",
+        ]
+        for kind, n in model_check.items():
+            lines.append(
+                f"| {kind.replace('_', ' ')} | {_fmt(n['rms_difference_rad'])} | {_fmt(n['max_difference_rad'])} | "
+                f"{_fmt(n['second_order_peak_rad'])} | {_fmt(n['nine_dof_peak_rad'])} | {_fmt(n['consistent'])} |"
+            )
     lines += ["", "## Figures", ""]
     for name, file in figures.items():
         lines += [f"### {name}", "", f"![{name}]({file})", ""]

@@ -30,6 +30,7 @@ from hil.disturbances import NoDisturbance, WhiteNoiseTorque
 from hil.faults import FaultSchedule, FaultSegment, FaultyActuator
 from hil.observer import ObserverGains, SlidingModeDisturbanceObserver
 from hil.parafoil.params import load_parameter_set
+from hil.plants.nine_dof import NineDofModel, NineDofOptions, NineDofPlant, trim_state
 from hil.plants.second_order import SecondOrderPlant
 from hil.references import ChirpReference, SinusoidReference, TrackingDifferentiatorStep
 
@@ -58,14 +59,19 @@ class ScenarioInfo:
     compensation: Literal["corrected", "printed"] = "corrected"  # E1
     torque_limit_Nm: Annotated[float, Gt(0)] | None = None  # E4: none given; None = unlimited
     actuation_delay_steps: Annotated[int, Ge(0)] = 0
+    # "all": the controller's torque acts on roll, pitch and yaw (the paper's form). "tracked": only
+    # on `axes`, the others get zero torque (the 9-DOF canopy trims in pitch by itself; holding its
+    # pitch at zero would fight the pendulum).
+    control_axes: Literal["all", "tracked"] = "all"
     quick_duration_s: Annotated[float, Gt(0)] | None = None  # used by `hil paper --quick`
 
 
 @dataclass(frozen=True)
 class PlantConfig:
     __pydantic_config__ = _STRICT
-    model: Literal["second_order"] = "second_order"  # the 9-DOF model comes with issue 3
+    model: Literal["second_order", "nine_dof"] = "second_order"
     parameter_set: str = "heavy"
+    nine_dof: NineDofOptions = NineDofOptions()  # wind, gust, brakes, panels (9-DOF only)
     # Ip of the second-order plant: from the parameter set's effective parafoil inertia unless given.
     inertia_kg_m2: Vector3 | None = None
     initial_attitude_rad: Vector3 = field(default_factory=lambda: [0.0, 0.0, 0.0])
@@ -132,6 +138,20 @@ class MetricsConfig:
 
 
 @dataclass(frozen=True)
+class ModelCheckConfig:
+    """IV-A1 (Fig. 5): one open-loop torque input to both plant models, yaw compared.
+
+    ``torque_profile`` rows are ``[start_s, roll_Nm, pitch_Nm, yaw_Nm]``: the torque is held from
+    each start time to the next. ``consistent_fraction``: the yaw outputs count as consistent when
+    the RMS difference is at most this fraction of the second-order model's peak |yaw - yaw(0)|.
+    """
+
+    __pydantic_config__ = _STRICT
+    torque_profile: Annotated[list[Annotated[list[float], Len(4, 4)]], Len(1, 1000)]
+    consistent_fraction: Annotated[float, Gt(0)] = 0.1
+
+
+@dataclass(frozen=True)
 class Scenario:
     __pydantic_config__ = _STRICT
     scenario: ScenarioInfo
@@ -141,6 +161,7 @@ class Scenario:
     faults: list[FaultSegment] = field(default_factory=list)
     gains: Gains = Gains()
     metrics: MetricsConfig = MetricsConfig()
+    model_check: ModelCheckConfig | None = None
     source_path: str = ""
 
     @property
@@ -194,7 +215,7 @@ def available_scenarios() -> list[str]:
 class RunBlocks:
     """Everything the closed loop steps for one (controller, observer) case of a scenario."""
 
-    plant: SecondOrderPlant
+    plant: SecondOrderPlant | NineDofPlant
     control: ControlStack
     actuator: FaultyActuator
     reference: object
@@ -239,10 +260,23 @@ def build_control(scenario: Scenario, controller: str, observer_enabled: bool) -
     inertia = scenario.plant_inertia() * scenario.plant.controller_inertia_scale
     law = CONTROLLERS[controller](getattr(scenario.gains, controller), inertia)
     observer = SlidingModeDisturbanceObserver(scenario.gains.smdo, inertia) if observer_enabled else None
-    return ControlStack(law, observer, scenario.scenario.compensation, scenario.scenario.torque_limit_Nm)
+    mask = scenario.axes_mask if scenario.scenario.control_axes == "tracked" else None
+    return ControlStack(
+        law, observer, scenario.scenario.compensation, scenario.scenario.torque_limit_Nm, output_mask=mask
+    )
 
 
-def build_plant(scenario: Scenario) -> SecondOrderPlant:
+def build_plant(scenario: Scenario, model: str | None = None):
+    """The scenario's plant (or ``model`` instead): second-order (3) or the 9-DOF model (1)."""
+    model = model or scenario.plant.model
+    if model == "nine_dof":
+        params = load_parameter_set(scenario.plant.parameter_set)
+        options = scenario.plant.nine_dof
+        return NineDofPlant(
+            NineDofModel(params, options),
+            trim_state(scenario.plant.parameter_set, options),
+            np.asarray(scenario.plant.initial_attitude_rad),
+        )
     return SecondOrderPlant(
         scenario.plant_inertia(), scenario.plant.initial_attitude_rad, scenario.plant.initial_rate_rad_s
     )

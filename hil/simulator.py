@@ -9,6 +9,11 @@ Per step ``k`` (``t_k = k h``):
    ``D = tau_c - tau + tau_d`` (SPEC 3: ``(eta - 1) tau + T'_e + tau_d`` when N = 0);
 5. the plant advances one RK4 step under ``tau_c + tau_d``.
 
+On the 9-DOF plant, the true lumped disturbance is what the controller's second-order model (3)
+does not explain: ``D = Ip dw/dt + w x (Ip w) - tau`` with the controller's ``Ip``, ``w`` the
+measured attitude rate and ``dw/dt`` its central difference. It then includes the model mismatch
+(aerodynamics, joint, substage) besides the faults and ``tau_d``.
+
 Deterministic for a given scenario and seed. The lockstep and real-time benches step the same blocks.
 """
 
@@ -18,6 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from hil.plants.second_order import SecondOrderPlant
 from hil.scenario import RunBlocks, Scenario, build_run
 
 
@@ -89,6 +95,10 @@ def simulate_blocks(blocks: RunBlocks, steps: int, dt: float, scenario_name: str
             law_bound[k] = command.bound[0]
             breached[k] = command.breached
         plant.step(delivered + tau_d, dt)
+    if not isinstance(plant, SecondOrderPlant):
+        out["lumped_disturbance"] = model_mismatch_disturbance(
+            out["rate"], out["commanded_torque"], control.law.inertia, dt
+        )
     return SimulationResult(
         scenario=scenario_name,
         controller=blocks.controller_name,
@@ -98,6 +108,15 @@ def simulate_blocks(blocks: RunBlocks, steps: int, dt: float, scenario_name: str
         breached=breached,
         **out,
     )
+
+
+def model_mismatch_disturbance(rate: np.ndarray, torque: np.ndarray, inertia: np.ndarray, dt: float):
+    """``D = Ip dw/dt + w x (Ip w) - tau`` per step (rows), ``dw/dt`` by central differences."""
+    if len(rate) < 2:
+        return np.zeros_like(rate)
+    acceleration = np.gradient(rate, dt, axis=0)
+    momentum = rate @ inertia.T
+    return acceleration @ inertia.T + np.cross(rate, momentum) - torque
 
 
 def simulate(scenario: Scenario, controller: str, observer: bool) -> SimulationResult:

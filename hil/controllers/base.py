@@ -101,8 +101,10 @@ class ControlStack:
         observer: SlidingModeDisturbanceObserver | None = None,
         compensation: Compensation = "corrected",
         torque_limit_Nm: float | None = None,
+        output_mask: np.ndarray | None = None,
     ) -> None:
         self.law = law
+        self.output_mask = None if output_mask is None else np.asarray(output_mask, float)
         self.observer = observer
         self.compensation = compensation
         self.torque_limit = torque_limit_Nm
@@ -137,6 +139,8 @@ class ControlStack:
             else:
                 output.torque = output.torque - self.observer.inverse_inertia @ estimate
         output.torque = finite_or_zero(output.torque)
+        if self.output_mask is not None:
+            output.torque = output.torque * self.output_mask
         if self.torque_limit is not None:
             output.torque = np.clip(output.torque, -self.torque_limit, self.torque_limit)
         output.disturbance_estimate = estimate

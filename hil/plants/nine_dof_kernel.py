@@ -1,0 +1,360 @@
+"""Compiled right-hand side of the 9-DOF parafoil-substage model (paper (1); ANCHORS "9-DOF model").
+
+Two rigid bodies, the parafoil ``p`` (canopy with lines, enclosed air and apparent mass) and the
+substage ``b``, joined at the confluence point ``C``. Formulation after Slegers & Costello (2003,
+Eq. 4) and Montalvo & Costello (2015, Eq. 17), written here from the physics, not copied:
+
+State (18), in this order::
+
+    x[0:3]   position of C, inertial NED (m)
+    x[3:6]   Euler angles of p (roll, pitch, yaw; 3-2-1)
+    x[6:9]   Euler angles of b
+    x[9:12]  velocity of C, inertial NED (m/s)
+    x[12:15] body rates of p (rad/s, p axes)
+    x[15:18] body rates of b (rad/s, b axes)
+
+Unknowns of the one 12x12 linear solve per derivative: ``z = [dw_b, dw_p, a_C, F_C]`` with ``F_C``
+the joint force on the substage (inertial axes; the parafoil feels ``-F_C``). Rows:
+
+1. substage force (b axes)::
+
+       m_b (T_b a_C - r_b x dw_b) - T_b F_C = F_Ab + m_b g T_b e3 - m_b w_b x (w_b x r_b)
+
+2. parafoil force (p axes), Kirchhoff form with apparent mass ``I_F`` at the canopy CG::
+
+       (m_p I + I_F)(T_p a_C - r_p x dw_p) + T_p F_C
+           = F_Ap + m_w g T_p e3 - m_p w_p x (w_p x r_p)
+             + I_F (w_p x T_p (v_C - W) + T_p dW/dt) - w_p x (I_F v_a)
+
+3. substage moment about its CG::
+
+       I_b dw_b + r_b x (T_b F_C) = M_C e3 - w_b x I_b w_b
+
+4. parafoil moment about its CG::
+
+       J_p dw_p - r_p x (T_p F_C) = M_Ap + tau - T_p T_b^T M_C e3 - w_p x J_p w_p - v_a x I_F v_a
+
+``m_p`` is the parafoil's inertial mass (structure plus enclosed air), ``m_w`` its weight mass
+(structure only: buoyancy cancels the enclosed air's weight), ``J_p = I_p + I_M`` with the apparent
+inertia ``I_M``, ``v_a`` the canopy CG's air-relative velocity in p axes, ``W`` the wind.
+``tau`` (the seed's control torque plus ``tau_d``) acts in the parafoil moment row (paper (1)).
+Joint moment (ANCHORS): ``M_C = K (psi_p - psi_b) + C (dpsi_p - dpsi_b)`` about the substage z axis.
+
+Simplifications, stated: the apparent mass acts at the canopy CG (no separate apparent-mass
+centre, no spanwise-camber coupling ``I_H``); a time-varying wind adds the ``dW/dt`` term above but
+no Froude-Krylov (fluid acceleration) force.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+# Indices into the scalar parameter vector ``sc``.
+M_B, M_P, M_W, GRAV, RHO, AREA, SPAN, CHORD, RIG_COS, RIG_SIN = range(10)
+PAYLOAD_DRAG, JOINT_K, JOINT_C = 10, 11, 12
+WIND = 13  # 13:16 constant wind, inertial NED (m/s)
+GUST = 16  # 16:19 gust amplitude vector; 19 start (s); 20 duration (s) of a 1-cosine gust
+GUST_START, GUST_DURATION, AERO_ON, PANELS = 19, 20, 21, 22
+N_SCALARS = 23
+
+# Indices into the aerodynamic coefficient vector ``coef`` (ANCHORS "Aerodynamics, single point").
+COEFFICIENTS = "CL0 CLa CLds CD0 CDa2 CDds CYb Clb Clp Clr Clda Cm0 Cma Cmq Cnb Cnp Cnr Cnda".split()
+(CL0, CLA, CLDS, CD0, CDA2, CDDS, CYB, CLB, CLP, CLR, CLDA, CM0, CMA, CMQ, CNB, CNP, CNR, CNDA) = range(18)
+
+
+@njit(cache=True, inline="always")
+def _cross(a0, a1, a2, b0, b1, b2):
+    return a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
+
+
+@njit(cache=True)
+def direction_cosines(phi, theta, psi):
+    """``T``: inertial (NED) to body, 3-2-1 Euler sequence."""
+    cf, sf = math.cos(phi), math.sin(phi)
+    ct, st = math.cos(theta), math.sin(theta)
+    cp, sp = math.cos(psi), math.sin(psi)
+    t = np.empty((3, 3))
+    t[0, 0] = ct * cp
+    t[0, 1] = ct * sp
+    t[0, 2] = -st
+    t[1, 0] = sf * st * cp - cf * sp
+    t[1, 1] = sf * st * sp + cf * cp
+    t[1, 2] = sf * ct
+    t[2, 0] = cf * st * cp + sf * sp
+    t[2, 1] = cf * st * sp - sf * cp
+    t[2, 2] = cf * ct
+    return t
+
+
+@njit(cache=True)
+def euler_rates(phi, theta, w0, w1, w2):
+    """``d(phi, theta, psi)/dt`` from body rates (3-2-1 kinematics)."""
+    cf, sf = math.cos(phi), math.sin(phi)
+    ct, tt = math.cos(theta), math.tan(theta)
+    return (
+        w0 + (sf * w1 + cf * w2) * tt,
+        cf * w1 - sf * w2,
+        (sf * w1 + cf * w2) / ct,
+    )
+
+
+@njit(cache=True)
+def wind_at(t, sc):
+    """Wind (inertial) and its time derivative: constant part plus an optional 1-cosine gust."""
+    wind = np.empty(3)
+    rate = np.zeros(3)
+    for i in range(3):
+        wind[i] = sc[WIND + i]
+    duration = sc[GUST_DURATION]
+    if duration > 0.0:
+        s = (t - sc[GUST_START]) / duration
+        if 0.0 <= s <= 1.0:
+            shape = 0.5 * (1.0 - math.cos(2.0 * math.pi * s))
+            slope = math.pi * math.sin(2.0 * math.pi * s) / duration
+            for i in range(3):
+                wind[i] += sc[GUST + i] * shape
+                rate[i] = sc[GUST + i] * slope
+    return wind, rate
+
+
+@njit(cache=True)
+def canopy_loads(va, wp, brakes, sc, coef, pan_pos, pan_rot, pan_brake):
+    """Aerodynamic force and moment on the canopy about its CG, in p axes.
+
+    Single point (``sc[PANELS] == 0``): the coefficient model of ANCHORS in canopy axes (p axes
+    turned by the rigging angle). Multi-panel: each panel has its own position on the arc, its own
+    axes (rigging and cant), local velocity ``v_a + w x r_i`` and the per-panel lift and drag
+    polar; the brakes deflect the outer panels; the moment is the sum of ``r_i x F_i``.
+    """
+    force = np.zeros(3)
+    moment = np.zeros(3)
+    rho = sc[RHO]
+    d_left, d_right = brakes[0], brakes[1]
+    n_panels = int(sc[PANELS])
+    if n_panels == 0:
+        c, s = sc[RIG_COS], sc[RIG_SIN]
+        u = c * va[0] - s * va[2]
+        v = va[1]
+        w = s * va[0] + c * va[2]
+        p = c * wp[0] - s * wp[2]
+        q = wp[1]
+        r = s * wp[0] + c * wp[2]
+        speed = math.sqrt(u * u + v * v + w * w)
+        if speed < 1e-6:
+            return force, moment
+        alpha = math.atan2(w, u)
+        beta = math.asin(max(-1.0, min(1.0, v / speed)))
+        d_sym = min(d_left, d_right)
+        d_asym = d_right - d_left
+        cl = coef[CL0] + coef[CLA] * alpha + coef[CLDS] * d_sym
+        cd = coef[CD0] + coef[CDA2] * alpha * alpha + coef[CDDS] * d_sym
+        cy = coef[CYB] * beta
+        b, ch = sc[SPAN], sc[CHORD]
+        c_roll = coef[CLB] * beta + b / (2.0 * speed) * (coef[CLP] * p + coef[CLR] * r) + coef[CLDA] * d_asym
+        c_pitch = coef[CM0] + coef[CMA] * alpha + ch / (2.0 * speed) * coef[CMQ] * q
+        c_yaw = coef[CNB] * beta + b / (2.0 * speed) * (coef[CNP] * p + coef[CNR] * r) + coef[CNDA] * d_asym
+        half_rho_s = 0.5 * rho * sc[AREA]
+        fx = half_rho_s * speed * (cl * w - cd * u)
+        fy = half_rho_s * speed * (-cd * v) + half_rho_s * speed * speed * cy
+        fz = half_rho_s * speed * (-cl * u - cd * w)
+        qs = half_rho_s * speed * speed
+        mx, my, mz = qs * b * c_roll, qs * ch * c_pitch, qs * b * c_yaw
+        # back to p axes (transpose of the rigging rotation)
+        force[0] = c * fx + s * fz
+        force[1] = fy
+        force[2] = -s * fx + c * fz
+        moment[0] = c * mx + s * mz
+        moment[1] = my
+        moment[2] = -s * mx + c * mz
+        return force, moment
+    panel_area = sc[AREA] / n_panels
+    ch = sc[CHORD]
+    for i in range(n_panels):
+        rx, ry, rz = pan_pos[i, 0], pan_pos[i, 1], pan_pos[i, 2]
+        ex, ey, ez = _cross(wp[0], wp[1], wp[2], rx, ry, rz)
+        vx, vy, vz = va[0] + ex, va[1] + ey, va[2] + ez
+        rot = pan_rot[i]
+        u = rot[0, 0] * vx + rot[0, 1] * vy + rot[0, 2] * vz
+        v = rot[1, 0] * vx + rot[1, 1] * vy + rot[1, 2] * vz
+        w = rot[2, 0] * vx + rot[2, 1] * vy + rot[2, 2] * vz
+        speed = math.sqrt(u * u + v * v + w * w)
+        if speed < 1e-6:
+            continue
+        alpha = math.atan2(w, u)
+        deflection = pan_brake[i, 0] * d_left + pan_brake[i, 1] * d_right
+        cl = coef[CL0] + coef[CLA] * alpha + coef[CLDS] * deflection
+        cd = coef[CD0] + coef[CDA2] * alpha * alpha + coef[CDDS] * deflection
+        k = 0.5 * rho * panel_area * speed
+        fx = k * (cl * w - cd * u)
+        fy = k * (-cd * v)
+        fz = k * (-cl * u - cd * w)
+        my = k * speed * ch * coef[CM0]
+        # panel axes to p axes: rot^T
+        gx = rot[0, 0] * fx + rot[1, 0] * fy + rot[2, 0] * fz
+        gy = rot[0, 1] * fx + rot[1, 1] * fy + rot[2, 1] * fz
+        gz = rot[0, 2] * fx + rot[1, 2] * fy + rot[2, 2] * fz
+        force[0] += gx
+        force[1] += gy
+        force[2] += gz
+        mx, myy, mz = _cross(rx, ry, rz, gx, gy, gz)
+        moment[0] += mx + rot[1, 0] * my
+        moment[1] += myy + rot[1, 1] * my
+        moment[2] += mz + rot[1, 2] * my
+    return force, moment
+
+
+@njit(cache=True)
+def solve_accelerations(t, x, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_pos, pan_rot, pan_brake):
+    """Build and solve the 12x12 system; return ``z = [dw_b, dw_p, a_C, F_C]`` and the joint moment."""
+    tp = direction_cosines(x[3], x[4], x[5])
+    tb = direction_cosines(x[6], x[7], x[8])
+    vc = x[9:12]
+    wp = x[12:15]
+    wb = x[15:18]
+    wind, wind_rate = wind_at(t, sc)
+    rel = vc - wind
+    g = sc[GRAV]
+    m_b, m_p, m_w = sc[M_B], sc[M_P], sc[M_W]
+
+    # air-relative velocity of each CG, body axes
+    tp_rel = tp @ rel
+    wxr_p = np.array(_cross(wp[0], wp[1], wp[2], rp[0], rp[1], rp[2]))
+    va = tp_rel + wxr_p
+    wxr_b = np.array(_cross(wb[0], wb[1], wb[2], rb[0], rb[1], rb[2]))
+    vb = tb @ rel + wxr_b
+
+    # loads
+    if sc[AERO_ON] > 0.0:
+        f_ap, m_ap = canopy_loads(va, wp, brakes, sc, coef, pan_pos, pan_rot, pan_brake)
+        speed_b = math.sqrt(vb[0] * vb[0] + vb[1] * vb[1] + vb[2] * vb[2])
+        f_ab = -0.5 * sc[RHO] * sc[PAYLOAD_DRAG] * speed_b * vb
+    else:
+        f_ap = np.zeros(3)
+        m_ap = np.zeros(3)
+        f_ab = np.zeros(3)
+
+    _, _, psi_rate_p = euler_rates(x[3], x[4], wp[0], wp[1], wp[2])
+    _, _, psi_rate_b = euler_rates(x[6], x[7], wb[0], wb[1], wb[2])
+    m_c = sc[JOINT_K] * (x[5] - x[8]) + sc[JOINT_C] * (psi_rate_p - psi_rate_b)
+
+    a = np.zeros((12, 12))
+    rhs = np.zeros(12)
+    # skew matrices: skew(r) y = r x y
+    sb = np.array([[0.0, -rb[2], rb[1]], [rb[2], 0.0, -rb[0]], [-rb[1], rb[0], 0.0]])
+    sp = np.array([[0.0, -rp[2], rp[1]], [rp[2], 0.0, -rp[0]], [-rp[1], rp[0], 0.0]])
+    mf = i_f.copy()
+    for i in range(3):
+        mf[i, i] += m_p
+    sb_tb = sb @ tb
+    sp_tp = sp @ tp
+    mf_sp = mf @ sp
+    mf_tp = mf @ tp
+    for i in range(3):
+        for j in range(3):
+            # 1. substage force
+            a[i, j] = -m_b * sb[i, j]
+            a[i, 6 + j] = m_b * tb[i, j]
+            a[i, 9 + j] = -tb[i, j]
+            # 2. parafoil force
+            a[3 + i, 3 + j] = -mf_sp[i, j]
+            a[3 + i, 6 + j] = mf_tp[i, j]
+            a[3 + i, 9 + j] = tp[i, j]
+            # 3. substage moment
+            a[6 + i, j] = ib[i, j]
+            a[6 + i, 9 + j] = sb_tb[i, j]
+            # 4. parafoil moment
+            a[9 + i, 3 + j] = jp[i, j]
+            a[9 + i, 9 + j] = -sp_tp[i, j]
+
+    wwr_b = np.array(_cross(wb[0], wb[1], wb[2], wxr_b[0], wxr_b[1], wxr_b[2]))
+    wwr_p = np.array(_cross(wp[0], wp[1], wp[2], wxr_p[0], wxr_p[1], wxr_p[2]))
+    # apparent-mass terms of the parafoil force row
+    w_x_rel = np.array(_cross(wp[0], wp[1], wp[2], tp_rel[0], tp_rel[1], tp_rel[2]))
+    am_known = i_f @ (w_x_rel + tp @ wind_rate)
+    ifva = i_f @ va
+    w_x_ifva = np.array(_cross(wp[0], wp[1], wp[2], ifva[0], ifva[1], ifva[2]))
+    munk = np.array(_cross(va[0], va[1], va[2], ifva[0], ifva[1], ifva[2]))
+    ibwb = ib @ wb
+    jpwp = jp @ wp
+    gyro_b = np.array(_cross(wb[0], wb[1], wb[2], ibwb[0], ibwb[1], ibwb[2]))
+    gyro_p = np.array(_cross(wp[0], wp[1], wp[2], jpwp[0], jpwp[1], jpwp[2]))
+    for i in range(3):
+        rhs[i] = f_ab[i] + m_b * g * tb[i, 2] - m_b * wwr_b[i]
+        rhs[3 + i] = f_ap[i] + m_w * g * tp[i, 2] - m_p * wwr_p[i] + am_known[i] - w_x_ifva[i]
+        rhs[6 + i] = -gyro_b[i]
+        # joint moment on p: -T_p T_b^T (M_C e3) = -M_C * (T_p row i . T_b row 2)
+        tpb = tp[i, 0] * tb[2, 0] + tp[i, 1] * tb[2, 1] + tp[i, 2] * tb[2, 2]
+        rhs[9 + i] = m_ap[i] + tau[i] - m_c * tpb - gyro_p[i] - munk[i]
+    rhs[8] += m_c
+    z = np.linalg.solve(a, rhs)
+    return z, m_c
+
+
+@njit(cache=True)
+def derivative(t, x, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_pos, pan_rot, pan_brake):
+    """``dx/dt`` of the 18-state model."""
+    z, _ = solve_accelerations(t, x, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_pos, pan_rot, pan_brake)
+    dx = np.empty(18)
+    for i in range(3):
+        dx[i] = x[9 + i]
+        dx[9 + i] = z[6 + i]
+        dx[12 + i] = z[3 + i]
+        dx[15 + i] = z[i]
+    dx[3], dx[4], dx[5] = euler_rates(x[3], x[4], x[12], x[13], x[14])
+    dx[6], dx[7], dx[8] = euler_rates(x[6], x[7], x[15], x[16], x[17])
+    return dx
+
+
+@njit(cache=True)
+def rk4_step(t, x, dt, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_pos, pan_rot, pan_brake):
+    """One classical RK4 step with ``tau`` and ``brakes`` held (zero-order hold)."""
+    k1 = derivative(t, x, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_pos, pan_rot, pan_brake)
+    k2 = derivative(
+        t + 0.5 * dt,
+        x + 0.5 * dt * k1,
+        tau,
+        brakes,
+        sc,
+        coef,
+        ib,
+        jp,
+        i_f,
+        rb,
+        rp,
+        pan_pos,
+        pan_rot,
+        pan_brake,
+    )
+    k3 = derivative(
+        t + 0.5 * dt,
+        x + 0.5 * dt * k2,
+        tau,
+        brakes,
+        sc,
+        coef,
+        ib,
+        jp,
+        i_f,
+        rb,
+        rp,
+        pan_pos,
+        pan_rot,
+        pan_brake,
+    )
+    k4 = derivative(
+        t + dt, x + dt * k3, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_pos, pan_rot, pan_brake
+    )
+    return x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
+@njit(cache=True)
+def run_steps(t0, x, dt, steps, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_pos, pan_rot, pan_brake):
+    """``steps`` RK4 steps with constant inputs; returns the final state (used for trim searches)."""
+    t = t0
+    for _ in range(steps):
+        x = rk4_step(t, x, dt, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_pos, pan_rot, pan_brake)
+        t += dt
+    return x
