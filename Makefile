@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: run test lint bench paper clean
+.PHONY: run test lint bench paper paper-quick clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -14,7 +14,11 @@ $(STAMP): pyproject.toml | $(BIN)/python
 	$(BIN)/python -m pip install --quiet -e '.[test]'
 	touch $(STAMP)
 
+# The real-time demo: heavy 9-DOF plant, FPBSMC + SMDO, BLDC servos, fault (c), 20 s at 1 kHz.
 run: $(STAMP)
+	$(BIN)/hil run --scenario demo_realtime --summary logs/demo-summary.json
+
+paper-quick: $(STAMP)
 	$(BIN)/hil paper --quick --out logs/paper-quick
 
 test: $(STAMP)

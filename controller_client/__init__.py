@@ -1,4 +1,4 @@
-"""controller_client: the process that runs FPBSMC + SMDO over UDP (issue 4; not built yet).
+"""controller_client: receives states, runs FPBSMC + SMDO or a baseline, sends torque commands.
 
-The control laws it will run live in :mod:`hil.controllers` and :mod:`hil.observer`.
+Run it with ``hil controller --help`` or ``controller-client``; see :mod:`controller_client.client`.
 """

@@ -122,6 +122,46 @@ def _cmd_model_compare(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_run(args: argparse.Namespace) -> int:
+    from hil.bench import BenchError, BenchOptions, print_summary, run_bench
+
+    options = BenchOptions(
+        scenario=args.scenario,
+        duration=args.duration,
+        mode=args.mode,
+        rate=args.rate,
+        controller=args.controller,
+        smdo=args.smdo,
+        backend=args.backend,
+        plant_model=args.plant_model,
+        timer=args.timer,
+        overrun_policy=args.overrun_policy,
+        max_overruns=args.max_overruns,
+        watchdog_ms=args.watchdog_ms,
+        failsafe=args.failsafe,
+        out=args.out,
+    )
+    try:
+        summary = run_bench(options)
+    except BenchError as exc:
+        print(f"hil run failed: {exc}", file=sys.stderr)
+        return 1
+    print_summary(summary)
+    if args.summary:
+        Path(args.summary).write_text(json.dumps(summary, indent=2, default=float))
+        print(f"summary: {args.summary}")
+    return 0
+
+
+def _process(module: str):
+    def run(args: argparse.Namespace) -> int:
+        import importlib
+
+        return importlib.import_module(module).main(args.rest)
+
+    return run
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hil", description="parafoil-hil: FPBSMC + SMDO testbench")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -156,6 +196,32 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--duration", type=float)
     q.add_argument("--plot", help="write the figure to this PNG")
     q.set_defaults(func=_cmd_model_compare)
+
+    p = sub.add_parser("run", help="the real-time UDP bench: plant server, controller client, servo bridge")
+    p.add_argument("--scenario", default="demo_realtime", help="scenario (default: the demo)")
+    p.add_argument("--duration", type=float, help="override the duration (s)")
+    p.add_argument("--mode", choices=["realtime", "lockstep"], default="realtime")
+    p.add_argument("--rate", type=float, help="step rate in Hz (default: the scenario's 1/step_s)")
+    p.add_argument("--controller", choices=["fpbsmc", "smc", "bsmc", "pbc"])
+    p.add_argument("--smdo", choices=["on", "off"])
+    p.add_argument("--backend", choices=["scenario", "bldc", "ideal"], default="scenario")
+    p.add_argument("--plant-model", choices=["second_order", "nine_dof"])
+    p.add_argument("--timer", choices=["hybrid", "sleep", "spin"], default="spin")
+    p.add_argument("--overrun-policy", choices=["catch_up", "skip", "stop"], default="catch_up")
+    p.add_argument("--max-overruns", type=int, default=1000)
+    p.add_argument("--watchdog-ms", type=float, default=100.0)
+    p.add_argument("--failsafe", choices=["hold", "zero"], default="hold")
+    p.add_argument("--out", help="run directory (default logs/run-DATE-TIME-SCENARIO)")
+    p.add_argument("--summary", help="also write the summary JSON here")
+    p.set_defaults(func=_cmd_run)
+    for name, module, text in (
+        ("plant", "plant_server.server", "the plant server alone (see `hil plant --help`)"),
+        ("controller", "controller_client.client", "the controller client alone"),
+        ("bridge", "servo_bridge.bridge", "the servo bridge alone"),
+    ):
+        p = sub.add_parser(name, help=text, add_help=False)
+        p.add_argument("rest", nargs=argparse.REMAINDER)
+        p.set_defaults(func=_process(module))
 
     p = sub.add_parser("scenarios", help="list the scenarios")
     p.set_defaults(func=_cmd_scenarios)

@@ -17,6 +17,7 @@ from annotated_types import Ge, Gt, Interval, Len
 from pydantic import ConfigDict, Field
 
 from hil import AXES
+from hil.bldc import ServoActuator, ServoBank, ServoConfig
 from hil.config import ConfigError, load
 from hil.controllers import (
     CONTROLLERS,
@@ -26,6 +27,7 @@ from hil.controllers import (
     PbcGains,
     SmcGains,
 )
+from hil.controllers.compiled import CompiledFpbsmcStack
 from hil.disturbances import NoDisturbance, WhiteNoiseTorque
 from hil.faults import FaultSchedule, FaultSegment, FaultyActuator
 from hil.observer import ObserverGains, SlidingModeDisturbanceObserver
@@ -63,6 +65,9 @@ class ScenarioInfo:
     # on `axes`, the others get zero torque (the 9-DOF canopy trims in pitch by itself; holding its
     # pitch at zero would fight the pendulum).
     control_axes: Literal["all", "tracked"] = "all"
+    # FPBSMC + SMDO: "compiled" (numba, hil/controllers/compiled.py) or "reference" (the Python
+    # stack it is tested against). The baselines always run the reference implementation.
+    implementation: Literal["compiled", "reference"] = "compiled"
     quick_duration_s: Annotated[float, Gt(0)] | None = None  # used by `hil paper --quick`
 
 
@@ -162,6 +167,9 @@ class Scenario:
     gains: Gains = Gains()
     metrics: MetricsConfig = MetricsConfig()
     model_check: ModelCheckConfig | None = None
+    # Servo dynamics between command and plant (BLDC emulator, paper (4)-(5), Fig. 2); None = the
+    # ideal actuator of the paper's simulations (fault model (6) only). One config for all channels.
+    servo: ServoConfig | None = None
     source_path: str = ""
 
     @property
@@ -258,9 +266,18 @@ def build_control(scenario: Scenario, controller: str, observer_enabled: bool) -
     if controller not in CONTROLLERS:
         raise ValueError(f"unknown controller {controller!r}; choose from {sorted(CONTROLLERS)}")
     inertia = scenario.plant_inertia() * scenario.plant.controller_inertia_scale
+    mask = scenario.axes_mask if scenario.scenario.control_axes == "tracked" else None
+    if controller == "fpbsmc" and scenario.scenario.implementation == "compiled":
+        return CompiledFpbsmcStack(
+            scenario.gains.fpbsmc,
+            inertia,
+            scenario.gains.smdo if observer_enabled else None,
+            scenario.scenario.compensation,
+            scenario.scenario.torque_limit_Nm,
+            mask,
+        )
     law = CONTROLLERS[controller](getattr(scenario.gains, controller), inertia)
     observer = SlidingModeDisturbanceObserver(scenario.gains.smdo, inertia) if observer_enabled else None
-    mask = scenario.axes_mask if scenario.scenario.control_axes == "tracked" else None
     return ControlStack(
         law, observer, scenario.scenario.compensation, scenario.scenario.torque_limit_Nm, output_mask=mask
     )
@@ -282,11 +299,23 @@ def build_plant(scenario: Scenario, model: str | None = None):
     )
 
 
+def build_actuator(scenario: Scenario, servo: ServoConfig | None | str = "scenario"):
+    """The actuator block: fault model (6) with the delay, behind the servos when there are any.
+
+    ``servo="scenario"`` uses the scenario's ``[servo]``; ``None`` forces the ideal actuator.
+    """
+    faulty = FaultyActuator(build_fault_schedule(scenario), scenario.scenario.actuation_delay_steps)
+    config = scenario.servo if servo == "scenario" else servo
+    if config is None:
+        return faulty
+    return ServoActuator(ServoBank((config, config, config)), faulty, scenario.scenario.step_s)
+
+
 def build_run(scenario: Scenario, controller: str, observer_enabled: bool) -> RunBlocks:
     return RunBlocks(
         plant=build_plant(scenario),
         control=build_control(scenario, controller, observer_enabled),
-        actuator=FaultyActuator(build_fault_schedule(scenario), scenario.scenario.actuation_delay_steps),
+        actuator=build_actuator(scenario),
         reference=build_reference(scenario),
         disturbance=build_disturbance(scenario),
         controller_name=controller,

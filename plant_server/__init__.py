@@ -1,4 +1,4 @@
-"""plant_server: the real-time / lockstep process that steps the plant (issue 4; not built yet).
+"""plant_server: steps the 9-DOF (or second-order) plant in real time or lockstep over UDP.
 
-The plant models it will step live in :mod:`hil.plants`.
+Run it with ``hil plant --help`` or ``plant-server``; the loop is :mod:`plant_server.server`.
 """

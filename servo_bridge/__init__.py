@@ -1,4 +1,5 @@
-"""servo_bridge: torque commands to servo commands, BLDC emulator or MAVLink (issues 4, 7; not built yet).
+"""servo_bridge: torque commands to servos (BLDC emulator, :mod:`hil.bldc`), delivered torque out.
 
-The ideal fault actuator (6) it will extend lives in :mod:`hil.faults`.
+Run it with ``hil bridge --help`` or ``servo-bridge``; see :mod:`servo_bridge.bridge`. The MAVLink
+backend for a scaled vehicle's servos is issue 7.
 """

@@ -1,0 +1,233 @@
+"""The controller client: receives STATE, runs FPBSMC + SMDO (or a baseline), sends COMMAND.
+
+It always controls the freshest state: when several states wait in the socket, the older ones
+are dropped as *stale*; a state older than the last one used is dropped as *out of order*, the
+same step again as a *duplicate*. A state of step 0 after later steps (or a step far behind the
+last) means the plant was reset (ArduPilot's rule): the control stack and the reference restart.
+Across a gap of ``n`` steps the SMDO integrates over ``n h``, so the controller keeps working.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import numpy as np
+
+from hil.plants.base import Measurement
+from hil.protocol import ControlCode, Message, MessageType
+from hil.realtime import Endpoint, Node, link_summary, parse_address, percentiles
+from hil.scenario import build_control, build_reference, cases, load_scenario
+
+RESET_WINDOW = 1000  # a step this far behind the last one is a reset, not reordering
+
+
+class ControllerClient:
+    def __init__(self, args: argparse.Namespace, node: Node) -> None:
+        self.args, self.node = args, node
+        self.scenario = load_scenario(args.scenario)
+        if args.duration:
+            self.scenario = self.scenario.with_duration(args.duration)
+        self.h = 1.0 / args.rate if args.rate else self.scenario.scenario.step_s
+        self.period_ns = int(round(self.h * 1e9))
+        self.last_arrival_ns = 0
+        controller, observer = cases(self.scenario)[0]
+        self.controller_name = args.controller or controller
+        self.observer_enabled = observer if args.smdo is None else args.smdo == "on"
+        self.control = build_control(self.scenario, self.controller_name, self.observer_enabled)
+        self.reference = build_reference(self.scenario)
+        self.endpoint = Endpoint(
+            parse_address(args.bind), "controller", warn=node.log.warning, busy_poll=args.poll == "busy"
+        )
+        self.bridge = parse_address(args.bridge)
+        self.link = self.endpoint.link("state")
+        self.last_step = -1
+        self.stop = False
+        self.pending: Message | None = None
+        self.records: dict[str, list] = {
+            k: []
+            for k in (
+                "step attitude rate reference reference_rate torque estimate bound breached "
+                "compute_ns reply_ns"
+            ).split()
+        }
+        self.silent = False
+        self.resets = 0
+        self.last_values: np.ndarray | None = None
+
+    def handle(self, data: bytes, source) -> None:
+        message = self.link.accept(data, {MessageType.STATE, MessageType.CONTROL})
+        if message is None:
+            return
+        if message.kind == MessageType.CONTROL:
+            if message.code == ControlCode.STOP:
+                self.stop = True
+            return
+        self.last_arrival_ns = time.monotonic_ns()
+        if self.pending is not None:
+            if message.step > self.pending.step:
+                self.link.drop("stale")  # a newer state is here: the older one is not used
+                self.pending = message
+            else:
+                self.classify_old(message)
+            return
+        self.pending = message
+
+    def classify_old(self, message: Message) -> None:
+        newest = self.pending.step if self.pending is not None else self.last_step
+        if message.step == newest:
+            self.link.drop("duplicate")
+        else:
+            self.link.drop("out_of_order")
+
+    def reset(self) -> None:
+        self.control.reset()
+        self.reference.reset()
+        self.last_step = -1
+        self.resets += 1
+        self.node.event("plant_reset", 0.0)
+
+    def process(self, message: Message) -> None:
+        step = message.step
+        if self.last_step >= 0 and (step == 0 or step < self.last_step - RESET_WINDOW):
+            self.reset()
+        elif step <= self.last_step:
+            if step == self.last_step:
+                self.link.drop("duplicate")
+                if self.last_values is not None:  # the plant resent it: our reply was lost
+                    self.endpoint.send(
+                        "command",
+                        self.bridge,
+                        MessageType.COMMAND,
+                        step,
+                        message.sim_time_ns,
+                        values=self.last_values,
+                    )
+            else:
+                self.link.drop("out_of_order")
+            return
+        dt = self.h if self.last_step < 0 else (step - self.last_step) * self.h
+        if self.last_step >= 0 and step - self.last_step > 1:
+            self.node.log.info("gap of %d steps before step %d", step - self.last_step - 1, step)
+        t = step * self.h
+        start = time.perf_counter_ns()
+        measurement = Measurement(message.field("attitude").copy(), message.field("attitude_rate").copy())
+        ref = self.reference.sample(t)
+        out = self.control.step(t, measurement, ref, dt)
+        computed = time.perf_counter_ns()
+        bound = np.full(3, -1.0)
+        if out.bound is not None:
+            bound = np.asarray(out.bound, float)
+        values = np.stack([out.torque, out.disturbance_estimate, ref.attitude, ref.rate, bound])
+        self.endpoint.send(
+            "command", self.bridge, MessageType.COMMAND, step, message.sim_time_ns, values=values
+        )
+        self.last_values = values
+        r = self.records
+        r["compute_ns"].append(computed - start)
+        r["reply_ns"].append(time.monotonic_ns() - self.last_arrival_ns)
+        r["step"].append(step)
+        r["attitude"].append(measurement.attitude)
+        r["rate"].append(measurement.attitude_rate)
+        r["reference"].append(ref.attitude)
+        r["reference_rate"].append(ref.rate)
+        r["torque"].append(out.torque)
+        r["estimate"].append(out.disturbance_estimate)
+        r["bound"].append(bound)
+        r["breached"].append(np.zeros(3, bool) if out.breached is None else np.asarray(out.breached, bool))
+        self.last_step = step
+
+    def waiter(self) -> bool:
+        """Wait for the next datagram (see ``--poll``); True when one is readable."""
+        if self.args.poll == "expect" and self.last_arrival_ns:
+            margin = int(self.args.spin_margin_us * 1000)
+            return self.endpoint.wait_expected(self.last_arrival_ns + self.period_ns, margin, 0.02)
+        return self.endpoint.wait_readable(0.02)
+
+    def main(self) -> int:
+        # warm up the control stack (first-call costs) on a copy of nothing: reset afterwards
+        self.control.step(0.0, Measurement(np.zeros(3), np.zeros(3)), self.reference.sample(0.0), self.h)
+        self.control.reset()
+        self.reference.reset()
+        self.node.ready(self.endpoint.address)
+        last_arrival = time.monotonic()
+        started = False
+        while not self.stop:
+            if self.waiter():
+                self.endpoint.receive_all(self.handle)
+            if self.pending is not None:
+                message, self.pending = self.pending, None
+                last_arrival = time.monotonic()
+                started = True
+                if self.silent:
+                    self.silent = False
+                    self.node.event("plant_recovered", message.step * self.h)
+                self.process(message)
+                continue
+            silent_for = time.monotonic() - last_arrival
+            if started and not self.silent and silent_for > self.args.peer_timeout_ms / 1e3:
+                self.silent = True
+                self.node.event("plant_silent", max(self.last_step, 0) * self.h, silent_ms=silent_for * 1e3)
+            if silent_for > self.args.exit_after_s:
+                raise RuntimeError(f"no state from the plant for {silent_for:.1f} s")
+        self.endpoint.receive_all(self.handle)
+        self.finish()
+        return 0
+
+    def finish(self) -> None:
+        arrays = {k: np.array(v) for k, v in self.records.items()}
+        self.node.save_arrays(**arrays)
+        compute = arrays["compute_ns"] * 1e-3 if len(arrays["compute_ns"]) else np.array([])
+        reply = arrays["reply_ns"] * 1e-3 if len(arrays["reply_ns"]) else np.array([])
+        self.node.report.update(
+            {
+                "controller": self.controller_name,
+                "smdo": self.observer_enabled,
+                "steps_controlled": int(len(arrays["step"])),
+                "resets": self.resets,
+                "rejected_measurements": int(self.control.rejected_measurements),
+                "compute_us": percentiles(compute, ("p50", "p99", "max")),  # the control step alone
+                "reply_us": percentiles(reply, ("p50", "p99", "max")),  # state arrival to command sent
+                "links": {
+                    "state": link_summary(self.link, 0),
+                    "command_sent": self.endpoint.sent.get("command", 0),
+                },
+            }
+        )
+        self.endpoint.close()
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", default="demo_realtime")
+    p.add_argument("--rate", type=float)
+    p.add_argument("--duration", type=float)
+    p.add_argument(
+        "--controller", choices=["fpbsmc", "smc", "bsmc", "pbc"], help="default: the scenario's first"
+    )
+    p.add_argument("--smdo", choices=["on", "off"], help="default: the scenario's first case")
+    p.add_argument("--bind", default="127.0.0.1:47002")
+    p.add_argument("--bridge", default="127.0.0.1:47003", help="where commands go")
+    p.add_argument("--peer-timeout-ms", type=float, default=100.0)
+    p.add_argument("--exit-after-s", type=float, default=30.0, help="give up after this long without states")
+    p.add_argument(
+        "--poll",
+        choices=["block", "busy", "expect"],
+        default="expect",
+        help="block: sleep in select; busy: poll with sched_yield (lockstep); expect: sleep until "
+        "--spin-margin-us before the next periodic datagram is due, then poll (real time)",
+    )
+    p.add_argument("--spin-margin-us", type=float, default=150.0)
+    p.add_argument("--out", help="run directory")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="hil controller", description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    node = Node("controller", args.out)
+    return node.run_guarded(lambda: ControllerClient(args, node).main())
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,428 @@
+"""`hil run`: launch plant server, controller client and servo bridge on loopback, run, summarise.
+
+The launcher picks free loopback ports, starts the three processes (each its own Python
+process, exactly as ``hil plant`` / ``hil controller`` / ``hil bridge`` would run on three
+hosts), waits until each says ``READY``, sends ``START`` to the plant, and waits for the run to
+end. If a process dies, the launcher stops the others and names the one that died and why.
+
+The summary merges the three reports (``DIR/{plant,controller,bridge}.json``) with the tracking
+metrics computed from the logged arrays (``DIR/*.npz``) by the same :func:`hil.metrics.compute_metrics`
+as the in-process simulator.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import select
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from hil.metrics import compute_metrics
+from hil.protocol import ControlCode, MessageType, encode
+from hil.scenario import build_fault_schedule, build_reference, cases, load_scenario
+from hil.simulator import SimulationResult, model_mismatch_disturbance
+
+PROCESSES = ("plant", "controller", "bridge")
+MODULES = {
+    "plant": "plant_server.server",
+    "controller": "controller_client.client",
+    "bridge": "servo_bridge.bridge",
+}
+
+
+def free_ports(n: int) -> list[int]:
+    sockets = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
+    for s in sockets:
+        s.bind(("127.0.0.1", 0))
+    ports = [s.getsockname()[1] for s in sockets]
+    for s in sockets:
+        s.close()
+    return ports
+
+
+@dataclass
+class BenchOptions:
+    scenario: str = "demo_realtime"
+    duration: float | None = None
+    mode: str = "realtime"
+    rate: float | None = None
+    controller: str | None = None
+    smdo: str | None = None
+    backend: str = "scenario"
+    plant_model: str | None = None
+    timer: str = "spin"
+    overrun_policy: str = "catch_up"
+    max_overruns: int = 1000
+    watchdog_ms: float = 100.0
+    failsafe: str = "hold"
+    out: str | None = None
+    ready_timeout_s: float = 120.0
+    # block | busy | expect; default: busy in lockstep; in real time the plant blocks (its timer
+    # decides) and the controller and bridge expect the next periodic datagram
+    poll: str | None = None
+    extra: dict[str, list[str]] = field(default_factory=dict)  # per-process extra arguments
+
+
+class BenchError(RuntimeError):
+    pass
+
+
+def _default_out(scenario: str) -> Path:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    return Path("logs") / f"run-{stamp}-{scenario}"
+
+
+def _command(name: str, options: BenchOptions, ports: dict[str, int], out: Path) -> list[str]:
+    addr = {k: f"127.0.0.1:{v}" for k, v in ports.items()}
+    poll = options.poll or (
+        "busy" if options.mode == "lockstep" else ("block" if name == "plant" else "expect")
+    )
+    common = ["--scenario", options.scenario, "--out", str(out), "--poll", poll]
+    if options.duration:
+        common += ["--duration", str(options.duration)]
+    if options.rate:
+        common += ["--rate", str(options.rate)]
+    if name == "plant":
+        args = [
+            "--bind", addr["plant"], "--controller", addr["controller"],
+            "--notify", addr["controller"], addr["bridge"],
+            "--mode", options.mode, "--timer", options.timer, "--overrun-policy", options.overrun_policy,
+            "--max-overruns", str(options.max_overruns), "--watchdog-ms", str(options.watchdog_ms),
+            "--failsafe", options.failsafe,
+        ]  # fmt: skip
+        if options.plant_model:
+            args += ["--plant-model", options.plant_model]
+    elif name == "controller":
+        args = ["--bind", addr["controller"], "--bridge", addr["bridge"]]
+        if options.controller:
+            args += ["--controller", options.controller]
+        if options.smdo:
+            args += ["--smdo", options.smdo]
+    else:
+        args = ["--bind", addr["bridge"], "--plant", addr["plant"], "--backend", options.backend]
+    command = [sys.executable, "-m", MODULES[name], *common, *args, *options.extra.get(name, [])]
+    cpus = os.environ.get(f"HIL_CPU_{name.upper()}")
+    return ["taskset", "-c", cpus, *command] if cpus else command
+
+
+def _read_report(out: Path, name: str) -> dict:
+    path = out / f"{name}.json"
+    if not path.exists():
+        return {"ok": False, "error": "no report written (killed?)"}
+    return json.loads(path.read_text())
+
+
+def _log_tail(out: Path, name: str, lines: int = 8) -> str:
+    for suffix in (".log", ".stderr"):
+        path = out / f"{name}{suffix}"
+        if path.exists() and path.stat().st_size:
+            return "\n".join(path.read_text(errors="replace").splitlines()[-lines:])
+    return ""
+
+
+class Bench:
+    """The three processes of one run. ``run_bench`` is ``start()``, ``wait()``, ``collect()``.
+
+    Tests use the steps separately, e.g. to kill a process or to fire bad datagrams mid-run.
+    """
+
+    def __init__(self, options: BenchOptions) -> None:
+        self.options = options
+        scenario = load_scenario(options.scenario)  # config errors surface before anything starts
+        if options.duration:
+            scenario = scenario.with_duration(options.duration)
+        self.scenario = scenario
+        self.out = Path(options.out) if options.out else _default_out(scenario.scenario.name)
+        self.ports = dict(zip(PROCESSES, free_ports(3), strict=True))
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.failure: str | None = None
+        self.launcher = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.started = time.monotonic()
+
+    def address(self, name: str) -> tuple[str, int]:
+        return ("127.0.0.1", self.ports[name])
+
+    def start(self) -> None:
+        self.out.mkdir(parents=True, exist_ok=True)
+        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        for name in ("bridge", "controller", "plant"):
+            stderr = open(self.out / f"{name}.stderr", "w")  # noqa: SIM115  (lives as long as the process)
+            self.procs[name] = subprocess.Popen(
+                _command(name, self.options, self.ports, self.out),
+                stdout=subprocess.PIPE,
+                stderr=stderr,
+                env=env,
+                text=True,
+            )
+        try:
+            _wait_ready(self.procs, self.out, self.options.ready_timeout_s)
+        except BenchError:
+            self.kill()
+            raise
+
+    def control(self, code: ControlCode, seq: int = 0) -> None:
+        self.launcher.sendto(encode(MessageType.CONTROL, seq, 0, 0, code=code), self.address("plant"))
+
+    def wait(self) -> None:
+        self.failure = _supervise(self.procs, self, self.scenario.scenario.duration_s, self.options)
+
+    def kill(self) -> None:
+        for proc in self.procs.values():
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(5)
+
+    def collect(self) -> dict:
+        self.kill()
+        self.launcher.close()
+        reports = {name: _read_report(self.out, name) for name in PROCESSES}
+        for name, proc in self.procs.items():
+            reports[name]["exit_code"] = proc.returncode
+        summary = summarise(self.scenario, self.options, reports, self.out)
+        summary["wall_time_s"] = time.monotonic() - self.started
+        (self.out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
+        return summary
+
+
+def run_bench(options: BenchOptions, log=print) -> dict:
+    """Run the three processes; return the summary (raises :class:`BenchError` if one failed)."""
+    bench = Bench(options)
+    try:
+        bench.start()
+        bench.control(ControlCode.START)
+        s = bench.scenario.scenario
+        log(f"hil run: {s.name}, {options.mode}, {s.duration_s:g} s -> {bench.out}/")
+        bench.wait()
+    finally:
+        bench.kill()
+    summary = bench.collect()
+    if bench.failure:
+        raise BenchError(bench.failure)
+    bad = [n for n in PROCESSES if summary["processes"][n]["exit_code"] != 0]
+    if bad:
+        name = bad[0]
+        p = summary["processes"][name]
+        raise BenchError(
+            f"{name} exited with code {p['exit_code']}: {p['error']}\n" + _log_tail(bench.out, name)
+        )
+    return summary
+
+
+def _wait_ready(procs: dict[str, subprocess.Popen], out: Path, timeout_s: float) -> None:
+    pending = dict(procs)
+    deadline = time.monotonic() + timeout_s
+    while pending:
+        for name, proc in list(pending.items()):
+            if proc.poll() is not None:
+                raise BenchError(
+                    f"{name} exited before it was ready (code {proc.returncode}):\n{_log_tail(out, name)}"
+                )
+        streams = {proc.stdout: name for name, proc in pending.items()}
+        remaining = deadline - time.monotonic()
+        if remaining <= 0:
+            raise BenchError(f"not ready after {timeout_s:.0f} s: {', '.join(pending)}")
+        readable, _, _ = select.select(list(streams), [], [], min(remaining, 0.5))
+        for stream in readable:
+            line = stream.readline()
+            if line.startswith("READY"):
+                pending.pop(streams[stream])
+
+
+def _supervise(procs, bench: Bench, duration_s: float, options: BenchOptions) -> str | None:
+    """Wait for the plant to finish; if a peer dies first, stop the plant and name the peer."""
+    limit = time.monotonic() + duration_s * (50.0 if options.mode == "lockstep" else 3.0) + 60.0
+    failure = None
+    plant = procs["plant"]
+    while plant.poll() is None:
+        for name in ("controller", "bridge"):
+            code = procs[name].poll()
+            if code is not None and code != 0 and failure is None:
+                failure = f"{name} died during the run (exit code {code})"
+                bench.control(ControlCode.STOP, seq=1)
+        if time.monotonic() > limit:
+            failure = failure or "the plant did not finish in time"
+            plant.kill()
+            break
+        time.sleep(0.05)
+    for name in ("controller", "bridge"):
+        try:
+            procs[name].wait(10)
+        except subprocess.TimeoutExpired:
+            procs[name].kill()
+            failure = failure or f"{name} did not stop when told to"
+    return failure
+
+
+def _by_step(steps: np.ndarray, values: np.ndarray, n: int, fill=np.nan) -> np.ndarray:
+    """Spread per-message rows onto plant steps 0..n-1 (holding the last value over gaps)."""
+    shape = (n,) + values.shape[1:]
+    out = np.full(shape, fill, dtype=float)
+    if len(steps):
+        valid = steps < n
+        out[steps[valid]] = values[valid]
+        # hold the previous value over steps with no message
+        for k in range(1, n):
+            if np.isnan(out[k]).any():
+                out[k] = out[k - 1]
+    return np.nan_to_num(out, nan=0.0)
+
+
+def tracking_result(
+    scenario, out: Path, controller: str, observer: bool, plant_model: str
+) -> SimulationResult | None:
+    """Rebuild a :class:`SimulationResult` from the run's logged arrays (ground truth from the plant)."""
+    try:
+        plant = np.load(out / "plant.npz")
+        ctrl = np.load(out / "controller.npz")
+    except FileNotFoundError:
+        return None
+    n = len(plant["step"])
+    if n == 0:
+        return None
+    h = scenario.scenario.step_s
+    time_s = np.arange(n) * h
+    truth = plant["truth"]
+    reference = build_reference(scenario)
+    reference.reset()
+    ref = np.array([reference.sample(t).attitude for t in time_s])
+    reference.reset()
+    ref_rate = np.array([reference.sample(t).rate for t in time_s])
+    steps = ctrl["step"].astype(int) if len(ctrl["step"]) else np.zeros(0, int)
+    commanded = _by_step(steps, ctrl["torque"], n) if len(steps) else np.zeros((n, 3))
+    estimate = _by_step(steps, ctrl["estimate"], n) if len(steps) else np.zeros((n, 3))
+    bound = _by_step(steps, ctrl["bound"], n, fill=-1.0) if len(steps) else np.full((n, 3), -1.0)
+    breached = (
+        _by_step(steps, ctrl["breached"].astype(float), n, fill=0.0) > 0.5
+        if len(steps)
+        else np.zeros((n, 3), bool)
+    )
+    schedule = build_fault_schedule(scenario)
+    eta_bias = [schedule.at(t) for t in time_s]
+    applied = plant["applied"]
+    disturbance = plant["disturbance"]
+    if plant_model == "second_order":
+        lumped = applied - commanded + disturbance
+    else:
+        inertia = scenario.plant_inertia() * scenario.plant.controller_inertia_scale
+        lumped = model_mismatch_disturbance(truth[:, 1], commanded, inertia, h)
+    law_bound = np.where(bound[:, 0] >= 0, bound[:, 0], np.nan)
+    return SimulationResult(
+        scenario=scenario.scenario.name,
+        controller=controller,
+        observer=observer,
+        time=time_s,
+        attitude=truth[:, 0],
+        rate=truth[:, 1],
+        reference=ref,
+        reference_rate=ref_rate,
+        commanded_torque=commanded,
+        delivered_torque=applied,
+        disturbance_torque=disturbance,
+        lumped_disturbance=lumped,
+        disturbance_estimate=estimate,
+        law_bound=law_bound,
+        breached=breached,
+        efficiency=np.array([e for e, _ in eta_bias]),
+        bias=np.array([b for _, b in eta_bias]),
+    )
+
+
+def _link(sent: int, receiver: dict | None) -> dict:
+    receiver = receiver or {}
+    return {
+        "sent": int(sent),
+        "received": int(receiver.get("received", 0)),
+        "rejected": int(receiver.get("rejected", 0)),
+        "dropped": int(receiver.get("lost", 0)),  # never arrived (gaps in sequence numbers)
+        "discarded": int(receiver.get("dropped", 0)),  # arrived, valid, not used (stale, duplicate, ...)
+        "rejected_by_reason": receiver.get("rejected_by_reason", {}),
+        "discarded_by_reason": receiver.get("dropped_by_reason", {}),
+    }
+
+
+def summarise(scenario, options: BenchOptions, reports: dict, out: Path) -> dict:
+    plant, ctrl, bridge = reports["plant"], reports["controller"], reports["bridge"]
+    controller, observer = cases(scenario)[0]
+    controller = ctrl.get("controller", options.controller or controller)
+    observer = ctrl.get("smdo", observer)
+    links = {
+        "state": _link(plant.get("links", {}).get("state_sent", 0), ctrl.get("links", {}).get("state")),
+        "command": _link(
+            ctrl.get("links", {}).get("command_sent", 0), bridge.get("links", {}).get("command")
+        ),
+        "delivered": _link(
+            bridge.get("links", {}).get("delivered_sent", 0), plant.get("links", {}).get("delivered")
+        ),
+    }
+    model = plant.get("plant_model") or options.plant_model or scenario.plant.model
+    result = tracking_result(scenario, out, controller, observer, model)
+    tracking = None
+    if result is not None:
+        short = scenario.with_duration(len(result.time) * scenario.scenario.step_s)
+        tracking = compute_metrics(short, result)
+    events = [dict(e, process=name) for name in PROCESSES for e in reports[name].get("events", [])]
+    steps = plant.get("steps", 0)
+    return {
+        "scenario": scenario.scenario.name,
+        "mode": plant.get("mode", options.mode),
+        "rate_hz": plant.get("rate_hz"),
+        "plant_model": plant.get("plant_model"),
+        "controller": controller,
+        "smdo": observer,
+        "servo_backend": bridge.get("backend"),
+        "steps": steps,
+        "overruns": plant.get("overruns"),
+        "overrun_fraction": (plant.get("overruns", 0) / steps) if steps else None,
+        "skipped_periods": plant.get("skipped_periods"),
+        "missed_frames": plant.get("missed_frames"),
+        "lateness_us": plant.get("lateness_us"),
+        "execution_us": plant.get("execution_us"),
+        "loop_latency_us": plant.get("loop_latency_us"),
+        "controller_compute_us": ctrl.get("compute_us"),
+        "applied_from_same_step": plant.get("applied_from_same_step"),
+        "links": links,
+        "tracking": tracking,
+        "failsafe_events": [e for e in events if e["kind"] in ("watchdog", "missed_frame", "overrun_limit")],
+        "events": events,
+        "processes": {
+            n: {
+                "exit_code": reports[n].get("exit_code"),
+                "ok": reports[n].get("ok"),
+                "error": reports[n].get("error"),
+            }
+            for n in PROCESSES
+        },
+        "run_dir": str(out),
+    }
+
+
+def print_summary(summary: dict, log=print) -> None:
+    def pct(d):
+        if not d:
+            return "n/a"
+        return " ".join(f"{k} {v:.0f}" for k, v in d.items() if v is not None)
+
+    log(f"  mode {summary['mode']}, {summary['rate_hz']:g} Hz, {summary['steps']} steps, "
+        f"{summary['overruns']} overruns, {summary['missed_frames']} missed frames")  # fmt: skip
+    log(f"  lateness (us):       {pct(summary['lateness_us'])}")
+    log(f"  execution (us):      {pct(summary['execution_us'])}")
+    log(f"  loop latency (us):   {pct(summary['loop_latency_us'])}")
+    for name, link in summary["links"].items():
+        log(f"  link {name:10s} sent {link['sent']} received {link['received']} dropped {link['dropped']} "
+            f"rejected {link['rejected']} discarded {link['discarded']}")  # fmt: skip
+    t = summary.get("tracking")
+    if t:
+        log(
+            f"  tracking: peak |e| {t['peak_error_rad']:.3g} rad, "
+            f"after onset {t['peak_error_after_onset_rad']:.3g}, "
+            f"RMS after Tf {t['rms_error_after_tf_rad']:.3g}, "
+            f"outside bound {t['time_outside_bound_s']:.3g} s"
+        )
+    log(f"  failsafe events: {len(summary['failsafe_events'])}; run directory {summary['run_dir']}")

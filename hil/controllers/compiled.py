@@ -1,0 +1,319 @@
+"""FPBSMC (53) + SMDO (9)-(20) + funnel (26)-(34) as one compiled step (numba).
+
+The reference implementation is the Python one: :class:`~hil.controllers.base.ControlStack` with
+:class:`~hil.controllers.fpbsmc.PrescribedPerformanceBacksteppingSlidingMode`, the
+:class:`~hil.performance.Funnel` and the :class:`~hil.observer.SlidingModeDisturbanceObserver`.
+This module computes the same step, operation for operation, in a single compiled call: the
+Python stack spends about 130 us per step in numpy calls on 3-vectors, too much for a controller
+that must answer within the plant's 1 ms step on a shared 2-core machine
+(``bench/bench_controller.py``). ``tests/test_compiled_controller.py`` holds the two equal over
+whole runs of every IV-B2 scenario.
+
+:class:`CompiledFpbsmcStack` has the interface of ``ControlStack`` (``step``, ``reset``,
+``law.inertia``, ``rejected_measurements``, ``observer``), so it drops in wherever a control stack
+is used.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from hil.controllers.base import ControlOutput
+from hil.controllers.fpbsmc import FpbsmcGains
+from hil.observer import ObserverGains
+from hil.performance import _R_FLOOR
+
+# parameter vector
+(G_C, G_ALPHA2, G_BETA2, G_EXP2, G_LAMBDA, G_MU, G_P0, G_PTF, G_TF, G_V, G_SIGMA, G_PHI,
+ G_MARGIN, G_RESET, G_RESET_FRACTION, O_ALPHA1, O_BETA1, O_EXP1, O_M, O_N, O_ON, C_PRINTED,
+ C_LIMIT) = range(23)  # fmt: skip
+N_PARAMS = 23
+
+# state vector
+S_BRANCH = 0  # 0:3 upper branch (1.0 / 0.0)
+S_BRANCH_SET = 3
+S_ORIGIN = 4  # 4:7
+S_INITIAL = 7  # 7:10 current funnel F0 per axis
+S_BREACHES = 10
+S_DELTA = 11  # 11:14
+S_S1 = 14  # 14:17
+S_ERR = 17  # 17:20
+S_RATE = 20  # 20:23
+S_OBS_SET = 23
+S_SURF = 24  # 24:27 observer surface
+S_PREV = 27  # 27:30 previous torque
+N_STATE = 30
+
+
+@njit(cache=True, inline="always")
+def _sig(x, a):
+    if x > 0:
+        return abs(x) ** a
+    if x < 0:
+        return -(abs(x) ** a)
+    return 0.0
+
+
+@njit(cache=True, inline="always")
+def _sign(x):
+    return 1.0 if x > 0 else (-1.0 if x < 0 else 0.0)
+
+
+@njit(cache=True)
+def _performance(tau, f0, p):
+    """``F, dF/dt, d2F/dt2`` of (26) at ``tau`` (time since the funnel's origin)."""
+    k = 1.0 / (1.0 - p[G_V])
+    tf = p[G_TF]
+    span = f0 - p[G_PTF]
+    r = min(max((tf - tau) / tf, _R_FLOOR), 1.0)
+    if tau < tf:
+        return (
+            r**k * span + p[G_PTF],
+            -(k / tf) * r ** (k - 1.0) * span,
+            (k * (k - 1.0) / tf**2) * r ** (k - 2.0) * span,
+        )
+    return p[G_PTF], 0.0, 0.0
+
+
+@njit(cache=True)
+def fpbsmc_step(t, att, rate, ref_att, ref_rate, ref_acc, dt, p, inertia, inverse, mask, st, out):
+    """One control step; mutates ``st``; writes ``out`` rows: torque, D_hat, width, breached,
+    surface, epsilon. Returns False (nothing changed) for a non-finite measurement."""
+    for i in range(3):
+        if not (math.isfinite(att[i]) and math.isfinite(rate[i])):
+            return False
+    # --- SMDO (9)-(20): update with the rate now and the torque of the last step ---------------
+    estimate = np.zeros(3)
+    if p[O_ON] > 0:
+        if st[S_OBS_SET] == 0.0:
+            for i in range(3):
+                st[S_DELTA + i] = rate[i]
+                st[S_RATE + i] = rate[i]
+            st[S_OBS_SET] = 1.0
+        else:
+            a1, b1, e1x = p[O_ALPHA1], p[O_BETA1], p[O_EXP1]
+            prev_rate = st[S_RATE : S_RATE + 3]
+            ip_rate = inertia @ prev_rate
+            gyro0 = prev_rate[1] * ip_rate[2] - prev_rate[2] * ip_rate[1]
+            gyro1 = prev_rate[2] * ip_rate[0] - prev_rate[0] * ip_rate[2]
+            gyro2 = prev_rate[0] * ip_rate[1] - prev_rate[1] * ip_rate[0]
+            diff = np.empty(3)
+            diff[0] = st[S_PREV] - gyro0
+            diff[1] = st[S_PREV + 1] - gyro1
+            diff[2] = st[S_PREV + 2] - gyro2
+            model = inverse @ diff
+            for i in range(3):
+                e_old = st[S_ERR + i]
+                st[S_DELTA + i] = st[S_DELTA + i] + dt * (
+                    model[i] - a1 * e_old - b1 * _sig(e_old, e1x) + st[S_S1 + i]
+                )
+                err = st[S_DELTA + i] - rate[i]
+                err_rate = (err - e_old) / dt
+                surface = a1 * err + err_rate + b1 * _sig(err, e1x)
+                st[S_SURF + i] = surface
+                st[S_S1 + i] = st[S_S1 + i] + dt * (-p[O_M] * surface - p[O_N] * _sign(surface))
+                st[S_ERR + i] = err
+                st[S_RATE + i] = rate[i]
+        estimate = inertia @ st[S_S1 : S_S1 + 3]
+    # --- funnel (26) with the breach policy, transformation (28)-(34) --------------------------
+    e = np.empty(3)
+    de = np.empty(3)
+    for i in range(3):
+        e[i] = att[i] - ref_att[i]
+        de[i] = rate[i] - ref_rate[i]
+    if st[S_BRANCH_SET] == 0.0:
+        for i in range(3):
+            st[S_BRANCH + i] = 1.0 if e[i] >= 0.0 else 0.0
+        st[S_BRANCH_SET] = 1.0
+    sigma, margin = p[G_SIGMA], p[G_MARGIN]
+    f = np.empty(3)
+    df = np.empty(3)
+    d2f = np.empty(3)
+    lo = np.empty(3)
+    hi = np.empty(3)
+    breach = np.zeros(3, dtype=np.bool_)
+    any_breach = False
+    for i in range(3):
+        f[i], df[i], d2f[i] = _performance(t - st[S_ORIGIN + i], st[S_INITIAL + i], p)
+        upper = st[S_BRANCH + i] > 0.5
+        lo[i] = sigma if upper else 1.0
+        hi[i] = 1.0 if upper else sigma
+        normalised = e[i] / f[i]
+        pad = margin * (lo[i] + hi[i])
+        if normalised <= -lo[i] + pad or normalised >= hi[i] - pad:
+            breach[i] = True
+            any_breach = True
+    if any_breach and p[G_RESET] > 0:
+        for i in range(3):
+            if breach[i]:
+                normalised = e[i] / f[i]
+                side = hi[i] if normalised > 0 else lo[i]
+                width = abs(e[i]) / (p[G_RESET_FRACTION] * side)
+                st[S_INITIAL + i] = max(width, 1.01 * p[G_PTF])
+                st[S_ORIGIN + i] = t
+        for i in range(3):
+            f[i], df[i], d2f[i] = _performance(t - st[S_ORIGIN + i], st[S_INITIAL + i], p)
+    for i in range(3):
+        if breach[i]:
+            st[S_BREACHES] += 1.0
+    # --- FPBSMC (53) --------------------------------------------------------------------------
+    c, alpha2, beta2, exp2 = p[G_C], p[G_ALPHA2], p[G_BETA2], p[G_EXP2]
+    bracket_over_kappa = np.empty(3)
+    for i in range(3):
+        pad = margin * (lo[i] + hi[i])
+        normalised = e[i] / f[i]
+        clamped = min(max(normalised, -lo[i] + pad), hi[i] - pad)
+        if clamped != normalised:
+            breach[i] = True
+        a = lo[i] + clamped
+        b = hi[i] - clamped
+        eps = math.log(a / lo[i]) - math.log(b / hi[i])
+        d_t = 1.0 / a + 1.0 / b
+        d2_t = -1.0 / a**2 + 1.0 / b**2
+        gamma = df[i] / f[i]
+        kappa = d_t / f[i]
+        drift = de[i] - e[i] * gamma
+        eps_rate = kappa * drift
+        kappa_rate = d2_t * (drift / f[i]) / f[i] - kappa * gamma
+        gamma_rate = d2f[i] / f[i] - gamma**2
+        surface = alpha2 * eps + (c * eps + eps_rate) + beta2 * _sig(eps, exp2)
+        sat = min(max(surface / p[G_PHI], -1.0), 1.0)
+        bracket = (
+            -(alpha2 + c) * eps_rate
+            - kappa_rate * de[i]
+            + kappa * ref_acc[i]
+            + kappa_rate * e[i] * gamma
+            + kappa * de[i] * gamma
+            + kappa * e[i] * gamma_rate
+            - beta2 * exp2 * abs(eps) ** (exp2 - 1.0) * eps_rate
+            - p[G_LAMBDA] * surface
+            - p[G_MU] * sat
+        )
+        bracket_over_kappa[i] = bracket / kappa
+        out[2, i] = f[i]
+        out[4, i] = surface
+        out[5, i] = eps
+    ip_rate = inertia @ rate
+    torque = inertia @ bracket_over_kappa
+    torque[0] += rate[1] * ip_rate[2] - rate[2] * ip_rate[1]
+    torque[1] += rate[2] * ip_rate[0] - rate[0] * ip_rate[2]
+    torque[2] += rate[0] * ip_rate[1] - rate[1] * ip_rate[0]
+    # --- compensation (E1), finiteness, mask, limit -------------------------------------------
+    if p[O_ON] > 0:
+        if p[C_PRINTED] > 0:
+            torque = torque - inverse @ estimate
+        else:
+            torque = torque - estimate
+    limit = p[C_LIMIT]
+    for i in range(3):
+        value = torque[i] if math.isfinite(torque[i]) else 0.0
+        value = value * mask[i]
+        if limit > 0:
+            value = min(max(value, -limit), limit)
+        out[0, i] = value
+        out[1, i] = estimate[i]
+        out[3, i] = 1.0 if breach[i] else 0.0
+        st[S_PREV + i] = value
+    return True
+
+
+class _LawView:
+    """What callers read from ``stack.law``: its name and the controller's ``Ip``."""
+
+    name = "fpbsmc"
+
+    def __init__(self, gains: FpbsmcGains, inertia: np.ndarray) -> None:
+        self.gains = gains
+        self.inertia = inertia
+
+
+class _ObserverView:
+    def __init__(self, stack: CompiledFpbsmcStack) -> None:
+        self._stack = stack
+        self.gains = stack.observer_gains
+
+    @property
+    def estimate(self) -> np.ndarray:
+        return self._stack.law.inertia @ self._stack.state[S_S1 : S_S1 + 3]
+
+
+class CompiledFpbsmcStack:
+    """FPBSMC + optional SMDO + compensation + mask + limit, compiled; drop-in for ControlStack."""
+
+    def __init__(
+        self,
+        gains: FpbsmcGains,
+        inertia: np.ndarray,
+        observer_gains: ObserverGains | None,
+        compensation: str = "corrected",
+        torque_limit_Nm: float | None = None,
+        output_mask: np.ndarray | None = None,
+    ) -> None:
+        inertia = np.ascontiguousarray(inertia, dtype=float)
+        self.law = _LawView(gains, inertia)
+        self.inverse = np.linalg.inv(inertia)
+        self.observer_gains = observer_gains
+        self.observer = _ObserverView(self) if observer_gains is not None else None
+        self.compensation = compensation
+        self.torque_limit = torque_limit_Nm
+        self.mask = np.ones(3) if output_mask is None else np.asarray(output_mask, float)
+        g, o = gains, observer_gains or ObserverGains()
+        p = np.zeros(N_PARAMS)
+        p[[G_C, G_ALPHA2, G_BETA2, G_LAMBDA, G_MU, G_P0, G_PTF, G_TF, G_V, G_SIGMA, G_PHI, G_MARGIN]] = [
+            g.c, g.alpha2, g.beta2, g.lambda_, g.mu, g.P0, g.P_Tf, g.Tf, g.v, g.sigma, g.boundary_layer,
+            g.breach_margin,
+        ]  # fmt: skip
+        p[G_EXP2] = g.p2 / g.q2
+        p[G_RESET] = 1.0 if g.breach_policy == "reset" else 0.0
+        p[G_RESET_FRACTION] = 0.5
+        p[[O_ALPHA1, O_BETA1, O_M, O_N]] = [o.alpha1, o.beta1, o.m, o.n]
+        p[O_EXP1] = o.p1 / o.q1
+        p[O_ON] = 1.0 if observer_gains is not None else 0.0
+        p[C_PRINTED] = 1.0 if compensation == "printed" else 0.0
+        p[C_LIMIT] = torque_limit_Nm or 0.0
+        self.params = p
+        self._out = np.zeros((6, 3))
+        self.reset()
+
+    def reset(self) -> None:
+        self.state = np.zeros(N_STATE)
+        self.state[S_INITIAL : S_INITIAL + 3] = self.law.gains.P0
+        self.rejected_measurements = 0
+
+    @property
+    def breach_count(self) -> int:
+        return int(self.state[S_BREACHES])
+
+    def step(self, t: float, measurement, reference, dt: float) -> ControlOutput:
+        out = self._out
+        ok = fpbsmc_step(
+            float(t),
+            np.asarray(measurement.attitude, float),
+            np.asarray(measurement.attitude_rate, float),
+            np.asarray(reference.attitude, float),
+            np.asarray(reference.rate, float),
+            np.asarray(reference.acceleration, float),
+            float(dt),
+            self.params,
+            self.law.inertia,
+            self.inverse,
+            self.mask,
+            self.state,
+            out,
+        )
+        if not ok:
+            self.rejected_measurements += 1
+            held = self.observer.estimate if self.observer is not None else np.zeros(3)
+            return ControlOutput(
+                self.state[S_PREV : S_PREV + 3].copy(), held, diagnostics={"rejected": np.ones(1)}
+            )
+        return ControlOutput(
+            torque=out[0].copy(),
+            disturbance_estimate=out[1].copy(),
+            bound=out[2].copy(),
+            breached=out[3] > 0.5,
+            diagnostics={"epsilon": out[5].copy(), "surface": out[4].copy()},
+        )

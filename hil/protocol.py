@@ -1,0 +1,226 @@
+"""The bench's UDP protocol: fixed little-endian layouts a Simulink-style target can also speak.
+
+Every datagram is a 32-byte header followed by a fixed payload of float64 values (or, for the
+control channel, a code and an argument). See ``docs/protocol.md`` for the byte tables.
+
+Header ``<4sBBHIIqq``: magic ``b"PFHL"``, version, type, flags, sequence number (per sender and
+link, +1 per datagram), step index ``k`` the payload belongs to, simulation time (ns, ``k h``)
+and send time (ns since the Unix epoch, the sender's wall clock).
+
+:func:`decode` checks size, magic, version, type and that every value is finite; what fails
+raises :class:`ProtocolError` with a reason, and :class:`LinkStats` counts it. Nothing that fails
+a check reaches a controller, a servo or the dynamics.
+"""
+
+from __future__ import annotations
+
+import enum
+import struct
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+MAGIC = b"PFHL"
+VERSION = 1
+HEADER = struct.Struct("<4sBBHIIqq")
+HEADER_SIZE = HEADER.size  # 32
+
+
+class MessageType(enum.IntEnum):
+    STATE = 1  # plant -> controller
+    COMMAND = 2  # controller -> bridge
+    DELIVERED = 3  # bridge -> plant
+    CONTROL = 4  # anyone -> plant (and plant -> peers: stop, reset)
+
+
+class ControlCode(enum.IntEnum):
+    START = 1
+    PAUSE = 2
+    RESUME = 3
+    SINGLE_STEP = 4
+    RESET = 5
+    STOP = 6
+
+
+# Payload fields of each float64 layout, in order; each name is 3 values (roll, pitch, yaw or x, y, z).
+FIELDS: dict[MessageType, tuple[str, ...]] = {
+    MessageType.STATE: (
+        "attitude",  # parafoil Euler angles (rad)
+        "attitude_rate",  # their time derivative (rad/s)
+        "body_rate",  # parafoil body rates (rad/s)
+        "substage_attitude",  # substage Euler angles (rad); zeros on the second-order plant
+        "position",  # confluence point, NED (m)
+        "velocity",  # confluence point, NED (m/s)
+        "disturbance",  # tau_d applied by the plant over this step (N m), ground truth
+    ),
+    MessageType.COMMAND: (
+        "torque",  # commanded torque tau (N m)
+        "disturbance_estimate",  # SMDO's D_hat (N m)
+        "reference",  # x1d (rad)
+        "reference_rate",  # dx1d/dt (rad/s)
+        "bound",  # the law's prescribed bound F(t) per axis (rad); NaN is sent as -1
+    ),
+    MessageType.DELIVERED: (
+        "delivered",  # tau_c, torque on the parafoil (N m)
+        "servo_torque",  # what the servos produced before the scheduled fault (N m)
+        "efficiency",  # eta per axis
+        "bias",  # T'_e per axis (N m)
+        "servo_angle",  # servo output angles (rad)
+    ),
+}
+CONTROL_PAYLOAD = struct.Struct("<IId")  # code, reserved, argument
+
+
+def payload_size(kind: MessageType) -> int:
+    if kind == MessageType.CONTROL:
+        return CONTROL_PAYLOAD.size
+    return 8 * 3 * len(FIELDS[kind])
+
+
+SIZES = {kind: HEADER_SIZE + payload_size(kind) for kind in MessageType}
+
+
+class ProtocolError(ValueError):
+    """A datagram failed a check; ``reason`` is one of size, magic, version, type, nonfinite, code."""
+
+    def __init__(self, reason: str, detail: str = "") -> None:
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+        self.reason = reason
+
+
+@dataclass
+class Message:
+    kind: MessageType
+    seq: int
+    step: int
+    sim_time_ns: int
+    send_time_ns: int
+    values: np.ndarray | None = None  # (n_fields, 3) for float layouts
+    code: ControlCode | None = None
+    argument: float = 0.0
+
+    def field(self, name: str) -> np.ndarray:
+        return self.values[FIELDS[self.kind].index(name)]
+
+
+def now_ns() -> int:
+    return time.time_ns()
+
+
+def encode(
+    kind: MessageType,
+    seq: int,
+    step: int,
+    sim_time_ns: int,
+    values: np.ndarray | None = None,
+    code: ControlCode | None = None,
+    argument: float = 0.0,
+    send_time_ns: int | None = None,
+    flags: int = 0,
+) -> bytes:
+    """One datagram. ``values`` is ``(n_fields, 3)`` (or flat) for the float layouts."""
+    header = HEADER.pack(
+        MAGIC,
+        VERSION,
+        int(kind),
+        flags,
+        seq & 0xFFFFFFFF,
+        step & 0xFFFFFFFF,
+        sim_time_ns,
+        now_ns() if send_time_ns is None else send_time_ns,
+    )
+    if kind == MessageType.CONTROL:
+        return header + CONTROL_PAYLOAD.pack(int(code), 0, argument)
+    flat = np.ascontiguousarray(values, dtype="<f8").reshape(-1)
+    if flat.size != 3 * len(FIELDS[kind]):
+        raise ValueError(f"{kind.name} needs {3 * len(FIELDS[kind])} values, got {flat.size}")
+    return header + flat.tobytes()
+
+
+def decode(data: bytes, expect: set[MessageType] | None = None) -> Message:
+    """Check and decode one datagram, or raise :class:`ProtocolError`."""
+    if len(data) < HEADER_SIZE:
+        raise ProtocolError("size", f"{len(data)} bytes, header needs {HEADER_SIZE}")
+    magic, version, kind, _flags, seq, step, sim_ns, send_ns = HEADER.unpack_from(data)
+    if magic != MAGIC:
+        raise ProtocolError("magic", repr(magic))
+    if version != VERSION:
+        raise ProtocolError("version", str(version))
+    try:
+        kind = MessageType(kind)
+    except ValueError:
+        raise ProtocolError("type", str(kind)) from None
+    if expect is not None and kind not in expect:
+        raise ProtocolError("type", f"{kind.name} not accepted here")
+    if len(data) != SIZES[kind]:
+        raise ProtocolError("size", f"{kind.name} is {SIZES[kind]} bytes, got {len(data)}")
+    if kind == MessageType.CONTROL:
+        code, _reserved, argument = CONTROL_PAYLOAD.unpack_from(data, HEADER_SIZE)
+        try:
+            code = ControlCode(code)
+        except ValueError:
+            raise ProtocolError("code", str(code)) from None
+        if not np.isfinite(argument):
+            raise ProtocolError("nonfinite", "control argument")
+        return Message(kind, seq, step, sim_ns, send_ns, code=code, argument=argument)
+    values = np.frombuffer(data, dtype="<f8", offset=HEADER_SIZE).reshape(-1, 3)
+    if not np.isfinite(values).all():
+        raise ProtocolError("nonfinite", kind.name)
+    return Message(kind, seq, step, sim_ns, send_ns, values=values.astype(float))
+
+
+REJECT_REASONS = ("size", "magic", "version", "type", "nonfinite", "code")
+DROP_REASONS = ("stale", "duplicate", "out_of_order")
+
+
+@dataclass
+class LinkStats:
+    """Counters of one receiving end of a link.
+
+    ``received``: data datagrams that passed every check (``control``: control datagrams).
+    ``rejected``: failed a check (by reason).
+    ``dropped``: valid but not used (stale, duplicate, out of order). ``lost``: gaps in the
+    sender's sequence numbers (datagrams that never arrived).
+    """
+
+    name: str
+    sent: int = 0  # filled in by the sending side when the stats are merged
+    received: int = 0
+    control: int = 0
+    rejected: dict[str, int] = field(default_factory=lambda: dict.fromkeys(REJECT_REASONS, 0))
+    dropped: dict[str, int] = field(default_factory=lambda: dict.fromkeys(DROP_REASONS, 0))
+    lost: int = 0
+    _last_seq: int | None = None
+
+    def accept(self, data: bytes, expect: set[MessageType]) -> Message | None:
+        """Decode, count, and return the message, or ``None`` if it was rejected."""
+        try:
+            message = decode(data, expect)
+        except ProtocolError as exc:
+            self.rejected[exc.reason] += 1
+            return None
+        if message.kind == MessageType.CONTROL:
+            self.control += 1
+        else:
+            self.received += 1
+            if self._last_seq is not None and message.seq > self._last_seq + 1:
+                self.lost += message.seq - self._last_seq - 1
+            if self._last_seq is None or message.seq > self._last_seq:
+                self._last_seq = message.seq
+        return message
+
+    def drop(self, reason: str) -> None:
+        self.dropped[reason] += 1
+
+    def as_dict(self) -> dict:
+        return {
+            "sent": self.sent,
+            "received": self.received,
+            "control": self.control,
+            "rejected": sum(self.rejected.values()),
+            "rejected_by_reason": dict(self.rejected),
+            "dropped": sum(self.dropped.values()),
+            "dropped_by_reason": dict(self.dropped),
+            "lost": self.lost,
+        }

@@ -1,0 +1,227 @@
+"""Wall-clock scheduling and the UDP endpoint shared by the bench processes.
+
+**Absolute schedule.** Step ``k`` is due at ``t0 + k h`` on the monotonic clock. Waiting never
+accumulates drift, because each deadline is computed from ``t0``, never from the previous wake-up.
+Three wait strategies (ANCHORS "Real-time plant and controller over UDP"; measured here by
+``bench/bench_timers.py``):
+
+- ``sleep``: ``select`` with a timeout to the deadline (the kernel's timer slack decides);
+- ``spin`` (default, measured best here): busy-poll the socket until the deadline (one core);
+- ``hybrid``: ``select`` until ``spin_margin`` before the deadline, then busy-poll.
+
+While waiting, the socket is watched: datagrams are handled the moment they arrive. That lets
+the plant timestamp a delivered torque precisely (loop latency) without a second thread.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import select
+import socket
+import sys
+import time
+import traceback
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from hil.protocol import LinkStats, MessageType, encode
+
+STRATEGIES = ("hybrid", "sleep", "spin")
+
+
+def parse_address(text: str) -> tuple[str, int]:
+    """``HOST:PORT`` -> ``(host, port)``; a clear error otherwise."""
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit():
+        raise ValueError(f"address {text!r} is not HOST:PORT")
+    return host, int(port)
+
+
+def percentiles(samples: np.ndarray, keys=("p50", "p99", "p999", "max")) -> dict[str, float | None]:
+    """Percentiles of a sample (same unit in, same unit out); ``None`` when there are no samples."""
+    samples = np.asarray(samples, dtype=float)
+    samples = samples[np.isfinite(samples)]
+    if samples.size == 0:
+        return dict.fromkeys(keys)
+    table = {"p50": 50.0, "p90": 90.0, "p99": 99.0, "p999": 99.9}
+    out = {}
+    for key in keys:
+        out[key] = float(samples.max()) if key == "max" else float(np.percentile(samples, table[key]))
+    return out
+
+
+class Endpoint:
+    """One bound UDP socket with its receive counters and a sequence number per destination."""
+
+    def __init__(self, bind: tuple[str, int], name: str, warn=print, busy_poll: bool = False) -> None:
+        self.name = name
+        # busy_poll: wait for datagrams by polling with sched_yield instead of sleeping in select.
+        # Costs a core while waiting, saves the wake-up of a halted vCPU (lockstep speed).
+        self.busy_poll = busy_poll
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 21)
+        self.sock.bind(bind)
+        self.sock.setblocking(False)
+        self.address = self.sock.getsockname()
+        if self.address[0] not in ("127.0.0.1", "localhost"):
+            warn(f"{name}: bound to {self.address[0]}, not loopback; packets are not authenticated")
+        self.stats: dict[str, LinkStats] = {}
+        self.sent: dict[str, int] = {}
+        self._seq: dict[str, int] = {}
+
+    def link(self, name: str) -> LinkStats:
+        if name not in self.stats:
+            self.stats[name] = LinkStats(name)
+        return self.stats[name]
+
+    def send(self, link: str, address, kind: MessageType, step: int, sim_time_ns: int, **payload) -> int:
+        seq = self._seq.get(link, 0)
+        self._seq[link] = seq + 1
+        data = encode(kind, seq, step, sim_time_ns, **payload)
+        try:
+            self.sock.sendto(data, address)
+        except OSError:
+            return seq  # a full buffer or an unreachable peer must not stop the loop
+        self.sent[link] = self.sent.get(link, 0) + 1
+        return seq
+
+    def receive_all(self, handle: Callable[[bytes, tuple], None]) -> int:
+        """Hand every pending datagram to ``handle``; return how many there were."""
+        count = 0
+        while True:
+            try:
+                data, source = self.sock.recvfrom(4096)
+            except (BlockingIOError, InterruptedError):
+                return count
+            except OSError:
+                return count  # e.g. ICMP port unreachable surfaced on Linux
+            count += 1
+            handle(data, source)
+
+    def wait_readable(self, timeout_s: float) -> bool:
+        if timeout_s <= 0:
+            return False
+        if self.busy_poll:
+            end = time.monotonic() + timeout_s
+            sock = [self.sock]
+            while True:
+                readable, _, _ = select.select(sock, [], [], 0)
+                if readable:
+                    return True
+                if time.monotonic() > end:
+                    return False
+                os.sched_yield()
+        readable, _, _ = select.select([self.sock], [], [], timeout_s)
+        return bool(readable)
+
+    def wait_expected(self, expected_ns: int, margin_ns: int, timeout_s: float) -> bool:
+        """Wait for a datagram expected at ``expected_ns`` (monotonic): sleep in ``select`` until
+        ``margin_ns`` before it, then busy-poll (with ``sched_yield``) until one arrives or the
+        expected time is a margin past, then sleep again up to ``timeout_s``.
+
+        A periodic peer's datagram then finds this process awake, without the wake-up of a halted
+        vCPU, at the cost of about ``2 margin / period`` of a core."""
+        now = time.monotonic_ns()
+        early = expected_ns - margin_ns - now
+        if early > 0 and self._select(early / 1e9):
+            return True
+        end = expected_ns + margin_ns
+        sock = [self.sock]
+        while time.monotonic_ns() < end:
+            readable, _, _ = select.select(sock, [], [], 0)
+            if readable:
+                return True
+            os.sched_yield()
+        return self._select(timeout_s)
+
+    def _select(self, timeout_s: float) -> bool:
+        readable, _, _ = select.select([self.sock], [], [], timeout_s)
+        return bool(readable)
+
+    def wait_until(
+        self, deadline_ns: int, handle: Callable[[bytes, tuple], None], strategy: str, spin_margin_ns: int
+    ) -> None:
+        """Wait for ``deadline_ns`` (monotonic) while handling datagrams as they arrive."""
+        clock = time.monotonic_ns
+        if strategy != "spin":
+            margin = 0 if strategy == "sleep" else spin_margin_ns
+            while True:
+                remaining = deadline_ns - margin - clock()
+                if remaining <= 0:
+                    break
+                if self.wait_readable(remaining / 1e9):
+                    self.receive_all(handle)
+        while clock() < deadline_ns:
+            self.receive_all(handle)
+        self.receive_all(handle)
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def link_summary(receiver: LinkStats | None, sent: int) -> dict:
+    """Per-link counters: ``sent`` by the sender, the rest as the receiver saw them."""
+    d = receiver.as_dict() if receiver is not None else LinkStats("none").as_dict()
+    d["sent"] = sent
+    return d
+
+
+class Node:
+    """What every bench process shares: a run directory, a log file, a JSON report at exit.
+
+    ``run_guarded(main)`` runs ``main`` and, whatever happens (including an exception), writes
+    ``DIR/NAME.json`` with ``ok``, ``error`` and the node's report, and logs the traceback to
+    ``DIR/NAME.log``. A process that dies therefore leaves a readable log.
+    """
+
+    def __init__(self, name: str, out_dir: str | Path | None) -> None:
+        self.name = name
+        self.out = Path(out_dir) if out_dir else None
+        self.log = logging.getLogger(f"hil.{name}")
+        self.log.setLevel(logging.INFO)
+        self.log.handlers.clear()
+        stream = logging.StreamHandler(sys.stderr)
+        stream.setFormatter(logging.Formatter(f"{name}: %(message)s"))
+        self.log.addHandler(stream)
+        if self.out:
+            self.out.mkdir(parents=True, exist_ok=True)
+            handler = logging.FileHandler(self.out / f"{name}.log", mode="w")
+            handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
+            self.log.addHandler(handler)
+        self.report: dict = {"name": name, "pid": os.getpid()}
+        self.events: list[dict] = []
+
+    def event(self, kind: str, sim_time_s: float, **detail) -> None:
+        record = {"kind": kind, "sim_time_s": sim_time_s, "wall_time_ns": time.time_ns(), **detail}
+        self.events.append(record)
+        self.log.warning("event %s at t=%.3f s %s", kind, sim_time_s, detail or "")
+
+    def ready(self, address) -> None:
+        """Tell a launcher this node is bound and built (one line on stdout)."""
+        print(f"READY {self.name} {address[0]}:{address[1]}", flush=True)
+
+    def save_arrays(self, **arrays) -> None:
+        if self.out:
+            np.savez(self.out / f"{self.name}.npz", **arrays)
+
+    def run_guarded(self, main: Callable[[], int]) -> int:
+        code = 1
+        try:
+            code = main()
+            self.report["ok"] = code == 0
+        except KeyboardInterrupt:
+            self.report["ok"] = False
+            self.report["error"] = "interrupted"
+        except Exception as exc:  # noqa: BLE001  (any failure must leave a report)
+            self.report["ok"] = False
+            self.report["error"] = f"{type(exc).__name__}: {exc}"
+            self.log.error("failed:\n%s", traceback.format_exc())
+        finally:
+            self.report["events"] = self.events
+            if self.out:
+                (self.out / f"{self.name}.json").write_text(json.dumps(self.report, indent=2, default=float))
+        return code if self.report.get("ok") else (code or 1)

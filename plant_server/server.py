@@ -1,0 +1,388 @@
+"""The plant server: steps the 9-DOF (or second-order) plant in real time or in lockstep over UDP.
+
+Per step ``k`` (``t_k = k h``):
+
+1. wait for the step's deadline ``t0 + k h`` (real time) while handling arriving datagrams;
+2. send ``STATE(k)``: the measurement and ground truth, to the controller;
+3. real time: apply the latest delivered torque that has arrived (normally computed from state
+   ``k-1``). Lockstep: wait for ``DELIVERED(k)`` and apply it, resending the state when it is
+   slow (as ArduPilot's SITL does);
+4. draw ``tau_d`` and advance the plant one RK4 step under ``tau_c + tau_d``.
+
+**Overruns** (Simulink Real-Time / dSPACE style): step ``k`` overruns when its work ends after
+``t_{k+1}``. The policy is ``catch_up`` (run late steps back to back until on schedule again),
+``skip`` (move the schedule past the missed deadlines; simulated time then lags wall time, and
+the skipped periods are counted) or ``stop`` (halt when the count reaches ``max_overruns``).
+
+**Watchdog**: when no delivered torque has arrived for ``watchdog_ms``, the plant applies its
+failsafe (``hold`` the last torque or ``zero``) and records an event; a later arrival records the
+recovery. Lockstep misses (no reply within ``lockstep_timeout_s``) apply the failsafe for that step.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import numpy as np
+
+from hil.plants.nine_dof import NineDofPlant
+from hil.protocol import ControlCode, Message, MessageType
+from hil.realtime import STRATEGIES, Endpoint, Node, link_summary, parse_address, percentiles
+from hil.scenario import build_disturbance, build_plant, load_scenario
+
+OVERRUN_POLICIES = ("catch_up", "skip", "stop")
+
+
+def state_payload(plant, tau_d: np.ndarray) -> np.ndarray:
+    """The STATE layout's values (hil.protocol.FIELDS) for either plant model."""
+    values = np.zeros((7, 3))
+    m = plant.measurement()
+    values[0] = m.attitude
+    values[1] = m.attitude_rate
+    if isinstance(plant, NineDofPlant):
+        x = plant.state
+        values[2] = x[12:15]
+        values[3] = x[6:9]
+        values[4] = x[0:3]
+        values[5] = x[9:12]
+    else:
+        values[2] = plant.state[3:6]
+    values[6] = tau_d
+    return values
+
+
+class PlantServer:
+    def __init__(self, args: argparse.Namespace, node: Node) -> None:
+        self.args, self.node = args, node
+        self.scenario = load_scenario(args.scenario)
+        if args.duration:
+            self.scenario = self.scenario.with_duration(args.duration)
+        self.h = 1.0 / args.rate if args.rate else self.scenario.scenario.step_s
+        self.steps = int(round(self.scenario.scenario.duration_s / self.h))
+        self.plant = build_plant(self.scenario, args.plant_model)
+        self.disturbance = build_disturbance(self.scenario)
+        self.endpoint = Endpoint(
+            parse_address(args.bind), "plant", warn=node.log.warning, busy_poll=args.poll == "busy"
+        )
+        self.controller = parse_address(args.controller)
+        self.notify = [parse_address(a) for a in args.notify]
+        self.period_ns = int(round(self.h * 1e9))
+        n = self.steps
+        self.sent_ns = np.zeros(n, dtype=np.int64)
+        self.lateness_ns = np.full(n, np.nan)
+        self.execution_ns = np.full(n, np.nan)
+        self.loop_latency_ns = np.full(n, np.nan)
+        self.applied = np.zeros((n, 3))
+        self.applied_step = np.full(n, -1, dtype=np.int64)
+        self.disturbance_log = np.zeros((n, 3))
+        self.truth = np.zeros((n, 7, 3))
+        self.link = self.endpoint.link("delivered")
+        self.started = args.autostart
+        self.paused = False
+        self.single_steps = 0
+        self.stop_requested = False
+        self.reset_requested = False
+        self.latest_step = -1
+        self.latest_torque = np.zeros(3)
+        self.last_arrival_ns = 0
+        self.in_failsafe = False
+        self.overruns = 0
+        self.skipped = 0
+        self.missed_frames = 0
+        self.resent = 0
+        self.k = 0
+
+    # --- datagrams --------------------------------------------------------------------------
+    def handle(self, data: bytes, source) -> None:
+        message = self.link.accept(data, {MessageType.DELIVERED, MessageType.CONTROL})
+        if message is None:
+            return
+        if message.kind == MessageType.CONTROL:
+            self.control(message)
+            return
+        now = time.monotonic_ns()
+        if message.step >= self.k + 1 or message.step >= self.steps:
+            self.link.drop("out_of_order")  # a reply to a state never sent: not trusted
+            return
+        if message.step <= self.latest_step:
+            self.link.drop("duplicate" if message.step == self.latest_step else "out_of_order")
+            return
+        self.latest_step = message.step
+        self.latest_torque = message.field("delivered").copy()
+        self.last_arrival_ns = now
+        self.loop_latency_ns[message.step] = now - self.sent_ns[message.step]
+        if self.in_failsafe:
+            self.in_failsafe = False
+            self.node.event("watchdog_recovered", self.k * self.h, step=int(message.step))
+
+    def control(self, message: Message) -> None:
+        code = message.code
+        self.node.log.info("control %s", code.name)
+        if code == ControlCode.START:
+            self.started = True
+        elif code == ControlCode.PAUSE:
+            self.paused = True
+        elif code == ControlCode.RESUME:
+            self.paused = False
+        elif code == ControlCode.SINGLE_STEP:
+            self.single_steps += 1
+        elif code == ControlCode.RESET:
+            self.reset_requested = True
+        elif code == ControlCode.STOP:
+            self.stop_requested = True
+
+    # --- one step -----------------------------------------------------------------------------
+    def send_state(self, k: int) -> None:
+        tau_d = self.disturbance.sample(k * self.h)
+        values = state_payload(self.plant, tau_d)
+        self.truth[k] = values
+        self.sent_ns[k] = time.monotonic_ns()
+        self.endpoint.send(
+            "state", self.controller, MessageType.STATE, k, int(round(k * self.h * 1e9)), values=values
+        )
+
+    def advance(self, k: int, torque: np.ndarray, from_step: int) -> None:
+        tau_d = self.truth[k, 6]
+        self.applied[k] = torque
+        self.applied_step[k] = from_step
+        self.disturbance_log[k] = tau_d
+        self.plant.step(torque + tau_d, self.h)
+
+    def failsafe_torque(self) -> np.ndarray:
+        return np.zeros(3) if self.args.failsafe == "zero" else self.latest_torque
+
+    def watchdog(self, now: int) -> None:
+        silent = now - self.last_arrival_ns
+        if not self.in_failsafe and silent > self.args.watchdog_ms * 1e6:
+            self.in_failsafe = True
+            self.node.event(
+                "watchdog", self.k * self.h, silent_ms=silent / 1e6, failsafe=self.args.failsafe, step=self.k
+            )
+
+    def do_reset(self) -> None:
+        self.plant.reset()
+        self.disturbance.reset()
+        self.node.event("reset", self.k * self.h, step=self.k)
+        self.k = 0
+        self.latest_step = -1
+        self.latest_torque = np.zeros(3)
+        self.reset_requested = False
+
+    # --- loops --------------------------------------------------------------------------------
+    def wait_for_start(self) -> None:
+        while not (self.started or self.stop_requested):
+            if self.endpoint.wait_readable(0.05):
+                self.endpoint.receive_all(self.handle)
+
+    def run_realtime(self) -> None:
+        clock = time.monotonic_ns
+        spin = int(self.args.spin_margin_us * 1000)
+        t0 = clock() + self.period_ns
+        offset = 0
+        self.last_arrival_ns = t0
+        while self.k < self.steps and not self.stop_requested:
+            k = self.k
+            if self.paused and self.single_steps == 0:
+                pause_start = clock()
+                while self.paused and self.single_steps == 0 and not self.stop_requested:
+                    if self.endpoint.wait_readable(0.01):
+                        self.endpoint.receive_all(self.handle)
+                offset += clock() - pause_start  # resume on a fresh schedule, no burst
+                self.last_arrival_ns = clock()
+                continue
+            if self.paused:
+                self.single_steps -= 1
+            deadline = t0 + k * self.period_ns + offset
+            self.endpoint.wait_until(deadline, self.handle, self.args.timer, spin)
+            start = clock()
+            if self.reset_requested:
+                self.do_reset()
+                t0, offset = start + self.period_ns, 0
+                continue
+            self.lateness_ns[k] = start - deadline
+            self.watchdog(start)
+            self.send_state(k)
+            torque = self.failsafe_torque() if self.in_failsafe else self.latest_torque
+            self.advance(k, torque, self.latest_step)
+            end = clock()
+            self.execution_ns[k] = end - start
+            next_deadline = deadline + self.period_ns
+            if end > next_deadline:
+                self.overruns += 1
+                if self.args.overrun_policy == "skip":
+                    missed = (end - next_deadline) // self.period_ns + 1
+                    offset += missed * self.period_ns
+                    self.skipped += int(missed)
+                elif self.args.overrun_policy == "stop" and self.overruns >= self.args.max_overruns:
+                    self.node.event("overrun_limit", k * self.h, overruns=self.overruns, step=k)
+                    raise RuntimeError(f"stopped after {self.overruns} overruns at step {k}")
+            self.k += 1
+
+    def run_lockstep(self) -> None:
+        clock = time.monotonic_ns
+        timeout_ns = int(self.args.lockstep_timeout_s * 1e9)
+        resend_ns = int(self.args.resend_s * 1e9)
+        dead_ns = int(self.args.peer_dead_s * 1e9)
+        self.last_arrival_ns = clock()
+        while self.k < self.steps and not self.stop_requested:
+            k = self.k
+            while self.paused and self.single_steps == 0 and not self.stop_requested:
+                if self.endpoint.wait_readable(0.01):
+                    self.endpoint.receive_all(self.handle)
+            if self.paused:
+                self.single_steps -= 1
+            if self.reset_requested:
+                self.do_reset()
+                continue
+            start = clock()
+            self.send_state(k)
+            last_send = start
+            while self.latest_step < k and not self.stop_requested and not self.reset_requested:
+                now = clock()
+                if now - start > timeout_ns:
+                    break
+                if now - last_send > resend_ns:
+                    self.endpoint.send(
+                        "state",
+                        self.controller,
+                        MessageType.STATE,
+                        k,
+                        int(round(k * self.h * 1e9)),
+                        values=self.truth[k],
+                    )
+                    self.resent += 1
+                    last_send = now
+                if self.endpoint.wait_readable(min(resend_ns, timeout_ns) / 1e9 / 4):
+                    self.endpoint.receive_all(self.handle)
+            if self.reset_requested or self.stop_requested:
+                continue
+            if self.latest_step == k:
+                self.advance(k, self.latest_torque, k)
+            else:
+                self.missed_frames += 1
+                self.node.event("missed_frame", k * self.h, step=k, failsafe=self.args.failsafe)
+                if clock() - self.last_arrival_ns > dead_ns:
+                    raise RuntimeError(
+                        f"no delivered torque for {self.args.peer_dead_s} s at step {k}: "
+                        "bridge or controller dead"
+                    )
+                self.advance(k, self.failsafe_torque(), -1)
+            self.execution_ns[k] = clock() - start
+            self.k += 1
+
+    def finish(self) -> None:
+        """Drain the last replies, tell the peers to stop, write the report."""
+        end = time.monotonic() + 0.05
+        while time.monotonic() < end:
+            if self.endpoint.wait_readable(0.01):
+                self.endpoint.receive_all(self.handle)
+        for address in self.notify:
+            self.endpoint.send(
+                "control",
+                address,
+                MessageType.CONTROL,
+                self.k,
+                int(round(self.k * self.h * 1e9)),
+                code=ControlCode.STOP,
+            )
+        n = self.k
+        us = 1e-3
+        self.node.report.update(
+            {
+                "mode": self.args.mode,
+                "rate_hz": 1.0 / self.h,
+                "plant_model": self.args.plant_model or self.scenario.plant.model,
+                "steps": int(n),
+                "steps_planned": int(self.steps),
+                "overruns": int(self.overruns),
+                "skipped_periods": int(self.skipped),
+                "overrun_policy": self.args.overrun_policy,
+                "timer": self.args.timer,
+                "missed_frames": int(self.missed_frames),
+                "state_resent": int(self.resent),
+                "lateness_us": percentiles(self.lateness_ns[:n] * us),
+                "execution_us": percentiles(self.execution_ns[:n] * us, ("p50", "p99", "max")),
+                "loop_latency_us": percentiles(self.loop_latency_ns[:n] * us, ("p50", "p99", "max")),
+                "applied_from_same_step": float(np.mean(self.applied_step[:n] == np.arange(n)))
+                if n
+                else None,
+                "links": {
+                    "delivered": link_summary(self.link, 0),
+                    "state_sent": self.endpoint.sent.get("state", 0),
+                },
+            }
+        )
+        self.node.save_arrays(
+            step=np.arange(n),
+            applied=self.applied[:n],
+            applied_step=self.applied_step[:n],
+            disturbance=self.disturbance_log[:n],
+            truth=self.truth[:n],
+            lateness_ns=self.lateness_ns[:n],
+            execution_ns=self.execution_ns[:n],
+            loop_latency_ns=self.loop_latency_ns[:n],
+        )
+
+    def main(self) -> int:
+        if isinstance(self.plant, NineDofPlant):  # compile and warm up before saying ready
+            self.plant.model.step(0.0, self.plant.state, np.zeros(3), self.h)
+        self.node.ready(self.endpoint.address)
+        try:
+            self.wait_for_start()
+            if self.args.mode == "lockstep":
+                self.run_lockstep()
+            else:
+                self.run_realtime()
+        finally:
+            self.finish()
+            self.endpoint.close()
+        return 0
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", default="demo_realtime")
+    p.add_argument("--mode", choices=["realtime", "lockstep"], default="realtime")
+    p.add_argument("--rate", type=float, help="step rate in Hz (default: 1 / the scenario's step_s)")
+    p.add_argument("--duration", type=float, help="override the scenario's duration (s)")
+    p.add_argument(
+        "--plant-model", choices=["second_order", "nine_dof"], help="override the scenario's plant"
+    )
+    p.add_argument("--bind", default="127.0.0.1:47001")
+    p.add_argument("--controller", default="127.0.0.1:47002", help="where states go")
+    p.add_argument(
+        "--notify",
+        nargs="*",
+        default=["127.0.0.1:47002", "127.0.0.1:47003"],
+        help="peers told to stop at the end",
+    )
+    p.add_argument("--overrun-policy", choices=OVERRUN_POLICIES, default="catch_up")
+    p.add_argument("--max-overruns", type=int, default=1000, help="for --overrun-policy stop")
+    p.add_argument("--timer", choices=STRATEGIES, default="spin")
+    p.add_argument("--spin-margin-us", type=float, default=200.0)
+    p.add_argument("--watchdog-ms", type=float, default=100.0)
+    p.add_argument("--failsafe", choices=["hold", "zero"], default="hold")
+    p.add_argument("--lockstep-timeout-s", type=float, default=1.0)
+    p.add_argument("--resend-s", type=float, default=0.25)
+    p.add_argument("--peer-dead-s", type=float, default=3.0)
+    p.add_argument("--autostart", action="store_true", help="start without waiting for a START datagram")
+    p.add_argument(
+        "--poll",
+        choices=["block", "busy"],
+        default="block",
+        help="wait for datagrams in select (block) or by polling with sched_yield (busy; lockstep speed)",
+    )
+    p.add_argument("--out", help="run directory for plant.json, plant.npz and plant.log")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="hil plant", description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    node = Node("plant", args.out)
+    return node.run_guarded(lambda: PlantServer(args, node).main())
+
+
+if __name__ == "__main__":
+    sys.exit(main())

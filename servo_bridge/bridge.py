@@ -1,0 +1,211 @@
+"""The servo bridge: COMMAND in, servos driven, DELIVERED torque out to the plant.
+
+Backend ``bldc`` (default when no vehicle is attached): the BLDC servo emulator of
+:mod:`hil.bldc` on every channel, then the fault model (6) from the scenario's schedule (or the
+servos' physical faults). Backend ``ideal``: no servo dynamics, ``tau_c = eta tau + T'_e`` exactly,
+which is what the in-process simulator does for the paper's scenarios.
+
+Commands older than the last one used are dropped (duplicate or out of order). A gap of ``n``
+steps advances the servos by ``n h``. When commands stop for ``peer_timeout_ms`` an event is
+recorded; the plant's watchdog decides what the vehicle feels.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from dataclasses import replace
+
+import numpy as np
+
+from hil.bldc import ServoActuator, ServoConfig
+from hil.protocol import ControlCode, Message, MessageType
+from hil.realtime import Endpoint, Node, link_summary, parse_address, percentiles
+from hil.scenario import build_actuator, load_scenario
+
+
+class ServoBridge:
+    def __init__(self, args: argparse.Namespace, node: Node) -> None:
+        self.args, self.node = args, node
+        self.scenario = load_scenario(args.scenario)
+        if args.duration:
+            self.scenario = self.scenario.with_duration(args.duration)
+        self.h = 1.0 / args.rate if args.rate else self.scenario.scenario.step_s
+        self.period_ns = int(round(self.h * 1e9))
+        self.last_arrival_ns = 0
+        servo = self.scenario.servo
+        if args.backend == "ideal":
+            servo = replace(servo or ServoConfig(), dynamics="ideal", fault_source="schedule")
+        elif args.backend == "bldc" and servo is None:
+            servo = ServoConfig()
+        elif args.backend == "scenario":
+            servo = "scenario"
+        self.actuator = build_actuator(self.scenario, servo)
+        self.endpoint = Endpoint(
+            parse_address(args.bind), "bridge", warn=node.log.warning, busy_poll=args.poll == "busy"
+        )
+        self.plant = parse_address(args.plant)
+        self.link = self.endpoint.link("command")
+        self.last_step = -1
+        self.stop = False
+        self.queue: list[Message] = []
+        self.last_values: np.ndarray | None = None
+        self.records: dict[str, list] = {
+            k: [] for k in "step commanded servo delivered efficiency bias angle".split()
+        }
+
+    def handle(self, data: bytes, source) -> None:
+        message = self.link.accept(data, {MessageType.COMMAND, MessageType.CONTROL})
+        if message is None:
+            return
+        if message.kind == MessageType.CONTROL:
+            if message.code == ControlCode.STOP:
+                self.stop = True
+            return
+        self.last_arrival_ns = time.monotonic_ns()
+        self.queue.append(message)
+
+    def process(self, message: Message) -> None:
+        step = message.step
+        if self.last_step >= 0 and step == 0:
+            self.actuator.reset()
+            self.last_step = -1
+            self.node.event("plant_reset", 0.0)
+        elif step <= self.last_step:
+            if step == self.last_step:
+                self.link.drop("duplicate")
+                if self.last_values is not None:  # resend, do not move the servos again
+                    self.endpoint.send(
+                        "delivered",
+                        self.plant,
+                        MessageType.DELIVERED,
+                        step,
+                        message.sim_time_ns,
+                        values=self.last_values,
+                    )
+            else:
+                self.link.drop("out_of_order")
+            return
+        periods = 1 if self.last_step < 0 else step - self.last_step
+        t = step * self.h
+        command = message.field("torque")
+        if isinstance(self.actuator, ServoActuator):
+            self.actuator.dt = periods * self.h
+        delivered = self.actuator.deliver(t, command)
+        efficiency, bias = self.actuator.schedule.at(t)
+        if isinstance(self.actuator, ServoActuator):
+            servo_torque = self.actuator.last_servo_torque
+            angles = self.actuator.bank.angles.copy()
+            if self.actuator.physical:
+                efficiency, bias = self.actuator.bank.motor_efficiency.copy(), np.zeros(3)
+        else:
+            servo_torque, angles = command, np.zeros(3)
+        values = np.stack([delivered, servo_torque, efficiency, bias, angles])
+        self.endpoint.send(
+            "delivered", self.plant, MessageType.DELIVERED, step, message.sim_time_ns, values=values
+        )
+        self.last_values = values
+        r = self.records
+        r["step"].append(step)
+        r["commanded"].append(command)
+        r["servo"].append(servo_torque)
+        r["delivered"].append(delivered)
+        r["efficiency"].append(efficiency)
+        r["bias"].append(bias)
+        r["angle"].append(angles)
+        self.last_step = step
+
+    def waiter(self) -> bool:
+        """Wait for the next datagram (see ``--poll``); True when one is readable."""
+        if self.args.poll == "expect" and self.last_arrival_ns:
+            margin = int(self.args.spin_margin_us * 1000)
+            return self.endpoint.wait_expected(self.last_arrival_ns + self.period_ns, margin, 0.02)
+        return self.endpoint.wait_readable(0.02)
+
+    def main(self) -> int:
+        self.actuator.deliver(0.0, np.zeros(3))  # compile the servo kernel before saying ready
+        self.actuator.reset()
+        self.node.ready(self.endpoint.address)
+        last = time.monotonic()
+        started, silent = False, False
+        while not self.stop:
+            if self.waiter():
+                self.endpoint.receive_all(self.handle)
+            if self.queue:
+                queue, self.queue = self.queue, []
+                for message in queue:
+                    self.process(message)
+                last, started = time.monotonic(), True
+                if silent:
+                    silent = False
+                    self.node.event("controller_recovered", self.last_step * self.h)
+                continue
+            quiet = time.monotonic() - last
+            if started and not silent and quiet > self.args.peer_timeout_ms / 1e3:
+                silent = True
+                self.node.event("controller_silent", max(self.last_step, 0) * self.h, silent_ms=quiet * 1e3)
+            if quiet > self.args.exit_after_s:
+                raise RuntimeError(f"no command from the controller for {quiet:.1f} s")
+        self.endpoint.receive_all(self.handle)
+        for message in self.queue:
+            self.process(message)
+        self.finish()
+        return 0
+
+    def finish(self) -> None:
+        arrays = {k: np.array(v) for k, v in self.records.items()}
+        self.node.save_arrays(**arrays)
+        angles = arrays["angle"] if len(arrays["angle"]) else np.zeros((0, 3))
+        self.node.report.update(
+            {
+                "backend": self.args.backend,
+                "servo_dynamics": getattr(self.actuator, "bank", None)
+                and self.actuator.bank.configs[0].dynamics,
+                "commands_used": int(len(arrays["step"])),
+                "servo_angle_abs_max_rad": percentiles(np.abs(angles).max(axis=1), ("p50", "max")),
+                "links": {
+                    "command": link_summary(self.link, 0),
+                    "delivered_sent": self.endpoint.sent.get("delivered", 0),
+                },
+            }
+        )
+        self.endpoint.close()
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", default="demo_realtime")
+    p.add_argument("--rate", type=float)
+    p.add_argument("--duration", type=float)
+    p.add_argument(
+        "--backend",
+        choices=["scenario", "bldc", "ideal"],
+        default="scenario",
+        help="scenario: its [servo] table (ideal actuator if none); bldc: the BLDC emulator; "
+        "ideal: exact (6)",
+    )
+    p.add_argument("--bind", default="127.0.0.1:47003")
+    p.add_argument("--plant", default="127.0.0.1:47001", help="where delivered torques go")
+    p.add_argument("--peer-timeout-ms", type=float, default=100.0)
+    p.add_argument("--exit-after-s", type=float, default=30.0)
+    p.add_argument(
+        "--poll",
+        choices=["block", "busy", "expect"],
+        default="expect",
+        help="block: sleep in select; busy: poll with sched_yield (lockstep); expect: sleep until "
+        "--spin-margin-us before the next periodic datagram is due, then poll (real time)",
+    )
+    p.add_argument("--spin-margin-us", type=float, default=150.0)
+    p.add_argument("--out", help="run directory")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="hil bridge", description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    node = Node("bridge", args.out)
+    return node.run_guarded(lambda: ServoBridge(args, node).main())
+
+
+if __name__ == "__main__":
+    sys.exit(main())

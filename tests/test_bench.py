@@ -1,0 +1,117 @@
+"""The UDP bench end to end: real processes, real sockets on 127.0.0.1, bounded in time.
+
+- lockstep over UDP reproduces the in-process simulator exactly (doubles on the wire);
+- a short real-time run closes the loop inside the prescribed bound, its summary is complete,
+  its counters add up, and malformed datagrams fired at every process are rejected and counted
+  while the processes keep stepping;
+- the plant's watchdog fires when the bridge is killed mid-run, and the launcher names it.
+"""
+
+from __future__ import annotations
+
+import socket
+import time
+
+import numpy as np
+import pytest
+
+from hil.bench import Bench, BenchError, BenchOptions, run_bench
+from hil.protocol import ControlCode, MessageType, encode
+from hil.scenario import load_scenario
+from hil.simulator import simulate
+
+REQUIRED = {"mode", "rate_hz", "steps", "overruns", "lateness_us", "execution_us", "loop_latency_us",
+            "links", "tracking", "failsafe_events"}  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("scenario", "duration"),
+    [("iv_b2_fault_c", 0.6), ("demo_realtime", 0.4)],  # second-order + ideal; 9-DOF + BLDC servos
+)
+def test_lockstep_over_udp_equals_the_in_process_simulator(tmp_path, scenario, duration):
+    summary = run_bench(
+        BenchOptions(scenario=scenario, duration=duration, mode="lockstep", out=str(tmp_path))
+    )
+    plant = np.load(tmp_path / "plant.npz")
+    reference = simulate(load_scenario(scenario).with_duration(duration), *_first_case(scenario))
+    assert summary["steps"] == len(reference.time)
+    assert np.abs(plant["truth"][:, 0] - reference.attitude).max() <= 1e-9
+    assert np.abs(plant["applied"] - reference.delivered_torque).max() <= 1e-9
+    assert summary["missed_frames"] == 0
+    assert summary["applied_from_same_step"] == 1.0
+
+
+def _first_case(name):
+    s = load_scenario(name).scenario
+    return s.controllers[0], s.observer[0]
+
+
+def _junk(kind: MessageType) -> list[bytes]:
+    good = encode(kind, 1, 1, 1, values=np.zeros((5 if kind != MessageType.STATE else 7, 3)))
+    nan = bytearray(good)
+    nan[40:48] = b"\xff" * 8  # a NaN in the first value
+    return [b"", b"garbage", b"XXXX" + good[4:], good[:-3], bytes(nan)]
+
+
+def test_realtime_run_closes_the_loop_and_counts_bad_datagrams(tmp_path):
+    bench = Bench(BenchOptions(scenario="demo_realtime", duration=2.0, out=str(tmp_path)))
+    bench.start()
+    bench.control(ControlCode.START)
+    time.sleep(0.5)
+    sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    fired = {"plant": _junk(MessageType.DELIVERED), "controller": _junk(MessageType.STATE),
+             "bridge": _junk(MessageType.COMMAND)}  # fmt: skip
+    for name, datagrams in fired.items():
+        for data in datagrams:
+            sender.sendto(data, bench.address(name))
+    sender.close()
+    bench.wait()
+    summary = bench.collect()
+    assert bench.failure is None
+    assert REQUIRED <= summary.keys()
+    assert summary["steps"] == 2000  # kept stepping through the junk
+    assert summary["mode"] == "realtime" and summary["rate_hz"] == 1000.0
+    for key in ("lateness_us", "execution_us", "loop_latency_us"):
+        assert summary[key]["p99"] is not None
+    links = summary["links"]
+    assert links["state"]["rejected"] == len(fired["controller"])
+    assert links["command"]["rejected"] == len(fired["bridge"])
+    assert links["delivered"]["rejected"] == len(fired["plant"])
+    for name, link in links.items():
+        assert link["sent"] > 0, name
+        assert link["sent"] == link["received"] + link["dropped"], name  # nothing unaccounted
+    assert links["state"]["sent"] == summary["steps"]
+    tracking = summary["tracking"]
+    assert tracking["finite"]
+    assert tracking["time_outside_bound_s"] == 0.0  # inside the prescribed bound all along
+    assert summary["failsafe_events"] == []
+
+
+def test_watchdog_fires_when_the_bridge_dies(tmp_path):
+    bench = Bench(BenchOptions(scenario="demo_realtime", duration=2.0, out=str(tmp_path), watchdog_ms=50.0))
+    bench.start()
+    bench.control(ControlCode.START)
+    time.sleep(0.8)
+    bench.procs["bridge"].kill()
+    bench.wait()
+    summary = bench.collect()
+    assert bench.failure and "bridge" in bench.failure
+    watchdog = [e for e in summary["failsafe_events"] if e["kind"] == "watchdog"]
+    assert len(watchdog) == 1 and watchdog[0]["process"] == "plant"
+    assert watchdog[0]["failsafe"] == "hold"
+    assert 0.5 < watchdog[0]["sim_time_s"] < 1.5
+    assert summary["processes"]["bridge"]["exit_code"] != 0
+
+
+def test_launcher_names_the_process_that_failed(tmp_path):
+    """A bridge that cannot start (its port is taken) is named, with the reason from its log."""
+    blocker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    blocker.bind(("127.0.0.1", 0))
+    port = blocker.getsockname()[1]
+    options = BenchOptions(scenario="demo_realtime", duration=0.5, out=str(tmp_path))
+    options.extra = {"bridge": ["--bind", f"127.0.0.1:{port}"]}
+    with pytest.raises(BenchError) as info:
+        run_bench(options)
+    blocker.close()
+    assert "bridge" in str(info.value)
+    assert "Address already in use" in (tmp_path / "bridge.log").read_text()

@@ -1,0 +1,133 @@
+"""The UDP protocol: every layout round-trips; every malformed datagram is rejected and counted."""
+
+from __future__ import annotations
+
+import struct
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from hil.protocol import (
+    FIELDS,
+    HEADER,
+    HEADER_SIZE,
+    MAGIC,
+    SIZES,
+    ControlCode,
+    LinkStats,
+    MessageType,
+    ProtocolError,
+    decode,
+    encode,
+)
+
+FLOAT_KINDS = [MessageType.STATE, MessageType.COMMAND, MessageType.DELIVERED]
+
+
+@pytest.mark.parametrize("kind", FLOAT_KINDS)
+def test_float_layouts_round_trip(kind):
+    values = np.random.default_rng(1).normal(size=(len(FIELDS[kind]), 3)) * 1e5
+    data = encode(kind, seq=7, step=12345, sim_time_ns=12_345_000_000, values=values, send_time_ns=99)
+    assert len(data) == SIZES[kind]
+    message = decode(data)
+    assert (message.kind, message.seq, message.step, message.sim_time_ns, message.send_time_ns) == (
+        kind, 7, 12345, 12_345_000_000, 99,
+    )  # fmt: skip
+    assert np.array_equal(message.values, values)  # doubles: nothing is lost
+    assert np.array_equal(message.field(FIELDS[kind][-1]), values[-1])
+
+
+@pytest.mark.parametrize("code", list(ControlCode))
+def test_control_round_trips(code):
+    message = decode(encode(MessageType.CONTROL, 1, 2, 3, code=code, argument=0.5))
+    assert message.code == code and message.argument == 0.5
+
+
+def test_layout_is_little_endian_and_fixed():
+    """What a Simulink UDP Receive block would parse: 32-byte header, then float64 LE."""
+    values = np.arange(21, dtype=float).reshape(7, 3)
+    data = encode(MessageType.STATE, 1, 2, 3, values=values, send_time_ns=4)
+    assert data[:4] == MAGIC
+    assert struct.unpack_from("<BBHIIqq", data, 4) == (1, 1, 0, 1, 2, 3, 4)
+    assert struct.unpack_from("<21d", data, HEADER_SIZE) == tuple(range(21))
+    assert HEADER_SIZE == 32 and SIZES[MessageType.STATE] == 32 + 21 * 8
+
+
+def _malformed(kind: MessageType) -> dict[str, bytes]:
+    good = (
+        encode(kind, 1, 1, 1, code=ControlCode.STOP)
+        if kind == MessageType.CONTROL
+        else encode(kind, 1, 1, 1, values=np.zeros((len(FIELDS[kind]), 3)))
+    )
+    header = HEADER.unpack_from(good)
+    cases = {
+        "size": good[:-1],
+        "short": good[:10],
+        "magic": b"XXXX" + good[4:],
+        "version": HEADER.pack(header[0], 9, *header[2:]) + good[HEADER_SIZE:],
+        "type": HEADER.pack(header[0], header[1], 42, *header[3:]) + good[HEADER_SIZE:],
+        "long": good + b"\0",
+    }
+    if kind == MessageType.CONTROL:
+        cases["code"] = good[:HEADER_SIZE] + struct.pack("<IId", 99, 0, 0.0)
+        cases["nonfinite"] = good[:HEADER_SIZE] + struct.pack("<IId", 1, 0, float("inf"))
+    else:
+        nan = bytearray(good)
+        nan[HEADER_SIZE + 8 : HEADER_SIZE + 16] = struct.pack("<d", float("nan"))
+        cases["nonfinite"] = bytes(nan)
+    return cases
+
+
+EXPECTED = {"size": "size", "short": "size", "long": "size", "magic": "magic", "version": "version",
+            "type": "type", "code": "code", "nonfinite": "nonfinite"}  # fmt: skip
+
+
+@pytest.mark.parametrize("kind", list(MessageType))
+def test_malformed_datagrams_are_rejected_with_their_reason_and_counted(kind):
+    stats = LinkStats("test")
+    cases = _malformed(kind)
+    for name, data in cases.items():
+        with pytest.raises(ProtocolError) as info:
+            decode(data)
+        assert info.value.reason == EXPECTED[name], name
+        assert stats.accept(data, set(MessageType)) is None
+    assert sum(stats.rejected.values()) == len(cases)
+    assert stats.received == 0
+
+
+def test_a_valid_datagram_of_the_wrong_type_is_rejected_where_it_is_not_expected():
+    stats = LinkStats("plant")
+    data = encode(MessageType.STATE, 1, 1, 1, values=np.zeros((7, 3)))
+    assert stats.accept(data, {MessageType.DELIVERED, MessageType.CONTROL}) is None
+    assert stats.rejected["type"] == 1
+
+
+def test_sequence_gaps_count_as_lost():
+    stats = LinkStats("x")
+    for seq in (0, 1, 2, 5, 6, 9):
+        stats.accept(encode(MessageType.STATE, seq, seq, 0, values=np.zeros((7, 3))), {MessageType.STATE})
+    assert stats.received == 6 and stats.lost == 4
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=300))
+def test_random_bytes_only_ever_raise_protocol_errors(data):
+    try:
+        message = decode(data)
+    except ProtocolError:
+        return
+    assert message.kind in MessageType  # a valid datagram by chance must decode cleanly
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.sampled_from(FLOAT_KINDS), st.integers(0, 200), st.integers(0, 255))
+def test_mutated_datagrams_never_decode_to_non_finite_values(kind, position, byte):
+    good = bytearray(encode(kind, 1, 1, 1, values=np.ones((len(FIELDS[kind]), 3))))
+    good[position % len(good)] = byte
+    try:
+        message = decode(bytes(good))
+    except ProtocolError:
+        return
+    assert np.isfinite(message.values).all()
