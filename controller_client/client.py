@@ -17,7 +17,7 @@ import numpy as np
 
 from hil.plants.base import Measurement
 from hil.protocol import ControlCode, Message, MessageType
-from hil.realtime import Endpoint, Node, link_summary, parse_address, percentiles
+from hil.realtime import Endpoint, Node, PeriodicArrival, link_summary, parse_address, percentiles
 from hil.scenario import build_control, build_reference, cases, load_scenario
 
 RESET_WINDOW = 1000  # a step this far behind the last one is a reset, not reordering
@@ -32,6 +32,7 @@ class ControllerClient:
         self.h = 1.0 / args.rate if args.rate else self.scenario.scenario.step_s
         self.period_ns = int(round(self.h * 1e9))
         self.last_arrival_ns = 0
+        self.arrivals = PeriodicArrival(self.period_ns)
         controller, observer = cases(self.scenario)[0]
         self.controller_name = args.controller or controller
         self.observer_enabled = observer if args.smdo is None else args.smdo == "on"
@@ -40,6 +41,8 @@ class ControllerClient:
         self.endpoint = Endpoint(
             parse_address(args.bind), "controller", warn=node.log.warning, busy_poll=args.poll == "busy"
         )
+        if args.recorder:
+            self.endpoint.copy_to = parse_address(args.recorder)
         self.bridge = parse_address(args.bridge)
         self.link = self.endpoint.link("state")
         self.last_step = -1
@@ -65,6 +68,7 @@ class ControllerClient:
                 self.stop = True
             return
         self.last_arrival_ns = time.monotonic_ns()
+        self.arrivals.observe(message.step, self.last_arrival_ns)
         if self.pending is not None:
             if message.step > self.pending.step:
                 self.link.drop("stale")  # a newer state is here: the older one is not used
@@ -140,9 +144,10 @@ class ControllerClient:
 
     def waiter(self) -> bool:
         """Wait for the next datagram (see ``--poll``); True when one is readable."""
-        if self.args.poll == "expect" and self.last_arrival_ns:
+        expected = self.arrivals.expected()
+        if self.args.poll == "expect" and expected is not None:
             margin = int(self.args.spin_margin_us * 1000)
-            return self.endpoint.wait_expected(self.last_arrival_ns + self.period_ns, margin, 0.02)
+            return self.endpoint.wait_expected(expected, margin, 0.02)
         return self.endpoint.wait_readable(0.02)
 
     def main(self) -> int:
@@ -218,6 +223,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--spin-margin-us before the next periodic datagram is due, then poll (real time)",
     )
     p.add_argument("--spin-margin-us", type=float, default=150.0)
+    p.add_argument("--recorder", help="HOST:PORT of the recorder (copies of every datagram go there)")
     p.add_argument("--out", help="run directory")
 
 

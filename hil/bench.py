@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import os
 import select
+import signal
 import socket
 import subprocess
 import sys
@@ -34,6 +35,7 @@ MODULES = {
     "plant": "plant_server.server",
     "controller": "controller_client.client",
     "bridge": "servo_bridge.bridge",
+    "recorder": "hil.recorder",
 }
 
 
@@ -67,6 +69,9 @@ class BenchOptions:
     # block | busy | expect; default: busy in lockstep; in real time the plant blocks (its timer
     # decides) and the controller and bridge expect the next periodic datagram
     poll: str | None = None
+    record: bool = True  # the recorder process: one MCAP per run, live Rerun
+    rerun: str = "auto"  # auto | connect[=URL] | serve-web | save=PATH | off
+    mcap: str | None = None  # default: the run directory's name with .mcap
     extra: dict[str, list[str]] = field(default_factory=dict)  # per-process extra arguments
 
 
@@ -89,6 +94,18 @@ def _command(name: str, options: BenchOptions, ports: dict[str, int], out: Path)
         common += ["--duration", str(options.duration)]
     if options.rate:
         common += ["--rate", str(options.rate)]
+    if name == "recorder":
+        mcap = options.mcap or str(out.with_suffix(".mcap"))
+        args = ["--bind", addr["recorder"], "--mcap", mcap, "--rerun", options.rerun,
+                "--run-dir", str(out)]  # fmt: skip
+        if options.controller:
+            args += ["--controller", options.controller]
+        if options.smdo:
+            args += ["--smdo", options.smdo]
+        common = [c for c in common if c not in ("--poll", poll)]
+        return [sys.executable, "-m", MODULES[name], *common, *args]
+    if options.record:
+        common += ["--recorder", addr["recorder"]]
     if name == "plant":
         args = [
             "--bind", addr["plant"], "--controller", addr["controller"],
@@ -135,12 +152,20 @@ class Bench:
 
     def __init__(self, options: BenchOptions) -> None:
         self.options = options
+        self._mcap = options.mcap
         scenario = load_scenario(options.scenario)  # config errors surface before anything starts
         if options.duration:
             scenario = scenario.with_duration(options.duration)
         self.scenario = scenario
         self.out = Path(options.out) if options.out else _default_out(scenario.scenario.name)
-        self.ports = dict(zip(PROCESSES, free_ports(3), strict=True))
+        try:  # a clear error before anything starts, not a traceback from a child
+            self.out.mkdir(parents=True, exist_ok=True)
+            probe = self.out / ".write-test"
+            probe.write_bytes(b"ok")
+            probe.unlink()
+        except OSError as exc:
+            raise BenchError(f"cannot write the run directory {self.out}: {exc.strerror or exc}") from None
+        self.ports = dict(zip((*PROCESSES, "recorder"), free_ports(4), strict=True))
         self.procs: dict[str, subprocess.Popen] = {}
         self.failure: str | None = None
         self.launcher = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -152,7 +177,12 @@ class Bench:
     def start(self) -> None:
         self.out.mkdir(parents=True, exist_ok=True)
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-        for name in ("bridge", "controller", "plant"):
+        names = (
+            ("recorder", "bridge", "controller", "plant")
+            if self.options.record
+            else ("bridge", "controller", "plant")
+        )
+        for name in names:
             stderr = open(self.out / f"{name}.stderr", "w")  # noqa: SIM115  (lives as long as the process)
             self.procs[name] = subprocess.Popen(
                 _command(name, self.options, self.ports, self.out),
@@ -160,6 +190,7 @@ class Bench:
                 stderr=stderr,
                 env=env,
                 text=True,
+                start_new_session=True,  # Ctrl-C reaches the launcher only; it stops them in order
             )
         try:
             _wait_ready(self.procs, self.out, self.options.ready_timeout_s)
@@ -170,8 +201,29 @@ class Bench:
     def control(self, code: ControlCode, seq: int = 0) -> None:
         self.launcher.sendto(encode(MessageType.CONTROL, seq, 0, 0, code=code), self.address("plant"))
 
+    @property
+    def mcap_path(self) -> Path:
+        return Path(self._mcap) if self._mcap else self.out.with_suffix(".mcap")
+
     def wait(self) -> None:
         self.failure = _supervise(self.procs, self, self.scenario.scenario.duration_s, self.options)
+
+    def stop_recorder(self, timeout_s: float = 30.0) -> dict | None:
+        proc = self.procs.get("recorder")
+        if proc is None:
+            return None
+        if proc.poll() is None:
+            self.launcher.sendto(
+                encode(MessageType.CONTROL, 9, 0, 0, code=ControlCode.STOP), self.address("recorder")
+            )
+            try:
+                proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                proc.terminate()
+                proc.wait(5)
+        report = _read_report(self.out, "recorder")
+        report["exit_code"] = proc.returncode
+        return report
 
     def kill(self) -> None:
         for proc in self.procs.values():
@@ -180,31 +232,79 @@ class Bench:
                 proc.wait(5)
 
     def collect(self) -> dict:
-        self.kill()
-        self.launcher.close()
+        for name in PROCESSES:
+            proc = self.procs.get(name)
+            if proc is not None and proc.poll() is None:
+                proc.kill()
+                proc.wait(5)
         reports = {name: _read_report(self.out, name) for name in PROCESSES}
-        for name, proc in self.procs.items():
-            reports[name]["exit_code"] = proc.returncode
+        for name in PROCESSES:
+            reports[name]["exit_code"] = self.procs[name].returncode if name in self.procs else None
         summary = summarise(self.scenario, self.options, reports, self.out)
         summary["wall_time_s"] = time.monotonic() - self.started
         (self.out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
+        recorder = self.stop_recorder()
+        if recorder is not None:
+            summary["recording"] = {
+                "mcap": recorder.get("mcap"),
+                "rerun": recorder.get("rerun"),
+                "messages": recorder.get("messages"),
+                "lost": recorder.get("lost"),
+                "rejected": recorder.get("rejected"),
+                "write_error": recorder.get("write_error"),
+                "exit_code": recorder.get("exit_code"),
+                "error": recorder.get("error"),
+            }
+            (self.out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
+        self.kill()
+        self.launcher.close()
         return summary
 
 
 def run_bench(options: BenchOptions, log=print) -> dict:
-    """Run the three processes; return the summary (raises :class:`BenchError` if one failed)."""
+    """Run the processes; return the summary (raises :class:`BenchError` if one failed).
+
+    SIGINT or SIGTERM during the run stops it the normal way: the plant is told to stop, the
+    peers and the recorder finish, the MCAP file is closed properly. ``summary["interrupted"]``
+    names the signal.
+    """
     bench = Bench(options)
+    interrupted: list[str] = []
+
+    def on_signal(signum, frame):
+        interrupted.append(signal.Signals(signum).name)
+        bench.control(ControlCode.STOP, seq=2)
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         bench.start()
         bench.control(ControlCode.START)
         s = bench.scenario.scenario
         log(f"hil run: {s.name}, {options.mode}, {s.duration_s:g} s -> {bench.out}/")
         bench.wait()
-    finally:
+    except BaseException:
         bench.kill()
+        raise
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     summary = bench.collect()
+    if interrupted:
+        summary["interrupted"] = interrupted[0]
+        (bench.out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
     if bench.failure:
         raise BenchError(bench.failure)
+    recording = summary.get("recording") or {}
+    if recording.get("write_error") or recording.get("exit_code", 0) != 0:
+        reason = (
+            recording.get("write_error")
+            or recording.get("error")
+            or f"exit code {recording.get('exit_code')}"
+        )
+        raise BenchError(
+            f"the recorder could not write the log: {reason}. The run itself completed "
+            f"({summary['steps']} steps; summary in {bench.out}/summary.json)"
+        )
     bad = [n for n in PROCESSES if summary["processes"][n]["exit_code"] != 0]
     if bad:
         name = bad[0]
@@ -342,6 +442,7 @@ def _link(sent: int, receiver: dict | None) -> dict:
         "rejected": int(receiver.get("rejected", 0)),
         "dropped": int(receiver.get("lost", 0)),  # never arrived (gaps in sequence numbers)
         "discarded": int(receiver.get("dropped", 0)),  # arrived, valid, not used (stale, duplicate, ...)
+        "transit_us": receiver.get("transit_us"),
         "rejected_by_reason": receiver.get("rejected_by_reason", {}),
         "discarded_by_reason": receiver.get("dropped_by_reason", {}),
     }
@@ -419,10 +520,17 @@ def print_summary(summary: dict, log=print) -> None:
             f"rejected {link['rejected']} discarded {link['discarded']}")  # fmt: skip
     t = summary.get("tracking")
     if t:
+
+        def g(key):
+            v = t.get(key)
+            return "n/a" if v is None else f"{v:.3g}"
+
         log(
-            f"  tracking: peak |e| {t['peak_error_rad']:.3g} rad, "
-            f"after onset {t['peak_error_after_onset_rad']:.3g}, "
-            f"RMS after Tf {t['rms_error_after_tf_rad']:.3g}, "
-            f"outside bound {t['time_outside_bound_s']:.3g} s"
+            f"  tracking: peak |e| {g('peak_error_rad')} rad, after onset {g('peak_error_after_onset_rad')}, "
+            f"RMS after Tf {g('rms_error_after_tf_rad')}, outside bound {g('time_outside_bound_s')} s"
         )
     log(f"  failsafe events: {len(summary['failsafe_events'])}; run directory {summary['run_dir']}")
+    rec = summary.get("recording")
+    if rec:
+        total = sum((rec.get("messages") or {}).values())
+        log(f"  MCAP: {rec['mcap']} ({total} messages); Rerun: {rec['rerun']}")

@@ -140,6 +140,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         watchdog_ms=args.watchdog_ms,
         failsafe=args.failsafe,
         out=args.out,
+        record=not args.no_record,
+        rerun=args.rerun,
     )
     try:
         summary = run_bench(options)
@@ -160,6 +162,36 @@ def _process(module: str):
         return importlib.import_module(module).main(args.rest)
 
     return run
+
+
+def _cmd_replay(args: argparse.Namespace) -> int:
+    from hil.logfiles import replay
+
+    mode = "auto"
+    if args.save:
+        mode = f"save={args.save}"
+    elif args.serve_web:
+        mode = "serve-web"
+    elif args.connect:
+        mode = "connect" if args.connect is True else f"connect={args.connect}"
+    replay(Path(args.mcap), mode, speed=args.speed, scalar_hz=args.rerun_hz)
+    if args.serve_web:
+        print("serving; Ctrl-C to stop")
+        try:
+            while True:
+                import time
+
+                time.sleep(1)
+        except KeyboardInterrupt:
+            pass
+    return 0
+
+
+def _cmd_recover(args: argparse.Namespace) -> int:
+    from hil.logfiles import recover
+
+    recover(Path(args.mcap), Path(args.out) if args.out else None)
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -213,6 +245,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--failsafe", choices=["hold", "zero"], default="hold")
     p.add_argument("--out", help="run directory (default logs/run-DATE-TIME-SCENARIO)")
     p.add_argument("--summary", help="also write the summary JSON here")
+    p.add_argument(
+        "--rerun", default="auto", help="auto (default) | connect[=URL] | serve-web | save=PATH | off"
+    )
+    p.add_argument("--no-record", action="store_true", help="no recorder: no MCAP, no Rerun")
     p.set_defaults(func=_cmd_run)
     for name, module, text in (
         ("plant", "plant_server.server", "the plant server alone (see `hil plant --help`)"),
@@ -222,6 +258,23 @@ def build_parser() -> argparse.ArgumentParser:
         p = sub.add_parser(name, help=text, add_help=False)
         p.add_argument("rest", nargs=argparse.REMAINDER)
         p.set_defaults(func=_process(module))
+
+    p = sub.add_parser("replay", help="replay a run's MCAP in Rerun, with the live blueprint")
+    p.add_argument("mcap")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--save", help="write an .rrd here")
+    g.add_argument("--serve-web", action="store_true", help="serve a web viewer on port 9090")
+    g.add_argument("--connect", nargs="?", const=True, help="stream to a viewer (default port 9876, or URL)")
+    p.add_argument("--speed", type=float, default=0.0, help="1 = as recorded, 0 = as fast as possible")
+    p.add_argument("--rerun-hz", type=float, default=100.0, help="plot rate (as the live view)")
+    p.set_defaults(func=_cmd_replay)
+    p = sub.add_parser("recover", help="write a finished copy of an MCAP cut off by a crash")
+    p.add_argument("mcap")
+    p.add_argument("--out", help="default: NAME.recovered.mcap beside it")
+    p.set_defaults(func=_cmd_recover)
+    p = sub.add_parser("record", help="the recorder alone (see `hil record --help`)", add_help=False)
+    p.add_argument("rest", nargs=argparse.REMAINDER)
+    p.set_defaults(func=_process("hil.recorder"))
 
     p = sub.add_parser("scenarios", help="list the scenarios")
     p.set_defaults(func=_cmd_scenarios)

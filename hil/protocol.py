@@ -32,6 +32,7 @@ class MessageType(enum.IntEnum):
     COMMAND = 2  # controller -> bridge
     DELIVERED = 3  # bridge -> plant
     CONTROL = 4  # anyone -> plant (and plant -> peers: stop, reset)
+    TIMING = 5  # plant -> recorder: the timing of one step
 
 
 class ControlCode(enum.IntEnum):
@@ -67,6 +68,10 @@ FIELDS: dict[MessageType, tuple[str, ...]] = {
         "efficiency",  # eta per axis
         "bias",  # T'_e per axis (N m)
         "servo_angle",  # servo output angles (rad)
+    ),
+    MessageType.TIMING: (
+        "timing",  # lateness, execution time of this step, loop latency of the last reply (us)
+        "counters",  # overruns so far, missed frames so far, failsafe active (0/1)
     ),
 }
 CONTROL_PAYLOAD = struct.Struct("<IId")  # code, reserved, argument
@@ -191,7 +196,11 @@ class LinkStats:
     rejected: dict[str, int] = field(default_factory=lambda: dict.fromkeys(REJECT_REASONS, 0))
     dropped: dict[str, int] = field(default_factory=lambda: dict.fromkeys(DROP_REASONS, 0))
     lost: int = 0
+    # one-way transit (receive wall clock - header send time), ns; meaningful on one host or
+    # with synchronised clocks. Kept for the last ``transit_capacity`` datagrams.
+    transit_capacity: int = 1 << 20
     _last_seq: int | None = None
+    _transit: list = field(default_factory=list)
 
     def accept(self, data: bytes, expect: set[MessageType]) -> Message | None:
         """Decode, count, and return the message, or ``None`` if it was rejected."""
@@ -204,6 +213,8 @@ class LinkStats:
             self.control += 1
         else:
             self.received += 1
+            if len(self._transit) < self.transit_capacity:
+                self._transit.append(time.time_ns() - message.send_time_ns)
             if self._last_seq is not None and message.seq > self._last_seq + 1:
                 self.lost += message.seq - self._last_seq - 1
             if self._last_seq is None or message.seq > self._last_seq:
@@ -213,8 +224,17 @@ class LinkStats:
     def drop(self, reason: str) -> None:
         self.dropped[reason] += 1
 
+    def transit_us(self) -> np.ndarray:
+        return np.asarray(self._transit, dtype=float) / 1e3
+
     def as_dict(self) -> dict:
+        transit = self.transit_us()
         return {
+            "transit_us": {
+                "p50": float(np.percentile(transit, 50)) if transit.size else None,
+                "p99": float(np.percentile(transit, 99)) if transit.size else None,
+                "max": float(transit.max()) if transit.size else None,
+            },
             "sent": self.sent,
             "received": self.received,
             "control": self.control,

@@ -54,6 +54,31 @@ def percentiles(samples: np.ndarray, keys=("p50", "p99", "p999", "max")) -> dict
     return out
 
 
+class PeriodicArrival:
+    """Predicts when the next datagram of a periodic sender arrives, from its step numbers.
+
+    The phase ``arrival - step h`` is tracked by its minimum (the arrivals that were not delayed
+    by this process's own wake-up); a jump of more than ``reset_ns`` (the sender paused or
+    restarted) starts it afresh. ``expected(step)`` is the earliest arrival of that step.
+    """
+
+    def __init__(self, period_ns: int, reset_ns: int = 5_000_000) -> None:
+        self.period_ns, self.reset_ns = period_ns, reset_ns
+        self.phase: int | None = None
+        self.last_step = -1
+
+    def observe(self, step: int, arrival_ns: int) -> None:
+        phase = arrival_ns - step * self.period_ns
+        if self.phase is None or phase < self.phase or phase - self.phase > self.reset_ns:
+            self.phase = phase
+        self.last_step = step
+
+    def expected(self) -> int | None:
+        if self.phase is None:
+            return None
+        return self.phase + (self.last_step + 1) * self.period_ns
+
+
 class Endpoint:
     """One bound UDP socket with its receive counters and a sequence number per destination."""
 
@@ -71,6 +96,8 @@ class Endpoint:
             warn(f"{name}: bound to {self.address[0]}, not loopback; packets are not authenticated")
         self.stats: dict[str, LinkStats] = {}
         self.sent: dict[str, int] = {}
+        self.copy_to: tuple[str, int] | None = None  # the recorder: gets a copy of every datagram
+        self.telemetry_errors = 0
         self._seq: dict[str, int] = {}
 
     def link(self, name: str) -> LinkStats:
@@ -84,10 +111,25 @@ class Endpoint:
         data = encode(kind, seq, step, sim_time_ns, **payload)
         try:
             self.sock.sendto(data, address)
+            self.sent[link] = self.sent.get(link, 0) + 1
         except OSError:
-            return seq  # a full buffer or an unreachable peer must not stop the loop
-        self.sent[link] = self.sent.get(link, 0) + 1
+            pass  # a full buffer or an unreachable peer must not stop the loop
+        if self.copy_to is not None and kind != MessageType.CONTROL:
+            self.copy(data)
         return seq
+
+    def copy(self, data: bytes) -> None:
+        """Send ``data`` to the recorder; never blocks, never raises (counted instead)."""
+        try:
+            self.sock.sendto(data, self.copy_to)
+        except OSError:
+            self.telemetry_errors += 1
+
+    def telemetry(self, kind: MessageType, step: int, sim_time_ns: int, values) -> None:
+        if self.copy_to is not None:
+            seq = self._seq.get("telemetry", 0)
+            self._seq["telemetry"] = seq + 1
+            self.copy(encode(kind, seq, step, sim_time_ns, values=values))
 
     def receive_all(self, handle: Callable[[bytes, tuple], None]) -> int:
         """Hand every pending datagram to ``handle``; return how many there were."""

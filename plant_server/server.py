@@ -66,6 +66,8 @@ class PlantServer:
         self.endpoint = Endpoint(
             parse_address(args.bind), "plant", warn=node.log.warning, busy_poll=args.poll == "busy"
         )
+        if args.recorder:
+            self.endpoint.copy_to = parse_address(args.recorder)
         self.controller = parse_address(args.controller)
         self.notify = [parse_address(a) for a in args.notify]
         self.period_ns = int(round(self.h * 1e9))
@@ -150,6 +152,20 @@ class PlantServer:
         self.disturbance_log[k] = tau_d
         self.plant.step(torque + tau_d, self.h)
 
+    def send_timing(self, k: int) -> None:
+        if self.endpoint.copy_to is None:
+            return
+        last = self.latest_step
+        loop = self.loop_latency_ns[last] / 1e3 if last >= 0 else np.nan
+        values = np.array(
+            [
+                [self.lateness_ns[k] / 1e3, self.execution_ns[k] / 1e3, loop if np.isfinite(loop) else -1.0],
+                [self.overruns, self.missed_frames, 1.0 if self.in_failsafe else 0.0],
+            ]
+        )
+        values[0] = np.where(np.isfinite(values[0]), values[0], -1.0)
+        self.endpoint.telemetry(MessageType.TIMING, k, int(round(k * self.h * 1e9)), values)
+
     def failsafe_torque(self) -> np.ndarray:
         return np.zeros(3) if self.args.failsafe == "zero" else self.latest_torque
 
@@ -208,6 +224,7 @@ class PlantServer:
             self.advance(k, torque, self.latest_step)
             end = clock()
             self.execution_ns[k] = end - start
+            self.send_timing(k)
             next_deadline = deadline + self.period_ns
             if end > next_deadline:
                 self.overruns += 1
@@ -270,6 +287,7 @@ class PlantServer:
                     )
                 self.advance(k, self.failsafe_torque(), -1)
             self.execution_ns[k] = clock() - start
+            self.send_timing(k)
             self.k += 1
 
     def finish(self) -> None:
@@ -373,6 +391,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default="block",
         help="wait for datagrams in select (block) or by polling with sched_yield (busy; lockstep speed)",
     )
+    p.add_argument("--recorder", help="HOST:PORT of the recorder (copies of every datagram go there)")
     p.add_argument("--out", help="run directory for plant.json, plant.npz and plant.log")
 
 

@@ -21,7 +21,7 @@ import numpy as np
 
 from hil.bldc import ServoActuator, ServoConfig
 from hil.protocol import ControlCode, Message, MessageType
-from hil.realtime import Endpoint, Node, link_summary, parse_address, percentiles
+from hil.realtime import Endpoint, Node, PeriodicArrival, link_summary, parse_address, percentiles
 from hil.scenario import build_actuator, load_scenario
 
 
@@ -34,6 +34,7 @@ class ServoBridge:
         self.h = 1.0 / args.rate if args.rate else self.scenario.scenario.step_s
         self.period_ns = int(round(self.h * 1e9))
         self.last_arrival_ns = 0
+        self.arrivals = PeriodicArrival(self.period_ns)
         servo = self.scenario.servo
         if args.backend == "ideal":
             servo = replace(servo or ServoConfig(), dynamics="ideal", fault_source="schedule")
@@ -45,6 +46,8 @@ class ServoBridge:
         self.endpoint = Endpoint(
             parse_address(args.bind), "bridge", warn=node.log.warning, busy_poll=args.poll == "busy"
         )
+        if args.recorder:
+            self.endpoint.copy_to = parse_address(args.recorder)
         self.plant = parse_address(args.plant)
         self.link = self.endpoint.link("command")
         self.last_step = -1
@@ -52,7 +55,7 @@ class ServoBridge:
         self.queue: list[Message] = []
         self.last_values: np.ndarray | None = None
         self.records: dict[str, list] = {
-            k: [] for k in "step commanded servo delivered efficiency bias angle".split()
+            k: [] for k in "step commanded servo delivered efficiency bias angle reply_ns".split()
         }
 
     def handle(self, data: bytes, source) -> None:
@@ -64,9 +67,11 @@ class ServoBridge:
                 self.stop = True
             return
         self.last_arrival_ns = time.monotonic_ns()
+        self.arrivals.observe(message.step, self.last_arrival_ns)
         self.queue.append(message)
 
     def process(self, message: Message) -> None:
+        start = time.monotonic_ns()
         step = message.step
         if self.last_step >= 0 and step == 0:
             self.actuator.reset()
@@ -107,6 +112,7 @@ class ServoBridge:
         )
         self.last_values = values
         r = self.records
+        r["reply_ns"].append(time.monotonic_ns() - start)
         r["step"].append(step)
         r["commanded"].append(command)
         r["servo"].append(servo_torque)
@@ -118,9 +124,10 @@ class ServoBridge:
 
     def waiter(self) -> bool:
         """Wait for the next datagram (see ``--poll``); True when one is readable."""
-        if self.args.poll == "expect" and self.last_arrival_ns:
+        expected = self.arrivals.expected()
+        if self.args.poll == "expect" and expected is not None:
             margin = int(self.args.spin_margin_us * 1000)
-            return self.endpoint.wait_expected(self.last_arrival_ns + self.period_ns, margin, 0.02)
+            return self.endpoint.wait_expected(expected, margin, 0.02)
         return self.endpoint.wait_readable(0.02)
 
     def main(self) -> int:
@@ -163,6 +170,7 @@ class ServoBridge:
                 "servo_dynamics": getattr(self.actuator, "bank", None)
                 and self.actuator.bank.configs[0].dynamics,
                 "commands_used": int(len(arrays["step"])),
+                "reply_us": percentiles(arrays["reply_ns"] * 1e-3, ("p50", "p99", "max")),
                 "servo_angle_abs_max_rad": percentiles(np.abs(angles).max(axis=1), ("p50", "max")),
                 "links": {
                     "command": link_summary(self.link, 0),
@@ -196,6 +204,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--spin-margin-us before the next periodic datagram is due, then poll (real time)",
     )
     p.add_argument("--spin-margin-us", type=float, default=150.0)
+    p.add_argument("--recorder", help="HOST:PORT of the recorder (copies of every datagram go there)")
     p.add_argument("--out", help="run directory")
 
 
