@@ -72,6 +72,7 @@ class BenchOptions:
     record: bool = True  # the recorder process: one MCAP per run, live Rerun
     rerun: str = "auto"  # auto | connect[=URL] | serve-web | save=PATH | off
     mcap: str | None = None  # default: the run directory's name with .mcap
+    pin: bool = True  # plant alone on the first CPU, the other processes on the rest (see cpu_plan)
     extra: dict[str, list[str]] = field(default_factory=dict)  # per-process extra arguments
 
 
@@ -124,9 +125,19 @@ def _command(name: str, options: BenchOptions, ports: dict[str, int], out: Path)
             args += ["--smdo", options.smdo]
     else:
         args = ["--bind", addr["bridge"], "--plant", addr["plant"], "--backend", options.backend]
-    command = [sys.executable, "-m", MODULES[name], *common, *args, *options.extra.get(name, [])]
-    cpus = os.environ.get(f"HIL_CPU_{name.upper()}")
-    return ["taskset", "-c", cpus, *command] if cpus else command
+    return [sys.executable, "-m", MODULES[name], *common, *args, *options.extra.get(name, [])]
+
+
+def cpu_plan(pin: bool) -> dict[str, set[int]]:
+    """Which CPUs each process may run on: the plant alone on the first, the rest on the others.
+
+    The plant's timer spins; anything sharing its CPU shows up directly as step lateness.
+    """
+    cpus = sorted(os.sched_getaffinity(0))
+    if not pin or len(cpus) < 2:
+        return {}
+    rest = set(cpus[1:])
+    return {"plant": {cpus[0]}, "controller": rest, "bridge": rest, "recorder": rest}
 
 
 def _read_report(out: Path, name: str) -> dict:
@@ -182,8 +193,10 @@ class Bench:
             if self.options.record
             else ("bridge", "controller", "plant")
         )
+        plan = cpu_plan(self.options.pin)
         for name in names:
             stderr = open(self.out / f"{name}.stderr", "w")  # noqa: SIM115  (lives as long as the process)
+            cpus = plan.get(name)
             self.procs[name] = subprocess.Popen(
                 _command(name, self.options, self.ports, self.out),
                 stdout=subprocess.PIPE,
@@ -191,6 +204,7 @@ class Bench:
                 env=env,
                 text=True,
                 start_new_session=True,  # Ctrl-C reaches the launcher only; it stops them in order
+                preexec_fn=(lambda c=cpus: os.sched_setaffinity(0, c)) if cpus else None,
             )
         try:
             _wait_ready(self.procs, self.out, self.options.ready_timeout_s)

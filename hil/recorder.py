@@ -125,6 +125,8 @@ class McapLog:
 class Recorder:
     def __init__(self, args: argparse.Namespace, node: Node) -> None:
         self.args, self.node = args, node
+        if args.idle:  # before any thread exists: Rerun's threads inherit the policy
+            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
         self.scenario = load_scenario(args.scenario)
         if args.duration:
             self.scenario = self.scenario.with_duration(args.duration)
@@ -294,6 +296,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pose-hz", type=float, default=50.0, help="3-D poses in MCAP and Rerun")
     p.add_argument("--rerun-hz", type=float, default=100.0, help="live plot rate (the MCAP keeps every step)")
     p.add_argument("--nice", type=int, default=10, help="lower the recorder's priority below the loop's")
+    p.add_argument(
+        "--idle",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="SCHED_IDLE: run only on CPU time the bench leaves over (default on)",
+    )
     p.add_argument("--flush-s", type=float, default=0.1, help="Rerun batch interval")
     p.add_argument("--exit-after-s", type=float, default=60.0, help="finish after this long without data")
     p.add_argument("--run-dir", help="run directory whose reports give the events at the end")
