@@ -3,10 +3,11 @@
 Cases, in one run:
 - ``timers``: the plant server alone for ``--timer-seconds`` with each wait strategy (sleep,
   hybrid, spin): lateness against the absolute schedule and step execution time;
-- ``realtime``: the full stack (plant, controller, bridge with BLDC servos; the demo scenario)
-  at 1 kHz for ``--seconds`` (default 60): lateness, overruns, loop latency;
-- ``lockstep``: the same scenario in lockstep for ``--lockstep-seconds`` of simulated time: how
-  much faster than real time it runs.
+- ``realtime``: the full stack (plant, controller, bridge with BLDC servos, recorder with MCAP and
+  Rerun saving an .rrd; the demo scenario) at 1 kHz for ``--seconds`` (default 60): lateness,
+  overruns, loop latency; and the same without the recorder;
+- ``lockstep``: the same scenario in lockstep for ``--lockstep-seconds`` of simulated time, with
+  and without the recorder: how much faster than real time it runs.
 
 Targets (issue 4): lateness p99 <= 100 us and p99.9 <= 500 us; overruns <= 0.1 % of steps;
 loop latency p99 <= 1 ms; lockstep >= 20 x real time. Each is reported met or not, with the figure.
@@ -45,40 +46,42 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp)
         timers = {t: plant_alone(t, args.timer_seconds, out) for t in ("sleep", "hybrid", "spin")}
-        rt = run_bench(BenchOptions(duration=args.seconds, out=str(out / "rt")), log=lambda *_: None)
-        ls = run_bench(
-            BenchOptions(duration=args.lockstep_seconds, mode="lockstep", out=str(out / "ls")),
-            log=lambda *_: None,
+        quiet = {"log": lambda *_: None}
+        rt = run_bench(
+            BenchOptions(duration=args.seconds, out=str(out / "rt"), rerun=f"save={out}/rt.rrd"), **quiet
         )
+        rt_bare = run_bench(BenchOptions(duration=args.seconds, out=str(out / "rt0"), record=False), **quiet)
+        lockstep = {"duration": args.lockstep_seconds, "mode": "lockstep"}
+        ls = run_bench(BenchOptions(**lockstep, out=str(out / "ls"), rerun="off"), **quiet)
+        ls_bare = run_bench(BenchOptions(**lockstep, out=str(out / "ls0"), record=False), **quiet)
     lockstep_speed = args.lockstep_seconds / ls["wall_time_s"]
     # wall time includes start-up; the plant's own per-step time gives the steady speed
     steady_speed = 1e3 / ls["execution_us"]["p50"]
+    steady_speed_bare = 1e3 / ls_bare["execution_us"]["p50"]
     lat, loop = rt["lateness_us"], rt["loop_latency_us"]
+    keys = ("steps", "overruns", "overrun_fraction", "lateness_us", "execution_us", "loop_latency_us",
+            "controller_compute_us")  # fmt: skip
     targets = {
         "lateness_p99_le_100us": {"value": lat["p99"], "met": lat["p99"] <= 100.0},
         "lateness_p999_le_500us": {"value": lat["p999"], "met": lat["p999"] <= 500.0},
         "overruns_le_0.1pct": {"value": rt["overrun_fraction"], "met": rt["overrun_fraction"] <= 0.001},
         "loop_latency_p99_le_1ms": {"value": loop["p99"], "met": loop["p99"] <= 1000.0},
         "lockstep_ge_20x": {"value": steady_speed, "met": steady_speed >= 20.0},
+        "without_recorder": {
+            "lateness_p99_le_100us": rt_bare["lateness_us"]["p99"],
+            "lateness_p999_le_500us": rt_bare["lateness_us"]["p999"],
+            "overrun_fraction": rt_bare["overrun_fraction"],
+            "loop_latency_p99_us": rt_bare["loop_latency_us"]["p99"],
+            "lockstep_speed": steady_speed_bare,
+        },
     }
     print(
         json.dumps(
             {
                 "benchmark": "realtime_bench",
                 "timers_plant_alone": timers,
-                "realtime": {
-                    k: rt[k]
-                    for k in (
-                        "steps",
-                        "overruns",
-                        "overrun_fraction",
-                        "lateness_us",
-                        "execution_us",
-                        "loop_latency_us",
-                        "controller_compute_us",
-                        "links",
-                    )
-                },  # fmt: skip
+                "realtime": {k: rt[k] for k in (*keys, "links", "recording")},
+                "realtime_without_recorder": {k: rt_bare[k] for k in keys},
                 "realtime_tracking": {
                     k: rt["tracking"][k] for k in ("peak_error_after_onset_rad", "time_outside_bound_s")
                 },
@@ -89,6 +92,8 @@ def main() -> None:
                     "step_us": ls["execution_us"],
                     "speed_steady": steady_speed,
                     "controller_compute_us": ls["controller_compute_us"],
+                    "speed_steady_without_recorder": steady_speed_bare,
+                    "recording_lost": ls["recording"]["lost"],
                 },
                 "targets": targets,
             },
