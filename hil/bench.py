@@ -73,6 +73,28 @@ class BenchOptions:
     rerun: str = "auto"  # auto | connect[=URL] | serve-web | save=PATH | off
     mcap: str | None = None  # default: the run directory's name with .mcap
     pin: bool = True  # plant alone on the first CPU, the other processes on the rest (see cpu_plan)
+    netem: dict[str, str] = field(default_factory=dict)  # link (state|command|delivered) -> netem spec
+    netem_seed: int = 1
+
+    def netem_specs(self) -> dict:
+        """Parsed netem specs per link; errors name the link, the spec and the reason."""
+        from hil.netem import NetemError, parse  # noqa: PLC0415
+
+        specs = {}
+        for link, text in self.netem.items():
+            if link not in LINKS:
+                raise BenchError(f"--netem {link}=...: unknown link {link!r}; choose from {', '.join(LINKS)}")
+            try:
+                spec = parse(text)
+            except NetemError as exc:
+                raise BenchError(f"--netem {link}: {exc}") from None
+            if spec.steps is not None and (self.mode != "lockstep" or link != "command"):
+                raise BenchError(
+                    f"--netem {link}='{text}': a delay of whole steps works in lockstep on the command link"
+                )
+            specs[link] = spec
+        return specs
+
     extra: dict[str, list[str]] = field(default_factory=dict)  # per-process extra arguments
 
 
@@ -83,6 +105,19 @@ class BenchError(RuntimeError):
 def _default_out(scenario: str) -> Path:
     stamp = time.strftime("%Y%m%d-%H%M%S")
     return Path("logs") / f"run-{stamp}-{scenario}"
+
+
+# link -> (sender, receiver): where a proxy sits when the link is impaired
+LINKS = {
+    "state": ("plant", "controller"),
+    "command": ("controller", "bridge"),
+    "delivered": ("bridge", "plant"),
+}
+
+
+def _destination(link: str, ports: dict[str, int]) -> str:
+    """Where the sender of ``link`` sends: the receiver, or the link's netem proxy."""
+    return f"127.0.0.1:{ports.get('netem-' + link, ports[LINKS[link][1]])}"
 
 
 def _command(name: str, options: BenchOptions, ports: dict[str, int], out: Path) -> list[str]:
@@ -109,7 +144,7 @@ def _command(name: str, options: BenchOptions, ports: dict[str, int], out: Path)
         common += ["--recorder", addr["recorder"]]
     if name == "plant":
         args = [
-            "--bind", addr["plant"], "--controller", addr["controller"],
+            "--bind", addr["plant"], "--controller", _destination("state", ports),
             "--notify", addr["controller"], addr["bridge"],
             "--mode", options.mode, "--timer", options.timer, "--overrun-policy", options.overrun_policy,
             "--max-overruns", str(options.max_overruns), "--watchdog-ms", str(options.watchdog_ms),
@@ -118,13 +153,23 @@ def _command(name: str, options: BenchOptions, ports: dict[str, int], out: Path)
         if options.plant_model:
             args += ["--plant-model", options.plant_model]
     elif name == "controller":
-        args = ["--bind", addr["controller"], "--bridge", addr["bridge"]]
+        args = ["--bind", addr["controller"], "--bridge", _destination("command", ports)]
         if options.controller:
             args += ["--controller", options.controller]
         if options.smdo:
             args += ["--smdo", options.smdo]
     else:
-        args = ["--bind", addr["bridge"], "--plant", addr["plant"], "--backend", options.backend]
+        args = [
+            "--bind",
+            addr["bridge"],
+            "--plant",
+            _destination("delivered", ports),
+            "--backend",
+            options.backend,
+        ]
+        steps = options.netem_specs().get("command")
+        if steps is not None and steps.steps is not None:
+            args += ["--delay-steps", str(steps.steps)]
     return [sys.executable, "-m", MODULES[name], *common, *args, *options.extra.get(name, [])]
 
 
@@ -176,7 +221,10 @@ class Bench:
             probe.unlink()
         except OSError as exc:
             raise BenchError(f"cannot write the run directory {self.out}: {exc.strerror or exc}") from None
-        self.ports = dict(zip((*PROCESSES, "recorder"), free_ports(4), strict=True))
+        self.specs = options.netem_specs()
+        self.proxied = [link for link, spec in self.specs.items() if spec.steps is None]
+        names = (*PROCESSES, "recorder", *(f"netem-{link}" for link in self.proxied))
+        self.ports = dict(zip(names, free_ports(len(names)), strict=True))
         self.procs: dict[str, subprocess.Popen] = {}
         self.failure: str | None = None
         self.launcher = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -194,6 +242,27 @@ class Bench:
             else ("bridge", "controller", "plant")
         )
         plan = cpu_plan(self.options.pin)
+        for i, link in enumerate(self.proxied):
+            name = f"netem-{link}"
+            receiver = LINKS[link][1]
+            command = [
+                sys.executable, "-m", "hil.netem",
+                "--listen", f"127.0.0.1:{self.ports[name]}",
+                "--forward", f"127.0.0.1:{self.ports[receiver]}",
+                "--seed", str(self.options.netem_seed + 10 * i),
+                "--report", str(self.out / f"{name}.json"),
+                *self.specs[link].text.split(),
+            ]  # fmt: skip
+            cpus = plan.get("bridge")
+            self.procs[name] = subprocess.Popen(
+                command,
+                stdout=subprocess.PIPE,
+                stderr=open(self.out / f"{name}.stderr", "w"),  # noqa: SIM115
+                env=env,
+                text=True,
+                start_new_session=True,
+                preexec_fn=(lambda c=cpus: os.sched_setaffinity(0, c)) if cpus else None,
+            )
         for name in names:
             stderr = open(self.out / f"{name}.stderr", "w")  # noqa: SIM115  (lives as long as the process)
             cpus = plan.get(name)
@@ -245,7 +314,22 @@ class Bench:
                 proc.kill()
                 proc.wait(5)
 
+    def stop_proxies(self) -> dict:
+        reports = {}
+        for link in self.proxied:
+            proc = self.procs.get(f"netem-{link}")
+            if proc is not None and proc.poll() is None:
+                proc.terminate()
+                try:
+                    proc.wait(10)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+            path = self.out / f"netem-{link}.json"
+            reports[link] = json.loads(path.read_text()) if path.exists() else {"error": "no report"}
+        return reports
+
     def collect(self) -> dict:
+        netem = self.stop_proxies()
         for name in PROCESSES:
             proc = self.procs.get(name)
             if proc is not None and proc.poll() is None:
@@ -256,6 +340,14 @@ class Bench:
             reports[name]["exit_code"] = self.procs[name].returncode if name in self.procs else None
         summary = summarise(self.scenario, self.options, reports, self.out)
         summary["wall_time_s"] = time.monotonic() - self.started
+        if self.specs:
+            summary["netem"] = {
+                link: {
+                    "spec": spec.text,
+                    **({"report": netem[link]} if link in netem else {"steps": spec.steps}),
+                }
+                for link, spec in self.specs.items()
+            }
         (self.out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
         recorder = self.stop_recorder()
         if recorder is not None:

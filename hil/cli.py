@@ -142,6 +142,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         out=args.out,
         record=not args.no_record,
         rerun=args.rerun,
+        netem=dict(_netem_pair(text) for text in args.netem),
     )
     try:
         summary = run_bench(options)
@@ -153,6 +154,13 @@ def _cmd_run(args: argparse.Namespace) -> int:
         Path(args.summary).write_text(json.dumps(summary, indent=2, default=float))
         print(f"summary: {args.summary}")
     return 0
+
+
+def _netem_pair(text: str) -> tuple[str, str]:
+    link, sep, spec = text.partition("=")
+    if not sep:
+        raise SystemExit(f"hil run: --netem {text!r} is not LINK=SPEC")
+    return link.strip(), spec.strip().strip("'\"")
 
 
 def _process(module: str):
@@ -191,6 +199,19 @@ def _cmd_recover(args: argparse.Namespace) -> int:
     from hil.logfiles import recover
 
     recover(Path(args.mcap), Path(args.out) if args.out else None)
+    return 0
+
+
+def _cmd_latency_study(args: argparse.Namespace) -> int:
+    from hil.latency import study
+
+    out = Path(args.out)
+    print(f"hil latency-study: {args.scenario} -> {out}/")
+    study(
+        args.scenario, out, tuple(args.delays), args.jitter_fraction, tuple(args.controllers),
+        args.duration, args.seed, args.jobs,
+    )  # fmt: skip
+    print(f"report: {out / 'report.md'}")
     return 0
 
 
@@ -249,8 +270,17 @@ def build_parser() -> argparse.ArgumentParser:
         "--rerun", default="auto", help="auto (default) | connect[=URL] | serve-web | save=PATH | off"
     )
     p.add_argument("--no-record", action="store_true", help="no recorder: no MCAP, no Rerun")
+    p.add_argument(
+        "--netem",
+        action="append",
+        default=[],
+        metavar="LINK=SPEC",
+        help="impair a link (state, command, delivered) with a netem spec, e.g. state='delay 20ms 5ms'; "
+        "in lockstep, command='steps N' delays by N whole steps",
+    )
     p.set_defaults(func=_cmd_run)
     for name, module, text in (
+        ("netem", "hil.netem", "a UDP proxy with netem impairment (see `hil netem --help`)"),
         ("plant", "plant_server.server", "the plant server alone (see `hil plant --help`)"),
         ("controller", "controller_client.client", "the controller client alone"),
         ("bridge", "servo_bridge.bridge", "the servo bridge alone"),
@@ -275,6 +305,17 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("record", help="the recorder alone (see `hil record --help`)", add_help=False)
     p.add_argument("rest", nargs=argparse.REMAINDER)
     p.set_defaults(func=_process("hil.recorder"))
+
+    p = sub.add_parser("latency-study", help="sweep command-link delay and jitter for the controllers")
+    p.add_argument("--scenario", default="iv_b2_fault_c")
+    p.add_argument("--out", default="logs/latency")
+    p.add_argument("--delays", type=float, nargs="+", default=[0, 2, 5, 10, 20, 50], help="ms")
+    p.add_argument("--jitter-fraction", type=float, default=0.25, help="jitter as a fraction of the delay")
+    p.add_argument("--controllers", nargs="+", default=["fpbsmc", "bsmc", "pbc"])
+    p.add_argument("--duration", type=float, help="override the scenario's duration (s)")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--jobs", type=int)
+    p.set_defaults(func=_cmd_latency_study)
 
     p = sub.add_parser("scenarios", help="list the scenarios")
     p.set_defaults(func=_cmd_scenarios)

@@ -17,12 +17,15 @@ from __future__ import annotations
 import enum
 import struct
 import time
+import zlib
 from dataclasses import dataclass, field
 
 import numpy as np
 
 MAGIC = b"PFHL"
 VERSION = 1
+FLAG_CRC = 0x0001  # a CRC-32 (zlib) of everything before it follows the payload
+CRC = struct.Struct("<I")
 HEADER = struct.Struct("<4sBBHIIqq")
 HEADER_SIZE = HEADER.size  # 32
 
@@ -87,7 +90,7 @@ SIZES = {kind: HEADER_SIZE + payload_size(kind) for kind in MessageType}
 
 
 class ProtocolError(ValueError):
-    """A datagram failed a check; ``reason`` is one of size, magic, version, type, nonfinite, code."""
+    """A datagram failed a check; ``reason`` is one of :data:`REJECT_REASONS`."""
 
     def __init__(self, reason: str, detail: str = "") -> None:
         super().__init__(f"{reason}: {detail}" if detail else reason)
@@ -122,9 +125,13 @@ def encode(
     code: ControlCode | None = None,
     argument: float = 0.0,
     send_time_ns: int | None = None,
-    flags: int = 0,
+    flags: int = FLAG_CRC,
 ) -> bytes:
-    """One datagram. ``values`` is ``(n_fields, 3)`` (or flat) for the float layouts."""
+    """One datagram. ``values`` is ``(n_fields, 3)`` (or flat) for the float layouts.
+
+    By default a CRC-32 trailer is appended (``FLAG_CRC``); a sender that cannot compute one
+    (a minimal Simulink model) clears the flag and omits it, and receivers accept both.
+    """
     header = HEADER.pack(
         MAGIC,
         VERSION,
@@ -136,18 +143,22 @@ def encode(
         now_ns() if send_time_ns is None else send_time_ns,
     )
     if kind == MessageType.CONTROL:
-        return header + CONTROL_PAYLOAD.pack(int(code), 0, argument)
-    flat = np.ascontiguousarray(values, dtype="<f8").reshape(-1)
-    if flat.size != 3 * len(FIELDS[kind]):
-        raise ValueError(f"{kind.name} needs {3 * len(FIELDS[kind])} values, got {flat.size}")
-    return header + flat.tobytes()
+        body = header + CONTROL_PAYLOAD.pack(int(code), 0, argument)
+    else:
+        flat = np.ascontiguousarray(values, dtype="<f8").reshape(-1)
+        if flat.size != 3 * len(FIELDS[kind]):
+            raise ValueError(f"{kind.name} needs {3 * len(FIELDS[kind])} values, got {flat.size}")
+        body = header + flat.tobytes()
+    if flags & FLAG_CRC:
+        body += CRC.pack(zlib.crc32(body))
+    return body
 
 
 def decode(data: bytes, expect: set[MessageType] | None = None) -> Message:
     """Check and decode one datagram, or raise :class:`ProtocolError`."""
     if len(data) < HEADER_SIZE:
         raise ProtocolError("size", f"{len(data)} bytes, header needs {HEADER_SIZE}")
-    magic, version, kind, _flags, seq, step, sim_ns, send_ns = HEADER.unpack_from(data)
+    magic, version, kind, flags, seq, step, sim_ns, send_ns = HEADER.unpack_from(data)
     if magic != MAGIC:
         raise ProtocolError("magic", repr(magic))
     if version != VERSION:
@@ -158,8 +169,13 @@ def decode(data: bytes, expect: set[MessageType] | None = None) -> Message:
         raise ProtocolError("type", str(kind)) from None
     if expect is not None and kind not in expect:
         raise ProtocolError("type", f"{kind.name} not accepted here")
-    if len(data) != SIZES[kind]:
-        raise ProtocolError("size", f"{kind.name} is {SIZES[kind]} bytes, got {len(data)}")
+    expected = SIZES[kind] + (CRC.size if flags & FLAG_CRC else 0)
+    if len(data) != expected:
+        raise ProtocolError("size", f"{kind.name} is {expected} bytes, got {len(data)}")
+    if flags & FLAG_CRC and CRC.unpack_from(data, expected - CRC.size)[0] != zlib.crc32(
+        data[: expected - CRC.size]
+    ):
+        raise ProtocolError("checksum", "CRC-32 mismatch")
     if kind == MessageType.CONTROL:
         code, _reserved, argument = CONTROL_PAYLOAD.unpack_from(data, HEADER_SIZE)
         try:
@@ -169,13 +185,15 @@ def decode(data: bytes, expect: set[MessageType] | None = None) -> Message:
         if not np.isfinite(argument):
             raise ProtocolError("nonfinite", "control argument")
         return Message(kind, seq, step, sim_ns, send_ns, code=code, argument=argument)
-    values = np.frombuffer(data, dtype="<f8", offset=HEADER_SIZE).reshape(-1, 3)
+    values = np.frombuffer(data, dtype="<f8", count=payload_size(kind) // 8, offset=HEADER_SIZE).reshape(
+        -1, 3
+    )
     if not np.isfinite(values).all():
         raise ProtocolError("nonfinite", kind.name)
     return Message(kind, seq, step, sim_ns, send_ns, values=values.astype(float))
 
 
-REJECT_REASONS = ("size", "magic", "version", "type", "nonfinite", "code")
+REJECT_REASONS = ("size", "magic", "version", "type", "checksum", "nonfinite", "code")
 DROP_REASONS = ("stale", "duplicate", "out_of_order")
 
 
@@ -217,6 +235,8 @@ class LinkStats:
                 self._transit.append(time.time_ns() - message.send_time_ns)
             if self._last_seq is not None and message.seq > self._last_seq + 1:
                 self.lost += message.seq - self._last_seq - 1
+            elif self._last_seq is not None and message.seq < self._last_seq and self.lost > 0:
+                self.lost -= 1  # it was counted lost when the gap opened, and came late
             if self._last_seq is None or message.seq > self._last_seq:
                 self._last_seq = message.seq
         return message

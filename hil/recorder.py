@@ -219,6 +219,11 @@ class Recorder:
                         detail_json=json.dumps(e, default=float),
                     )
                     self.log.write("/events", f"{PACKAGE}.Event", event, e.get("wall_time_ns", now), now)
+            for path in sorted(run_dir.glob("netem-*.json")):  # the applied impairment and its statistics
+                event = CLASSES["Event"](
+                    kind="netem", process=path.stem, sim_time_s=0.0, detail_json=path.read_text()
+                )
+                self.log.write("/events", f"{PACKAGE}.Event", event, now, now)
             summary = run_dir / "summary.json"
             if summary.exists():
                 for link, d in json.loads(summary.read_text()).get("links", {}).items():

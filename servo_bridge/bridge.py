@@ -31,6 +31,11 @@ class ServoBridge:
         self.scenario = load_scenario(args.scenario)
         if args.duration:
             self.scenario = self.scenario.with_duration(args.duration)
+        if args.delay_steps is not None:  # a lockstep delay of whole steps on the command link
+            self.scenario = replace(
+                self.scenario,
+                scenario=replace(self.scenario.scenario, actuation_delay_steps=args.delay_steps),
+            )
         self.h = 1.0 / args.rate if args.rate else self.scenario.scenario.step_s
         self.period_ns = int(round(self.h * 1e9))
         self.last_arrival_ns = 0
@@ -194,6 +199,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--bind", default="127.0.0.1:47003")
     p.add_argument("--plant", default="127.0.0.1:47001", help="where delivered torques go")
+    p.add_argument(
+        "--delay-steps",
+        type=int,
+        help="hold each command for N steps (lockstep delay; replaces the scenario's)",
+    )
     p.add_argument("--peer-timeout-ms", type=float, default=100.0)
     p.add_argument("--exit-after-s", type=float, default=30.0)
     p.add_argument(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import struct
+import zlib
 
 import numpy as np
 import pytest
@@ -11,6 +12,7 @@ from hypothesis import strategies as st
 
 from hil.protocol import (
     FIELDS,
+    FLAG_CRC,
     HEADER,
     HEADER_SIZE,
     MAGIC,
@@ -30,7 +32,7 @@ FLOAT_KINDS = [MessageType.STATE, MessageType.COMMAND, MessageType.DELIVERED]
 def test_float_layouts_round_trip(kind):
     values = np.random.default_rng(1).normal(size=(len(FIELDS[kind]), 3)) * 1e5
     data = encode(kind, seq=7, step=12345, sim_time_ns=12_345_000_000, values=values, send_time_ns=99)
-    assert len(data) == SIZES[kind]
+    assert len(data) == SIZES[kind] + 4  # CRC-32 trailer
     message = decode(data)
     assert (message.kind, message.seq, message.step, message.sim_time_ns, message.send_time_ns) == (
         kind, 7, 12345, 12_345_000_000, 99,
@@ -46,21 +48,39 @@ def test_control_round_trips(code):
 
 
 def test_layout_is_little_endian_and_fixed():
-    """What a Simulink UDP Receive block would parse: 32-byte header, then float64 LE."""
+    """What a Simulink UDP Receive block would parse: 32-byte header, float64 LE, CRC-32 LE."""
     values = np.arange(21, dtype=float).reshape(7, 3)
     data = encode(MessageType.STATE, 1, 2, 3, values=values, send_time_ns=4)
     assert data[:4] == MAGIC
-    assert struct.unpack_from("<BBHIIqq", data, 4) == (1, 1, 0, 1, 2, 3, 4)
+    assert struct.unpack_from("<BBHIIqq", data, 4) == (1, 1, FLAG_CRC, 1, 2, 3, 4)
     assert struct.unpack_from("<21d", data, HEADER_SIZE) == tuple(range(21))
+    assert struct.unpack_from("<I", data, HEADER_SIZE + 168)[0] == zlib.crc32(data[: HEADER_SIZE + 168])
     assert HEADER_SIZE == 32 and SIZES[MessageType.STATE] == 32 + 21 * 8
+    # a sender without a CRC clears the flag and omits it; that is accepted too
+    plain = encode(MessageType.STATE, 1, 2, 3, values=values, send_time_ns=4, flags=0)
+    assert len(plain) == SIZES[MessageType.STATE] and np.array_equal(decode(plain).values, values)
+
+
+@pytest.mark.parametrize("kind", list(MessageType))
+def test_every_single_bit_flip_is_rejected(kind):
+    """With the CRC, no one-bit corruption (netem's corrupt) gets through, wherever it hits."""
+    good = _good(kind, crc=True)
+    for bit in range(len(good) * 8):
+        bad = bytearray(good)
+        bad[bit // 8] ^= 1 << (bit % 8)
+        with pytest.raises(ProtocolError):
+            decode(bytes(bad))
+
+
+def _good(kind: MessageType, crc: bool) -> bytes:
+    flags = FLAG_CRC if crc else 0
+    if kind == MessageType.CONTROL:
+        return encode(kind, 1, 1, 1, code=ControlCode.STOP, flags=flags)
+    return encode(kind, 1, 1, 1, values=np.zeros((len(FIELDS[kind]), 3)), flags=flags)
 
 
 def _malformed(kind: MessageType) -> dict[str, bytes]:
-    good = (
-        encode(kind, 1, 1, 1, code=ControlCode.STOP)
-        if kind == MessageType.CONTROL
-        else encode(kind, 1, 1, 1, values=np.zeros((len(FIELDS[kind]), 3)))
-    )
+    good = _good(kind, crc=False)
     header = HEADER.unpack_from(good)
     cases = {
         "size": good[:-1],
@@ -77,11 +97,14 @@ def _malformed(kind: MessageType) -> dict[str, bytes]:
         nan = bytearray(good)
         nan[HEADER_SIZE + 8 : HEADER_SIZE + 16] = struct.pack("<d", float("nan"))
         cases["nonfinite"] = bytes(nan)
+    checked = bytearray(_good(kind, crc=True))
+    checked[HEADER_SIZE] ^= 0x10
+    cases["checksum"] = bytes(checked)
     return cases
 
 
 EXPECTED = {"size": "size", "short": "size", "long": "size", "magic": "magic", "version": "version",
-            "type": "type", "code": "code", "nonfinite": "nonfinite"}  # fmt: skip
+            "type": "type", "code": "code", "nonfinite": "nonfinite", "checksum": "checksum"}  # fmt: skip
 
 
 @pytest.mark.parametrize("kind", list(MessageType))

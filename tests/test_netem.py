@@ -1,0 +1,221 @@
+"""netem semantics: delay distributions (KS), loss and Gilbert-Elliott bursts, duplication,
+reordering, corruption (rejected downstream), the zero impairment through a real proxy, and a
+deterministic lockstep delay equal to the in-process actuation delay."""
+
+from __future__ import annotations
+
+import socket
+import time
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from hil.bench import BenchError, BenchOptions, free_ports, run_bench
+from hil.netem import Impairment, NetemError, NetemProxy, parse
+from hil.protocol import MessageType, ProtocolError, decode, encode
+from hil.scenario import load_scenario
+from hil.simulator import simulate
+
+KS_LEVEL = 0.01  # reject the distribution only when p < 1 %
+
+
+def delays(text: str, n: int = 5000, seed: int = 3) -> np.ndarray:
+    imp = Impairment(parse(text), seed)
+    return np.array([imp.schedule(b"x", 0.0)[0][0] for _ in range(n)])
+
+
+def test_parse_reads_netem_vocabulary():
+    s = parse(
+        "delay 20ms 5ms 25% distribution normal loss 1% duplicate 0.5% corrupt 0.1% reorder 10% gap 3 "
+        "rate 1mbit limit 50"
+    )
+    assert (s.delay_s, s.jitter_s, s.delay_correlation, s.distribution) == (0.02, 0.005, 0.25, "normal")
+    assert (s.loss_model, s.loss, s.duplicate, s.corrupt) == ("random", 0.01, 0.005, 0.001)
+    assert (s.reorder, s.reorder_gap, s.rate_bps, s.limit) == (0.1, 3, 1e6, 50)
+    ge = parse("loss gemodel 2% 30% 90% 1%")
+    assert (ge.ge_p, ge.ge_r, ge.ge_1h, ge.ge_1k) == (0.02, 0.3, 0.9, 0.01)
+    assert parse("").is_zero
+
+
+@pytest.mark.parametrize(
+    ("text", "reason"),
+    [
+        ("delay twenty", "is not a time"),
+        ("loss 120%", "outside 0-100%"),
+        ("distribution cauchy", "is not one of"),
+        ("reorder 5%", "needs a delay"),
+        ("jitter 5ms", "unknown word"),
+        ("delay", "expected after"),
+    ],
+)
+def test_bad_specs_say_why(text, reason):
+    with pytest.raises(NetemError, match=reason):
+        parse(text)
+
+
+def test_uniform_delay_matches_netem_by_ks():
+    """No distribution: uniform in [D - J, D + J)."""
+    sample = delays("delay 20ms 5ms")
+    assert stats.kstest(sample, stats.uniform(loc=0.015, scale=0.010).cdf).pvalue > KS_LEVEL
+    assert stats.kstest(sample, stats.norm(loc=0.020, scale=0.005).cdf).pvalue < KS_LEVEL  # it can tell
+
+
+def test_normal_delay_matches_by_ks():
+    sample = delays("delay 20ms 3ms distribution normal")
+    assert stats.kstest(sample, stats.norm(loc=0.020, scale=0.003).cdf).pvalue > KS_LEVEL
+    assert stats.kstest(sample, stats.uniform(loc=0.017, scale=0.006).cdf).pvalue < KS_LEVEL
+
+
+def test_correlation_keeps_the_mean_and_correlates_successive_delays():
+    sample = delays("delay 20ms 5ms 75%", n=20000)
+    assert abs(sample.mean() - 0.020) < 3e-4
+    assert np.corrcoef(sample[:-1], sample[1:])[0, 1] > 0.5
+    assert abs(np.corrcoef(*(lambda d: (d[:-1], d[1:]))(delays("delay 20ms 5ms", 20000)))[0, 1]) < 0.05
+
+
+def test_pareto_has_its_heavy_right_tail():
+    sample = delays("delay 20ms 5ms distribution pareto", n=20000)
+    assert abs(sample.mean() - 0.020) < 5e-4 and stats.skew(sample) > 2.0
+
+
+def _fraction(text: str, attribute: str, n: int = 20000, seed: int = 5) -> float:
+    imp = Impairment(parse(text), seed)
+    for _ in range(n):
+        imp.schedule(b"0123456789", 0.0)
+    return getattr(imp.stats, attribute) / n
+
+
+@pytest.mark.parametrize(
+    ("text", "attribute", "p"),
+    [
+        ("loss 10%", "lost", 0.10),
+        ("duplicate 5%", "duplicated", 0.05),
+        ("corrupt 2%", "corrupted", 0.02),
+        ("delay 10ms reorder 25%", "reordered", 0.25),
+    ],
+)
+def test_rates_within_statistical_bounds(text, attribute, p):
+    n = 20000
+    observed = _fraction(text, attribute, n)
+    assert abs(observed - p) < 4 * np.sqrt(p * (1 - p) / n), observed  # 4 sigma
+
+
+def test_gilbert_elliott_bursts_have_the_expected_mean_length():
+    """gemodel p r (1-h = 100 %, 1-k = 0): bursts of losses last 1/r packets on average; the
+    loss rate is p / (p + r)."""
+    imp = Impairment(parse("loss gemodel 2% 25%"), 9)
+    lost = np.array([not imp.schedule(b"x", 0.0) for _ in range(200000)])
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], lost.astype(int), [0]])))
+    bursts = edges[1::2] - edges[::2]
+    assert abs(bursts.mean() - 1 / 0.25) < 0.1 * 4.0
+    assert abs(lost.mean() - 0.02 / 0.27) < 0.01
+
+
+def test_corrupted_packets_are_rejected_downstream():
+    imp = Impairment(parse("corrupt 100%"), 2)
+    good = encode(MessageType.STATE, 1, 1, 1, values=np.zeros((7, 3)))
+    for _ in range(500):
+        ((_, bad),) = imp.schedule(good, 0.0)
+        assert bad != good
+        with pytest.raises(ProtocolError):
+            decode(bad)
+
+
+def test_zero_impairment_through_a_real_proxy_keeps_order_and_loses_nothing():
+    receiver = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    receiver.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)  # read only at the end
+    receiver.bind(("127.0.0.1", 0))
+    receiver.settimeout(2.0)
+    proxy = NetemProxy(("127.0.0.1", free_ports(1)[0]), receiver.getsockname(), parse(""))
+    import threading
+
+    thread = threading.Thread(target=proxy.run, args=(4.0,), daemon=True)
+    thread.start()
+    sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    n = 2000
+    for k in range(n):
+        sender.sendto(k.to_bytes(4, "little"), proxy.address)
+        if k % 100 == 0:
+            time.sleep(0.002)
+    got = []
+    try:
+        while len(got) < n:
+            got.append(int.from_bytes(receiver.recv(64), "little"))
+    except TimeoutError:
+        pass
+    proxy.stop = True
+    thread.join(5)
+    assert got == list(range(n))
+    assert proxy.impair["forward"].stats.lost == 0 and proxy.impair["forward"].stats.reordered == 0
+
+
+def test_lockstep_step_delay_equals_in_process_actuation_delay(tmp_path):
+    n = 5
+    summary = run_bench(
+        BenchOptions(
+            scenario="iv_b2_fault_c",
+            duration=0.6,
+            mode="lockstep",
+            out=str(tmp_path),
+            netem={"command": f"steps {n}"},
+            record=False,
+        ),
+        log=lambda *_: None,
+    )
+    plant = np.load(tmp_path / "plant.npz")
+    scenario = load_scenario("iv_b2_fault_c").with_duration(0.6)
+    scenario = replace(scenario, scenario=replace(scenario.scenario, actuation_delay_steps=n))
+    reference = simulate(scenario, "fpbsmc", True)
+    assert summary["netem"]["command"]["steps"] == n
+    assert np.abs(plant["truth"][:, 0] - reference.attitude).max() <= 1e-9
+    assert np.abs(plant["applied"] - reference.delivered_torque).max() <= 1e-9
+    undelayed = simulate(load_scenario("iv_b2_fault_c").with_duration(0.6), "fpbsmc", True)
+    assert np.abs(plant["applied"] - undelayed.delivered_torque).max() > 1.0  # the delay did act
+
+
+def test_step_delay_is_refused_outside_lockstep():
+    with pytest.raises(BenchError, match="lockstep on the command link"):
+        BenchOptions(netem={"command": "steps 3"}).netem_specs()
+
+
+def test_latency_study_link_reproduces_a_fixed_step_delay():
+    """The study's in-process link with a fixed delay of N ms (h = 1 ms, no jitter) is exactly the
+    simulator's actuation delay of N steps; with 0 ms it is no delay at all."""
+    from hil.latency import run_case
+
+    scenario = load_scenario("iv_b2_fault_c").with_duration(2.5)
+    for n in (0, 3):
+        row = run_case("iv_b2_fault_c", "fpbsmc", float(n), 0.0, 2.5, seed=1)
+        delayed = replace(scenario, scenario=replace(scenario.scenario, actuation_delay_steps=n))
+        from hil.metrics import compute_metrics
+
+        expected = compute_metrics(delayed, simulate(delayed, "fpbsmc", True))
+        assert row["peak_error_rad"] == expected["peak_error_rad"]
+        assert row["rms_error_after_tf_rad"] == pytest.approx(expected["rms_error_after_tf_rad"], rel=1e-12)
+
+
+def test_run_with_netem_reports_the_applied_impairment(tmp_path):
+    summary = run_bench(
+        BenchOptions(
+            duration=1.5,
+            out=str(tmp_path / "run"),
+            rerun="off",
+            netem={"state": "delay 3ms 1ms", "delivered": "loss 10%"},
+        ),
+        log=lambda *_: None,
+    )
+    state = summary["netem"]["state"]["report"]["forward"]
+    assert state["packets"] == summary["links"]["state"]["sent"] and state["lost"] == 0
+    assert 2.9 < state["delay_ms"]["mean"] < 3.1
+    delivered = summary["netem"]["delivered"]["report"]["forward"]
+    assert 0.05 < delivered["lost"] / delivered["packets"] < 0.15
+    links = summary["links"]
+    assert links["delivered"]["sent"] == links["delivered"]["received"] + links["delivered"]["dropped"]
+    assert links["delivered"]["dropped"] == delivered["lost"]
+    from mcap.reader import make_reader
+
+    with open(tmp_path / "run.mcap", "rb") as f:
+        events = [m for _, c, m in make_reader(f).iter_messages(topics=["/events"])]
+    assert len(events) >= 5  # three fault segments and two netem reports
