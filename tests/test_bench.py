@@ -115,3 +115,43 @@ def test_launcher_names_the_process_that_failed(tmp_path):
     blocker.close()
     assert "bridge" in str(info.value)
     assert "Address already in use" in (tmp_path / "bridge.log").read_text()
+
+
+def test_pause_single_step_resume_and_reset(tmp_path):
+    """The control channel: while paused the plant advances exactly one step per SINGLE_STEP;
+    RESUME continues on a fresh schedule; RESET restarts the plant, and the controller and the
+    bridge notice (step 0 again) and restart too."""
+    from mcap.reader import make_reader
+
+    from hil.telemetry import CLASSES
+
+    bench = Bench(
+        BenchOptions(scenario="demo_realtime", duration=2.0, out=str(tmp_path / "run"), rerun="off")
+    )
+    bench.start()
+    bench.control(ControlCode.START)
+    time.sleep(0.6)
+    bench.control(ControlCode.PAUSE, seq=1)
+    time.sleep(0.3)
+    paused_from = time.time_ns()
+    for i in range(3):
+        bench.control(ControlCode.SINGLE_STEP, seq=2 + i)
+        time.sleep(0.05)
+    time.sleep(0.2)
+    paused_to = time.time_ns()
+    bench.control(ControlCode.RESUME, seq=10)
+    time.sleep(0.4)
+    bench.control(ControlCode.RESET, seq=11)
+    bench.wait()
+    summary = bench.collect()
+    assert bench.failure is None
+    with open(bench.mcap_path, "rb") as f:
+        during = 0
+        for _, _, message in make_reader(f).iter_messages(topics=["/plant/state"]):
+            if paused_from <= message.log_time <= paused_to:
+                during += 1
+    assert during == 3  # one state per single step, nothing else while paused
+    kinds = {(e["process"], e["kind"]) for e in summary["events"]}
+    assert ("plant", "reset") in kinds
+    assert ("controller", "plant_reset") in kinds and ("bridge", "plant_reset") in kinds
+    assert summary["steps"] == 2000  # after the reset it ran its full length again
