@@ -75,6 +75,9 @@ class BenchOptions:
     pin: bool = True  # plant alone on the first CPU, the other processes on the rest (see cpu_plan)
     netem: dict[str, str] = field(default_factory=dict)  # link (state|command|delivered) -> netem spec
     netem_seed: int = 1
+    vehicle: str = "standin"  # MAVLink backend: the vehicle file
+    fake_vehicle: bool = True  # MAVLink backend: start `hil fake-vehicle` as the vehicle
+    vehicle_args: list[str] = field(default_factory=list)  # extra arguments for the fake vehicle
 
     def netem_specs(self) -> dict:
         """Parsed netem specs per link; errors name the link, the spec and the reason."""
@@ -167,6 +170,10 @@ def _command(name: str, options: BenchOptions, ports: dict[str, int], out: Path)
             "--backend",
             options.backend,
         ]
+        if options.backend == "mavlink":
+            args += ["--device", f"udpout:127.0.0.1:{ports['vehicle']}", "--vehicle", options.vehicle]
+            if options.mode == "lockstep":
+                args += ["--lockstep"]
         steps = options.netem_specs().get("command")
         if steps is not None and steps.steps is not None:
             args += ["--delay-steps", str(steps.steps)]
@@ -222,8 +229,12 @@ class Bench:
         except OSError as exc:
             raise BenchError(f"cannot write the run directory {self.out}: {exc.strerror or exc}") from None
         self.specs = options.netem_specs()
+        if options.backend == "mavlink":
+            from servo_bridge.vehicle import load_vehicle  # noqa: PLC0415
+
+            load_vehicle(options.vehicle)  # a bad vehicle file is a clear error before anything starts
         self.proxied = [link for link, spec in self.specs.items() if spec.steps is None]
-        names = (*PROCESSES, "recorder", *(f"netem-{link}" for link in self.proxied))
+        names = (*PROCESSES, "recorder", "vehicle", *(f"netem-{link}" for link in self.proxied))
         self.ports = dict(zip(names, free_ports(len(names)), strict=True))
         self.procs: dict[str, subprocess.Popen] = {}
         self.failure: str | None = None
@@ -242,6 +253,20 @@ class Bench:
             else ("bridge", "controller", "plant")
         )
         plan = cpu_plan(self.options.pin)
+        if self.options.backend == "mavlink" and self.options.fake_vehicle:
+            command = [sys.executable, "-m", "servo_bridge.fake_vehicle", "--device",
+                       f"udpin:127.0.0.1:{self.ports['vehicle']}", "--vehicle", self.options.vehicle,
+                       "--report", str(self.out / "vehicle.json"), *self.options.vehicle_args]  # fmt: skip
+            cpus = plan.get("bridge")
+            self.procs["vehicle"] = subprocess.Popen(
+                command,
+                stdout=subprocess.PIPE,
+                stderr=open(self.out / "vehicle.stderr", "w"),  # noqa: SIM115
+                env=env,
+                text=True,
+                start_new_session=True,
+                preexec_fn=(lambda c=cpus: os.sched_setaffinity(0, c)) if cpus else None,
+            )
         for i, link in enumerate(self.proxied):
             name = f"netem-{link}"
             receiver = LINKS[link][1]
@@ -309,8 +334,15 @@ class Bench:
         return report
 
     def kill(self) -> None:
-        for proc in self.procs.values():
+        for name, proc in self.procs.items():
             if proc.poll() is None:
+                if name == "vehicle" or name.startswith("netem-"):  # let them write their reports
+                    proc.terminate()
+                    try:
+                        proc.wait(3)
+                        continue
+                    except subprocess.TimeoutExpired:
+                        pass
                 proc.kill()
                 proc.wait(5)
 
@@ -330,6 +362,13 @@ class Bench:
 
     def collect(self) -> dict:
         netem = self.stop_proxies()
+        vehicle = self.procs.get("vehicle")
+        if vehicle is not None and vehicle.poll() is None:
+            vehicle.terminate()
+            try:
+                vehicle.wait(10)
+            except subprocess.TimeoutExpired:
+                vehicle.kill()
         for name in PROCESSES:
             proc = self.procs.get(name)
             if proc is not None and proc.poll() is None:
@@ -340,6 +379,8 @@ class Bench:
             reports[name]["exit_code"] = self.procs[name].returncode if name in self.procs else None
         summary = summarise(self.scenario, self.options, reports, self.out)
         summary["wall_time_s"] = time.monotonic() - self.started
+        if (self.out / "vehicle.json").exists():
+            summary["vehicle"] = json.loads((self.out / "vehicle.json").read_text())
         if self.specs:
             summary["netem"] = {
                 link: {
@@ -612,7 +653,7 @@ def summarise(scenario, options: BenchOptions, reports: dict, out: Path) -> dict
 
 def print_summary(summary: dict, log=print) -> None:
     def pct(d):
-        if not d:
+        if not d or all(v is None for v in d.values()):
             return "n/a"
         return " ".join(f"{k} {v:.0f}" for k, v in d.items() if v is not None)
 

@@ -143,6 +143,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         record=not args.no_record,
         rerun=args.rerun,
         netem=dict(_netem_pair(text) for text in args.netem),
+        vehicle=args.vehicle,
+        fake_vehicle=args.fake_vehicle,
     )
     try:
         summary = run_bench(options)
@@ -257,7 +259,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rate", type=float, help="step rate in Hz (default: the scenario's 1/step_s)")
     p.add_argument("--controller", choices=["fpbsmc", "smc", "bsmc", "pbc"])
     p.add_argument("--smdo", choices=["on", "off"])
-    p.add_argument("--backend", choices=["scenario", "bldc", "ideal"], default="scenario")
+    p.add_argument("--backend", choices=["scenario", "bldc", "ideal", "mavlink"], default="scenario")
+    p.add_argument("--vehicle", default="standin", help="mavlink backend: vehicle file")
+    p.add_argument(
+        "--fake-vehicle",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="mavlink backend: start `hil fake-vehicle` as the vehicle (default on)",
+    )
     p.add_argument("--plant-model", choices=["second_order", "nine_dof"])
     p.add_argument("--timer", choices=["hybrid", "sleep", "spin"], default="spin")
     p.add_argument("--overrun-policy", choices=["catch_up", "skip", "stop"], default="catch_up")
@@ -281,6 +290,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_run)
     for name, module, text in (
         ("netem", "hil.netem", "a UDP proxy with netem impairment (see `hil netem --help`)"),
+        (
+            "fake-vehicle",
+            "servo_bridge.fake_vehicle",
+            "a MAVLink vehicle stand-in (see `hil fake-vehicle --help`)",
+        ),
         ("plant", "plant_server.server", "the plant server alone (see `hil plant --help`)"),
         ("controller", "controller_client.client", "the controller client alone"),
         ("bridge", "servo_bridge.bridge", "the servo bridge alone"),

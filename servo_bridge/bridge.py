@@ -47,7 +47,27 @@ class ServoBridge:
             servo = ServoConfig()
         elif args.backend == "scenario":
             servo = "scenario"
-        self.actuator = build_actuator(self.scenario, servo)
+        if args.backend == "mavlink":
+            from hil.faults import FaultyActuator  # noqa: PLC0415
+            from hil.scenario import build_fault_schedule  # noqa: PLC0415
+            from servo_bridge.mavlink_backend import MavlinkServos  # noqa: PLC0415
+            from servo_bridge.vehicle import load_vehicle  # noqa: PLC0415
+
+            faulty = FaultyActuator(
+                build_fault_schedule(self.scenario), self.scenario.scenario.actuation_delay_steps
+            )
+            self.actuator = MavlinkServos(
+                load_vehicle(args.vehicle),
+                args.device,
+                faulty,
+                node,
+                self.h,
+                lockstep=args.lockstep,
+                baud=args.baud,
+                signing_key=args.signing_key,
+            )
+        else:
+            self.actuator = build_actuator(self.scenario, servo)
         self.endpoint = Endpoint(
             parse_address(args.bind), "bridge", warn=node.log.warning, busy_poll=args.poll == "busy"
         )
@@ -104,7 +124,9 @@ class ServoBridge:
             self.actuator.dt = periods * self.h
         delivered = self.actuator.deliver(t, command)
         efficiency, bias = self.actuator.schedule.at(t)
-        if isinstance(self.actuator, ServoActuator):
+        if hasattr(self.actuator, "servo_angles"):  # MAVLink: servo outputs reported in us
+            servo_torque, angles = self.actuator.last_servo_torque, self.actuator.servo_angles.copy()
+        elif isinstance(self.actuator, ServoActuator):
             servo_torque = self.actuator.last_servo_torque
             angles = self.actuator.bank.angles.copy()
             if self.actuator.physical:
@@ -136,8 +158,9 @@ class ServoBridge:
         return self.endpoint.wait_readable(0.02)
 
     def main(self) -> int:
-        self.actuator.deliver(0.0, np.zeros(3))  # compile the servo kernel before saying ready
-        self.actuator.reset()
+        if not hasattr(self.actuator, "servo_angles"):
+            self.actuator.deliver(0.0, np.zeros(3))  # compile the servo kernel before saying ready
+            self.actuator.reset()
         self.node.ready(self.endpoint.address)
         last = time.monotonic()
         started, silent = False, False
@@ -169,6 +192,8 @@ class ServoBridge:
         arrays = {k: np.array(v) for k, v in self.records.items()}
         self.node.save_arrays(**arrays)
         angles = arrays["angle"] if len(arrays["angle"]) else np.zeros((0, 3))
+        if hasattr(self.actuator, "report"):
+            self.node.report["mavlink"] = self.actuator.report()
         self.node.report.update(
             {
                 "backend": self.args.backend,
@@ -192,10 +217,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float)
     p.add_argument(
         "--backend",
-        choices=["scenario", "bldc", "ideal"],
+        choices=["scenario", "bldc", "ideal", "mavlink"],
         default="scenario",
         help="scenario: its [servo] table (ideal actuator if none); bldc: the BLDC emulator; "
-        "ideal: exact (6)",
+        "ideal: exact (6); mavlink: a vehicle's servos over MAVLink (--device, --vehicle)",
+    )
+    p.add_argument(
+        "--device",
+        default="udpout:127.0.0.1:14550",
+        help="MAVLink: udpout:/udpin:/tcp:HOST:PORT or /dev/tty*",
+    )
+    p.add_argument("--baud", type=int, default=115200, help="MAVLink serial baud rate")
+    p.add_argument("--vehicle", default="standin", help="MAVLink: vehicle file (channel map, limits, trims)")
+    p.add_argument("--signing-key", help="MAVLink 2 signing key file; unsigned packets are then refused")
+    p.add_argument(
+        "--lockstep", action="store_true", help="MAVLink: wait for the servos' feedback of each command"
     )
     p.add_argument("--bind", default="127.0.0.1:47003")
     p.add_argument("--plant", default="127.0.0.1:47001", help="where delivered torques go")

@@ -123,7 +123,6 @@ def test_pause_single_step_resume_and_reset(tmp_path):
     bridge notice (step 0 again) and restart too."""
     from mcap.reader import make_reader
 
-
     bench = Bench(
         BenchOptions(scenario="demo_realtime", duration=2.0, out=str(tmp_path / "run"), rerun="off")
     )
