@@ -15,6 +15,7 @@ import time
 
 import numpy as np
 
+from hil.keys import read_key
 from hil.plants.base import Measurement
 from hil.protocol import ControlCode, Message, MessageType
 from hil.realtime import Endpoint, Node, PeriodicArrival, link_summary, parse_address, percentiles
@@ -39,7 +40,11 @@ class ControllerClient:
         self.control = build_control(self.scenario, self.controller_name, self.observer_enabled)
         self.reference = build_reference(self.scenario)
         self.endpoint = Endpoint(
-            parse_address(args.bind), "controller", warn=node.log.warning, busy_poll=args.poll == "busy"
+            parse_address(args.bind),
+            "controller",
+            warn=node.log.warning,
+            busy_poll=args.poll == "busy",
+            key=read_key(args.key_file) if args.key_file else None,
         )
         if args.recorder:
             self.endpoint.copy_to = parse_address(args.recorder)
@@ -191,6 +196,7 @@ class ControllerClient:
                 "smdo": self.observer_enabled,
                 "steps_controlled": int(len(arrays["step"])),
                 "resets": self.resets,
+                "rate_limited": self.endpoint.rate_limited,
                 "rejected_measurements": int(self.control.rejected_measurements),
                 "compute_us": percentiles(compute, ("p50", "p99", "max")),  # the control step alone
                 "reply_us": percentiles(reply, ("p50", "p99", "max")),  # state arrival to command sent
@@ -224,6 +230,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--spin-margin-us", type=float, default=150.0)
     p.add_argument("--recorder", help="HOST:PORT of the recorder (copies of every datagram go there)")
+    p.add_argument("--key-file", help="shared key file: HMAC-authenticate every datagram (docs/security.md)")
     p.add_argument("--out", help="run directory")
 
 

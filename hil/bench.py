@@ -75,6 +75,7 @@ class BenchOptions:
     pin: bool = True  # plant alone on the first CPU, the other processes on the rest (see cpu_plan)
     netem: dict[str, str] = field(default_factory=dict)  # link (state|command|delivered) -> netem spec
     netem_seed: int = 1
+    key_file: str | None = None  # shared key: every bench datagram HMAC-authenticated
     vehicle: str = "standin"  # MAVLink backend: the vehicle file
     fake_vehicle: bool = True  # MAVLink backend: start `hil fake-vehicle` as the vehicle
     vehicle_args: list[str] = field(default_factory=list)  # extra arguments for the fake vehicle
@@ -129,14 +130,15 @@ def _command(name: str, options: BenchOptions, ports: dict[str, int], out: Path)
         "busy" if options.mode == "lockstep" else ("block" if name == "plant" else "expect")
     )
     common = ["--scenario", options.scenario, "--out", str(out), "--poll", poll]
+    if options.key_file:
+        common += ["--key-file", str(options.key_file)]
     if options.duration:
         common += ["--duration", str(options.duration)]
     if options.rate:
         common += ["--rate", str(options.rate)]
     if name == "recorder":
         mcap = options.mcap or str(out.with_suffix(".mcap"))
-        args = ["--bind", addr["recorder"], "--mcap", mcap, "--rerun", options.rerun,
-                "--run-dir", str(out)]  # fmt: skip
+        args = ["--bind", addr["recorder"], "--mcap", mcap, "--rerun", options.rerun, "--run-dir", str(out)]
         if options.controller:
             args += ["--controller", options.controller]
         if options.smdo:
@@ -147,12 +149,26 @@ def _command(name: str, options: BenchOptions, ports: dict[str, int], out: Path)
         common += ["--recorder", addr["recorder"]]
     if name == "plant":
         args = [
-            "--bind", addr["plant"], "--controller", _destination("state", ports),
-            "--notify", addr["controller"], addr["bridge"],
-            "--mode", options.mode, "--timer", options.timer, "--overrun-policy", options.overrun_policy,
-            "--max-overruns", str(options.max_overruns), "--watchdog-ms", str(options.watchdog_ms),
-            "--failsafe", options.failsafe,
-        ]  # fmt: skip
+            "--bind",
+            addr["plant"],
+            "--controller",
+            _destination("state", ports),
+            "--notify",
+            addr["controller"],
+            addr["bridge"],
+            "--mode",
+            options.mode,
+            "--timer",
+            options.timer,
+            "--overrun-policy",
+            options.overrun_policy,
+            "--max-overruns",
+            str(options.max_overruns),
+            "--watchdog-ms",
+            str(options.watchdog_ms),
+            "--failsafe",
+            options.failsafe,
+        ]
         if options.plant_model:
             args += ["--plant-model", options.plant_model]
     elif name == "controller":
@@ -238,8 +254,14 @@ class Bench:
         self.ports = dict(zip(names, free_ports(len(names)), strict=True))
         self.procs: dict[str, subprocess.Popen] = {}
         self.failure: str | None = None
+        self.launcher_events: list[dict] = []  # what the launcher itself saw (a process dying)
         self.launcher = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.started = time.monotonic()
+        self.key = None
+        if options.key_file:
+            from hil.keys import read_key  # noqa: PLC0415
+
+            self.key = read_key(options.key_file)
 
     def address(self, name: str) -> tuple[str, int]:
         return ("127.0.0.1", self.ports[name])
@@ -254,9 +276,18 @@ class Bench:
         )
         plan = cpu_plan(self.options.pin)
         if self.options.backend == "mavlink" and self.options.fake_vehicle:
-            command = [sys.executable, "-m", "servo_bridge.fake_vehicle", "--device",
-                       f"udpin:127.0.0.1:{self.ports['vehicle']}", "--vehicle", self.options.vehicle,
-                       "--report", str(self.out / "vehicle.json"), *self.options.vehicle_args]  # fmt: skip
+            command = [
+                sys.executable,
+                "-m",
+                "servo_bridge.fake_vehicle",
+                "--device",
+                f"udpin:127.0.0.1:{self.ports['vehicle']}",
+                "--vehicle",
+                self.options.vehicle,
+                "--report",
+                str(self.out / "vehicle.json"),
+                *self.options.vehicle_args,
+            ]
             cpus = plan.get("bridge")
             self.procs["vehicle"] = subprocess.Popen(
                 command,
@@ -271,13 +302,19 @@ class Bench:
             name = f"netem-{link}"
             receiver = LINKS[link][1]
             command = [
-                sys.executable, "-m", "hil.netem",
-                "--listen", f"127.0.0.1:{self.ports[name]}",
-                "--forward", f"127.0.0.1:{self.ports[receiver]}",
-                "--seed", str(self.options.netem_seed + 10 * i),
-                "--report", str(self.out / f"{name}.json"),
+                sys.executable,
+                "-m",
+                "hil.netem",
+                "--listen",
+                f"127.0.0.1:{self.ports[name]}",
+                "--forward",
+                f"127.0.0.1:{self.ports[receiver]}",
+                "--seed",
+                str(self.options.netem_seed + 10 * i),
+                "--report",
+                str(self.out / f"{name}.json"),
                 *self.specs[link].text.split(),
-            ]  # fmt: skip
+            ]
             cpus = plan.get("bridge")
             self.procs[name] = subprocess.Popen(
                 command,
@@ -307,7 +344,9 @@ class Bench:
             raise
 
     def control(self, code: ControlCode, seq: int = 0) -> None:
-        self.launcher.sendto(encode(MessageType.CONTROL, seq, 0, 0, code=code), self.address("plant"))
+        self.launcher.sendto(
+            encode(MessageType.CONTROL, seq, 0, 0, code=code, key=self.key), self.address("plant")
+        )
 
     @property
     def mcap_path(self) -> Path:
@@ -322,7 +361,8 @@ class Bench:
             return None
         if proc.poll() is None:
             self.launcher.sendto(
-                encode(MessageType.CONTROL, 9, 0, 0, code=ControlCode.STOP), self.address("recorder")
+                encode(MessageType.CONTROL, 9, 0, 0, code=ControlCode.STOP, key=self.key),
+                self.address("recorder"),
             )
             try:
                 proc.wait(timeout_s)
@@ -378,6 +418,7 @@ class Bench:
         for name in PROCESSES:
             reports[name]["exit_code"] = self.procs[name].returncode if name in self.procs else None
         summary = summarise(self.scenario, self.options, reports, self.out)
+        summary["events"] += self.launcher_events
         summary["wall_time_s"] = time.monotonic() - self.started
         if (self.out / "vehicle.json").exists():
             summary["vehicle"] = json.loads((self.out / "vehicle.json").read_text())
@@ -483,21 +524,49 @@ def _wait_ready(procs: dict[str, subprocess.Popen], out: Path, timeout_s: float)
 
 
 def _supervise(procs, bench: Bench, duration_s: float, options: BenchOptions) -> str | None:
-    """Wait for the plant to finish; if a peer dies first, stop the plant and name the peer."""
+    """Wait for the plant to finish. If a peer dies first, give the others a second to notice it
+    by themselves (their watchdogs and failsafes are part of what a run shows), then stop the
+    plant and name the peer. A dead recorder is recorded; the run goes on without a log."""
     limit = time.monotonic() + duration_s * (50.0 if options.mode == "lockstep" else 3.0) + 60.0
     failure = None
+    stop_at = None
     plant = procs["plant"]
+    recorder_seen_dead = False
     while plant.poll() is None:
         for name in ("controller", "bridge"):
             code = procs[name].poll()
             if code is not None and code != 0 and failure is None:
                 failure = f"{name} died during the run (exit code {code})"
-                bench.control(ControlCode.STOP, seq=1)
+                bench.launcher_events.append(
+                    {
+                        "kind": f"{name}_died",
+                        "process": "launcher",
+                        "exit_code": code,
+                        "wall_time_ns": time.time_ns(),
+                        "sim_time_s": None,
+                    }
+                )
+                stop_at = time.monotonic() + 1.0
+        recorder = procs.get("recorder")
+        if recorder is not None and not recorder_seen_dead and recorder.poll() is not None:
+            recorder_seen_dead = True
+            bench.launcher_events.append(
+                {
+                    "kind": "recorder_died",
+                    "process": "launcher",
+                    "exit_code": recorder.returncode,
+                    "wall_time_ns": time.time_ns(),
+                    "sim_time_s": None,
+                }
+            )
+        if stop_at is not None and time.monotonic() > stop_at:
+            bench.control(ControlCode.STOP, seq=1)
+            stop_at = None
         if time.monotonic() > limit:
             failure = failure or "the plant did not finish in time"
             plant.kill()
             break
-        time.sleep(0.05)
+        time.sleep(0.01)
     for name in ("controller", "bridge"):
         try:
             procs[name].wait(10)
@@ -657,14 +726,18 @@ def print_summary(summary: dict, log=print) -> None:
             return "n/a"
         return " ".join(f"{k} {v:.0f}" for k, v in d.items() if v is not None)
 
-    log(f"  mode {summary['mode']}, {summary['rate_hz']:g} Hz, {summary['steps']} steps, "
-        f"{summary['overruns']} overruns, {summary['missed_frames']} missed frames")  # fmt: skip
+    log(
+        f"  mode {summary['mode']}, {summary['rate_hz']:g} Hz, {summary['steps']} steps, "
+        f"{summary['overruns']} overruns, {summary['missed_frames']} missed frames"
+    )
     log(f"  lateness (us):       {pct(summary['lateness_us'])}")
     log(f"  execution (us):      {pct(summary['execution_us'])}")
     log(f"  loop latency (us):   {pct(summary['loop_latency_us'])}")
     for name, link in summary["links"].items():
-        log(f"  link {name:10s} sent {link['sent']} received {link['received']} dropped {link['dropped']} "
-            f"rejected {link['rejected']} discarded {link['discarded']}")  # fmt: skip
+        log(
+            f"  link {name:10s} sent {link['sent']} received {link['received']} dropped {link['dropped']} "
+            f"rejected {link['rejected']} discarded {link['discarded']}"
+        )
     t = summary.get("tracking")
     if t:
 

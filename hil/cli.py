@@ -145,6 +145,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         netem=dict(_netem_pair(text) for text in args.netem),
         vehicle=args.vehicle,
         fake_vehicle=args.fake_vehicle,
+        key_file=args.key_file,
     )
     try:
         summary = run_bench(options)
@@ -279,6 +280,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--rerun", default="auto", help="auto (default) | connect[=URL] | serve-web | save=PATH | off"
     )
     p.add_argument("--no-record", action="store_true", help="no recorder: no MCAP, no Rerun")
+    p.add_argument("--key-file", help="shared key file: HMAC-authenticate every bench datagram")
     p.add_argument(
         "--netem",
         action="append",

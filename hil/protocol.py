@@ -15,9 +15,12 @@ a check reaches a controller, a servo or the dynamics.
 from __future__ import annotations
 
 import enum
+import hashlib
+import hmac
 import struct
 import time
 import zlib
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -25,7 +28,10 @@ import numpy as np
 MAGIC = b"PFHL"
 VERSION = 1
 FLAG_CRC = 0x0001  # a CRC-32 (zlib) of everything before it follows the payload
+FLAG_AUTH = 0x0002  # a truncated HMAC-SHA256 tag of everything before it ends the datagram
 CRC = struct.Struct("<I")
+TAG_SIZE = 16  # bytes of HMAC-SHA256 kept (128 bits)
+REPLAY_WINDOW_NS = 1_000_000_000  # authenticated datagrams older than this behind the newest are replays
 HEADER = struct.Struct("<4sBBHIIqq")
 HEADER_SIZE = HEADER.size  # 32
 
@@ -126,12 +132,16 @@ def encode(
     argument: float = 0.0,
     send_time_ns: int | None = None,
     flags: int = FLAG_CRC,
+    key: bytes | None = None,
 ) -> bytes:
     """One datagram. ``values`` is ``(n_fields, 3)`` (or flat) for the float layouts.
 
     By default a CRC-32 trailer is appended (``FLAG_CRC``); a sender that cannot compute one
-    (a minimal Simulink model) clears the flag and omits it, and receivers accept both.
+    (a minimal Simulink model) clears the flag and omits it, and receivers accept both. With a
+    ``key``, the datagram ends with a 16-byte HMAC-SHA256 tag instead (``FLAG_AUTH``).
     """
+    if key is not None:
+        flags = FLAG_AUTH
     header = HEADER.pack(
         MAGIC,
         VERSION,
@@ -151,11 +161,16 @@ def encode(
         body = header + flat.tobytes()
     if flags & FLAG_CRC:
         body += CRC.pack(zlib.crc32(body))
+    if flags & FLAG_AUTH:
+        body += hmac.new(key, body, hashlib.sha256).digest()[:TAG_SIZE]
     return body
 
 
-def decode(data: bytes, expect: set[MessageType] | None = None) -> Message:
-    """Check and decode one datagram, or raise :class:`ProtocolError`."""
+def decode(data: bytes, expect: set[MessageType] | None = None, key: bytes | None = None) -> Message:
+    """Check and decode one datagram, or raise :class:`ProtocolError`.
+
+    With a ``key``, only datagrams with a valid HMAC tag pass (``unauthenticated``, ``auth``).
+    """
     if len(data) < HEADER_SIZE:
         raise ProtocolError("size", f"{len(data)} bytes, header needs {HEADER_SIZE}")
     magic, version, kind, flags, seq, step, sim_ns, send_ns = HEADER.unpack_from(data)
@@ -169,11 +184,18 @@ def decode(data: bytes, expect: set[MessageType] | None = None) -> Message:
         raise ProtocolError("type", str(kind)) from None
     if expect is not None and kind not in expect:
         raise ProtocolError("type", f"{kind.name} not accepted here")
-    expected = SIZES[kind] + (CRC.size if flags & FLAG_CRC else 0)
+    crc_end = SIZES[kind] + (CRC.size if flags & FLAG_CRC else 0)
+    expected = crc_end + (TAG_SIZE if flags & FLAG_AUTH else 0)
     if len(data) != expected:
         raise ProtocolError("size", f"{kind.name} is {expected} bytes, got {len(data)}")
-    if flags & FLAG_CRC and CRC.unpack_from(data, expected - CRC.size)[0] != zlib.crc32(
-        data[: expected - CRC.size]
+    if key is not None:
+        if not flags & FLAG_AUTH:
+            raise ProtocolError("unauthenticated", "a key is configured and the datagram has no tag")
+        tag = hmac.new(key, data[:crc_end], hashlib.sha256).digest()[:TAG_SIZE]
+        if not hmac.compare_digest(tag, data[crc_end:]):
+            raise ProtocolError("auth", "HMAC tag mismatch")
+    if flags & FLAG_CRC and CRC.unpack_from(data, crc_end - CRC.size)[0] != zlib.crc32(
+        data[: crc_end - CRC.size]
     ):
         raise ProtocolError("checksum", "CRC-32 mismatch")
     if kind == MessageType.CONTROL:
@@ -193,7 +215,18 @@ def decode(data: bytes, expect: set[MessageType] | None = None) -> Message:
     return Message(kind, seq, step, sim_ns, send_ns, values=values.astype(float))
 
 
-REJECT_REASONS = ("size", "magic", "version", "type", "checksum", "nonfinite", "code")
+REJECT_REASONS = (
+    "size",
+    "magic",
+    "version",
+    "type",
+    "unauthenticated",
+    "auth",
+    "replay",
+    "checksum",
+    "nonfinite",
+    "code",
+)
 DROP_REASONS = ("stale", "duplicate", "out_of_order")
 
 
@@ -217,15 +250,33 @@ class LinkStats:
     # one-way transit (receive wall clock - header send time), ns; meaningful on one host or
     # with synchronised clocks. Kept for the last ``transit_capacity`` datagrams.
     transit_capacity: int = 1 << 20
+    key: bytes | None = None  # with a key: authenticated datagrams only, and the replay window
     _last_seq: int | None = None
     _transit: list = field(default_factory=list)
+    _seen: dict = field(default_factory=dict)  # per kind: recent (seq, send time) and the newest time
+
+    def _replayed(self, message: Message) -> bool:
+        """Replay window (with a key): the same (seq, send time) again, or older than the window."""
+        seen, order, newest = self._seen.setdefault(message.kind, (set(), deque(), [0]))
+        stamp = (message.seq, message.send_time_ns)
+        if stamp in seen or message.send_time_ns < newest[0] - REPLAY_WINDOW_NS:
+            return True
+        seen.add(stamp)
+        order.append(stamp)
+        if len(order) > 4096:
+            seen.discard(order.popleft())
+        newest[0] = max(newest[0], message.send_time_ns)
+        return False
 
     def accept(self, data: bytes, expect: set[MessageType]) -> Message | None:
         """Decode, count, and return the message, or ``None`` if it was rejected."""
         try:
-            message = decode(data, expect)
+            message = decode(data, expect, self.key)
         except ProtocolError as exc:
             self.rejected[exc.reason] += 1
+            return None
+        if self.key is not None and self._replayed(message):
+            self.rejected["replay"] += 1
             return None
         if message.kind == MessageType.CONTROL:
             self.control += 1

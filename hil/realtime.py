@@ -82,8 +82,22 @@ class PeriodicArrival:
 class Endpoint:
     """One bound UDP socket with its receive counters and a sequence number per destination."""
 
-    def __init__(self, bind: tuple[str, int], name: str, warn=print, busy_poll: bool = False) -> None:
+    def __init__(
+        self,
+        bind: tuple[str, int],
+        name: str,
+        warn=print,
+        busy_poll: bool = False,
+        key: bytes | None = None,
+        rate_limit_pps: float = 20000.0,
+    ) -> None:
         self.name = name
+        self.key = key
+        # Per-source token bucket: a flood from one address is dropped before it is decoded, so it
+        # cannot starve the loop. 20,000/s with a burst of 2,000 is 20 times a 1 kHz peer's rate.
+        self.rate_limit_pps = rate_limit_pps
+        self._buckets: dict = {}
+        self.rate_limited = 0
         # busy_poll: wait for datagrams by polling with sched_yield instead of sleeping in select.
         # Costs a core while waiting, saves the wake-up of a halted vCPU (lockstep speed).
         self.busy_poll = busy_poll
@@ -92,8 +106,9 @@ class Endpoint:
         self.sock.bind(bind)
         self.sock.setblocking(False)
         self.address = self.sock.getsockname()
-        if self.address[0] not in ("127.0.0.1", "localhost"):
-            warn(f"{name}: bound to {self.address[0]}, not loopback; packets are not authenticated")
+        if self.address[0] not in ("127.0.0.1", "localhost") and key is None:
+            warn(f"{name}: bound to {self.address[0]}, not loopback, without a key: anyone on that network "
+                 "can send it datagrams (use --key-file)")  # fmt: skip
         self.stats: dict[str, LinkStats] = {}
         self.sent: dict[str, int] = {}
         self.copy_to: tuple[str, int] | None = None  # the recorder: gets a copy of every datagram
@@ -102,13 +117,24 @@ class Endpoint:
 
     def link(self, name: str) -> LinkStats:
         if name not in self.stats:
-            self.stats[name] = LinkStats(name)
+            self.stats[name] = LinkStats(name, key=self.key)
         return self.stats[name]
+
+    def _allowed(self, source) -> bool:
+        now = time.monotonic()
+        tokens, last = self._buckets.get(source, (2000.0, now))
+        tokens = min(2000.0, tokens + (now - last) * self.rate_limit_pps)
+        if tokens < 1.0:
+            self._buckets[source] = (tokens, now)
+            self.rate_limited += 1
+            return False
+        self._buckets[source] = (tokens - 1.0, now)
+        return True
 
     def send(self, link: str, address, kind: MessageType, step: int, sim_time_ns: int, **payload) -> int:
         seq = self._seq.get(link, 0)
         self._seq[link] = seq + 1
-        data = encode(kind, seq, step, sim_time_ns, **payload)
+        data = encode(kind, seq, step, sim_time_ns, key=self.key, **payload)
         try:
             self.sock.sendto(data, address)
             self.sent[link] = self.sent.get(link, 0) + 1
@@ -129,7 +155,7 @@ class Endpoint:
         if self.copy_to is not None:
             seq = self._seq.get("telemetry", 0)
             self._seq["telemetry"] = seq + 1
-            self.copy(encode(kind, seq, step, sim_time_ns, values=values))
+            self.copy(encode(kind, seq, step, sim_time_ns, values=values, key=self.key))
 
     def receive_all(self, handle: Callable[[bytes, tuple], None]) -> int:
         """Hand every pending datagram to ``handle``; return how many there were."""
@@ -142,7 +168,8 @@ class Endpoint:
             except OSError:
                 return count  # e.g. ICMP port unreachable surfaced on Linux
             count += 1
-            handle(data, source)
+            if self._allowed(source):
+                handle(data, source)
 
     def wait_readable(self, timeout_s: float) -> bool:
         if timeout_s <= 0:

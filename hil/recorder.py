@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
+from hil.keys import read_key
 from hil.parafoil.params import load_parameter_set
 from hil.protocol import ControlCode, MessageType
 from hil.provenance import git_revision, package_versions
@@ -134,7 +135,13 @@ class Recorder:
         self.path = Path(args.mcap)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.log = McapLog(self.path, args.chunk_kb * 1024)
-        self.endpoint = Endpoint(parse_address(args.bind), "recorder", warn=node.log.warning)
+        self.endpoint = Endpoint(
+            parse_address(args.bind),
+            "recorder",
+            warn=node.log.warning,
+            key=read_key(args.key_file) if args.key_file else None,
+            rate_limit_pps=1e6,
+        )
         self.stats = {kind: self.endpoint.link(NAMES[kind].lower()) for kind in DATA_KINDS}
         self.other = self.endpoint.link("other")
         self.stop = False
@@ -310,6 +317,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--flush-s", type=float, default=0.1, help="Rerun batch interval")
     p.add_argument("--exit-after-s", type=float, default=60.0, help="finish after this long without data")
     p.add_argument("--run-dir", help="run directory whose reports give the events at the end")
+    p.add_argument("--key-file", help="shared key file: HMAC-authenticate every datagram (docs/security.md)")
     p.add_argument("--out", help="directory for recorder.json and recorder.log")
 
 

@@ -27,6 +27,7 @@ import time
 
 import numpy as np
 
+from hil.keys import read_key
 from hil.plants.nine_dof import NineDofPlant
 from hil.protocol import ControlCode, Message, MessageType
 from hil.realtime import STRATEGIES, Endpoint, Node, link_summary, parse_address, percentiles
@@ -64,7 +65,11 @@ class PlantServer:
         self.plant = build_plant(self.scenario, args.plant_model)
         self.disturbance = build_disturbance(self.scenario)
         self.endpoint = Endpoint(
-            parse_address(args.bind), "plant", warn=node.log.warning, busy_poll=args.poll == "busy"
+            parse_address(args.bind),
+            "plant",
+            warn=node.log.warning,
+            busy_poll=args.poll == "busy",
+            key=read_key(args.key_file) if args.key_file else None,
         )
         if args.recorder:
             self.endpoint.copy_to = parse_address(args.recorder)
@@ -315,6 +320,7 @@ class PlantServer:
                 "steps": int(n),
                 "steps_planned": int(self.steps),
                 "overruns": int(self.overruns),
+                "rate_limited": self.endpoint.rate_limited,
                 "skipped_periods": int(self.skipped),
                 "overrun_policy": self.args.overrun_policy,
                 "timer": self.args.timer,
@@ -392,6 +398,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="wait for datagrams in select (block) or by polling with sched_yield (busy; lockstep speed)",
     )
     p.add_argument("--recorder", help="HOST:PORT of the recorder (copies of every datagram go there)")
+    p.add_argument("--key-file", help="shared key file: HMAC-authenticate every datagram (docs/security.md)")
     p.add_argument("--out", help="run directory for plant.json, plant.npz and plant.log")
 
 

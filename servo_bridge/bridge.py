@@ -20,6 +20,7 @@ from dataclasses import replace
 import numpy as np
 
 from hil.bldc import ServoActuator, ServoConfig
+from hil.keys import read_key
 from hil.protocol import ControlCode, Message, MessageType
 from hil.realtime import Endpoint, Node, PeriodicArrival, link_summary, parse_address, percentiles
 from hil.scenario import build_actuator, load_scenario
@@ -68,8 +69,16 @@ class ServoBridge:
             )
         else:
             self.actuator = build_actuator(self.scenario, servo)
+        # enforced here whatever the controller sends: the scenario's limit, --torque-limit-Nm, and
+        # always a sanity cap of 1e8 N m (20 times the largest torque any paper scenario commands)
+        limits = [1e8, args.torque_limit_Nm, self.scenario.scenario.torque_limit_Nm]
+        self.torque_limit = min(v for v in limits if v is not None)
         self.endpoint = Endpoint(
-            parse_address(args.bind), "bridge", warn=node.log.warning, busy_poll=args.poll == "busy"
+            parse_address(args.bind),
+            "bridge",
+            warn=node.log.warning,
+            busy_poll=args.poll == "busy",
+            key=read_key(args.key_file) if args.key_file else None,
         )
         if args.recorder:
             self.endpoint.copy_to = parse_address(args.recorder)
@@ -119,7 +128,7 @@ class ServoBridge:
             return
         periods = 1 if self.last_step < 0 else step - self.last_step
         t = step * self.h
-        command = message.field("torque")
+        command = np.clip(message.field("torque"), -self.torque_limit, self.torque_limit)
         if isinstance(self.actuator, ServoActuator):
             self.actuator.dt = periods * self.h
         delivered = self.actuator.deliver(t, command)
@@ -200,6 +209,7 @@ class ServoBridge:
                 "servo_dynamics": getattr(self.actuator, "bank", None)
                 and self.actuator.bank.configs[0].dynamics,
                 "commands_used": int(len(arrays["step"])),
+                "rate_limited": self.endpoint.rate_limited,
                 "reply_us": percentiles(arrays["reply_ns"] * 1e-3, ("p50", "p99", "max")),
                 "servo_angle_abs_max_rad": percentiles(np.abs(angles).max(axis=1), ("p50", "max")),
                 "links": {
@@ -240,6 +250,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         type=int,
         help="hold each command for N steps (lockstep delay; replaces the scenario's)",
     )
+    p.add_argument("--torque-limit-Nm", type=float, help="clip every commanded torque to +-this (per axis)")
     p.add_argument("--peer-timeout-ms", type=float, default=100.0)
     p.add_argument("--exit-after-s", type=float, default=30.0)
     p.add_argument(
@@ -251,6 +262,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--spin-margin-us", type=float, default=150.0)
     p.add_argument("--recorder", help="HOST:PORT of the recorder (copies of every datagram go there)")
+    p.add_argument("--key-file", help="shared key file: HMAC-authenticate every datagram (docs/security.md)")
     p.add_argument("--out", help="run directory")
 
 

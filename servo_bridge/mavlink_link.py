@@ -8,29 +8,16 @@ unsigned incoming messages are refused (pymavlink's parser counts them).
 
 from __future__ import annotations
 
-import hashlib
 import os
-from pathlib import Path
 
 os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink import mavutil  # noqa: E402
 
+from hil.keys import read_key  # noqa: E402,F401  (re-exported for the bridge and the stand-in)
+
 mavutil.set_dialect("ardupilotmega")
 mavlink = mavutil.mavlink
-
-
-def read_key(path: str | Path) -> bytes:
-    """The 32-byte signing key from a key file (64 hex characters, or a passphrase)."""
-    text = Path(path).read_text().strip()
-    if len(text) == 64:
-        try:
-            return bytes.fromhex(text)
-        except ValueError:
-            pass
-    if not text:
-        raise ValueError(f"{path}: the signing key file is empty")
-    return hashlib.sha256(text.encode()).digest()
 
 
 def connect(
