@@ -18,7 +18,16 @@ import numpy as np
 from hil.keys import read_key
 from hil.plants.base import Measurement
 from hil.protocol import ControlCode, Message, MessageType
-from hil.realtime import Endpoint, Node, PeriodicArrival, link_summary, parse_address, percentiles
+from hil.realtime import (
+    Endpoint,
+    Node,
+    PeriodicArrival,
+    link_summary,
+    parse_address,
+    percentiles,
+    row_log,
+    rss_mb,
+)
 from hil.scenario import build_control, build_reference, cases, load_scenario
 
 RESET_WINDOW = 1000  # a step this far behind the last one is a reset, not reordering
@@ -53,13 +62,23 @@ class ControllerClient:
         self.last_step = -1
         self.stop = False
         self.pending: Message | None = None
-        self.records: dict[str, list] = {
-            k: []
-            for k in (
-                "step attitude rate reference reference_rate torque estimate bound breached "
-                "compute_ns reply_ns"
-            ).split()
-        }
+        self.records = row_log(
+            node.out,
+            "controller",
+            [
+                ("step", 1),
+                ("attitude", 3),
+                ("rate", 3),
+                ("reference", 3),
+                ("reference_rate", 3),
+                ("torque", 3),
+                ("estimate", 3),
+                ("bound", 3),
+                ("breached", 3),
+                ("compute_ns", 1),
+                ("reply_ns", 1),
+            ],
+        )
         self.silent = False
         self.resets = 0
         self.last_values: np.ndarray | None = None
@@ -133,18 +152,20 @@ class ControllerClient:
             "command", self.bridge, MessageType.COMMAND, step, message.sim_time_ns, values=values
         )
         self.last_values = values
-        r = self.records
-        r["compute_ns"].append(computed - start)
-        r["reply_ns"].append(time.monotonic_ns() - self.last_arrival_ns)
-        r["step"].append(step)
-        r["attitude"].append(measurement.attitude)
-        r["rate"].append(measurement.attitude_rate)
-        r["reference"].append(ref.attitude)
-        r["reference_rate"].append(ref.rate)
-        r["torque"].append(out.torque)
-        r["estimate"].append(out.disturbance_estimate)
-        r["bound"].append(bound)
-        r["breached"].append(np.zeros(3, bool) if out.breached is None else np.asarray(out.breached, bool))
+        breached = np.zeros(3) if out.breached is None else np.asarray(out.breached, float)
+        self.records.append(
+            step,
+            measurement.attitude,
+            measurement.attitude_rate,
+            ref.attitude,
+            ref.rate,
+            out.torque,
+            out.disturbance_estimate,
+            bound,
+            breached,
+            computed - start,
+            time.monotonic_ns() - self.last_arrival_ns,
+        )
         self.last_step = step
 
     def waiter(self) -> bool:
@@ -186,7 +207,10 @@ class ControllerClient:
         return 0
 
     def finish(self) -> None:
-        arrays = {k: np.array(v) for k, v in self.records.items()}
+        self.node.report["rss_mb_before_save"] = rss_mb()
+        arrays = self.records.read()
+        arrays["step"] = arrays["step"].astype(np.int64)
+        arrays["breached"] = arrays["breached"] > 0.5
         self.node.save_arrays(**arrays)
         compute = arrays["compute_ns"] * 1e-3 if len(arrays["compute_ns"]) else np.array([])
         reply = arrays["reply_ns"] * 1e-3 if len(arrays["reply_ns"]) else np.array([])

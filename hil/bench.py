@@ -713,9 +713,14 @@ def summarise(scenario, options: BenchOptions, reports: dict, out: Path) -> dict
                 "exit_code": reports[n].get("exit_code"),
                 "ok": reports[n].get("ok"),
                 "error": reports[n].get("error"),
+                "rss_mb_at_ready": reports[n].get("rss_mb_at_ready"),
+                "rss_mb_at_end_of_run": reports[n].get(
+                    "rss_mb_before_save"
+                ),  # before the arrays are read back
             }
             for n in PROCESSES
         },
+        "final_lateness_us": plant.get("final_lateness_us"),
         "run_dir": str(out),
     }
 

@@ -232,6 +232,55 @@ class Endpoint:
         self.sock.close()
 
 
+class RowLog:
+    """Per-step rows of float64 written to a file as they come, read back once at the end.
+
+    Keeps a long run's memory flat: 10 minutes at 1 kHz are 600,000 rows, which would otherwise
+    stay in memory in every process. ``names`` are ``(name, width)`` pairs; ``read()`` returns
+    one array per name.
+    """
+
+    def __init__(self, path: Path, names: list[tuple[str, int]]) -> None:
+        self.path = Path(path)
+        self.names = names
+        self.width = sum(w for _, w in names)
+        self.file = open(self.path, "wb", buffering=1 << 20)  # noqa: SIM115  (closed in read)
+        self.rows = 0
+
+    def append(self, *parts) -> None:
+        row = np.concatenate([np.ravel(np.asarray(p, dtype="<f8")) for p in parts])
+        self.file.write(row.tobytes())
+        self.rows += 1
+
+    def read(self) -> dict[str, np.ndarray]:
+        self.file.close()
+        data = np.fromfile(self.path, dtype="<f8").reshape(-1, self.width)
+        self.path.unlink(missing_ok=True)
+        out, col = {}, 0
+        for name, width in self.names:
+            block = data[:, col : col + width]
+            out[name] = block[:, 0] if width == 1 else block
+            col += width
+        return out
+
+
+def row_log(out: Path | None, name: str, names: list[tuple[str, int]]) -> RowLog:
+    """A :class:`RowLog` in the run directory, or in a temporary file when there is none."""
+    import tempfile  # noqa: PLC0415
+
+    directory = out if out is not None else Path(tempfile.mkdtemp(prefix="hil-"))
+    return RowLog(directory / f".{name}.rows", names)
+
+
+def rss_mb() -> float:
+    """Resident memory of this process (MB), from /proc."""
+    try:
+        pages = int(Path("/proc/self/statm").read_text().split()[1])
+        return pages * os.sysconf("SC_PAGE_SIZE") / 1e6
+    except (OSError, ValueError, IndexError):
+        return float("nan")
+
+
 def link_summary(receiver: LinkStats | None, sent: int) -> dict:
     """Per-link counters: ``sent`` by the sender, the rest as the receiver saw them."""
     d = receiver.as_dict() if receiver is not None else LinkStats("none").as_dict()
@@ -271,6 +320,7 @@ class Node:
 
     def ready(self, address) -> None:
         """Tell a launcher this node is bound and built (one line on stdout)."""
+        self.report["rss_mb_at_ready"] = rss_mb()
         print(f"READY {self.name} {address[0]}:{address[1]}", flush=True)
 
     def save_arrays(self, **arrays) -> None:
@@ -290,6 +340,7 @@ class Node:
             self.report["error"] = f"{type(exc).__name__}: {exc}"
             self.log.error("failed:\n%s", traceback.format_exc())
         finally:
+            self.report["rss_mb_at_end"] = rss_mb()
             self.report["events"] = self.events
             if self.out:
                 (self.out / f"{self.name}.json").write_text(json.dumps(self.report, indent=2, default=float))

@@ -30,7 +30,16 @@ import numpy as np
 from hil.keys import read_key
 from hil.plants.nine_dof import NineDofPlant
 from hil.protocol import ControlCode, Message, MessageType
-from hil.realtime import STRATEGIES, Endpoint, Node, link_summary, parse_address, percentiles
+from hil.realtime import (
+    STRATEGIES,
+    Endpoint,
+    Node,
+    link_summary,
+    parse_address,
+    percentiles,
+    row_log,
+    rss_mb,
+)
 from hil.scenario import build_disturbance, build_plant, load_scenario
 
 OVERRUN_POLICIES = ("catch_up", "skip", "stop")
@@ -76,7 +85,9 @@ class PlantServer:
         self.controller = parse_address(args.controller)
         self.notify = [parse_address(a) for a in args.notify]
         self.period_ns = int(round(self.h * 1e9))
-        n = self.steps
+        # ring buffers of the recent steps (replies may come a few steps late); every finished
+        # step goes to a row log on disk, so memory stays flat however long the run
+        n = self.R = 8192
         self.sent_ns = np.zeros(n, dtype=np.int64)
         self.lateness_ns = np.full(n, np.nan)
         self.execution_ns = np.full(n, np.nan)
@@ -85,6 +96,21 @@ class PlantServer:
         self.applied_step = np.full(n, -1, dtype=np.int64)
         self.disturbance_log = np.zeros((n, 3))
         self.truth = np.zeros((n, 7, 3))
+        out = node.out
+        self.rows = row_log(
+            out,
+            "plant",
+            [
+                ("step", 1),
+                ("applied", 3),
+                ("applied_step", 1),
+                ("disturbance", 3),
+                ("truth", 21),
+                ("lateness_ns", 1),
+                ("execution_ns", 1),
+            ],
+        )
+        self.replies = row_log(out, "plant-replies", [("step", 1), ("loop_latency_ns", 1)])
         self.link = self.endpoint.link("delivered")
         self.started = args.autostart
         self.paused = False
@@ -119,7 +145,9 @@ class PlantServer:
         self.latest_step = message.step
         self.latest_torque = message.field("delivered").copy()
         self.last_arrival_ns = now
-        self.loop_latency_ns[message.step] = now - self.sent_ns[message.step]
+        latency = now - self.sent_ns[message.step % self.R]
+        self.loop_latency_ns[message.step % self.R] = latency
+        self.replies.append(message.step, latency)
         if self.in_failsafe:
             self.in_failsafe = False
             self.node.event("watchdog_recovered", self.k * self.h, step=int(message.step))
@@ -144,27 +172,42 @@ class PlantServer:
     def send_state(self, k: int) -> None:
         tau_d = self.disturbance.sample(k * self.h)
         values = state_payload(self.plant, tau_d)
-        self.truth[k] = values
-        self.sent_ns[k] = time.monotonic_ns()
+        self.truth[k % self.R] = values
+        self.sent_ns[k % self.R] = time.monotonic_ns()
         self.endpoint.send(
             "state", self.controller, MessageType.STATE, k, int(round(k * self.h * 1e9)), values=values
         )
 
     def advance(self, k: int, torque: np.ndarray, from_step: int) -> None:
-        tau_d = self.truth[k, 6]
-        self.applied[k] = torque
-        self.applied_step[k] = from_step
-        self.disturbance_log[k] = tau_d
+        i = k % self.R
+        tau_d = self.truth[i, 6]
+        self.applied[i] = torque
+        self.applied_step[i] = from_step
+        self.disturbance_log[i] = tau_d
         self.plant.step(torque + tau_d, self.h)
 
+    def log_step(self, k: int) -> None:
+        i = k % self.R
+        self.rows.append(
+            k,
+            self.applied[i],
+            self.applied_step[i],
+            self.disturbance_log[i],
+            self.truth[i],
+            self.lateness_ns[i],
+            self.execution_ns[i],
+        )
+
     def send_timing(self, k: int) -> None:
+        self.log_step(k)
         if self.endpoint.copy_to is None:
             return
         last = self.latest_step
-        loop = self.loop_latency_ns[last] / 1e3 if last >= 0 else np.nan
+        loop = self.loop_latency_ns[last % self.R] / 1e3 if last >= 0 else np.nan
+        i = k % self.R
         values = np.array(
             [
-                [self.lateness_ns[k] / 1e3, self.execution_ns[k] / 1e3, loop if np.isfinite(loop) else -1.0],
+                [self.lateness_ns[i] / 1e3, self.execution_ns[i] / 1e3, loop if np.isfinite(loop) else -1.0],
                 [self.overruns, self.missed_frames, 1.0 if self.in_failsafe else 0.0],
             ]
         )
@@ -222,13 +265,13 @@ class PlantServer:
                 self.do_reset()
                 t0, offset = start + self.period_ns, 0
                 continue
-            self.lateness_ns[k] = start - deadline
+            self.lateness_ns[k % self.R] = start - deadline
             self.watchdog(start)
             self.send_state(k)
             torque = self.failsafe_torque() if self.in_failsafe else self.latest_torque
             self.advance(k, torque, self.latest_step)
             end = clock()
-            self.execution_ns[k] = end - start
+            self.execution_ns[k % self.R] = end - start
             self.send_timing(k)
             next_deadline = deadline + self.period_ns
             if end > next_deadline:
@@ -272,7 +315,7 @@ class PlantServer:
                         MessageType.STATE,
                         k,
                         int(round(k * self.h * 1e9)),
-                        values=self.truth[k],
+                        values=self.truth[k % self.R],
                     )
                     self.resent += 1
                     last_send = now
@@ -291,7 +334,7 @@ class PlantServer:
                         "bridge or controller dead"
                     )
                 self.advance(k, self.failsafe_torque(), -1)
-            self.execution_ns[k] = clock() - start
+            self.execution_ns[k % self.R] = clock() - start
             self.send_timing(k)
             self.k += 1
 
@@ -312,6 +355,19 @@ class PlantServer:
             )
         n = self.k
         us = 1e-3
+        self.node.report["rss_mb_before_save"] = rss_mb()
+        rows = self.rows.read()
+        replies = self.replies.read()
+        # after a reset, later rows overwrite earlier ones of the same step: keep the last run
+        last = {int(step): i for i, step in enumerate(rows["step"])}
+        order = np.array([last[k] for k in range(n) if k in last], dtype=int)
+        rows = {name: values[order] for name, values in rows.items()}
+        loop = np.full(n, np.nan)
+        for step, latency in zip(replies["step"].astype(int), replies["loop_latency_ns"], strict=True):
+            if 0 <= step < n:
+                loop[step] = latency
+        lateness, execution = rows["lateness_ns"], rows["execution_ns"]
+        applied_step = rows["applied_step"].astype(np.int64)
         self.node.report.update(
             {
                 "mode": self.args.mode,
@@ -326,11 +382,13 @@ class PlantServer:
                 "timer": self.args.timer,
                 "missed_frames": int(self.missed_frames),
                 "state_resent": int(self.resent),
-                "lateness_us": percentiles(self.lateness_ns[:n] * us),
-                "execution_us": percentiles(self.execution_ns[:n] * us, ("p50", "p99", "max")),
-                "loop_latency_us": percentiles(self.loop_latency_ns[:n] * us, ("p50", "p99", "max")),
-                "applied_from_same_step": float(np.mean(self.applied_step[:n] == np.arange(n)))
-                if n
+                "lateness_us": percentiles(lateness * us),
+                # drift between simulated and wall time: the last step's start against its deadline
+                "final_lateness_us": float(lateness[-1] * us) if len(lateness) else None,
+                "execution_us": percentiles(execution * us, ("p50", "p99", "max")),
+                "loop_latency_us": percentiles(loop * us, ("p50", "p99", "max")),
+                "applied_from_same_step": float(np.mean(applied_step == np.arange(len(applied_step))))
+                if len(applied_step)
                 else None,
                 "links": {
                     "delivered": link_summary(self.link, 0),
@@ -339,14 +397,14 @@ class PlantServer:
             }
         )
         self.node.save_arrays(
-            step=np.arange(n),
-            applied=self.applied[:n],
-            applied_step=self.applied_step[:n],
-            disturbance=self.disturbance_log[:n],
-            truth=self.truth[:n],
-            lateness_ns=self.lateness_ns[:n],
-            execution_ns=self.execution_ns[:n],
-            loop_latency_ns=self.loop_latency_ns[:n],
+            step=np.arange(len(applied_step)),
+            applied=rows["applied"],
+            applied_step=applied_step,
+            disturbance=rows["disturbance"],
+            truth=rows["truth"].reshape(-1, 7, 3),
+            lateness_ns=lateness,
+            execution_ns=execution,
+            loop_latency_ns=loop[: len(applied_step)],
         )
 
     def main(self) -> int:

@@ -22,7 +22,16 @@ import numpy as np
 from hil.bldc import ServoActuator, ServoConfig
 from hil.keys import read_key
 from hil.protocol import ControlCode, Message, MessageType
-from hil.realtime import Endpoint, Node, PeriodicArrival, link_summary, parse_address, percentiles
+from hil.realtime import (
+    Endpoint,
+    Node,
+    PeriodicArrival,
+    link_summary,
+    parse_address,
+    percentiles,
+    row_log,
+    rss_mb,
+)
 from hil.scenario import build_actuator, load_scenario
 
 
@@ -88,9 +97,20 @@ class ServoBridge:
         self.stop = False
         self.queue: list[Message] = []
         self.last_values: np.ndarray | None = None
-        self.records: dict[str, list] = {
-            k: [] for k in "step commanded servo delivered efficiency bias angle reply_ns".split()
-        }
+        self.records = row_log(
+            node.out,
+            "bridge",
+            [
+                ("step", 1),
+                ("commanded", 3),
+                ("servo", 3),
+                ("delivered", 3),
+                ("efficiency", 3),
+                ("bias", 3),
+                ("angle", 3),
+                ("reply_ns", 1),
+            ],
+        )
 
     def handle(self, data: bytes, source) -> None:
         message = self.link.accept(data, {MessageType.COMMAND, MessageType.CONTROL})
@@ -147,15 +167,9 @@ class ServoBridge:
             "delivered", self.plant, MessageType.DELIVERED, step, message.sim_time_ns, values=values
         )
         self.last_values = values
-        r = self.records
-        r["reply_ns"].append(time.monotonic_ns() - start)
-        r["step"].append(step)
-        r["commanded"].append(command)
-        r["servo"].append(servo_torque)
-        r["delivered"].append(delivered)
-        r["efficiency"].append(efficiency)
-        r["bias"].append(bias)
-        r["angle"].append(angles)
+        self.records.append(
+            step, command, servo_torque, delivered, efficiency, bias, angles, time.monotonic_ns() - start
+        )
         self.last_step = step
 
     def waiter(self) -> bool:
@@ -198,7 +212,9 @@ class ServoBridge:
         return 0
 
     def finish(self) -> None:
-        arrays = {k: np.array(v) for k, v in self.records.items()}
+        self.node.report["rss_mb_before_save"] = rss_mb()
+        arrays = self.records.read()
+        arrays["step"] = arrays["step"].astype(np.int64)
         self.node.save_arrays(**arrays)
         angles = arrays["angle"] if len(arrays["angle"]) else np.zeros((0, 3))
         if hasattr(self.actuator, "report"):

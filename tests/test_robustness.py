@@ -162,3 +162,23 @@ def test_the_bridge_enforces_its_torque_limit_whatever_the_controller_sends(tmp_
     bridge = np.load(tmp_path / "run" / "bridge.npz")
     assert np.abs(controller["torque"]).max() > 1e6  # FPBSMC asks for millions at the start
     assert np.abs(bridge["commanded"]).max() <= 1e5
+
+
+@pytest.mark.parametrize(
+    "seconds", [pytest.param(5.0, id="ci-5s"), pytest.param(600.0, id="soak-10min", marks=pytest.mark.slow)]
+)
+def test_soak(tmp_path, seconds):
+    """A long real-time run (CI runs 5 s; `pytest -m slow` runs the 10-minute soak): memory of every
+    process grows less than 5 MB from ready to end, and simulated time does not drift from wall
+    time by more than a step at the end. Overruns are reported, not asserted (they are the
+    machine's), see bench/bench_robustness.py."""
+    from hil.bench import run_bench
+
+    summary = run_bench(
+        BenchOptions(duration=seconds, out=str(tmp_path / "run"), rerun="off"), log=lambda *_: None
+    )
+    assert summary["steps"] == int(seconds * 1000)
+    for name, p in summary["processes"].items():
+        assert p["rss_mb_at_end_of_run"] - p["rss_mb_at_ready"] < 5.0, name
+    assert summary["final_lateness_us"] < 1000.0
+    assert summary["tracking"]["time_outside_bound_s"] == 0.0
