@@ -203,6 +203,8 @@ class ServoBridge:
             if started and not silent and quiet > self.args.peer_timeout_ms / 1e3:
                 silent = True
                 self.node.event("controller_silent", max(self.last_step, 0) * self.h, silent_ms=quiet * 1e3)
+                if hasattr(self.actuator, "neutral"):  # a real vehicle's servos go to neutral
+                    self.actuator.neutral(max(self.last_step, 0) * self.h)
             if quiet > self.args.exit_after_s:
                 raise RuntimeError(f"no command from the controller for {quiet:.1f} s")
         self.endpoint.receive_all(self.handle)

@@ -244,6 +244,15 @@ class MavlinkServos:
         self.last_servo_torque = servo
         return self.faulty.deliver(t, servo)
 
+    def neutral(self, t: float) -> None:
+        """The controller went silent: command every servo to trim, and say so."""
+        for msg in drain(self.conn):
+            self._absorb(msg)
+        saved, self.in_failsafe = self.in_failsafe, True
+        self._send(np.zeros(3))
+        self.in_failsafe = saved
+        self.node.event("servos_neutral", t, reason="controller silent")
+
     def report(self) -> dict:
         return {
             "device": self.device,

@@ -145,3 +145,15 @@ def test_manual_mode_from_the_vehicle_rc_input(tmp_path):
     bridge = np.load(tmp_path / "run" / "bridge.npz")
     late = bridge["step"] * 0.001 > 1.2
     assert np.allclose(bridge["servo"][late, 2], 0.6 * 2e5, rtol=0.01)
+
+
+def test_a_silent_controller_sends_the_vehicle_servos_to_neutral(tmp_path):
+    bench = Bench(options(tmp_path, duration=2.0))
+    bench.start()
+    bench.control(ControlCode.START)
+    time.sleep(0.8)
+    bench.procs["controller"].kill()
+    bench.wait()
+    summary = bench.collect()
+    kinds = [(e["process"], e["kind"]) for e in summary["events"]]
+    assert ("bridge", "controller_silent") in kinds and ("bridge", "servos_neutral") in kinds
