@@ -348,7 +348,8 @@ class Impairment:
                 start = max(due, self.link_free_s)
                 due = start + len(packet) * 8.0 / s.rate_bps
                 self.link_free_s = due
-            self.stats.delays_s.append(due - now_s)
+            if len(self.stats.delays_s) < 100_000:  # the first 100,000 draws: bounded memory
+                self.stats.delays_s.append(due - now_s)
             out.append((due, packet))
         self.stats.delivered += len(out)
         return out
@@ -423,7 +424,7 @@ class NetemProxy:
                 out.sendto(packet, target)
             except OSError:
                 pass
-            if len(self.schedule_errors_us) < 1_000_000:
+            if len(self.schedule_errors_us) < 100_000:
                 self.schedule_errors_us.append((time.monotonic() - due) * 1e6)
 
     def run(self, duration_s: float | None = None) -> None:

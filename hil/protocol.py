@@ -248,11 +248,13 @@ class LinkStats:
     dropped: dict[str, int] = field(default_factory=lambda: dict.fromkeys(DROP_REASONS, 0))
     lost: int = 0
     # one-way transit (receive wall clock - header send time), ns; meaningful on one host or
-    # with synchronised clocks. Kept for the last ``transit_capacity`` datagrams.
-    transit_capacity: int = 1 << 20
+    # with synchronised clocks. A ring of the last ``transit_capacity`` datagrams: memory stays
+    # flat on long runs (a growing list cost 22 MB in a 10-minute soak).
+    transit_capacity: int = 1 << 16
     key: bytes | None = None  # with a key: authenticated datagrams only, and the replay window
     _last_seq: int | None = None
-    _transit: list = field(default_factory=list)
+    _transit: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    _transit_count: int = 0
     _seen: dict = field(default_factory=dict)  # per kind: recent (seq, send time) and the newest time
 
     def _replayed(self, message: Message) -> bool:
@@ -282,8 +284,10 @@ class LinkStats:
             self.control += 1
         else:
             self.received += 1
-            if len(self._transit) < self.transit_capacity:
-                self._transit.append(time.time_ns() - message.send_time_ns)
+            if self._transit.size == 0:
+                self._transit = np.zeros(self.transit_capacity)
+            self._transit[self._transit_count % self.transit_capacity] = time.time_ns() - message.send_time_ns
+            self._transit_count += 1
             if self._last_seq is not None and message.seq > self._last_seq + 1:
                 self.lost += message.seq - self._last_seq - 1
             elif self._last_seq is not None and message.seq < self._last_seq and self.lost > 0:
@@ -296,7 +300,7 @@ class LinkStats:
         self.dropped[reason] += 1
 
     def transit_us(self) -> np.ndarray:
-        return np.asarray(self._transit, dtype=float) / 1e3
+        return self._transit[: min(self._transit_count, self.transit_capacity)] / 1e3
 
     def as_dict(self) -> dict:
         transit = self.transit_us()

@@ -345,3 +345,49 @@ class Node:
             if self.out:
                 (self.out / f"{self.name}.json").write_text(json.dumps(self.report, indent=2, default=float))
         return code if self.report.get("ok") else (code or 1)
+
+
+POLL_HELP = {
+    "block": "sleep in select",
+    "busy": "poll with sched_yield (lockstep speed)",
+    "expect": "sleep until --spin-margin-us before the next periodic datagram is due, then poll (real time)",
+}
+
+
+def add_node_arguments(p, poll: tuple[str, ...] = ("block", "busy", "expect"), recorder: bool = True) -> None:
+    """The arguments every bench process shares: how it waits, where telemetry goes, the key, the run dir."""
+    p.add_argument("--poll", choices=poll, default=poll[-1] if "expect" in poll else poll[0],
+                   help="; ".join(f"{k}: {POLL_HELP[k]}" for k in poll))  # fmt: skip
+    if "expect" in poll:
+        p.add_argument("--spin-margin-us", type=float, default=150.0)
+    if recorder:
+        p.add_argument("--recorder", help="HOST:PORT of the recorder (copies of every datagram go there)")
+    p.add_argument("--key-file", help="shared key file: HMAC-authenticate every datagram (docs/security.md)")
+    p.add_argument("--out", help="run directory for NAME.json, NAME.npz and NAME.log")
+
+
+def run_node(name: str, prog: str, description: str, add_arguments, factory, argv=None) -> int:
+    """Parse the arguments, build the process object inside the node's guard, run it."""
+    import argparse  # noqa: PLC0415
+
+    parser = argparse.ArgumentParser(prog=prog, description=description)
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    node = Node(name, args.out)
+    return node.run_guarded(lambda: factory(args, node).main())
+
+
+class PeriodicReceiver:
+    """Mixin of the controller and the bridge: wait for the next datagram of a periodic sender.
+
+    Needs ``self.endpoint``, ``self.arrivals`` (:class:`PeriodicArrival`) and ``self.args``
+    (``--poll``, ``--spin-margin-us``).
+    """
+
+    def waiter(self) -> bool:
+        """Wait for the next datagram (see ``--poll``); True when one is readable."""
+        expected = self.arrivals.expected()
+        if self.args.poll == "expect" and expected is not None:
+            margin = int(self.args.spin_margin_us * 1000)
+            return self.endpoint.wait_expected(expected, margin, 0.02)
+        return self.endpoint.wait_readable(0.02)

@@ -37,7 +37,7 @@ from hil.keys import read_key
 from hil.parafoil.params import load_parameter_set
 from hil.protocol import ControlCode, MessageType
 from hil.provenance import git_revision, package_versions
-from hil.realtime import Endpoint, Node, parse_address
+from hil.realtime import Endpoint, Node, add_node_arguments, parse_address, run_node
 from hil.scenario import cases, load_scenario
 from hil.telemetry import (
     CLASSES,
@@ -317,16 +317,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--flush-s", type=float, default=0.1, help="Rerun batch interval")
     p.add_argument("--exit-after-s", type=float, default=60.0, help="finish after this long without data")
     p.add_argument("--run-dir", help="run directory whose reports give the events at the end")
-    p.add_argument("--key-file", help="shared key file: HMAC-authenticate every datagram (docs/security.md)")
-    p.add_argument("--out", help="directory for recorder.json and recorder.log")
+    add_node_arguments(p, ("block",), recorder=False)
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="hil record", description=__doc__.splitlines()[0])
-    add_arguments(parser)
-    args = parser.parse_args(argv)
-    node = Node("recorder", args.out)
-    return node.run_guarded(lambda: Recorder(args, node).main())
+    return run_node("recorder", "hil record", __doc__.splitlines()[0], add_arguments, Recorder, argv)
 
 
 if __name__ == "__main__":

@@ -34,11 +34,13 @@ from hil.realtime import (
     STRATEGIES,
     Endpoint,
     Node,
+    add_node_arguments,
     link_summary,
     parse_address,
     percentiles,
     row_log,
     rss_mb,
+    run_node,
 )
 from hil.scenario import build_disturbance, build_plant, load_scenario
 
@@ -449,23 +451,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resend-s", type=float, default=0.25)
     p.add_argument("--peer-dead-s", type=float, default=3.0)
     p.add_argument("--autostart", action="store_true", help="start without waiting for a START datagram")
-    p.add_argument(
-        "--poll",
-        choices=["block", "busy"],
-        default="block",
-        help="wait for datagrams in select (block) or by polling with sched_yield (busy; lockstep speed)",
-    )
-    p.add_argument("--recorder", help="HOST:PORT of the recorder (copies of every datagram go there)")
-    p.add_argument("--key-file", help="shared key file: HMAC-authenticate every datagram (docs/security.md)")
-    p.add_argument("--out", help="run directory for plant.json, plant.npz and plant.log")
+    add_node_arguments(p, ("block", "busy"))
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="hil plant", description=__doc__.splitlines()[0])
-    add_arguments(parser)
-    args = parser.parse_args(argv)
-    node = Node("plant", args.out)
-    return node.run_guarded(lambda: PlantServer(args, node).main())
+    return run_node("plant", "hil plant", __doc__.splitlines()[0], add_arguments, PlantServer, argv)
 
 
 if __name__ == "__main__":

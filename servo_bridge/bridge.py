@@ -26,16 +26,19 @@ from hil.realtime import (
     Endpoint,
     Node,
     PeriodicArrival,
+    PeriodicReceiver,
+    add_node_arguments,
     link_summary,
     parse_address,
     percentiles,
     row_log,
     rss_mb,
+    run_node,
 )
 from hil.scenario import build_actuator, load_scenario
 
 
-class ServoBridge:
+class ServoBridge(PeriodicReceiver):
     def __init__(self, args: argparse.Namespace, node: Node) -> None:
         self.args, self.node = args, node
         self.scenario = load_scenario(args.scenario)
@@ -172,14 +175,6 @@ class ServoBridge:
         )
         self.last_step = step
 
-    def waiter(self) -> bool:
-        """Wait for the next datagram (see ``--poll``); True when one is readable."""
-        expected = self.arrivals.expected()
-        if self.args.poll == "expect" and expected is not None:
-            margin = int(self.args.spin_margin_us * 1000)
-            return self.endpoint.wait_expected(expected, margin, 0.02)
-        return self.endpoint.wait_readable(0.02)
-
     def main(self) -> int:
         if not hasattr(self.actuator, "servo_angles"):
             self.actuator.deliver(0.0, np.zeros(3))  # compile the servo kernel before saying ready
@@ -271,25 +266,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--torque-limit-Nm", type=float, help="clip every commanded torque to +-this (per axis)")
     p.add_argument("--peer-timeout-ms", type=float, default=100.0)
     p.add_argument("--exit-after-s", type=float, default=30.0)
-    p.add_argument(
-        "--poll",
-        choices=["block", "busy", "expect"],
-        default="expect",
-        help="block: sleep in select; busy: poll with sched_yield (lockstep); expect: sleep until "
-        "--spin-margin-us before the next periodic datagram is due, then poll (real time)",
-    )
-    p.add_argument("--spin-margin-us", type=float, default=150.0)
-    p.add_argument("--recorder", help="HOST:PORT of the recorder (copies of every datagram go there)")
-    p.add_argument("--key-file", help="shared key file: HMAC-authenticate every datagram (docs/security.md)")
-    p.add_argument("--out", help="run directory")
+    add_node_arguments(p, ("block", "busy", "expect"))
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="hil bridge", description=__doc__.splitlines()[0])
-    add_arguments(parser)
-    args = parser.parse_args(argv)
-    node = Node("bridge", args.out)
-    return node.run_guarded(lambda: ServoBridge(args, node).main())
+    return run_node("bridge", "hil bridge", __doc__.splitlines()[0], add_arguments, ServoBridge, argv)
 
 
 if __name__ == "__main__":
