@@ -721,6 +721,7 @@ def summarise(scenario, options: BenchOptions, reports: dict, out: Path) -> dict
             for n in PROCESSES
         },
         "final_lateness_us": plant.get("final_lateness_us"),
+        "drift_us": plant.get("drift_us"),
         "run_dir": str(out),
     }
 

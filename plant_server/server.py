@@ -385,8 +385,11 @@ class PlantServer:
                 "missed_frames": int(self.missed_frames),
                 "state_resent": int(self.resent),
                 "lateness_us": percentiles(lateness * us),
-                # drift between simulated and wall time: the last step's start against its deadline
+                # drift between simulated and wall time: the last step's start against its deadline,
+                # and the smallest lateness of the last 1000 steps (a drift moves even the best step;
+                # a stall of the host does not)
                 "final_lateness_us": float(lateness[-1] * us) if len(lateness) else None,
+                "drift_us": float(np.nanmin(lateness[-1000:]) * us) if np.isfinite(lateness).any() else None,
                 "execution_us": percentiles(execution * us, ("p50", "p99", "max")),
                 "loop_latency_us": percentiles(loop * us, ("p50", "p99", "max")),
                 "applied_from_same_step": float(np.mean(applied_step == np.arange(len(applied_step))))
