@@ -15,8 +15,11 @@ $(STAMP): pyproject.toml | $(BIN)/python
 	touch $(STAMP)
 
 # The real-time demo: heavy 9-DOF plant, FPBSMC + SMDO, BLDC servos, fault (c), 20 s at 1 kHz.
+# Overrun policy skip: when the machine stalls, simulated time pauses with it instead of running
+# the plant open loop in a catch-up burst (measured: 0.7 s outside the bound against 5.6 s on a
+# stalling host); the skipped periods are counted in the summary. `hil run` defaults to catch_up.
 run: $(STAMP)
-	$(BIN)/hil run --scenario demo_realtime --summary logs/demo-summary.json
+	$(BIN)/hil run --scenario demo_realtime --overrun-policy skip --summary logs/demo-summary.json
 
 paper-quick: $(STAMP)
 	$(BIN)/hil paper --quick --out logs/paper-quick
