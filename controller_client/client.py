@@ -15,23 +15,23 @@ import time
 
 import numpy as np
 
-from hil.keys import read_key
 from hil.plants.base import Measurement
 from hil.protocol import ControlCode, Message, MessageType
 from hil.realtime import (
-    Endpoint,
     Node,
     PeriodicArrival,
     PeriodicReceiver,
     add_node_arguments,
     link_summary,
+    node_endpoint,
+    node_scenario,
     parse_address,
     percentiles,
     row_log,
     rss_mb,
     run_node,
 )
-from hil.scenario import build_control, build_reference, cases, load_scenario
+from hil.scenario import build_control, build_reference, cases
 
 RESET_WINDOW = 1000  # a step this far behind the last one is a reset, not reordering
 
@@ -39,10 +39,7 @@ RESET_WINDOW = 1000  # a step this far behind the last one is a reset, not reord
 class ControllerClient(PeriodicReceiver):
     def __init__(self, args: argparse.Namespace, node: Node) -> None:
         self.args, self.node = args, node
-        self.scenario = load_scenario(args.scenario)
-        if args.duration:
-            self.scenario = self.scenario.with_duration(args.duration)
-        self.h = 1.0 / args.rate if args.rate else self.scenario.scenario.step_s
+        self.scenario, self.h = node_scenario(args)
         self.period_ns = int(round(self.h * 1e9))
         self.last_arrival_ns = 0
         self.arrivals = PeriodicArrival(self.period_ns)
@@ -51,15 +48,7 @@ class ControllerClient(PeriodicReceiver):
         self.observer_enabled = observer if args.smdo is None else args.smdo == "on"
         self.control = build_control(self.scenario, self.controller_name, self.observer_enabled)
         self.reference = build_reference(self.scenario)
-        self.endpoint = Endpoint(
-            parse_address(args.bind),
-            "controller",
-            warn=node.log.warning,
-            busy_poll=args.poll == "busy",
-            key=read_key(args.key_file) if args.key_file else None,
-        )
-        if args.recorder:
-            self.endpoint.copy_to = parse_address(args.recorder)
+        self.endpoint = node_endpoint(args, "controller", node)
         self.bridge = parse_address(args.bridge)
         self.link = self.endpoint.link("state")
         self.last_step = -1

@@ -391,3 +391,30 @@ class PeriodicReceiver:
             margin = int(self.args.spin_margin_us * 1000)
             return self.endpoint.wait_expected(expected, margin, 0.02)
         return self.endpoint.wait_readable(0.02)
+
+
+def node_endpoint(args, name: str, node: Node, **kw) -> Endpoint:
+    """The process's bound endpoint from its shared arguments: bind, poll, key, recorder copies."""
+    from hil.keys import read_key  # noqa: PLC0415
+
+    endpoint = Endpoint(
+        parse_address(args.bind),
+        name,
+        warn=node.log.warning,
+        busy_poll=getattr(args, "poll", "block") == "busy",
+        key=read_key(args.key_file) if args.key_file else None,
+        **kw,
+    )
+    if getattr(args, "recorder", None):
+        endpoint.copy_to = parse_address(args.recorder)
+    return endpoint
+
+
+def node_scenario(args):
+    """The scenario of a process's arguments, with ``--duration``, and its step ``h`` (``--rate``)."""
+    from hil.scenario import load_scenario  # noqa: PLC0415
+
+    scenario = load_scenario(args.scenario)
+    if args.duration:
+        scenario = scenario.with_duration(args.duration)
+    return scenario, (1.0 / args.rate if args.rate else scenario.scenario.step_s)

@@ -27,22 +27,22 @@ import time
 
 import numpy as np
 
-from hil.keys import read_key
 from hil.plants.nine_dof import NineDofPlant
 from hil.protocol import ControlCode, Message, MessageType
 from hil.realtime import (
     STRATEGIES,
-    Endpoint,
     Node,
     add_node_arguments,
     link_summary,
+    node_endpoint,
+    node_scenario,
     parse_address,
     percentiles,
     row_log,
     rss_mb,
     run_node,
 )
-from hil.scenario import build_disturbance, build_plant, load_scenario
+from hil.scenario import build_disturbance, build_plant
 
 OVERRUN_POLICIES = ("catch_up", "skip", "stop")
 
@@ -68,22 +68,11 @@ def state_payload(plant, tau_d: np.ndarray) -> np.ndarray:
 class PlantServer:
     def __init__(self, args: argparse.Namespace, node: Node) -> None:
         self.args, self.node = args, node
-        self.scenario = load_scenario(args.scenario)
-        if args.duration:
-            self.scenario = self.scenario.with_duration(args.duration)
-        self.h = 1.0 / args.rate if args.rate else self.scenario.scenario.step_s
+        self.scenario, self.h = node_scenario(args)
         self.steps = int(round(self.scenario.scenario.duration_s / self.h))
         self.plant = build_plant(self.scenario, args.plant_model)
         self.disturbance = build_disturbance(self.scenario)
-        self.endpoint = Endpoint(
-            parse_address(args.bind),
-            "plant",
-            warn=node.log.warning,
-            busy_poll=args.poll == "busy",
-            key=read_key(args.key_file) if args.key_file else None,
-        )
-        if args.recorder:
-            self.endpoint.copy_to = parse_address(args.recorder)
+        self.endpoint = node_endpoint(args, "plant", node)
         self.controller = parse_address(args.controller)
         self.notify = [parse_address(a) for a in args.notify]
         self.period_ns = int(round(self.h * 1e9))

@@ -20,36 +20,33 @@ from dataclasses import replace
 import numpy as np
 
 from hil.bldc import ServoActuator, ServoConfig
-from hil.keys import read_key
 from hil.protocol import ControlCode, Message, MessageType
 from hil.realtime import (
-    Endpoint,
     Node,
     PeriodicArrival,
     PeriodicReceiver,
     add_node_arguments,
     link_summary,
+    node_endpoint,
+    node_scenario,
     parse_address,
     percentiles,
     row_log,
     rss_mb,
     run_node,
 )
-from hil.scenario import build_actuator, load_scenario
+from hil.scenario import build_actuator
 
 
 class ServoBridge(PeriodicReceiver):
     def __init__(self, args: argparse.Namespace, node: Node) -> None:
         self.args, self.node = args, node
-        self.scenario = load_scenario(args.scenario)
-        if args.duration:
-            self.scenario = self.scenario.with_duration(args.duration)
+        self.scenario, self.h = node_scenario(args)
         if args.delay_steps is not None:  # a lockstep delay of whole steps on the command link
             self.scenario = replace(
                 self.scenario,
                 scenario=replace(self.scenario.scenario, actuation_delay_steps=args.delay_steps),
             )
-        self.h = 1.0 / args.rate if args.rate else self.scenario.scenario.step_s
         self.period_ns = int(round(self.h * 1e9))
         self.last_arrival_ns = 0
         self.arrivals = PeriodicArrival(self.period_ns)
@@ -85,15 +82,7 @@ class ServoBridge(PeriodicReceiver):
         # always a sanity cap of 1e8 N m (20 times the largest torque any paper scenario commands)
         limits = [1e8, args.torque_limit_Nm, self.scenario.scenario.torque_limit_Nm]
         self.torque_limit = min(v for v in limits if v is not None)
-        self.endpoint = Endpoint(
-            parse_address(args.bind),
-            "bridge",
-            warn=node.log.warning,
-            busy_poll=args.poll == "busy",
-            key=read_key(args.key_file) if args.key_file else None,
-        )
-        if args.recorder:
-            self.endpoint.copy_to = parse_address(args.recorder)
+        self.endpoint = node_endpoint(args, "bridge", node)
         self.plant = parse_address(args.plant)
         self.link = self.endpoint.link("command")
         self.last_step = -1
