@@ -244,7 +244,9 @@ class RowLog:
         self.path = Path(path)
         self.names = names
         self.width = sum(w for _, w in names)
-        self.file = open(self.path, "wb", buffering=1 << 20)  # noqa: SIM115  (closed in read)
+        # 64 kB buffer: each flush is a small copy into the page cache (about 0.25 s of plant rows),
+        # never a long write on the real-time path
+        self.file = open(self.path, "wb", buffering=1 << 16)  # noqa: SIM115  (closed in read)
         self.rows = 0
 
     def append(self, *parts) -> None:
