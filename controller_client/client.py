@@ -209,7 +209,7 @@ class ControllerClient(PeriodicReceiver):
                 "compute_us": percentiles(compute, ("p50", "p99", "max")),  # the control step alone
                 "reply_us": percentiles(reply, ("p50", "p99", "max")),  # state arrival to command sent
                 "links": {
-                    "state": link_summary(self.link, 0),
+                    "state": link_summary(self.link),
                     "command_sent": self.endpoint.sent.get("command", 0),
                 },
             }

@@ -288,16 +288,7 @@ class Bench:
                 str(self.out / "vehicle.json"),
                 *self.options.vehicle_args,
             ]
-            cpus = plan.get("bridge")
-            self.procs["vehicle"] = subprocess.Popen(
-                command,
-                stdout=subprocess.PIPE,
-                stderr=open(self.out / "vehicle.stderr", "w"),  # noqa: SIM115
-                env=env,
-                text=True,
-                start_new_session=True,
-                preexec_fn=(lambda c=cpus: os.sched_setaffinity(0, c)) if cpus else None,
-            )
+            self._spawn("vehicle", command, plan.get("bridge"), env)
         for i, link in enumerate(self.proxied):
             name = f"netem-{link}"
             receiver = LINKS[link][1]
@@ -315,33 +306,27 @@ class Bench:
                 str(self.out / f"{name}.json"),
                 *self.specs[link].text.split(),
             ]
-            cpus = plan.get("bridge")
-            self.procs[name] = subprocess.Popen(
-                command,
-                stdout=subprocess.PIPE,
-                stderr=open(self.out / f"{name}.stderr", "w"),  # noqa: SIM115
-                env=env,
-                text=True,
-                start_new_session=True,
-                preexec_fn=(lambda c=cpus: os.sched_setaffinity(0, c)) if cpus else None,
-            )
+            self._spawn(name, command, plan.get("bridge"), env)
         for name in names:
-            stderr = open(self.out / f"{name}.stderr", "w")  # noqa: SIM115  (lives as long as the process)
-            cpus = plan.get(name)
-            self.procs[name] = subprocess.Popen(
-                _command(name, self.options, self.ports, self.out),
-                stdout=subprocess.PIPE,
-                stderr=stderr,
-                env=env,
-                text=True,
-                start_new_session=True,  # Ctrl-C reaches the launcher only; it stops them in order
-                preexec_fn=(lambda c=cpus: os.sched_setaffinity(0, c)) if cpus else None,
-            )
+            self._spawn(name, _command(name, self.options, self.ports, self.out), plan.get(name), env)
         try:
             _wait_ready(self.procs, self.out, self.options.ready_timeout_s)
         except BenchError:
             self.kill()
             raise
+
+    def _spawn(self, name: str, command: list[str], cpus: set[int] | None, env: dict) -> None:
+        """Start one child: stdout for its READY line, stderr to NAME.stderr, its own session (Ctrl-C
+        reaches the launcher only, which stops the children in order), pinned to ``cpus``."""
+        self.procs[name] = subprocess.Popen(
+            command,
+            stdout=subprocess.PIPE,
+            stderr=open(self.out / f"{name}.stderr", "w"),  # noqa: SIM115  (lives as long as the process)
+            env=env,
+            text=True,
+            start_new_session=True,
+            preexec_fn=(lambda c=cpus: os.sched_setaffinity(0, c)) if cpus else None,
+        )
 
     def control(self, code: ControlCode, seq: int = 0) -> None:
         self.launcher.sendto(

@@ -283,11 +283,9 @@ def rss_mb() -> float:
         return float("nan")
 
 
-def link_summary(receiver: LinkStats | None, sent: int) -> dict:
-    """Per-link counters: ``sent`` by the sender, the rest as the receiver saw them."""
-    d = receiver.as_dict() if receiver is not None else LinkStats("none").as_dict()
-    d["sent"] = sent
-    return d
+def link_summary(receiver: LinkStats | None) -> dict:
+    """A link's counters as its receiver saw them (the launcher adds the sender's ``sent``)."""
+    return receiver.as_dict() if receiver is not None else LinkStats("none").as_dict()
 
 
 class Node:

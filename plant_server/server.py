@@ -385,7 +385,7 @@ class PlantServer:
                 if len(applied_step)
                 else None,
                 "links": {
-                    "delivered": link_summary(self.link, 0),
+                    "delivered": link_summary(self.link),
                     "state_sent": self.endpoint.sent.get("state", 0),
                 },
             }

@@ -215,7 +215,7 @@ class ServoBridge(PeriodicReceiver):
                 "reply_us": percentiles(arrays["reply_ns"] * 1e-3, ("p50", "p99", "max")),
                 "servo_angle_abs_max_rad": percentiles(np.abs(angles).max(axis=1), ("p50", "max")),
                 "links": {
-                    "command": link_summary(self.link, 0),
+                    "command": link_summary(self.link),
                     "delivered_sent": self.endpoint.sent.get("delivered", 0),
                 },
             }

@@ -27,7 +27,7 @@ import numpy as np
 
 from hil import AXES
 from servo_bridge.mavlink_link import connect, drain, mavlink, read_key, signing_counts
-from servo_bridge.vehicle import SET_SERVO_FUNCTIONS, Vehicle
+from servo_bridge.vehicle import Vehicle
 
 
 class VehicleError(RuntimeError):
@@ -262,12 +262,3 @@ class MavlinkServos:
             "failsafe_at_end": self.in_failsafe,
             "signing": signing_counts(self.conn),
         }
-
-
-def check_functions(vehicle: Vehicle) -> list[str]:
-    """Warnings for channels that ArduPilot would refuse DO_SET_SERVO on."""
-    return [
-        f"servo {c.servo}: function {c.function} is not free for DO_SET_SERVO"
-        for c in vehicle.channels
-        if vehicle.vehicle.command == "do_set_servo" and c.function not in SET_SERVO_FUNCTIONS
-    ]
