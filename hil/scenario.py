@@ -27,7 +27,7 @@ from hil.controllers import (
     PbcGains,
     SmcGains,
 )
-from hil.controllers.compiled import CompiledFpbsmcStack
+from hil.controllers.compiled import CompiledStack
 from hil.disturbances import NoDisturbance, WhiteNoiseTorque
 from hil.faults import FaultSchedule, FaultSegment, FaultyActuator
 from hil.observer import ObserverGains, SlidingModeDisturbanceObserver
@@ -65,8 +65,8 @@ class ScenarioInfo:
     # on `axes`, the others get zero torque (the 9-DOF canopy trims in pitch by itself; holding its
     # pitch at zero would fight the pendulum).
     control_axes: Literal["all", "tracked"] = "all"
-    # FPBSMC + SMDO: "compiled" (numba, hil/controllers/compiled.py) or "reference" (the Python
-    # stack it is tested against). The baselines always run the reference implementation.
+    # Every law with its SMDO: "compiled" (numba, hil/controllers/compiled.py) or "reference" (the
+    # Python stack it is tested against, tests/test_compiled_controller.py).
     implementation: Literal["compiled", "reference"] = "compiled"
     quick_duration_s: Annotated[float, Gt(0)] | None = None  # used by `hil paper --quick`
 
@@ -267,9 +267,10 @@ def build_control(scenario: Scenario, controller: str, observer_enabled: bool) -
         raise ValueError(f"unknown controller {controller!r}; choose from {sorted(CONTROLLERS)}")
     inertia = scenario.plant_inertia() * scenario.plant.controller_inertia_scale
     mask = scenario.axes_mask if scenario.scenario.control_axes == "tracked" else None
-    if controller == "fpbsmc" and scenario.scenario.implementation == "compiled":
-        return CompiledFpbsmcStack(
-            scenario.gains.fpbsmc,
+    if scenario.scenario.implementation == "compiled":
+        return CompiledStack(
+            controller,
+            getattr(scenario.gains, controller),
             inertia,
             scenario.gains.smdo if observer_enabled else None,
             scenario.scenario.compensation,

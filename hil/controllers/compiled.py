@@ -1,13 +1,16 @@
-"""FPBSMC (53) + SMDO (9)-(20) + funnel (26)-(34) as one compiled step (numba).
+"""The control stacks as one compiled step (numba): every law, the SMDO, the funnel, compensation.
 
-The reference implementation is the Python one: :class:`~hil.controllers.base.ControlStack` with
-:class:`~hil.controllers.fpbsmc.PrescribedPerformanceBacksteppingSlidingMode`, the
+Laws: FPBSMC (53) on the funnel of ``F(t)`` (26)-(34), and the baselines SMC (54), BSMC (56) and
+PBC (57, on the funnel of ``rho(t)``), each with the optional SMDO (9)-(20) and the E1
+compensation. The reference implementation is the Python one:
+:class:`~hil.controllers.base.ControlStack` with the law classes, the
 :class:`~hil.performance.Funnel` and the :class:`~hil.observer.SlidingModeDisturbanceObserver`.
 This module computes the same step, operation for operation, in a single compiled call: the
 Python stack spends about 130 us per step in numpy calls on 3-vectors, too much for a controller
 that must answer within the plant's 1 ms step on a shared 2-core machine
 (``bench/bench_controller.py``). ``tests/test_compiled_controller.py`` holds the two equal over
-whole runs of every IV-B2 scenario.
+whole runs of every IV-B2 scenario. The batch simulator (:mod:`hil.batch`) calls
+:func:`control_step` for every member of a batch.
 
 :class:`CompiledFpbsmcStack` has the interface of ``ControlStack`` (``step``, ``reset``,
 ``law.inertia``, ``rejected_measurements``, ``observer``), so it drops in wherever a control stack
@@ -30,7 +33,12 @@ from hil.performance import _R_FLOOR
 (G_C, G_ALPHA2, G_BETA2, G_EXP2, G_LAMBDA, G_MU, G_P0, G_PTF, G_TF, G_V, G_SIGMA, G_PHI,
  G_MARGIN, G_RESET, G_RESET_FRACTION, O_ALPHA1, O_BETA1, O_EXP1, O_M, O_N, O_ON, C_PRINTED,
  C_LIMIT) = range(23)  # fmt: skip
-N_PARAMS = 23
+# the law and its baseline gains; the funnel profile (G_P0, G_PTF, G_TF, G_V above: F0, F_Tf, Tf, v
+# of (26), or rho0, rho_inf, l2 of the PBC's rho(t) with F_KIND = 1)
+L_KIND, F_KIND, SMC_K, SMC_W, SMC_KS, B_K1, B_K2, B_K3, B_L1, P_K4, P_K5 = range(23, 34)
+N_PARAMS = 34
+LAW_FPBSMC, LAW_SMC, LAW_BSMC, LAW_PBC = 0, 1, 2, 3
+LAWS = {"fpbsmc": LAW_FPBSMC, "smc": LAW_SMC, "bsmc": LAW_BSMC, "pbc": LAW_PBC}
 
 # state vector
 S_BRANCH = 0  # 0:3 upper branch (1.0 / 0.0)
@@ -64,7 +72,10 @@ def _sign(x):
 
 @njit(cache=True)
 def _performance(tau, f0, p):
-    """``F, dF/dt, d2F/dt2`` of (26) at ``tau`` (time since the funnel's origin)."""
+    """``F, dF/dt, d2F/dt2`` of (26), or ``rho`` of (57), at ``tau`` (time since the funnel's origin)."""
+    if p[F_KIND] > 0:
+        decay = (f0 - p[G_PTF]) * math.exp(-p[G_TF] * tau)
+        return decay + p[G_PTF], -p[G_TF] * decay, p[G_TF] ** 2 * decay
     k = 1.0 / (1.0 - p[G_V])
     tf = p[G_TF]
     span = f0 - p[G_PTF]
@@ -79,9 +90,10 @@ def _performance(tau, f0, p):
 
 
 @njit(cache=True)
-def fpbsmc_step(t, att, rate, ref_att, ref_rate, ref_acc, dt, p, inertia, inverse, mask, st, out):
-    """One control step; mutates ``st``; writes ``out`` rows: torque, D_hat, width, breached,
-    surface, epsilon. Returns False (nothing changed) for a non-finite measurement."""
+def control_step(t, att, rate, ref_att, ref_rate, ref_acc, dt, p, inertia, inverse, mask, st, out):
+    """One control step of the law ``p[L_KIND]``; mutates ``st``; writes ``out`` rows: torque,
+    D_hat, funnel width (NaN for SMC and BSMC), breached, surface, epsilon. Returns False (nothing
+    changed) for a non-finite measurement."""
     for i in range(3):
         if not (math.isfinite(att[i]) and math.isfinite(rate[i])):
             return False
@@ -118,86 +130,118 @@ def fpbsmc_step(t, att, rate, ref_att, ref_rate, ref_acc, dt, p, inertia, invers
                 st[S_ERR + i] = err
                 st[S_RATE + i] = rate[i]
         estimate = inertia @ st[S_S1 : S_S1 + 3]
-    # --- funnel (26) with the breach policy, transformation (28)-(34) --------------------------
     e = np.empty(3)
     de = np.empty(3)
     for i in range(3):
         e[i] = att[i] - ref_att[i]
         de[i] = rate[i] - ref_rate[i]
-    if st[S_BRANCH_SET] == 0.0:
-        for i in range(3):
-            st[S_BRANCH + i] = 1.0 if e[i] >= 0.0 else 0.0
-        st[S_BRANCH_SET] = 1.0
-    sigma, margin = p[G_SIGMA], p[G_MARGIN]
-    f = np.empty(3)
-    df = np.empty(3)
-    d2f = np.empty(3)
-    lo = np.empty(3)
-    hi = np.empty(3)
+    law = int(p[L_KIND])
+    inner = np.empty(3)  # the law's torque is Ip inner + x2 x (Ip x2)
     breach = np.zeros(3, dtype=np.bool_)
-    any_breach = False
-    for i in range(3):
-        f[i], df[i], d2f[i] = _performance(t - st[S_ORIGIN + i], st[S_INITIAL + i], p)
-        upper = st[S_BRANCH + i] > 0.5
-        lo[i] = sigma if upper else 1.0
-        hi[i] = 1.0 if upper else sigma
-        normalised = e[i] / f[i]
-        pad = margin * (lo[i] + hi[i])
-        if normalised <= -lo[i] + pad or normalised >= hi[i] - pad:
-            breach[i] = True
-            any_breach = True
-    if any_breach and p[G_RESET] > 0:
+    if law == LAW_SMC:  # (54)
         for i in range(3):
-            if breach[i]:
-                normalised = e[i] / f[i]
-                side = hi[i] if normalised > 0 else lo[i]
-                width = abs(e[i]) / (p[G_RESET_FRACTION] * side)
-                st[S_INITIAL + i] = max(width, 1.01 * p[G_PTF])
-                st[S_ORIGIN + i] = t
+            s2 = p[SMC_W] * e[i] + de[i]
+            inner[i] = -p[SMC_K] * s2 - p[SMC_KS] * _sign(s2) - p[SMC_W] * de[i] + ref_acc[i]
+            out[2, i] = math.nan
+            out[4, i] = s2
+            out[5, i] = 0.0
+    elif law == LAW_BSMC:  # (56)
+        k1, l1 = p[B_K1], p[B_L1]
+        for i in range(3):
+            virtual_rate = -k1 * e[i] + ref_rate[i]
+            s3 = l1 * e[i] + (rate[i] - virtual_rate)
+            inner[i] = (
+                -p[B_K2] * s3 - p[B_K3] * _sign(s3) - (k1 + l1) * de[i] + ref_acc[i] - e[i]
+            )
+            out[2, i] = math.nan
+            out[4, i] = s3
+            out[5, i] = 0.0
+    else:
+        # --- funnel (26) or (57) with the breach policy, transformation (28)-(34) --------------
+        if st[S_BRANCH_SET] == 0.0:
+            for i in range(3):
+                st[S_BRANCH + i] = 1.0 if e[i] >= 0.0 else 0.0
+            st[S_BRANCH_SET] = 1.0
+        sigma, margin = p[G_SIGMA], p[G_MARGIN]
+        f = np.empty(3)
+        df = np.empty(3)
+        d2f = np.empty(3)
+        lo = np.empty(3)
+        hi = np.empty(3)
+        any_breach = False
         for i in range(3):
             f[i], df[i], d2f[i] = _performance(t - st[S_ORIGIN + i], st[S_INITIAL + i], p)
-    for i in range(3):
-        if breach[i]:
-            st[S_BREACHES] += 1.0
-    # --- FPBSMC (53) --------------------------------------------------------------------------
-    c, alpha2, beta2, exp2 = p[G_C], p[G_ALPHA2], p[G_BETA2], p[G_EXP2]
-    bracket_over_kappa = np.empty(3)
-    for i in range(3):
-        pad = margin * (lo[i] + hi[i])
-        normalised = e[i] / f[i]
-        clamped = min(max(normalised, -lo[i] + pad), hi[i] - pad)
-        if clamped != normalised:
-            breach[i] = True
-        a = lo[i] + clamped
-        b = hi[i] - clamped
-        eps = math.log(a / lo[i]) - math.log(b / hi[i])
-        d_t = 1.0 / a + 1.0 / b
-        d2_t = -1.0 / a**2 + 1.0 / b**2
-        gamma = df[i] / f[i]
-        kappa = d_t / f[i]
-        drift = de[i] - e[i] * gamma
-        eps_rate = kappa * drift
-        kappa_rate = d2_t * (drift / f[i]) / f[i] - kappa * gamma
-        gamma_rate = d2f[i] / f[i] - gamma**2
-        surface = alpha2 * eps + (c * eps + eps_rate) + beta2 * _sig(eps, exp2)
-        sat = min(max(surface / p[G_PHI], -1.0), 1.0)
-        bracket = (
-            -(alpha2 + c) * eps_rate
-            - kappa_rate * de[i]
-            + kappa * ref_acc[i]
-            + kappa_rate * e[i] * gamma
-            + kappa * de[i] * gamma
-            + kappa * e[i] * gamma_rate
-            - beta2 * exp2 * abs(eps) ** (exp2 - 1.0) * eps_rate
-            - p[G_LAMBDA] * surface
-            - p[G_MU] * sat
-        )
-        bracket_over_kappa[i] = bracket / kappa
-        out[2, i] = f[i]
-        out[4, i] = surface
-        out[5, i] = eps
+            upper = st[S_BRANCH + i] > 0.5
+            lo[i] = sigma if upper else 1.0
+            hi[i] = 1.0 if upper else sigma
+            normalised = e[i] / f[i]
+            pad = margin * (lo[i] + hi[i])
+            if normalised <= -lo[i] + pad or normalised >= hi[i] - pad:
+                breach[i] = True
+                any_breach = True
+        if any_breach and p[G_RESET] > 0:
+            for i in range(3):
+                if breach[i]:
+                    normalised = e[i] / f[i]
+                    side = hi[i] if normalised > 0 else lo[i]
+                    width = abs(e[i]) / (p[G_RESET_FRACTION] * side)
+                    st[S_INITIAL + i] = max(width, 1.01 * p[G_PTF])
+                    st[S_ORIGIN + i] = t
+            for i in range(3):
+                f[i], df[i], d2f[i] = _performance(t - st[S_ORIGIN + i], st[S_INITIAL + i], p)
+        for i in range(3):
+            if breach[i]:
+                st[S_BREACHES] += 1.0
+        c, alpha2, beta2, exp2 = p[G_C], p[G_ALPHA2], p[G_BETA2], p[G_EXP2]
+        for i in range(3):
+            pad = margin * (lo[i] + hi[i])
+            normalised = e[i] / f[i]
+            clamped = min(max(normalised, -lo[i] + pad), hi[i] - pad)
+            if clamped != normalised:
+                breach[i] = True
+            a = lo[i] + clamped
+            b = hi[i] - clamped
+            eps = math.log(a / lo[i]) - math.log(b / hi[i])
+            d_t = 1.0 / a + 1.0 / b
+            d2_t = -1.0 / a**2 + 1.0 / b**2
+            gamma = df[i] / f[i]
+            kappa = d_t / f[i]
+            drift = de[i] - e[i] * gamma
+            eps_rate = kappa * drift
+            kappa_rate = d2_t * (drift / f[i]) / f[i] - kappa * gamma
+            gamma_rate = d2f[i] / f[i] - gamma**2
+            if law == LAW_PBC:  # (57) with E2
+                k4 = p[P_K4]
+                virtual_rate = ref_rate[i] + gamma * e[i] - k4 * eps / kappa
+                virtual_acceleration = (
+                    ref_acc[i]
+                    + gamma_rate * e[i]
+                    + gamma * de[i]
+                    - k4 * ((de[i] - e[i] * gamma) - eps * kappa_rate / kappa**2)
+                )
+                rate_error = rate[i] - virtual_rate
+                inner[i] = virtual_acceleration - kappa * eps - p[P_K5] * rate_error
+                out[4, i] = 0.0
+            else:  # FPBSMC (53)
+                surface = alpha2 * eps + (c * eps + eps_rate) + beta2 * _sig(eps, exp2)
+                sat = min(max(surface / p[G_PHI], -1.0), 1.0)
+                bracket = (
+                    -(alpha2 + c) * eps_rate
+                    - kappa_rate * de[i]
+                    + kappa * ref_acc[i]
+                    + kappa_rate * e[i] * gamma
+                    + kappa * de[i] * gamma
+                    + kappa * e[i] * gamma_rate
+                    - beta2 * exp2 * abs(eps) ** (exp2 - 1.0) * eps_rate
+                    - p[G_LAMBDA] * surface
+                    - p[G_MU] * sat
+                )
+                inner[i] = bracket / kappa
+                out[4, i] = surface
+            out[2, i] = f[i]
+            out[5, i] = eps
     ip_rate = inertia @ rate
-    torque = inertia @ bracket_over_kappa
+    torque = inertia @ inner
     torque[0] += rate[1] * ip_rate[2] - rate[2] * ip_rate[1]
     torque[1] += rate[2] * ip_rate[0] - rate[0] * ip_rate[2]
     torque[2] += rate[0] * ip_rate[1] - rate[1] * ip_rate[0]
@@ -220,18 +264,62 @@ def fpbsmc_step(t, att, rate, ref_att, ref_rate, ref_acc, dt, p, inertia, invers
     return True
 
 
+def control_parameters(
+    controller: str,
+    gains,
+    observer_gains: ObserverGains | None,
+    compensation: str = "corrected",
+    torque_limit_Nm: float | None = None,
+) -> np.ndarray:
+    """The parameter vector of :func:`control_step` for one law (``gains``: that law's gains)."""
+    if controller not in LAWS:
+        raise ValueError(f"unknown controller {controller!r}; choose from {sorted(LAWS)}")
+    p = np.zeros(N_PARAMS)
+    p[L_KIND] = LAWS[controller]
+    g = gains
+    if controller == "fpbsmc":
+        p[[G_C, G_ALPHA2, G_BETA2, G_LAMBDA, G_MU, G_P0, G_PTF, G_TF, G_V, G_PHI]] = [
+            g.c, g.alpha2, g.beta2, g.lambda_, g.mu, g.P0, g.P_Tf, g.Tf, g.v, g.boundary_layer,
+        ]  # fmt: skip
+        p[G_EXP2] = g.p2 / g.q2
+    elif controller == "pbc":
+        p[F_KIND] = 1.0
+        p[[G_P0, G_PTF, G_TF, P_K4, P_K5]] = [g.rho0, g.rho_inf, g.l2, g.k4, g.k5]
+    elif controller == "smc":
+        p[[SMC_K, SMC_W, SMC_KS]] = [g.k, g.w, g.k_switch]
+    else:
+        p[[B_K1, B_K2, B_K3, B_L1]] = [g.k1, g.k2, g.k3, g.l1]
+    if controller in ("fpbsmc", "pbc"):
+        p[[G_SIGMA, G_MARGIN]] = [g.sigma, g.breach_margin]
+        p[G_RESET] = 1.0 if g.breach_policy == "reset" else 0.0
+        p[G_RESET_FRACTION] = 0.5
+    o = observer_gains or ObserverGains()
+    p[[O_ALPHA1, O_BETA1, O_M, O_N]] = [o.alpha1, o.beta1, o.m, o.n]
+    p[O_EXP1] = o.p1 / o.q1
+    p[O_ON] = 1.0 if observer_gains is not None else 0.0
+    p[C_PRINTED] = 1.0 if compensation == "printed" else 0.0
+    p[C_LIMIT] = torque_limit_Nm or 0.0
+    return p
+
+
+def initial_control_state(p: np.ndarray) -> np.ndarray:
+    """The state of :func:`control_step` after a reset: the funnel at its initial width."""
+    state = np.zeros(N_STATE)
+    state[S_INITIAL : S_INITIAL + 3] = p[G_P0]
+    return state
+
+
 class _LawView:
-    """What callers read from ``stack.law``: its name and the controller's ``Ip``."""
+    """What callers read from ``stack.law``: its name, gains and the controller's ``Ip``."""
 
-    name = "fpbsmc"
-
-    def __init__(self, gains: FpbsmcGains, inertia: np.ndarray) -> None:
+    def __init__(self, name: str, gains, inertia: np.ndarray) -> None:
+        self.name = name
         self.gains = gains
         self.inertia = inertia
 
 
 class _ObserverView:
-    def __init__(self, stack: CompiledFpbsmcStack) -> None:
+    def __init__(self, stack: CompiledStack) -> None:
         self._stack = stack
         self.gains = stack.observer_gains
 
@@ -240,12 +328,13 @@ class _ObserverView:
         return self._stack.law.inertia @ self._stack.state[S_S1 : S_S1 + 3]
 
 
-class CompiledFpbsmcStack:
-    """FPBSMC + optional SMDO + compensation + mask + limit, compiled; drop-in for ControlStack."""
+class CompiledStack:
+    """A law + optional SMDO + compensation + mask + limit, compiled; drop-in for ControlStack."""
 
     def __init__(
         self,
-        gains: FpbsmcGains,
+        controller: str,
+        gains,
         inertia: np.ndarray,
         observer_gains: ObserverGains | None,
         compensation: str = "corrected",
@@ -253,34 +342,19 @@ class CompiledFpbsmcStack:
         output_mask: np.ndarray | None = None,
     ) -> None:
         inertia = np.ascontiguousarray(inertia, dtype=float)
-        self.law = _LawView(gains, inertia)
+        self.law = _LawView(controller, gains, inertia)
         self.inverse = np.linalg.inv(inertia)
         self.observer_gains = observer_gains
         self.observer = _ObserverView(self) if observer_gains is not None else None
         self.compensation = compensation
         self.torque_limit = torque_limit_Nm
         self.mask = np.ones(3) if output_mask is None else np.asarray(output_mask, float)
-        g, o = gains, observer_gains or ObserverGains()
-        p = np.zeros(N_PARAMS)
-        p[[G_C, G_ALPHA2, G_BETA2, G_LAMBDA, G_MU, G_P0, G_PTF, G_TF, G_V, G_SIGMA, G_PHI, G_MARGIN]] = [
-            g.c, g.alpha2, g.beta2, g.lambda_, g.mu, g.P0, g.P_Tf, g.Tf, g.v, g.sigma, g.boundary_layer,
-            g.breach_margin,
-        ]  # fmt: skip
-        p[G_EXP2] = g.p2 / g.q2
-        p[G_RESET] = 1.0 if g.breach_policy == "reset" else 0.0
-        p[G_RESET_FRACTION] = 0.5
-        p[[O_ALPHA1, O_BETA1, O_M, O_N]] = [o.alpha1, o.beta1, o.m, o.n]
-        p[O_EXP1] = o.p1 / o.q1
-        p[O_ON] = 1.0 if observer_gains is not None else 0.0
-        p[C_PRINTED] = 1.0 if compensation == "printed" else 0.0
-        p[C_LIMIT] = torque_limit_Nm or 0.0
-        self.params = p
+        self.params = control_parameters(controller, gains, observer_gains, compensation, torque_limit_Nm)
         self._out = np.zeros((6, 3))
         self.reset()
 
     def reset(self) -> None:
-        self.state = np.zeros(N_STATE)
-        self.state[S_INITIAL : S_INITIAL + 3] = self.law.gains.P0
+        self.state = initial_control_state(self.params)
         self.rejected_measurements = 0
 
     @property
@@ -289,7 +363,7 @@ class CompiledFpbsmcStack:
 
     def step(self, t: float, measurement, reference, dt: float) -> ControlOutput:
         out = self._out
-        ok = fpbsmc_step(
+        ok = control_step(
             float(t),
             np.asarray(measurement.attitude, float),
             np.asarray(measurement.attitude_rate, float),
@@ -310,10 +384,26 @@ class CompiledFpbsmcStack:
             return ControlOutput(
                 self.state[S_PREV : S_PREV + 3].copy(), held, diagnostics={"rejected": np.ones(1)}
             )
+        funnel = self.params[L_KIND] in (LAW_FPBSMC, LAW_PBC)
         return ControlOutput(
             torque=out[0].copy(),
             disturbance_estimate=out[1].copy(),
-            bound=out[2].copy(),
-            breached=out[3] > 0.5,
+            bound=out[2].copy() if funnel else None,
+            breached=out[3] > 0.5 if funnel else None,
             diagnostics={"epsilon": out[5].copy(), "surface": out[4].copy()},
         )
+
+
+class CompiledFpbsmcStack(CompiledStack):
+    """FPBSMC + optional SMDO, compiled (the real-time controller's default)."""
+
+    def __init__(
+        self,
+        gains: FpbsmcGains,
+        inertia: np.ndarray,
+        observer_gains: ObserverGains | None,
+        compensation: str = "corrected",
+        torque_limit_Nm: float | None = None,
+        output_mask: np.ndarray | None = None,
+    ) -> None:
+        super().__init__("fpbsmc", gains, inertia, observer_gains, compensation, torque_limit_Nm, output_mask)

@@ -70,6 +70,60 @@ def _cross(a0, a1, a2, b0, b1, b2):
     return a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
 
 
+@njit(cache=True, inline="always")
+def _mv(m, v):
+    """``m @ v`` for a 3x3 matrix, as explicit sums (numba's ``@`` calls BLAS: ~0.2 us each)."""
+    out = np.empty(3)
+    for i in range(3):
+        out[i] = m[i, 0] * v[0] + m[i, 1] * v[1] + m[i, 2] * v[2]
+    return out
+
+
+@njit(cache=True, inline="always")
+def _mm(a, b):
+    """``a @ b`` for 3x3 matrices."""
+    out = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = a[i, 0] * b[0, j] + a[i, 1] * b[1, j] + a[i, 2] * b[2, j]
+    return out
+
+
+@njit(cache=True)
+def solve_in_place(a, b):
+    """Solve ``a z = b`` by Gaussian elimination with partial pivoting; ``a`` and ``b`` are overwritten.
+
+    For the 12x12 system of :func:`solve_accelerations` this costs ~0.3 us, against ~2 us for
+    ``np.linalg.solve`` (LAPACK through numba copies, checks and allocates on every call).
+    """
+    n = b.shape[0]
+    for col in range(n):
+        pivot = col
+        best = abs(a[col, col])
+        for row in range(col + 1, n):
+            if abs(a[row, col]) > best:
+                best = abs(a[row, col])
+                pivot = row
+        if pivot != col:
+            for j in range(col, n):
+                a[col, j], a[pivot, j] = a[pivot, j], a[col, j]
+            b[col], b[pivot] = b[pivot], b[col]
+        inverse = 1.0 / a[col, col]
+        for row in range(col + 1, n):
+            factor = a[row, col] * inverse
+            if factor != 0.0:
+                for j in range(col + 1, n):
+                    a[row, j] -= factor * a[col, j]
+                b[row] -= factor * b[col]
+    z = np.empty(n)
+    for row in range(n - 1, -1, -1):
+        total = b[row]
+        for j in range(row + 1, n):
+            total -= a[row, j] * z[j]
+        z[row] = total / a[row, row]
+    return z
+
+
 @njit(cache=True)
 def direction_cosines(phi, theta, psi):
     """``T``: inertial (NED) to body, 3-2-1 Euler sequence."""
@@ -208,7 +262,7 @@ def canopy_loads(va, wp, brakes, sc, coef, pan_pos, pan_rot, pan_brake):
 
 @njit(cache=True)
 def solve_accelerations(t, x, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_pos, pan_rot, pan_brake):
-    """Build and solve the 12x12 system; return ``z = [dw_b, dw_p, a_C, F_C]`` and the joint moment."""
+    """Build the 12x12 system and solve it; return ``z = [dw_b, dw_p, a_C, F_C]`` and the joint moment."""
     tp = direction_cosines(x[3], x[4], x[5])
     tb = direction_cosines(x[6], x[7], x[8])
     vc = x[9:12]
@@ -220,11 +274,11 @@ def solve_accelerations(t, x, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_po
     m_b, m_p, m_w = sc[M_B], sc[M_P], sc[M_W]
 
     # air-relative velocity of each CG, body axes
-    tp_rel = tp @ rel
+    tp_rel = _mv(tp, rel)
     wxr_p = np.array(_cross(wp[0], wp[1], wp[2], rp[0], rp[1], rp[2]))
     va = tp_rel + wxr_p
     wxr_b = np.array(_cross(wb[0], wb[1], wb[2], rb[0], rb[1], rb[2]))
-    vb = tb @ rel + wxr_b
+    vb = _mv(tb, rel) + wxr_b
 
     # loads
     if sc[AERO_ON] > 0.0:
@@ -240,7 +294,6 @@ def solve_accelerations(t, x, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_po
     _, _, psi_rate_b = euler_rates(x[6], x[7], wb[0], wb[1], wb[2])
     m_c = sc[JOINT_K] * (x[5] - x[8]) + sc[JOINT_C] * (psi_rate_p - psi_rate_b)
 
-    a = np.zeros((12, 12))
     rhs = np.zeros(12)
     # skew matrices: skew(r) y = r x y
     sb = np.array([[0.0, -rb[2], rb[1]], [rb[2], 0.0, -rb[0]], [-rb[1], rb[0], 0.0]])
@@ -248,10 +301,32 @@ def solve_accelerations(t, x, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_po
     mf = i_f.copy()
     for i in range(3):
         mf[i, i] += m_p
-    sb_tb = sb @ tb
-    sp_tp = sp @ tp
-    mf_sp = mf @ sp
-    mf_tp = mf @ tp
+    sb_tb = _mm(sb, tb)
+    sp_tp = _mm(sp, tp)
+    mf_sp = _mm(mf, sp)
+    mf_tp = _mm(mf, tp)
+
+    wwr_b = np.array(_cross(wb[0], wb[1], wb[2], wxr_b[0], wxr_b[1], wxr_b[2]))
+    wwr_p = np.array(_cross(wp[0], wp[1], wp[2], wxr_p[0], wxr_p[1], wxr_p[2]))
+    # apparent-mass terms of the parafoil force row
+    w_x_rel = np.array(_cross(wp[0], wp[1], wp[2], tp_rel[0], tp_rel[1], tp_rel[2]))
+    am_known = _mv(i_f, w_x_rel + _mv(tp, wind_rate))
+    ifva = _mv(i_f, va)
+    w_x_ifva = np.array(_cross(wp[0], wp[1], wp[2], ifva[0], ifva[1], ifva[2]))
+    munk = np.array(_cross(va[0], va[1], va[2], ifva[0], ifva[1], ifva[2]))
+    ibwb = _mv(ib, wb)
+    jpwp = _mv(jp, wp)
+    gyro_b = np.array(_cross(wb[0], wb[1], wb[2], ibwb[0], ibwb[1], ibwb[2]))
+    gyro_p = np.array(_cross(wp[0], wp[1], wp[2], jpwp[0], jpwp[1], jpwp[2]))
+    for i in range(3):
+        rhs[i] = f_ab[i] + m_b * g * tb[i, 2] - m_b * wwr_b[i]
+        rhs[3 + i] = f_ap[i] + m_w * g * tp[i, 2] - m_p * wwr_p[i] + am_known[i] - w_x_ifva[i]
+        rhs[6 + i] = -gyro_b[i]
+        # joint moment on p: -T_p T_b^T (M_C e3) = -M_C * (T_p row i . T_b row 2)
+        tpb = tp[i, 0] * tb[2, 0] + tp[i, 1] * tb[2, 1] + tp[i, 2] * tb[2, 2]
+        rhs[9 + i] = m_ap[i] + tau[i] - m_c * tpb - gyro_p[i] - munk[i]
+    rhs[8] += m_c
+    a = np.zeros((12, 12))
     for i in range(3):
         for j in range(3):
             # 1. substage force
@@ -268,29 +343,7 @@ def solve_accelerations(t, x, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_po
             # 4. parafoil moment
             a[9 + i, 3 + j] = jp[i, j]
             a[9 + i, 9 + j] = -sp_tp[i, j]
-
-    wwr_b = np.array(_cross(wb[0], wb[1], wb[2], wxr_b[0], wxr_b[1], wxr_b[2]))
-    wwr_p = np.array(_cross(wp[0], wp[1], wp[2], wxr_p[0], wxr_p[1], wxr_p[2]))
-    # apparent-mass terms of the parafoil force row
-    w_x_rel = np.array(_cross(wp[0], wp[1], wp[2], tp_rel[0], tp_rel[1], tp_rel[2]))
-    am_known = i_f @ (w_x_rel + tp @ wind_rate)
-    ifva = i_f @ va
-    w_x_ifva = np.array(_cross(wp[0], wp[1], wp[2], ifva[0], ifva[1], ifva[2]))
-    munk = np.array(_cross(va[0], va[1], va[2], ifva[0], ifva[1], ifva[2]))
-    ibwb = ib @ wb
-    jpwp = jp @ wp
-    gyro_b = np.array(_cross(wb[0], wb[1], wb[2], ibwb[0], ibwb[1], ibwb[2]))
-    gyro_p = np.array(_cross(wp[0], wp[1], wp[2], jpwp[0], jpwp[1], jpwp[2]))
-    for i in range(3):
-        rhs[i] = f_ab[i] + m_b * g * tb[i, 2] - m_b * wwr_b[i]
-        rhs[3 + i] = f_ap[i] + m_w * g * tp[i, 2] - m_p * wwr_p[i] + am_known[i] - w_x_ifva[i]
-        rhs[6 + i] = -gyro_b[i]
-        # joint moment on p: -T_p T_b^T (M_C e3) = -M_C * (T_p row i . T_b row 2)
-        tpb = tp[i, 0] * tb[2, 0] + tp[i, 1] * tb[2, 1] + tp[i, 2] * tb[2, 2]
-        rhs[9 + i] = m_ap[i] + tau[i] - m_c * tpb - gyro_p[i] - munk[i]
-    rhs[8] += m_c
-    z = np.linalg.solve(a, rhs)
-    return z, m_c
+    return solve_in_place(a, rhs), m_c
 
 
 @njit(cache=True)
