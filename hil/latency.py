@@ -66,13 +66,20 @@ class DelayedLink:
         return self.actuator.deliver(t, self.applied)
 
 
+def link_spec_text(delay_ms: float, jitter_ms: float) -> str:
+    """The netem text of a command link with ``delay_ms`` and a uniform ``jitter_ms`` ("" for none)."""
+    if jitter_ms:
+        return f"delay {delay_ms}ms {jitter_ms}ms"
+    return f"delay {delay_ms}ms" if delay_ms else ""
+
+
 def run_case(
     scenario_name: str, controller: str, delay_ms: float, jitter_ms: float, duration: float | None, seed: int
 ) -> dict:
     scenario = load_scenario(scenario_name)
     if duration:
         scenario = scenario.with_duration(duration)
-    text = f"delay {delay_ms}ms {jitter_ms}ms" if jitter_ms else (f"delay {delay_ms}ms" if delay_ms else "")
+    text = link_spec_text(delay_ms, jitter_ms)
     blocks = build_run(scenario, controller, True)
     blocks = replace(
         blocks, actuator=DelayedLink(blocks.actuator, Impairment(parse(text), seed), scenario.scenario.step_s)

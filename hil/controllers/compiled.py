@@ -89,16 +89,25 @@ def _performance(tau, f0, p):
     return p[G_PTF], 0.0, 0.0
 
 
+@njit(cache=True, inline="always")
+def _row(m, i, v0, v1, v2):
+    """Row ``i`` of ``m @ v`` (explicit sums: no BLAS call, no allocation)."""
+    return m[i, 0] * v0 + m[i, 1] * v1 + m[i, 2] * v2
+
+
 @njit(cache=True)
 def control_step(t, att, rate, ref_att, ref_rate, ref_acc, dt, p, inertia, inverse, mask, st, out):
     """One control step of the law ``p[L_KIND]``; mutates ``st``; writes ``out`` rows: torque,
     D_hat, funnel width (NaN for SMC and BSMC), breached, surface, epsilon. Returns False (nothing
-    changed) for a non-finite measurement."""
+    changed) for a non-finite measurement.
+
+    Allocation-free (scalars and the rows of ``out``): the batch simulator calls it once per member
+    and step, where a 3-vector allocation costs as much as the arithmetic.
+    """
     for i in range(3):
         if not (math.isfinite(att[i]) and math.isfinite(rate[i])):
             return False
     # --- SMDO (9)-(20): update with the rate now and the torque of the last step ---------------
-    estimate = np.zeros(3)
     if p[O_ON] > 0:
         if st[S_OBS_SET] == 0.0:
             for i in range(3):
@@ -107,20 +116,20 @@ def control_step(t, att, rate, ref_att, ref_rate, ref_acc, dt, p, inertia, inver
             st[S_OBS_SET] = 1.0
         else:
             a1, b1, e1x = p[O_ALPHA1], p[O_BETA1], p[O_EXP1]
-            prev_rate = st[S_RATE : S_RATE + 3]
-            ip_rate = inertia @ prev_rate
-            gyro0 = prev_rate[1] * ip_rate[2] - prev_rate[2] * ip_rate[1]
-            gyro1 = prev_rate[2] * ip_rate[0] - prev_rate[0] * ip_rate[2]
-            gyro2 = prev_rate[0] * ip_rate[1] - prev_rate[1] * ip_rate[0]
-            diff = np.empty(3)
-            diff[0] = st[S_PREV] - gyro0
-            diff[1] = st[S_PREV + 1] - gyro1
-            diff[2] = st[S_PREV + 2] - gyro2
-            model = inverse @ diff
+            r0, r1, r2 = st[S_RATE], st[S_RATE + 1], st[S_RATE + 2]
+            ip0, ip1, ip2 = (
+                _row(inertia, 0, r0, r1, r2),
+                _row(inertia, 1, r0, r1, r2),
+                _row(inertia, 2, r0, r1, r2),
+            )
+            d0 = st[S_PREV] - (r1 * ip2 - r2 * ip1)
+            d1 = st[S_PREV + 1] - (r2 * ip0 - r0 * ip2)
+            d2 = st[S_PREV + 2] - (r0 * ip1 - r1 * ip0)
             for i in range(3):
+                model = _row(inverse, i, d0, d1, d2)
                 e_old = st[S_ERR + i]
                 st[S_DELTA + i] = st[S_DELTA + i] + dt * (
-                    model[i] - a1 * e_old - b1 * _sig(e_old, e1x) + st[S_S1 + i]
+                    model - a1 * e_old - b1 * _sig(e_old, e1x) + st[S_S1 + i]
                 )
                 err = st[S_DELTA + i] - rate[i]
                 err_rate = (err - e_old) / dt
@@ -129,137 +138,128 @@ def control_step(t, att, rate, ref_att, ref_rate, ref_acc, dt, p, inertia, inver
                 st[S_S1 + i] = st[S_S1 + i] + dt * (-p[O_M] * surface - p[O_N] * _sign(surface))
                 st[S_ERR + i] = err
                 st[S_RATE + i] = rate[i]
-        estimate = inertia @ st[S_S1 : S_S1 + 3]
-    e = np.empty(3)
-    de = np.empty(3)
-    for i in range(3):
-        e[i] = att[i] - ref_att[i]
-        de[i] = rate[i] - ref_rate[i]
-    law = int(p[L_KIND])
-    inner = np.empty(3)  # the law's torque is Ip inner + x2 x (Ip x2)
-    breach = np.zeros(3, dtype=np.bool_)
-    if law == LAW_SMC:  # (54)
+        s0, s1, s2 = st[S_S1], st[S_S1 + 1], st[S_S1 + 2]
         for i in range(3):
-            s2 = p[SMC_W] * e[i] + de[i]
-            inner[i] = -p[SMC_K] * s2 - p[SMC_KS] * _sign(s2) - p[SMC_W] * de[i] + ref_acc[i]
+            out[1, i] = _row(inertia, i, s0, s1, s2)
+    else:
+        for i in range(3):
+            out[1, i] = 0.0
+    # --- the law, axis by axis; out[0] holds ``inner`` (torque = Ip inner + x2 x (Ip x2)) --------
+    law = int(p[L_KIND])
+    if law == LAW_FPBSMC or law == LAW_PBC:
+        if st[S_BRANCH_SET] == 0.0:
+            for i in range(3):
+                st[S_BRANCH + i] = 1.0 if att[i] - ref_att[i] >= 0.0 else 0.0
+            st[S_BRANCH_SET] = 1.0
+    sigma, margin = p[G_SIGMA], p[G_MARGIN]
+    c, alpha2, beta2, exp2 = p[G_C], p[G_ALPHA2], p[G_BETA2], p[G_EXP2]
+    for i in range(3):
+        e = att[i] - ref_att[i]
+        de = rate[i] - ref_rate[i]
+        out[3, i] = 0.0
+        if law == LAW_SMC:  # (54)
+            s2 = p[SMC_W] * e + de
+            out[0, i] = -p[SMC_K] * s2 - p[SMC_KS] * _sign(s2) - p[SMC_W] * de + ref_acc[i]
             out[2, i] = math.nan
             out[4, i] = s2
             out[5, i] = 0.0
-    elif law == LAW_BSMC:  # (56)
-        k1, l1 = p[B_K1], p[B_L1]
-        for i in range(3):
-            virtual_rate = -k1 * e[i] + ref_rate[i]
-            s3 = l1 * e[i] + (rate[i] - virtual_rate)
-            inner[i] = (
-                -p[B_K2] * s3 - p[B_K3] * _sign(s3) - (k1 + l1) * de[i] + ref_acc[i] - e[i]
-            )
+            continue
+        if law == LAW_BSMC:  # (56)
+            k1, l1 = p[B_K1], p[B_L1]
+            virtual_rate = -k1 * e + ref_rate[i]
+            s3 = l1 * e + (rate[i] - virtual_rate)
+            out[0, i] = -p[B_K2] * s3 - p[B_K3] * _sign(s3) - (k1 + l1) * de + ref_acc[i] - e
             out[2, i] = math.nan
             out[4, i] = s3
             out[5, i] = 0.0
-    else:
+            continue
         # --- funnel (26) or (57) with the breach policy, transformation (28)-(34) --------------
-        if st[S_BRANCH_SET] == 0.0:
-            for i in range(3):
-                st[S_BRANCH + i] = 1.0 if e[i] >= 0.0 else 0.0
-            st[S_BRANCH_SET] = 1.0
-        sigma, margin = p[G_SIGMA], p[G_MARGIN]
-        f = np.empty(3)
-        df = np.empty(3)
-        d2f = np.empty(3)
-        lo = np.empty(3)
-        hi = np.empty(3)
-        any_breach = False
-        for i in range(3):
-            f[i], df[i], d2f[i] = _performance(t - st[S_ORIGIN + i], st[S_INITIAL + i], p)
-            upper = st[S_BRANCH + i] > 0.5
-            lo[i] = sigma if upper else 1.0
-            hi[i] = 1.0 if upper else sigma
-            normalised = e[i] / f[i]
-            pad = margin * (lo[i] + hi[i])
-            if normalised <= -lo[i] + pad or normalised >= hi[i] - pad:
-                breach[i] = True
-                any_breach = True
-        if any_breach and p[G_RESET] > 0:
-            for i in range(3):
-                if breach[i]:
-                    normalised = e[i] / f[i]
-                    side = hi[i] if normalised > 0 else lo[i]
-                    width = abs(e[i]) / (p[G_RESET_FRACTION] * side)
-                    st[S_INITIAL + i] = max(width, 1.01 * p[G_PTF])
-                    st[S_ORIGIN + i] = t
-            for i in range(3):
-                f[i], df[i], d2f[i] = _performance(t - st[S_ORIGIN + i], st[S_INITIAL + i], p)
-        for i in range(3):
-            if breach[i]:
-                st[S_BREACHES] += 1.0
-        c, alpha2, beta2, exp2 = p[G_C], p[G_ALPHA2], p[G_BETA2], p[G_EXP2]
-        for i in range(3):
-            pad = margin * (lo[i] + hi[i])
-            normalised = e[i] / f[i]
-            clamped = min(max(normalised, -lo[i] + pad), hi[i] - pad)
-            if clamped != normalised:
-                breach[i] = True
-            a = lo[i] + clamped
-            b = hi[i] - clamped
-            eps = math.log(a / lo[i]) - math.log(b / hi[i])
-            d_t = 1.0 / a + 1.0 / b
-            d2_t = -1.0 / a**2 + 1.0 / b**2
-            gamma = df[i] / f[i]
-            kappa = d_t / f[i]
-            drift = de[i] - e[i] * gamma
-            eps_rate = kappa * drift
-            kappa_rate = d2_t * (drift / f[i]) / f[i] - kappa * gamma
-            gamma_rate = d2f[i] / f[i] - gamma**2
-            if law == LAW_PBC:  # (57) with E2
-                k4 = p[P_K4]
-                virtual_rate = ref_rate[i] + gamma * e[i] - k4 * eps / kappa
-                virtual_acceleration = (
-                    ref_acc[i]
-                    + gamma_rate * e[i]
-                    + gamma * de[i]
-                    - k4 * ((de[i] - e[i] * gamma) - eps * kappa_rate / kappa**2)
-                )
-                rate_error = rate[i] - virtual_rate
-                inner[i] = virtual_acceleration - kappa * eps - p[P_K5] * rate_error
-                out[4, i] = 0.0
-            else:  # FPBSMC (53)
-                surface = alpha2 * eps + (c * eps + eps_rate) + beta2 * _sig(eps, exp2)
-                sat = min(max(surface / p[G_PHI], -1.0), 1.0)
-                bracket = (
-                    -(alpha2 + c) * eps_rate
-                    - kappa_rate * de[i]
-                    + kappa * ref_acc[i]
-                    + kappa_rate * e[i] * gamma
-                    + kappa * de[i] * gamma
-                    + kappa * e[i] * gamma_rate
-                    - beta2 * exp2 * abs(eps) ** (exp2 - 1.0) * eps_rate
-                    - p[G_LAMBDA] * surface
-                    - p[G_MU] * sat
-                )
-                inner[i] = bracket / kappa
-                out[4, i] = surface
-            out[2, i] = f[i]
-            out[5, i] = eps
-    ip_rate = inertia @ rate
-    torque = inertia @ inner
-    torque[0] += rate[1] * ip_rate[2] - rate[2] * ip_rate[1]
-    torque[1] += rate[2] * ip_rate[0] - rate[0] * ip_rate[2]
-    torque[2] += rate[0] * ip_rate[1] - rate[1] * ip_rate[0]
-    # --- compensation (E1), finiteness, mask, limit -------------------------------------------
+        f, df, d2f = _performance(t - st[S_ORIGIN + i], st[S_INITIAL + i], p)
+        upper = st[S_BRANCH + i] > 0.5
+        lo = sigma if upper else 1.0
+        hi = 1.0 if upper else sigma
+        pad = margin * (lo + hi)
+        normalised = e / f
+        breach = normalised <= -lo + pad or normalised >= hi - pad
+        if breach:
+            st[S_BREACHES] += 1.0
+            if p[G_RESET] > 0:
+                side = hi if normalised > 0 else lo
+                width = abs(e) / (p[G_RESET_FRACTION] * side)
+                st[S_INITIAL + i] = max(width, 1.01 * p[G_PTF])
+                st[S_ORIGIN + i] = t
+                f, df, d2f = _performance(t - st[S_ORIGIN + i], st[S_INITIAL + i], p)
+                normalised = e / f
+        clamped = min(max(normalised, -lo + pad), hi - pad)
+        if clamped != normalised:
+            breach = True
+        out[3, i] = 1.0 if breach else 0.0
+        a = lo + clamped
+        b = hi - clamped
+        eps = math.log(a / lo) - math.log(b / hi)
+        d_t = 1.0 / a + 1.0 / b
+        d2_t = -1.0 / a**2 + 1.0 / b**2
+        gamma = df / f
+        kappa = d_t / f
+        drift = de - e * gamma
+        eps_rate = kappa * drift
+        kappa_rate = d2_t * (drift / f) / f - kappa * gamma
+        gamma_rate = d2f / f - gamma**2
+        if law == LAW_PBC:  # (57) with E2
+            k4 = p[P_K4]
+            virtual_rate = ref_rate[i] + gamma * e - k4 * eps / kappa
+            virtual_acceleration = (
+                ref_acc[i]
+                + gamma_rate * e
+                + gamma * de
+                - k4 * ((de - e * gamma) - eps * kappa_rate / kappa**2)
+            )
+            rate_error = rate[i] - virtual_rate
+            out[0, i] = virtual_acceleration - kappa * eps - p[P_K5] * rate_error
+            out[4, i] = 0.0
+        else:  # FPBSMC (53)
+            surface = alpha2 * eps + (c * eps + eps_rate) + beta2 * _sig(eps, exp2)
+            sat = min(max(surface / p[G_PHI], -1.0), 1.0)
+            bracket = (
+                -(alpha2 + c) * eps_rate
+                - kappa_rate * de
+                + kappa * ref_acc[i]
+                + kappa_rate * e * gamma
+                + kappa * de * gamma
+                + kappa * e * gamma_rate
+                - beta2 * exp2 * abs(eps) ** (exp2 - 1.0) * eps_rate
+                - p[G_LAMBDA] * surface
+                - p[G_MU] * sat
+            )
+            out[0, i] = bracket / kappa
+            out[4, i] = surface
+        out[2, i] = f
+        out[5, i] = eps
+    # --- torque, compensation (E1), finiteness, mask, limit ------------------------------------
+    w0, w1, w2 = rate[0], rate[1], rate[2]
+    ip0, ip1, ip2 = _row(inertia, 0, w0, w1, w2), _row(inertia, 1, w0, w1, w2), _row(inertia, 2, w0, w1, w2)
+    n0, n1, n2 = out[0, 0], out[0, 1], out[0, 2]
+    torque0 = _row(inertia, 0, n0, n1, n2) + (w1 * ip2 - w2 * ip1)
+    torque1 = _row(inertia, 1, n0, n1, n2) + (w2 * ip0 - w0 * ip2)
+    torque2 = _row(inertia, 2, n0, n1, n2) + (w0 * ip1 - w1 * ip0)
     if p[O_ON] > 0:
+        h0, h1, h2 = out[1, 0], out[1, 1], out[1, 2]
         if p[C_PRINTED] > 0:
-            torque = torque - inverse @ estimate
+            torque0 -= _row(inverse, 0, h0, h1, h2)
+            torque1 -= _row(inverse, 1, h0, h1, h2)
+            torque2 -= _row(inverse, 2, h0, h1, h2)
         else:
-            torque = torque - estimate
+            torque0 -= h0
+            torque1 -= h1
+            torque2 -= h2
     limit = p[C_LIMIT]
     for i in range(3):
-        value = torque[i] if math.isfinite(torque[i]) else 0.0
+        value = torque0 if i == 0 else (torque1 if i == 1 else torque2)
+        value = value if math.isfinite(value) else 0.0
         value = value * mask[i]
         if limit > 0:
             value = min(max(value, -limit), limit)
         out[0, i] = value
-        out[1, i] = estimate[i]
-        out[3, i] = 1.0 if breach[i] else 0.0
         st[S_PREV + i] = value
     return True
 

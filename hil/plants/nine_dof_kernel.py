@@ -72,11 +72,13 @@ def _cross(a0, a1, a2, b0, b1, b2):
 
 @njit(cache=True, inline="always")
 def _mv(m, v):
-    """``m @ v`` for a 3x3 matrix, as explicit sums (numba's ``@`` calls BLAS: ~0.2 us each)."""
-    out = np.empty(3)
-    for i in range(3):
-        out[i] = m[i, 0] * v[0] + m[i, 1] * v[1] + m[i, 2] * v[2]
-    return out
+    """``m @ v`` for a 3x3 matrix as a tuple, by explicit sums (numba's ``@`` calls BLAS: ~0.2 us
+    each, and an array result is a heap allocation)."""
+    return (
+        m[0, 0] * v[0] + m[0, 1] * v[1] + m[0, 2] * v[2],
+        m[1, 0] * v[0] + m[1, 1] * v[1] + m[1, 2] * v[2],
+        m[2, 0] * v[0] + m[2, 1] * v[1] + m[2, 2] * v[2],
+    )
 
 
 @njit(cache=True, inline="always")
@@ -262,39 +264,44 @@ def canopy_loads(va, wp, brakes, sc, coef, pan_pos, pan_rot, pan_brake):
 
 @njit(cache=True)
 def solve_accelerations(t, x, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_pos, pan_rot, pan_brake):
-    """Build the 12x12 system and solve it; return ``z = [dw_b, dw_p, a_C, F_C]`` and the joint moment."""
+    """Build the 12x12 system and solve it; return ``z = [dw_b, dw_p, a_C, F_C]`` and the joint moment.
+
+    3-vectors are tuples (no heap allocation): the batch simulator calls this four times per member
+    and step.
+    """
     tp = direction_cosines(x[3], x[4], x[5])
     tb = direction_cosines(x[6], x[7], x[8])
-    vc = x[9:12]
-    wp = x[12:15]
-    wb = x[15:18]
+    wp = (x[12], x[13], x[14])
+    wb = (x[15], x[16], x[17])
     wind, wind_rate = wind_at(t, sc)
-    rel = vc - wind
+    rel = (x[9] - wind[0], x[10] - wind[1], x[11] - wind[2])
     g = sc[GRAV]
     m_b, m_p, m_w = sc[M_B], sc[M_P], sc[M_W]
 
     # air-relative velocity of each CG, body axes
     tp_rel = _mv(tp, rel)
-    wxr_p = np.array(_cross(wp[0], wp[1], wp[2], rp[0], rp[1], rp[2]))
-    va = tp_rel + wxr_p
-    wxr_b = np.array(_cross(wb[0], wb[1], wb[2], rb[0], rb[1], rb[2]))
-    vb = _mv(tb, rel) + wxr_b
+    wxr_p = _cross(wp[0], wp[1], wp[2], rp[0], rp[1], rp[2])
+    va = (tp_rel[0] + wxr_p[0], tp_rel[1] + wxr_p[1], tp_rel[2] + wxr_p[2])
+    wxr_b = _cross(wb[0], wb[1], wb[2], rb[0], rb[1], rb[2])
+    tb_rel = _mv(tb, rel)
+    vb = (tb_rel[0] + wxr_b[0], tb_rel[1] + wxr_b[1], tb_rel[2] + wxr_b[2])
 
     # loads
     if sc[AERO_ON] > 0.0:
         f_ap, m_ap = canopy_loads(va, wp, brakes, sc, coef, pan_pos, pan_rot, pan_brake)
         speed_b = math.sqrt(vb[0] * vb[0] + vb[1] * vb[1] + vb[2] * vb[2])
-        f_ab = -0.5 * sc[RHO] * sc[PAYLOAD_DRAG] * speed_b * vb
+        drag = -0.5 * sc[RHO] * sc[PAYLOAD_DRAG] * speed_b
+        f_ab = (drag * vb[0], drag * vb[1], drag * vb[2])
     else:
         f_ap = np.zeros(3)
         m_ap = np.zeros(3)
-        f_ab = np.zeros(3)
+        f_ab = (0.0, 0.0, 0.0)
 
     _, _, psi_rate_p = euler_rates(x[3], x[4], wp[0], wp[1], wp[2])
     _, _, psi_rate_b = euler_rates(x[6], x[7], wb[0], wb[1], wb[2])
     m_c = sc[JOINT_K] * (x[5] - x[8]) + sc[JOINT_C] * (psi_rate_p - psi_rate_b)
 
-    rhs = np.zeros(12)
+    rhs = np.empty(12)
     # skew matrices: skew(r) y = r x y
     sb = np.array([[0.0, -rb[2], rb[1]], [rb[2], 0.0, -rb[0]], [-rb[1], rb[0], 0.0]])
     sp = np.array([[0.0, -rp[2], rp[1]], [rp[2], 0.0, -rp[0]], [-rp[1], rp[0], 0.0]])
@@ -306,18 +313,21 @@ def solve_accelerations(t, x, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_po
     mf_sp = _mm(mf, sp)
     mf_tp = _mm(mf, tp)
 
-    wwr_b = np.array(_cross(wb[0], wb[1], wb[2], wxr_b[0], wxr_b[1], wxr_b[2]))
-    wwr_p = np.array(_cross(wp[0], wp[1], wp[2], wxr_p[0], wxr_p[1], wxr_p[2]))
+    wwr_b = _cross(wb[0], wb[1], wb[2], wxr_b[0], wxr_b[1], wxr_b[2])
+    wwr_p = _cross(wp[0], wp[1], wp[2], wxr_p[0], wxr_p[1], wxr_p[2])
     # apparent-mass terms of the parafoil force row
-    w_x_rel = np.array(_cross(wp[0], wp[1], wp[2], tp_rel[0], tp_rel[1], tp_rel[2]))
-    am_known = _mv(i_f, w_x_rel + _mv(tp, wind_rate))
+    w_x_rel = _cross(wp[0], wp[1], wp[2], tp_rel[0], tp_rel[1], tp_rel[2])
+    tp_wind_rate = _mv(tp, wind_rate)
+    am_known = _mv(
+        i_f, (w_x_rel[0] + tp_wind_rate[0], w_x_rel[1] + tp_wind_rate[1], w_x_rel[2] + tp_wind_rate[2])
+    )
     ifva = _mv(i_f, va)
-    w_x_ifva = np.array(_cross(wp[0], wp[1], wp[2], ifva[0], ifva[1], ifva[2]))
-    munk = np.array(_cross(va[0], va[1], va[2], ifva[0], ifva[1], ifva[2]))
+    w_x_ifva = _cross(wp[0], wp[1], wp[2], ifva[0], ifva[1], ifva[2])
+    munk = _cross(va[0], va[1], va[2], ifva[0], ifva[1], ifva[2])
     ibwb = _mv(ib, wb)
     jpwp = _mv(jp, wp)
-    gyro_b = np.array(_cross(wb[0], wb[1], wb[2], ibwb[0], ibwb[1], ibwb[2]))
-    gyro_p = np.array(_cross(wp[0], wp[1], wp[2], jpwp[0], jpwp[1], jpwp[2]))
+    gyro_b = _cross(wb[0], wb[1], wb[2], ibwb[0], ibwb[1], ibwb[2])
+    gyro_p = _cross(wp[0], wp[1], wp[2], jpwp[0], jpwp[1], jpwp[2])
     for i in range(3):
         rhs[i] = f_ab[i] + m_b * g * tb[i, 2] - m_b * wwr_b[i]
         rhs[3 + i] = f_ap[i] + m_w * g * tp[i, 2] - m_p * wwr_p[i] + am_known[i] - w_x_ifva[i]

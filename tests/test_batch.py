@@ -1,0 +1,99 @@
+"""The batch simulator: every member equals the scalar in-process simulator of its case (issue 9)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from hil.batch import BatchCase, BatchError, BatchSimulator, simulate_case
+from hil.faults import FaultSegment
+from hil.metrics import compute_metrics
+from hil.scenario import load_scenario
+
+TOLERANCE = 1e-9
+
+
+def _assert_member_equals_scalar(result, i: int) -> None:
+    case = result.cases[i]
+    scalar = simulate_case(case)
+    member = result.member(i)
+    torque_scale = max(1.0, float(np.abs(scalar.commanded_torque).max()))
+    for name in ("attitude", "rate", "reference", "reference_rate", "efficiency", "bias"):
+        assert np.abs(getattr(member, name) - getattr(scalar, name)).max() <= TOLERANCE, name
+    for name in ("commanded_torque", "delivered_torque", "disturbance_torque", "disturbance_estimate"):
+        diff = np.abs(getattr(member, name) - getattr(scalar, name)).max()
+        assert diff <= TOLERANCE * torque_scale, (name, diff)
+    assert np.array_equal(member.breached, scalar.breached)
+    assert np.allclose(member.law_bound, scalar.law_bound, rtol=TOLERANCE, atol=0, equal_nan=True)
+    # the metrics accumulated while stepping equal hil.metrics on the scalar run
+    expected = compute_metrics(case.scenario, scalar)
+    got = result.metrics[i]
+    assert got.keys() == expected.keys()
+    for key, value in expected.items():
+        if isinstance(value, float) and got[key] is not None:
+            assert math.isclose(got[key], value, rel_tol=TOLERANCE, abs_tol=1e-12), (key, got[key], value)
+        else:
+            assert got[key] == value, (key, got[key], value)
+
+
+def test_second_order_members_equal_scalar_runs():
+    """All four laws, SMDO on and off, faults (a)-(d), TD step, sinusoid and chirp references,
+    a pipeline delay, netem delay with jitter on the command link, an inertia mismatch."""
+    cases = []
+    for name in ("iv_a2_fault_model", "iv_b2_fault_a", "iv_b2_fault_b", "iv_b2_fault_d", "iv_b3_chirp"):
+        sc = load_scenario(name).with_duration(1.6)
+        for controller in ("fpbsmc", "smc", "bsmc", "pbc"):
+            cases.append(BatchCase(sc, controller, controller != "smc"))
+    c = load_scenario("iv_b2_fault_c").with_duration(1.6)
+    cases += [
+        BatchCase(c, "fpbsmc", False),
+        BatchCase(c.with_seed(7), "fpbsmc", True, delay_ms=3.0, jitter_ms=1.5),
+        BatchCase(c, "bsmc", True, delay_ms=2.0),
+        BatchCase(replace(c, plant=replace(c.plant, controller_inertia_scale=0.7)), "fpbsmc", True),
+        BatchCase(replace(c, scenario=replace(c.scenario, actuation_delay_steps=2)), "pbc", True),
+    ]
+    assert any(case.scenario.disturbance.std_Nm > 0 for case in cases)  # the noise path is covered
+    result = BatchSimulator(cases, record=True).run(chunk_steps=333)  # chunks that split the run
+    for i in range(len(cases)):
+        _assert_member_equals_scalar(result, i)
+    # members differ from one another: the batch does not broadcast one run
+    assert len({round(m["rms_error_after_tf_rad"], 12) for m in result.metrics}) > len(cases) // 2
+
+
+def test_nine_dof_members_equal_scalar_runs():
+    sc = replace(load_scenario("demo_realtime").with_duration(0.6), servo=None)
+    faults = [FaultSegment(0.2, efficiency=0.6, bias_amplitude_Nm=4e4, bias_frequency_rad_s=3.0)]
+    cases = [
+        BatchCase(sc, "fpbsmc", True),
+        BatchCase(sc, "bsmc", False),
+        BatchCase(replace(sc, faults=faults), "smc", True),
+        BatchCase(replace(sc, faults=faults), "pbc", True, delay_ms=2.0, jitter_ms=1.0),
+        BatchCase(replace(sc, plant=replace(sc.plant, controller_inertia_scale=1.3)), "fpbsmc", True),
+    ]
+    result = BatchSimulator(cases, record=True).run(chunk_steps=250)
+    for i in range(len(cases)):
+        _assert_member_equals_scalar(result, i)
+
+
+def test_a_batch_refuses_what_it_cannot_run():
+    b2 = load_scenario("iv_b2_fault_c").with_duration(0.1)
+    demo = load_scenario("demo_realtime").with_duration(0.1)
+    with pytest.raises(BatchError, match="share step, duration and plant"):
+        BatchSimulator([BatchCase(b2, "fpbsmc", True), BatchCase(replace(demo, servo=None), "fpbsmc", True)])
+    with pytest.raises(BatchError, match=r"\[servo\]"):
+        BatchSimulator([BatchCase(demo, "fpbsmc", True)])
+    with pytest.raises(BatchError, match="at least one"):
+        BatchSimulator([])
+
+
+def test_metrics_without_traces_match_recorded_run():
+    sc = load_scenario("iv_b2_fault_d").with_duration(1.0)
+    cases = [BatchCase(sc.with_seed(s), "fpbsmc", True) for s in (1, 2, 3)]
+    lean = BatchSimulator(cases).run()
+    full = BatchSimulator(cases, record=True).run()
+    assert lean.traces is None and lean.metrics == full.metrics
+    with pytest.raises(ValueError, match="record=True"):
+        lean.member(0)
