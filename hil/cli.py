@@ -218,6 +218,25 @@ def _cmd_latency_study(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_campaign(args: argparse.Namespace) -> int:
+    from hil.campaign import CampaignInterrupted, load_spec, run_campaign
+
+    spec = load_spec(args.spec)
+    out = Path(args.out)
+    try:
+        run_campaign(
+            spec,
+            out,
+            scheduler=args.scheduler,
+            workers=args.workers,
+            batch_size=args.batch_size,
+            progress=not args.no_progress,
+        )
+    except CampaignInterrupted:
+        return 130
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hil", description="parafoil-hil: FPBSMC + SMDO testbench")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -332,6 +351,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--jobs", type=int)
     p.set_defaults(func=_cmd_latency_study)
+
+    p = sub.add_parser(
+        "campaign", help="fault, latency, parameter and seed sweeps: vectorised batches on Dask (resumable)"
+    )
+    p.add_argument("spec", help="campaign name (hil/campaigns/NAME.toml) or path to a .toml file")
+    p.add_argument("--out", required=True, help="output directory (run again with the same one to resume)")
+    p.add_argument("--scheduler", help="address of an existing Dask scheduler (default: a LocalCluster)")
+    p.add_argument("--workers", type=int, help="LocalCluster workers (default: the spec's, else one per CPU)")
+    p.add_argument(
+        "--batch-size", type=int, help="runs per batch (default: the spec's, else sized to the workers)"
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_campaign)
 
     p = sub.add_parser("scenarios", help="list the scenarios")
     p.set_defaults(func=_cmd_scenarios)

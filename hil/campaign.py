@@ -1,0 +1,507 @@
+"""`hil campaign SPEC.toml --out DIR`: fault, latency, parameter and seed sweeps (issue 9).
+
+A campaign spec (``hil/campaigns/*.toml``, or any path) has one ``[campaign]`` table and one or more
+``[[sweep]]`` tables. Each sweep is the product of its axes (scenario, controller, observer, fault,
+fault scale, delay, jitter, controller-inertia scale, seed); the campaign is the union of its
+sweeps. Every grid point is one closed-loop run (:class:`hil.batch.BatchCase`).
+
+The runs are split into vectorised batches (:mod:`hil.batch`), sized for the workers, and the
+batches are scheduled on Dask: a ``LocalCluster`` on this machine (127.0.0.1, one single-threaded
+process per worker) by default, or an existing cluster with ``--scheduler ADDRESS``. Each finished
+batch is written to ``DIR/batches/<id>.json`` at once (``id`` is a hash of its cases, scenario
+contents included), so an interrupted campaign run again with the same ``DIR`` computes only the
+batches that have no file. At the end: ``DIR/results.csv`` (one row per run, grid order),
+``DIR/campaign.json`` (what ran, where, how fast) and ``DIR/report.md`` with its figures.
+
+The fault axis names a fault set: ``"scenario"`` (the scenario's own segments), ``"none"``, or a
+``[faults.NAME]`` table of the spec. ``fault_scale`` scales a set's departure from health: each
+segment's ``1 - eta`` and its bias amplitude and offset are multiplied by it (``eta`` kept in
+[0, 1]). ``inertia_scale`` multiplies the controller's ``Ip`` (the plant keeps its own). The seed
+drives the disturbance noise and the link jitter.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Annotated, Literal
+
+from annotated_types import Ge, Gt, Len
+from pydantic import ConfigDict
+
+from hil.batch import BatchCase, BatchSimulator, batch_key
+from hil.config import ConfigError, load
+from hil.faults import FaultSegment
+from hil.scenario import ControllerName, Scenario, load_scenario
+
+CAMPAIGN_DIR = Path(__file__).resolve().parent / "campaigns"
+_STRICT = ConfigDict(extra="forbid", strict=True)
+
+MetricName = Literal[
+    "peak_error_rad",
+    "peak_error_after_onset_rad",
+    "peak_error_after_tf_rad",
+    "rms_error_after_tf_rad",
+    "final_error_rad",
+    "settling_time_s",
+    "time_outside_bound_s",
+    "time_outside_bound_after_tf_s",
+    "breach_steps",
+    "peak_torque_Nm",
+    "finite",
+    "disturbance_estimate_rms_error",
+    "disturbance_estimate_relative_error",
+    "fault_estimate_relative_error",
+]
+DEFAULT_METRICS = [
+    "rms_error_after_tf_rad",
+    "peak_error_after_onset_rad",
+    "final_error_rad",
+    "time_outside_bound_s",
+    "breach_steps",
+    "peak_torque_Nm",
+    "finite",
+]
+AXES = (
+    "scenario",
+    "controller",
+    "observer",
+    "fault",
+    "fault_scale",
+    "delay_ms",
+    "jitter_ms",
+    "inertia_scale",
+    "seed",
+)
+
+
+@dataclass(frozen=True)
+class SeedRange:
+    __pydantic_config__ = _STRICT
+    first: Annotated[int, Ge(0)]
+    count: Annotated[int, Ge(1)]
+
+
+@dataclass(frozen=True)
+class Sweep:
+    """One grid: the product of its axes."""
+
+    __pydantic_config__ = _STRICT
+    name: str
+    scenario: Annotated[list[str], Len(1, 100)]
+    controller: Annotated[list[ControllerName], Len(1, 4)] = field(default_factory=lambda: ["fpbsmc"])
+    observer: Annotated[list[bool], Len(1, 2)] = field(default_factory=lambda: [True])
+    fault: Annotated[list[str], Len(1, 100)] = field(default_factory=lambda: ["scenario"])
+    fault_scale: Annotated[list[Annotated[float, Ge(0)]], Len(1, 1000)] = field(default_factory=lambda: [1.0])
+    delay_ms: Annotated[list[Annotated[float, Ge(0)]], Len(1, 1000)] = field(default_factory=lambda: [0.0])
+    jitter_ms: Annotated[list[Annotated[float, Ge(0)]], Len(1, 1000)] = field(default_factory=lambda: [0.0])
+    inertia_scale: Annotated[list[Annotated[float, Gt(0)]], Len(1, 1000)] = field(
+        default_factory=lambda: [1.0]
+    )
+    seed: Annotated[list[Annotated[int, Ge(0)]], Len(1, 100000)] | SeedRange = field(
+        default_factory=lambda: [1]
+    )
+    duration_s: Annotated[float, Gt(0)] | None = None  # overrides the scenarios' durations
+
+    @property
+    def seeds(self) -> list[int]:
+        if isinstance(self.seed, SeedRange):
+            return list(range(self.seed.first, self.seed.first + self.seed.count))
+        return list(self.seed)
+
+
+@dataclass(frozen=True)
+class FaultSet:
+    __pydantic_config__ = _STRICT
+    segments: list[FaultSegment]
+
+
+@dataclass(frozen=True)
+class CampaignInfo:
+    __pydantic_config__ = _STRICT
+    name: str
+    title: str = ""
+    metrics: Annotated[list[MetricName], Len(1, 20)] = field(default_factory=lambda: list(DEFAULT_METRICS))
+    batch_size: Annotated[int, Ge(0)] = 0  # runs per batch; 0 = sized for the workers
+    workers: Annotated[int, Ge(0)] = 0  # LocalCluster workers; 0 = one per CPU
+
+
+@dataclass(frozen=True)
+class CampaignSpec:
+    __pydantic_config__ = _STRICT
+    campaign: CampaignInfo
+    sweep: Annotated[list[Sweep], Len(1, 100)]
+    faults: dict[str, FaultSet] = field(default_factory=dict)
+    source_path: str = ""
+
+
+@dataclass(frozen=True)
+class Run:
+    """One grid point: its axis values (the first columns of the table) and its case."""
+
+    sweep: str
+    values: dict
+    case: BatchCase
+
+    @property
+    def run_id(self) -> str:
+        text = json.dumps([self.sweep, self.values], sort_keys=True) + repr(self.case)
+        return hashlib.sha1(text.encode()).hexdigest()[:16]
+
+
+# --- the spec ----------------------------------------------------------------------------------
+
+
+def spec_path(name_or_path: str | Path) -> Path:
+    path = Path(name_or_path)
+    if path.suffix == ".toml":
+        return path
+    return CAMPAIGN_DIR / f"{name_or_path}.toml"
+
+
+def load_spec(name_or_path: str | Path) -> CampaignSpec:
+    """Load and check a campaign spec; every error names the file, the field and the reason."""
+    path = spec_path(name_or_path)
+    spec = replace(load(path, CampaignSpec), source_path=str(path))
+    names = [s.name for s in spec.sweep]
+    for i, name in enumerate(names):
+        if names.index(name) != i:
+            raise ConfigError(path, f"sweep.{i}.name", f"sweep name {name!r} is used twice")
+    for name, fault_set in spec.faults.items():
+        starts = [s.start_s for s in fault_set.segments]
+        if starts != sorted(starts):
+            raise ConfigError(path, f"faults.{name}.segments", "segments must be in order of start_s")
+        if name in ("scenario", "none"):
+            raise ConfigError(path, f"faults.{name}", f"{name!r} is a built-in fault set name")
+    for i, sweep in enumerate(spec.sweep):
+        for j, scenario in enumerate(sweep.scenario):
+            try:
+                sc = load_scenario(_scenario_reference(path, scenario))
+            except ConfigError as exc:
+                raise ConfigError(
+                    path, f"sweep.{i}.scenario.{j}", f"cannot load {scenario!r}: {exc}"
+                ) from None
+            if sc.servo is not None:
+                raise ConfigError(
+                    path,
+                    f"sweep.{i}.scenario.{j}",
+                    f"{scenario!r} has [servo]: campaigns run the ideal actuator of the paper's simulations",
+                )
+        for j, fault in enumerate(sweep.fault):
+            if fault not in ("scenario", "none") and fault not in spec.faults:
+                known = ["scenario", "none", *sorted(spec.faults)]
+                raise ConfigError(
+                    path, f"sweep.{i}.fault.{j}", f"unknown fault set {fault!r}; known: {known}"
+                )
+    return spec
+
+
+def _scenario_reference(spec_file: Path, scenario: str) -> str | Path:
+    """A scenario name, or a ``.toml`` path relative to the spec file."""
+    if scenario.endswith(".toml"):
+        path = Path(scenario)
+        return path if path.is_absolute() else spec_file.parent / path
+    return scenario
+
+
+def scaled_faults(segments, scale: float) -> list[FaultSegment]:
+    """Each segment's departure from health times ``scale`` (``eta`` kept in [0, 1])."""
+    return [
+        replace(
+            s,
+            efficiency=min(1.0, max(0.0, 1.0 - scale * (1.0 - s.efficiency))),
+            bias_amplitude_Nm=scale * s.bias_amplitude_Nm,
+            bias_offset_Nm=scale * s.bias_offset_Nm,
+        )
+        for s in segments
+    ]
+
+
+def expand(spec: CampaignSpec) -> list[Run]:
+    """Every run of the campaign, sweep by sweep, in the order of the axes."""
+    path = Path(spec.source_path)
+    cache: dict[str, Scenario] = {}
+    runs = []
+    for sweep in spec.sweep:
+        grid = itertools.product(
+            sweep.scenario,
+            sweep.controller,
+            sweep.observer,
+            sweep.fault,
+            sweep.fault_scale,
+            sweep.delay_ms,
+            sweep.jitter_ms,
+            sweep.inertia_scale,
+            sweep.seeds,
+        )
+        for point in grid:
+            values = dict(zip(AXES, point, strict=True))
+            name = values["scenario"]
+            if name not in cache:
+                cache[name] = load_scenario(_scenario_reference(path, name))
+            sc = cache[name]
+            if sweep.duration_s:
+                sc = sc.with_duration(sweep.duration_s)
+            fault = values["fault"]
+            segments = (
+                list(sc.faults)
+                if fault == "scenario"
+                else ([] if fault == "none" else list(spec.faults[fault].segments))
+            )
+            sc = replace(
+                sc,
+                faults=scaled_faults(segments, values["fault_scale"]),
+                plant=replace(
+                    sc.plant,
+                    controller_inertia_scale=sc.plant.controller_inertia_scale * values["inertia_scale"],
+                ),
+            ).with_seed(values["seed"])
+            values["scenario"] = sc.scenario.name
+            case = BatchCase(
+                sc, values["controller"], values["observer"], values["delay_ms"], values["jitter_ms"]
+            )
+            values["smdo"] = values.pop("observer")
+            runs.append(Run(sweep.name, values, case))
+    return runs
+
+
+# --- batches -----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Batch:
+    batch_id: str
+    runs: list[Run]
+
+
+def plan_batches(runs: list[Run], batch_size: int, workers: int) -> list[Batch]:
+    """Group runs that can share a batch (same step, duration, plant) and cut each group into
+    batches of ``batch_size`` runs (0: about eight batches per worker, 8 to 128 runs each)."""
+    if batch_size <= 0:
+        batch_size = min(128, max(8, math.ceil(len(runs) / (8 * max(1, workers)))))
+    groups: dict[tuple, list[Run]] = {}
+    for run in runs:
+        groups.setdefault(batch_key(run.case), []).append(run)
+    batches = []
+    for group in groups.values():
+        for start in range(0, len(group), batch_size):
+            members = group[start : start + batch_size]
+            digest = hashlib.sha1("".join(r.run_id for r in members).encode()).hexdigest()[:16]
+            batches.append(Batch(digest, members))
+    return batches
+
+
+def run_batch_task(cases: list[BatchCase]) -> dict:
+    """Run one batch (on a Dask worker); return its metrics, wall time and simulated time."""
+    started = time.perf_counter()
+    result = BatchSimulator(cases).run()
+    wall = time.perf_counter() - started
+    simulated = sum(c.scenario.scenario.duration_s for c in cases)
+    return {"metrics": result.metrics, "wall_s": wall, "simulated_s": simulated, "pid": os.getpid()}
+
+
+def rows_of(batch: Batch, outcome: dict, metric_names: list[str]) -> list[dict]:
+    rows = []
+    for run, metrics in zip(batch.runs, outcome["metrics"], strict=True):
+        row = {"sweep": run.sweep, "run_id": run.run_id, **run.values}
+        for name in metric_names:
+            row[name] = metrics[name]
+        row["keeps_bound"] = keeps_bound(metrics)
+        rows.append(row)
+    return rows
+
+
+def keeps_bound(metrics: dict) -> bool:
+    """The run stays inside the prescribed bound ``F(t)`` (25)-(26) at every step, and finite."""
+    return bool(metrics["finite"]) and metrics["time_outside_bound_s"] == 0.0
+
+
+# --- running -----------------------------------------------------------------------------------
+
+
+class CampaignInterrupted(RuntimeError):
+    pass
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+
+
+def _client(scheduler: str | None, workers: int):
+    from dask.distributed import Client, LocalCluster  # noqa: PLC0415 - heavy import, only here
+
+    if scheduler:
+        return Client(scheduler, timeout="20s"), None
+    cluster = LocalCluster(
+        n_workers=workers,
+        threads_per_worker=1,
+        processes=True,
+        host="127.0.0.1",
+        dashboard_address="127.0.0.1:0",  # its HTTP server starts anyway: a free loopback port
+        silence_logs=40,
+        env={"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"},
+    )
+    return Client(cluster), cluster
+
+
+def run_campaign(
+    spec: CampaignSpec,
+    out: Path,
+    scheduler: str | None = None,
+    workers: int | None = None,
+    batch_size: int | None = None,
+    progress: bool = True,
+    stop_after_batches: int | None = None,
+    log=print,
+) -> dict:
+    """Run (or resume) a campaign into ``out``; return the manifest of ``campaign.json``.
+
+    ``stop_after_batches`` ends the run after that many newly computed batches, as an interruption
+    would (for tests); the finished batches stay on disk for the next run.
+    """
+    out = Path(out)
+    (out / "batches").mkdir(parents=True, exist_ok=True)
+    info = spec.campaign
+    workers = workers or info.workers or os.cpu_count() or 1
+    runs = expand(spec)
+    batches = plan_batches(runs, batch_size if batch_size is not None else info.batch_size, workers)
+    done = {b.batch_id for b in batches if (out / "batches" / f"{b.batch_id}.json").exists()}
+    pending = [b for b in batches if b.batch_id not in done]
+    metric_names = list(info.metrics)
+    log(
+        f"campaign {info.name}: {len(runs)} runs in {len(batches)} batches; "
+        f"{len(done)} batches already done in {out}, {len(pending)} to run"
+    )
+    started = time.perf_counter()
+    computed: list[str] = []
+    worker_wall = 0.0
+    simulated = 0.0
+    where = scheduler or f"LocalCluster, {workers} worker(s) on 127.0.0.1"
+    interrupted = False
+    if pending:
+        from dask.distributed import as_completed  # noqa: PLC0415
+        from tqdm import tqdm  # noqa: PLC0415
+
+        client, cluster = _client(scheduler, workers)
+        bar = tqdm(
+            total=len(runs),
+            initial=len(runs) - sum(len(b.runs) for b in pending),
+            unit="run",
+            desc=info.name,
+            disable=not progress,
+            smoothing=0.1,
+        )
+        try:
+            by_key, futures = {}, []
+            for batch in pending:
+                future = client.submit(
+                    run_batch_task, [r.case for r in batch.runs], key=f"batch-{batch.batch_id}", pure=False
+                )
+                by_key[future.key] = batch
+                futures.append(future)
+            futures = as_completed(futures)
+            for future in futures:
+                batch = by_key[future.key]
+                outcome = future.result()
+                record = {
+                    "batch_id": batch.batch_id,
+                    "rows": rows_of(batch, outcome, metric_names),
+                    "wall_s": outcome["wall_s"],
+                    "simulated_s": outcome["simulated_s"],
+                    "worker_pid": outcome["pid"],
+                }
+                _write_atomic(out / "batches" / f"{batch.batch_id}.json", json.dumps(record))
+                computed.append(batch.batch_id)
+                worker_wall += outcome["wall_s"]
+                simulated += outcome["simulated_s"]
+                bar.update(len(batch.runs))
+                if stop_after_batches is not None and len(computed) >= stop_after_batches:
+                    interrupted = True
+                    break
+        except KeyboardInterrupt:
+            interrupted = True
+        finally:
+            bar.close()
+            client.close()
+            if cluster is not None:
+                cluster.close()
+    wall = time.perf_counter() - started
+    manifest = {
+        "campaign": info.name,
+        "spec": spec.source_path,
+        "runs": len(runs),
+        "batches": len(batches),
+        "batches_reused": len(done),
+        "batches_computed": len(computed),
+        "computed_ids": computed,
+        "where": where,
+        "workers": None if scheduler else workers,
+        "wall_s": wall,
+        "worker_wall_s": worker_wall,
+        "simulated_s_computed": simulated,
+        "aggregate_speed_x": simulated / wall if wall > 0 and simulated else None,
+        "complete": not interrupted,
+    }
+    if interrupted:
+        finished = len(done) + len(computed)
+        log(
+            f"interrupted: {finished} of {len(batches)} batches are done; "
+            "run the same command again to resume"
+        )
+        _write_atomic(out / "campaign.json", json.dumps(manifest, indent=2))
+        raise CampaignInterrupted(f"{finished} of {len(batches)} batches done")
+    rows = []
+    for batch in batches:
+        rows.extend(json.loads((out / "batches" / f"{batch.batch_id}.json").read_text())["rows"])
+    order = {r.run_id: i for i, r in enumerate(runs)}
+    rows.sort(key=lambda r: order[r["run_id"]])
+    write_table(rows, out / "results.csv")
+    from hil.campaign_report import write_report  # noqa: PLC0415
+
+    manifest["report"] = str(out / "report.md")
+    _write_atomic(out / "campaign.json", json.dumps(manifest, indent=2))
+    write_report(spec, rows, manifest, out)
+    log(
+        f"{len(runs)} runs; {len(computed)} batches computed in {wall:.1f} s "
+        f"({manifest['aggregate_speed_x'] or 0:.0f}x real time in aggregate); table {out / 'results.csv'}; "
+        f"report {out / 'report.md'}"
+    )
+    return manifest
+
+
+def write_table(rows: list[dict], path: Path) -> None:
+    import csv  # noqa: PLC0415
+
+    with open(path.with_suffix(".tmp"), "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: ("" if v is None else v) for k, v in row.items()})
+    path.with_suffix(".tmp").replace(path)
+
+
+def read_table(path: Path) -> list[dict]:
+    """``results.csv`` back as rows with numbers, booleans and empty cells as None."""
+    import csv  # noqa: PLC0415
+
+    def value(text: str):
+        if text == "":
+            return None
+        if text in ("True", "False"):
+            return text == "True"
+        try:
+            number = float(text)
+        except ValueError:
+            return text
+        return int(number) if number.is_integer() and "." not in text and "e" not in text else number
+
+    with open(path, newline="") as f:
+        return [{k: value(v) for k, v in row.items()} for row in csv.DictReader(f)]

@@ -1,0 +1,255 @@
+"""`hil campaign`: specs, the Dask runs, the table, resume and errors (issue 9)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from hil.batch import simulate_case
+from hil.campaign import (
+    AXES,
+    CampaignInterrupted,
+    expand,
+    load_spec,
+    plan_batches,
+    read_table,
+    run_campaign,
+)
+from hil.config import ConfigError
+from hil.metrics import compute_metrics
+
+SMALL = """
+[campaign]
+name = "small"
+metrics = ["rms_error_after_tf_rad", "peak_error_after_onset_rad", "time_outside_bound_s", "breach_steps",
+           "settling_time_s", "finite", "fault_estimate_relative_error"]
+batch_size = 4
+
+[faults.soft]
+segments = [{ start_s = 0.2, efficiency = 0.7, bias_amplitude_Nm = 3e4, bias_frequency_rad_s = 1.0 }]
+
+[[sweep]]
+name = "grid"
+scenario = ["iv_b2_fault_c", "iv_b2_fault_d"]
+controller = ["fpbsmc", "bsmc"]
+observer = [true, false]
+seed = [1, 2]
+duration_s = 1.6
+
+[[sweep]]
+name = "robust"
+scenario = ["iv_b2_fault_c"]
+controller = ["fpbsmc", "pbc"]
+fault = ["soft", "none"]
+fault_scale = [0.5, 2.0]
+delay_ms = [0.0, 3.0]
+jitter_ms = [1.0]
+inertia_scale = [0.8]
+seed = { first = 4, count = 1 }
+duration_s = 1.6
+"""
+SMALL_RUNS = 2 * 2 * 2 * 2 + 2 * 2 * 2 * 2
+
+
+def _spec_file(tmp_path: Path, text: str = SMALL, name: str = "small.toml") -> Path:
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+def _same(a, b) -> bool:
+    if isinstance(b, float) and a is not None:
+        return math.isclose(a, b, rel_tol=1e-9, abs_tol=1e-15)
+    return a == b
+
+
+def test_small_campaign_on_a_local_cluster_gives_the_single_run_values(tmp_path):
+    spec = load_spec(_spec_file(tmp_path))
+    out = tmp_path / "out"
+    manifest = run_campaign(spec, out, workers=2, progress=False, log=lambda *_: None)
+    assert manifest["complete"] and manifest["batches_computed"] == manifest["batches"] == 8
+    assert manifest["where"].startswith("LocalCluster, 2 worker")
+    rows = read_table(out / "results.csv")
+    assert len(rows) == SMALL_RUNS
+    columns = ["sweep", "run_id", *[a if a != "observer" else "smdo" for a in AXES], *spec.campaign.metrics]
+    assert sorted(rows[0]) == sorted([*columns, "keeps_bound"])
+    workers = {json.loads(p.read_text())["worker_pid"] for p in (out / "batches").glob("*.json")}
+    assert len(workers) == 2  # both workers ran batches
+    # every row equals the scalar in-process run of its case
+    runs = expand(spec)
+    assert [r["run_id"] for r in rows] == [r.run_id for r in runs]
+    for row, run in zip(rows, runs, strict=True):
+        assert row["controller"] == run.case.controller and row["smdo"] == run.case.observer
+        expected = compute_metrics(run.case.scenario, simulate_case(run.case))
+        for name in spec.campaign.metrics:
+            assert _same(row[name], expected[name]), (row["run_id"], name, row[name], expected[name])
+        assert row["keeps_bound"] == (expected["finite"] and expected["time_outside_bound_s"] == 0.0)
+    # the axes reached the cases: fault scale, inertia and delay differ between rows
+    robust = [r for r in runs if r.sweep == "robust"]
+    soft = [r for r in robust if r.values["fault"] == "soft"]
+    assert sorted({r.case.scenario.faults[0].efficiency for r in soft}) == pytest.approx([0.4, 0.85])
+    assert {r.case.scenario.plant.controller_inertia_scale for r in robust} == {0.8}
+    assert all(r.case.scenario.faults == [] for r in robust if r.values["fault"] == "none")
+    assert len({r["rms_error_after_tf_rad"] for r in rows}) > SMALL_RUNS // 2
+    report = (out / "report.md").read_text()
+    assert "Sweep `grid`" in report and "Sweep `robust`" in report
+    assert "against command delay (ms)" in report and (out / "robust_fault_delay.png").exists()
+
+
+def test_interrupted_campaign_resumes_without_redoing_finished_batches(tmp_path):
+    spec = load_spec(_spec_file(tmp_path))
+    out = tmp_path / "out"
+    with pytest.raises(CampaignInterrupted):
+        run_campaign(spec, out, workers=1, progress=False, stop_after_batches=3, log=lambda *_: None)
+    first = json.loads((out / "campaign.json").read_text())
+    assert not first["complete"] and first["batches_computed"] == 3
+    files = {p.name: p.stat().st_mtime_ns for p in (out / "batches").glob("*.json")}
+    assert len(files) == 3 and not (out / "results.csv").exists()
+    second = run_campaign(spec, out, workers=1, progress=False, log=lambda *_: None)
+    assert second["complete"] and second["batches_reused"] == 3 and second["batches_computed"] == 5
+    assert set(second["computed_ids"]).isdisjoint(first["computed_ids"])
+    assert set(second["computed_ids"]) | set(first["computed_ids"]) == {b.batch_id for b in plan_batches(
+        expand(spec), 4, 1)}  # fmt: skip
+    for name, mtime in files.items():  # the finished batches were not rewritten
+        assert (out / "batches" / name).stat().st_mtime_ns == mtime
+    rows = read_table(out / "results.csv")
+    assert len(rows) == SMALL_RUNS
+    # a third run finds everything done and computes nothing
+    third = run_campaign(spec, out, workers=1, progress=False, log=lambda *_: None)
+    assert third["batches_computed"] == 0 and read_table(out / "results.csv") == rows
+
+
+HEAD = "[campaign]\nname = 'x'\n"
+SWEEP = "[[sweep]]\nname = 'a'\nscenario = ['iv_b2_fault_c']\n"
+BAD_SPECS = [
+    (HEAD + "bogus = 1\n" + SWEEP, "campaign.bogus", "unknown key"),
+    (HEAD + "[[sweep]]\nname = 'a'\nscenario = ['no_such_scenario']\n", "sweep.0.scenario.0", "cannot load"),
+    (HEAD + SWEEP + "controller = ['lqr']\n", "sweep.0.controller.0", "fpbsmc"),
+    (HEAD + SWEEP + "fault = ['huge']\n", "sweep.0.fault.0", "unknown fault set"),
+    (HEAD + SWEEP + "inertia_scale = [0.0]\n", "sweep.0.inertia_scale.0", "greater than 0"),
+    (HEAD + "metrics = ['speed']\n" + SWEEP, "campaign.metrics.0", "rms_error_after_tf_rad"),
+    (HEAD + SWEEP + SWEEP, "sweep.1.name", "used twice"),
+    (HEAD + "[[sweep]]\nname = 'a'\nscenario = ['demo_realtime']\n", "sweep.0.scenario.0", "[servo]"),
+    (HEAD + SWEEP + "seed = { first = 1 }\n", "sweep.0.seed", ""),
+    (HEAD, "sweep", "required field is missing"),
+    ("[campaign\n", "<syntax>", "not valid TOML"),
+]
+
+
+@pytest.mark.parametrize(("text", "field", "reason"), BAD_SPECS)
+def test_a_bad_spec_names_the_file_the_field_and_the_reason(tmp_path, text, field, reason):
+    path = _spec_file(tmp_path, text, "bad.toml")
+    with pytest.raises(ConfigError) as info:
+        load_spec(path)
+    assert info.value.path == str(path)
+    assert info.value.field.startswith(field), info.value
+    assert reason in info.value.reason
+
+
+def test_cli_reports_a_bad_spec_and_exits_2(tmp_path):
+    path = _spec_file(tmp_path, BAD_SPECS[0][0], "bad.toml")
+    out = subprocess.run(
+        [sys.executable, "-m", "hil.cli", "campaign", str(path), "--out", str(tmp_path / "o")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 2
+    assert str(path) in out.stderr and "campaign.bogus" in out.stderr and "unknown key" in out.stderr
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _wait_for(predicate, timeout: float) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+INTERRUPTIBLE = """
+[campaign]
+name = "slow"
+batch_size = 1
+[[sweep]]
+name = "nine_dof"
+scenario = ["iv_b2_nine_dof_fault_c"]
+controller = ["fpbsmc", "bsmc"]
+seed = { first = 1, count = 15 }
+duration_s = 8.0
+"""
+
+
+def test_ctrl_c_stops_the_cli_and_the_same_command_resumes(tmp_path):
+    """A real SIGINT to the whole process group (as a terminal sends it), then the same command."""
+    spec = _spec_file(tmp_path, INTERRUPTIBLE, "slow.toml")
+    out = tmp_path / "out"
+    command = [sys.executable, "-m", "hil.cli", "campaign", str(spec), "--out", str(out), "--workers", "1",
+               "--no-progress"]  # fmt: skip
+    proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True)  # fmt: skip
+    try:
+        assert _wait_for(lambda: any((out / "batches").glob("*.json")), 120), "no batch finished"
+        os.killpg(proc.pid, signal.SIGINT)
+        output, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 130, output
+    assert "interrupted" in output and "run the same command again to resume" in output
+    done = {p.name for p in (out / "batches").glob("*.json")}
+    assert 0 < len(done) < 30, done
+    second = subprocess.run(command, capture_output=True, text=True, timeout=300)
+    assert second.returncode == 0, second.stdout + second.stderr
+    manifest = json.loads((out / "campaign.json").read_text())
+    assert manifest["batches_reused"] == len(done) and manifest["batches_computed"] == 30 - len(done)
+    assert len(read_table(out / "results.csv")) == 30
+
+
+def test_campaign_on_an_existing_dask_cluster(tmp_path):
+    """`--scheduler`: a scheduler and a worker started here, on loopback, as docs/campaigns.md says."""
+    port = _free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    env = {**os.environ, "NUMBA_NUM_THREADS": "1"}
+    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL, "env": env}
+    loopback = ["--host", "127.0.0.1", "--no-dashboard"]
+    scheduler = subprocess.Popen(
+        [sys.executable, "-m", "distributed.cli.dask_scheduler", "--port", str(port), *loopback], **quiet
+    )
+    worker = subprocess.Popen(
+        [sys.executable, "-m", "distributed.cli.dask_worker", address, "--nthreads", "1", "--nworkers", "1",
+         *loopback], **quiet,
+    )  # fmt: skip
+    try:
+        spec = load_spec(_spec_file(tmp_path))
+        manifest = run_campaign(
+            spec, tmp_path / "out", scheduler=address, progress=False, log=lambda *_: None
+        )
+        assert manifest["complete"] and manifest["where"] == address
+        remote = read_table(tmp_path / "out" / "results.csv")
+        local = run_campaign(spec, tmp_path / "local", workers=1, progress=False, log=lambda *_: None)
+        assert local["complete"]
+        assert remote == read_table(tmp_path / "local" / "results.csv")
+    finally:
+        for proc in (worker, scheduler):
+            proc.terminate()
+        for proc in (worker, scheduler):
+            try:
+                proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                proc.kill()
