@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: run test lint bench paper paper-quick clean
+.PHONY: run test lint bench paper paper-quick campaign clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -32,6 +32,11 @@ lint: $(STAMP)
 
 paper: $(STAMP)
 	$(BIN)/hil paper --out logs/paper
+
+# The paper's IV-B2 comparison over 20 seeds, an inertia-mismatch and a fault-size x delay sweep
+# (hil/campaigns/iv_b2_comparison.toml): 2360 runs on a Dask LocalCluster. Resumable.
+campaign: $(STAMP)
+	$(BIN)/hil campaign iv_b2_comparison --out logs/campaigns/iv_b2_comparison
 
 bench: $(STAMP)
 	@for b in bench/bench_*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done

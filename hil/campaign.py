@@ -326,7 +326,11 @@ def keeps_bound(metrics: dict) -> bool:
 
 
 class CampaignInterrupted(RuntimeError):
-    pass
+    """Stopped before every batch finished (Ctrl-C); the finished ones are on disk."""
+
+
+class CampaignFailed(RuntimeError):
+    """Some batches raised; the finished ones are on disk."""
 
 
 def _write_atomic(path: Path, text: str) -> None:
@@ -386,6 +390,7 @@ def run_campaign(
     simulated = 0.0
     where = scheduler or f"LocalCluster, {workers} worker(s) on 127.0.0.1"
     interrupted = False
+    failed: dict[str, str] = {}
     if pending:
         from dask.distributed import as_completed  # noqa: PLC0415
         from tqdm import tqdm  # noqa: PLC0415
@@ -410,7 +415,13 @@ def run_campaign(
             futures = as_completed(futures)
             for future in futures:
                 batch = by_key[future.key]
-                outcome = future.result()
+                try:
+                    outcome = future.result()
+                except Exception as exc:  # a batch that raised, or whose worker died too often
+                    failed[batch.batch_id] = f"{type(exc).__name__}: {exc}"
+                    log(f"batch {batch.batch_id} failed: {failed[batch.batch_id]}")
+                    bar.update(len(batch.runs))
+                    continue
                 record = {
                     "batch_id": batch.batch_id,
                     "rows": rows_of(batch, outcome, metric_names),
@@ -436,7 +447,7 @@ def run_campaign(
     wall = time.perf_counter() - started
     manifest = {
         "campaign": info.name,
-        "spec": spec.source_path,
+        "spec": _shown_path(spec.source_path),
         "runs": len(runs),
         "batches": len(batches),
         "batches_reused": len(done),
@@ -448,7 +459,8 @@ def run_campaign(
         "worker_wall_s": worker_wall,
         "simulated_s_computed": simulated,
         "aggregate_speed_x": simulated / wall if wall > 0 and simulated else None,
-        "complete": not interrupted,
+        "failed": failed,
+        "complete": not interrupted and not failed,
     }
     if interrupted:
         finished = len(done) + len(computed)
@@ -458,6 +470,12 @@ def run_campaign(
         )
         _write_atomic(out / "campaign.json", json.dumps(manifest, indent=2))
         raise CampaignInterrupted(f"{finished} of {len(batches)} batches done")
+    if failed:
+        _write_atomic(out / "campaign.json", json.dumps(manifest, indent=2))
+        raise CampaignFailed(
+            f"{len(failed)} of {len(batches)} batches failed (listed in {out / 'campaign.json'}); "
+            "the others are kept, and the same command runs the failed ones again"
+        )
     rows = []
     for batch in batches:
         rows.extend(json.loads((out / "batches" / f"{batch.batch_id}.json").read_text())["rows"])
@@ -475,6 +493,14 @@ def run_campaign(
         f"report {out / 'report.md'}"
     )
     return manifest
+
+
+def _shown_path(path: str) -> str:
+    """A path relative to the working directory when it lies below it (reports stay portable)."""
+    try:
+        return str(Path(path).resolve().relative_to(Path.cwd()))
+    except ValueError:
+        return path
 
 
 def write_table(rows: list[dict], path: Path) -> None:

@@ -219,7 +219,7 @@ def _cmd_latency_study(args: argparse.Namespace) -> int:
 
 
 def _cmd_campaign(args: argparse.Namespace) -> int:
-    from hil.campaign import CampaignInterrupted, load_spec, run_campaign
+    from hil.campaign import CampaignFailed, CampaignInterrupted, load_spec, run_campaign
 
     spec = load_spec(args.spec)
     out = Path(args.out)
@@ -234,6 +234,12 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
         )
     except CampaignInterrupted:
         return 130
+    except CampaignFailed as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    except OSError as exc:
+        print(f"error: cannot write the campaign's output in {out}: {exc}", file=sys.stderr)
+        return 2
     return 0
 
 
