@@ -151,7 +151,10 @@ class Run:
 
     @property
     def run_id(self) -> str:
-        text = json.dumps([self.sweep, self.values], sort_keys=True) + repr(self.case)
+        """A hash of what the run computes (not of where its files are): the sweep, the axis
+        values and the case with its scenario's contents."""
+        case = replace(self.case, scenario=replace(self.case.scenario, source_path=""))
+        text = json.dumps([self.sweep, self.values], sort_keys=True) + repr(case)
         return hashlib.sha1(text.encode()).hexdigest()[:16]
 
 

@@ -253,3 +253,40 @@ def test_campaign_on_an_existing_dask_cluster(tmp_path):
                 proc.wait(timeout=20)
             except subprocess.TimeoutExpired:
                 proc.kill()
+
+
+REPOSITORY_REPORT = Path(__file__).resolve().parent.parent / "docs" / "campaigns" / "iv_b2_comparison"
+
+
+def test_repository_campaign_spec_covers_the_paper_comparison():
+    spec = load_spec("iv_b2_comparison")
+    runs = expand(spec)
+    comparison = [r for r in runs if r.sweep == "comparison"]
+    assert len(comparison) == 4 * 4 * 2 * 20
+    assert {r.values["scenario"] for r in comparison} == {f"iv_b2_fault_{f}" for f in "abcd"}
+    assert {r.values["controller"] for r in comparison} == {"fpbsmc", "smc", "bsmc", "pbc"}
+    assert {r.values["smdo"] for r in comparison} == {True, False}
+    assert len({r.values["seed"] for r in comparison}) == 20
+    inertia = {r.case.scenario.plant.controller_inertia_scale for r in runs if r.sweep == "inertia_mismatch"}
+    assert min(inertia) == pytest.approx(0.7) and max(inertia) == pytest.approx(1.3)
+
+
+def test_repository_campaign_reproduces_its_committed_report(tmp_path):
+    """The whole campaign (2360 runs, ~25 s on 2 workers) against docs/campaigns/iv_b2_comparison."""
+    spec = load_spec("iv_b2_comparison")
+    manifest = run_campaign(spec, tmp_path, workers=2, progress=False, log=lambda *_: None)
+    assert manifest["complete"]
+    rows = read_table(tmp_path / "results.csv")
+    committed = read_table(REPOSITORY_REPORT / "results.csv")
+    assert [r["run_id"] for r in rows] == [r["run_id"] for r in committed]
+    for row, old in zip(rows, committed, strict=True):
+        assert row["keeps_bound"] == old["keeps_bound"], row["run_id"]
+        if old["keeps_bound"]:  # diverged runs may differ in their digits on other hardware
+            for name in spec.campaign.metrics:
+                assert _same_loose(row[name], old[name]), (row["run_id"], name)
+
+
+def _same_loose(a, b) -> bool:
+    if isinstance(b, float) and isinstance(a, float):
+        return math.isclose(a, b, rel_tol=1e-6, abs_tol=1e-12)
+    return a == b
