@@ -42,6 +42,7 @@ _STRICT = ConfigDict(extra="forbid", strict=True)
 Axis = Literal["roll", "pitch", "yaw"]
 ControllerName = Literal["fpbsmc", "smc", "bsmc", "pbc"]
 Vector3 = Annotated[list[float], Len(3, 3)]
+PositiveVector3 = Annotated[list[Annotated[float, Gt(0)]], Len(3, 3)]
 
 
 @dataclass(frozen=True)
@@ -78,7 +79,7 @@ class PlantConfig:
     parameter_set: str = "heavy"
     nine_dof: NineDofOptions = NineDofOptions()  # wind, gust, brakes, panels (9-DOF only)
     # Ip of the second-order plant: from the parameter set's effective parafoil inertia unless given.
-    inertia_kg_m2: Vector3 | None = None
+    inertia_kg_m2: PositiveVector3 | None = None
     initial_attitude_rad: Vector3 = field(default_factory=lambda: [0.0, 0.0, 0.0])
     initial_rate_rad_s: Vector3 = field(default_factory=lambda: [0.0, 0.0, 0.0])
     # The controller's Ip = controller_inertia_scale * plant Ip (1 = exact model).

@@ -290,3 +290,41 @@ def _same_loose(a, b) -> bool:
     if isinstance(b, float) and isinstance(a, float):
         return math.isclose(a, b, rel_tol=1e-6, abs_tol=1e-12)
     return a == b
+
+
+def test_a_failing_batch_is_reported_and_the_rest_is_kept(tmp_path, monkeypatch):
+    """A batch that raises on its worker: the others are written, the campaign says which failed
+    (exit 1 from the CLI), and the next run computes only that batch."""
+    from dask.distributed import LocalCluster  # noqa: PLC0415
+
+    import hil.campaign as campaign  # noqa: PLC0415
+
+    original = campaign.run_batch_task
+
+    def doomed(cases):
+        return any(c.controller == "bsmc" and c.scenario.scenario.seed == 2 for c in cases)
+
+    def flaky(cases):
+        if doomed(cases):
+            raise RuntimeError("injected failure")
+        return original(cases)
+
+    spec = load_spec(_spec_file(tmp_path))
+    failing = sum(doomed([r.case for r in b.runs]) for b in plan_batches(expand(spec), 4, 1))
+    assert 0 < failing < 8
+    out = tmp_path / "out"
+    # a worker thread in this process (inproc transport, no socket), so that it runs the patched task
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster:
+        monkeypatch.setattr(campaign, "run_batch_task", flaky)
+        with pytest.raises(campaign.CampaignFailed, match=f"{failing} of 8 batches failed"):
+            run_campaign(spec, out, scheduler=cluster.scheduler_address, progress=False, log=lambda *_: None)
+    manifest = json.loads((out / "campaign.json").read_text())
+    assert len(manifest["failed"]) == failing
+    assert all("injected failure" in reason for reason in manifest["failed"].values())
+    assert len(list((out / "batches").glob("*.json"))) == 8 - failing and not (out / "results.csv").exists()
+    monkeypatch.setattr(campaign, "run_batch_task", original)
+    again = run_campaign(spec, out, workers=1, progress=False, log=lambda *_: None)
+    assert (
+        again["complete"] and again["batches_reused"] == 8 - failing and again["batches_computed"] == failing
+    )
+    assert set(again["computed_ids"]) == set(manifest["failed"])
