@@ -63,17 +63,19 @@ from hil.simulator import SimulationResult, model_mismatch_disturbance, simulate
 @dataclass(frozen=True)
 class BatchCase:
     """One run: a scenario (already carrying its seed, faults and controller ``Ip`` scale), a
-    controller, the SMDO on or off, and the command link's netem delay and jitter (ms)."""
+    controller, the SMDO on or off, and the command link's netem delay and jitter (ms), whose
+    draws are seeded by ``link_seed`` (default: the scenario's seed)."""
 
     scenario: Scenario
     controller: str
     observer: bool
     delay_ms: float = 0.0
     jitter_ms: float = 0.0
+    link_seed: int | None = None  # the link's draws; None: the scenario's seed
 
     @property
-    def link_seed(self) -> int:
-        return self.scenario.scenario.seed
+    def link_rng_seed(self) -> int:
+        return self.scenario.scenario.seed if self.link_seed is None else self.link_seed
 
     @property
     def link_text(self) -> str:
@@ -84,7 +86,7 @@ def scalar_blocks(case: BatchCase):
     """The blocks of the scalar simulator for ``case`` (the command link only when it delays)."""
     blocks = build_run(case.scenario, case.controller, case.observer)
     if case.delay_ms or case.jitter_ms:
-        link = Impairment(parse(case.link_text), case.link_seed)
+        link = Impairment(parse(case.link_text), case.link_rng_seed)
         blocks = replace(blocks, actuator=DelayedLink(blocks.actuator, link, case.scenario.scenario.step_s))
     return blocks
 
@@ -638,7 +640,7 @@ class BatchSimulator:
                         f"the batch link model has delay and uniform jitter only, not {unsupported}"
                     )
                 ring = max(ring, int(math.ceil((spec.delay_s + spec.jitter_s) / dt)) + 2)
-            self.links.append(self._link_stream(spec, case.link_seed))
+            self.links.append(self._link_stream(spec, case.link_rng_seed))
             d = sc.disturbance
             self.noise.append(
                 {"rng": np.random.default_rng(info.seed), "drawn": 0, "last": np.zeros(3), "std": d.std_Nm,

@@ -212,7 +212,7 @@ def _cmd_latency_study(args: argparse.Namespace) -> int:
     print(f"hil latency-study: {args.scenario} -> {out}/")
     study(
         args.scenario, out, tuple(args.delays), args.jitter_fraction, tuple(args.controllers),
-        args.duration, args.seed, args.jobs,
+        args.duration, args.seed,
     )  # fmt: skip
     print(f"report: {out / 'report.md'}")
     return 0
@@ -355,7 +355,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--controllers", nargs="+", default=["fpbsmc", "bsmc", "pbc"])
     p.add_argument("--duration", type=float, help="override the scenario's duration (s)")
     p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--jobs", type=int)
     p.set_defaults(func=_cmd_latency_study)
 
     p = sub.add_parser(

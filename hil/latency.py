@@ -11,6 +11,9 @@ Default sweep: FPBSMC, BSMC and PBC, all with the SMDO, under IV-B2 fault (c). D
 10, 20 and 50 ms, each without jitter and with a uniform jitter of a quarter of the delay (netem's
 default distribution). It writes ``DIR/latency.csv``, ``DIR/latency.json``, ``DIR/report.md`` and
 ``DIR/latency.png``, and states per controller the smallest delay at which it leaves its bound.
+
+All cases run as one batch of :mod:`hil.batch` (equal, member for member, to :func:`run_case`,
+the scalar run with :class:`DelayedLink`), in about a second.
 """
 
 from __future__ import annotations
@@ -18,8 +21,6 @@ from __future__ import annotations
 import csv
 import json
 import math
-import os
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 
@@ -85,13 +86,16 @@ def run_case(
         blocks, actuator=DelayedLink(blocks.actuator, Impairment(parse(text), seed), scenario.scenario.step_s)
     )
     result = simulate_blocks(blocks, scenario.steps, scenario.scenario.step_s, scenario.scenario.name)
-    m = compute_metrics(scenario, result)
+    return _row(controller, delay_ms, jitter_ms, compute_metrics(scenario, result))
+
+
+def _row(controller: str, delay_ms: float, jitter_ms: float, m: dict) -> dict:
     return {
         "controller": controller,
         "smdo": True,
         "delay_ms": delay_ms,
         "jitter_ms": jitter_ms,
-        "netem": text or "none",
+        "netem": link_spec_text(delay_ms, jitter_ms) or "none",
         "peak_error_rad": m["peak_error_rad"],
         "peak_error_after_onset_rad": m["peak_error_after_onset_rad"],
         "rms_error_after_tf_rad": m["rms_error_after_tf_rad"],
@@ -113,16 +117,20 @@ def study(
     controllers=CONTROLLERS,
     duration: float | None = None,
     seed: int = 1,
-    jobs: int | None = None,
     log=print,
 ) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     cases = [
         (c, d, j) for c in controllers for d in delays for j in ((0.0, jitter_fraction * d) if d else (0.0,))
     ]
-    with ProcessPoolExecutor(max_workers=jobs or os.cpu_count() or 1) as pool:
-        futures = [pool.submit(run_case, scenario, c, d, j, duration, seed) for c, d, j in cases]
-        rows = [f.result() for f in futures]
+    base = load_scenario(scenario)
+    if duration:
+        base = base.with_duration(duration)
+    from hil.batch import BatchCase, BatchSimulator  # noqa: PLC0415 - hil.batch imports this module
+
+    batch = [BatchCase(base, c, True, d, j, link_seed=seed) for c, d, j in cases]
+    result = BatchSimulator(batch).run()
+    rows = [_row(c, d, j, m) for (c, d, j), m in zip(cases, result.metrics, strict=True)]
     limits = {}
     for c in controllers:
         for jittered in (False, True):

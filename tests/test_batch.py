@@ -97,3 +97,22 @@ def test_metrics_without_traces_match_recorded_run():
     assert lean.traces is None and lean.metrics == full.metrics
     with pytest.raises(ValueError, match="record=True"):
         lean.member(0)
+
+
+def test_latency_study_batch_equals_its_scalar_cases(tmp_path):
+    """`hil latency-study` runs as one batch; each row equals the scalar run_case with DelayedLink."""
+    from hil.latency import run_case, study
+
+    summary = study(
+        "iv_b2_fault_c", tmp_path, delays=(0.0, 4.0), jitter_fraction=0.5, controllers=("fpbsmc", "bsmc"),
+        duration=2.0, seed=3, log=lambda *_: None,
+    )  # fmt: skip
+    assert len(summary["rows"]) == 2 * 3
+    for row in summary["rows"]:
+        expected = run_case(
+            "iv_b2_fault_c", row["controller"], row["delay_ms"], row["jitter_ms"], 2.0, seed=3
+        )
+        assert row.keys() == expected.keys()
+        for key, value in expected.items():
+            assert row[key] == (pytest.approx(value, rel=1e-12) if isinstance(value, float) else value), key
+    assert (tmp_path / "report.md").exists() and (tmp_path / "latency.png").exists()

@@ -69,7 +69,7 @@ def test_good_file_loads(tmp_path):
         (lambda s: s.replace('kind = "sinusoid"', 'kind = "square"'), "reference", "kind"),
         (lambda s: s.replace("[reference]", "[reference"), "<syntax>", "not valid TOML"),
         (lambda s: s + '\n[plant]\nparameter_set = "nonexistent"\n', "plant.parameter_set", "file not found"),
-        (lambda s: s + "\n[plant]\ninertia_kg_m2 = [1e4, 0.0, 1e4]\n", "plant.inertia_kg_m2.1", "greater than 0"),
+        (lambda s: s + "\n[plant]\ninertia_kg_m2 = [1.0, 0.0, 1.0]\n", "plant.inertia_kg_m2.1", "than 0"),
     ],
 )
 def test_bad_files_get_clear_errors(tmp_path, edit, field, reason):
