@@ -532,5 +532,8 @@ def read_table(path: Path) -> list[dict]:
             return text
         return int(number) if number.is_integer() and "." not in text and "e" not in text else number
 
+    text_columns = {"sweep", "run_id", "scenario", "controller", "fault"}
     with open(path, newline="") as f:
-        return [{k: value(v) for k, v in row.items()} for row in csv.DictReader(f)]
+        return [
+            {k: v if k in text_columns else value(v) for k, v in row.items()} for row in csv.DictReader(f)
+        ]

@@ -278,7 +278,11 @@ def test_repository_campaign_reproduces_its_committed_report(tmp_path):
     assert manifest["complete"]
     rows = read_table(tmp_path / "results.csv")
     committed = read_table(REPOSITORY_REPORT / "results.csv")
-    assert [r["run_id"] for r in rows] == [r["run_id"] for r in committed]
+
+    def point(row):  # the grid point (run ids also hash the code's data classes)
+        return tuple(row[a if a != "observer" else "smdo"] for a in ("sweep", *AXES))
+
+    assert [point(r) for r in rows] == [point(r) for r in committed]
     for row, old in zip(rows, committed, strict=True):
         assert row["keeps_bound"] == old["keeps_bound"], row["run_id"]
         if old["keeps_bound"]:  # diverged runs may differ in their digits on other hardware
