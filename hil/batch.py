@@ -9,7 +9,9 @@ computes exactly the closed loop of :mod:`hil.simulator` (same order of operatio
 3. the compiled control step (:func:`hil.controllers.compiled.control_step`: SMDO (9)-(20),
    the law (53), (54), (56) or (57), E1 compensation, mask, limit);
 4. the command link of :class:`hil.latency.DelayedLink` (netem delay and jitter draws, whole steps,
-   newest arrived command applied), then the fault model (6) with its pipeline delay;
+   newest arrived command applied); the BLDC servos of :class:`hil.bldc.ServoActuator` when the
+   scenario has ``[servo]`` (the same compiled :func:`hil.bldc.servo_period`); then the fault model
+   (6) with its pipeline delay (not with ``fault_source = "physical"``, as in ``ServoActuator``);
 5. ``tau_d`` (band-limited white noise, seeded as :class:`hil.disturbances.WhiteNoiseTorque`);
 6. one RK4 step of the plant under ``tau_c + tau_d``.
 
@@ -30,6 +32,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numba import njit
 
+from hil.bldc import pack, servo_period
 from hil.controllers.compiled import (
     L_KIND,
     LAW_FPBSMC,
@@ -262,6 +265,8 @@ def _advance(
     ref_kind, ref_p, ref_mask, ref_state,
     segs, n_segs, fault_mask, pipe, pipe_len,
     link_cmd, link_arrival, link_applied, link_applied_step, arrivals,
+    servo_on, servo_kind, servo_p, servo_ks, servo_travel, servo_substeps, servo_res, servo_field,
+    servo_physical, servo_state,
     tau_d,
     mc, metric_mask, mets, lag,
     record, traces, bounds,
@@ -282,6 +287,8 @@ def _advance(
     delivered = np.empty(3)
     rk = np.empty((4, 6))
     xs = np.empty(6)
+    servo_out = np.empty(3)
+    servo_log = np.zeros(2)
     p_ring = link_cmd.shape[1]
     for mbr in range(n):
         p = cp[mbr]
@@ -335,10 +342,24 @@ def _advance(
                 link_applied_step[mbr] = newest
                 for i in range(3):
                     link_applied[mbr, i] = link_cmd[mbr, newest % p_ring, i]
+            for i in range(3):
+                servo_out[i] = link_applied[mbr, i]
+            if servo_on[mbr]:  # hil.bldc.ServoBank.deliver
+                for i in range(3):
+                    if servo_kind[mbr, i] == 0:
+                        continue
+                    k_s = servo_ks[mbr, i]
+                    travel = servo_travel[mbr, i]
+                    theta_cmd = max(-travel, min(travel, link_applied[mbr, i] / k_s))
+                    theta = servo_period(
+                        servo_state[mbr, i], theta_cmd, servo_res[mbr, i], servo_field[mbr, i], dt,
+                        servo_substeps[mbr, i], servo_p[mbr, i], servo_log,
+                    )  # fmt: skip
+                    servo_out[i] = k_s * theta
             depth = pipe_len[mbr]
             wslot = k % (depth + 1)
             for i in range(3):
-                pipe[mbr, wslot, i] = link_applied[mbr, i]
+                pipe[mbr, wslot, i] = servo_out[i]
             rslot = (k - depth) % (depth + 1)
             # fault schedule: the last segment started by t
             index = -1
@@ -356,8 +377,11 @@ def _advance(
                         eff[i] = seg[SEG_EFF]
                     bias[i] = b * fault_mask[mbr, i]
             for i in range(3):
-                applied = pipe[mbr, rslot, i] if k >= depth else 0.0
-                delivered[i] = eff[i] * applied + bias[i]
+                if servo_physical[mbr]:  # the faults come from the motors themselves
+                    delivered[i] = servo_out[i]
+                else:
+                    applied = pipe[mbr, rslot, i] if k >= depth else 0.0
+                    delivered[i] = eff[i] * applied + bias[i]
             # 5. disturbance; 6. plant
             for i in range(3):
                 tau[i] = delivered[i] + tau_d[mbr, j, i]
@@ -537,12 +561,6 @@ class BatchSimulator:
         self.dt = first.scenario.step_s
         self.steps = first.steps
         self.plant_kind = 1 if first.plant.model == "nine_dof" else 0
-        for c in cases:
-            if c.scenario.servo is not None:
-                raise BatchError(
-                    f"{c.scenario.source_path or c.scenario.scenario.name}: [servo]: the batch simulator "
-                    "runs the ideal actuator of the paper's simulations; remove [servo] for a campaign"
-                )
         self._build()
 
     # -- arrays -------------------------------------------------------------------------------
@@ -575,6 +593,16 @@ class BatchSimulator:
         self.mets = np.zeros((n, N_M))
         self.mets[:, M_LAST_UNSETTLED] = -1.0
         self.lag = np.zeros((n, N_LAG))
+        self.servo_on = np.zeros(n, dtype=np.bool_)
+        self.servo_kind = np.zeros((n, 3), dtype=np.int64)
+        self.servo_p = np.zeros((n, 3, 12))
+        self.servo_ks = np.ones((n, 3))
+        self.servo_travel = np.ones((n, 3))
+        self.servo_substeps = np.ones((n, 3), dtype=np.int64)
+        self.servo_res = np.zeros((n, 3))
+        self.servo_field = np.zeros((n, 3))
+        self.servo_physical = np.zeros(n, dtype=np.bool_)
+        self.servo_state = np.zeros((n, 3, 3))
         self.links = []
         self.noise = []
         ring = 1
@@ -604,6 +632,7 @@ class BatchSimulator:
             if info.control_axes == "tracked":
                 self.c_mask[m] = sc.axes_mask
             self._reference(m, sc)
+            self._servos(m, sc)
             for s, seg in enumerate(sc.faults):
                 self.segs[m, s] = [
                     seg.start_s, seg.efficiency, seg.bias_amplitude_Nm, seg.bias_frequency_rad_s,
@@ -625,20 +654,7 @@ class BatchSimulator:
             self.metric_mask[m] = sc.axes_mask
             # command link and noise generators (the scalar blocks' own draws)
             spec = parse(case.link_text) if (case.delay_ms or case.jitter_ms) else None
-            if spec is not None:
-                others = {
-                    "loss": spec.loss_model != "none",
-                    "duplicate": spec.duplicate,
-                    "corrupt": spec.corrupt,
-                    "reorder": spec.reorder,
-                    "rate": spec.rate_bps,
-                    "correlation": spec.delay_correlation,
-                }
-                unsupported = [name for name, value in others.items() if value]
-                if unsupported or spec.distribution != "uniform":
-                    raise BatchError(
-                        f"the batch link model has delay and uniform jitter only, not {unsupported}"
-                    )
+            if spec is not None:  # delay and uniform jitter: all a BatchCase can say
                 ring = max(ring, int(math.ceil((spec.delay_s + spec.jitter_s) / dt)) + 2)
             self.links.append(self._link_stream(spec, case.link_rng_seed))
             d = sc.disturbance
@@ -676,6 +692,29 @@ class BatchSimulator:
             ]  # fmt: skip
         else:  # pragma: no cover - the scenario schema admits no other kind
             raise BatchError(f"reference kind {type(ref).__name__} is not in the batch simulator")
+
+    def _servos(self, m: int, sc: Scenario) -> None:
+        """The scenario's ``[servo]`` on all three channels, as :func:`hil.scenario.build_actuator`."""
+        config = sc.servo
+        if config is None:
+            return
+        self.servo_on[m] = True
+        self.servo_physical[m] = config.fault_source == "physical"
+        for i in range(3):
+            self.servo_kind[m, i] = 0 if config.dynamics == "ideal" else 1
+            self.servo_ks[m, i] = config.effectiveness_Nm_per_rad
+            self.servo_travel[m, i] = config.travel_rad
+            self.servo_substeps[m, i] = config.substeps
+            if config.dynamics != "ideal":
+                self.servo_p[m, i] = pack(config)
+            resistance, field = config.resistance_ohm, 0.0
+            if config.fault_source == "physical":
+                resistance = config.resistance_ohm / config.efficiency_from_temperature(
+                    config.winding_temperature_C
+                )
+                field = config.field_torque_Nm
+            self.servo_res[m, i] = resistance
+            self.servo_field[m, i] = field
 
     @staticmethod
     def _link_stream(spec, seed: int):
@@ -730,6 +769,8 @@ class BatchSimulator:
                 self.ref_kind, self.ref_p, self.ref_mask, self.ref_state,
                 self.segs, self.n_segs, self.fault_mask, self.pipe, self.pipe_len,
                 self.link_cmd, self.link_arrival, self.link_applied, self.link_applied_step, arrivals,
+                self.servo_on, self.servo_kind, self.servo_p, self.servo_ks, self.servo_travel,
+                self.servo_substeps, self.servo_res, self.servo_field, self.servo_physical, self.servo_state,
                 tau_d, self.mc, self.metric_mask, self.mets, self.lag,
                 self.record, traces, bounds,
             )  # fmt: skip

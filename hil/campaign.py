@@ -28,7 +28,7 @@ import json
 import math
 import os
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -36,7 +36,7 @@ from annotated_types import Ge, Gt, Len
 from pydantic import ConfigDict
 
 from hil.batch import BatchCase, BatchSimulator, batch_key
-from hil.config import ConfigError, load
+from hil.config import ConfigError, load, validate
 from hil.faults import FaultSegment
 from hil.scenario import ControllerName, Scenario, load_scenario
 
@@ -108,6 +108,9 @@ class Sweep:
         default_factory=lambda: [1]
     )
     duration_s: Annotated[float, Gt(0)] | None = None  # overrides the scenarios' durations
+    # any scenario field by its dotted path, e.g. "servo.bandwidth_hz" = [20.0, 40.0]: one more axis
+    # each (a missing table such as [servo] is created with its defaults)
+    set: dict[str, Annotated[list, Len(1, 1000)]] = field(default_factory=dict)
 
     @property
     def seeds(self) -> list[int]:
@@ -128,7 +131,7 @@ class CampaignInfo:
     name: str
     title: str = ""
     metrics: Annotated[list[MetricName], Len(1, 20)] = field(default_factory=lambda: list(DEFAULT_METRICS))
-    batch_size: Annotated[int, Ge(0)] = 0  # runs per batch; 0 = sized for the workers
+    batch_size: Annotated[int, Ge(0)] = 0  # runs per batch; 0 = sized for the workers (plan_batches)
     workers: Annotated[int, Ge(0)] = 0  # LocalCluster workers; 0 = one per CPU
 
 
@@ -185,24 +188,60 @@ def load_spec(name_or_path: str | Path) -> CampaignSpec:
     for i, sweep in enumerate(spec.sweep):
         for j, scenario in enumerate(sweep.scenario):
             try:
-                sc = load_scenario(_scenario_reference(path, scenario))
+                load_scenario(_scenario_reference(path, scenario))
             except ConfigError as exc:
                 raise ConfigError(
                     path, f"sweep.{i}.scenario.{j}", f"cannot load {scenario!r}: {exc}"
                 ) from None
-            if sc.servo is not None:
-                raise ConfigError(
-                    path,
-                    f"sweep.{i}.scenario.{j}",
-                    f"{scenario!r} has [servo]: campaigns run the ideal actuator of the paper's simulations",
-                )
         for j, fault in enumerate(sweep.fault):
             if fault not in ("scenario", "none") and fault not in spec.faults:
                 known = ["scenario", "none", *sorted(spec.faults)]
                 raise ConfigError(
                     path, f"sweep.{i}.fault.{j}", f"unknown fault set {fault!r}; known: {known}"
                 )
+        for key, values in sweep.set.items():
+            if key.split(".")[0] in ("scenario", "faults") and key not in SETTABLE_SCENARIO_INFO:
+                raise ConfigError(
+                    path,
+                    f"sweep.{i}.set.{key}",
+                    "faults and seeds have their own axes (fault, fault_scale, seed)",
+                )
+            for scenario in sweep.scenario:
+                base = load_scenario(_scenario_reference(path, scenario))
+                for j, value in enumerate(values):
+                    with_setting(base, {key: value}, path, f"sweep.{i}.set.{key}.{j}")
     return spec
+
+
+# [scenario] fields a sweep may set (the others are axes of their own or fixed per batch)
+SETTABLE_SCENARIO_INFO = {
+    "scenario.compensation",
+    "scenario.torque_limit_Nm",
+    "scenario.actuation_delay_steps",
+    "scenario.control_axes",
+}
+
+
+def with_setting(sc: Scenario, settings: dict, spec_file: Path, where: str) -> Scenario:
+    """``sc`` with each dotted-path field of ``settings`` replaced, checked as a scenario file is;
+    an error names the spec file, ``where`` and the scenario's own field and reason."""
+    if not settings:
+        return sc
+    data = asdict(sc)
+    for key, value in settings.items():
+        node = data
+        parts = key.split(".")
+        for part in parts[:-1]:
+            if node.get(part) is None:
+                node[part] = {}
+            node = node[part]
+            if not isinstance(node, dict):
+                raise ConfigError(spec_file, where, f"{key!r}: {part!r} is not a table")
+        node[parts[-1]] = value
+    try:
+        return validate(spec_file, data, Scenario)
+    except ConfigError as exc:
+        raise ConfigError(spec_file, where, f"scenario field '{exc.field}': {exc.reason}") from None
 
 
 def _scenario_reference(spec_file: Path, scenario: str) -> str | Path:
@@ -229,9 +268,10 @@ def scaled_faults(segments, scale: float) -> list[FaultSegment]:
 def expand(spec: CampaignSpec) -> list[Run]:
     """Every run of the campaign, sweep by sweep, in the order of the axes."""
     path = Path(spec.source_path)
-    cache: dict[str, Scenario] = {}
+    cache: dict = {}
     runs = []
     for sweep in spec.sweep:
+        keys = list(sweep.set)
         grid = itertools.product(
             sweep.scenario,
             sweep.controller,
@@ -241,14 +281,22 @@ def expand(spec: CampaignSpec) -> list[Run]:
             sweep.delay_ms,
             sweep.jitter_ms,
             sweep.inertia_scale,
+            *sweep.set.values(),
             sweep.seeds,
         )
         for point in grid:
-            values = dict(zip(AXES, point, strict=True))
+            fixed, settings = (
+                point[: len(AXES) - 1] + point[-1:],
+                dict(zip(keys, point[len(AXES) - 1 : -1], strict=True)),
+            )
+            values = dict(zip(AXES, fixed, strict=True))
             name = values["scenario"]
-            if name not in cache:
-                cache[name] = load_scenario(_scenario_reference(path, name))
-            sc = cache[name]
+            setting_key = (name, json.dumps(settings, sort_keys=True))
+            if setting_key not in cache:
+                if name not in cache:
+                    cache[name] = load_scenario(_scenario_reference(path, name))
+                cache[setting_key] = with_setting(cache[name], settings, path, f"sweep {sweep.name!r}")
+            sc = cache[setting_key]
             if sweep.duration_s:
                 sc = sc.with_duration(sweep.duration_s)
             fault = values["fault"]
@@ -270,6 +318,7 @@ def expand(spec: CampaignSpec) -> list[Run]:
                 sc, values["controller"], values["observer"], values["delay_ms"], values["jitter_ms"]
             )
             values["smdo"] = values.pop("observer")
+            values.update(settings)
             runs.append(Run(sweep.name, values, case))
     return runs
 
@@ -285,16 +334,18 @@ class Batch:
 
 def plan_batches(runs: list[Run], batch_size: int, workers: int) -> list[Batch]:
     """Group runs that can share a batch (same step, duration, plant) and cut each group into
-    batches of ``batch_size`` runs (0: about eight batches per worker, 8 to 128 runs each)."""
-    if batch_size <= 0:
-        batch_size = min(128, max(8, math.ceil(len(runs) / (8 * max(1, workers)))))
+    batches of ``batch_size`` runs. With 0, each group is cut into at least four batches per worker
+    (at most 128 runs each), so that a small but costly group (9-DOF runs) still spreads."""
     groups: dict[tuple, list[Run]] = {}
     for run in runs:
         groups.setdefault(batch_key(run.case), []).append(run)
     batches = []
     for group in groups.values():
-        for start in range(0, len(group), batch_size):
-            members = group[start : start + batch_size]
+        size = (
+            batch_size if batch_size > 0 else min(128, max(1, math.ceil(len(group) / (4 * max(1, workers)))))
+        )
+        for start in range(0, len(group), size):
+            members = group[start : start + size]
             digest = hashlib.sha1("".join(r.run_id for r in members).encode()).hexdigest()[:16]
             batches.append(Batch(digest, members))
     return batches
@@ -510,7 +561,8 @@ def write_table(rows: list[dict], path: Path) -> None:
     import csv  # noqa: PLC0415
 
     with open(path.with_suffix(".tmp"), "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        columns = list(dict.fromkeys(key for row in rows for key in row))  # sweeps may set other fields
+        writer = csv.DictWriter(f, fieldnames=columns, restval="")
         writer.writeheader()
         for row in rows:
             writer.writerow({k: ("" if v is None else v) for k, v in row.items()})

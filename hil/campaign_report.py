@@ -91,11 +91,13 @@ def write_report(spec, rows: list[dict], manifest: dict, out: Path) -> Path:
         if not subset:
             continue
         lines += [f"## Sweep `{sweep.name}` ({len(subset)} runs)", ""]
-        varying = {axis: sorted({r[axis] for r in subset}) for axis in NUMERIC_AXES}
+        numeric_settings = [k for k, v in sweep.set.items() if all(isinstance(x, int | float) for x in v)]
+        varying = {axis: sorted({r[axis] for r in subset}) for axis in (*NUMERIC_AXES, *numeric_settings)}
         varying = {a: v for a, v in varying.items() if len(v) > 1}
         seeds = len({r["seed"] for r in subset})
+        settings = "".join(f", `{k}` {v}" for k, v in sweep.set.items() if k not in varying)
         lines += [
-            f"Axes: scenario {sorted({r['scenario'] for r in subset})}, "
+            f"Axes: scenario {sorted({r['scenario'] for r in subset})}{settings}, "
             f"faults {sorted({r['fault'] for r in subset})}, "
             + ", ".join(f"{a} {v}" for a, v in varying.items())
             + (", " if varying else "")
@@ -127,7 +129,7 @@ def write_report(spec, rows: list[dict], manifest: dict, out: Path) -> Path:
             ]
             labels = sorted({label(r) for r in subset})
             nominal = [
-                r for r in subset if all(r[a] == NOMINAL[a] for a in varying if NOMINAL[a] in varying[a])
+                r for r in subset if all(r[a] == NOMINAL[a] for a in varying if NOMINAL.get(a) in varying[a])
             ]
             for scenario, fault in scen_keys:
                 cells, means = [], {}
@@ -144,7 +146,7 @@ def write_report(spec, rows: list[dict], manifest: dict, out: Path) -> Path:
                 winner = min(best, key=best.get) if best else "-"
                 lines.append(f"| {scenario} | {fault} | " + " | ".join(cells) + f" | **{winner}** |")
             lines.append("")
-            if any(NOMINAL[a] in v for a, v in varying.items()):
+            if any(NOMINAL.get(a) in v for a, v in varying.items()):
                 lines += [
                     "(This table keeps the nominal point of the varying axes: scales 1, no delay or jitter.)",
                     "",
@@ -155,7 +157,7 @@ def write_report(spec, rows: list[dict], manifest: dict, out: Path) -> Path:
             figures += 1
         for axis, values in varying.items():
             lines += [
-                f"### Share of runs keeping the bound against {AXIS_LABEL[axis]}",
+                f"### Share of runs keeping the bound against {AXIS_LABEL.get(axis, f'`{axis}`')}",
                 "",
                 "| controller | " + " | ".join(_fmt(v) for v in values) + " |",
                 "|---|" + "---|" * len(values),
@@ -230,7 +232,7 @@ def _line_figure(rows, axis, values, path: Path) -> None:
     for k, ((name,), group) in enumerate(sorted(_group(rows, "label").items())):
         kept = [_kept([r for r in group if r[axis] == v]) for v in values]
         ax.plot(values, kept, "-o", color=plt.cm.tab10(k % 10), label=name)
-    ax.set(xlabel=AXIS_LABEL[axis], ylabel="share of runs keeping the bound", ylim=(-0.05, 1.05))
+    ax.set(xlabel=AXIS_LABEL.get(axis, axis), ylabel="share of runs keeping the bound", ylim=(-0.05, 1.05))
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     fig.tight_layout()

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from hil.batch import BatchCase, BatchError, BatchSimulator, simulate_case
+from hil.bldc import ServoConfig
 from hil.faults import FaultSegment
 from hil.metrics import compute_metrics
 from hil.scenario import load_scenario
@@ -78,13 +79,28 @@ def test_nine_dof_members_equal_scalar_runs():
         _assert_member_equals_scalar(result, i)
 
 
+def test_members_with_servos_equal_scalar_runs():
+    """The BLDC servo emulator in the loop: the demo (9-DOF), physical faults, ideal servos."""
+    demo = load_scenario("demo_realtime").with_duration(0.5)
+    c = load_scenario("iv_b2_fault_c").with_duration(1.6)
+    hot = ServoConfig(fault_source="physical", winding_temperature_C=120.0, field_torque_Nm=0.01)
+    nine_dof = [BatchCase(demo, "fpbsmc", True), BatchCase(demo, "bsmc", True, delay_ms=2.0)]
+    second_order = [
+        BatchCase(replace(c, servo=hot, faults=[]), "fpbsmc", True),
+        BatchCase(replace(c, servo=ServoConfig(dynamics="ideal")), "smc", False),
+        BatchCase(replace(c, servo=ServoConfig(bandwidth_hz=20.0)), "pbc", True),
+    ]
+    for cases in (nine_dof, second_order):
+        result = BatchSimulator(cases, record=True).run(chunk_steps=300)
+        for i in range(len(cases)):
+            _assert_member_equals_scalar(result, i)
+
+
 def test_a_batch_refuses_what_it_cannot_run():
     b2 = load_scenario("iv_b2_fault_c").with_duration(0.1)
     demo = load_scenario("demo_realtime").with_duration(0.1)
     with pytest.raises(BatchError, match="share step, duration and plant"):
-        BatchSimulator([BatchCase(b2, "fpbsmc", True), BatchCase(replace(demo, servo=None), "fpbsmc", True)])
-    with pytest.raises(BatchError, match=r"\[servo\]"):
-        BatchSimulator([BatchCase(demo, "fpbsmc", True)])
+        BatchSimulator([BatchCase(b2, "fpbsmc", True), BatchCase(demo, "fpbsmc", True)])
     with pytest.raises(BatchError, match="at least one"):
         BatchSimulator([])
 

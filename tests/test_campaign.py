@@ -138,7 +138,22 @@ BAD_SPECS = [
     (HEAD + SWEEP + "inertia_scale = [0.0]\n", "sweep.0.inertia_scale.0", "greater than 0"),
     (HEAD + "metrics = ['speed']\n" + SWEEP, "campaign.metrics.0", "rms_error_after_tf_rad"),
     (HEAD + SWEEP + SWEEP, "sweep.1.name", "used twice"),
-    (HEAD + "[[sweep]]\nname = 'a'\nscenario = ['demo_realtime']\n", "sweep.0.scenario.0", "[servo]"),
+    (
+        HEAD + SWEEP + "[sweep.set]\n'gains.fpbsmc.lambda' = [1.0]\n",
+        "sweep.0.set.gains.fpbsmc.lambda.0",
+        "scenario field 'gains.fpbsmc.lambda': unknown key",
+    ),
+    (
+        HEAD + SWEEP + "[sweep.set]\n'servo.bandwidth_hz' = [40.0, -1.0]\n",
+        "sweep.0.set.servo.bandwidth_hz.1",
+        "greater than 0",
+    ),
+    (HEAD + SWEEP + "[sweep.set]\n'scenario.seed' = [3]\n", "sweep.0.set.scenario.seed", "own axes"),
+    (
+        HEAD + SWEEP + "[sweep.set]\n'gains.fpbsmc.alpha2' = [0.5]\n",
+        "sweep.0.set.gains.fpbsmc.alpha2.0",
+        "(52)",
+    ),
     (HEAD + SWEEP + "seed = { first = 1 }\n", "sweep.0.seed", ""),
     (HEAD, "sweep", "required field is missing"),
     ("[campaign\n", "<syntax>", "not valid TOML"),
@@ -153,6 +168,40 @@ def test_a_bad_spec_names_the_file_the_field_and_the_reason(tmp_path, text, fiel
     assert info.value.path == str(path)
     assert info.value.field.startswith(field), info.value
     assert reason in info.value.reason
+
+
+SETTINGS = """
+[campaign]
+name = "settings"
+metrics = ["rms_error_after_tf_rad", "time_outside_bound_s", "finite"]
+[[sweep]]
+name = "servo_and_gain"
+scenario = ["iv_b2_fault_c"]
+controller = ["fpbsmc"]
+seed = [1]
+duration_s = 1.6
+[sweep.set]
+"servo.bandwidth_hz" = [20.0, 40.0]
+"gains.fpbsmc.lambda_" = [40.0, 60.0]
+"""
+
+
+def test_a_sweep_sets_any_scenario_field(tmp_path):
+    """`[sweep.set]`: dotted scenario fields as axes; a missing [servo] table is created."""
+    spec = load_spec(_spec_file(tmp_path, SETTINGS, "settings.toml"))
+    runs = expand(spec)
+    assert len(runs) == 4
+    assert [(r.case.scenario.servo.bandwidth_hz, r.case.scenario.gains.fpbsmc.lambda_) for r in runs] == [
+        (20.0, 40.0), (20.0, 60.0), (40.0, 40.0), (40.0, 60.0)]  # fmt: skip
+    manifest = run_campaign(spec, tmp_path / "out", workers=1, progress=False, log=lambda *_: None)
+    assert manifest["complete"]
+    rows = read_table(tmp_path / "out" / "results.csv")
+    for row, run in zip(rows, runs, strict=True):
+        assert row["servo.bandwidth_hz"] == run.values["servo.bandwidth_hz"]
+        expected = compute_metrics(run.case.scenario, simulate_case(run.case))
+        assert _same(row["rms_error_after_tf_rad"], expected["rms_error_after_tf_rad"])
+    assert len({r["rms_error_after_tf_rad"] for r in rows}) == 4
+    assert "against `servo.bandwidth_hz`" in (tmp_path / "out" / "report.md").read_text()
 
 
 def test_cli_reports_a_bad_spec_and_exits_2(tmp_path):
