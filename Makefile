@@ -33,8 +33,8 @@ lint: $(STAMP)
 paper: $(STAMP)
 	$(BIN)/hil paper --out logs/paper
 
-# The paper's IV-B2 comparison over 20 seeds, an inertia-mismatch and a fault-size x delay sweep
-# (hil/campaigns/iv_b2_comparison.toml): 2360 runs on a Dask LocalCluster. Resumable.
+# The paper's IV-B2 comparison over 20 seeds, then inertia-mismatch, fault-size x delay and servo-speed
+# sweeps (hil/campaigns/iv_b2_comparison.toml): 2440 runs on a Dask LocalCluster. Resumable.
 campaign: $(STAMP)
 	$(BIN)/hil campaign iv_b2_comparison --out logs/campaigns/iv_b2_comparison
 
