@@ -351,6 +351,25 @@ def plan_batches(runs: list[Run], batch_size: int, workers: int) -> list[Batch]:
     return batches
 
 
+def describe_plan(spec: CampaignSpec, out: Path, workers: int | None, batch_size: int | None) -> str:
+    """What ``hil campaign`` would run: per sweep its runs and simulated time, the batches, and how
+    many of them ``out`` already holds."""
+    info = spec.campaign
+    workers = workers or info.workers or os.cpu_count() or 1
+    runs = expand(spec)
+    batches = plan_batches(runs, batch_size if batch_size is not None else info.batch_size, workers)
+    done = sum((Path(out) / "batches" / f"{b.batch_id}.json").exists() for b in batches)
+    lines = [f"campaign {info.name}: {len(runs)} runs, {len(batches)} batches, {done} already done in {out}"]
+    for sweep in spec.sweep:
+        mine = [r for r in runs if r.sweep == sweep.name]
+        simulated = sum(r.case.scenario.scenario.duration_s for r in mine)
+        plants = sorted({r.case.scenario.plant.model for r in mine})
+        lines.append(
+            f"  sweep {sweep.name}: {len(mine)} runs, {simulated:g} simulated s, plant {', '.join(plants)}"
+        )
+    return "\n".join(lines)
+
+
 def run_batch_task(cases: list[BatchCase]) -> dict:
     """Run one batch (on a Dask worker); return its metrics, wall time and simulated time."""
     started = time.perf_counter()

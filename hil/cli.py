@@ -223,6 +223,11 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
 
     spec = load_spec(args.spec)
     out = Path(args.out)
+    if args.dry_run:
+        from hil.campaign import describe_plan
+
+        print(describe_plan(spec, out, args.workers, args.batch_size))
+        return 0
     try:
         run_campaign(
             spec,
@@ -368,6 +373,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--batch-size", type=int, help="runs per batch (default: the spec's, else sized to the workers)"
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--dry-run", action="store_true", help="print the plan (sweeps, runs, batches, done) and stop"
+    )
     p.set_defaults(func=_cmd_campaign)
 
     p = sub.add_parser("scenarios", help="list the scenarios")

@@ -381,3 +381,17 @@ def test_a_failing_batch_is_reported_and_the_rest_is_kept(tmp_path, monkeypatch)
         again["complete"] and again["batches_reused"] == 8 - failing and again["batches_computed"] == failing
     )
     assert set(again["computed_ids"]) == set(manifest["failed"])
+
+
+def test_dry_run_prints_the_plan_and_runs_nothing(tmp_path):
+    path = _spec_file(tmp_path)
+    out = subprocess.run(
+        [sys.executable, "-m", "hil.cli", "campaign", str(path), "--out", str(tmp_path / "o"), "--dry-run"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 0, out.stderr
+    assert f"{SMALL_RUNS} runs, 8 batches, 0 already done" in out.stdout
+    assert "sweep grid: 16 runs, 25.6 simulated s, plant second_order" in out.stdout
+    assert not (tmp_path / "o" / "batches").exists()
