@@ -50,6 +50,8 @@ from hil.latency import DelayedLink, link_spec_text
 from hil.netem import Impairment, parse
 from hil.plants import nine_dof_kernel as kernel
 from hil.plants.second_order import SecondOrderPlant
+from hil.plants.second_order import rk4_step as second_order_step
+from hil.references import chirp, fhan, sinusoid
 from hil.scenario import (
     ChirpConfig,
     Scenario,
@@ -137,22 +139,6 @@ TRACES = (
 
 
 @njit(cache=True)
-def _fhan(x1, x2, speed, filter_factor):
-    """Han's ``fhan`` (SPEC 7), as :func:`hil.references.fhan`."""
-    d = speed * filter_factor
-    d0 = filter_factor * d
-    y = x1 + filter_factor * x2
-    a0 = math.sqrt(d * d + 8.0 * speed * abs(y))
-    if abs(y) > d0:
-        a = x2 + 0.5 * (a0 - d) * math.copysign(1.0, y)
-    else:
-        a = x2 + y / filter_factor
-    if abs(a) > d:
-        return -speed * math.copysign(1.0, a)
-    return -speed * a / d
-
-
-@njit(cache=True)
 def _reference(kind, rp, rs, t, out):
     """Write ``x1d, dx1d, d2x1d`` (unmasked scalars) into ``out``; advance the TD state ``rs``."""
     if kind == REF_TD:
@@ -160,7 +146,7 @@ def _reference(kind, rp, rs, t, out):
         while (rs[2] + 0.5) * h <= t:
             t_k = rs[2] * h
             target = final if t_k >= start else 0.0
-            f = _fhan(rs[0] - target, rs[1], speed, ff)
+            f = fhan(rs[0] - target, rs[1], speed, ff)
             v1 = rs[0] + h * rs[1]
             v2 = rs[1] + h * f
             rs[0] = v1
@@ -169,64 +155,11 @@ def _reference(kind, rp, rs, t, out):
         target = final if t >= start else 0.0
         out[0] = rs[0]
         out[1] = rs[1]
-        out[2] = _fhan(rs[0] - target, rs[1], speed, ff)
+        out[2] = fhan(rs[0] - target, rs[1], speed, ff)
     elif kind == REF_SINE:
-        a, w, phase, offset = rp[0], rp[1], rp[2], rp[3]
-        angle = w * t + phase
-        s, c = math.sin(angle), math.cos(angle)
-        out[0] = a * s + offset
-        out[1] = a * w * c
-        out[2] = -a * w * w * s
+        out[0], out[1], out[2] = sinusoid(rp[0], rp[1], rp[2], rp[3], t)
     else:
-        a0, a1, w0, w1, T = rp[0], rp[1], rp[2], rp[3], rp[4]
-        if t <= T:
-            amp, damp = a0 + (a1 - a0) * t / T, (a1 - a0) / T
-            phi = w0 * t + 0.5 * (w1 - w0) * t * t / T
-            dphi = w0 + (w1 - w0) * t / T
-            ddphi = (w1 - w0) / T
-        else:
-            amp, damp = a1, 0.0
-            phi = w0 * T + 0.5 * (w1 - w0) * T + w1 * (t - T)
-            dphi, ddphi = w1, 0.0
-        s, c = math.sin(phi), math.cos(phi)
-        out[0] = amp * s
-        out[1] = damp * s + amp * dphi * c
-        out[2] = 2.0 * damp * dphi * c + amp * (ddphi * c - dphi * dphi * s)
-
-
-@njit(cache=True, inline="always")
-def _second_order_rhs(x, torque, inertia, inverse, k, row):
-    """Right-hand side of (3) into ``k[row]``, as :meth:`SecondOrderPlant.derivative`."""
-    r0, r1, r2 = x[3], x[4], x[5]
-    ip0 = inertia[0, 0] * r0 + inertia[0, 1] * r1 + inertia[0, 2] * r2
-    ip1 = inertia[1, 0] * r0 + inertia[1, 1] * r1 + inertia[1, 2] * r2
-    ip2 = inertia[2, 0] * r0 + inertia[2, 1] * r1 + inertia[2, 2] * r2
-    t0 = torque[0] - (r1 * ip2 - r2 * ip1)
-    t1 = torque[1] - (r2 * ip0 - r0 * ip2)
-    t2 = torque[2] - (r0 * ip1 - r1 * ip0)
-    k[row, 0], k[row, 1], k[row, 2] = r0, r1, r2
-    for i in range(3):
-        k[row, 3 + i] = inverse[i, 0] * t0 + inverse[i, 1] * t1 + inverse[i, 2] * t2
-
-
-@njit(cache=True)
-def _second_order_step(x, torque, dt, inertia, inverse, k, xs):
-    """One RK4 step of (3) in place on ``x`` (6), as :func:`hil.integration.rk4_step`;
-    ``k`` (4, 6) and ``xs`` (6) are scratch."""
-    half = 0.5 * dt
-    _second_order_rhs(x, torque, inertia, inverse, k, 0)
-    for i in range(6):
-        xs[i] = x[i] + half * k[0, i]
-    _second_order_rhs(xs, torque, inertia, inverse, k, 1)
-    for i in range(6):
-        xs[i] = x[i] + half * k[1, i]
-    _second_order_rhs(xs, torque, inertia, inverse, k, 2)
-    for i in range(6):
-        xs[i] = x[i] + dt * k[2, i]
-    _second_order_rhs(xs, torque, inertia, inverse, k, 3)
-    sixth = dt / 6.0
-    for i in range(6):
-        x[i] = x[i] + sixth * (k[0, i] + 2.0 * k[1, i] + 2.0 * k[2, i] + k[3, i])
+        out[0], out[1], out[2] = chirp(rp[0], rp[1], rp[2], rp[3], rp[4], t)
 
 
 @njit(cache=True)
@@ -386,7 +319,7 @@ def _advance(
             for i in range(3):
                 tau[i] = delivered[i] + tau_d[mbr, j, i]
             if plant_kind == 0:
-                _second_order_step(x[mbr], tau, dt, so_inertia[mbr], so_inverse[mbr], rk, xs)
+                second_order_step(x[mbr], tau, dt, so_inertia[mbr], so_inverse[mbr], rk, xs)
             else:
                 x[mbr] = kernel.rk4_step(
                     plant_time[mbr], x[mbr], dt, tau, nd_brakes, nd_sc, nd_coef, nd_ib, nd_jp, nd_if,

@@ -13,6 +13,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 
 @dataclass(frozen=True)
@@ -24,8 +25,11 @@ class ReferenceSample:
     acceleration: np.ndarray
 
 
+@njit(cache=True)
 def fhan(x1: float, x2: float, speed: float, filter_factor: float) -> float:
-    """Han's time-optimal synthesis function ``fhan(x1, x2, r, h0)`` (SPEC section 7)."""
+    """Han's time-optimal synthesis function ``fhan(x1, x2, r, h0)`` (SPEC section 7).
+
+    Compiled, so that the batch simulator (:mod:`hil.batch`) calls this very function."""
     d = speed * filter_factor
     d0 = filter_factor * d
     y = x1 + filter_factor * x2
@@ -95,13 +99,8 @@ class SinusoidReference:
         pass
 
     def sample(self, t: float) -> ReferenceSample:
-        angle = self.w * t + self.phase
-        s, c = math.sin(angle), math.cos(angle)
-        return ReferenceSample(
-            (self.a * s + self.offset) * self.mask,
-            (self.a * self.w * c) * self.mask,
-            (-self.a * self.w * self.w * s) * self.mask,
-        )
+        x, dx, ddx = sinusoid(self.a, self.w, self.phase, self.offset, t)
+        return ReferenceSample(x * self.mask, dx * self.mask, ddx * self.mask)
 
 
 class ChirpReference:
@@ -130,18 +129,33 @@ class ChirpReference:
         pass
 
     def sample(self, t: float) -> ReferenceSample:
-        T = self.sweep
-        if t <= T:
-            amp, damp = self.a0 + (self.a1 - self.a0) * t / T, (self.a1 - self.a0) / T
-            phi = self.w0 * t + 0.5 * (self.w1 - self.w0) * t * t / T
-            dphi = self.w0 + (self.w1 - self.w0) * t / T
-            ddphi = (self.w1 - self.w0) / T
-        else:
-            amp, damp = self.a1, 0.0
-            phi = self.w0 * T + 0.5 * (self.w1 - self.w0) * T + self.w1 * (t - T)
-            dphi, ddphi = self.w1, 0.0
-        s, c = math.sin(phi), math.cos(phi)
-        x = amp * s
-        dx = damp * s + amp * dphi * c
-        ddx = 2.0 * damp * dphi * c + amp * (ddphi * c - dphi * dphi * s)
+        x, dx, ddx = chirp(self.a0, self.a1, self.w0, self.w1, self.sweep, t)
         return ReferenceSample(x * self.mask, dx * self.mask, ddx * self.mask)
+
+
+@njit(cache=True)
+def sinusoid(a: float, w: float, phase: float, offset: float, t: float) -> tuple[float, float, float]:
+    """``A sin(w t + phase) + offset`` and its two derivatives at ``t``."""
+    angle = w * t + phase
+    s, c = math.sin(angle), math.cos(angle)
+    return a * s + offset, a * w * c, -a * w * w * s
+
+
+@njit(cache=True)
+def chirp(a0: float, a1: float, w0: float, w1: float, sweep: float, t: float) -> tuple[float, float, float]:
+    """The chirp of :class:`ChirpReference` and its two derivatives at ``t``."""
+    T = sweep
+    if t <= T:
+        amp, damp = a0 + (a1 - a0) * t / T, (a1 - a0) / T
+        phi = w0 * t + 0.5 * (w1 - w0) * t * t / T
+        dphi = w0 + (w1 - w0) * t / T
+        ddphi = (w1 - w0) / T
+    else:
+        amp, damp = a1, 0.0
+        phi = w0 * T + 0.5 * (w1 - w0) * T + w1 * (t - T)
+        dphi, ddphi = w1, 0.0
+    s, c = math.sin(phi), math.cos(phi)
+    x = amp * s
+    dx = damp * s + amp * dphi * c
+    ddx = 2.0 * damp * dphi * c + amp * (ddphi * c - dphi * dphi * s)
+    return x, dx, ddx
