@@ -261,7 +261,7 @@ def _advance(
                     out[0, i] = st[S_PREV + i]
                     out[1, i] = held[i] if p[O_ON] > 0 else 0.0
                     out[3, i] = 0.0
-            # 4. command link (hil.latency.DelayedLink), then the fault model (6) with its pipeline
+            # 4. command link (hil.latency.DelayedLink), the servos, the fault model (6) with its pipeline
             slot = k % p_ring
             for i in range(3):
                 link_cmd[mbr, slot, i] = out[0, i]
