@@ -55,7 +55,10 @@ def test_delivered_torque_comes_from_the_servos_not_the_command(tmp_path):
     healthy_gain, t, cmd, servo = _gain(tmp_path / "healthy" / "run")
     faulty_gain, *_ = _gain(tmp_path / "faulty" / "run")
     assert 0.9 < healthy_gain < 1.05, healthy_gain
-    assert 0.45 < faulty_gain < 0.55, faulty_gain
+    # The stand-in's lag and slew run on wall-clock time, the lockstep loop on simulated time, so
+    # the measured gain moves with the lockstep's speed: 0.41-0.50 measured over runs (CI saw 0.41).
+    # An echoed command, or a fault that did not act, would read about 1.0.
+    assert 0.35 < faulty_gain < 0.6, faulty_gain
     early = (t > 0.1) & (np.abs(cmd) > 2e4)
     assert np.abs(servo[early] - cmd[early]).max() > 500.0  # quantised to 1 us and lagging: no echo
 
