@@ -768,7 +768,3 @@ class BatchSimulator:
                 float(np.sqrt(met[M_FAULTRES_SQ] / count)) / rms_fault if rms_fault > 0 else None
             )
         return out
-
-
-def run_batch(cases: list[BatchCase], record: bool = False, chunk_steps: int = 1000) -> BatchResult:
-    return BatchSimulator(cases, record=record).run(chunk_steps)

@@ -36,7 +36,7 @@ from annotated_types import Ge, Gt, Len
 from pydantic import ConfigDict
 
 from hil.batch import BatchCase, BatchSimulator, batch_key
-from hil.config import ConfigError, load, validate
+from hil.config import ConfigError, data_file, load, validate
 from hil.faults import FaultSegment
 from hil.scenario import ControllerName, Scenario, load_scenario
 
@@ -164,16 +164,9 @@ class Run:
 # --- the spec ----------------------------------------------------------------------------------
 
 
-def spec_path(name_or_path: str | Path) -> Path:
-    path = Path(name_or_path)
-    if path.suffix == ".toml":
-        return path
-    return CAMPAIGN_DIR / f"{name_or_path}.toml"
-
-
 def load_spec(name_or_path: str | Path) -> CampaignSpec:
     """Load and check a campaign spec; every error names the file, the field and the reason."""
-    path = spec_path(name_or_path)
+    path = data_file(name_or_path, CAMPAIGN_DIR)
     spec = replace(load(path, CampaignSpec), source_path=str(path))
     names = [s.name for s in spec.sweep]
     for i, name in enumerate(names):
@@ -351,15 +344,24 @@ def plan_batches(runs: list[Run], batch_size: int, workers: int) -> list[Batch]:
     return batches
 
 
-def describe_plan(spec: CampaignSpec, out: Path, workers: int | None, batch_size: int | None) -> str:
-    """What ``hil campaign`` would run: per sweep its runs and simulated time, the batches, and how
-    many of them ``out`` already holds."""
+def _plan(spec: CampaignSpec, out: Path, workers: int | None, batch_size: int | None):
+    """``(workers, runs, batches, ids of the batches out already holds)`` of a campaign."""
     info = spec.campaign
     workers = workers or info.workers or os.cpu_count() or 1
     runs = expand(spec)
     batches = plan_batches(runs, batch_size if batch_size is not None else info.batch_size, workers)
-    done = sum((Path(out) / "batches" / f"{b.batch_id}.json").exists() for b in batches)
-    lines = [f"campaign {info.name}: {len(runs)} runs, {len(batches)} batches, {done} already done in {out}"]
+    done = {b.batch_id for b in batches if (out / "batches" / f"{b.batch_id}.json").exists()}
+    return workers, runs, batches, done
+
+
+def describe_plan(spec: CampaignSpec, out: Path, workers: int | None, batch_size: int | None) -> str:
+    """What ``hil campaign`` would run: per sweep its runs and simulated time, the batches, and how
+    many of them ``out`` already holds."""
+    info = spec.campaign
+    _, runs, batches, done = _plan(spec, Path(out), workers, batch_size)
+    lines = [
+        f"campaign {info.name}: {len(runs)} runs, {len(batches)} batches, {len(done)} already done in {out}"
+    ]
     for sweep in spec.sweep:
         mine = [r for r in runs if r.sweep == sweep.name]
         simulated = sum(r.case.scenario.scenario.duration_s for r in mine)
@@ -447,10 +449,7 @@ def run_campaign(
     out = Path(out)
     (out / "batches").mkdir(parents=True, exist_ok=True)
     info = spec.campaign
-    workers = workers or info.workers or os.cpu_count() or 1
-    runs = expand(spec)
-    batches = plan_batches(runs, batch_size if batch_size is not None else info.batch_size, workers)
-    done = {b.batch_id for b in batches if (out / "batches" / f"{b.batch_id}.json").exists()}
+    workers, runs, batches, done = _plan(spec, out, workers, batch_size)
     pending = [b for b in batches if b.batch_id not in done]
     metric_names = list(info.metrics)
     log(
@@ -577,15 +576,16 @@ def _shown_path(path: str) -> str:
 
 
 def write_table(rows: list[dict], path: Path) -> None:
+    """``rows`` as CSV (the union of their columns: sweeps may set other fields), written atomically."""
     import csv  # noqa: PLC0415
+    import io  # noqa: PLC0415
 
-    with open(path.with_suffix(".tmp"), "w", newline="") as f:
-        columns = list(dict.fromkeys(key for row in rows for key in row))  # sweeps may set other fields
-        writer = csv.DictWriter(f, fieldnames=columns, restval="")
-        writer.writeheader()
-        for row in rows:
-            writer.writerow({k: ("" if v is None else v) for k, v in row.items()})
-    path.with_suffix(".tmp").replace(path)
+    text = io.StringIO(newline="")
+    writer = csv.DictWriter(text, fieldnames=list(dict.fromkeys(k for row in rows for k in row)), restval="")
+    writer.writeheader()
+    for row in rows:
+        writer.writerow({k: ("" if v is None else v) for k, v in row.items()})
+    _write_atomic(path, text.getvalue())
 
 
 def read_table(path: Path) -> list[dict]:

@@ -152,7 +152,7 @@ def write_report(spec, rows: list[dict], manifest: dict, out: Path) -> Path:
                     "",
                 ]
             path = out / f"{sweep.name}_errors.png"
-            _box_figure(subset, scen_keys, labels, metric, path)
+            _points_figure(subset, scen_keys, labels, metric, path)
             lines += [f"![{sweep.name} errors]({path.name})", ""]
             figures += 1
         for axis, values in varying.items():
@@ -194,7 +194,7 @@ def _plt():
     return plt
 
 
-def _box_figure(rows, scen_keys, labels, metric, path: Path) -> None:
+def _points_figure(rows, scen_keys, labels, metric, path: Path) -> None:
     """Every run's error as a point (one colour per controller), its median as a bar."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(max(8, 0.45 * len(scen_keys) * len(labels)), 4.8))

@@ -88,6 +88,12 @@ def validate(path: Path | str, data: Any, schema: type[T]) -> T:
         raise ConfigError(path, "<consistency>", str(exc)) from None
 
 
+def data_file(name_or_path: str | Path, directory: Path) -> Path:
+    """``directory/NAME.toml`` for a bare name, or the path itself when it names a ``.toml`` file."""
+    path = Path(name_or_path)
+    return path if path.suffix == ".toml" else directory / f"{name_or_path}.toml"
+
+
 def load(path: Path | str, schema: type[T]) -> T:
     """Read, merge and validate one data file."""
     return validate(path, read_toml(Path(path)), schema)

@@ -18,7 +18,7 @@ from pydantic import ConfigDict, Field
 
 from hil import AXES
 from hil.bldc import ServoActuator, ServoBank, ServoConfig
-from hil.config import ConfigError, load
+from hil.config import ConfigError, data_file, load
 from hil.controllers import (
     CONTROLLERS,
     BsmcGains,
@@ -193,16 +193,9 @@ class Scenario:
         return replace(self, scenario=replace(self.scenario, seed=seed))
 
 
-def scenario_path(name_or_path: str | Path) -> Path:
-    path = Path(name_or_path)
-    if path.suffix == ".toml":
-        return path
-    return SCENARIO_DIR / f"{name_or_path}.toml"
-
-
 def load_scenario(name_or_path: str | Path) -> Scenario:
     """Load ``hil/scenarios/NAME.toml`` or a path; every error names the file and field."""
-    path = scenario_path(name_or_path)
+    path = data_file(name_or_path, SCENARIO_DIR)
     scenario = load(path, Scenario)
     scenario = replace(scenario, source_path=str(path))
     if scenario.plant.inertia_kg_m2 is None:

@@ -13,7 +13,7 @@ from typing import Annotated, Literal
 from annotated_types import Ge, Gt, Interval, Len
 from pydantic import ConfigDict
 
-from hil.config import load
+from hil.config import data_file, load
 
 _STRICT = ConfigDict(extra="forbid", strict=True)
 VEHICLE_DIR = Path(__file__).resolve().parent.parent / "hil" / "vehicles"
@@ -100,9 +100,7 @@ class Vehicle:
 
 
 def load_vehicle(name_or_path: str | Path) -> Vehicle:
-    path = Path(name_or_path)
-    if path.suffix != ".toml":
-        path = VEHICLE_DIR / f"{name_or_path}.toml"
+    path = data_file(name_or_path, VEHICLE_DIR)
     from dataclasses import replace  # noqa: PLC0415
 
     return replace(load(path, Vehicle), source_path=str(path))

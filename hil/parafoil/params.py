@@ -15,7 +15,7 @@ import numpy as np
 from annotated_types import Ge, Gt, Len
 from pydantic import ConfigDict
 
-from hil.config import load
+from hil.config import data_file, load
 from hil.parafoil.apparent_mass import lissaman_brown
 
 PARAMS_DIR = Path(__file__).resolve().parent.parent / "params"
@@ -140,10 +140,7 @@ class ParameterSet:
 
 def load_parameter_set(name_or_path: str | Path) -> ParameterSet:
     """Load ``hil/params/NAME.toml`` or a path to a parameter-set file."""
-    path = Path(name_or_path)
-    if path.suffix != ".toml":
-        path = PARAMS_DIR / f"{name_or_path}.toml"
-    return load(path, ParameterSet)
+    return load(data_file(name_or_path, PARAMS_DIR), ParameterSet)
 
 
 def available_parameter_sets() -> list[str]:
