@@ -636,12 +636,21 @@ def tracking_result(
 
 
 def _link(sent: int, receiver: dict | None) -> dict:
+    """One link's accounting: ``sent == received + dropped`` (without duplicates).
+
+    ``dropped`` is every datagram that never arrived: the gaps in the receiver's sequence numbers,
+    plus ``dropped_at_end``, the ones sent after the last one received. The receiver cannot tell
+    whether those were lost or still in flight when it stopped (a host stall at the end of a run).
+    """
     receiver = receiver or {}
+    last_seq = receiver.get("last_seq")
+    at_end = max(0, int(sent) - (last_seq + 1 if last_seq is not None else 0))
     return {
         "sent": int(sent),
         "received": int(receiver.get("received", 0)),
         "rejected": int(receiver.get("rejected", 0)),
-        "dropped": int(receiver.get("lost", 0)),  # never arrived (gaps in sequence numbers)
+        "dropped": int(receiver.get("lost", 0)) + at_end,  # never arrived
+        "dropped_at_end": at_end,  # of those: sent after the last one received (lost or in flight)
         "discarded": int(receiver.get("dropped", 0)),  # arrived, valid, not used (stale, duplicate, ...)
         "transit_us": receiver.get("transit_us"),
         "rejected_by_reason": receiver.get("rejected_by_reason", {}),

@@ -318,4 +318,5 @@ class LinkStats:
             "dropped": sum(self.dropped.values()),
             "dropped_by_reason": dict(self.dropped),
             "lost": self.lost,
+            "last_seq": self._last_seq,
         }

@@ -179,3 +179,20 @@ def test_pause_single_step_resume_and_reset(tmp_path):
     assert ("plant", "reset") in kinds
     assert ("controller", "plant_reset") in kinds and ("bridge", "plant_reset") in kinds
     assert summary["steps"] == 2000  # after the reset it ran its full length again
+
+
+def test_link_accounting_counts_the_datagrams_after_the_last_one_received():
+    """The receiver sees gaps only between datagrams that arrived; the ones sent after the last
+    arrival (lost, or in flight when it stopped) are counted as dropped at the end (a CI run once
+    read sent 913 = received 813 + gaps 99, one short)."""
+    from hil.bench import _link
+    from hil.protocol import FIELDS, LinkStats
+
+    receiver = LinkStats("delivered")
+    for seq in [0, 1, 3, 4, 5]:  # 2 lost on the way; 6 and 7 never seen
+        values = np.zeros((len(FIELDS[MessageType.DELIVERED]), 3))
+        receiver.accept(encode(MessageType.DELIVERED, seq, seq, 0, values=values), {MessageType.DELIVERED})
+    link = _link(8, receiver.as_dict())
+    assert (link["received"], link["dropped"], link["dropped_at_end"]) == (5, 3, 2)
+    assert link["sent"] == link["received"] + link["dropped"]
+    assert _link(4, LinkStats("x").as_dict())["dropped"] == 4  # nothing arrived at all

@@ -213,7 +213,11 @@ def test_run_with_netem_reports_the_applied_impairment(tmp_path):
     assert 0.05 < delivered["lost"] / delivered["packets"] < 0.15
     links = summary["links"]
     assert links["delivered"]["sent"] == links["delivered"]["received"] + links["delivered"]["dropped"]
-    assert links["delivered"]["dropped"] == delivered["lost"]
+    # every datagram the proxy dropped is counted dropped; beyond those, only the last few of the
+    # run may be missing (still in flight when the plant stopped, e.g. in a host stall)
+    at_end = links["delivered"]["dropped_at_end"]
+    assert delivered["lost"] <= links["delivered"]["dropped"] <= delivered["lost"] + at_end
+    assert at_end <= 5
     from mcap.reader import make_reader
 
     with open(tmp_path / "run.mcap", "rb") as f:
