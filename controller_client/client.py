@@ -2,8 +2,9 @@
 
 It always controls the freshest state: when several states wait in the socket, the older ones
 are dropped as *stale*; a state older than the last one used is dropped as *out of order*, the
-same step again as a *duplicate*. A state of step 0 after later steps (or a step far behind the
-last) means the plant was reset (ArduPilot's rule): the control stack and the reference restart.
+same step again as a *duplicate*. A state sent after the last one used (a newer sequence number)
+with an earlier step means the plant was reset (:class:`hil.protocol.StepOrder`): the control
+stack and the reference restart.
 Across a gap of ``n`` steps the SMDO integrates over ``n h``, so the controller keeps working.
 """
 
@@ -16,7 +17,7 @@ import time
 import numpy as np
 
 from hil.plants.base import Measurement
-from hil.protocol import ControlCode, Message, MessageType
+from hil.protocol import ControlCode, Message, MessageType, StepOrder
 from hil.realtime import (
     Node,
     PeriodicArrival,
@@ -32,8 +33,6 @@ from hil.realtime import (
     run_node,
 )
 from hil.scenario import build_control, build_reference, cases
-
-RESET_WINDOW = 1000  # a step this far behind the last one is a reset, not reordering
 
 
 class ControllerClient(PeriodicReceiver):
@@ -51,7 +50,7 @@ class ControllerClient(PeriodicReceiver):
         self.endpoint = node_endpoint(args, "controller", node)
         self.bridge = parse_address(args.bridge)
         self.link = self.endpoint.link("state")
-        self.last_step = -1
+        self.order = StepOrder()  # new, duplicate, reordered or a plant reset (hil.protocol)
         self.stop = False
         self.pending: Message | None = None
         self.records = row_log(
@@ -86,34 +85,28 @@ class ControllerClient(PeriodicReceiver):
         self.last_arrival_ns = time.monotonic_ns()
         self.arrivals.observe(message.step, self.last_arrival_ns)
         if self.pending is not None:
-            if message.step > self.pending.step:
+            if StepOrder.supersedes(message, self.pending):
                 self.link.drop("stale")  # a newer state is here: the older one is not used
                 self.pending = message
             else:
-                self.classify_old(message)
+                self.link.drop("duplicate" if message.step == self.pending.step else "out_of_order")
             return
         self.pending = message
-
-    def classify_old(self, message: Message) -> None:
-        newest = self.pending.step if self.pending is not None else self.last_step
-        if message.step == newest:
-            self.link.drop("duplicate")
-        else:
-            self.link.drop("out_of_order")
 
     def reset(self) -> None:
         self.control.reset()
         self.reference.reset()
-        self.last_step = -1
+        self.order.reset()
         self.resets += 1
         self.node.event("plant_reset", 0.0)
 
     def process(self, message: Message) -> None:
         step = message.step
-        if self.last_step >= 0 and (step == 0 or step < self.last_step - RESET_WINDOW):
+        order = self.order.classify(message)
+        if order == "reset":
             self.reset()
-        elif step <= self.last_step:
-            if step == self.last_step:
+        elif order != "new":
+            if order == "duplicate":
                 self.link.drop("duplicate")
                 if self.last_values is not None:  # the plant resent it: our reply was lost
                     self.endpoint.send(
@@ -127,9 +120,9 @@ class ControllerClient(PeriodicReceiver):
             else:
                 self.link.drop("out_of_order")
             return
-        dt = self.h if self.last_step < 0 else (step - self.last_step) * self.h
-        if self.last_step >= 0 and step - self.last_step > 1:
-            self.node.log.info("gap of %d steps before step %d", step - self.last_step - 1, step)
+        dt = self.h if self.order.last_step < 0 else (step - self.order.last_step) * self.h
+        if self.order.last_step >= 0 and step - self.order.last_step > 1:
+            self.node.log.info("gap of %d steps before step %d", step - self.order.last_step - 1, step)
         t = step * self.h
         start = time.perf_counter_ns()
         measurement = Measurement(message.field("attitude").copy(), message.field("attitude_rate").copy())
@@ -158,7 +151,7 @@ class ControllerClient(PeriodicReceiver):
             computed - start,
             time.monotonic_ns() - self.last_arrival_ns,
         )
-        self.last_step = step
+        self.order.use(message)
 
     def main(self) -> int:
         # warm up the control stack (first-call costs) on a copy of nothing: reset afterwards
@@ -183,7 +176,9 @@ class ControllerClient(PeriodicReceiver):
             silent_for = time.monotonic() - last_arrival
             if started and not self.silent and silent_for > self.args.peer_timeout_ms / 1e3:
                 self.silent = True
-                self.node.event("plant_silent", max(self.last_step, 0) * self.h, silent_ms=silent_for * 1e3)
+                self.node.event(
+                    "plant_silent", max(self.order.last_step, 0) * self.h, silent_ms=silent_for * 1e3
+                )
             if silent_for > self.args.exit_after_s:
                 raise RuntimeError(f"no state from the plant for {silent_for:.1f} s")
         self.endpoint.receive_all(self.handle)

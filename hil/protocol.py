@@ -122,6 +122,55 @@ def now_ns() -> int:
     return time.time_ns()
 
 
+def seq_after(a: int, b: int) -> bool:
+    """Sequence number ``a`` was sent after ``b`` (uint32, modulo 2**32 as RFC 1982 compares)."""
+    return 0 < (a - b) % (1 << 32) < (1 << 31)
+
+
+class StepOrder:
+    """What a received step means, from its step and the sender's sequence number.
+
+    The sender numbers every datagram of a link (``seq``, never reset), and the plant numbers its
+    steps (``step``, back to 0 when it is reset). So a datagram sent after the last one used
+    (newer ``seq``) with an earlier ``step`` is a plant reset, however many datagrams were lost
+    around it, while an older ``seq`` is only reordering, whatever its step. A sender that started
+    again (``seq`` 0 at step 0) is a reset too. ``classify`` gives ``"new"``, ``"duplicate"`` (the
+    step last used, e.g. a resend), ``"out_of_order"`` or ``"reset"``; ``use`` records the message
+    that was used.
+    """
+
+    def __init__(self) -> None:
+        self.last_step = -1
+        self.last_seq: int | None = None
+
+    @staticmethod
+    def _restarted(message: Message) -> bool:
+        return message.seq == 0 and message.step == 0
+
+    @classmethod
+    def supersedes(cls, message: Message, waiting: Message) -> bool:
+        """``message`` replaces ``waiting`` (not yet used): a later datagram of another step."""
+        return message.step != waiting.step and (
+            seq_after(message.seq, waiting.seq) or cls._restarted(message)
+        )
+
+    def classify(self, message: Message) -> str:
+        after = self.last_seq is None or seq_after(message.seq, self.last_seq)
+        if self.last_step >= 0 and message.step < self.last_step and (after or self._restarted(message)):
+            return "reset"
+        if message.step == self.last_step:
+            return "duplicate"
+        if not after or message.step < self.last_step:
+            return "out_of_order"
+        return "new"
+
+    def use(self, message: Message) -> None:
+        self.last_step, self.last_seq = message.step, message.seq
+
+    def reset(self) -> None:
+        self.last_step = -1
+
+
 def encode(
     kind: MessageType,
     seq: int,

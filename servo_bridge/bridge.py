@@ -20,7 +20,7 @@ from dataclasses import replace
 import numpy as np
 
 from hil.bldc import ServoActuator, ServoConfig
-from hil.protocol import ControlCode, Message, MessageType
+from hil.protocol import ControlCode, Message, MessageType, StepOrder
 from hil.realtime import (
     Node,
     PeriodicArrival,
@@ -85,7 +85,7 @@ class ServoBridge(PeriodicReceiver):
         self.endpoint = node_endpoint(args, "bridge", node)
         self.plant = parse_address(args.plant)
         self.link = self.endpoint.link("command")
-        self.last_step = -1
+        self.order = StepOrder()  # new, duplicate, reordered or a plant reset (hil.protocol)
         self.stop = False
         self.queue: list[Message] = []
         self.last_values: np.ndarray | None = None
@@ -119,12 +119,13 @@ class ServoBridge(PeriodicReceiver):
     def process(self, message: Message) -> None:
         start = time.monotonic_ns()
         step = message.step
-        if self.last_step >= 0 and step == 0:
+        order = self.order.classify(message)
+        if order == "reset":
             self.actuator.reset()
-            self.last_step = -1
+            self.order.reset()
             self.node.event("plant_reset", 0.0)
-        elif step <= self.last_step:
-            if step == self.last_step:
+        elif order != "new":
+            if order == "duplicate":
                 self.link.drop("duplicate")
                 if self.last_values is not None:  # resend, do not move the servos again
                     self.endpoint.send(
@@ -138,7 +139,7 @@ class ServoBridge(PeriodicReceiver):
             else:
                 self.link.drop("out_of_order")
             return
-        periods = 1 if self.last_step < 0 else step - self.last_step
+        periods = 1 if self.order.last_step < 0 else step - self.order.last_step
         t = step * self.h
         command = np.clip(message.field("torque"), -self.torque_limit, self.torque_limit)
         if isinstance(self.actuator, ServoActuator):
@@ -162,7 +163,7 @@ class ServoBridge(PeriodicReceiver):
         self.records.append(
             step, command, servo_torque, delivered, efficiency, bias, angles, time.monotonic_ns() - start
         )
-        self.last_step = step
+        self.order.use(message)
 
     def main(self) -> int:
         if not hasattr(self.actuator, "servo_angles"):
@@ -181,14 +182,16 @@ class ServoBridge(PeriodicReceiver):
                 last, started = time.monotonic(), True
                 if silent:
                     silent = False
-                    self.node.event("controller_recovered", self.last_step * self.h)
+                    self.node.event("controller_recovered", self.order.last_step * self.h)
                 continue
             quiet = time.monotonic() - last
             if started and not silent and quiet > self.args.peer_timeout_ms / 1e3:
                 silent = True
-                self.node.event("controller_silent", max(self.last_step, 0) * self.h, silent_ms=quiet * 1e3)
+                self.node.event(
+                    "controller_silent", max(self.order.last_step, 0) * self.h, silent_ms=quiet * 1e3
+                )
                 if hasattr(self.actuator, "neutral"):  # a real vehicle's servos go to neutral
-                    self.actuator.neutral(max(self.last_step, 0) * self.h)
+                    self.actuator.neutral(max(self.order.last_step, 0) * self.h)
             if quiet > self.args.exit_after_s:
                 raise RuntimeError(f"no command from the controller for {quiet:.1f} s")
         self.endpoint.receive_all(self.handle)

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from hil.bench import Bench, BenchError, BenchOptions, run_bench
-from hil.protocol import ControlCode, MessageType, encode
+from hil.protocol import FIELDS, ControlCode, MessageType, decode, encode
 from hil.scenario import load_scenario
 from hil.simulator import simulate
 
@@ -186,7 +186,7 @@ def test_link_accounting_counts_the_datagrams_after_the_last_one_received():
     arrival (lost, or in flight when it stopped) are counted as dropped at the end (a CI run once
     read sent 913 = received 813 + gaps 99, one short)."""
     from hil.bench import _link
-    from hil.protocol import FIELDS, LinkStats
+    from hil.protocol import LinkStats
 
     receiver = LinkStats("delivered")
     for seq in [0, 1, 3, 4, 5]:  # 2 lost on the way; 6 and 7 never seen
@@ -196,3 +196,55 @@ def test_link_accounting_counts_the_datagrams_after_the_last_one_received():
     assert (link["received"], link["dropped"], link["dropped_at_end"]) == (5, 3, 2)
     assert link["sent"] == link["received"] + link["dropped"]
     assert _link(4, LinkStats("x").as_dict())["dropped"] == 4  # nothing arrived at all
+
+
+def test_the_controller_sees_a_plant_reset_whose_step_0_was_lost(tmp_path):
+    """A real controller process, the test socket as plant and bridge. After 600 steps the plant
+    resets; its step 0 is lost, and a pre-reset state arrives in the same burst as step 1. The
+    controller must reset (a newer sequence number with an earlier step) and control from step 1,
+    not drop the new episode as out of order until it passes step 600."""
+    import json
+    import subprocess
+    import sys
+
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    sock.settimeout(5.0)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "controller_client.client", "--scenario", "demo_realtime", "--poll", "block",
+         "--bind", "127.0.0.1:0", "--bridge", f"127.0.0.1:{sock.getsockname()[1]}", "--out", str(tmp_path),
+         "--exit-after-s", "5"],
+        stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        line = proc.stdout.readline()
+        assert line.startswith("READY controller"), line
+        host, port = line.split()[2].rsplit(":", 1)
+        controller = (host, int(port))
+        state = np.zeros((len(FIELDS[MessageType.STATE]), 3))
+
+        def send(seq, step):
+            sock.sendto(encode(MessageType.STATE, seq, step, step * 1_000_000, values=state), controller)
+
+        def command_step():
+            data, _ = sock.recvfrom(4096)
+            return decode(data, {MessageType.COMMAND}).step
+
+        for k in range(600):  # one episode, in lockstep
+            send(k, k)
+            assert command_step() == k
+        send(600, 600)  # the last state before the reset, and then (seq 601, step 0) is lost:
+        send(602, 1)  # both wait in the controller's socket together
+        first = command_step()  # 600 if it was used before step 1 arrived; else it was stale
+        assert first in (600, 1) and (first == 1 or command_step() == 1)
+        for k in range(2, 5):
+            send(601 + k, k)
+            assert command_step() == k
+        sock.sendto(encode(MessageType.CONTROL, 0, 0, 0, code=ControlCode.STOP), controller)
+        assert proc.wait(timeout=10) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        sock.close()
+    report = json.loads((tmp_path / "controller.json").read_text())
+    assert [e["kind"] for e in report["events"]].count("plant_reset") == 1

@@ -154,3 +154,40 @@ def test_mutated_datagrams_never_decode_to_non_finite_values(kind, position, byt
     except ProtocolError:
         return
     assert np.isfinite(message.values).all()
+
+
+def _at(seq: int, step: int):
+    return decode(encode(MessageType.STATE, seq, step, 0, values=np.zeros((7, 3))), {MessageType.STATE})
+
+
+def test_step_order_tells_a_reset_from_reordering_by_the_sequence_number():
+    """A later datagram with an earlier step is a plant reset, even when step 0 was lost; an older
+    datagram is reordering whatever its step (the controller once dropped step 0 as out of order
+    when a pre-reset state was still waiting, and missed the reset)."""
+    from hil.protocol import StepOrder
+
+    order = StepOrder()
+    seen = []
+    for seq, step in [(0, 0), (1, 1), (3, 3), (2, 2), (4, 3), (5, 600), (7, 1), (6, 601), (8, 2), (9, 2)]:
+        kind = order.classify(_at(seq, step))
+        seen.append(kind)
+        if kind == "reset":
+            order.reset()
+        if kind in ("new", "reset"):
+            order.use(_at(seq, step))
+    assert seen == [
+        "new", "new", "new", "out_of_order",  # seq 2 came after seq 3
+        "duplicate",  # step 3 resent under a new seq
+        "new",
+        "reset",  # step 1 after step 600, but sent later: the reset (its step 0 was lost)
+        "out_of_order",  # a pre-reset straggler, step 601 but sent before the reset's datagram
+        "new", "duplicate",
+    ]  # fmt: skip
+    restarted = StepOrder()
+    restarted.use(_at(5000, 900))
+    assert restarted.classify(_at(0, 0)) == "reset"  # the sender itself started again
+    assert StepOrder.supersedes(_at(7, 1), _at(5, 600)) and not StepOrder.supersedes(_at(6, 601), _at(7, 1))
+    assert not StepOrder.supersedes(_at(8, 1), _at(7, 1))  # the same step again: the waiting one stays
+    wrapped = StepOrder()
+    wrapped.use(_at(2**32 - 1, 10))
+    assert wrapped.classify(_at(0, 11)) == "new" and wrapped.classify(_at(2**32 - 2, 9)) == "out_of_order"
