@@ -26,6 +26,7 @@ arrays), and per-step traces are kept only when asked (``record=True``).
 
 from __future__ import annotations
 
+import heapq
 import math
 from dataclasses import dataclass, replace
 
@@ -46,8 +47,8 @@ from hil.controllers.compiled import (
     control_step,
     initial_control_state,
 )
-from hil.latency import DelayedLink, link_spec_text
-from hil.netem import Impairment, parse
+from hil.latency import COMMAND_DATAGRAM, DelayedLink, link_spec_text
+from hil.netem import Impairment, NetemError, NetemSpec, parse
 from hil.plants import nine_dof_kernel as kernel
 from hil.plants.second_order import SecondOrderPlant
 from hil.plants.second_order import rk4_step as second_order_step
@@ -68,8 +69,10 @@ from hil.simulator import SimulationResult, model_mismatch_disturbance, simulate
 @dataclass(frozen=True)
 class BatchCase:
     """One run: a scenario (already carrying its seed, faults and controller ``Ip`` scale), a
-    controller, the SMDO on or off, and the command link's netem delay and jitter (ms), whose
-    draws are seeded by ``link_seed`` (default: the scenario's seed)."""
+    controller, the SMDO on or off, and the command link: netem delay and uniform jitter (ms),
+    plus any other netem options in ``netem`` (``"loss 5% 25%"``, ``"duplicate 1% reorder 10%"``,
+    or a delay of its own, ``"delay 5ms 2ms distribution normal"``, when ``delay_ms`` and
+    ``jitter_ms`` are 0). The link's draws are seeded by ``link_seed`` (default: the scenario's)."""
 
     scenario: Scenario
     controller: str
@@ -77,6 +80,10 @@ class BatchCase:
     delay_ms: float = 0.0
     jitter_ms: float = 0.0
     link_seed: int | None = None  # the link's draws; None: the scenario's seed
+    netem: str = ""
+
+    def __post_init__(self) -> None:
+        command_link_text(self.delay_ms, self.jitter_ms, self.netem)  # refused here, not mid-batch
 
     @property
     def link_rng_seed(self) -> int:
@@ -84,13 +91,31 @@ class BatchCase:
 
     @property
     def link_text(self) -> str:
-        return link_spec_text(self.delay_ms, self.jitter_ms)
+        return command_link_text(self.delay_ms, self.jitter_ms, self.netem)
+
+
+def command_link_text(delay_ms: float, jitter_ms: float, netem: str = "") -> str:
+    """The netem text of a case's command link: the delay and uniform jitter, then ``netem``.
+    A :class:`hil.netem.NetemError` names the spec and the reason when it cannot be run in
+    process: a malformed spec, a lockstep ``steps N``, or two delays."""
+    words = netem.lower().split()
+    if (delay_ms or jitter_ms) and "delay" in words:
+        raise NetemError(
+            f"netem spec {netem!r} has a delay of its own; delay_ms and jitter_ms must then be 0"
+        )
+    text = " ".join(t for t in (link_spec_text(delay_ms, jitter_ms), netem.strip()) if t)
+    if parse(text).steps is not None:  # and parse names any malformed word
+        raise NetemError(
+            f"netem spec {netem!r}: 'steps N' is the bench's lockstep delay; "
+            "a scenario's actuation_delay_steps is the in-process one"
+        )
+    return text
 
 
 def scalar_blocks(case: BatchCase):
-    """The blocks of the scalar simulator for ``case`` (the command link only when it delays)."""
+    """The blocks of the scalar simulator for ``case`` (the command link only when it impairs)."""
     blocks = build_run(case.scenario, case.controller, case.observer)
-    if case.delay_ms or case.jitter_ms:
+    if case.link_text:
         link = Impairment(parse(case.link_text), case.link_rng_seed)
         blocks = replace(blocks, actuator=DelayedLink(blocks.actuator, link, case.scenario.scenario.step_s))
     return blocks
@@ -586,10 +611,10 @@ class BatchSimulator:
             ]  # fmt: skip
             self.metric_mask[m] = sc.axes_mask
             # command link and noise generators (the scalar blocks' own draws)
-            spec = parse(case.link_text) if (case.delay_ms or case.jitter_ms) else None
-            if spec is not None:  # delay and uniform jitter: all a BatchCase can say
+            spec = parse(case.link_text) if case.link_text else None
+            if spec is not None:  # the ring holds the commands in flight: the longest delay, in steps
                 ring = max(ring, int(math.ceil((spec.delay_s + spec.jitter_s) / dt)) + 2)
-            self.links.append(self._link_stream(spec, case.link_rng_seed))
+            self.links.append(self._link_stream(spec, case.link_rng_seed, dt))
             d = sc.disturbance
             self.noise.append(
                 {"rng": np.random.default_rng(info.seed), "drawn": 0, "last": np.zeros(3), "std": d.std_Nm,
@@ -650,14 +675,55 @@ class BatchSimulator:
             self.servo_field[m, i] = field
 
     @staticmethod
-    def _link_stream(spec, seed: int):
-        """The uniform draws :class:`hil.netem.Impairment` makes: five at construction, then one
-        per packet for the delay when it jitters (no loss model: no loss draw)."""
+    def _link_stream(spec, seed: int, dt: float):
+        """The command link's open-loop draws, as :class:`hil.latency.DelayedLink` makes them.
+
+        Delay with uniform jitter only (the common case): vectorised, the draws
+        :class:`hil.netem.Impairment` makes (five at construction, then one per packet when it
+        jitters). Any other netem spec (loss, duplicates, corruption, reordering, rate, limit,
+        correlations, distributions): that member's own ``Impairment``, called per step exactly as
+        the scalar link calls it. Either way the link does not depend on the loop, so its arrival
+        steps are drawn a chunk ahead."""
         if spec is None:
             return None
-        rng = np.random.default_rng(seed)
-        rng.random(5)
-        return {"rng": rng, "delay": spec.delay_s, "jitter": spec.jitter_s}
+        plain = NetemSpec(delay_s=spec.delay_s, jitter_s=spec.jitter_s, text=spec.text, limit=spec.limit)
+        if spec == plain and math.ceil((spec.delay_s + spec.jitter_s) / dt) + 2 < spec.limit:
+            rng = np.random.default_rng(seed)
+            rng.random(5)
+            return {"rng": rng, "delay": spec.delay_s, "jitter": spec.jitter_s}
+        return {"impairment": Impairment(spec, seed), "pending": []}  # pending: arrival steps (a heap)
+
+    @staticmethod
+    def _general_arrivals(link: dict, k0: int, k1: int, dt: float, out: np.ndarray) -> None:
+        """``out[j]``: the step at which the command sent at step ``k0 + j`` first arrives intact,
+        -1 if never (:meth:`hil.latency.DelayedLink.deliver`, step by step)."""
+        impairment, pending = link["impairment"], link["pending"]
+        for j in range(k1 - k0):
+            k = k0 + j
+            t = k * dt
+            while pending and pending[0] <= k:
+                heapq.heappop(pending)
+            impairment.queued = len(pending)
+            first = -1
+            for due, packet in impairment.schedule(COMMAND_DATAGRAM, t):
+                if packet != COMMAND_DATAGRAM:
+                    continue  # corrupted: dropped by the CRC
+                arrival = k + max(0, math.ceil((due - t) / dt - 1e-9))
+                heapq.heappush(pending, arrival)
+                first = arrival if first < 0 else min(first, arrival)
+            out[j] = first
+
+    def _grow_link_ring(self, size: int) -> None:
+        """A longer ring of commands in flight, at a chunk boundary: each kept command moves to its
+        send step's slot in the new ring."""
+        old_cmd, old_arrival = self.link_cmd, self.link_arrival
+        ring = old_cmd.shape[1]
+        n = old_cmd.shape[0]
+        self.link_cmd = np.zeros((n, size, 3))
+        self.link_arrival = np.full((n, size), -1, dtype=np.int64)
+        for send in range(max(0, self.k - ring), self.k):
+            self.link_cmd[:, send % size] = old_cmd[:, send % ring]
+            self.link_arrival[:, send % size] = old_arrival[:, send % ring]
 
     def _chunk_inputs(self, k0: int, k1: int) -> tuple[np.ndarray, np.ndarray]:
         n, dt = len(self.cases), self.dt
@@ -666,7 +732,9 @@ class BatchSimulator:
         tau_d = np.zeros((n, k1 - k0, 3))
         for m in range(n):
             link = self.links[m]
-            if link is not None:
+            if link is not None and "impairment" in link:
+                self._general_arrivals(link, k0, k1, dt, arrivals[m])
+            elif link is not None:
                 if link["jitter"] > 0:
                     u = link["rng"].random(k1 - k0)
                     value = np.maximum(0.0, link["delay"] + link["jitter"] * (2.0 * u - 1.0))
@@ -683,6 +751,9 @@ class BatchSimulator:
                 tau_d[m] = table[index - (noise["drawn"] - 1)]
                 noise["drawn"] += fresh
                 noise["last"] = table[-1]
+        lag = int((arrivals - np.arange(k0, k1)).max(initial=0))  # lost commands (-1) lag less than 0
+        if lag + 2 > self.link_cmd.shape[1]:  # a command stays in flight longer than the ring holds
+            self._grow_link_ring(max(lag + 2, 2 * self.link_cmd.shape[1]))
         return arrivals, tau_d
 
     # -- running ------------------------------------------------------------------------------

@@ -35,9 +35,10 @@ from typing import Annotated, Literal
 from annotated_types import Ge, Gt, Len
 from pydantic import ConfigDict
 
-from hil.batch import BatchCase, BatchSimulator, batch_key
+from hil.batch import BatchCase, BatchSimulator, batch_key, command_link_text
 from hil.config import ConfigError, data_file, load, validate
 from hil.faults import FaultSegment
+from hil.netem import NetemError
 from hil.scenario import ControllerName, Scenario, load_scenario
 
 CAMPAIGN_DIR = Path(__file__).resolve().parent / "campaigns"
@@ -76,6 +77,7 @@ AXES = (
     "fault_scale",
     "delay_ms",
     "jitter_ms",
+    "netem",
     "inertia_scale",
     "seed",
 )
@@ -101,6 +103,8 @@ class Sweep:
     fault_scale: Annotated[list[Annotated[float, Ge(0)]], Len(1, 1000)] = field(default_factory=lambda: [1.0])
     delay_ms: Annotated[list[Annotated[float, Ge(0)]], Len(1, 1000)] = field(default_factory=lambda: [0.0])
     jitter_ms: Annotated[list[Annotated[float, Ge(0)]], Len(1, 1000)] = field(default_factory=lambda: [0.0])
+    # any other netem options of the command link, e.g. "loss 5% 25%" ("" for none; see hil/netem.py)
+    netem: Annotated[list[str], Len(1, 1000)] = field(default_factory=lambda: [""])
     inertia_scale: Annotated[list[Annotated[float, Gt(0)]], Len(1, 1000)] = field(
         default_factory=lambda: [1.0]
     )
@@ -192,6 +196,12 @@ def load_spec(name_or_path: str | Path) -> CampaignSpec:
                 raise ConfigError(
                     path, f"sweep.{i}.fault.{j}", f"unknown fault set {fault!r}; known: {known}"
                 )
+        for j, text in enumerate(sweep.netem):
+            for delay, jitter in itertools.product(sweep.delay_ms, sweep.jitter_ms):
+                try:
+                    command_link_text(delay, jitter, text)
+                except NetemError as exc:
+                    raise ConfigError(path, f"sweep.{i}.netem.{j}", str(exc)) from None
         for key, values in sweep.set.items():
             if key.split(".")[0] in ("scenario", "faults") and key not in SETTABLE_SCENARIO_INFO:
                 raise ConfigError(
@@ -273,6 +283,7 @@ def expand(spec: CampaignSpec) -> list[Run]:
             sweep.fault_scale,
             sweep.delay_ms,
             sweep.jitter_ms,
+            sweep.netem,
             sweep.inertia_scale,
             *sweep.set.values(),
             sweep.seeds,
@@ -308,8 +319,14 @@ def expand(spec: CampaignSpec) -> list[Run]:
             ).with_seed(values["seed"])
             values["scenario"] = sc.scenario.name
             case = BatchCase(
-                sc, values["controller"], values["observer"], values["delay_ms"], values["jitter_ms"]
+                sc,
+                values["controller"],
+                values["observer"],
+                values["delay_ms"],
+                values["jitter_ms"],
+                netem=values["netem"],
             )
+            values["netem"] = values["netem"].strip() or "none"
             values["smdo"] = values.pop("observer")
             values.update(settings)
             runs.append(Run(sweep.name, values, case))
@@ -603,7 +620,7 @@ def read_table(path: Path) -> list[dict]:
             return text
         return int(number) if number.is_integer() and "." not in text and "e" not in text else number
 
-    text_columns = {"sweep", "run_id", "scenario", "controller", "fault"}
+    text_columns = {"sweep", "run_id", "scenario", "controller", "fault", "netem"}
     with open(path, newline="") as f:
         return [
             {k: v if k in text_columns else value(v) for k, v in row.items()} for row in csv.DictReader(f)

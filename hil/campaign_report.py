@@ -16,12 +16,13 @@ from pathlib import Path
 import numpy as np
 
 NUMERIC_AXES = ("fault_scale", "delay_ms", "jitter_ms", "inertia_scale")
-NOMINAL = {"fault_scale": 1.0, "delay_ms": 0.0, "jitter_ms": 0.0, "inertia_scale": 1.0}
+NOMINAL = {"fault_scale": 1.0, "delay_ms": 0.0, "jitter_ms": 0.0, "inertia_scale": 1.0, "netem": "none"}
 AXIS_LABEL = {
     "fault_scale": "fault scale (x the scenario's fault)",
     "delay_ms": "command delay (ms)",
     "jitter_ms": "command jitter (ms)",
     "inertia_scale": "controller Ip / plant Ip",
+    "netem": "command link netem options",
 }
 
 
@@ -34,6 +35,8 @@ def _number(value) -> float:
 
 
 def _fmt(value: float, digits: int = 3) -> str:
+    if isinstance(value, str):
+        return f"`{value}`"
     if value is None or (isinstance(value, float) and math.isnan(value)):
         return "-"
     return f"{value:.{digits}g}"
@@ -93,6 +96,9 @@ def write_report(spec, rows: list[dict], manifest: dict, out: Path) -> Path:
         lines += [f"## Sweep `{sweep.name}` ({len(subset)} runs)", ""]
         numeric_settings = [k for k, v in sweep.set.items() if all(isinstance(x, int | float) for x in v)]
         varying = {axis: sorted({r[axis] for r in subset}) for axis in (*NUMERIC_AXES, *numeric_settings)}
+        # text axes (netem options, text settings): in the order the spec lists them
+        text_settings = [k for k in sweep.set if k not in numeric_settings]
+        varying |= {axis: list(dict.fromkeys(r[axis] for r in subset)) for axis in ("netem", *text_settings)}
         varying = {a: v for a, v in varying.items() if len(v) > 1}
         seeds = len({r["seed"] for r in subset})
         settings = "".join(f", `{k}` {v}" for k, v in sweep.set.items() if k not in varying)
@@ -229,9 +235,13 @@ def _points_figure(rows, scen_keys, labels, metric, path: Path) -> None:
 def _line_figure(rows, axis, values, path: Path) -> None:
     plt = _plt()
     fig, ax = plt.subplots(figsize=(7, 4.2))
+    text = any(isinstance(v, str) for v in values)  # categories, in the spec's order
+    x = list(range(len(values))) if text else values
     for k, ((name,), group) in enumerate(sorted(_group(rows, "label").items())):
         kept = [_kept([r for r in group if r[axis] == v]) for v in values]
-        ax.plot(values, kept, "-o", color=plt.cm.tab10(k % 10), label=name)
+        ax.plot(x, kept, "-o", color=plt.cm.tab10(k % 10), label=name)
+    if text:
+        ax.set_xticks(x, [str(v) for v in values], rotation=20, ha="right", fontsize=7)
     ax.set(xlabel=AXIS_LABEL.get(axis, axis), ylabel="share of runs keeping the bound", ylim=(-0.05, 1.05))
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)

@@ -28,6 +28,7 @@ import numpy as np
 
 from hil.metrics import compute_metrics
 from hil.netem import Impairment, parse
+from hil.protocol import CRC, SIZES, MessageType
 from hil.scenario import build_run, load_scenario
 from hil.simulator import simulate_blocks
 
@@ -35,8 +36,18 @@ DELAYS_MS = (0.0, 2.0, 5.0, 10.0, 20.0, 50.0)
 CONTROLLERS = ("fpbsmc", "bsmc", "pbc")
 
 
+# a COMMAND datagram with its CRC: the size that ``rate`` serialises and ``corrupt`` flips a bit of
+COMMAND_DATAGRAM = bytes(SIZES[MessageType.COMMAND] + CRC.size)
+
+
 class DelayedLink:
-    """An actuator behind an impaired command link (same interface as the actuator it wraps)."""
+    """An actuator behind an impaired command link (same interface as the actuator it wraps).
+
+    Any netem spec applies (:class:`hil.netem.Impairment`, the proxy's own): a lost command never
+    arrives; a corrupted copy is dropped, as the receiver's CRC check drops it; a duplicate changes
+    nothing (the newest command by send step is applied once); ``rate`` serialises a COMMAND
+    datagram's bytes; ``limit`` counts the commands in flight.
+    """
 
     def __init__(self, actuator, impairment: Impairment, step_s: float) -> None:
         self.actuator = actuator
@@ -55,7 +66,10 @@ class DelayedLink:
     def deliver(self, t: float, commanded: np.ndarray) -> np.ndarray:
         k = self.step
         self.step += 1
-        for due, _ in self.impairment.schedule(b"", t):
+        self.impairment.queued = sum(1 for c in self.in_flight if c[0] > k)  # not yet released at t
+        for due, packet in self.impairment.schedule(COMMAND_DATAGRAM, t):
+            if packet != COMMAND_DATAGRAM:
+                continue  # corrupted: the CRC drops it
             arrival = k + max(0, math.ceil((due - t) / self.h - 1e-9))
             self.in_flight.append((arrival, k, np.asarray(commanded, float).copy()))
         arrived = [c for c in self.in_flight if c[0] <= k]

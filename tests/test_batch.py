@@ -64,6 +64,52 @@ def test_second_order_members_equal_scalar_runs():
     assert len({round(m["rms_error_after_tf_rad"], 12) for m in result.metrics}) > len(cases) // 2
 
 
+def test_any_netem_command_link_equals_the_scalar_link():
+    """Loss (random, correlated, Gilbert-Elliott), duplicates, corruption (dropped as by the CRC),
+    reordering, a rate, a small queue limit, and delay distributions with correlation, each member
+    equal to the scalar run with :class:`hil.latency.DelayedLink`; one Pareto tail outgrows the
+    command ring, which is then regrown between chunks."""
+    c = load_scenario("iv_b2_fault_c").with_duration(1.2)
+    links = [
+        (0.0, 0.0, "loss 20%"),
+        (3.0, 1.0, "loss 10% 50%"),
+        (0.0, 0.0, "loss gemodel 5% 30% 80% 1%"),
+        (2.0, 0.0, "duplicate 30% corrupt 10%"),
+        (0.0, 0.0, "delay 4ms 3ms 25% distribution normal reorder 20% 30% gap 3"),
+        (0.0, 0.0, "delay 2ms 40ms distribution pareto"),
+        (1.0, 0.0, "rate 1mbit limit 4"),  # 1.3 Mbit/s of commands: the queue fills
+    ]
+    cases = [
+        BatchCase(
+            c.with_seed(3 + i), ("fpbsmc", "bsmc", "smc")[i % 3], True, d, j, link_seed=11 + i, netem=text
+        )
+        for i, (d, j, text) in enumerate(links)
+    ]
+    cases.append(BatchCase(c, "fpbsmc", True, delay_ms=2.0, jitter_ms=1.0))  # the vectorised path beside
+    simulator = BatchSimulator(cases, record=True)
+    ring = simulator.link_cmd.shape[1]
+    result = simulator.run(chunk_steps=300)
+    assert simulator.link_cmd.shape[1] > ring  # the Pareto delays outgrew the first ring
+    for i in range(len(cases)):
+        _assert_member_equals_scalar(result, i)
+    lossy = result.member(0)  # before the bias (0.3 s), a lost command shows as a held torque
+    early = slice(1, 300)
+    held = np.all(lossy.delivered_torque[early] == lossy.delivered_torque[0:299], axis=1)
+    assert 0.1 < held.mean() < 0.3, held.mean()
+
+
+def test_a_case_refuses_a_netem_it_cannot_run():
+    from hil.netem import NetemError
+
+    c = load_scenario("iv_b2_fault_c")
+    with pytest.raises(NetemError, match="delay of its own"):
+        BatchCase(c, "fpbsmc", True, delay_ms=2.0, netem="delay 3ms")
+    with pytest.raises(NetemError, match="steps"):
+        BatchCase(c, "fpbsmc", True, netem="steps 3")
+    with pytest.raises(NetemError, match="lose"):
+        BatchCase(c, "fpbsmc", True, netem="lose 3%")
+
+
 def test_nine_dof_members_equal_scalar_runs():
     sc = replace(load_scenario("demo_realtime").with_duration(0.6), servo=None)
     faults = [FaultSegment(0.2, efficiency=0.6, bias_amplitude_Nm=4e4, bias_frequency_rad_s=3.0)]

@@ -154,6 +154,9 @@ BAD_SPECS = [
         "sweep.0.set.gains.fpbsmc.alpha2.0",
         "(52)",
     ),
+    (HEAD + SWEEP + "netem = ['', 'lose 3%']\n", "sweep.0.netem.1", "unknown word 'lose'"),
+    (HEAD + SWEEP + "delay_ms = [0.0, 2.0]\nnetem = ['delay 3ms']\n", "sweep.0.netem.0", "delay of its own"),
+    (HEAD + SWEEP + "netem = ['steps 2']\n", "sweep.0.netem.0", "actuation_delay_steps"),
     (HEAD + SWEEP + "seed = { first = 1 }\n", "sweep.0.seed", ""),
     (HEAD, "sweep", "required field is missing"),
     ("[campaign\n", "<syntax>", "not valid TOML"),
@@ -184,6 +187,39 @@ duration_s = 1.6
 "servo.bandwidth_hz" = [20.0, 40.0]
 "gains.fpbsmc.lambda_" = [40.0, 60.0]
 """
+
+
+NETEM = """
+[campaign]
+name = "link"
+metrics = ["rms_error_after_tf_rad", "time_outside_bound_s", "finite"]
+[[sweep]]
+name = "lossy"
+scenario = ["iv_b2_fault_c"]
+controller = ["fpbsmc", "smc"]
+delay_ms = [2.0]
+netem = ["", "loss 10% 25%", "duplicate 5% reorder 20% gap 2"]
+seed = [3]
+duration_s = 1.6
+"""
+
+
+def test_a_sweep_impairs_the_command_link_with_any_netem_options(tmp_path):
+    spec = load_spec(_spec_file(tmp_path, NETEM, "link.toml"))
+    runs = expand(spec)
+    assert [r.case.link_text for r in runs[:3]] == [
+        "delay 2.0ms", "delay 2.0ms loss 10% 25%", "delay 2.0ms duplicate 5% reorder 20% gap 2"]  # fmt: skip
+    manifest = run_campaign(spec, tmp_path / "out", workers=1, progress=False, log=lambda *_: None)
+    assert manifest["complete"]
+    rows = read_table(tmp_path / "out" / "results.csv")
+    assert [r["netem"] for r in rows[:3]] == ["none", "loss 10% 25%", "duplicate 5% reorder 20% gap 2"]
+    for row, run in zip(rows, runs, strict=True):
+        expected = compute_metrics(run.case.scenario, simulate_case(run.case))
+        assert _same(row["rms_error_after_tf_rad"], expected["rms_error_after_tf_rad"])
+    assert len({r["rms_error_after_tf_rad"] for r in rows}) == 6
+    report = (tmp_path / "out" / "report.md").read_text()
+    assert "against command link netem options" in report and "`loss 10% 25%`" in report
+    assert (tmp_path / "out" / "lossy_netem.png").exists()
 
 
 def test_a_sweep_sets_any_scenario_field(tmp_path):

@@ -127,7 +127,21 @@ def test_live_stream_reaches_a_real_receiver(live_run):
     assert {"/attitude/yaw", "/error/yaw", "/torque/yaw", "/disturbance/yaw", "/world/parafoil",
             "/world/substage", "/timing"} <= names  # fmt: skip
     t, v = rrd_series(received, "/attitude/yaw")
-    assert len(t) >= 150 and v.shape[1] == 2  # measured and reference, at 100 Hz over 2 s
+    assert v.shape[1] == 2  # measured and reference
+    # one sample per 10th step (100 Hz) that reached the recorder complete: its state, command and
+    # delivered torque (a state the controller skipped as stale has no command), as in the MCAP
+    steps = {}
+    for topic, kind in (("/plant/state", "State"), ("/controller/command", "Command"),
+                        ("/bridge/delivered", "Delivered")):  # fmt: skip
+        steps[topic] = set()
+        with open(live_run["mcap"], "rb") as f:
+            for _, _, message in make_reader(f).iter_messages(topics=[topic]):
+                proto = CLASSES[kind]()
+                proto.ParseFromString(message.data)
+                steps[topic].add(proto.step)
+    complete = {k for k in set.intersection(*steps.values()) if k % 10 == 0}
+    assert sorted(t) == sorted(k * 1_000_000 for k in complete)
+    assert len(complete) >= 100, len(complete)  # of 200: the loop ran (most steps complete)
 
 
 def test_replay_gives_the_same_series(live_run):
