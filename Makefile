@@ -34,7 +34,7 @@ paper: $(STAMP)
 	$(BIN)/hil paper --out logs/paper
 
 # The paper's IV-B2 comparison over 20 seeds, then inertia-mismatch, fault-size x delay and servo-speed
-# sweeps (hil/campaigns/iv_b2_comparison.toml): 2440 runs on a Dask LocalCluster. Resumable.
+# sweeps (hil/campaigns/iv_b2_comparison.toml): 2640 runs on a Dask LocalCluster. Resumable.
 campaign: $(STAMP)
 	$(BIN)/hil campaign iv_b2_comparison --out logs/campaigns/iv_b2_comparison
 

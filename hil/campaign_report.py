@@ -154,7 +154,8 @@ def write_report(spec, rows: list[dict], manifest: dict, out: Path) -> Path:
             lines.append("")
             if any(NOMINAL.get(a) in v for a, v in varying.items()):
                 lines += [
-                    "(This table keeps the nominal point of the varying axes: scales 1, no delay or jitter.)",
+                    "(This table keeps the nominal point of the varying axes: scales 1, no delay, jitter "
+                    "or netem options.)",
                     "",
                 ]
             path = out / f"{sweep.name}_errors.png"
@@ -237,9 +238,14 @@ def _line_figure(rows, axis, values, path: Path) -> None:
     fig, ax = plt.subplots(figsize=(7, 4.2))
     text = any(isinstance(v, str) for v in values)  # categories, in the spec's order
     x = list(range(len(values))) if text else values
-    for k, ((name,), group) in enumerate(sorted(_group(rows, "label").items())):
+    groups = sorted(_group(rows, "label").items())
+    for k, ((name,), group) in enumerate(groups):
         kept = [_kept([r for r in group if r[axis] == v]) for v in values]
-        ax.plot(x, kept, "-o", color=plt.cm.tab10(k % 10), label=name)
+        if text:  # no lines between categories; side by side, so that equal shares stay visible
+            shift = 0.5 * (k - (len(groups) - 1) / 2) / max(1, len(groups))
+            ax.plot([p + shift for p in x], kept, "o", color=plt.cm.tab10(k % 10), label=name)
+        else:
+            ax.plot(x, kept, "-o", color=plt.cm.tab10(k % 10), label=name)
     if text:
         ax.set_xticks(x, [str(v) for v in values], rotation=20, ha="right", fontsize=7)
     ax.set(xlabel=AXIS_LABEL.get(axis, axis), ylabel="share of runs keeping the bound", ylim=(-0.05, 1.05))

@@ -354,10 +354,12 @@ def test_repository_campaign_spec_covers_the_paper_comparison():
     assert len({r.values["seed"] for r in comparison}) == 20
     inertia = {r.case.scenario.plant.controller_inertia_scale for r in runs if r.sweep == "inertia_mismatch"}
     assert min(inertia) == pytest.approx(0.7) and max(inertia) == pytest.approx(1.3)
+    loss = [r for r in runs if r.sweep == "command_loss"]
+    assert len(loss) == 4 * 10 * 5 and {r.case.netem for r in loss} >= {"", "loss 10%", "loss gemodel 2% 5%"}
 
 
 def test_repository_campaign_reproduces_its_committed_report(tmp_path):
-    """The whole campaign (2360 runs, ~25 s on 2 workers) against docs/campaigns/iv_b2_comparison."""
+    """The whole campaign (2640 runs, ~40 s on 2 workers) against docs/campaigns/iv_b2_comparison."""
     spec = load_spec("iv_b2_comparison")
     manifest = run_campaign(spec, tmp_path, workers=2, progress=False, log=lambda *_: None)
     assert manifest["complete"]
