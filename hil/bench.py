@@ -189,7 +189,7 @@ def _command(name: str, options: BenchOptions, ports: dict[str, int], out: Path)
         if options.backend == "mavlink":
             args += ["--device", f"udpout:127.0.0.1:{ports['vehicle']}", "--vehicle", options.vehicle]
             if options.mode == "lockstep":
-                args += ["--lockstep"]
+                args += ["--lockstep"] + (["--sim-clock"] if options.fake_vehicle else [])
         steps = options.netem_specs().get("command")
         if steps is not None and steps.steps is not None:
             args += ["--delay-steps", str(steps.steps)]
@@ -286,6 +286,7 @@ class Bench:
                 self.options.vehicle,
                 "--report",
                 str(self.out / "vehicle.json"),
+                *(["--clock", "sim"] if self.options.mode == "lockstep" else []),
                 *self.options.vehicle_args,
             ]
             self._spawn("vehicle", command, plan.get("bridge"), env)

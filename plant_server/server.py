@@ -402,8 +402,10 @@ class PlantServer:
         )
 
     def main(self) -> int:
-        if isinstance(self.plant, NineDofPlant):  # compile and warm up before saying ready
-            self.plant.model.step(0.0, self.plant.state, np.zeros(3), self.h)
+        # load the compiled step (numba's cache: ~0.3 s on the first call) before saying ready, so
+        # that step 0 is not a 300 ms stall that the peers would report as silence
+        self.plant.step(np.zeros(3), self.h)
+        self.plant.reset()
         self.node.ready(self.endpoint.address)
         try:
             self.wait_for_start()

@@ -75,6 +75,7 @@ class ServoBridge(PeriodicReceiver):
                 lockstep=args.lockstep,
                 baud=args.baud,
                 signing_key=args.signing_key,
+                sim_clock=args.sim_clock,
             )
         else:
             self.actuator = build_actuator(self.scenario, servo)
@@ -245,6 +246,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--baud", type=int, default=115200, help="MAVLink serial baud rate")
     p.add_argument("--vehicle", default="standin", help="MAVLink: vehicle file (channel map, limits, trims)")
     p.add_argument("--signing-key", help="MAVLink 2 signing key file; unsigned packets are then refused")
+    p.add_argument(
+        "--sim-clock",
+        action="store_true",
+        help="MAVLink, lockstep: send SYSTEM_TIME (simulated time) after each step's commands, for a "
+        "vehicle that runs its servos on it (hil fake-vehicle --clock sim); never for a real vehicle",
+    )
     p.add_argument(
         "--lockstep", action="store_true", help="MAVLink: wait for the servos' feedback of each command"
     )

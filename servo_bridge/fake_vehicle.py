@@ -8,6 +8,13 @@ first-order lag and a slew limit, from the vehicle file) and its limits. It stre
 SERVO_OUTPUT_RAW and RC_CHANNELS at the intervals requested by MAV_CMD_SET_MESSAGE_INTERVAL.
 Its RC receiver input can be scripted (``--rc CH=PWM[@T]``), and servo faults can be injected
 (``--fault SERVO:stuck@T``, ``SERVO:scale=0.5@T``, ``SERVO:offset=50@T``).
+
+Its clock (``--clock``): ``wall`` (default), seconds since it started, as a real vehicle's; or
+``sim``, the simulated time of the last SYSTEM_TIME (``time_unix_usec``) the bridge sent after a
+step's commands. With ``sim`` the servos move only when that clock advances, by exactly the
+step; the streams and the times of ``--fault`` and ``--rc`` are in simulated time, so a lockstep
+run gives the same servo lag however fast it runs. HEARTBEAT stays on the wall clock (it is the
+link's liveness).
 """
 
 from __future__ import annotations
@@ -84,10 +91,16 @@ class FakeVehicle:
             "servo_output_raw": 0,
         }
         self.start = time.monotonic()
+        self.sim_clock = getattr(args, "clock", "wall") == "sim"
+        self.sim_now = 0.0
         self.stop = False
 
-    def now(self) -> float:
+    def wall(self) -> float:
         return time.monotonic() - self.start
+
+    def now(self) -> float:
+        """The servos' and the streams' clock: wall, or the simulated time (``--clock sim``)."""
+        return self.sim_now if self.sim_clock else self.wall()
 
     def ack(self, command: int, result: int) -> None:
         self.conn.mav.command_ack_send(command, result)
@@ -114,6 +127,12 @@ class FakeVehicle:
                 self.ack(msg.command, mavlink.MAV_RESULT_ACCEPTED)
             else:
                 self.ack(msg.command, mavlink.MAV_RESULT_UNSUPPORTED)
+        elif kind == "SYSTEM_TIME" and self.sim_clock:
+            t = msg.time_unix_usec / 1e6
+            if t > self.sim_now:  # the bridge's step ended at t: run the servos to it, report them
+                dt, self.sim_now = t - self.sim_now, t
+                self.step_servos(dt)
+                self.emit_streams(t)
         elif kind == "RC_CHANNELS_OVERRIDE":
             self.counts["rc_override"] += 1
             for servo in self.target:
@@ -152,7 +171,8 @@ class FakeVehicle:
         return int(round(self.output.get(servo, 0.0)))
 
     def emit(self, now: float) -> None:
-        if now - self.last_sent.get(0, -10.0) >= 1.0:
+        wall = self.wall()
+        if wall - self.last_sent.get(0, -10.0) >= 1.0:
             self.conn.mav.heartbeat_send(
                 mavlink.MAV_TYPE_PARAFOIL
                 if hasattr(mavlink, "MAV_TYPE_PARAFOIL")
@@ -162,7 +182,12 @@ class FakeVehicle:
                 0,
                 mavlink.MAV_STATE_ACTIVE,
             )
-            self.last_sent[0] = now
+            self.last_sent[0] = wall
+        if not self.sim_clock:
+            self.emit_streams(now)
+
+    def emit_streams(self, now: float) -> None:
+        """SERVO_OUTPUT_RAW and RC_CHANNELS, each at its requested interval of ``now``."""
         interval = self.intervals.get(mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW)
         if interval and now - self.last_sent.get(36, -10.0) >= interval - 1e-5:
             raw = [self.reported(i) for i in range(1, 17)]
@@ -181,17 +206,17 @@ class FakeVehicle:
         print(f"READY fake-vehicle {self.args.device}", flush=True)
         last = self.now()
         end = self.args.duration or float("inf")
-        while not self.stop and self.now() < end:
-            due = [
-                self.last_sent.get(36, 0.0) + (self.intervals.get(36) or 1.0),
-                self.last_sent.get(0, 0.0) + 1.0,
-            ]
-            wait = max(0.0, min(min(due) - self.now(), 0.002))
+        while not self.stop and self.wall() < end:
+            due = [self.last_sent.get(0, 0.0) + 1.0]
+            if not self.sim_clock:
+                due.append(self.last_sent.get(36, 0.0) + (self.intervals.get(36) or 1.0))
+            wait = max(0.0, min(min(due) - self.wall(), 0.002))
             select.select([self.conn.port], [], [], wait)
             for msg in drain(self.conn):
                 self.handle(msg)
             now = self.now()
-            self.step_servos(now - last)
+            if not self.sim_clock:  # on the sim clock the servos move in handle(SYSTEM_TIME)
+                self.step_servos(now - last)
             last = now
             self.emit(now)
         if self.args.report:
@@ -213,7 +238,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--ack-every", action="store_true", help="ACK every DO_SET_SERVO, not only confirmed ones"
     )
-    parser.add_argument("--duration", type=float)
+    parser.add_argument(
+        "--clock",
+        choices=["wall", "sim"],
+        default="wall",
+        help="the servos' clock: wall, or the simulated time of the bridge's SYSTEM_TIME (lockstep)",
+    )
+    parser.add_argument("--duration", type=float, help="stop after this many wall-clock seconds")
     parser.add_argument("--report", help="write message counts and signing counters here at the end")
     args = parser.parse_args(argv)
     try:

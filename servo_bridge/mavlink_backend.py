@@ -11,6 +11,14 @@
 - **Feedback.** The delivered torque comes from the servos' reported outputs, mapped back to
   torque, then the scenario's scheduled fault (6): the loop closes through the vehicle. In lockstep
   the backend waits for the next SERVO_OUTPUT_RAW after its command, up to the feedback timeout.
+- **Simulated clock** (``sim_clock``, lockstep with a vehicle that follows it, such as
+  ``hil fake-vehicle --clock sim``): after each step's commands the backend sends SYSTEM_TIME with
+  ``time_unix_usec`` = the simulated time at the end of the step. The vehicle runs its servos to
+  that time and reports them, so the servos' lag is in simulated time, however fast or slow the
+  lockstep runs (ArduPilot SITL's lockstep, where the simulator drives the autopilot's clock).
+  The feedback of a step may then take up to ``SIM_CLOCK_FEEDBACK_WAIT_S`` (a host stall is not
+  a lost vehicle); HEARTBEAT still times out on the wall clock. Never sent to a real vehicle:
+  ArduPilot would take it as the wall-clock date.
 - **Failsafe.** No HEARTBEAT for ``heartbeat_timeout_s``, or no feedback for
   ``feedback_timeout_ms``: the servos are commanded to trim (neutral), the delivered torque is
   taken as zero, and an event is recorded. Recovery is recorded too.
@@ -28,6 +36,10 @@ import numpy as np
 from hil import AXES
 from servo_bridge.mavlink_link import connect, drain, mavlink, read_key, signing_counts
 from servo_bridge.vehicle import Vehicle
+
+# sim clock: how long a step waits for its feedback before the link counts as lost (the plant's
+# own lockstep timeout is 1 s); in failsafe, the vehicle's feedback timeout (to see it recover)
+SIM_CLOCK_FEEDBACK_WAIT_S = 0.5
 
 
 class VehicleError(RuntimeError):
@@ -48,8 +60,11 @@ class MavlinkServos:
         baud: int = 115200,
         signing_key: str | None = None,
         wait_s: float = 10.0,
+        sim_clock: bool = False,
     ) -> None:
         self.vehicle, self.node, self.faulty, self.h, self.lockstep = vehicle, node, faulty, step_s, lockstep
+        self.sim_clock = sim_clock and lockstep
+        self.feedback_missed = False  # sim clock: the last step's feedback did not come in time
         self.schedule = faulty.schedule
         self.device = device
         key = read_key(signing_key) if signing_key else None
@@ -170,9 +185,13 @@ class MavlinkServos:
     def _check_link(self, t: float) -> None:
         now = time.monotonic()
         hb_lost = self.last_heartbeat is None or now - self.last_heartbeat > self.info.heartbeat_timeout_s
-        fb_lost = (
-            self.last_feedback is not None and now - self.last_feedback > self.info.feedback_timeout_ms / 1e3
-        )
+        if self.sim_clock:  # no step, no feedback: lost only when a step's feedback did not come
+            fb_lost = self.feedback_missed
+        else:
+            fb_lost = (
+                self.last_feedback is not None
+                and now - self.last_feedback > self.info.feedback_timeout_ms / 1e3
+            )
         lost = hb_lost or fb_lost
         if lost and not self.in_failsafe:
             self.in_failsafe = True
@@ -230,12 +249,19 @@ class MavlinkServos:
         torque = self._pilot_torque() if self.manual else np.asarray(commanded, float)
         before = self.feedback_count
         self._send(torque)
-        if self.lockstep and not self.in_failsafe:
-            end = time.monotonic() + self.info.feedback_timeout_ms / 1e3
+        if self.sim_clock:  # after the commands (one socket: they arrive first): run to t + h
+            end_us = int(round((t + self.h) * 1e6))
+            self.conn.mav.system_time_send(end_us, (end_us // 1000) & 0xFFFFFFFF)
+        if self.lockstep and (self.sim_clock or not self.in_failsafe):
+            wait_s = self.info.feedback_timeout_ms / 1e3
+            if self.sim_clock and not self.in_failsafe:  # a host stall is not a lost vehicle
+                wait_s = max(wait_s, SIM_CLOCK_FEEDBACK_WAIT_S)
+            end = time.monotonic() + wait_s
             while self.feedback_count == before and time.monotonic() < end:
                 msg = self.conn.recv_match(blocking=True, timeout=0.002)
                 if msg is not None:
                     self._absorb(msg)
+            self.feedback_missed = self.feedback_count == before
         servo = np.zeros(3)
         for i, channel in enumerate(self.channels):
             if channel is not None and not self.in_failsafe:

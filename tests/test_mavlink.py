@@ -45,8 +45,8 @@ def _gain(run_dir) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
 
 
 def test_delivered_torque_comes_from_the_servos_not_the_command(tmp_path):
-    """The stand-in's yaw servo moves only half way from 0.5 s (an injected fault) and lags the
-    command: the bridge reports what the servo did, not the command echoed back."""
+    """The stand-in's yaw servo moves only half way from 0.5 s (an injected fault, simulated time)
+    and lags the command: the bridge reports what the servo did, not the command echoed back."""
     run_bench(options(tmp_path / "healthy", mode="lockstep", duration=2.0), **QUIET)
     faulty = options(
         tmp_path / "faulty", mode="lockstep", duration=2.0, vehicle_args=["--fault", "3:scale=0.5@0.5"]
@@ -54,11 +54,12 @@ def test_delivered_torque_comes_from_the_servos_not_the_command(tmp_path):
     run_bench(faulty, **QUIET)
     healthy_gain, t, cmd, servo = _gain(tmp_path / "healthy" / "run")
     faulty_gain, *_ = _gain(tmp_path / "faulty" / "run")
-    assert 0.9 < healthy_gain < 1.05, healthy_gain
-    # The stand-in's lag and slew run on wall-clock time, the lockstep loop on simulated time, so
-    # the measured gain moves with the lockstep's speed: 0.41-0.50 measured over runs (CI saw 0.41).
-    # An echoed command, or a fault that did not act, would read about 1.0.
-    assert 0.35 < faulty_gain < 0.6, faulty_gain
+    # In lockstep the stand-in runs its servos on the simulated clock (SYSTEM_TIME from the bridge),
+    # so both gains repeat run after run: 0.990 and 0.501 measured. On the wall clock they moved
+    # with the lockstep's speed (0.41-0.50 faulty, 0.74 healthy in a host stall). An echoed command,
+    # or a fault that did not act, would read about 1.0.
+    assert 0.97 < healthy_gain < 1.01, healthy_gain
+    assert 0.48 < faulty_gain < 0.52, faulty_gain
     early = (t > 0.1) & (np.abs(cmd) > 2e4)
     assert np.abs(servo[early] - cmd[early]).max() > 500.0  # quantised to 1 us and lagging: no echo
 
@@ -160,3 +161,49 @@ def test_a_silent_controller_sends_the_vehicle_servos_to_neutral(tmp_path):
     summary = bench.collect()
     kinds = [(e["process"], e["kind"]) for e in summary["events"]]
     assert ("bridge", "controller_silent") in kinds and ("bridge", "servos_neutral") in kinds
+
+
+def test_the_stand_in_on_the_simulated_clock_moves_only_when_told_the_time(tmp_path):
+    """`hil fake-vehicle --clock sim` over real MAVLink bytes: the servo follows its first-order
+    lag (time constant 4 ms) step by step of the SYSTEM_TIME it is sent, reports once per step,
+    and does not move while no time is sent, however long the wall clock runs."""
+    import subprocess
+    import sys
+
+    from hil.bench import free_ports
+    from servo_bridge.mavlink_link import connect, mavlink
+
+    port = free_ports(1)[0]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "servo_bridge.fake_vehicle", "--device", f"udpin:127.0.0.1:{port}",
+         "--clock", "sim", "--duration", "30"],
+        stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        assert proc.stdout.readline().startswith("READY fake-vehicle")
+        conn = connect(f"udpout:127.0.0.1:{port}", 255, 190)
+
+        def command(cmd, *params):
+            conn.mav.command_long_send(1, 1, cmd, 0, *[*params, 0, 0, 0, 0, 0, 0, 0][:7])
+
+        conn.mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+        assert conn.recv_match(type="HEARTBEAT", blocking=True, timeout=5) is not None
+        command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, 1000)
+        assert conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=5).result == 0
+        command(mavlink.MAV_CMD_DO_SET_SERVO, 3, 1600)  # 100 us from trim (slew allows 200 us/ms)
+        outputs = []
+        for k in range(1, 11):
+            conn.mav.system_time_send(k * 1000, k)  # the end of step k, 1 ms steps
+            msg = conn.recv_match(type="SERVO_OUTPUT_RAW", blocking=True, timeout=5)
+            outputs.append(msg.servo3_raw)
+        expected = [round(1500 + 100 * (1 - 0.75**k)) for k in range(1, 11)]  # 1 - h/tau = 0.75
+        assert outputs == expected
+        time.sleep(0.3)  # no time sent: nothing moves, nothing is reported
+        assert conn.recv_match(type="SERVO_OUTPUT_RAW", blocking=False) is None
+        conn.mav.system_time_send(11_000, 11)
+        assert conn.recv_match(type="SERVO_OUTPUT_RAW", blocking=True, timeout=5).servo3_raw == round(
+            1500 + 100 * (1 - 0.75**11)
+        )
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
