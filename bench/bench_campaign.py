@@ -6,6 +6,9 @@ Cases, in one run:
 - ``batch_nine_dof``: FPBSMC + SMDO on the heavy 9-DOF plant (``iv_b2_nine_dof_fault_c``), 256
   members of 1 s, one CPU. Target: >= 100 simulated s per wall s.
 - ``scalar_*``: the scalar in-process simulator on one member of each, for the ratio.
+- ``command_link``: the second-order batch (2 s members) with a plain link (delay + uniform
+  jitter, vectorised) against a lossy one (``loss 5%``: drawn per member and step with its own
+  ``Impairment``), runs alternated; the ratio is the cost of a general netem link.
 - ``campaign``: the repository's ``iv_b2_comparison`` spec on a LocalCluster with 1 and then 2
   workers (fresh output directories). Target: under 10 minutes on this 2-core machine; the
   speed-up from 1 to 2 workers is reported.
@@ -58,6 +61,34 @@ def _batch(name: str, duration: float, members: int, repeats: int) -> dict:
     }
 
 
+def _command_link(members: int, repeats: int) -> dict:
+    scenario = load_scenario("iv_b2_fault_c").with_duration(2.0)
+    kinds = {
+        "delay_jitter": {"delay_ms": 2.0, "jitter_ms": 1.0},
+        "loss_5pct": {"delay_ms": 2.0, "jitter_ms": 1.0, "netem": "loss 5%"},
+    }
+    cases = {
+        k: [BatchCase(scenario.with_seed(i + 1), "fpbsmc", True, **kw) for i in range(members)]
+        for k, kw in kinds.items()
+    }
+    speeds: dict = {k: [] for k in kinds}
+    for k in kinds:
+        BatchSimulator(cases[k][:2]).run()
+    for _ in range(repeats):  # alternated, so that the host's noise falls on both alike
+        for k in kinds:
+            simulator = BatchSimulator(cases[k])
+            started = time.perf_counter()
+            simulator.run()
+            speeds[k].append(members * 2.0 / (time.perf_counter() - started))
+    medians = {k: statistics.median(v) for k, v in speeds.items()}
+    return {
+        "members": members,
+        "simulated_s_per_wall_s_median": medians,
+        "all": speeds,
+        "lossy_over_plain_wall_time": medians["delay_jitter"] / medians["loss_5pct"],
+    }
+
+
 def _campaign(workers: int) -> dict:
     spec = load_spec("iv_b2_comparison")
     out = Path(tempfile.mkdtemp(prefix=f"bench-campaign-{workers}-"))
@@ -91,6 +122,7 @@ def main() -> None:
         "cpu": pinned,
         "batch_second_order": _batch("iv_b2_fault_c", 10.0, args.members, args.repeats),
         "batch_nine_dof": _batch("iv_b2_nine_dof_fault_c", 1.0, args.members, args.repeats),
+        "command_link": _command_link(args.members, args.repeats),
     }
     os.sched_setaffinity(0, set(cpus))
     so, nd = results["batch_second_order"], results["batch_nine_dof"]
