@@ -463,6 +463,32 @@ def _plant_key(scenario: Scenario):
     return ("second_order",)
 
 
+def _vectorised(spec: NetemSpec, dt: float) -> bool:
+    """Delay and uniform jitter only, never up to the queue limit: the link's draws vectorise."""
+    plain = NetemSpec(delay_s=spec.delay_s, jitter_s=spec.jitter_s, text=spec.text, limit=spec.limit)
+    return spec == plain and math.ceil((spec.delay_s + spec.jitter_s) / dt) + 2 < spec.limit
+
+
+def general_link(case: BatchCase) -> bool:
+    """The case's command link is drawn per step in Python (loss, duplicates, ...): a costlier run."""
+    return bool(case.link_text) and not _vectorised(parse(case.link_text), case.scenario.scenario.step_s)
+
+
+# Relative cost of one member-step, for sizing and ordering a campaign's batches (not for any
+# result): bench_campaign measured 0.62 us (second order), 9.2 us (9-DOF) and ~3 us more for a
+# general netem link.
+STEP_COST = {"second_order": 1.0, "nine_dof": 15.0}
+GENERAL_LINK_STEP_COST = 5.0
+
+
+def run_cost(case: BatchCase) -> float:
+    """A run's estimated cost in second-order member-steps."""
+    sc = case.scenario
+    return sc.steps * (
+        STEP_COST.get(sc.plant.model, 1.0) + (GENERAL_LINK_STEP_COST if general_link(case) else 0)
+    )
+
+
 def batch_key(case: BatchCase) -> tuple:
     """Cases with the same key can share a batch: same step, steps and plant model."""
     sc = case.scenario
@@ -686,8 +712,7 @@ class BatchSimulator:
         steps are drawn a chunk ahead."""
         if spec is None:
             return None
-        plain = NetemSpec(delay_s=spec.delay_s, jitter_s=spec.jitter_s, text=spec.text, limit=spec.limit)
-        if spec == plain and math.ceil((spec.delay_s + spec.jitter_s) / dt) + 2 < spec.limit:
+        if _vectorised(spec, dt):
             rng = np.random.default_rng(seed)
             rng.random(5)
             return {"rng": rng, "delay": spec.delay_s, "jitter": spec.jitter_s}

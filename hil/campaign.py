@@ -35,7 +35,7 @@ from typing import Annotated, Literal
 from annotated_types import Ge, Gt, Len
 from pydantic import ConfigDict
 
-from hil.batch import BatchCase, BatchSimulator, batch_key, command_link_text
+from hil.batch import BatchCase, BatchSimulator, batch_key, command_link_text, general_link, run_cost
 from hil.config import ConfigError, data_file, load, validate
 from hil.faults import FaultSegment
 from hil.netem import NetemError
@@ -345,10 +345,12 @@ class Batch:
 def plan_batches(runs: list[Run], batch_size: int, workers: int) -> list[Batch]:
     """Group runs that can share a batch (same step, duration, plant) and cut each group into
     batches of ``batch_size`` runs. With 0, each group is cut into at least four batches per worker
-    (at most 128 runs each), so that a small but costly group (9-DOF runs) still spreads."""
+    (at most 128 runs each), so that a small but costly group (9-DOF runs) still spreads. Runs
+    with a general netem link (drawn step by step, several times the cost) form groups of their
+    own, so that they spread too instead of filling the last batches of their group."""
     groups: dict[tuple, list[Run]] = {}
     for run in runs:
-        groups.setdefault(batch_key(run.case), []).append(run)
+        groups.setdefault((batch_key(run.case), general_link(run.case)), []).append(run)
     batches = []
     for group in groups.values():
         size = (
@@ -497,7 +499,11 @@ def run_campaign(
             by_key, futures = {}, []
             for batch in pending:
                 future = client.submit(
-                    run_batch_task, [r.case for r in batch.runs], key=f"batch-{batch.batch_id}", pure=False
+                    run_batch_task,
+                    [r.case for r in batch.runs],
+                    key=f"batch-{batch.batch_id}",
+                    pure=False,
+                    priority=round(sum(run_cost(r.case) for r in batch.runs)),  # costliest first
                 )
                 by_key[future.key] = batch
                 futures.append(future)

@@ -8,6 +8,7 @@ so e.g. the four IV-B2 fault scenarios share one base.
 
 from __future__ import annotations
 
+import functools
 import json
 import tomllib
 from pathlib import Path
@@ -72,11 +73,18 @@ def _describe(error: dict[str, Any]) -> tuple[str, str]:
     return location, message
 
 
+@functools.cache
+def _adapter(schema: type) -> TypeAdapter:
+    """One adapter per schema: building one costs ~4 ms (pydantic compiles the schema), and a
+    campaign batch of 128 runs loaded its parameter set 256 times (1 s of its 1.7 s)."""
+    return TypeAdapter(schema)
+
+
 def validate(path: Path | str, data: Any, schema: type[T]) -> T:
     """Validate ``data`` against ``schema``; the first problem becomes a :class:`ConfigError`."""
     try:
         # JSON mode: strict typing (no "1.5" for a float) while tables may fill dataclasses.
-        return TypeAdapter(schema).validate_json(json.dumps(data, default=str))
+        return _adapter(schema).validate_json(json.dumps(data, default=str))
     except ValidationError as exc:
         errors = exc.errors()
         field, reason = _describe(errors[0])

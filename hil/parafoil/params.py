@@ -7,6 +7,7 @@ sits above the joint (negative z), the substage below it (positive z). See ``doc
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Literal
@@ -139,8 +140,19 @@ class ParameterSet:
 
 
 def load_parameter_set(name_or_path: str | Path) -> ParameterSet:
-    """Load ``hil/params/NAME.toml`` or a path to a parameter-set file."""
-    return load(data_file(name_or_path, PARAMS_DIR), ParameterSet)
+    """Load ``hil/params/NAME.toml`` or a path to a parameter-set file (read again when the file
+    changes; a batch of 128 runs asks for it 256 times)."""
+    path = data_file(name_or_path, PARAMS_DIR)
+    try:
+        stamp = path.stat().st_mtime_ns
+    except OSError:
+        return load(path, ParameterSet)  # the loader's own clear error for a missing file
+    return _load_parameter_set(str(path), stamp)
+
+
+@functools.lru_cache(maxsize=32)
+def _load_parameter_set(path: str, mtime_ns: int) -> ParameterSet:
+    return load(path, ParameterSet)
 
 
 def available_parameter_sets() -> list[str]:
