@@ -306,6 +306,38 @@ def test_ctrl_c_stops_the_cli_and_the_same_command_resumes(tmp_path):
     assert len(read_table(out / "results.csv")) == 30
 
 
+def test_a_worker_killed_mid_campaign_loses_nothing(tmp_path):
+    """SIGKILL to a real LocalCluster worker process while it runs: Dask gives its batch to a
+    worker again (its nanny restarts it), the campaign completes, and every row equals the
+    scalar run of its case."""
+    spec_path = _spec_file(tmp_path, INTERRUPTIBLE.replace("count = 15", "count = 6"), "slow.toml")
+    out = tmp_path / "out"
+    command = [sys.executable, "-m", "hil.cli", "campaign", str(spec_path), "--out", str(out), "--workers", "2",
+               "--no-progress"]  # fmt: skip
+    proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True)  # fmt: skip
+    try:
+        assert _wait_for(lambda: any((out / "batches").glob("*.json")), 120), "no batch finished"
+        first = next((out / "batches").glob("*.json"))
+        victim = json.loads(first.read_text())["worker_pid"]  # a worker, busy with its next batch
+        os.kill(victim, signal.SIGKILL)
+        output, _ = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 0, output
+    manifest = json.loads((out / "campaign.json").read_text())
+    assert manifest["complete"] and not manifest.get("failed")
+    rows = read_table(out / "results.csv")
+    assert len(rows) == 12
+    pids = {json.loads(p.read_text())["worker_pid"] for p in (out / "batches").glob("*.json")}
+    assert victim in pids and len(pids) >= 3  # the killed worker, its replacement, the other one
+    spec = load_spec(spec_path)
+    for row, run in zip(rows, expand(spec), strict=True):
+        expected = compute_metrics(run.case.scenario, simulate_case(run.case))
+        assert _same(row["rms_error_after_tf_rad"], expected["rms_error_after_tf_rad"]), row["run_id"]
+
+
 def test_campaign_on_an_existing_dask_cluster(tmp_path):
     """`--scheduler`: a scheduler and a worker started here, on loopback, as docs/campaigns.md says."""
     port = _free_port()
