@@ -312,8 +312,8 @@ def test_a_worker_killed_mid_campaign_loses_nothing(tmp_path):
     scalar run of its case."""
     spec_path = _spec_file(tmp_path, INTERRUPTIBLE.replace("count = 15", "count = 6"), "slow.toml")
     out = tmp_path / "out"
-    command = [sys.executable, "-m", "hil.cli", "campaign", str(spec_path), "--out", str(out), "--workers", "2",
-               "--no-progress"]  # fmt: skip
+    command = [sys.executable, "-m", "hil.cli", "campaign", str(spec_path), "--out", str(out),
+               "--workers", "2", "--no-progress"]  # fmt: skip
     proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             start_new_session=True)  # fmt: skip
     try:
