@@ -1,15 +1,15 @@
 """Vectorised batch simulator: N closed-loop runs stepped at once, arrays with a leading batch axis.
 
 Every member is one case: a scenario (plant, reference, faults, noise seed, gains, the controller's
-``Ip``), a controller, the SMDO on or off, and a command link with delay and jitter. Each member
+``Ip``), a controller, the SMDO on or off, and a netem command link. Each member
 computes exactly the closed loop of :mod:`hil.simulator` (same order of operations per step):
 
 1. measurement of the plant (second-order (3) or 9-DOF (1));
 2. reference ``x1d`` and derivatives (Han's TD step, sinusoid or chirp, SPEC 7);
 3. the compiled control step (:func:`hil.controllers.compiled.control_step`: SMDO (9)-(20),
    the law (53), (54), (56) or (57), E1 compensation, mask, limit);
-4. the command link of :class:`hil.latency.DelayedLink` (netem delay and jitter draws, whole steps,
-   newest arrived command applied); the BLDC servos of :class:`hil.bldc.ServoActuator` when the
+4. the command link of :class:`hil.latency.DelayedLink` (the netem draws of any spec, arrival in
+   whole steps, the newest arrived command applied); the BLDC servos of :class:`hil.bldc.ServoActuator` when the
    scenario has ``[servo]`` (the same compiled :func:`hil.bldc.servo_period`); then the fault model
    (6) with its pipeline delay (not with ``fault_source = "physical"``, as in ``ServoActuator``);
 5. ``tau_d`` (band-limited white noise, seeded as :class:`hil.disturbances.WhiteNoiseTorque`);
@@ -17,8 +17,9 @@ computes exactly the closed loop of :mod:`hil.simulator` (same order of operatio
 
 The state of all members lives in arrays ``(N, ...)``; one compiled call advances every member over
 a chunk of steps (members outer, steps inner: each member's state stays in cache). Open-loop
-random draws (noise, link delays) are made in numpy per chunk from the same generators the scalar
-blocks use, so member ``i`` equals the scalar run of case ``i`` (``tests/test_batch.py``: to 1e-9).
+random draws (noise, link delays and losses) are made per chunk from the same generators the
+scalar blocks use, so member ``i`` equals the scalar run of case ``i`` (``tests/test_batch.py``:
+to 1e-9).
 
 The metrics of :func:`hil.metrics.compute_metrics` are accumulated while stepping (no per-step
 arrays), and per-step traces are kept only when asked (``record=True``).
