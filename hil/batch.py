@@ -9,9 +9,10 @@ computes exactly the closed loop of :mod:`hil.simulator` (same order of operatio
 3. the compiled control step (:func:`hil.controllers.compiled.control_step`: SMDO (9)-(20),
    the law (53), (54), (56) or (57), E1 compensation, mask, limit);
 4. the command link of :class:`hil.latency.DelayedLink` (the netem draws of any spec, arrival in
-   whole steps, the newest arrived command applied); the BLDC servos of :class:`hil.bldc.ServoActuator` when the
-   scenario has ``[servo]`` (the same compiled :func:`hil.bldc.servo_period`); then the fault model
-   (6) with its pipeline delay (not with ``fault_source = "physical"``, as in ``ServoActuator``);
+   whole steps, the newest arrived command applied); the BLDC servos of
+   :class:`hil.bldc.ServoActuator` when the scenario has ``[servo]`` (the same compiled
+   :func:`hil.bldc.servo_period`); then the fault model (6) with its pipeline delay (not with
+   ``fault_source = "physical"``, as in ``ServoActuator``);
 5. ``tau_d`` (band-limited white noise, seeded as :class:`hil.disturbances.WhiteNoiseTorque`);
 6. one RK4 step of the plant under ``tau_c + tau_d``.
 
