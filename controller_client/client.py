@@ -161,8 +161,9 @@ class ControllerClient(PeriodicReceiver):
         self.node.ready(self.endpoint.address)
         last_arrival = time.monotonic()
         started = False
+        timeout_s = self.args.peer_timeout_ms / 1e3
         while not self.stop:
-            if self.waiter():
+            if self.waiter(last_arrival + timeout_s if started and not self.silent else None):
                 self.endpoint.receive_all(self.handle)
             if self.pending is not None:
                 message, self.pending = self.pending, None
@@ -174,7 +175,7 @@ class ControllerClient(PeriodicReceiver):
                 self.process(message)
                 continue
             silent_for = time.monotonic() - last_arrival
-            if started and not self.silent and silent_for > self.args.peer_timeout_ms / 1e3:
+            if started and not self.silent and silent_for > timeout_s:
                 self.silent = True
                 self.node.event(
                     "plant_silent", max(self.order.last_step, 0) * self.h, silent_ms=silent_for * 1e3

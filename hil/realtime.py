@@ -384,13 +384,18 @@ class PeriodicReceiver:
     (``--poll``, ``--spin-margin-us``).
     """
 
-    def waiter(self) -> bool:
-        """Wait for the next datagram (see ``--poll``); True when one is readable."""
+    def waiter(self, deadline: float | None = None) -> bool:
+        """Wait for the next datagram (see ``--poll``); True when one is readable. Never past
+        ``deadline`` (monotonic s), the moment the peer would count as silent: its silence is
+        then noticed at the timeout itself, not up to one 20 ms wait later."""
+        limit = 0.02
+        if deadline is not None:
+            limit = min(limit, max(0.0, deadline - time.monotonic()) + 1e-4)
         expected = self.arrivals.expected()
         if self.args.poll == "expect" and expected is not None:
             margin = int(self.args.spin_margin_us * 1000)
-            return self.endpoint.wait_expected(expected, margin, 0.02)
-        return self.endpoint.wait_readable(0.02)
+            return self.endpoint.wait_expected(expected, margin, limit)
+        return self.endpoint.wait_readable(limit)
 
 
 def node_endpoint(args, name: str, node: Node, **kw) -> Endpoint:

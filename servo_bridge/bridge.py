@@ -173,8 +173,9 @@ class ServoBridge(PeriodicReceiver):
         self.node.ready(self.endpoint.address)
         last = time.monotonic()
         started, silent = False, False
+        timeout_s = self.args.peer_timeout_ms / 1e3
         while not self.stop:
-            if self.waiter():
+            if self.waiter(last + timeout_s if started and not silent else None):
                 self.endpoint.receive_all(self.handle)
             if self.queue:
                 queue, self.queue = self.queue, []
@@ -186,7 +187,7 @@ class ServoBridge(PeriodicReceiver):
                     self.node.event("controller_recovered", self.order.last_step * self.h)
                 continue
             quiet = time.monotonic() - last
-            if started and not silent and quiet > self.args.peer_timeout_ms / 1e3:
+            if started and not silent and quiet > timeout_s:
                 silent = True
                 self.node.event(
                     "controller_silent", max(self.order.last_step, 0) * self.h, silent_ms=quiet * 1e3
