@@ -1,7 +1,9 @@
 """Cost of one RK4 step (1 ms) of the 9-DOF model, in-process; prints JSON.
 
 Cases, in one run so that their ratios are meaningful on a noisy machine:
-- ``kernel``: the compiled RK4 step (numba) called directly;
+- ``kernel``: the compiled RK4 step (numba) called directly, returning a new state;
+- ``kernel_in_place``: ``rk4_into``, the allocation-free step the batch simulator calls (in place,
+  with a workspace);
 - ``plant``: ``NineDofPlant.step`` (what the plant server calls), including its Python wrapper;
 - ``interpreted``: the same kernel source run by the Python interpreter (a child process with
   ``NUMBA_DISABLE_JIT=1``): what the model costs without compilation;
@@ -56,6 +58,12 @@ def main() -> None:
     def kernel_step():
         state["x"] = kernel.rk4_step(0.0, state["x"], 0.001, tau, brakes, *arrays)
 
+    workspace = kernel.rk4_workspace()
+    in_place = x0.copy()
+
+    def kernel_in_place():
+        kernel.rk4_into(0.0, in_place, 0.001, tau, brakes, *arrays, *workspace)
+
     if os.environ.get("NUMBA_DISABLE_JIT") == "1":
         print(json.dumps(measure(kernel_step, 300)))
         return
@@ -71,6 +79,7 @@ def main() -> None:
     second = SecondOrderPlant(params.effective_parafoil_inertia())
     results = {
         "kernel": measure(kernel_step, 20000),
+        "kernel_in_place": measure(kernel_in_place, 20000),
         "plant": measure(lambda: plant.step(tau, 0.001), 20000),
         "interpreted": json.loads(child.stdout),
         "second_order": measure(lambda: second.step(tau, 0.001), 20000),

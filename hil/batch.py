@@ -249,6 +249,7 @@ def _advance(
     xs = np.empty(6)
     servo_out = np.empty(3)
     servo_log = np.zeros(2)
+    nd_m3, nd_a, nd_v = np.empty((kernel.N_M3, 3, 3)), np.empty((12, 12)), np.empty((6, 18))  # 9-DOF scratch
     p_ring = link_cmd.shape[1]
     for mbr in range(n):
         p = cp[mbr]
@@ -348,9 +349,9 @@ def _advance(
             if plant_kind == 0:
                 second_order_step(x[mbr], tau, dt, so_inertia[mbr], so_inverse[mbr], rk, xs)
             else:
-                x[mbr] = kernel.rk4_step(
+                kernel.rk4_into(
                     plant_time[mbr], x[mbr], dt, tau, nd_brakes, nd_sc, nd_coef, nd_ib, nd_jp, nd_if,
-                    nd_rb, nd_rp, nd_pp, nd_pr, nd_pb,
+                    nd_rb, nd_rp, nd_pp, nd_pr, nd_pb, nd_m3, nd_a, nd_v,
                 )  # fmt: skip
                 plant_time[mbr] += dt
             # --- metrics (hil.metrics.compute_metrics, accumulated) ----------------------------

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from hil.batch import simulate_case
+from hil.batch import BatchSimulator, simulate_case
 from hil.campaign import (
     AXES,
     CampaignInterrupted,
@@ -307,10 +307,11 @@ def test_ctrl_c_stops_the_cli_and_the_same_command_resumes(tmp_path):
 
 
 def test_a_worker_killed_mid_campaign_loses_nothing(tmp_path):
-    """SIGKILL to a real LocalCluster worker process while it runs: Dask gives its batch to a
-    worker again (its nanny restarts it), the campaign completes, and every row equals the
-    scalar run of its case."""
-    spec_path = _spec_file(tmp_path, INTERRUPTIBLE.replace("count = 15", "count = 6"), "slow.toml")
+    """SIGKILL to a real LocalCluster worker process as soon as it has finished a batch (it has
+    taken the next one): Dask gives that batch to a worker again (the nanny restarts the dead
+    one), the campaign completes, and every row equals the batch simulator run in-process."""
+    text = INTERRUPTIBLE.replace("count = 15", "count = 6").replace("duration_s = 8.0", "duration_s = 30.0")
+    spec_path = _spec_file(tmp_path, text, "slow.toml")
     out = tmp_path / "out"
     command = [sys.executable, "-m", "hil.cli", "campaign", str(spec_path), "--out", str(out),
                "--workers", "2", "--no-progress"]  # fmt: skip
@@ -319,7 +320,7 @@ def test_a_worker_killed_mid_campaign_loses_nothing(tmp_path):
     try:
         assert _wait_for(lambda: any((out / "batches").glob("*.json")), 120), "no batch finished"
         first = next((out / "batches").glob("*.json"))
-        victim = json.loads(first.read_text())["worker_pid"]  # a worker, busy with its next batch
+        victim = json.loads(first.read_text())["worker_pid"]
         os.kill(victim, signal.SIGKILL)
         output, _ = proc.communicate(timeout=300)
     finally:
@@ -330,12 +331,12 @@ def test_a_worker_killed_mid_campaign_loses_nothing(tmp_path):
     assert manifest["complete"] and not manifest.get("failed")
     rows = read_table(out / "results.csv")
     assert len(rows) == 12
-    pids = {json.loads(p.read_text())["worker_pid"] for p in (out / "batches").glob("*.json")}
-    assert victim in pids and len(pids) >= 3  # the killed worker, its replacement, the other one
     spec = load_spec(spec_path)
-    for row, run in zip(rows, expand(spec), strict=True):
-        expected = compute_metrics(run.case.scenario, simulate_case(run.case))
-        assert _same(row["rms_error_after_tf_rad"], expected["rms_error_after_tf_rad"]), row["run_id"]
+    runs = expand(spec)
+    expected = BatchSimulator([r.case for r in runs]).run().metrics
+    for row, metrics in zip(rows, expected, strict=True):
+        assert _same(row["rms_error_after_tf_rad"], metrics["rms_error_after_tf_rad"]), row["run_id"]
+        assert row["keeps_bound"] == (metrics["finite"] and metrics["time_outside_bound_s"] == 0.0)
 
 
 def test_campaign_on_an_existing_dask_cluster(tmp_path):

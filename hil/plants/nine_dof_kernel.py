@@ -82,18 +82,25 @@ def _mv(m, v):
 
 
 @njit(cache=True, inline="always")
-def _mm(a, b):
-    """``a @ b`` for 3x3 matrices."""
-    out = np.empty((3, 3))
+def _mm_into(a, b, out):
+    """``out = a @ b`` for 3x3 matrices."""
     for i in range(3):
         for j in range(3):
             out[i, j] = a[i, 0] * b[0, j] + a[i, 1] * b[1, j] + a[i, 2] * b[2, j]
+
+
+@njit(cache=True, inline="always")
+def _mm(a, b):
+    """``a @ b`` for 3x3 matrices."""
+    out = np.empty((3, 3))
+    _mm_into(a, b, out)
     return out
 
 
 @njit(cache=True)
-def solve_in_place(a, b):
-    """Solve ``a z = b`` by Gaussian elimination with partial pivoting; ``a`` and ``b`` are overwritten.
+def solve_into(a, b):
+    """Solve ``a z = b`` by Gaussian elimination with partial pivoting; ``a`` is overwritten and
+    ``b`` becomes ``z`` (back substitution from the last row, in place: no allocation).
 
     For the 12x12 system of :func:`solve_accelerations` this costs ~0.3 us, against ~2 us for
     ``np.linalg.solve`` (LAPACK through numba copies, checks and allocates on every call).
@@ -117,22 +124,34 @@ def solve_in_place(a, b):
                 for j in range(col + 1, n):
                     a[row, j] -= factor * a[col, j]
                 b[row] -= factor * b[col]
-    z = np.empty(n)
     for row in range(n - 1, -1, -1):
         total = b[row]
         for j in range(row + 1, n):
-            total -= a[row, j] * z[j]
-        z[row] = total / a[row, row]
-    return z
+            total -= a[row, j] * b[j]
+        b[row] = total / a[row, row]
+
+
+@njit(cache=True)
+def solve_in_place(a, b):
+    """:func:`solve_into`, returning ``z`` as a new array (``a`` and ``b`` are overwritten)."""
+    solve_into(a, b)
+    return b.copy()
 
 
 @njit(cache=True)
 def direction_cosines(phi, theta, psi):
     """``T``: inertial (NED) to body, 3-2-1 Euler sequence."""
+    t = np.empty((3, 3))
+    direction_cosines_into(phi, theta, psi, t)
+    return t
+
+
+@njit(cache=True, inline="always")
+def direction_cosines_into(phi, theta, psi, t):
+    """:func:`direction_cosines` into the 3x3 ``t``."""
     cf, sf = math.cos(phi), math.sin(phi)
     ct, st = math.cos(theta), math.sin(theta)
     cp, sp = math.cos(psi), math.sin(psi)
-    t = np.empty((3, 3))
     t[0, 0] = ct * cp
     t[0, 1] = ct * sp
     t[0, 2] = -st
@@ -142,7 +161,6 @@ def direction_cosines(phi, theta, psi):
     t[2, 0] = cf * st * cp + sf * sp
     t[2, 1] = cf * st * sp - sf * cp
     t[2, 2] = cf * ct
-    return t
 
 
 @njit(cache=True)
@@ -160,20 +178,19 @@ def euler_rates(phi, theta, w0, w1, w2):
 @njit(cache=True)
 def wind_at(t, sc):
     """Wind (inertial) and its time derivative: constant part plus an optional 1-cosine gust."""
-    wind = np.empty(3)
-    rate = np.zeros(3)
-    for i in range(3):
-        wind[i] = sc[WIND + i]
     duration = sc[GUST_DURATION]
     if duration > 0.0:
         s = (t - sc[GUST_START]) / duration
         if 0.0 <= s <= 1.0:
             shape = 0.5 * (1.0 - math.cos(2.0 * math.pi * s))
             slope = math.pi * math.sin(2.0 * math.pi * s) / duration
-            for i in range(3):
-                wind[i] += sc[GUST + i] * shape
-                rate[i] = sc[GUST + i] * slope
-    return wind, rate
+            wind = (
+                sc[WIND] + sc[GUST] * shape,
+                sc[WIND + 1] + sc[GUST + 1] * shape,
+                sc[WIND + 2] + sc[GUST + 2] * shape,
+            )
+            return wind, (sc[GUST] * slope, sc[GUST + 1] * slope, sc[GUST + 2] * slope)
+    return (sc[WIND], sc[WIND + 1], sc[WIND + 2]), (0.0, 0.0, 0.0)
 
 
 @njit(cache=True)
@@ -185,8 +202,6 @@ def canopy_loads(va, wp, brakes, sc, coef, pan_pos, pan_rot, pan_brake):
     axes (rigging and cant), local velocity ``v_a + w x r_i`` and the per-panel lift and drag
     polar; the brakes deflect the outer panels; the moment is the sum of ``r_i x F_i``.
     """
-    force = np.zeros(3)
-    moment = np.zeros(3)
     rho = sc[RHO]
     d_left, d_right = brakes[0], brakes[1]
     n_panels = int(sc[PANELS])
@@ -200,7 +215,7 @@ def canopy_loads(va, wp, brakes, sc, coef, pan_pos, pan_rot, pan_brake):
         r = s * wp[0] + c * wp[2]
         speed = math.sqrt(u * u + v * v + w * w)
         if speed < 1e-6:
-            return force, moment
+            return (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)
         alpha = math.atan2(w, u)
         beta = math.asin(max(-1.0, min(1.0, v / speed)))
         d_sym = min(d_left, d_right)
@@ -219,13 +234,9 @@ def canopy_loads(va, wp, brakes, sc, coef, pan_pos, pan_rot, pan_brake):
         qs = half_rho_s * speed * speed
         mx, my, mz = qs * b * c_roll, qs * ch * c_pitch, qs * b * c_yaw
         # back to p axes (transpose of the rigging rotation)
-        force[0] = c * fx + s * fz
-        force[1] = fy
-        force[2] = -s * fx + c * fz
-        moment[0] = c * mx + s * mz
-        moment[1] = my
-        moment[2] = -s * mx + c * mz
-        return force, moment
+        force = (c * fx + s * fz, fy, -s * fx + c * fz)
+        return force, (c * mx + s * mz, my, -s * mx + c * mz)
+    f0, f1, f2, m0, m1, m2 = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
     panel_area = sc[AREA] / n_panels
     ch = sc[CHORD]
     for i in range(n_panels):
@@ -252,25 +263,41 @@ def canopy_loads(va, wp, brakes, sc, coef, pan_pos, pan_rot, pan_brake):
         gx = rot[0, 0] * fx + rot[1, 0] * fy + rot[2, 0] * fz
         gy = rot[0, 1] * fx + rot[1, 1] * fy + rot[2, 1] * fz
         gz = rot[0, 2] * fx + rot[1, 2] * fy + rot[2, 2] * fz
-        force[0] += gx
-        force[1] += gy
-        force[2] += gz
+        f0 += gx
+        f1 += gy
+        f2 += gz
         mx, myy, mz = _cross(rx, ry, rz, gx, gy, gz)
-        moment[0] += mx + rot[1, 0] * my
-        moment[1] += myy + rot[1, 1] * my
-        moment[2] += mz + rot[1, 2] * my
-    return force, moment
+        m0 += mx + rot[1, 0] * my
+        m1 += myy + rot[1, 1] * my
+        m2 += mz + rot[1, 2] * my
+    return (f0, f1, f2), (m0, m1, m2)
 
 
 @njit(cache=True)
 def solve_accelerations(t, x, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_pos, pan_rot, pan_brake):
-    """Build the 12x12 system and solve it; return ``z = [dw_b, dw_p, a_C, F_C]`` and the joint moment.
+    """Build the 12x12 system and solve it; return ``z = [dw_b, dw_p, a_C, F_C]`` and the joint moment."""
+    m3, a, z = np.empty((N_M3, 3, 3)), np.empty((12, 12)), np.empty(12)
+    m_c = accelerations_into(
+        t, x, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_pos, pan_rot, pan_brake, m3, a, z
+    )
+    return z, m_c
 
-    3-vectors are tuples (no heap allocation): the batch simulator calls this four times per member
-    and step.
+
+N_M3 = 9  # the 3x3 scratch matrices of accelerations_into
+
+
+@njit(cache=True)
+def accelerations_into(
+    t, x, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_pos, pan_rot, pan_brake, m3, a, z
+):
+    """:func:`solve_accelerations` without a heap allocation: ``z`` (12) receives the solution,
+    ``a`` (12x12) and ``m3`` (``N_M3`` x 3 x 3) are scratch; returns the joint moment ``M_C``.
+
+    3-vectors are tuples: the batch simulator calls this four times per member and step.
     """
-    tp = direction_cosines(x[3], x[4], x[5])
-    tb = direction_cosines(x[6], x[7], x[8])
+    tp, tb = m3[0], m3[1]
+    direction_cosines_into(x[3], x[4], x[5], tp)
+    direction_cosines_into(x[6], x[7], x[8], tb)
     wp = (x[12], x[13], x[14])
     wb = (x[15], x[16], x[17])
     wind, wind_rate = wind_at(t, sc)
@@ -293,25 +320,30 @@ def solve_accelerations(t, x, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_po
         drag = -0.5 * sc[RHO] * sc[PAYLOAD_DRAG] * speed_b
         f_ab = (drag * vb[0], drag * vb[1], drag * vb[2])
     else:
-        f_ap = np.zeros(3)
-        m_ap = np.zeros(3)
+        f_ap = (0.0, 0.0, 0.0)
+        m_ap = (0.0, 0.0, 0.0)
         f_ab = (0.0, 0.0, 0.0)
 
     _, _, psi_rate_p = euler_rates(x[3], x[4], wp[0], wp[1], wp[2])
     _, _, psi_rate_b = euler_rates(x[6], x[7], wb[0], wb[1], wb[2])
     m_c = sc[JOINT_K] * (x[5] - x[8]) + sc[JOINT_C] * (psi_rate_p - psi_rate_b)
 
-    rhs = np.empty(12)
+    rhs = z
     # skew matrices: skew(r) y = r x y
-    sb = np.array([[0.0, -rb[2], rb[1]], [rb[2], 0.0, -rb[0]], [-rb[1], rb[0], 0.0]])
-    sp = np.array([[0.0, -rp[2], rp[1]], [rp[2], 0.0, -rp[0]], [-rp[1], rp[0], 0.0]])
-    mf = i_f.copy()
+    sb, sp, mf = m3[2], m3[3], m3[4]
+    for r, m in ((rb, sb), (rp, sp)):
+        m[0, 0], m[0, 1], m[0, 2] = 0.0, -r[2], r[1]
+        m[1, 0], m[1, 1], m[1, 2] = r[2], 0.0, -r[0]
+        m[2, 0], m[2, 1], m[2, 2] = -r[1], r[0], 0.0
     for i in range(3):
+        for j in range(3):
+            mf[i, j] = i_f[i, j]
         mf[i, i] += m_p
-    sb_tb = _mm(sb, tb)
-    sp_tp = _mm(sp, tp)
-    mf_sp = _mm(mf, sp)
-    mf_tp = _mm(mf, tp)
+    sb_tb, sp_tp, mf_sp, mf_tp = m3[5], m3[6], m3[7], m3[8]
+    _mm_into(sb, tb, sb_tb)
+    _mm_into(sp, tp, sp_tp)
+    _mm_into(mf, sp, mf_sp)
+    _mm_into(mf, tp, mf_tp)
 
     wwr_b = _cross(wb[0], wb[1], wb[2], wxr_b[0], wxr_b[1], wxr_b[2])
     wwr_p = _cross(wp[0], wp[1], wp[2], wxr_p[0], wxr_p[1], wxr_p[2])
@@ -336,7 +368,7 @@ def solve_accelerations(t, x, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_po
         tpb = tp[i, 0] * tb[2, 0] + tp[i, 1] * tb[2, 1] + tp[i, 2] * tb[2, 2]
         rhs[9 + i] = m_ap[i] + tau[i] - m_c * tpb - gyro_p[i] - munk[i]
     rhs[8] += m_c
-    a = np.zeros((12, 12))
+    a[:, :] = 0.0
     for i in range(3):
         for j in range(3):
             # 1. substage force
@@ -353,14 +385,29 @@ def solve_accelerations(t, x, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_po
             # 4. parafoil moment
             a[9 + i, 3 + j] = jp[i, j]
             a[9 + i, 9 + j] = -sp_tp[i, j]
-    return solve_in_place(a, rhs), m_c
+    solve_into(a, rhs)
+    return m_c
 
 
 @njit(cache=True)
 def derivative(t, x, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_pos, pan_rot, pan_brake):
     """``dx/dt`` of the 18-state model."""
-    z, _ = solve_accelerations(t, x, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_pos, pan_rot, pan_brake)
     dx = np.empty(18)
+    m3, a, z = np.empty((N_M3, 3, 3)), np.empty((12, 12)), np.empty(12)
+    derivative_into(
+        t, x, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_pos, pan_rot, pan_brake, m3, a, z, dx
+    )
+    return dx
+
+
+@njit(cache=True)
+def derivative_into(
+    t, x, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_pos, pan_rot, pan_brake, m3, a, z, dx
+):
+    """:func:`derivative` into ``dx`` (18), with the scratch of :func:`accelerations_into`."""
+    accelerations_into(
+        t, x, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_pos, pan_rot, pan_brake, m3, a, z
+    )
     for i in range(3):
         dx[i] = x[9 + i]
         dx[9 + i] = z[6 + i]
@@ -368,49 +415,49 @@ def derivative(t, x, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_pos, pan_ro
         dx[15 + i] = z[i]
     dx[3], dx[4], dx[5] = euler_rates(x[3], x[4], x[12], x[13], x[14])
     dx[6], dx[7], dx[8] = euler_rates(x[6], x[7], x[15], x[16], x[17])
-    return dx
+
+
+def rk4_workspace() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Scratch for :func:`rk4_into`: ``(m3, a, v)``; ``v`` rows are k1-k4, the stage state, z."""
+    return np.empty((N_M3, 3, 3)), np.empty((12, 12)), np.empty((6, 18))
 
 
 @njit(cache=True)
 def rk4_step(t, x, dt, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_pos, pan_rot, pan_brake):
-    """One classical RK4 step with ``tau`` and ``brakes`` held (zero-order hold)."""
-    k1 = derivative(t, x, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_pos, pan_rot, pan_brake)
-    k2 = derivative(
-        t + 0.5 * dt,
-        x + 0.5 * dt * k1,
-        tau,
-        brakes,
-        sc,
-        coef,
-        ib,
-        jp,
-        i_f,
-        rb,
-        rp,
-        pan_pos,
-        pan_rot,
-        pan_brake,
+    """One classical RK4 step with ``tau`` and ``brakes`` held (zero-order hold); a new state."""
+    out = x.copy()
+    m3, a, v = np.empty((N_M3, 3, 3)), np.empty((12, 12)), np.empty((6, 18))
+    rk4_into(t, out, dt, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_pos, pan_rot, pan_brake, m3, a, v)
+    return out
+
+
+@njit(cache=True)
+def rk4_into(t, x, dt, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_pos, pan_rot, pan_brake, m3, a, v):
+    """:func:`rk4_step` in place on ``x``, without a heap allocation (scratch: :func:`rk4_workspace`).
+    The arithmetic is that of ``x + dt / 6 (k1 + 2 k2 + 2 k3 + k4)`` term by term."""
+    k1, k2, k3, k4, xs, z = v[0], v[1], v[2], v[3], v[4], v[5, :12]
+    half = 0.5 * dt
+    derivative_into(
+        t, x, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_pos, pan_rot, pan_brake, m3, a, z, k1
     )
-    k3 = derivative(
-        t + 0.5 * dt,
-        x + 0.5 * dt * k2,
-        tau,
-        brakes,
-        sc,
-        coef,
-        ib,
-        jp,
-        i_f,
-        rb,
-        rp,
-        pan_pos,
-        pan_rot,
-        pan_brake,
+    for i in range(18):
+        xs[i] = x[i] + half * k1[i]
+    derivative_into(
+        t + half, xs, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_pos, pan_rot, pan_brake, m3, a, z, k2
     )
-    k4 = derivative(
-        t + dt, x + dt * k3, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_pos, pan_rot, pan_brake
+    for i in range(18):
+        xs[i] = x[i] + half * k2[i]
+    derivative_into(
+        t + half, xs, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_pos, pan_rot, pan_brake, m3, a, z, k3
     )
-    return x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    for i in range(18):
+        xs[i] = x[i] + dt * k3[i]
+    derivative_into(
+        t + dt, xs, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_pos, pan_rot, pan_brake, m3, a, z, k4
+    )
+    sixth = dt / 6.0
+    for i in range(18):
+        x[i] = x[i] + sixth * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
 
 
 @njit(cache=True)
