@@ -392,7 +392,7 @@ def test_repository_campaign_spec_covers_the_paper_comparison():
 
 
 def test_repository_campaign_reproduces_its_committed_report(tmp_path):
-    """The whole campaign (2640 runs, ~40 s on 2 workers) against docs/campaigns/iv_b2_comparison."""
+    """The whole campaign (2640 runs, ~30 s on 2 workers) against docs/campaigns/iv_b2_comparison."""
     spec = load_spec("iv_b2_comparison")
     manifest = run_campaign(spec, tmp_path, workers=2, progress=False, log=lambda *_: None)
     assert manifest["complete"]
