@@ -433,6 +433,15 @@ def _write_atomic(path: Path, text: str) -> None:
     tmp.replace(path)
 
 
+def _workers_gone(client, seen: set[int]) -> list[int]:
+    """The worker pids in ``seen`` that are no longer among the cluster's workers."""
+    try:
+        alive = set(client.run(os.getpid, wait=True).values())
+    except Exception:  # noqa: BLE001 - a cluster that is going away: nothing to say
+        return []
+    return sorted(seen - alive)
+
+
 def _client(scheduler: str | None, workers: int):
     from dask.distributed import Client, LocalCluster  # noqa: PLC0415 - heavy import, only here
 
@@ -477,6 +486,8 @@ def run_campaign(
     )
     started = time.perf_counter()
     computed: list[str] = []
+    records: list[dict] = []
+    lost: list[int] = []
     worker_wall = 0.0
     simulated = 0.0
     where = scheduler or f"LocalCluster, {workers} worker(s) on 127.0.0.1"
@@ -525,6 +536,7 @@ def run_campaign(
                     "worker_pid": outcome["pid"],
                 }
                 _write_atomic(out / "batches" / f"{batch.batch_id}.json", json.dumps(record))
+                records.append(record)
                 computed.append(batch.batch_id)
                 worker_wall += outcome["wall_s"]
                 simulated += outcome["simulated_s"]
@@ -536,6 +548,7 @@ def run_campaign(
             interrupted = True
         finally:
             bar.close()
+            lost = _workers_gone(client, {r["worker_pid"] for r in records})
             client.close()
             if cluster is not None:
                 cluster.close()
@@ -555,8 +568,14 @@ def run_campaign(
         "simulated_s_computed": simulated,
         "aggregate_speed_x": simulated / wall if wall > 0 and simulated else None,
         "failed": failed,
+        "workers_lost": lost,  # pids that computed batches and were gone at the end
         "complete": not interrupted and not failed,
     }
+    if lost:
+        log(
+            f"{len(lost)} worker(s) died or left during the campaign (pid {', '.join(map(str, lost))}); "
+            "Dask ran their unfinished batches again on the others"
+        )
     if interrupted:
         finished = len(done) + len(computed)
         log(

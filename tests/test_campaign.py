@@ -329,6 +329,8 @@ def test_a_worker_killed_mid_campaign_loses_nothing(tmp_path):
     assert proc.returncode == 0, output
     manifest = json.loads((out / "campaign.json").read_text())
     assert manifest["complete"] and not manifest.get("failed")
+    assert manifest["workers_lost"] == [victim]  # and it says so
+    assert f"1 worker(s) died or left during the campaign (pid {victim})" in output
     rows = read_table(out / "results.csv")
     assert len(rows) == 12
     spec = load_spec(spec_path)
