@@ -206,13 +206,20 @@ def _cmd_recover(args: argparse.Namespace) -> int:
 
 
 def _cmd_latency_study(args: argparse.Namespace) -> int:
+    from hil.batch import command_link_text
     from hil.latency import study
+    from hil.netem import NetemError
 
+    try:
+        command_link_text(1.0, 0.0, args.netem)  # checked before anything runs
+    except NetemError as exc:
+        print(f"hil latency-study: --netem: {exc}", file=sys.stderr)
+        return 2
     out = Path(args.out)
     print(f"hil latency-study: {args.scenario} -> {out}/")
     study(
         args.scenario, out, tuple(args.delays), args.jitter_fraction, tuple(args.controllers),
-        args.duration, args.seed,
+        args.duration, args.seed, netem=args.netem,
     )  # fmt: skip
     print(f"report: {out / 'report.md'}")
     return 0
@@ -360,6 +367,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--controllers", nargs="+", default=["fpbsmc", "bsmc", "pbc"])
     p.add_argument("--duration", type=float, help="override the scenario's duration (s)")
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument(
+        "--netem",
+        default="",
+        help="further netem options on every link, e.g. 'loss 5%%' (no delay of its own)",
+    )
     p.set_defaults(func=_cmd_latency_study)
 
     p = sub.add_parser(

@@ -89,27 +89,36 @@ def link_spec_text(delay_ms: float, jitter_ms: float) -> str:
 
 
 def run_case(
-    scenario_name: str, controller: str, delay_ms: float, jitter_ms: float, duration: float | None, seed: int
+    scenario_name: str,
+    controller: str,
+    delay_ms: float,
+    jitter_ms: float,
+    duration: float | None,
+    seed: int,
+    netem: str = "",
 ) -> dict:
+    """The scalar run of one study case (``netem``: further options of the link, e.g. ``loss 5%``)."""
+    from hil.batch import command_link_text  # noqa: PLC0415 - hil.batch imports this module
+
     scenario = load_scenario(scenario_name)
     if duration:
         scenario = scenario.with_duration(duration)
-    text = link_spec_text(delay_ms, jitter_ms)
+    text = command_link_text(delay_ms, jitter_ms, netem)
     blocks = build_run(scenario, controller, True)
     blocks = replace(
         blocks, actuator=DelayedLink(blocks.actuator, Impairment(parse(text), seed), scenario.scenario.step_s)
     )
     result = simulate_blocks(blocks, scenario.steps, scenario.scenario.step_s, scenario.scenario.name)
-    return _row(controller, delay_ms, jitter_ms, compute_metrics(scenario, result))
+    return _row(controller, delay_ms, jitter_ms, text, compute_metrics(scenario, result))
 
 
-def _row(controller: str, delay_ms: float, jitter_ms: float, m: dict) -> dict:
+def _row(controller: str, delay_ms: float, jitter_ms: float, text: str, m: dict) -> dict:
     return {
         "controller": controller,
         "smdo": True,
         "delay_ms": delay_ms,
         "jitter_ms": jitter_ms,
-        "netem": link_spec_text(delay_ms, jitter_ms) or "none",
+        "netem": text or "none",
         "peak_error_rad": m["peak_error_rad"],
         "peak_error_after_onset_rad": m["peak_error_after_onset_rad"],
         "rms_error_after_tf_rad": m["rms_error_after_tf_rad"],
@@ -132,22 +141,30 @@ def study(
     duration: float | None = None,
     seed: int = 1,
     log=print,
+    netem: str = "",
 ) -> dict:
+    """The sweep, as one batch; ``netem`` adds further options to every case's link
+    (``loss 5%``: the delays with a lossy link)."""
     out.mkdir(parents=True, exist_ok=True)
     cases = [
-        (c, d, j) for c in controllers for d in delays for j in ((0.0, jitter_fraction * d) if d else (0.0,))
+        (c, d, j)
+        for c in controllers
+        for d in delays
+        for j in ((0.0, jitter_fraction * d) if d and jitter_fraction else (0.0,))
     ]
     base = load_scenario(scenario)
     if duration:
         base = base.with_duration(duration)
     from hil.batch import BatchCase, BatchSimulator  # noqa: PLC0415 - hil.batch imports this module
 
-    batch = [BatchCase(base, c, True, d, j, link_seed=seed) for c, d, j in cases]
+    batch = [BatchCase(base, c, True, d, j, link_seed=seed, netem=netem) for c, d, j in cases]
     result = BatchSimulator(batch).run()
-    rows = [_row(c, d, j, m) for (c, d, j), m in zip(cases, result.metrics, strict=True)]
+    rows = [
+        _row(c, d, j, b.link_text, m) for (c, d, j), b, m in zip(cases, batch, result.metrics, strict=True)
+    ]
     limits = {}
     for c in controllers:
-        for jittered in (False, True):
+        for jittered in (False, True) if jitter_fraction else (False,):
             subset = sorted(
                 (
                     r
@@ -167,6 +184,7 @@ def study(
     summary = {
         "scenario": scenario,
         "jitter_fraction": jitter_fraction,
+        "netem": netem,
         "rows": rows,
         "first_delay_outside_bound_ms": limits,
     }
@@ -190,17 +208,22 @@ def _report(summary: dict) -> str:
         f"# Latency study: {summary['scenario']}, command link, every controller with the SMDO",
         "",
         "In-process, h = 1 ms; delays quantised up to whole steps; jitter uniform, "
-        f"±{summary['jitter_fraction']:.0%} of the delay (netem's default distribution).",
+        f"±{summary['jitter_fraction']:.0%} of the delay (netem's default distribution)."
+        + (f" Every link also has `{summary['netem']}`." if summary.get("netem") else ""),
         "",
         "| controller | delay (ms) | jitter (ms) | peak |e| after onset (rad) | RMS after Tf (rad) "
         "| outside bound (s) | breaches |",
         "|---|---|---|---|---|---|---|",
     ]
+
+    def g(value) -> str:  # a metric the run was too short for is None
+        return "-" if value is None else f"{value:.3g}"
+
     for r in summary["rows"]:
         lines.append(
             f"| {r['controller']} | {r['delay_ms']:g} | {r['jitter_ms']:g} "
-            f"| {r['peak_error_after_onset_rad']:.3g} | {r['rms_error_after_tf_rad']:.3g} "
-            f"| {r['time_outside_bound_s']:.3g} | {r['breach_steps']} |"
+            f"| {g(r['peak_error_after_onset_rad'])} | {g(r['rms_error_after_tf_rad'])} "
+            f"| {g(r['time_outside_bound_s'])} | {r['breach_steps']} |"
         )
     lines += ["", "## Where each controller stops keeping its bound", ""]
     for name, limit in summary["first_delay_outside_bound_ms"].items():
@@ -225,6 +248,8 @@ def _figure(rows: list[dict], controllers, path: Path) -> None:
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
     for c in controllers:
         for jittered, style in ((False, "-o"), (True, "--s")):
+            if jittered and not any(r["jitter_ms"] > 0 for r in rows):
+                continue  # a study without jitter
             subset = sorted(
                 (
                     r

@@ -178,3 +178,31 @@ def test_latency_study_batch_equals_its_scalar_cases(tmp_path):
         for key, value in expected.items():
             assert row[key] == (pytest.approx(value, rel=1e-12) if isinstance(value, float) else value), key
     assert (tmp_path / "report.md").exists() and (tmp_path / "latency.png").exists()
+
+
+def test_latency_study_with_extra_netem_options(tmp_path):
+    """`hil latency-study --netem 'loss 10%'`: every case's link also loses; rows equal run_case;
+    a delay of its own, or a bad word, is refused before anything runs (exit 2)."""
+    import subprocess
+    import sys
+
+    from hil.latency import run_case, study
+
+    summary = study(
+        "iv_b2_fault_c", tmp_path, delays=(0.0, 3.0), jitter_fraction=0.0, controllers=("fpbsmc",),
+        duration=2.5, seed=2, log=lambda *_: None, netem="loss 10%",
+    )  # fmt: skip
+    assert [r["netem"] for r in summary["rows"]] == ["loss 10%", "delay 3.0ms loss 10%"]
+    for row in summary["rows"]:
+        expected = run_case("iv_b2_fault_c", "fpbsmc", row["delay_ms"], 0.0, 2.5, seed=2, netem="loss 10%")
+        assert row["rms_error_after_tf_rad"] == pytest.approx(expected["rms_error_after_tf_rad"], rel=1e-12)
+    plain = run_case("iv_b2_fault_c", "fpbsmc", 3.0, 0.0, 2.5, seed=2)
+    assert plain["rms_error_after_tf_rad"] != summary["rows"][1]["rms_error_after_tf_rad"]  # it lost some
+    assert "Every link also has `loss 10%`." in (tmp_path / "report.md").read_text()
+    for bad, reason in (("delay 3ms", "delay of its own"), ("lose 3%", "lose")):
+        cli = subprocess.run(
+            [sys.executable, "-m", "hil.cli", "latency-study", "--netem", bad, "--out", str(tmp_path / "x")],
+            capture_output=True, text=True, timeout=120,
+        )  # fmt: skip
+        assert cli.returncode == 2 and "--netem" in cli.stderr and reason in cli.stderr, cli.stderr
+        assert not (tmp_path / "x").exists()
