@@ -49,8 +49,8 @@ from hil.controllers.compiled import (
     control_step,
     initial_control_state,
 )
-from hil.latency import COMMAND_DATAGRAM, DelayedLink, link_spec_text
-from hil.netem import Impairment, NetemError, NetemSpec, parse
+from hil.latency import COMMAND_DATAGRAM, DelayedLink, command_link_text
+from hil.netem import Impairment, NetemSpec, parse
 from hil.plants import nine_dof_kernel as kernel
 from hil.plants.second_order import SecondOrderPlant
 from hil.plants.second_order import rk4_step as second_order_step
@@ -94,24 +94,6 @@ class BatchCase:
     @property
     def link_text(self) -> str:
         return command_link_text(self.delay_ms, self.jitter_ms, self.netem)
-
-
-def command_link_text(delay_ms: float, jitter_ms: float, netem: str = "") -> str:
-    """The netem text of a case's command link: the delay and uniform jitter, then ``netem``.
-    A :class:`hil.netem.NetemError` names the spec and the reason when it cannot be run in
-    process: a malformed spec, a lockstep ``steps N``, or two delays."""
-    words = netem.lower().split()
-    if (delay_ms or jitter_ms) and "delay" in words:
-        raise NetemError(
-            f"netem spec {netem!r} has a delay of its own; delay_ms and jitter_ms must then be 0"
-        )
-    text = " ".join(t for t in (link_spec_text(delay_ms, jitter_ms), netem.strip()) if t)
-    if parse(text).steps is not None:  # and parse names any malformed word
-        raise NetemError(
-            f"netem spec {netem!r}: 'steps N' is the bench's lockstep delay; "
-            "a scenario's actuation_delay_steps is the in-process one"
-        )
-    return text
 
 
 def scalar_blocks(case: BatchCase):

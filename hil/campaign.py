@@ -35,9 +35,10 @@ from typing import Annotated, Literal
 from annotated_types import Ge, Gt, Len
 from pydantic import ConfigDict
 
-from hil.batch import BatchCase, BatchSimulator, batch_key, command_link_text, general_link, run_cost
+from hil.batch import BatchCase, BatchSimulator, batch_key, general_link, run_cost
 from hil.config import ConfigError, data_file, load, validate
 from hil.faults import FaultSegment
+from hil.latency import command_link_text
 from hil.netem import NetemError
 from hil.scenario import ControllerName, Scenario, load_scenario
 

@@ -206,8 +206,7 @@ def _cmd_recover(args: argparse.Namespace) -> int:
 
 
 def _cmd_latency_study(args: argparse.Namespace) -> int:
-    from hil.batch import command_link_text
-    from hil.latency import study
+    from hil.latency import command_link_text, study
     from hil.netem import NetemError
 
     try:

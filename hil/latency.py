@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from hil.metrics import compute_metrics
-from hil.netem import Impairment, parse
+from hil.netem import Impairment, NetemError, parse
 from hil.protocol import CRC, SIZES, MessageType
 from hil.scenario import build_run, load_scenario
 from hil.simulator import simulate_blocks
@@ -88,6 +88,24 @@ def link_spec_text(delay_ms: float, jitter_ms: float) -> str:
     return f"delay {delay_ms}ms" if delay_ms else ""
 
 
+def command_link_text(delay_ms: float, jitter_ms: float, netem: str = "") -> str:
+    """The netem text of a case's command link: the delay and uniform jitter, then ``netem``.
+    A :class:`hil.netem.NetemError` names the spec and the reason when it cannot be run in
+    process: a malformed spec, a lockstep ``steps N``, or two delays."""
+    words = netem.lower().split()
+    if (delay_ms or jitter_ms) and "delay" in words:
+        raise NetemError(
+            f"netem spec {netem!r} has a delay of its own; delay_ms and jitter_ms must then be 0"
+        )
+    text = " ".join(t for t in (link_spec_text(delay_ms, jitter_ms), netem.strip()) if t)
+    if parse(text).steps is not None:  # and parse names any malformed word
+        raise NetemError(
+            f"netem spec {netem!r}: 'steps N' is the bench's lockstep delay; "
+            "a scenario's actuation_delay_steps is the in-process one"
+        )
+    return text
+
+
 def run_case(
     scenario_name: str,
     controller: str,
@@ -98,8 +116,6 @@ def run_case(
     netem: str = "",
 ) -> dict:
     """The scalar run of one study case (``netem``: further options of the link, e.g. ``loss 5%``)."""
-    from hil.batch import command_link_text  # noqa: PLC0415 - hil.batch imports this module
-
     scenario = load_scenario(scenario_name)
     if duration:
         scenario = scenario.with_duration(duration)

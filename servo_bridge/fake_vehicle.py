@@ -91,7 +91,7 @@ class FakeVehicle:
             "servo_output_raw": 0,
         }
         self.start = time.monotonic()
-        self.sim_clock = getattr(args, "clock", "wall") == "sim"
+        self.sim_clock = args.clock == "sim"
         self.sim_now = 0.0
         self.stop = False
 
