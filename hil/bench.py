@@ -697,6 +697,7 @@ def summarise(scenario, options: BenchOptions, reports: dict, out: Path) -> dict
         "lateness_us": plant.get("lateness_us"),
         "execution_us": plant.get("execution_us"),
         "loop_latency_us": plant.get("loop_latency_us"),
+        "torque_age_ms": plant.get("torque_age_ms"),
         "controller_compute_us": ctrl.get("compute_us"),
         "applied_from_same_step": plant.get("applied_from_same_step"),
         "links": links,
@@ -734,6 +735,7 @@ def print_summary(summary: dict, log=print) -> None:
     log(f"  lateness (us):       {pct(summary['lateness_us'])}")
     log(f"  execution (us):      {pct(summary['execution_us'])}")
     log(f"  loop latency (us):   {pct(summary['loop_latency_us'])}")
+    log(f"  torque age (ms):     {pct(summary.get('torque_age_ms'))}")
     for name, link in summary["links"].items():
         log(
             f"  link {name:10s} sent {link['sent']} received {link['received']} dropped {link['dropped']} "

@@ -47,6 +47,18 @@ from hil.scenario import build_disturbance, build_plant
 OVERRUN_POLICIES = ("catch_up", "skip", "stop")
 
 
+def torque_age_ms(applied_step: np.ndarray, step_s: float) -> np.ndarray:
+    """Per step, how old the applied torque was: this step minus the step it was computed for, in ms.
+
+    NaN where no torque had arrived yet (``applied_step`` -1). In lockstep it is 0 on every step
+    that got its own torque; in real time it is at least one step, and a stall anywhere in the loop
+    (plant, controller, bridge, or the host) shows as a run of growing ages.
+    """
+    applied_step = np.asarray(applied_step, dtype=float)
+    age = np.arange(len(applied_step)) - applied_step
+    return np.where(applied_step >= 0, age * step_s * 1e3, np.nan)
+
+
 def state_payload(plant, tau_d: np.ndarray) -> np.ndarray:
     """The STATE layout's values (hil.protocol.FIELDS) for either plant model."""
     values = np.zeros((7, 3))
@@ -381,6 +393,10 @@ class PlantServer:
                 "drift_us": float(np.nanmin(lateness[-1000:]) * us) if np.isfinite(lateness).any() else None,
                 "execution_us": percentiles(execution * us, ("p50", "p99", "max")),
                 "loop_latency_us": percentiles(loop * us, ("p50", "p99", "max")),
+                # how old the applied torque was (this step minus the step it was computed for): a
+                # stall of the controller or the bridge shows here, not in the loop latency, since
+                # the controller answers only the newest state after it (NaN before the first torque)
+                "torque_age_ms": percentiles(torque_age_ms(applied_step, self.h), ("p50", "p99", "max")),
                 "applied_from_same_step": float(np.mean(applied_step == np.arange(len(applied_step))))
                 if len(applied_step)
                 else None,

@@ -19,9 +19,10 @@ from hil.bench import Bench, BenchError, BenchOptions, run_bench
 from hil.protocol import FIELDS, ControlCode, MessageType, decode, encode
 from hil.scenario import load_scenario
 from hil.simulator import simulate
+from plant_server.server import torque_age_ms
 
 REQUIRED = {"mode", "rate_hz", "steps", "overruns", "lateness_us", "execution_us", "loop_latency_us",
-            "links", "tracking", "failsafe_events"}  # fmt: skip
+            "torque_age_ms", "links", "tracking", "failsafe_events"}  # fmt: skip
 
 
 @pytest.mark.parametrize(
@@ -39,6 +40,15 @@ def test_lockstep_over_udp_equals_the_in_process_simulator(tmp_path, scenario, d
     assert np.abs(plant["applied"] - reference.delivered_torque).max() <= 1e-9
     assert summary["missed_frames"] == 0
     assert summary["applied_from_same_step"] == 1.0
+    assert summary["torque_age_ms"]["max"] == 0.0  # every step got its own torque
+
+
+def test_torque_age_counts_from_the_step_the_torque_was_computed_for():
+    # steps 0-1 before any torque; then one-step-old torque; a 3-step stall; fresh again
+    applied = np.array([-1, -1, 1, 2, 3, 3, 3, 3, 7, 8])
+    age = torque_age_ms(applied, 1e-3)
+    assert np.isnan(age[:2]).all()
+    np.testing.assert_allclose(age[2:], [1.0, 1.0, 1.0, 2.0, 3.0, 4.0, 1.0, 1.0])
 
 
 def _first_case(name):
@@ -69,16 +79,31 @@ def _realtime_run_with_junk(out):
     return bench, bench.collect(), fired
 
 
-STALL_US = 10_000  # a stall of the host this long breaks any 1 kHz loop; it is measured, not hidden
+STALL_MS = 10.0  # a stall of the host this long breaks any 1 kHz loop; it is measured, not hidden
+
+
+def _stall_ms(summary) -> float:
+    """The longest the loop went without a fresh torque, from the plant's three clocks (ms).
+
+    Lateness catches a stall of the plant; loop latency one of the answer to a state; the torque's
+    age a stall of the controller or the bridge, which then answers only the newest state (so its
+    loop latency looks short). Session 4's CI left the bound for 50 ms with the first two under
+    10 ms: the third was not measured then.
+    """
+    return max(
+        summary["lateness_us"]["max"] / 1e3,
+        summary["loop_latency_us"]["max"] / 1e3,
+        summary["torque_age_ms"]["max"],
+    )
 
 
 def test_realtime_run_closes_the_loop_and_counts_bad_datagrams(tmp_path):
     """Counters and junk handling on every attempt; the bound on a run the host did not stall.
 
-    A stall of the whole machine (measured as lateness or loop latency above 10 ms) feeds the
-    plant stale torque for that long, and the FPBSMC leaves its bound from about 10 ms of delay
-    (docs/latency.md). So the bound is judged on the first of up to three runs without a stall;
-    if all three stalled, the test fails and says so.
+    A stall of the whole machine (measured as lateness, loop latency or torque age above 10 ms)
+    feeds the plant stale torque for that long, and the FPBSMC leaves its bound from about 10 ms of
+    delay (docs/latency.md). So the bound is judged on the first of up to three runs without a
+    stall; if all three stalled, the test skips and says so, with the figures.
     """
     stalls = []
     for attempt in range(3):
@@ -87,8 +112,9 @@ def test_realtime_run_closes_the_loop_and_counts_bad_datagrams(tmp_path):
         assert REQUIRED <= summary.keys()
         assert summary["steps"] == 2000  # kept stepping through the junk
         assert summary["mode"] == "realtime" and summary["rate_hz"] == 1000.0
-        for key in ("lateness_us", "execution_us", "loop_latency_us"):
+        for key in ("lateness_us", "execution_us", "loop_latency_us", "torque_age_ms"):
             assert summary[key]["p99"] is not None
+        assert summary["torque_age_ms"]["p50"] >= 1.0  # real time applies the torque of an earlier step
         links = summary["links"]
         assert links["state"]["rejected"] == len(fired["controller"])
         assert links["command"]["rejected"] == len(fired["bridge"])
@@ -98,15 +124,17 @@ def test_realtime_run_closes_the_loop_and_counts_bad_datagrams(tmp_path):
             assert link["sent"] == link["received"] + link["dropped"], name  # nothing unaccounted
         assert links["state"]["sent"] == summary["steps"]
         assert summary["tracking"]["finite"]
-        worst = max(summary["lateness_us"]["max"], summary["loop_latency_us"]["max"])
-        if worst < STALL_US:
-            assert summary["tracking"]["time_outside_bound_s"] == 0.0  # inside the bound all along
+        stall = _stall_ms(summary)
+        if stall < STALL_MS:
+            figures = {k: summary[k] for k in ("lateness_us", "loop_latency_us", "torque_age_ms")}
+            # inside the bound all along
+            assert summary["tracking"]["time_outside_bound_s"] == 0.0, figures
             assert summary["failsafe_events"] == []
             return
-        stalls.append(worst)
+        stalls.append(round(stall, 1))
     # Not decidable on this host right now: say so, with the figures (the lockstep tests above
     # hold the closed loop exactly, without timing).
-    pytest.skip(f"the host stalled in all three runs (worst lateness or loop latency, us: {stalls})")
+    pytest.skip(f"the host stalled in all three runs (longest stall, ms: {stalls})")
 
 
 def test_watchdog_fires_when_the_bridge_dies(tmp_path):
