@@ -60,7 +60,7 @@ def main() -> None:
     steady_speed_bare = 1e3 / ls_bare["execution_us"]["p50"]
     lat, loop = rt["lateness_us"], rt["loop_latency_us"]
     keys = ("steps", "overruns", "overrun_fraction", "lateness_us", "execution_us", "loop_latency_us",
-            "controller_compute_us")  # fmt: skip
+            "torque_age_ms", "longest_stall_ms", "controller_compute_us")  # fmt: skip
     targets = {
         "lateness_p99_le_100us": {"value": lat["p99"], "met": lat["p99"] <= 100.0},
         "lateness_p999_le_500us": {"value": lat["p999"], "met": lat["p999"] <= 500.0},

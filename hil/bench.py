@@ -659,6 +659,29 @@ def _link(sent: int, receiver: dict | None) -> dict:
     }
 
 
+STALL_MS = 10.0
+"""A stall this long is enough to leave the bound: a constant delay of 10 ms already makes the
+FPBSMC diverge (docs/latency.md). The summary says when a run had one, so that its tracking
+figures are not read as the controller's."""
+
+
+def longest_stall_ms(summary: dict) -> float | None:
+    """The longest the loop went without a fresh torque (ms), from the plant's three clocks.
+
+    Lateness shows a stall of the plant; loop latency one in the answer to a state; the torque's
+    age a stall of the controller or the bridge, which then answers only the newest state, so its
+    loop latency looks short. ``None`` when none of them was measured.
+    """
+    figures = [
+        (summary.get("lateness_us") or {}).get("max"),
+        (summary.get("loop_latency_us") or {}).get("max"),
+        (summary.get("torque_age_ms") or {}).get("max"),
+    ]
+    scale = (1e-3, 1e-3, 1.0)
+    values = [v * k for v, k in zip(figures, scale, strict=True) if v is not None]
+    return max(values) if values else None
+
+
 def summarise(scenario, options: BenchOptions, reports: dict, out: Path) -> dict:
     plant, ctrl, bridge = reports["plant"], reports["controller"], reports["bridge"]
     controller, observer = cases(scenario)[0]
@@ -681,7 +704,7 @@ def summarise(scenario, options: BenchOptions, reports: dict, out: Path) -> dict
         tracking = compute_metrics(short, result)
     events = [dict(e, process=name) for name in PROCESSES for e in reports[name].get("events", [])]
     steps = plant.get("steps", 0)
-    return {
+    summary = {
         "scenario": scenario.scenario.name,
         "mode": plant.get("mode", options.mode),
         "rate_hz": plant.get("rate_hz"),
@@ -720,6 +743,8 @@ def summarise(scenario, options: BenchOptions, reports: dict, out: Path) -> dict
         "drift_us": plant.get("drift_us"),
         "run_dir": str(out),
     }
+    summary["longest_stall_ms"] = longest_stall_ms(summary) if summary["mode"] == "realtime" else None
+    return summary
 
 
 def print_summary(summary: dict, log=print) -> None:
@@ -751,6 +776,12 @@ def print_summary(summary: dict, log=print) -> None:
         log(
             f"  tracking: peak |e| {g('peak_error_rad')} rad, after onset {g('peak_error_after_onset_rad')}, "
             f"RMS after Tf {g('rms_error_after_tf_rad')}, outside bound {g('time_outside_bound_s')} s"
+        )
+    stall = summary.get("longest_stall_ms")
+    if stall is not None and stall >= STALL_MS:
+        log(
+            f"  host stall: the loop went {stall:.0f} ms without a fresh torque (from {STALL_MS:g} ms "
+            "the bound can be lost, docs/latency.md); the tracking figures include it"
         )
     log(f"  failsafe events: {len(summary['failsafe_events'])}; run directory {summary['run_dir']}")
     rec = summary.get("recording")

@@ -15,7 +15,7 @@ import time
 import numpy as np
 import pytest
 
-from hil.bench import Bench, BenchError, BenchOptions, run_bench
+from hil.bench import STALL_MS, Bench, BenchError, BenchOptions, run_bench
 from hil.protocol import FIELDS, ControlCode, MessageType, decode, encode
 from hil.scenario import load_scenario
 from hil.simulator import simulate
@@ -51,6 +51,16 @@ def test_torque_age_counts_from_the_step_the_torque_was_computed_for():
     np.testing.assert_allclose(age[2:], [1.0, 1.0, 1.0, 2.0, 3.0, 4.0, 1.0, 1.0])
 
 
+def test_the_longest_stall_is_the_worst_of_the_plants_three_clocks():
+    from hil.bench import longest_stall_ms
+
+    quiet_clocks = {"lateness_us": {"max": 3000.0}, "loop_latency_us": {"max": 3700.0}}
+    assert longest_stall_ms({**quiet_clocks, "torque_age_ms": {"max": 33.0}}) == 33.0  # a peer stalled
+    assert longest_stall_ms({**quiet_clocks, "torque_age_ms": {"max": None}}) == 3.7
+    assert longest_stall_ms({"lateness_us": {"max": 41_000.0}, "torque_age_ms": {"max": 2.0}}) == 41.0
+    assert longest_stall_ms({}) is None
+
+
 def _first_case(name):
     s = load_scenario(name).scenario
     return s.controllers[0], s.observer[0]
@@ -79,31 +89,15 @@ def _realtime_run_with_junk(out):
     return bench, bench.collect(), fired
 
 
-STALL_MS = 10.0  # a stall of the host this long breaks any 1 kHz loop; it is measured, not hidden
-
-
-def _stall_ms(summary) -> float:
-    """The longest the loop went without a fresh torque, from the plant's three clocks (ms).
-
-    Lateness catches a stall of the plant; loop latency one of the answer to a state; the torque's
-    age a stall of the controller or the bridge, which then answers only the newest state (so its
-    loop latency looks short). Session 4's CI left the bound for 50 ms with the first two under
-    10 ms: the third was not measured then.
-    """
-    return max(
-        summary["lateness_us"]["max"] / 1e3,
-        summary["loop_latency_us"]["max"] / 1e3,
-        summary["torque_age_ms"]["max"],
-    )
-
-
 def test_realtime_run_closes_the_loop_and_counts_bad_datagrams(tmp_path):
     """Counters and junk handling on every attempt; the bound on a run the host did not stall.
 
     A stall of the whole machine (measured as lateness, loop latency or torque age above 10 ms)
     feeds the plant stale torque for that long, and the FPBSMC leaves its bound from about 10 ms of
     delay (docs/latency.md). So the bound is judged on the first of up to three runs without a
-    stall; if all three stalled, the test skips and says so, with the figures.
+    stall; if all three stalled, the test skips and says so, with the figures. (Session 4's CI
+    left the bound for 50 ms with lateness and loop latency under 10 ms: the torque's age, which
+    shows a stall of the controller or the bridge, was not measured then.)
     """
     stalls = []
     for attempt in range(3):
@@ -124,7 +118,7 @@ def test_realtime_run_closes_the_loop_and_counts_bad_datagrams(tmp_path):
             assert link["sent"] == link["received"] + link["dropped"], name  # nothing unaccounted
         assert links["state"]["sent"] == summary["steps"]
         assert summary["tracking"]["finite"]
-        stall = _stall_ms(summary)
+        stall = summary["longest_stall_ms"]
         if stall < STALL_MS:
             figures = {k: summary[k] for k in ("lateness_us", "loop_latency_us", "torque_age_ms")}
             # inside the bound all along
