@@ -9,6 +9,9 @@ Cases, in one run:
 - ``lockstep``: the same scenario in lockstep for ``--lockstep-seconds`` of simulated time, with
   and without the recorder: how much faster than real time it runs.
 
+Before and after them, ``host``: ``hil host-check`` for ``--host-seconds`` (the machine's own
+stalls, with nothing of the bench running), so that the figures can be read against the host's.
+
 Targets (issue 4): lateness p99 <= 100 us and p99.9 <= 500 us; overruns <= 0.1 % of steps;
 loop latency p99 <= 1 ms; lockstep >= 20 x real time. Each is reported met or not, with the figure.
 """
@@ -23,6 +26,7 @@ import tempfile
 from pathlib import Path
 
 from hil.bench import BenchOptions, run_bench
+from hil.hostcheck import host_check
 
 
 def plant_alone(timer: str, seconds: float, out: Path) -> dict:
@@ -37,12 +41,27 @@ def plant_alone(timer: str, seconds: float, out: Path) -> dict:
     return {k: report[k] for k in ("lateness_us", "execution_us", "overruns", "steps")}
 
 
+def _host(seconds: float) -> dict:
+    """The host check's headline figures (the per-CPU details are `hil host-check --json`'s)."""
+    r = host_check(seconds)
+    return {
+        "longest_stall_ms": r["longest_stall_ms"],
+        "fit_for_1khz": r["fit_for_1khz"],
+        "stalls_over_10ms": sum(s["gaps_over_10ms"] for s in r["spin"].values()),
+        "lost_fraction": {cpu: s["lost_fraction"] for cpu, s in r["spin"].items()},
+        "timer_lateness_us": r["timer"]["lateness_us"],
+        "steal_fraction": r["steal_fraction"],
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--seconds", type=float, default=60.0)
     parser.add_argument("--lockstep-seconds", type=float, default=10.0)
     parser.add_argument("--timer-seconds", type=float, default=10.0)
+    parser.add_argument("--host-seconds", type=float, default=5.0)
     args = parser.parse_args()
+    host_before = _host(args.host_seconds)
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp)
         timers = {t: plant_alone(t, args.timer_seconds, out) for t in ("sleep", "hybrid", "spin")}
@@ -79,6 +98,8 @@ def main() -> None:
         json.dumps(
             {
                 "benchmark": "realtime_bench",
+                "host_before": host_before,
+                "host_after": _host(args.host_seconds),
                 "timers_plant_alone": timers,
                 "realtime": {k: rt[k] for k in (*keys, "links", "recording")},
                 "realtime_without_recorder": {k: rt_bare[k] for k in keys},

@@ -27,6 +27,7 @@ import numpy as np
 
 from hil.metrics import compute_metrics
 from hil.protocol import ControlCode, MessageType, encode
+from hil.realtime import STALL_MS
 from hil.scenario import build_fault_schedule, build_reference, cases, load_scenario
 from hil.simulator import SimulationResult, model_mismatch_disturbance
 
@@ -657,12 +658,6 @@ def _link(sent: int, receiver: dict | None) -> dict:
         "rejected_by_reason": receiver.get("rejected_by_reason", {}),
         "discarded_by_reason": receiver.get("dropped_by_reason", {}),
     }
-
-
-STALL_MS = 10.0
-"""A stall this long is enough to leave the bound: a constant delay of 10 ms already makes the
-FPBSMC diverge (docs/latency.md). The summary says when a run had one, so that its tracking
-figures are not read as the controller's."""
 
 
 def longest_stall_ms(summary: dict) -> float | None:

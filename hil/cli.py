@@ -254,6 +254,17 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_host_check(args) -> int:
+    from hil.hostcheck import describe, host_check
+
+    if not 0.05 <= args.seconds <= 600:
+        print("error: --seconds must be between 0.05 and 600", file=sys.stderr)
+        return 2
+    result = host_check(args.seconds)
+    print(json.dumps(result, indent=2) if args.json else describe(result))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hil", description="parafoil-hil: FPBSMC + SMDO testbench")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -388,6 +399,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--dry-run", action="store_true", help="print the plan (sweeps, runs, batches, done) and stop"
     )
     p.set_defaults(func=_cmd_campaign)
+
+    p = sub.add_parser(
+        "host-check",
+        help="how much this machine stalls a 1 kHz loop, before any bench runs (cyclictest-like)",
+    )
+    p.add_argument("--seconds", type=float, default=5.0, help="length of each probe (default 5 s)")
+    p.add_argument("--json", action="store_true", help="print the figures as JSON")
+    p.set_defaults(func=_cmd_host_check)
 
     p = sub.add_parser("scenarios", help="list the scenarios")
     p.set_defaults(func=_cmd_scenarios)

@@ -32,6 +32,11 @@ from hil.protocol import LinkStats, MessageType, encode
 
 STRATEGIES = ("hybrid", "sleep", "spin")
 
+STALL_MS = 10.0
+"""A stall of the loop this long is enough to leave the bound: a constant delay of 10 ms already
+makes the FPBSMC diverge (docs/latency.md). The bench's summary and ``hil host-check`` say when
+there was one, so that tracking figures are not read as the controller's."""
+
 
 def parse_address(text: str) -> tuple[str, int]:
     """``HOST:PORT`` -> ``(host, port)``; a clear error otherwise."""

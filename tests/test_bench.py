@@ -15,8 +15,9 @@ import time
 import numpy as np
 import pytest
 
-from hil.bench import STALL_MS, Bench, BenchError, BenchOptions, run_bench
+from hil.bench import Bench, BenchError, BenchOptions, run_bench
 from hil.protocol import FIELDS, ControlCode, MessageType, decode, encode
+from hil.realtime import STALL_MS
 from hil.scenario import load_scenario
 from hil.simulator import simulate
 from plant_server.server import torque_age_ms
