@@ -661,7 +661,7 @@ def _link(sent: int, receiver: dict | None) -> dict:
 
 
 def longest_stall_ms(summary: dict) -> float | None:
-    """The longest the loop went without a fresh torque (ms), from the plant's three clocks.
+    """The longest stall of the loop (ms), from the plant's three clocks.
 
     Lateness shows a stall of the plant; loop latency one in the answer to a state; the torque's
     age a stall of the controller or the bridge, which then answers only the newest state, so its
@@ -775,8 +775,9 @@ def print_summary(summary: dict, log=print) -> None:
     stall = summary.get("longest_stall_ms")
     if stall is not None and stall >= STALL_MS:
         log(
-            f"  host stall: the loop went {stall:.0f} ms without a fresh torque (from {STALL_MS:g} ms "
-            "the bound can be lost, docs/latency.md); the tracking figures include it"
+            f"  host stall: the loop stalled for up to {stall:.0f} ms (the worst of lateness, loop latency "
+            f"and torque age; from {STALL_MS:g} ms the bound can be lost, docs/latency.md): "
+            "the tracking figures include it"
         )
     log(f"  failsafe events: {len(summary['failsafe_events'])}; run directory {summary['run_dir']}")
     rec = summary.get("recording")
