@@ -31,6 +31,8 @@ from hil.realtime import (
     row_log,
     rss_mb,
     run_node,
+    time_scale,
+    wall_period_ns,
 )
 from hil.scenario import build_control, build_reference, cases
 
@@ -39,7 +41,7 @@ class ControllerClient(PeriodicReceiver):
     def __init__(self, args: argparse.Namespace, node: Node) -> None:
         self.args, self.node = args, node
         self.scenario, self.h = node_scenario(args)
-        self.period_ns = int(round(self.h * 1e9))
+        self.period_ns = wall_period_ns(self.h, args)
         self.last_arrival_ns = 0
         self.arrivals = PeriodicArrival(self.period_ns)
         controller, observer = cases(self.scenario)[0]
@@ -216,6 +218,12 @@ class ControllerClient(PeriodicReceiver):
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", default="demo_realtime")
     p.add_argument("--rate", type=float)
+    p.add_argument(
+        "--time-scale",
+        type=time_scale,
+        default=1.0,
+        help="real time: simulated seconds per wall second (1 = real time, 0.5 = half speed)",
+    )
     p.add_argument("--duration", type=float)
     p.add_argument(
         "--controller", choices=["fpbsmc", "smc", "bsmc", "pbc"], help="default: the scenario's first"

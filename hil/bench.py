@@ -27,11 +27,12 @@ import numpy as np
 
 from hil.metrics import compute_metrics
 from hil.protocol import ControlCode, MessageType, encode
-from hil.realtime import STALL_MS
+from hil.realtime import STALL_MS, check_time_scale
 from hil.scenario import build_fault_schedule, build_reference, cases, load_scenario
 from hil.simulator import SimulationResult, model_mismatch_disturbance
 
 PROCESSES = ("plant", "controller", "bridge")
+PEER_TIMEOUT_MS = 100.0  # the controller's and the bridge's --peer-timeout-ms (their default)
 MODULES = {
     "plant": "plant_server.server",
     "controller": "controller_client.client",
@@ -56,6 +57,7 @@ class BenchOptions:
     duration: float | None = None
     mode: str = "realtime"
     rate: float | None = None
+    time_scale: float = 1.0  # real time: simulated seconds per wall second (0.5 = half speed)
     controller: str | None = None
     smdo: str | None = None
     backend: str = "scenario"
@@ -100,6 +102,27 @@ class BenchOptions:
             specs[link] = spec
         return specs
 
+    def check_time_scale(self, step_s: float) -> None:
+        """``time_scale`` paces real time: refused in lockstep, with MAVLink servos (they move in
+        wall time), and where a wall period grows too long for the silence timeouts."""
+        if self.time_scale == 1.0:
+            return
+        if self.mode != "realtime":
+            raise BenchError(
+                f"--time-scale {self.time_scale:g}: a time scale paces real time; lockstep runs as fast "
+                "as the loop answers (use --mode realtime)"
+            )
+        if self.backend == "mavlink":
+            raise BenchError(
+                f"--time-scale {self.time_scale:g}: servos over MAVLink move in wall time, so the time "
+                "scale must be 1 with --backend mavlink"
+            )
+        timeouts = {"--watchdog-ms": self.watchdog_ms, "the peers' silence timeout": PEER_TIMEOUT_MS}
+        try:
+            check_time_scale(self.time_scale, step_s, timeouts)
+        except ValueError as exc:
+            raise BenchError(str(exc)) from None
+
     extra: dict[str, list[str]] = field(default_factory=dict)  # per-process extra arguments
 
 
@@ -137,6 +160,8 @@ def _command(name: str, options: BenchOptions, ports: dict[str, int], out: Path)
         common += ["--duration", str(options.duration)]
     if options.rate:
         common += ["--rate", str(options.rate)]
+    if options.time_scale != 1.0 and name != "recorder":
+        common += ["--time-scale", repr(float(options.time_scale))]
     if name == "recorder":
         mcap = options.mcap or str(out.with_suffix(".mcap"))
         args = ["--bind", addr["recorder"], "--mcap", mcap, "--rerun", options.rerun, "--run-dir", str(out)]
@@ -246,6 +271,8 @@ class Bench:
         except OSError as exc:
             raise BenchError(f"cannot write the run directory {self.out}: {exc.strerror or exc}") from None
         self.specs = options.netem_specs()
+        step_s = 1.0 / options.rate if options.rate else scenario.scenario.step_s
+        options.check_time_scale(step_s)
         if options.backend == "mavlink":
             from servo_bridge.vehicle import load_vehicle  # noqa: PLC0415
 
@@ -661,7 +688,7 @@ def _link(sent: int, receiver: dict | None) -> dict:
 
 
 def longest_stall_ms(summary: dict) -> float | None:
-    """The longest stall of the loop (ms), from the plant's three clocks.
+    """The longest stall of the loop (ms of simulated time), from the plant's three clocks.
 
     Lateness shows a stall of the plant; loop latency one in the answer to a state; the torque's
     age a stall of the controller or the bridge, which then answers only the newest state, so its
@@ -672,7 +699,10 @@ def longest_stall_ms(summary: dict) -> float | None:
         (summary.get("loop_latency_us") or {}).get("max"),
         (summary.get("torque_age_ms") or {}).get("max"),
     ]
-    scale = (1e-3, 1e-3, 1.0)
+    # lateness and loop latency are wall time; at a time scale s, a wall stall of T is s T of
+    # simulated time, which is what the controller sees (the torque's age is in simulated time)
+    wall = summary.get("time_scale") or 1.0
+    scale = (1e-3 * wall, 1e-3 * wall, 1.0)
     values = [v * k for v, k in zip(figures, scale, strict=True) if v is not None]
     return max(values) if values else None
 
@@ -703,6 +733,7 @@ def summarise(scenario, options: BenchOptions, reports: dict, out: Path) -> dict
         "scenario": scenario.scenario.name,
         "mode": plant.get("mode", options.mode),
         "rate_hz": plant.get("rate_hz"),
+        "time_scale": plant.get("time_scale"),
         "plant_model": plant.get("plant_model"),
         "controller": controller,
         "smdo": observer,
@@ -749,7 +780,13 @@ def print_summary(summary: dict, log=print) -> None:
         return " ".join(f"{k} {v:.0f}" for k, v in d.items() if v is not None)
 
     log(
-        f"  mode {summary['mode']}, {summary['rate_hz']:g} Hz, {summary['steps']} steps, "
+        f"  mode {summary['mode']}, {summary['rate_hz']:g} Hz"
+        + (
+            f" at time scale {summary['time_scale']:g}"
+            if summary.get("time_scale") not in (None, 1.0)
+            else ""
+        )
+        + f", {summary['steps']} steps, "
         f"{summary['overruns']} overruns, {summary['missed_frames']} missed frames"
     )
     log(f"  lateness (us):       {pct(summary['lateness_us'])}")

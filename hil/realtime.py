@@ -420,6 +420,51 @@ def node_endpoint(args, name: str, node: Node, **kw) -> Endpoint:
     return endpoint
 
 
+MIN_TIMEOUT_STEPS = 5  # a silence timeout must span this many wall periods, or every stall fires it
+
+
+def time_scale(text: str) -> float:
+    """``--time-scale``: simulated seconds per wall-clock second in real time (argparse type)."""
+    import argparse  # noqa: PLC0415
+
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not np.isfinite(value) or value <= 0:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: the time scale must be a positive number (1 = real time)"
+        )
+    return value
+
+
+def check_time_scale(scale: float, step_s: float, timeouts_ms: dict[str, float]) -> None:
+    """Refuse a time scale whose wall period is too long for the silence timeouts.
+
+    At scale ``s`` a step of ``h`` lasts ``h / s`` of wall time. The watchdog and the peers'
+    silence timeouts count wall time, so each must span :data:`MIN_TIMEOUT_STEPS` periods.
+    ``timeouts_ms`` names each timeout (its option) and its value. Raises ``ValueError`` with the
+    reason and the smallest scale that works.
+    """
+    if not (np.isfinite(scale) and scale > 0):
+        raise ValueError(f"--time-scale {scale}: the time scale must be a positive number (1 = real time)")
+    period_ms = step_s / scale * 1e3
+    name, shortest = min(timeouts_ms.items(), key=lambda item: item[1])
+    if MIN_TIMEOUT_STEPS * period_ms > shortest:
+        least = MIN_TIMEOUT_STEPS * step_s * 1e3 / shortest
+        raise ValueError(
+            f"--time-scale {scale:g}: a step of {step_s * 1e3:g} ms then lasts {period_ms:g} ms of wall "
+            "time, "
+            f"and {name} ({shortest:g} ms) must span at least {MIN_TIMEOUT_STEPS} steps: use a time scale "
+            f"of at least {least:g}, or a longer {name}"
+        )
+
+
+def wall_period_ns(step_s: float, args) -> int:
+    """The wall-clock period of one step of ``step_s``: ``step_s / --time-scale`` (ns)."""
+    return int(round(step_s / getattr(args, "time_scale", 1.0) * 1e9))
+
+
 def node_scenario(args):
     """The scenario of a process's arguments, with ``--duration``, and its step ``h`` (``--rate``)."""
     from hil.scenario import load_scenario  # noqa: PLC0415

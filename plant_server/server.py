@@ -41,6 +41,8 @@ from hil.realtime import (
     row_log,
     rss_mb,
     run_node,
+    time_scale,
+    wall_period_ns,
 )
 from hil.scenario import build_disturbance, build_plant
 
@@ -87,7 +89,7 @@ class PlantServer:
         self.endpoint = node_endpoint(args, "plant", node)
         self.controller = parse_address(args.controller)
         self.notify = [parse_address(a) for a in args.notify]
-        self.period_ns = int(round(self.h * 1e9))
+        self.period_ns = wall_period_ns(self.h, args)
         # ring buffers of the recent steps (replies may come a few steps late); every finished
         # step goes to a row log on disk, so memory stays flat however long the run
         n = self.R = 8192
@@ -375,6 +377,7 @@ class PlantServer:
             {
                 "mode": self.args.mode,
                 "rate_hz": 1.0 / self.h,
+                "time_scale": float(self.args.time_scale) if self.args.mode == "realtime" else None,
                 "plant_model": self.args.plant_model or self.scenario.plant.model,
                 "steps": int(n),
                 "steps_planned": int(self.steps),
@@ -439,6 +442,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", default="demo_realtime")
     p.add_argument("--mode", choices=["realtime", "lockstep"], default="realtime")
     p.add_argument("--rate", type=float, help="step rate in Hz (default: 1 / the scenario's step_s)")
+    p.add_argument(
+        "--time-scale",
+        type=time_scale,
+        default=1.0,
+        help="real time: simulated seconds per wall second (1 = real time, 0.5 = half speed)",
+    )
     p.add_argument("--duration", type=float, help="override the scenario's duration (s)")
     p.add_argument(
         "--plant-model", choices=["second_order", "nine_dof"], help="override the scenario's plant"

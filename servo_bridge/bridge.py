@@ -34,6 +34,8 @@ from hil.realtime import (
     row_log,
     rss_mb,
     run_node,
+    time_scale,
+    wall_period_ns,
 )
 from hil.scenario import build_actuator
 
@@ -47,7 +49,7 @@ class ServoBridge(PeriodicReceiver):
                 self.scenario,
                 scenario=replace(self.scenario.scenario, actuation_delay_steps=args.delay_steps),
             )
-        self.period_ns = int(round(self.h * 1e9))
+        self.period_ns = wall_period_ns(self.h, args)
         self.last_arrival_ns = 0
         self.arrivals = PeriodicArrival(self.period_ns)
         servo = self.scenario.servo
@@ -231,6 +233,12 @@ class ServoBridge(PeriodicReceiver):
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", default="demo_realtime")
     p.add_argument("--rate", type=float)
+    p.add_argument(
+        "--time-scale",
+        type=time_scale,
+        default=1.0,
+        help="real time: simulated seconds per wall second (1 = real time, 0.5 = half speed)",
+    )
     p.add_argument("--duration", type=float)
     p.add_argument(
         "--backend",

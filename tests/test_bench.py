@@ -9,6 +9,7 @@
 
 from __future__ import annotations
 
+import re
 import socket
 import time
 
@@ -271,3 +272,46 @@ def test_the_controller_sees_a_plant_reset_whose_step_0_was_lost(tmp_path):
         sock.close()
     report = json.loads((tmp_path / "controller.json").read_text())
     assert [e["kind"] for e in report["events"]].count("plant_reset") == 1
+
+
+@pytest.mark.parametrize("scale", [0.5, 2.0])
+def test_time_scale_paces_the_loop_in_wall_time(tmp_path, scale):
+    """At time scale 0.5 each 1 ms step lasts 2 ms of wall time, at 2 it lasts 0.5 ms: the
+    plant's send times of its states (the MCAP's publish_time) are that far apart (the median,
+    which a host stall does not move), the plant makes every step, and the summary names the scale.
+    (The recorder's receive times would not do: it runs at idle priority and reads in bursts.)"""
+    from mcap.reader import make_reader
+
+    bench = Bench(
+        BenchOptions(
+            scenario="iv_b2_fault_c", duration=0.4, time_scale=scale, out=str(tmp_path / "run"), rerun="off"
+        )
+    )
+    bench.start()
+    bench.control(ControlCode.START)
+    bench.wait()
+    summary = bench.collect()
+    assert bench.failure is None
+    assert summary["time_scale"] == scale and summary["rate_hz"] == 1000.0
+    assert summary["steps"] == 400
+    with open(bench.mcap_path, "rb") as f:
+        times = [m.publish_time for _, _, m in make_reader(f).iter_messages(topics=["/plant/state"])]
+    spacing_ms = np.median(np.diff(np.sort(times))) / 1e6
+    assert abs(spacing_ms - 1.0 / scale) < 0.05 / scale, spacing_ms
+    assert summary["tracking"]["finite"]
+
+
+@pytest.mark.parametrize(
+    ("options", "reason"),
+    [
+        ({"time_scale": 2.0, "mode": "lockstep"}, "lockstep runs as fast as the loop answers"),
+        ({"time_scale": 0.5, "backend": "mavlink"}, "servos over MAVLink move in wall time"),
+        ({"time_scale": 0.01}, "use a time scale of at least 0.05, or a longer --watchdog-ms"),
+        ({"time_scale": 0.1, "watchdog_ms": 20.0}, "--watchdog-ms (20 ms) must span at least 5 steps"),
+        ({"time_scale": float("nan")}, "must be a positive number"),
+    ],
+)
+def test_a_time_scale_that_cannot_work_is_refused_before_anything_starts(tmp_path, options, reason):
+    with pytest.raises(BenchError, match=re.escape(reason)):
+        Bench(BenchOptions(scenario="iv_b2_fault_c", out=str(tmp_path / "run"), rerun="off", **options))
+    assert not (tmp_path / "run" / "plant.json").exists()
