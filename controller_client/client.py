@@ -77,7 +77,7 @@ class ControllerClient(PeriodicReceiver):
         self.last_values: np.ndarray | None = None
 
     def handle(self, data: bytes, source) -> None:
-        message = self.link.accept(data, {MessageType.STATE, MessageType.CONTROL})
+        message = self.link.accept(data, {MessageType.STATE, MessageType.CONTROL}, source)
         if message is None:
             return
         if message.kind == MessageType.CONTROL:

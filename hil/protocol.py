@@ -21,6 +21,7 @@ import struct
 import time
 import zlib
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -31,6 +32,7 @@ FLAG_CRC = 0x0001  # a CRC-32 (zlib) of everything before it follows the payload
 FLAG_AUTH = 0x0002  # a truncated HMAC-SHA256 tag of everything before it ends the datagram
 CRC = struct.Struct("<I")
 TAG_SIZE = 16  # bytes of HMAC-SHA256 kept (128 bits)
+MAX_PEERS = 64  # sources followed by the first-contact diagnostic (a forged-source flood stays bounded)
 REPLAY_WINDOW_NS = 1_000_000_000  # authenticated datagrams older than this behind the newest are replays
 HEADER = struct.Struct("<4sBBHIIqq")
 HEADER_SIZE = HEADER.size  # 32
@@ -305,6 +307,14 @@ class LinkStats:
     _transit: np.ndarray = field(default_factory=lambda: np.zeros(0))
     _transit_count: int = 0
     _seen: dict = field(default_factory=dict)  # per kind: recent (seq, send time) and the newest time
+    # The "fields received" diagnostic: the first datagram accepted from each source, and the
+    # first rejection of each reason from each source, are reported once to ``on_peer(kind, info)``
+    # (``kind`` peer_connected or peer_rejected), so a new sender (a Simulink target) sees at once
+    # whether its layout is understood, and why not. At most MAX_PEERS sources are followed.
+    on_peer: Callable[[str, dict], None] | None = None
+    peers: dict = field(default_factory=dict)  # "host:port" -> the peer_connected info
+    _rejections_seen: set = field(default_factory=set)  # (source, reason)
+    _sim_time_s: float = 0.0  # the link's simulated time: the last accepted datagram's
 
     def _replayed(self, message: Message) -> bool:
         """Replay window (with a key): the same (seq, send time) again, or older than the window."""
@@ -319,16 +329,25 @@ class LinkStats:
         newest[0] = max(newest[0], message.send_time_ns)
         return False
 
-    def accept(self, data: bytes, expect: set[MessageType]) -> Message | None:
-        """Decode, count, and return the message, or ``None`` if it was rejected."""
+    def accept(self, data: bytes, expect: set[MessageType], source=None) -> Message | None:
+        """Decode, count, and return the message, or ``None`` if it was rejected.
+
+        ``source`` (the sender's address) feeds the first-contact diagnostic (``on_peer``)."""
         try:
             message = decode(data, expect, self.key)
         except ProtocolError as exc:
             self.rejected[exc.reason] += 1
+            if source is not None:
+                self._first_rejection(source, exc.reason, str(exc), len(data))
             return None
         if self.key is not None and self._replayed(message):
             self.rejected["replay"] += 1
+            if source is not None:
+                self._first_rejection(source, "replay", "replayed or older than the window", len(data))
             return None
+        self._sim_time_s = message.sim_time_ns / 1e9
+        if source is not None:
+            self._first_contact(source, message, len(data))
         if message.kind == MessageType.CONTROL:
             self.control += 1
         else:
@@ -344,6 +363,34 @@ class LinkStats:
             if self._last_seq is None or message.seq > self._last_seq:
                 self._last_seq = message.seq
         return message
+
+    def _first_contact(self, source, message: Message, size: int) -> None:
+        where = f"{source[0]}:{source[1]}"
+        if where in self.peers or len(self.peers) >= MAX_PEERS:
+            return
+        info = {
+            "link": self.name,
+            "from": where,
+            "type": message.kind.name,
+            "bytes": size,
+            "fields": list(FIELDS.get(message.kind, ())),
+            "authenticated": self.key is not None,
+            "seq": message.seq,
+            "step": message.step,
+        }
+        self.peers[where] = info
+        if self.on_peer is not None:
+            self.on_peer("peer_connected", {**info, "sim_time_s": self._sim_time_s})
+
+    def _first_rejection(self, source, reason: str, detail: str, size: int) -> None:
+        where = f"{source[0]}:{source[1]}"
+        key = (where, reason)
+        if key in self._rejections_seen or len(self._rejections_seen) >= MAX_PEERS * 4:
+            return
+        self._rejections_seen.add(key)
+        if self.on_peer is not None:
+            info = {"link": self.name, "from": where, "reason": reason, "detail": detail, "bytes": size}
+            self.on_peer("peer_rejected", {**info, "sim_time_s": self._sim_time_s})
 
     def drop(self, reason: str) -> None:
         self.dropped[reason] += 1
@@ -368,4 +415,5 @@ class LinkStats:
             "dropped_by_reason": dict(self.dropped),
             "lost": self.lost,
             "last_seq": self._last_seq,
+            "peers": list(self.peers.values()),
         }

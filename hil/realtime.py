@@ -119,10 +119,11 @@ class Endpoint:
         self.copy_to: tuple[str, int] | None = None  # the recorder: gets a copy of every datagram
         self.telemetry_errors = 0
         self._seq: dict[str, int] = {}
+        self.on_peer: Callable[[str, dict], None] | None = None  # first contact of a source (LinkStats)
 
     def link(self, name: str) -> LinkStats:
         if name not in self.stats:
-            self.stats[name] = LinkStats(name, key=self.key)
+            self.stats[name] = LinkStats(name, key=self.key, on_peer=self.on_peer)
         return self.stats[name]
 
     def _allowed(self, source) -> bool:
@@ -417,6 +418,7 @@ def node_endpoint(args, name: str, node: Node, **kw) -> Endpoint:
     )
     if getattr(args, "recorder", None):
         endpoint.copy_to = parse_address(args.recorder)
+    endpoint.on_peer = lambda kind, info: node.event(kind, info.pop("sim_time_s"), **info)
     return endpoint
 
 

@@ -134,7 +134,7 @@ class PlantServer:
 
     # --- datagrams --------------------------------------------------------------------------
     def handle(self, data: bytes, source) -> None:
-        message = self.link.accept(data, {MessageType.DELIVERED, MessageType.CONTROL})
+        message = self.link.accept(data, {MessageType.DELIVERED, MessageType.CONTROL}, source)
         if message is None:
             return
         if message.kind == MessageType.CONTROL:

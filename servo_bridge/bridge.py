@@ -108,7 +108,7 @@ class ServoBridge(PeriodicReceiver):
         )
 
     def handle(self, data: bytes, source) -> None:
-        message = self.link.accept(data, {MessageType.COMMAND, MessageType.CONTROL})
+        message = self.link.accept(data, {MessageType.COMMAND, MessageType.CONTROL}, source)
         if message is None:
             return
         if message.kind == MessageType.CONTROL:

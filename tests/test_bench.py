@@ -81,6 +81,8 @@ def _realtime_run_with_junk(out):
     bench.control(ControlCode.START)
     time.sleep(0.5)
     sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sender.bind(("127.0.0.1", 0))
+    bench.junk_source = "{}:{}".format(*sender.getsockname())
     fired = {"plant": _junk(MessageType.DELIVERED), "controller": _junk(MessageType.STATE),
              "bridge": _junk(MessageType.COMMAND)}  # fmt: skip
     for name, datagrams in fired.items():
@@ -119,6 +121,15 @@ def test_realtime_run_closes_the_loop_and_counts_bad_datagrams(tmp_path):
             assert link["sent"] > 0, name
             assert link["sent"] == link["received"] + link["dropped"], name  # nothing unaccounted
         assert links["state"]["sent"] == summary["steps"]
+        # first contact: each process named its peer's layout once, and the junk's reasons once each
+        for name, link, kind in (("controller", "state", "STATE"), ("bridge", "command", "COMMAND"),
+                                 ("plant", "delivered", "DELIVERED")):  # fmt: skip
+            mine = [e for e in summary["events"] if e["process"] == name]
+            connected = [e for e in mine if e["kind"] == "peer_connected" and e["type"] == kind]
+            assert len(connected) == 1 and connected[0]["fields"] == list(FIELDS[MessageType[kind]])
+            assert connected[0]["link"] == link
+            junk = [e for e in mine if e["kind"] == "peer_rejected" and e["from"] == bench.junk_source]
+            assert sorted(e["reason"] for e in junk) == ["checksum", "magic", "size"]
         assert summary["tracking"]["finite"]
         stall = summary["longest_stall_ms"]
         if stall < STALL_MS:

@@ -191,3 +191,34 @@ def test_step_order_tells_a_reset_from_reordering_by_the_sequence_number():
     wrapped = StepOrder()
     wrapped.use(_at(2**32 - 1, 10))
     assert wrapped.classify(_at(0, 11)) == "new" and wrapped.classify(_at(2**32 - 2, 9)) == "out_of_order"
+
+
+def test_first_contact_reports_each_source_once_and_each_rejection_reason_once():
+    from hil.protocol import MAX_PEERS, LinkStats
+
+    seen = []
+    link = LinkStats("state", on_peer=lambda kind, info: seen.append((kind, info)))
+    good = [encode(MessageType.STATE, i, i, i * 1_000_000, values=np.zeros((7, 3))) for i in range(3)]
+    a, b = ("127.0.0.1", 5000), ("127.0.0.1", 5001)
+    assert link.accept(good[0], {MessageType.STATE}, a) is not None
+    assert link.accept(good[1], {MessageType.STATE}, a) is not None  # known: no second report
+    assert link.accept(good[2], {MessageType.STATE}, b) is not None
+    for _ in range(3):
+        assert link.accept(b"XXXX" + good[0][4:], {MessageType.STATE}, a) is None
+    assert link.accept(good[0][:-3], {MessageType.STATE}, a) is None
+    kinds = [(kind, info["from"], info.get("reason")) for kind, info in seen]
+    assert kinds == [
+        ("peer_connected", "127.0.0.1:5000", None),
+        ("peer_connected", "127.0.0.1:5001", None),
+        ("peer_rejected", "127.0.0.1:5000", "magic"),
+        ("peer_rejected", "127.0.0.1:5000", "size"),
+    ]
+    connected = seen[0][1]
+    assert connected["fields"] == list(FIELDS[MessageType.STATE]) and connected["type"] == "STATE"
+    assert connected["bytes"] == len(good[0]) and connected["sim_time_s"] == 0.0
+    assert seen[2][1]["sim_time_s"] == 0.002  # the link's time: its last accepted datagram's
+    assert link.rejected["magic"] == 3  # every rejection is still counted
+    for port in range(6000, 6000 + 2 * MAX_PEERS):  # a flood of sources stays bounded
+        link.accept(good[0], {MessageType.STATE}, ("127.0.0.1", port))
+    assert len(link.peers) == MAX_PEERS
+    assert [p["from"] for p in link.as_dict()["peers"]][:2] == ["127.0.0.1:5000", "127.0.0.1:5001"]
