@@ -41,7 +41,7 @@ class ControllerClient(PeriodicReceiver):
     def __init__(self, args: argparse.Namespace, node: Node) -> None:
         self.args, self.node = args, node
         self.scenario, self.h = node_scenario(args)
-        self.period_ns = wall_period_ns(self.h, args)
+        self.period_ns = wall_period_ns(self.h, args, {"--peer-timeout-ms": args.peer_timeout_ms})
         self.last_arrival_ns = 0
         self.arrivals = PeriodicArrival(self.period_ns)
         controller, observer = cases(self.scenario)[0]

@@ -167,15 +167,6 @@ def _netem_pair(text: str) -> tuple[str, str]:
     return link.strip(), spec.strip().strip("'\"")
 
 
-def _process(module: str):
-    def run(args: argparse.Namespace) -> int:
-        import importlib
-
-        return importlib.import_module(module).main(args.rest)
-
-    return run
-
-
 def _cmd_replay(args: argparse.Namespace) -> int:
     from hil.logfiles import replay
 
@@ -346,20 +337,9 @@ def build_parser() -> argparse.ArgumentParser:
         "in lockstep, command='steps N' delays by N whole steps",
     )
     p.set_defaults(func=_cmd_run)
-    for name, module, text in (
-        ("netem", "hil.netem", "a UDP proxy with netem impairment (see `hil netem --help`)"),
-        (
-            "fake-vehicle",
-            "servo_bridge.fake_vehicle",
-            "a MAVLink vehicle stand-in (see `hil fake-vehicle --help`)",
-        ),
-        ("plant", "plant_server.server", "the plant server alone (see `hil plant --help`)"),
-        ("controller", "controller_client.client", "the controller client alone"),
-        ("bridge", "servo_bridge.bridge", "the servo bridge alone"),
-    ):
-        p = sub.add_parser(name, help=text, add_help=False)
-        p.add_argument("rest", nargs=argparse.REMAINDER)
-        p.set_defaults(func=_process(module))
+    for name, (_, text) in PASS_THROUGH.items():  # listed for `hil --help`; main() hands them over
+        if name != "record":  # listed after replay and recover, below
+            sub.add_parser(name, help=text, add_help=False)
 
     p = sub.add_parser("replay", help="replay a run's MCAP in Rerun, with the live blueprint")
     p.add_argument("mcap")
@@ -374,9 +354,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("mcap")
     p.add_argument("--out", help="default: NAME.recovered.mcap beside it")
     p.set_defaults(func=_cmd_recover)
-    p = sub.add_parser("record", help="the recorder alone (see `hil record --help`)", add_help=False)
-    p.add_argument("rest", nargs=argparse.REMAINDER)
-    p.set_defaults(func=_process("hil.recorder"))
+    sub.add_parser("record", help=PASS_THROUGH["record"][1], add_help=False)
 
     p = sub.add_parser("latency-study", help="sweep command-link delay and jitter for the controllers")
     p.add_argument("--scenario", default="iv_b2_fault_c")
@@ -422,7 +400,28 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+# Commands that are a process of their own: everything after the name is that process's
+# arguments. They are handed over before argparse sees them: a REMAINDER positional does not take
+# an option as its first word (`hil plant --help` was refused as "unrecognized arguments").
+PASS_THROUGH = {
+    "netem": ("hil.netem", "a UDP proxy with netem impairment (see `hil netem --help`)"),
+    "fake-vehicle": (
+        "servo_bridge.fake_vehicle",
+        "a MAVLink vehicle stand-in (see `hil fake-vehicle --help`)",
+    ),
+    "plant": ("plant_server.server", "the plant server alone (see `hil plant --help`)"),
+    "controller": ("controller_client.client", "the controller client alone (see `hil controller --help`)"),
+    "bridge": ("servo_bridge.bridge", "the servo bridge alone (see `hil bridge --help`)"),
+    "record": ("hil.recorder", "the recorder alone (see `hil record --help`)"),
+}
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] in PASS_THROUGH:
+        import importlib  # noqa: PLC0415
+
+        return importlib.import_module(PASS_THROUGH[argv[0]][0]).main(argv[1:])
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)

@@ -462,9 +462,17 @@ def check_time_scale(scale: float, step_s: float, timeouts_ms: dict[str, float])
         )
 
 
-def wall_period_ns(step_s: float, args) -> int:
-    """The wall-clock period of one step of ``step_s``: ``step_s / --time-scale`` (ns)."""
-    return int(round(step_s / getattr(args, "time_scale", 1.0) * 1e9))
+def wall_period_ns(step_s: float, args, timeouts_ms: dict[str, float]) -> int:
+    """The wall-clock period of one step of ``step_s``: ``step_s / --time-scale`` (ns).
+
+    Each process checks the scale against its own silence timeouts (``timeouts_ms``, see
+    :func:`check_time_scale`), so a process started alone refuses a scale it cannot keep."""
+    scale = getattr(args, "time_scale", 1.0)
+    if scale != 1.0:
+        if getattr(args, "mode", "realtime") != "realtime":
+            raise ValueError(f"--time-scale {scale:g}: a time scale paces real time, not lockstep")
+        check_time_scale(scale, step_s, timeouts_ms)
+    return int(round(step_s / scale * 1e9))
 
 
 def node_scenario(args):

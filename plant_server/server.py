@@ -89,7 +89,7 @@ class PlantServer:
         self.endpoint = node_endpoint(args, "plant", node)
         self.controller = parse_address(args.controller)
         self.notify = [parse_address(a) for a in args.notify]
-        self.period_ns = wall_period_ns(self.h, args)
+        self.period_ns = wall_period_ns(self.h, args, {"--watchdog-ms": args.watchdog_ms})
         # ring buffers of the recent steps (replies may come a few steps late); every finished
         # step goes to a row log on disk, so memory stays flat however long the run
         n = self.R = 8192

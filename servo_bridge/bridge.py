@@ -49,7 +49,9 @@ class ServoBridge(PeriodicReceiver):
                 self.scenario,
                 scenario=replace(self.scenario.scenario, actuation_delay_steps=args.delay_steps),
             )
-        self.period_ns = wall_period_ns(self.h, args)
+        self.period_ns = wall_period_ns(self.h, args, {"--peer-timeout-ms": args.peer_timeout_ms})
+        if args.backend == "mavlink" and args.time_scale != 1.0:
+            raise ValueError(f"--time-scale {args.time_scale:g}: servos over MAVLink move in wall time")
         self.last_arrival_ns = 0
         self.arrivals = PeriodicArrival(self.period_ns)
         servo = self.scenario.servo

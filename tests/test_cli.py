@@ -1,0 +1,50 @@
+"""The `hil` command hands a process's arguments to it whole, options first included.
+
+`hil plant --help` (the README's own example) was refused as "unrecognized arguments" until
+session 5: argparse's REMAINDER does not take an option as its first word.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from hil.cli import PASS_THROUGH
+
+
+def _hil(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "hil.cli", *args], capture_output=True, text=True, timeout=timeout
+    )
+
+
+@pytest.mark.parametrize("name", sorted(PASS_THROUGH))
+def test_each_process_command_takes_its_own_options(name):
+    done = _hil(name, "--help")
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.startswith(f"usage: hil {name}")
+
+
+def test_a_process_alone_refuses_a_time_scale_its_watchdog_cannot_follow(tmp_path):
+    out = tmp_path / "plant"
+    done = _hil("plant", "--time-scale", "0.01", "--autostart", "--bind", "127.0.0.1:0",
+                "--controller", "127.0.0.1:9", "--out", str(out))  # fmt: skip
+    assert done.returncode == 1
+    reason = "--watchdog-ms (100 ms) must span at least 5 steps: use a time scale of at least 0.05"
+    assert reason in done.stderr
+    assert reason in (out / "plant.log").read_text()  # the process's own log says why
+
+
+@pytest.mark.parametrize(
+    ("args", "reason"),
+    [
+        (["controller", "--time-scale", "0.02"], "--peer-timeout-ms (100 ms) must span at least 5 steps"),
+        (["plant", "--time-scale", "2", "--mode", "lockstep"], "a time scale paces real time, not lockstep"),
+        (["bridge", "--time-scale", "0.5", "--backend", "mavlink"], "servos over MAVLink move in wall time"),
+    ],
+)
+def test_each_process_checks_the_time_scale_itself(tmp_path, args, reason):
+    done = _hil(*args, "--bind", "127.0.0.1:0", "--out", str(tmp_path / "p"))
+    assert done.returncode == 1 and reason in done.stderr
