@@ -48,3 +48,14 @@ def test_a_process_alone_refuses_a_time_scale_its_watchdog_cannot_follow(tmp_pat
 def test_each_process_checks_the_time_scale_itself(tmp_path, args, reason):
     done = _hil(*args, "--bind", "127.0.0.1:0", "--out", str(tmp_path / "p"))
     assert done.returncode == 1 and reason in done.stderr
+
+
+def test_a_reader_that_leaves_early_gets_no_traceback():
+    """`hil scenarios | head -1`: the pipe closes before the listing is written."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "hil.cli", "scenarios"], stdout=subprocess.PIPE, stderr=subprocess.PIPE
+    )
+    proc.stdout.close()  # before the child has written anything (it is still importing)
+    _, err = proc.communicate(timeout=60)
+    assert b"Traceback" not in err and b"BrokenPipeError" not in err, err.decode()
+    assert proc.returncode == 1
