@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.metrics import compute_metrics
+from hil.metrics import compute_metrics, outside_bound
 from hil.protocol import ControlCode, MessageType, encode
 from hil.realtime import STALL_MS, check_time_scale
 from hil.scenario import build_fault_schedule, build_reference, cases, load_scenario
@@ -707,6 +707,62 @@ def longest_stall_ms(summary: dict) -> float | None:
     return max(values) if values else None
 
 
+STALL_RECOVERY_S = 0.5
+"""How long after a stall time outside the bound is put down to it. On a breach the funnel opens
+and closes again at its own rate; in the demo the error was back inside within 0.3 s of a 38 ms
+stall (docs/bench.md). A stated window, not a fit: the summary reports both figures."""
+
+
+def stall_steps(out: Path, step_s: float, time_scale: float = 1.0) -> np.ndarray | None:
+    """Per step: did the loop stall for ``STALL_MS`` or more (simulated time) at this step?
+
+    The plant's three clocks per step, as :func:`longest_stall_ms` takes their maxima: the
+    lateness of the step, the loop latency of its state, and the age of its torque."""
+    from plant_server.server import torque_age_ms  # noqa: PLC0415
+
+    try:
+        plant = np.load(out / "plant.npz")
+    except FileNotFoundError:
+        return None
+    wall_ms = 1e-6 * time_scale  # ns of wall time -> ms of simulated time
+    clocks = np.vstack(
+        [
+            plant["lateness_ns"] * wall_ms,
+            plant["loop_latency_ns"] * wall_ms,
+            torque_age_ms(plant["applied_step"], step_s),
+        ]
+    )
+    return np.nan_to_num(clocks, nan=0.0).max(axis=0) >= STALL_MS
+
+
+def stall_attribution(outside: np.ndarray, out: Path, step_s: float, time_scale: float = 1.0) -> dict:
+    """How much of the time outside the bound followed a stall (within ``STALL_RECOVERY_S``).
+
+    ``stalls``: episodes of consecutive stalled steps. ``time_outside_bound_after_stall_s``: the
+    time outside the bound at steps within the window after a stalled step. The rest is the
+    controller's own (or the plant's), with the loop running on time."""
+    stalled = stall_steps(out, step_s, time_scale)
+    if stalled is None or len(stalled) != len(outside):
+        return {"stalls": None, "time_outside_bound_after_stall_s": None, "time_after_stall_s": None}
+    window = int(round(STALL_RECOVERY_S / step_s))
+    since = np.full(len(stalled), np.iinfo(np.int64).max // 2)  # steps since the last stalled step
+    last = None
+    for k in range(len(stalled)):
+        if stalled[k]:
+            last = k
+        if last is not None:
+            since[k] = k - last
+    after = since <= window
+    episodes = int(np.count_nonzero(stalled[1:] & ~stalled[:-1]) + (1 if len(stalled) and stalled[0] else 0))
+    return {
+        "stalls": episodes,
+        "time_outside_bound_after_stall_s": float(np.count_nonzero(outside & after) * step_s),
+        # how much of the run those windows cover: with many stalls, most of it, and the split
+        # above then says little
+        "time_after_stall_s": float(np.count_nonzero(after) * step_s),
+    }
+
+
 def summarise(scenario, options: BenchOptions, reports: dict, out: Path) -> dict:
     plant, ctrl, bridge = reports["plant"], reports["controller"], reports["bridge"]
     controller, observer = cases(scenario)[0]
@@ -727,6 +783,15 @@ def summarise(scenario, options: BenchOptions, reports: dict, out: Path) -> dict
     if result is not None:
         short = scenario.with_duration(len(result.time) * scenario.scenario.step_s)
         tracking = compute_metrics(short, result)
+        if plant.get("mode") == "realtime":
+            tracking.update(
+                stall_attribution(
+                    outside_bound(short, result),
+                    out,
+                    scenario.scenario.step_s,
+                    plant.get("time_scale") or 1.0,
+                )
+            )
     events = [dict(e, process=name) for name in PROCESSES for e in reports[name].get("events", [])]
     steps = plant.get("steps", 0)
     summary = {
@@ -805,9 +870,17 @@ def print_summary(summary: dict, log=print) -> None:
             v = t.get(key)
             return "n/a" if v is None else f"{v:.3g}"
 
+        after_stall = ""
+        if t.get("stalls"):
+            after_stall = (
+                f" ({g('time_outside_bound_after_stall_s')} s of it within {STALL_RECOVERY_S:g} s after "
+                f"one of {t['stalls']} stalls of {STALL_MS:g} ms or more; those windows cover "
+                f"{g('time_after_stall_s')} s of the run)"
+            )
         log(
             f"  tracking: peak |e| {g('peak_error_rad')} rad, after onset {g('peak_error_after_onset_rad')}, "
             f"RMS after Tf {g('rms_error_after_tf_rad')}, outside bound {g('time_outside_bound_s')} s"
+            + after_stall
         )
     stall = summary.get("longest_stall_ms")
     if stall is not None and stall >= STALL_MS:

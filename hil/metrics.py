@@ -23,14 +23,21 @@ def prescribed_bounds(scenario: Scenario, result: SimulationResult) -> tuple[np.
     return -lo * value, hi * value
 
 
+def outside_bound(scenario: Scenario, result: SimulationResult) -> np.ndarray:
+    """Per step: is the error of any controlled axis outside the prescribed bound (25)-(34)?"""
+    mask = scenario.axes_mask.astype(bool)
+    error = result.error[:, mask]
+    lower, upper = prescribed_bounds(scenario, result)
+    return ((error < lower[:, mask]) | (error > upper[:, mask])).any(axis=1)
+
+
 def compute_metrics(scenario: Scenario, result: SimulationResult) -> dict:
     mask = scenario.axes_mask.astype(bool)
     h = scenario.scenario.step_s
     t = result.time
     error = result.error[:, mask]
     magnitude = np.abs(error).max(axis=1)
-    lower, upper = prescribed_bounds(scenario, result)
-    outside = ((error < lower[:, mask]) | (error > upper[:, mask])).any(axis=1)
+    outside = outside_bound(scenario, result)
     tf = scenario.gains.fpbsmc.Tf
     after_tf = t >= tf
     window = t >= t[-1] - scenario.metrics.final_window_s

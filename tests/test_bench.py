@@ -326,3 +326,31 @@ def test_a_time_scale_that_cannot_work_is_refused_before_anything_starts(tmp_pat
     with pytest.raises(BenchError, match=re.escape(reason)):
         Bench(BenchOptions(scenario="iv_b2_fault_c", out=str(tmp_path / "run"), rerun="off", **options))
     assert not (tmp_path / "run" / "plant.json").exists()
+
+
+def test_time_outside_the_bound_is_put_down_to_a_stall_only_within_its_window(tmp_path):
+    from hil.bench import STALL_RECOVERY_S, stall_attribution
+
+    n = 2000
+    applied_step = np.arange(n) - 1
+    applied_step[100:141] = 99  # the controller stalled: the torque of step 99 held for 41 steps
+    np.savez(
+        tmp_path / "plant.npz",
+        applied_step=applied_step,
+        lateness_ns=np.zeros(n),
+        loop_latency_ns=np.full(n, np.nan),
+    )
+    outside = np.zeros(n, bool)
+    outside[120:201] = True  # during and just after the stall
+    outside[1500:1511] = True  # long after it: the controller's own
+    result = stall_attribution(outside, tmp_path, 1e-3)
+    assert result["stalls"] == 1  # ages 10-41 ms at steps 109-140: one episode
+    assert result["time_outside_bound_after_stall_s"] == pytest.approx(0.081)
+    assert result["time_after_stall_s"] == pytest.approx(0.532)  # steps 109-640
+    assert STALL_RECOVERY_S == 0.5  # the window the figure above assumes (steps 109-640)
+    # the same wall stall at time scale 0.5 is half as long in simulated time: lateness of 15 ms
+    # wall is 7.5 ms simulated, under the 10 ms line
+    np.savez(tmp_path / "plant.npz", applied_step=np.arange(n) - 1, lateness_ns=np.full(n, 15e6),
+             loop_latency_ns=np.full(n, np.nan))  # fmt: skip
+    assert stall_attribution(outside, tmp_path, 1e-3, time_scale=0.5)["stalls"] == 0
+    assert stall_attribution(outside, tmp_path, 1e-3, time_scale=1.0)["stalls"] == 1
