@@ -312,7 +312,7 @@ class LinkStats:
     # (``kind`` peer_connected or peer_rejected), so a new sender (a Simulink target) sees at once
     # whether its layout is understood, and why not. At most MAX_PEERS sources are followed.
     on_peer: Callable[[str, dict], None] | None = None
-    peers: dict = field(default_factory=dict)  # "host:port" -> the peer_connected info
+    peers: dict = field(default_factory=dict)  # (host, port) -> the peer_connected info
     _rejections_seen: set = field(default_factory=set)  # (source, reason)
     _sim_time_s: float = 0.0  # the link's simulated time: the last accepted datagram's
 
@@ -365,9 +365,9 @@ class LinkStats:
         return message
 
     def _first_contact(self, source, message: Message, size: int) -> None:
-        where = f"{source[0]}:{source[1]}"
-        if where in self.peers or len(self.peers) >= MAX_PEERS:
+        if source in self.peers or len(self.peers) >= MAX_PEERS:  # the hot path: one dict lookup
             return
+        where = f"{source[0]}:{source[1]}"
         info = {
             "link": self.name,
             "from": where,
@@ -378,16 +378,16 @@ class LinkStats:
             "seq": message.seq,
             "step": message.step,
         }
-        self.peers[where] = info
+        self.peers[source] = info
         if self.on_peer is not None:
             self.on_peer("peer_connected", {**info, "sim_time_s": self._sim_time_s})
 
     def _first_rejection(self, source, reason: str, detail: str, size: int) -> None:
-        where = f"{source[0]}:{source[1]}"
-        key = (where, reason)
+        key = (source, reason)
         if key in self._rejections_seen or len(self._rejections_seen) >= MAX_PEERS * 4:
             return
         self._rejections_seen.add(key)
+        where = f"{source[0]}:{source[1]}"
         if self.on_peer is not None:
             info = {"link": self.name, "from": where, "reason": reason, "detail": detail, "bytes": size}
             self.on_peer("peer_rejected", {**info, "sim_time_s": self._sim_time_s})
