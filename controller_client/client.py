@@ -23,6 +23,7 @@ from hil.realtime import (
     PeriodicArrival,
     PeriodicReceiver,
     add_node_arguments,
+    add_time_scale_argument,
     link_summary,
     node_endpoint,
     node_scenario,
@@ -31,7 +32,6 @@ from hil.realtime import (
     row_log,
     rss_mb,
     run_node,
-    time_scale,
     wall_period_ns,
 )
 from hil.scenario import build_control, build_reference, cases
@@ -218,12 +218,7 @@ class ControllerClient(PeriodicReceiver):
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", default="demo_realtime")
     p.add_argument("--rate", type=float)
-    p.add_argument(
-        "--time-scale",
-        type=time_scale,
-        default=1.0,
-        help="real time: simulated seconds per wall second (1 = real time, 0.5 = half speed)",
-    )
+    add_time_scale_argument(p)
     p.add_argument("--duration", type=float)
     p.add_argument(
         "--controller", choices=["fpbsmc", "smc", "bsmc", "pbc"], help="default: the scenario's first"

@@ -27,7 +27,7 @@ import numpy as np
 
 from hil.metrics import compute_metrics, outside_bound
 from hil.protocol import ControlCode, MessageType, encode
-from hil.realtime import STALL_MS, check_time_scale
+from hil.realtime import STALL_MS, check_time_scale, torque_age_ms
 from hil.scenario import build_fault_schedule, build_reference, cases, load_scenario
 from hil.simulator import SimulationResult, model_mismatch_disturbance
 
@@ -103,23 +103,10 @@ class BenchOptions:
         return specs
 
     def check_time_scale(self, step_s: float) -> None:
-        """``time_scale`` paces real time: refused in lockstep, with MAVLink servos (they move in
-        wall time), and where a wall period grows too long for the silence timeouts."""
-        if self.time_scale == 1.0:
-            return
-        if self.mode != "realtime":
-            raise BenchError(
-                f"--time-scale {self.time_scale:g}: a time scale paces real time; lockstep runs as fast "
-                "as the loop answers (use --mode realtime)"
-            )
-        if self.backend == "mavlink":
-            raise BenchError(
-                f"--time-scale {self.time_scale:g}: servos over MAVLink move in wall time, so the time "
-                "scale must be 1 with --backend mavlink"
-            )
+        """:func:`hil.realtime.check_time_scale` for the whole bench, before anything starts."""
         timeouts = {"--watchdog-ms": self.watchdog_ms, "the peers' silence timeout": PEER_TIMEOUT_MS}
         try:
-            check_time_scale(self.time_scale, step_s, timeouts)
+            check_time_scale(self.time_scale, step_s, timeouts, self.mode, self.backend == "mavlink")
         except ValueError as exc:
             raise BenchError(str(exc)) from None
 
@@ -718,8 +705,6 @@ def stall_steps(out: Path, step_s: float, time_scale: float = 1.0) -> np.ndarray
 
     The plant's three clocks per step, as :func:`longest_stall_ms` takes their maxima: the
     lateness of the step, the loop latency of its state, and the age of its torque."""
-    from plant_server.server import torque_age_ms  # noqa: PLC0415
-
     try:
         plant = np.load(out / "plant.npz")
     except FileNotFoundError:
@@ -745,14 +730,9 @@ def stall_attribution(outside: np.ndarray, out: Path, step_s: float, time_scale:
     if stalled is None or len(stalled) != len(outside):
         return {"stalls": None, "time_outside_bound_after_stall_s": None, "time_after_stall_s": None}
     window = int(round(STALL_RECOVERY_S / step_s))
-    since = np.full(len(stalled), np.iinfo(np.int64).max // 2)  # steps since the last stalled step
-    last = None
-    for k in range(len(stalled)):
-        if stalled[k]:
-            last = k
-        if last is not None:
-            since[k] = k - last
-    after = since <= window
+    steps = np.arange(len(stalled))
+    last = np.maximum.accumulate(np.where(stalled, steps, -1))  # the last stalled step so far
+    after = (last >= 0) & (steps - last <= window)
     episodes = int(np.count_nonzero(stalled[1:] & ~stalled[:-1]) + (1 if len(stalled) and stalled[0] else 0))
     return {
         "stalls": episodes,

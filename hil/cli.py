@@ -258,7 +258,7 @@ def _cmd_host_check(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from hil.realtime import time_scale  # noqa: PLC0415
+    from hil.realtime import add_time_scale_argument  # noqa: PLC0415
 
     parser = argparse.ArgumentParser(prog="hil", description="parafoil-hil: FPBSMC + SMDO testbench")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -299,12 +299,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, help="override the duration (s)")
     p.add_argument("--mode", choices=["realtime", "lockstep"], default="realtime")
     p.add_argument("--rate", type=float, help="step rate in Hz (default: the scenario's 1/step_s)")
-    p.add_argument(
-        "--time-scale",
-        type=time_scale,
-        default=1.0,
-        help="real time: simulated seconds per wall second (1 = real time, 0.5 = half speed, 2 = twice)",
-    )
+    add_time_scale_argument(p)
     p.add_argument("--controller", choices=["fpbsmc", "smc", "bsmc", "pbc"])
     p.add_argument("--smdo", choices=["on", "off"])
     p.add_argument("--backend", choices=["scenario", "bldc", "ideal", "mavlink"], default="scenario")

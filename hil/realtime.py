@@ -440,39 +440,69 @@ def time_scale(text: str) -> float:
     return value
 
 
-def check_time_scale(scale: float, step_s: float, timeouts_ms: dict[str, float]) -> None:
-    """Refuse a time scale whose wall period is too long for the silence timeouts.
+def add_time_scale_argument(p) -> None:
+    """``--time-scale`` for every process and for ``hil run``."""
+    p.add_argument(
+        "--time-scale",
+        type=time_scale,
+        default=1.0,
+        help="real time: simulated seconds per wall second (1 = real time, 0.5 = half speed, 2 = twice)",
+    )
 
-    At scale ``s`` a step of ``h`` lasts ``h / s`` of wall time. The watchdog and the peers'
-    silence timeouts count wall time, so each must span :data:`MIN_TIMEOUT_STEPS` periods.
-    ``timeouts_ms`` names each timeout (its option) and its value. Raises ``ValueError`` with the
-    reason and the smallest scale that works.
+
+def check_time_scale(
+    scale: float, step_s: float, timeouts_ms: dict[str, float], mode: str = "realtime", mavlink: bool = False
+) -> None:
+    """Refuse a time scale that cannot work; ``ValueError`` with the reason.
+
+    A time scale paces real time: it is refused in lockstep, and with MAVLink servos, which move in
+    wall time. At scale ``s`` a step of ``h`` lasts ``h / s`` of wall time; the watchdog and the
+    peers' silence timeouts count wall time, so each (``timeouts_ms``: its option and value) must
+    span :data:`MIN_TIMEOUT_STEPS` periods. The error then names the smallest scale that works.
+    The launcher checks before anything starts, and each process checks its own.
     """
+    if scale == 1.0:
+        return
     if not (np.isfinite(scale) and scale > 0):
         raise ValueError(f"--time-scale {scale}: the time scale must be a positive number (1 = real time)")
+    if mode != "realtime":
+        raise ValueError(
+            f"--time-scale {scale:g}: a time scale paces real time, not lockstep "
+            "(lockstep runs as fast as the loop answers)"
+        )
+    if mavlink:
+        raise ValueError(
+            f"--time-scale {scale:g}: servos over MAVLink move in wall time; the scale must be 1"
+        )
     period_ms = step_s / scale * 1e3
     name, shortest = min(timeouts_ms.items(), key=lambda item: item[1])
     if MIN_TIMEOUT_STEPS * period_ms > shortest:
         least = MIN_TIMEOUT_STEPS * step_s * 1e3 / shortest
         raise ValueError(
             f"--time-scale {scale:g}: a step of {step_s * 1e3:g} ms then lasts {period_ms:g} ms of wall "
-            "time, "
-            f"and {name} ({shortest:g} ms) must span at least {MIN_TIMEOUT_STEPS} steps: use a time scale "
-            f"of at least {least:g}, or a longer {name}"
+            f"time, and {name} ({shortest:g} ms) must span at least {MIN_TIMEOUT_STEPS} steps: "
+            f"use a time scale of at least {least:g}, or a longer {name}"
         )
 
 
-def wall_period_ns(step_s: float, args, timeouts_ms: dict[str, float]) -> int:
-    """The wall-clock period of one step of ``step_s``: ``step_s / --time-scale`` (ns).
-
-    Each process checks the scale against its own silence timeouts (``timeouts_ms``, see
-    :func:`check_time_scale`), so a process started alone refuses a scale it cannot keep."""
+def wall_period_ns(step_s: float, args, timeouts_ms: dict[str, float], mavlink: bool = False) -> int:
+    """The wall-clock period of one step of ``step_s``: ``step_s / --time-scale`` (ns), after the
+    process has checked the scale against its own timeouts (:func:`check_time_scale`)."""
     scale = getattr(args, "time_scale", 1.0)
-    if scale != 1.0:
-        if getattr(args, "mode", "realtime") != "realtime":
-            raise ValueError(f"--time-scale {scale:g}: a time scale paces real time, not lockstep")
-        check_time_scale(scale, step_s, timeouts_ms)
+    check_time_scale(scale, step_s, timeouts_ms, getattr(args, "mode", "realtime"), mavlink)
     return int(round(step_s / scale * 1e9))
+
+
+def torque_age_ms(applied_step: np.ndarray, step_s: float) -> np.ndarray:
+    """Per step, how old the applied torque was: this step minus the step it was computed for, in ms.
+
+    NaN where no torque had arrived yet (``applied_step`` -1). In lockstep it is 0 on every step
+    that got its own torque; in real time it is at least one step, and a stall anywhere in the loop
+    (plant, controller, bridge, or the host) shows as a run of growing ages.
+    """
+    applied_step = np.asarray(applied_step, dtype=float)
+    age = np.arange(len(applied_step)) - applied_step
+    return np.where(applied_step >= 0, age * step_s * 1e3, np.nan)
 
 
 def node_scenario(args):

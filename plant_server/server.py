@@ -33,6 +33,7 @@ from hil.realtime import (
     STRATEGIES,
     Node,
     add_node_arguments,
+    add_time_scale_argument,
     link_summary,
     node_endpoint,
     node_scenario,
@@ -41,24 +42,12 @@ from hil.realtime import (
     row_log,
     rss_mb,
     run_node,
-    time_scale,
+    torque_age_ms,
     wall_period_ns,
 )
 from hil.scenario import build_disturbance, build_plant
 
 OVERRUN_POLICIES = ("catch_up", "skip", "stop")
-
-
-def torque_age_ms(applied_step: np.ndarray, step_s: float) -> np.ndarray:
-    """Per step, how old the applied torque was: this step minus the step it was computed for, in ms.
-
-    NaN where no torque had arrived yet (``applied_step`` -1). In lockstep it is 0 on every step
-    that got its own torque; in real time it is at least one step, and a stall anywhere in the loop
-    (plant, controller, bridge, or the host) shows as a run of growing ages.
-    """
-    applied_step = np.asarray(applied_step, dtype=float)
-    age = np.arange(len(applied_step)) - applied_step
-    return np.where(applied_step >= 0, age * step_s * 1e3, np.nan)
 
 
 def state_payload(plant, tau_d: np.ndarray) -> np.ndarray:
@@ -442,12 +431,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", default="demo_realtime")
     p.add_argument("--mode", choices=["realtime", "lockstep"], default="realtime")
     p.add_argument("--rate", type=float, help="step rate in Hz (default: 1 / the scenario's step_s)")
-    p.add_argument(
-        "--time-scale",
-        type=time_scale,
-        default=1.0,
-        help="real time: simulated seconds per wall second (1 = real time, 0.5 = half speed)",
-    )
+    add_time_scale_argument(p)
     p.add_argument("--duration", type=float, help="override the scenario's duration (s)")
     p.add_argument(
         "--plant-model", choices=["second_order", "nine_dof"], help="override the scenario's plant"

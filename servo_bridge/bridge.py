@@ -26,6 +26,7 @@ from hil.realtime import (
     PeriodicArrival,
     PeriodicReceiver,
     add_node_arguments,
+    add_time_scale_argument,
     link_summary,
     node_endpoint,
     node_scenario,
@@ -34,7 +35,6 @@ from hil.realtime import (
     row_log,
     rss_mb,
     run_node,
-    time_scale,
     wall_period_ns,
 )
 from hil.scenario import build_actuator
@@ -49,9 +49,9 @@ class ServoBridge(PeriodicReceiver):
                 self.scenario,
                 scenario=replace(self.scenario.scenario, actuation_delay_steps=args.delay_steps),
             )
-        self.period_ns = wall_period_ns(self.h, args, {"--peer-timeout-ms": args.peer_timeout_ms})
-        if args.backend == "mavlink" and args.time_scale != 1.0:
-            raise ValueError(f"--time-scale {args.time_scale:g}: servos over MAVLink move in wall time")
+        self.period_ns = wall_period_ns(
+            self.h, args, {"--peer-timeout-ms": args.peer_timeout_ms}, mavlink=args.backend == "mavlink"
+        )
         self.last_arrival_ns = 0
         self.arrivals = PeriodicArrival(self.period_ns)
         servo = self.scenario.servo
@@ -235,12 +235,7 @@ class ServoBridge(PeriodicReceiver):
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", default="demo_realtime")
     p.add_argument("--rate", type=float)
-    p.add_argument(
-        "--time-scale",
-        type=time_scale,
-        default=1.0,
-        help="real time: simulated seconds per wall second (1 = real time, 0.5 = half speed)",
-    )
+    add_time_scale_argument(p)
     p.add_argument("--duration", type=float)
     p.add_argument(
         "--backend",

@@ -18,10 +18,9 @@ import pytest
 
 from hil.bench import Bench, BenchError, BenchOptions, run_bench
 from hil.protocol import FIELDS, ControlCode, MessageType, decode, encode
-from hil.realtime import STALL_MS
+from hil.realtime import STALL_MS, torque_age_ms
 from hil.scenario import load_scenario
 from hil.simulator import simulate
-from plant_server.server import torque_age_ms
 
 REQUIRED = {"mode", "rate_hz", "steps", "overruns", "lateness_us", "execution_us", "loop_latency_us",
             "torque_age_ms", "links", "tracking", "failsafe_events"}  # fmt: skip
