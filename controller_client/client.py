@@ -19,6 +19,7 @@ import numpy as np
 from hil.plants.base import Measurement
 from hil.protocol import ControlCode, Message, MessageType, StepOrder
 from hil.realtime import (
+    PEER_TIMEOUT_MS,
     Node,
     PeriodicArrival,
     PeriodicReceiver,
@@ -226,7 +227,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--smdo", choices=["on", "off"], help="default: the scenario's first case")
     p.add_argument("--bind", default="127.0.0.1:47002")
     p.add_argument("--bridge", default="127.0.0.1:47003", help="where commands go")
-    p.add_argument("--peer-timeout-ms", type=float, default=100.0)
+    p.add_argument("--peer-timeout-ms", type=float, default=PEER_TIMEOUT_MS)
     p.add_argument("--exit-after-s", type=float, default=30.0, help="give up after this long without states")
     add_node_arguments(p, ("block", "busy", "expect"))
 

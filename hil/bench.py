@@ -27,12 +27,11 @@ import numpy as np
 
 from hil.metrics import compute_metrics, outside_bound
 from hil.protocol import ControlCode, MessageType, encode
-from hil.realtime import STALL_MS, check_time_scale, torque_age_ms
+from hil.realtime import PEER_TIMEOUT_MS, STALL_MS, check_time_scale, torque_age_ms
 from hil.scenario import build_fault_schedule, build_reference, cases, load_scenario
 from hil.simulator import SimulationResult, model_mismatch_disturbance
 
 PROCESSES = ("plant", "controller", "bridge")
-PEER_TIMEOUT_MS = 100.0  # the controller's and the bridge's --peer-timeout-ms (their default)
 MODULES = {
     "plant": "plant_server.server",
     "controller": "controller_client.client",

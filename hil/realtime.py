@@ -422,6 +422,7 @@ def node_endpoint(args, name: str, node: Node, **kw) -> Endpoint:
     return endpoint
 
 
+PEER_TIMEOUT_MS = 100.0  # the controller's and the bridge's --peer-timeout-ms by default
 MIN_TIMEOUT_STEPS = 5  # a silence timeout must span this many wall periods, or every stall fires it
 
 

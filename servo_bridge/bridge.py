@@ -22,6 +22,7 @@ import numpy as np
 from hil.bldc import ServoActuator, ServoConfig
 from hil.protocol import ControlCode, Message, MessageType, StepOrder
 from hil.realtime import (
+    PEER_TIMEOUT_MS,
     Node,
     PeriodicArrival,
     PeriodicReceiver,
@@ -269,7 +270,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="hold each command for N steps (lockstep delay; replaces the scenario's)",
     )
     p.add_argument("--torque-limit-Nm", type=float, help="clip every commanded torque to +-this (per axis)")
-    p.add_argument("--peer-timeout-ms", type=float, default=100.0)
+    p.add_argument("--peer-timeout-ms", type=float, default=PEER_TIMEOUT_MS)
     p.add_argument("--exit-after-s", type=float, default=30.0)
     add_node_arguments(p, ("block", "busy", "expect"))
 
