@@ -29,9 +29,9 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from hil.batch import BatchCase, BatchSimulator, simulate_case
-from hil.campaign import load_spec, run_campaign
-from hil.scenario import load_scenario
+from hil.config.scenario import load_scenario
+from hil.sim.batch import BatchCase, BatchSimulator, simulate_case
+from hil.studies.campaign import load_spec, run_campaign
 
 
 def _batch(name: str, duration: float, members: int, repeats: int) -> dict:

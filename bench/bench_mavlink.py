@@ -17,7 +17,8 @@ import json
 import tempfile
 from pathlib import Path
 
-from hil.bench import BenchOptions, run_bench
+from hil.bench.launcher import run_bench
+from hil.bench.options import BenchOptions
 
 
 def main() -> None:

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.bench import free_ports
+from hil.bench.options import free_ports
 
 
 def _receive(port_queue, n: int, path: str) -> None:
@@ -82,7 +82,7 @@ def proxy(spec: str, forward_port: int, tmp: Path, name: str):
         [
             sys.executable,
             "-m",
-            "hil.netem",
+            "netem_proxy.proxy",
             "--listen",
             f"127.0.0.1:{port}",
             "--forward",

@@ -21,10 +21,10 @@ import time
 
 import numpy as np
 
-from hil.parafoil.params import load_parameter_set
-from hil.plants import nine_dof_kernel as kernel
-from hil.plants.nine_dof import NineDofModel, NineDofPlant, trim_state
-from hil.plants.second_order import SecondOrderPlant
+from hil.config.parameters import load_parameter_set, trim_state
+from hil.core.plants import nine_dof_kernel as kernel
+from hil.core.plants.nine_dof import NineDofModel, NineDofPlant
+from hil.core.plants.second_order import SecondOrderPlant
 
 
 def measure(step, repeats: int) -> dict:

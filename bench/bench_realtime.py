@@ -25,8 +25,9 @@ import sys
 import tempfile
 from pathlib import Path
 
-from hil.bench import BenchOptions, run_bench
-from hil.hostcheck import host_check
+from hil.bench.launcher import run_bench
+from hil.bench.options import BenchOptions
+from host_check.check import host_check
 
 
 def plant_alone(timer: str, seconds: float, out: Path) -> dict:

@@ -23,16 +23,17 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.bench import BenchOptions, free_ports, run_bench
-from hil.protocol import ControlCode, MessageType, encode
+from hil.bench.launcher import run_bench
+from hil.bench.options import BenchOptions, free_ports
+from hil.io.protocol import ControlCode, MessageType, encode
 
 
 def throughput(rate: float, seconds: float, tmp: Path) -> dict:
     port = free_ports(1)[0]
     out = tmp / f"rec-{int(rate)}"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "hil.recorder", "--bind", f"127.0.0.1:{port}", "--mcap", str(out) + ".mcap",
-         "--rerun", "off", "--out", str(out), "--nice", "0"],
+        [sys.executable, "-m", "recorder.recorder", "--bind", f"127.0.0.1:{port}",
+         "--mcap", str(out) + ".mcap", "--rerun", "off", "--out", str(out), "--nice", "0"],
         stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
     )  # fmt: skip
     proc.stdout.readline()  # READY

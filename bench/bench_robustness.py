@@ -23,8 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.bench import Bench, BenchOptions, run_bench
-from hil.protocol import ControlCode, MessageType, encode
+from hil.bench.launcher import Bench, run_bench
+from hil.bench.options import BenchOptions
+from hil.io.protocol import ControlCode, MessageType, encode
 
 
 def flood(datagrams: int, seconds: float, tmp: Path) -> dict:

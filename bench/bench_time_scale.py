@@ -4,7 +4,7 @@ The full stack (plant, controller, bridge with BLDC servos, recorder writing MCA
 the demo for ``--seconds`` of simulated time at each ``--scales`` value, interleaved over
 ``--repeats`` rounds so that the host's noise falls on every scale alike. A host check runs
 first. For each scale: the overrun fraction, lateness p99 (wall time), the longest stall in
-simulated time (``hil.bench.longest_stall_ms``), and the time outside the prescribed bound.
+simulated time (``hil.bench.summary.longest_stall_ms``), and the time outside the prescribed bound.
 
 A wall stall of T costs ``S T`` of simulated time at scale ``S``; this measures how much of the
 bound that buys back on this machine.
@@ -19,8 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.bench import BenchOptions, run_bench
-from hil.hostcheck import host_check
+from hil.bench.launcher import run_bench
+from hil.bench.options import BenchOptions
+from host_check.check import host_check
 
 
 def one_run(scale: float, seconds: float, out: Path) -> dict:

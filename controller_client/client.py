@@ -3,7 +3,7 @@
 It always controls the freshest state: when several states wait in the socket, the older ones
 are dropped as *stale*; a state older than the last one used is dropped as *out of order*, the
 same step again as a *duplicate*. A state sent after the last one used (a newer sequence number)
-with an earlier step means the plant was reset (:class:`hil.protocol.StepOrder`): the control
+with an earlier step means the plant was reset (:class:`hil.io.protocol.StepOrder`): the control
 stack and the reference restart.
 Across a gap of ``n`` steps the SMDO integrates over ``n h``, so the controller keeps working.
 """
@@ -16,26 +16,21 @@ import time
 
 import numpy as np
 
-from hil.plants.base import Measurement
-from hil.protocol import ControlCode, Message, MessageType, StepOrder
-from hil.realtime import (
-    PEER_TIMEOUT_MS,
+from hil.config.scenario import build_control, build_reference, cases
+from hil.core.plants.base import Measurement
+from hil.io.protocol import ControlCode, Message, MessageType, StepOrder
+from hil.realtime.node import (
     Node,
-    PeriodicArrival,
-    PeriodicReceiver,
     add_node_arguments,
-    add_time_scale_argument,
     link_summary,
     node_endpoint,
     node_scenario,
-    parse_address,
-    percentiles,
     row_log,
     rss_mb,
     run_node,
-    wall_period_ns,
 )
-from hil.scenario import build_control, build_reference, cases
+from hil.realtime.timing import PEER_TIMEOUT_MS, add_time_scale_argument, percentiles, wall_period_ns
+from hil.realtime.transport import PeriodicArrival, PeriodicReceiver, parse_address
 
 
 class ControllerClient(PeriodicReceiver):
@@ -53,7 +48,7 @@ class ControllerClient(PeriodicReceiver):
         self.endpoint = node_endpoint(args, "controller", node)
         self.bridge = parse_address(args.bridge)
         self.link = self.endpoint.link("state")
-        self.order = StepOrder()  # new, duplicate, reordered or a plant reset (hil.protocol)
+        self.order = StepOrder()  # new, duplicate, reordered or a plant reset (hil.io.protocol)
         self.stop = False
         self.pending: Message | None = None
         self.records = row_log(

@@ -7,13 +7,13 @@ import json
 import sys
 from pathlib import Path
 
-from hil.config import ConfigError
+from hil.config.loading import ConfigError
 
 
 def _cmd_sim(args: argparse.Namespace) -> int:
-    from hil.metrics import compute_metrics
-    from hil.scenario import cases, load_scenario
-    from hil.simulator import simulate
+    from hil.config.scenario import cases, load_scenario
+    from hil.sim.metrics import compute_metrics
+    from hil.sim.simulator import simulate
 
     scenario = load_scenario(args.scenario)
     if args.duration:
@@ -56,7 +56,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
 
 
 def _cmd_paper(args: argparse.Namespace) -> int:
-    from hil.paper import run_paper
+    from hil.studies.paper import run_paper
 
     out = Path(args.out)
     print(f"hil paper: running the paper's experiments{' (quick)' if args.quick else ''} -> {out}/")
@@ -72,7 +72,7 @@ def _cmd_paper(args: argparse.Namespace) -> int:
 
 
 def _cmd_scenarios(args: argparse.Namespace) -> int:
-    from hil.scenario import available_scenarios, load_scenario
+    from hil.config.scenario import available_scenarios, load_scenario
 
     for name in available_scenarios():
         s = load_scenario(name).scenario
@@ -81,7 +81,7 @@ def _cmd_scenarios(args: argparse.Namespace) -> int:
 
 
 def _cmd_model_check(args: argparse.Namespace) -> int:
-    from hil.model_check import trim_report
+    from hil.studies.model_check import trim_report
 
     report = trim_report(args.params, args.panels, tuple(args.brakes))
     if args.json:
@@ -108,8 +108,8 @@ def _cmd_model_check(args: argparse.Namespace) -> int:
 
 
 def _cmd_model_compare(args: argparse.Namespace) -> int:
-    from hil.model_check import compare_models, model_check_figure
-    from hil.scenario import load_scenario
+    from hil.config.scenario import load_scenario
+    from hil.studies.model_check import compare_models, model_check_figure
 
     scenario = load_scenario(args.scenario)
     if args.duration:
@@ -123,7 +123,9 @@ def _cmd_model_compare(args: argparse.Namespace) -> int:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from hil.bench import BenchError, BenchOptions, print_summary, run_bench
+    from hil.bench.launcher import run_bench
+    from hil.bench.options import BenchError, BenchOptions
+    from hil.bench.summary import print_summary
 
     options = BenchOptions(
         scenario=args.scenario,
@@ -168,7 +170,7 @@ def _netem_pair(text: str) -> tuple[str, str]:
 
 
 def _cmd_replay(args: argparse.Namespace) -> int:
-    from hil.logfiles import replay
+    from hil.io.logfiles import replay
 
     mode = "auto"
     if args.save:
@@ -191,15 +193,16 @@ def _cmd_replay(args: argparse.Namespace) -> int:
 
 
 def _cmd_recover(args: argparse.Namespace) -> int:
-    from hil.logfiles import recover
+    from hil.io.logfiles import recover
 
     recover(Path(args.mcap), Path(args.out) if args.out else None)
     return 0
 
 
 def _cmd_latency_study(args: argparse.Namespace) -> int:
-    from hil.latency import command_link_text, study
-    from hil.netem import NetemError
+    from hil.core.netem import NetemError
+    from hil.sim.link import command_link_text
+    from hil.studies.latency import study
 
     try:
         command_link_text(1.0, 0.0, args.netem)  # checked before anything runs
@@ -217,12 +220,12 @@ def _cmd_latency_study(args: argparse.Namespace) -> int:
 
 
 def _cmd_campaign(args: argparse.Namespace) -> int:
-    from hil.campaign import CampaignFailed, CampaignInterrupted, load_spec, run_campaign
+    from hil.studies.campaign import CampaignFailed, CampaignInterrupted, load_spec, run_campaign
 
     spec = load_spec(args.spec)
     out = Path(args.out)
     if args.dry_run:
-        from hil.campaign import describe_plan
+        from hil.studies.campaign import describe_plan
 
         print(describe_plan(spec, out, args.workers, args.batch_size))
         return 0
@@ -246,19 +249,8 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_host_check(args) -> int:
-    from hil.hostcheck import describe, host_check
-
-    if not 0.05 <= args.seconds <= 600:
-        print("error: --seconds must be between 0.05 and 600", file=sys.stderr)
-        return 2
-    result = host_check(args.seconds)
-    print(json.dumps(result, indent=2) if args.json else describe(result))
-    return 0
-
-
 def build_parser() -> argparse.ArgumentParser:
-    from hil.realtime import add_time_scale_argument  # noqa: PLC0415
+    from hil.realtime.timing import add_time_scale_argument
 
     parser = argparse.ArgumentParser(prog="hil", description="parafoil-hil: FPBSMC + SMDO testbench")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -382,13 +374,6 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(func=_cmd_campaign)
 
-    p = sub.add_parser(
-        "host-check",
-        help="how much this machine stalls a 1 kHz loop, before any bench runs (cyclictest-like)",
-    )
-    p.add_argument("--seconds", type=float, default=5.0, help="length of each probe (default 5 s)")
-    p.add_argument("--json", action="store_true", help="print the figures as JSON")
-    p.set_defaults(func=_cmd_host_check)
 
     p = sub.add_parser("scenarios", help="list the scenarios")
     p.set_defaults(func=_cmd_scenarios)
@@ -399,7 +384,7 @@ def build_parser() -> argparse.ArgumentParser:
 # arguments. They are handed over before argparse sees them: a REMAINDER positional does not take
 # an option as its first word (`hil plant --help` was refused as "unrecognized arguments").
 PASS_THROUGH = {
-    "netem": ("hil.netem", "a UDP proxy with netem impairment (see `hil netem --help`)"),
+    "netem": ("netem_proxy.proxy", "a UDP proxy with netem impairment (see `hil netem --help`)"),
     "fake-vehicle": (
         "servo_bridge.fake_vehicle",
         "a MAVLink vehicle stand-in (see `hil fake-vehicle --help`)",
@@ -407,7 +392,11 @@ PASS_THROUGH = {
     "plant": ("plant_server.server", "the plant server alone (see `hil plant --help`)"),
     "controller": ("controller_client.client", "the controller client alone (see `hil controller --help`)"),
     "bridge": ("servo_bridge.bridge", "the servo bridge alone (see `hil bridge --help`)"),
-    "record": ("hil.recorder", "the recorder alone (see `hil record --help`)"),
+    "record": ("recorder.recorder", "the recorder alone (see `hil record --help`)"),
+    "host-check": (
+        "host_check.check",
+        "how much this machine stalls a 1 kHz loop, before any bench runs (see `hil host-check --help`)",
+    ),
 }
 
 

@@ -27,31 +27,27 @@ import time
 
 import numpy as np
 
-from hil.plants.nine_dof import NineDofPlant
-from hil.protocol import ControlCode, Message, MessageType
-from hil.realtime import (
-    STRATEGIES,
+from hil.config.scenario import build_disturbance, build_plant
+from hil.core.plants.nine_dof import NineDofPlant
+from hil.io.protocol import ControlCode, Message, MessageType
+from hil.realtime.node import (
     Node,
     add_node_arguments,
-    add_time_scale_argument,
     link_summary,
     node_endpoint,
     node_scenario,
-    parse_address,
-    percentiles,
     row_log,
     rss_mb,
     run_node,
-    torque_age_ms,
-    wall_period_ns,
 )
-from hil.scenario import build_disturbance, build_plant
+from hil.realtime.timing import add_time_scale_argument, percentiles, torque_age_ms, wall_period_ns
+from hil.realtime.transport import STRATEGIES, parse_address
 
 OVERRUN_POLICIES = ("catch_up", "skip", "stop")
 
 
 def state_payload(plant, tau_d: np.ndarray) -> np.ndarray:
-    """The STATE layout's values (hil.protocol.FIELDS) for either plant model."""
+    """The STATE layout's values (hil.io.protocol.FIELDS) for either plant model."""
     values = np.zeros((7, 3))
     m = plant.measurement()
     values[0] = m.attitude

@@ -1,7 +1,7 @@
 """The servo bridge: COMMAND in, servos driven, DELIVERED torque out to the plant.
 
 Backend ``bldc`` (default when no vehicle is attached): the BLDC servo emulator of
-:mod:`hil.bldc` on every channel, then the fault model (6) from the scenario's schedule (or the
+:mod:`hil.core.bldc` on every channel, then the fault model (6) from the scenario's schedule (or the
 servos' physical faults). Backend ``ideal``: no servo dynamics, ``tau_c = eta tau + T'_e`` exactly,
 which is what the in-process simulator does for the paper's scenarios.
 
@@ -19,26 +19,21 @@ from dataclasses import replace
 
 import numpy as np
 
-from hil.bldc import ServoActuator, ServoConfig
-from hil.protocol import ControlCode, Message, MessageType, StepOrder
-from hil.realtime import (
-    PEER_TIMEOUT_MS,
+from hil.config.scenario import build_actuator
+from hil.core.bldc import ServoActuator, ServoConfig
+from hil.io.protocol import ControlCode, Message, MessageType, StepOrder
+from hil.realtime.node import (
     Node,
-    PeriodicArrival,
-    PeriodicReceiver,
     add_node_arguments,
-    add_time_scale_argument,
     link_summary,
     node_endpoint,
     node_scenario,
-    parse_address,
-    percentiles,
     row_log,
     rss_mb,
     run_node,
-    wall_period_ns,
 )
-from hil.scenario import build_actuator
+from hil.realtime.timing import PEER_TIMEOUT_MS, add_time_scale_argument, percentiles, wall_period_ns
+from hil.realtime.transport import PeriodicArrival, PeriodicReceiver, parse_address
 
 
 class ServoBridge(PeriodicReceiver):
@@ -63,10 +58,10 @@ class ServoBridge(PeriodicReceiver):
         elif args.backend == "scenario":
             servo = "scenario"
         if args.backend == "mavlink":
-            from hil.faults import FaultyActuator  # noqa: PLC0415
-            from hil.scenario import build_fault_schedule  # noqa: PLC0415
+            from hil.config.scenario import build_fault_schedule
+            from hil.config.vehicle import load_vehicle
+            from hil.core.faults import FaultyActuator
             from servo_bridge.mavlink_backend import MavlinkServos  # noqa: PLC0415
-            from servo_bridge.vehicle import load_vehicle  # noqa: PLC0415
 
             faulty = FaultyActuator(
                 build_fault_schedule(self.scenario), self.scenario.scenario.actuation_delay_steps
@@ -91,7 +86,7 @@ class ServoBridge(PeriodicReceiver):
         self.endpoint = node_endpoint(args, "bridge", node)
         self.plant = parse_address(args.plant)
         self.link = self.endpoint.link("command")
-        self.order = StepOrder()  # new, duplicate, reordered or a plant reset (hil.protocol)
+        self.order = StepOrder()  # new, duplicate, reordered or a plant reset (hil.io.protocol)
         self.stop = False
         self.queue: list[Message] = []
         self.last_values: np.ndarray | None = None

@@ -28,8 +28,9 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from servo_bridge.mavlink_link import connect, drain, mavlink, read_key, signing_counts
-from servo_bridge.vehicle import SET_SERVO_FUNCTIONS, load_vehicle
+from hil.config.vehicle import SET_SERVO_FUNCTIONS, load_vehicle
+from hil.io.keys import read_key
+from servo_bridge.mavlink_link import connect, drain, mavlink, signing_counts
 
 
 @dataclass

@@ -34,8 +34,9 @@ import time
 import numpy as np
 
 from hil import AXES
-from servo_bridge.mavlink_link import connect, drain, mavlink, read_key, signing_counts
-from servo_bridge.vehicle import Vehicle
+from hil.config.vehicle import Vehicle
+from hil.io.keys import read_key
+from servo_bridge.mavlink_link import connect, drain, mavlink, signing_counts
 
 # sim clock: how long a step waits for its feedback before the link counts as lost (the plant's
 # own lockstep timeout is 1 s); in failsafe, the vehicle's feedback timeout (to see it recover)

@@ -14,8 +14,6 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink import mavutil  # noqa: E402
 
-from hil.keys import read_key  # noqa: E402,F401  (re-exported for the bridge and the stand-in)
-
 mavutil.set_dialect("ardupilotmega")
 mavlink = mavutil.mavlink
 

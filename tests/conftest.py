@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from hil.parafoil.params import load_parameter_set
+from hil.config.parameters import load_parameter_set
 
 
 @pytest.fixture(scope="session")

@@ -8,11 +8,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from hil.batch import BatchCase, BatchError, BatchSimulator, simulate_case
-from hil.bldc import ServoConfig
-from hil.faults import FaultSegment
-from hil.metrics import compute_metrics
-from hil.scenario import load_scenario
+from hil.config.scenario import load_scenario
+from hil.core.bldc import ServoConfig
+from hil.core.faults import FaultSegment
+from hil.sim.batch import BatchCase, BatchError, BatchSimulator, simulate_case
+from hil.sim.metrics import compute_metrics
 
 TOLERANCE = 1e-9
 
@@ -29,7 +29,7 @@ def _assert_member_equals_scalar(result, i: int) -> None:
         assert diff <= TOLERANCE * torque_scale, (name, diff)
     assert np.array_equal(member.breached, scalar.breached)
     assert np.allclose(member.law_bound, scalar.law_bound, rtol=TOLERANCE, atol=0, equal_nan=True)
-    # the metrics accumulated while stepping equal hil.metrics on the scalar run
+    # the metrics accumulated while stepping equal hil.sim.metrics on the scalar run
     expected = compute_metrics(case.scenario, scalar)
     got = result.metrics[i]
     assert got.keys() == expected.keys()
@@ -67,7 +67,7 @@ def test_second_order_members_equal_scalar_runs():
 def test_any_netem_command_link_equals_the_scalar_link():
     """Loss (random, correlated, Gilbert-Elliott), duplicates, corruption (dropped as by the CRC),
     reordering, a rate, a small queue limit, and delay distributions with correlation, each member
-    equal to the scalar run with :class:`hil.latency.DelayedLink`; one Pareto tail outgrows the
+    equal to the scalar run with :class:`hil.sim.link.DelayedLink`; one Pareto tail outgrows the
     command ring, which is then regrown between chunks."""
     c = load_scenario("iv_b2_fault_c").with_duration(1.2)
     links = [
@@ -99,7 +99,7 @@ def test_any_netem_command_link_equals_the_scalar_link():
 
 
 def test_a_case_refuses_a_netem_it_cannot_run():
-    from hil.netem import NetemError
+    from hil.core.netem import NetemError
 
     c = load_scenario("iv_b2_fault_c")
     with pytest.raises(NetemError, match="delay of its own"):
@@ -163,7 +163,7 @@ def test_metrics_without_traces_match_recorded_run():
 
 def test_latency_study_batch_equals_its_scalar_cases(tmp_path):
     """`hil latency-study` runs as one batch; each row equals the scalar run_case with DelayedLink."""
-    from hil.latency import run_case, study
+    from hil.studies.latency import run_case, study
 
     summary = study(
         "iv_b2_fault_c", tmp_path, delays=(0.0, 4.0), jitter_fraction=0.5, controllers=("fpbsmc", "bsmc"),
@@ -186,7 +186,7 @@ def test_latency_study_with_extra_netem_options(tmp_path):
     import subprocess
     import sys
 
-    from hil.latency import run_case, study
+    from hil.studies.latency import run_case, study
 
     summary = study(
         "iv_b2_fault_c", tmp_path, delays=(0.0, 3.0), jitter_fraction=0.0, controllers=("fpbsmc",),

@@ -16,11 +16,12 @@ import time
 import numpy as np
 import pytest
 
-from hil.bench import Bench, BenchError, BenchOptions, run_bench
-from hil.protocol import FIELDS, ControlCode, MessageType, decode, encode
-from hil.realtime import STALL_MS, torque_age_ms
-from hil.scenario import load_scenario
-from hil.simulator import simulate
+from hil.bench.launcher import Bench, run_bench
+from hil.bench.options import BenchError, BenchOptions
+from hil.config.scenario import load_scenario
+from hil.io.protocol import FIELDS, ControlCode, MessageType, decode, encode
+from hil.realtime.timing import STALL_MS, torque_age_ms
+from hil.sim.simulator import simulate
 
 REQUIRED = {"mode", "rate_hz", "steps", "overruns", "lateness_us", "execution_us", "loop_latency_us",
             "torque_age_ms", "links", "tracking", "failsafe_events"}  # fmt: skip
@@ -53,7 +54,7 @@ def test_torque_age_counts_from_the_step_the_torque_was_computed_for():
 
 
 def test_the_longest_stall_is_the_worst_of_the_plants_three_clocks():
-    from hil.bench import longest_stall_ms
+    from hil.bench.summary import longest_stall_ms
 
     quiet_clocks = {"lateness_us": {"max": 3000.0}, "loop_latency_us": {"max": 3700.0}}
     assert longest_stall_ms({**quiet_clocks, "torque_age_ms": {"max": 33.0}}) == 33.0  # a peer stalled
@@ -219,8 +220,8 @@ def test_link_accounting_counts_the_datagrams_after_the_last_one_received():
     """The receiver sees gaps only between datagrams that arrived; the ones sent after the last
     arrival (lost, or in flight when it stopped) are counted as dropped at the end (a CI run once
     read sent 913 = received 813 + gaps 99, one short)."""
-    from hil.bench import _link
-    from hil.protocol import LinkStats
+    from hil.bench.summary import _link
+    from hil.io.protocol import LinkStats
 
     receiver = LinkStats("delivered")
     for seq in [0, 1, 3, 4, 5]:  # 2 lost on the way; 6 and 7 never seen
@@ -328,7 +329,7 @@ def test_a_time_scale_that_cannot_work_is_refused_before_anything_starts(tmp_pat
 
 
 def test_time_outside_the_bound_is_put_down_to_a_stall_only_within_its_window(tmp_path):
-    from hil.bench import STALL_RECOVERY_S, stall_attribution
+    from hil.bench.summary import STALL_RECOVERY_S, stall_attribution
 
     n = 2000
     applied_step = np.arange(n) - 1

@@ -9,8 +9,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from hil.bldc import ServoActuator, ServoBank, ServoConfig
-from hil.scenario import build_actuator, load_scenario
+from hil.config.scenario import build_actuator, load_scenario
+from hil.core.bldc import ServoActuator, ServoBank, ServoConfig
 
 FINE = ServoConfig(pot_bits=24)  # no visible potentiometer quantisation
 

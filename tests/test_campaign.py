@@ -14,8 +14,10 @@ from pathlib import Path
 
 import pytest
 
-from hil.batch import BatchSimulator, simulate_case
-from hil.campaign import (
+from hil.config.loading import ConfigError
+from hil.sim.batch import BatchSimulator, simulate_case
+from hil.sim.metrics import compute_metrics
+from hil.studies.campaign import (
     AXES,
     CampaignInterrupted,
     expand,
@@ -24,8 +26,6 @@ from hil.campaign import (
     read_table,
     run_campaign,
 )
-from hil.config import ConfigError
-from hil.metrics import compute_metrics
 
 SMALL = """
 [campaign]
@@ -423,7 +423,7 @@ def test_a_failing_batch_is_reported_and_the_rest_is_kept(tmp_path, monkeypatch)
     (exit 1 from the CLI), and the next run computes only that batch."""
     from dask.distributed import LocalCluster  # noqa: PLC0415
 
-    import hil.campaign as campaign  # noqa: PLC0415
+    import hil.studies.campaign as campaign
 
     original = campaign.run_batch_task
 

@@ -7,11 +7,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from hil.controllers.compiled import CompiledStack
-from hil.plants.base import Measurement
-from hil.references import ReferenceSample
-from hil.scenario import build_control, load_scenario
-from hil.simulator import simulate
+from hil.config.scenario import build_control, load_scenario
+from hil.core.controllers.compiled import CompiledStack
+from hil.core.plants.base import Measurement
+from hil.core.references import ReferenceSample
+from hil.sim.simulator import simulate
 
 
 def _reference(scenario):

@@ -5,9 +5,9 @@ import sys
 
 import pytest
 
-from hil.config import ConfigError
-from hil.parafoil.params import load_parameter_set
-from hil.scenario import available_scenarios, load_scenario
+from hil.config.loading import ConfigError
+from hil.config.parameters import load_parameter_set
+from hil.config.scenario import available_scenarios, load_scenario
 
 GOOD = """
 [scenario]

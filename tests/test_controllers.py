@@ -5,7 +5,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from hil.controllers import (
+from hil.core.controllers import (
     BacksteppingSlidingMode,
     BsmcGains,
     ControlStack,
@@ -14,11 +14,11 @@ from hil.controllers import (
     PrescribedPerformanceBackstepping,
     PrescribedPerformanceBacksteppingSlidingMode,
 )
-from hil.observer import ObserverGains, SlidingModeDisturbanceObserver
-from hil.plants.base import Measurement
-from hil.references import SinusoidReference
-from hil.switching import saturation
-from hil.vectors import cross
+from hil.core.observer import ObserverGains, SlidingModeDisturbanceObserver
+from hil.core.plants.base import Measurement
+from hil.core.references import SinusoidReference
+from hil.core.switching import saturation
+from hil.core.vectors import cross
 
 REF = SinusoidReference(0.2, 1.0, -0.15, 0.0, np.array([1.0, 1.0, 1.0]))
 
@@ -102,7 +102,7 @@ def test_pbc_lyapunov_function_decreases_as_derived(heavy_inertia):
 
 def test_e1_printed_compensation_removes_almost_nothing(heavy_inertia):
     """E1: with Ip ~ 4e4, subtracting Ip^-1 D_hat leaves the disturbance; subtracting D_hat removes it."""
-    from hil.plants.second_order import SecondOrderPlant
+    from hil.core.plants.second_order import SecondOrderPlant
 
     disturbance = np.array([0.0, 0.0, 30000.0])
     results = {}
@@ -131,7 +131,7 @@ def test_e1_printed_compensation_removes_almost_nothing(heavy_inertia):
 @pytest.mark.parametrize("policy", ["reset", "clamp"])
 def test_funnel_breach_gives_finite_torque_and_a_recorded_breach(heavy_inertia, policy):
     """A disturbance far beyond the actuator's authority: the error leaves the bound; nothing is NaN."""
-    from hil.plants.second_order import SecondOrderPlant
+    from hil.core.plants.second_order import SecondOrderPlant
 
     gains = replace(FpbsmcGains(c=1.0, P_Tf=0.0012), breach_policy=policy)
     stack = ControlStack(

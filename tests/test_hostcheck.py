@@ -15,13 +15,13 @@ import sys
 import time
 
 from hil.cli import main
-from hil.hostcheck import describe, host_check, timer_probe
-from hil.realtime import STALL_MS
+from hil.realtime.timing import STALL_MS
+from host_check.check import describe, host_check, timer_probe
 
 
 def test_a_spin_probe_sees_the_time_it_was_stopped():
     proc = subprocess.Popen(
-        [sys.executable, "-m", "hil.hostcheck", "--probe", "spin", "--seconds", "1.5"],
+        [sys.executable, "-m", "host_check.check", "--probe", "spin", "--seconds", "1.5"],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
     )

@@ -8,9 +8,10 @@ import time
 import numpy as np
 import pytest
 
-from hil.bench import Bench, BenchError, BenchOptions, run_bench
-from hil.config import ConfigError
-from hil.protocol import ControlCode
+from hil.bench.launcher import Bench, run_bench
+from hil.bench.options import BenchError, BenchOptions
+from hil.config.loading import ConfigError
+from hil.io.protocol import ControlCode
 
 QUIET = {"log": lambda *_: None}
 
@@ -66,7 +67,7 @@ def test_delivered_torque_comes_from_the_servos_not_the_command(tmp_path):
 
 def test_a_refused_do_set_servo_is_a_clear_error_and_an_event(tmp_path):
     vehicle = tmp_path / "motor.toml"
-    from hil.scenario import SCENARIO_DIR
+    from hil.config.scenario import SCENARIO_DIR
 
     text = (SCENARIO_DIR.parent / "vehicles" / "standin.toml").read_text()
     vehicle.write_text(text.replace("servo = 3\nfunction = 1", "servo = 3\nfunction = 33"))  # a motor output
@@ -79,7 +80,7 @@ def test_a_refused_do_set_servo_is_a_clear_error_and_an_event(tmp_path):
 
 
 def test_a_bad_vehicle_file_names_file_field_and_reason(tmp_path):
-    from hil.scenario import SCENARIO_DIR
+    from hil.config.scenario import SCENARIO_DIR
 
     bad = tmp_path / "bad.toml"
     bad.write_text(
@@ -170,7 +171,7 @@ def test_the_stand_in_on_the_simulated_clock_moves_only_when_told_the_time(tmp_p
     import subprocess
     import sys
 
-    from hil.bench import free_ports
+    from hil.bench.options import free_ports
     from servo_bridge.mavlink_link import connect, mavlink
 
     port = free_ports(1)[0]

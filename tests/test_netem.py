@@ -12,11 +12,13 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from hil.bench import BenchError, BenchOptions, free_ports, run_bench
-from hil.netem import Impairment, NetemError, NetemProxy, parse
-from hil.protocol import MessageType, ProtocolError, decode, encode
-from hil.scenario import load_scenario
-from hil.simulator import simulate
+from hil.bench.launcher import run_bench
+from hil.bench.options import BenchError, BenchOptions, free_ports
+from hil.config.scenario import load_scenario
+from hil.core.netem import Impairment, NetemError, parse
+from hil.io.protocol import MessageType, ProtocolError, decode, encode
+from hil.sim.simulator import simulate
+from netem_proxy.proxy import NetemProxy
 
 KS_LEVEL = 0.01  # reject the distribution only when p < 1 %
 
@@ -183,13 +185,13 @@ def test_step_delay_is_refused_outside_lockstep():
 def test_latency_study_link_reproduces_a_fixed_step_delay():
     """The study's in-process link with a fixed delay of N ms (h = 1 ms, no jitter) is exactly the
     simulator's actuation delay of N steps; with 0 ms it is no delay at all."""
-    from hil.latency import run_case
+    from hil.studies.latency import run_case
 
     scenario = load_scenario("iv_b2_fault_c").with_duration(2.5)
     for n in (0, 3):
         row = run_case("iv_b2_fault_c", "fpbsmc", float(n), 0.0, 2.5, seed=1)
         delayed = replace(scenario, scenario=replace(scenario.scenario, actuation_delay_steps=n))
-        from hil.metrics import compute_metrics
+        from hil.sim.metrics import compute_metrics
 
         expected = compute_metrics(delayed, simulate(delayed, "fpbsmc", True))
         assert row["peak_error_rad"] == expected["peak_error_rad"]

@@ -9,20 +9,19 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from hil.model_check import compare_models, torque_at
-from hil.parafoil.params import load_parameter_set
-from hil.plants import nine_dof_kernel as kernel
-from hil.plants.nine_dof import (
+from hil.config.parameters import load_parameter_set, trim_state
+from hil.config.scenario import load_scenario
+from hil.core.plants import nine_dof_kernel as kernel
+from hil.core.plants.nine_dof import (
     Gust,
     NineDofModel,
     NineDofOptions,
     NineDofPlant,
     find_trim,
     glide_quantities,
-    trim_state,
 )
-from hil.scenario import load_scenario
-from hil.simulator import simulate
+from hil.sim.simulator import simulate
+from hil.studies.model_check import compare_models, torque_at
 
 
 def model(name: str, **options) -> NineDofModel:

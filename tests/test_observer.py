@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from hil.observer import ObserverGains, SlidingModeDisturbanceObserver
-from hil.plants.second_order import SecondOrderPlant
+from hil.core.observer import ObserverGains, SlidingModeDisturbanceObserver
+from hil.core.plants.second_order import SecondOrderPlant
 
 H = 1e-3
 
@@ -35,7 +35,7 @@ def convergence_time(t, estimate, truth, tolerance):
 
 
 def chatter(inertia):
-    """Expected chatter amplitude of D_hat per axis: about n h |Ip| (see hil.observer)."""
+    """Expected chatter amplitude of D_hat per axis: about n h |Ip| (see hil.core.observer)."""
     return ObserverGains().n * H * np.abs(inertia).sum(axis=1)
 
 

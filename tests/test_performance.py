@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from hil.performance import (
+from hil.core.performance import (
     ExponentialPerformance,
     FiniteTimePerformance,
     Funnel,

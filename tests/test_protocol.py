@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hil.protocol import (
+from hil.io.protocol import (
     FIELDS,
     FLAG_CRC,
     HEADER,
@@ -164,7 +164,7 @@ def test_step_order_tells_a_reset_from_reordering_by_the_sequence_number():
     """A later datagram with an earlier step is a plant reset, even when step 0 was lost; an older
     datagram is reordering whatever its step (the controller once dropped step 0 as out of order
     when a pre-reset state was still waiting, and missed the reset)."""
-    from hil.protocol import StepOrder
+    from hil.io.protocol import StepOrder
 
     order = StepOrder()
     seen = []
@@ -194,7 +194,7 @@ def test_step_order_tells_a_reset_from_reordering_by_the_sequence_number():
 
 
 def test_first_contact_reports_each_source_once_and_each_rejection_reason_once():
-    from hil.protocol import MAX_PEERS, LinkStats
+    from hil.io.protocol import MAX_PEERS, LinkStats
 
     seen = []
     link = LinkStats("state", on_peer=lambda kind, info: seen.append((kind, info)))

@@ -15,10 +15,11 @@ import pytest
 import rerun.chunk as rrc
 from mcap.reader import make_reader
 
-from hil.bench import Bench, BenchOptions, free_ports, run_bench
-from hil.logfiles import recover, replay
-from hil.protocol import ControlCode, MessageType
-from hil.telemetry import CLASSES, from_proto
+from hil.bench.launcher import Bench, run_bench
+from hil.bench.options import BenchOptions, free_ports
+from hil.io.logfiles import recover, replay
+from hil.io.protocol import ControlCode, MessageType
+from hil.io.telemetry import CLASSES, from_proto
 
 BIN = Path(sys.executable).parent
 RERUN = str(BIN / "rerun")
@@ -221,7 +222,7 @@ def _read(path: Path) -> str:
 
 def test_a_full_disk_is_a_clear_error_and_does_not_stop_the_loop(tmp_path):
     """/dev/full fails every write with ENOSPC, as a full disk does."""
-    from hil.bench import BenchError
+    from hil.bench.options import BenchError
 
     options = BenchOptions(duration=1.5, out=str(tmp_path / "run"), rerun="off", mcap="/dev/full")
     with pytest.raises(BenchError) as info:
@@ -234,7 +235,7 @@ def test_a_full_disk_is_a_clear_error_and_does_not_stop_the_loop(tmp_path):
 
 
 def test_an_unwritable_run_directory_is_a_clear_error(tmp_path):
-    from hil.bench import BenchError
+    from hil.bench.options import BenchError
 
     blocker = tmp_path / "file"
     blocker.write_text("not a directory")

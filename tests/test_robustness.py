@@ -10,8 +10,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hil.bench import Bench, BenchOptions
-from hil.protocol import FIELDS, REPLAY_WINDOW_NS, ControlCode, LinkStats, MessageType, decode, encode
+from hil.bench.launcher import Bench
+from hil.bench.options import BenchOptions
+from hil.io.protocol import FIELDS, REPLAY_WINDOW_NS, ControlCode, LinkStats, MessageType, decode, encode
 
 KEY = b"k" * 32
 OTHER = b"o" * 32
@@ -150,7 +151,7 @@ def test_kill_9_of_a_peer_is_noticed_failsafe_applied_and_logged(tmp_path, victi
 
 
 def test_the_bridge_enforces_its_torque_limit_whatever_the_controller_sends(tmp_path):
-    from hil.bench import run_bench
+    from hil.bench.launcher import run_bench
 
     options = BenchOptions(
         scenario="iv_b2_fault_c",
@@ -176,7 +177,7 @@ def test_soak(tmp_path, seconds):
     process grows less than 5 MB from ready to end, and simulated time does not drift from wall
     time by more than a step (the smallest lateness of the last 1000 steps). Overruns are
     reported, not asserted (they are the machine's), see bench/bench_robustness.py."""
-    from hil.bench import run_bench
+    from hil.bench.launcher import run_bench
 
     summary = run_bench(
         BenchOptions(duration=seconds, out=str(tmp_path / "run"), rerun="off"), log=lambda *_: None

@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from hil.disturbances import WhiteNoiseTorque
-from hil.faults import FaultyActuator
-from hil.references import ChirpReference, SinusoidReference, TrackingDifferentiatorStep
-from hil.scenario import build_fault_schedule, load_scenario
+from hil.config.scenario import build_fault_schedule, load_scenario
+from hil.core.disturbances import WhiteNoiseTorque
+from hil.core.faults import FaultyActuator
+from hil.core.references import ChirpReference, SinusoidReference, TrackingDifferentiatorStep
 
 YAW = np.array([0.0, 0.0, 1.0])
 

@@ -7,10 +7,10 @@ import sys
 import numpy as np
 import pytest
 
-from hil.metrics import compute_metrics
-from hil.paper import run_paper
-from hil.scenario import load_scenario
-from hil.simulator import simulate
+from hil.config.scenario import load_scenario
+from hil.sim.metrics import compute_metrics
+from hil.sim.simulator import simulate
+from hil.studies.paper import run_paper
 
 
 def test_same_scenario_and_seed_give_identical_runs():

@@ -1,0 +1,316 @@
+"""Scenarios as data: one TOML file per experiment of SPEC section 8, in ``hil/scenarios/``.
+
+A scenario fixes the plant, reference, faults, disturbance, gains and which controllers run, with
+and without the SMDO. :func:`load_scenario` checks it (errors name file, field, reason) and
+:func:`build_run` turns one (controller, observer on/off) case into the blocks the simulator
+steps. Readings of SPEC section 9 (E3, E4) are written in the files as comments.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Annotated, Literal
+
+import numpy as np
+from annotated_types import Ge, Gt, Interval, Len
+from pydantic import ConfigDict, Field
+
+from hil import AXES
+from hil.config.loading import PACKAGE_DIR, ConfigError, data_file, load
+from hil.config.parameters import load_parameter_set, trim_state
+from hil.core.bldc import ServoActuator, ServoBank, ServoConfig
+from hil.core.controllers import CONTROLLERS, BsmcGains, ControlStack, FpbsmcGains, PbcGains, SmcGains
+from hil.core.controllers.compiled import CompiledStack
+from hil.core.disturbances import NoDisturbance, WhiteNoiseTorque
+from hil.core.faults import FaultSchedule, FaultSegment, FaultyActuator
+from hil.core.observer import ObserverGains, SlidingModeDisturbanceObserver
+from hil.core.plants.nine_dof import NineDofModel, NineDofOptions, NineDofPlant
+from hil.core.plants.second_order import SecondOrderPlant
+from hil.core.references import ChirpReference, SinusoidReference, TrackingDifferentiatorStep
+
+SCENARIO_DIR = PACKAGE_DIR / "scenarios"
+
+_STRICT = ConfigDict(extra="forbid", strict=True)
+Axis = Literal["roll", "pitch", "yaw"]
+ControllerName = Literal["fpbsmc", "smc", "bsmc", "pbc"]
+Vector3 = Annotated[list[float], Len(3, 3)]
+PositiveVector3 = Annotated[list[Annotated[float, Gt(0)]], Len(3, 3)]
+
+
+@dataclass(frozen=True)
+class ScenarioInfo:
+    __pydantic_config__ = _STRICT
+    name: str
+    experiment: str  # e.g. "IV-B2"
+    title: str
+    duration_s: Annotated[float, Gt(0)]
+    step_s: Annotated[float, Interval(gt=0, le=0.1)] = 0.001
+    seed: Annotated[int, Ge(0)] = 1
+    # E4: the paper's plots show one channel. The reference, faults and noise act on these axes;
+    # the others are regulated to zero.
+    axes: Annotated[list[Axis], Len(1, 3)] = field(default_factory=lambda: ["yaw"])
+    controllers: Annotated[list[ControllerName], Len(1, 4)] = field(default_factory=lambda: ["fpbsmc"])
+    observer: Annotated[list[bool], Len(1, 2)] = field(default_factory=lambda: [True])
+    compensation: Literal["corrected", "printed"] = "corrected"  # E1
+    torque_limit_Nm: Annotated[float, Gt(0)] | None = None  # E4: none given; None = unlimited
+    actuation_delay_steps: Annotated[int, Ge(0)] = 0
+    # "all": the controller's torque acts on roll, pitch and yaw (the paper's form). "tracked": only
+    # on `axes`, the others get zero torque (the 9-DOF canopy trims in pitch by itself; holding its
+    # pitch at zero would fight the pendulum).
+    control_axes: Literal["all", "tracked"] = "all"
+    # Every law with its SMDO: "compiled" (numba, hil/core/controllers/compiled.py) or "reference" (the
+    # Python stack it is tested against, tests/test_compiled_controller.py).
+    implementation: Literal["compiled", "reference"] = "compiled"
+    quick_duration_s: Annotated[float, Gt(0)] | None = None  # used by `hil paper --quick`
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    __pydantic_config__ = _STRICT
+    model: Literal["second_order", "nine_dof"] = "second_order"
+    parameter_set: str = "heavy"
+    nine_dof: NineDofOptions = NineDofOptions()  # wind, gust, brakes, panels (9-DOF only)
+    # Ip of the second-order plant: from the parameter set's effective parafoil inertia unless given.
+    inertia_kg_m2: PositiveVector3 | None = None
+    initial_attitude_rad: Vector3 = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    initial_rate_rad_s: Vector3 = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    # The controller's Ip = controller_inertia_scale * plant Ip (1 = exact model).
+    controller_inertia_scale: Annotated[float, Gt(0)] = 1.0
+
+
+@dataclass(frozen=True)
+class StepReference:
+    __pydantic_config__ = _STRICT
+    kind: Literal["td_step"]
+    final_rad: float
+    start_s: Annotated[float, Ge(0)] = 0.0
+    speed_factor: Annotated[float, Gt(0)] = 20.0  # r
+    filter_steps: Annotated[float, Gt(0)] = 5.0  # h0 = filter_steps * h
+
+
+@dataclass(frozen=True)
+class SinusoidConfig:
+    __pydantic_config__ = _STRICT
+    kind: Literal["sinusoid"]
+    amplitude_rad: float
+    frequency_rad_s: float
+    phase_rad: float = 0.0
+    offset_rad: float = 0.0
+
+
+@dataclass(frozen=True)
+class ChirpConfig:
+    __pydantic_config__ = _STRICT
+    kind: Literal["chirp"]
+    amplitude_start_rad: float
+    amplitude_end_rad: float
+    frequency_start_rad_s: Annotated[float, Ge(0)]
+    frequency_end_rad_s: Annotated[float, Ge(0)]
+    sweep_s: Annotated[float, Gt(0)]
+
+
+@dataclass(frozen=True)
+class DisturbanceConfig:
+    __pydantic_config__ = _STRICT
+    kind: Literal["none", "white_noise"] = "none"
+    std_Nm: Annotated[float, Ge(0)] = 0.0
+    sample_time_s: Annotated[float, Gt(0)] = 0.001
+
+
+@dataclass(frozen=True)
+class Gains:
+    __pydantic_config__ = _STRICT
+    fpbsmc: FpbsmcGains = FpbsmcGains()
+    smc: SmcGains = SmcGains()
+    bsmc: BsmcGains = BsmcGains()
+    pbc: PbcGains = PbcGains()
+    smdo: ObserverGains = ObserverGains()
+
+
+@dataclass(frozen=True)
+class MetricsConfig:
+    __pydantic_config__ = _STRICT
+    # The band a response must stay inside to count as settled; default: the FPBSMC's F_Tf.
+    settle_band_rad: Annotated[float, Gt(0)] | None = None
+    final_window_s: Annotated[float, Gt(0)] = 1.0
+
+
+@dataclass(frozen=True)
+class ModelCheckConfig:
+    """IV-A1 (Fig. 5): one open-loop torque input to both plant models, yaw compared.
+
+    ``torque_profile`` rows are ``[start_s, roll_Nm, pitch_Nm, yaw_Nm]``: the torque is held from
+    each start time to the next. ``consistent_fraction``: the yaw outputs count as consistent when
+    the RMS difference is at most this fraction of the second-order model's peak |yaw - yaw(0)|.
+    """
+
+    __pydantic_config__ = _STRICT
+    torque_profile: Annotated[list[Annotated[list[float], Len(4, 4)]], Len(1, 1000)]
+    consistent_fraction: Annotated[float, Gt(0)] = 0.1
+
+
+@dataclass(frozen=True)
+class Scenario:
+    __pydantic_config__ = _STRICT
+    scenario: ScenarioInfo
+    reference: Annotated[StepReference | SinusoidConfig | ChirpConfig, Field(discriminator="kind")]
+    plant: PlantConfig = PlantConfig()
+    disturbance: DisturbanceConfig = DisturbanceConfig()
+    faults: list[FaultSegment] = field(default_factory=list)
+    gains: Gains = Gains()
+    metrics: MetricsConfig = MetricsConfig()
+    model_check: ModelCheckConfig | None = None
+    # Servo dynamics between command and plant (BLDC emulator, paper (4)-(5), Fig. 2); None = the
+    # ideal actuator of the paper's simulations (fault model (6) only). One config for all channels.
+    servo: ServoConfig | None = None
+    source_path: str = ""
+
+    @property
+    def axes_mask(self) -> np.ndarray:
+        return np.array([1.0 if axis in self.scenario.axes else 0.0 for axis in AXES])
+
+    @property
+    def steps(self) -> int:
+        return int(round(self.scenario.duration_s / self.scenario.step_s))
+
+    def plant_inertia(self) -> np.ndarray:
+        if self.plant.inertia_kg_m2 is not None:
+            return np.diag(self.plant.inertia_kg_m2)
+        return load_parameter_set(self.plant.parameter_set).effective_parafoil_inertia()
+
+    def with_duration(self, duration_s: float) -> Scenario:
+        return replace(self, scenario=replace(self.scenario, duration_s=duration_s))
+
+    def with_seed(self, seed: int) -> Scenario:
+        return replace(self, scenario=replace(self.scenario, seed=seed))
+
+
+def load_scenario(name_or_path: str | Path) -> Scenario:
+    """Load ``hil/scenarios/NAME.toml`` or a path; every error names the file and field."""
+    path = data_file(name_or_path, SCENARIO_DIR)
+    scenario = load(path, Scenario)
+    scenario = replace(scenario, source_path=str(path))
+    if scenario.plant.inertia_kg_m2 is None:
+        try:
+            load_parameter_set(scenario.plant.parameter_set)
+        except ConfigError as exc:
+            raise ConfigError(path, "plant.parameter_set", f"cannot load parameter set: {exc}") from None
+    return scenario
+
+
+def available_scenarios() -> list[str]:
+    return sorted(p.stem for p in SCENARIO_DIR.glob("*.toml") if not p.stem.startswith("_"))
+
+
+# --- building the blocks of one run ------------------------------------------------------------
+
+
+@dataclass
+class RunBlocks:
+    """Everything the closed loop steps for one (controller, observer) case of a scenario."""
+
+    plant: SecondOrderPlant | NineDofPlant
+    control: ControlStack
+    actuator: FaultyActuator
+    reference: object
+    disturbance: object
+    controller_name: str
+    observer_enabled: bool
+
+
+def build_reference(scenario: Scenario):
+    ref, mask, h = scenario.reference, scenario.axes_mask, scenario.scenario.step_s
+    if isinstance(ref, StepReference):
+        return TrackingDifferentiatorStep(
+            ref.final_rad, h, mask, ref.speed_factor, ref.filter_steps, ref.start_s
+        )
+    if isinstance(ref, SinusoidConfig):
+        return SinusoidReference(ref.amplitude_rad, ref.frequency_rad_s, ref.phase_rad, ref.offset_rad, mask)
+    return ChirpReference(
+        ref.amplitude_start_rad,
+        ref.amplitude_end_rad,
+        ref.frequency_start_rad_s,
+        ref.frequency_end_rad_s,
+        ref.sweep_s,
+        mask,
+    )
+
+
+def build_disturbance(scenario: Scenario):
+    d = scenario.disturbance
+    if d.kind == "white_noise" and d.std_Nm > 0:
+        return WhiteNoiseTorque(d.std_Nm, d.sample_time_s, scenario.scenario.seed, scenario.axes_mask)
+    return NoDisturbance()
+
+
+def build_fault_schedule(scenario: Scenario) -> FaultSchedule:
+    return FaultSchedule(tuple(scenario.faults), scenario.axes_mask)
+
+
+def build_control(scenario: Scenario, controller: str, observer_enabled: bool) -> ControlStack:
+    """The controller side of a run: law, optional SMDO, compensation form, torque limit."""
+    if controller not in CONTROLLERS:
+        raise ValueError(f"unknown controller {controller!r}; choose from {sorted(CONTROLLERS)}")
+    inertia = scenario.plant_inertia() * scenario.plant.controller_inertia_scale
+    mask = scenario.axes_mask if scenario.scenario.control_axes == "tracked" else None
+    if scenario.scenario.implementation == "compiled":
+        return CompiledStack(
+            controller,
+            getattr(scenario.gains, controller),
+            inertia,
+            scenario.gains.smdo if observer_enabled else None,
+            scenario.scenario.compensation,
+            scenario.scenario.torque_limit_Nm,
+            mask,
+        )
+    law = CONTROLLERS[controller](getattr(scenario.gains, controller), inertia)
+    observer = SlidingModeDisturbanceObserver(scenario.gains.smdo, inertia) if observer_enabled else None
+    return ControlStack(
+        law, observer, scenario.scenario.compensation, scenario.scenario.torque_limit_Nm, output_mask=mask
+    )
+
+
+def build_plant(scenario: Scenario, model: str | None = None):
+    """The scenario's plant (or ``model`` instead): second-order (3) or the 9-DOF model (1)."""
+    model = model or scenario.plant.model
+    if model == "nine_dof":
+        params = load_parameter_set(scenario.plant.parameter_set)
+        options = scenario.plant.nine_dof
+        return NineDofPlant(
+            NineDofModel(params, options),
+            trim_state(scenario.plant.parameter_set, options),
+            np.asarray(scenario.plant.initial_attitude_rad),
+        )
+    return SecondOrderPlant(
+        scenario.plant_inertia(), scenario.plant.initial_attitude_rad, scenario.plant.initial_rate_rad_s
+    )
+
+
+def build_actuator(scenario: Scenario, servo: ServoConfig | None | str = "scenario"):
+    """The actuator block: fault model (6) with the delay, behind the servos when there are any.
+
+    ``servo="scenario"`` uses the scenario's ``[servo]``; ``None`` forces the ideal actuator.
+    """
+    faulty = FaultyActuator(build_fault_schedule(scenario), scenario.scenario.actuation_delay_steps)
+    config = scenario.servo if servo == "scenario" else servo
+    if config is None:
+        return faulty
+    return ServoActuator(ServoBank((config, config, config)), faulty, scenario.scenario.step_s)
+
+
+def build_run(scenario: Scenario, controller: str, observer_enabled: bool) -> RunBlocks:
+    return RunBlocks(
+        plant=build_plant(scenario),
+        control=build_control(scenario, controller, observer_enabled),
+        actuator=build_actuator(scenario),
+        reference=build_reference(scenario),
+        disturbance=build_disturbance(scenario),
+        controller_name=controller,
+        observer_enabled=observer_enabled,
+    )
+
+
+def cases(scenario: Scenario) -> list[tuple[str, bool]]:
+    """Every (controller, observer on/off) case the scenario asks for."""
+    return [(c, o) for c in scenario.scenario.controllers for o in scenario.scenario.observer]

@@ -1,0 +1,148 @@
+"""The controller step interface and the control stack (law + optional SMDO + compensation).
+
+Every law maps ``(t, measurement, reference)`` to the torque of its equation *without* observer
+compensation; :class:`ControlStack` subtracts the SMDO estimate. E1 (SPEC 9): the corrected
+compensation subtracts ``D_hat`` (a torque); the printed form of (45)/(53) subtracts
+``Ip^-1 D_hat``, kept selectable for comparison.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal, Protocol
+
+import numpy as np
+
+from hil.core.observer import SlidingModeDisturbanceObserver
+from hil.core.performance import Funnel
+from hil.core.plants.base import Measurement
+from hil.core.references import ReferenceSample
+from hil.core.vectors import cross
+
+Compensation = Literal["corrected", "printed"]
+
+
+@dataclass
+class ControlOutput:
+    """Commanded torque and what a user wants to see beside it."""
+
+    torque: np.ndarray
+    disturbance_estimate: np.ndarray
+    bound: np.ndarray | None = None  # the law's prescribed bound per axis, if it has one
+    breached: np.ndarray | None = None  # per axis, True where the funnel clamped the error
+    diagnostics: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+class Controller(Protocol):
+    """A control law: explicit state (reset), one evaluation per control step."""
+
+    inertia: np.ndarray
+
+    def reset(self) -> None: ...
+
+    def compute(self, t: float, measurement: Measurement, reference: ReferenceSample) -> ControlOutput: ...
+
+
+class TrackingLaw:
+    """Shell shared by the four laws: gains, the controller's ``Ip``, a funnel when the gains
+    define a performance function, and the tracking error ``e = x1 - x1d`` with its rate.
+
+    A subclass implements :meth:`law` for its equation.
+    """
+
+    name = ""
+
+    def __init__(self, gains, inertia: np.ndarray) -> None:
+        self.gains = gains
+        self.inertia = np.asarray(inertia, dtype=float)
+        profile = getattr(gains, "performance", None)
+        self.funnel = (
+            Funnel(profile, gains.sigma, gains.breach_margin, gains.breach_policy)
+            if profile is not None
+            else None
+        )
+
+    def reset(self) -> None:
+        if self.funnel is not None:
+            self.funnel.reset()
+
+    def compute(self, t: float, measurement: Measurement, reference: ReferenceSample) -> ControlOutput:
+        error = measurement.attitude - reference.attitude
+        error_rate = measurement.attitude_rate - reference.rate
+        return self.law(t, measurement.attitude_rate, error, error_rate, reference)
+
+    def law(
+        self,
+        t: float,
+        rate: np.ndarray,
+        error: np.ndarray,
+        error_rate: np.ndarray,
+        reference: ReferenceSample,
+    ) -> ControlOutput:
+        raise NotImplementedError
+
+
+def gyroscopic_torque(inertia: np.ndarray, rate: np.ndarray) -> np.ndarray:
+    """``x2 x (Ip x2)``, the feed-forward term common to (53)-(57)."""
+    return cross(rate, inertia @ rate)
+
+
+def finite_or_zero(torque: np.ndarray) -> np.ndarray:
+    """Last line of defence: a non-finite torque component becomes zero (never reaches a plant)."""
+    return np.where(np.isfinite(torque), torque, 0.0)
+
+
+class ControlStack:
+    """A control law with an optional SMDO, the E1 compensation form and an optional torque limit."""
+
+    def __init__(
+        self,
+        law: Controller,
+        observer: SlidingModeDisturbanceObserver | None = None,
+        compensation: Compensation = "corrected",
+        torque_limit_Nm: float | None = None,
+        output_mask: np.ndarray | None = None,
+    ) -> None:
+        self.law = law
+        self.output_mask = None if output_mask is None else np.asarray(output_mask, float)
+        self.observer = observer
+        self.compensation = compensation
+        self.torque_limit = torque_limit_Nm
+        self.reset()
+
+    def reset(self) -> None:
+        self.law.reset()
+        if self.observer is not None:
+            self.observer.reset()
+        self._previous_torque = np.zeros(3)
+        self.rejected_measurements = 0
+
+    def step(
+        self, t: float, measurement: Measurement, reference: ReferenceSample, dt: float
+    ) -> ControlOutput:
+        """One control step: update the observer, evaluate the law, compensate, limit.
+
+        A non-finite measurement is rejected: no state changes, the last torque is held, and
+        ``rejected_measurements`` counts it.
+        """
+        if not (np.isfinite(measurement.attitude).all() and np.isfinite(measurement.attitude_rate).all()):
+            self.rejected_measurements += 1
+            held = self.observer.estimate if self.observer is not None else np.zeros(3)
+            return ControlOutput(self._previous_torque.copy(), held, diagnostics={"rejected": np.ones(1)})
+        estimate = np.zeros(3)
+        if self.observer is not None:
+            estimate = self.observer.update(measurement.attitude_rate, self._previous_torque, dt)
+        output = self.law.compute(t, measurement, reference)
+        if self.observer is not None:
+            if self.compensation == "corrected":
+                output.torque = output.torque - estimate
+            else:
+                output.torque = output.torque - self.observer.inverse_inertia @ estimate
+        output.torque = finite_or_zero(output.torque)
+        if self.output_mask is not None:
+            output.torque = output.torque * self.output_mask
+        if self.torque_limit is not None:
+            output.torque = np.clip(output.torque, -self.torque_limit, self.torque_limit)
+        output.disturbance_estimate = estimate
+        self._previous_torque = output.torque
+        return output

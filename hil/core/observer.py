@@ -1,0 +1,95 @@
+"""Sliding mode disturbance observer (SMDO), paper (9)-(20), SPEC section 3.
+
+With ``x2`` the measured rate and ``tau`` the commanded torque, the observer states are ``delta``
+and ``s1``:
+
+    e         = delta - x2
+    s         = alpha1 e + de/dt + beta1 sig^(p1/q1)(e)                            (16)
+    ds1/dt    = -m s - n sign(s)                                                   (17)
+    ddelta/dt = Ip^-1 (-x2 x (Ip x2) + tau) - alpha1 e - beta1 sig^(p1/q1)(e) + s1 (19)
+    D_hat     = Ip s1                                                              (20)
+
+``de/dt`` needs the angular acceleration, which the paper does not say how it obtains (E4). Our
+choice: a backward difference of ``e`` over one step, i.e. the measured rate's change over the step
+(the mean acceleration under RK4 with the torque held). Then ``s_k = s1_{k-1} - Ip^-1 D + O(h)``,
+as SPEC's check ``s = s1 - Ip^-1 D`` requires, one step late. States are integrated by forward
+Euler at the control step.
+
+Measured property of this discrete form: the sign law makes ``s1`` chatter by about ``n h`` per
+step, so ``D_hat`` chatters by about ``n h Ip`` on every axis, disturbed or not (3.2e3 N m in yaw,
+1.1e4 N m in roll for the heavy set at ``n = 80``, ``h = 1 ms``), with no bias
+(tests/test_observer.py).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Annotated
+
+import numpy as np
+from annotated_types import Gt
+from pydantic import ConfigDict
+
+from hil.core.switching import sig_power
+from hil.core.vectors import cross
+
+
+@dataclass(frozen=True)
+class ObserverGains:
+    """SMDO gains, Table II: ``alpha1 1, beta1 1, p1 13, q1 9, m 1, n 80 (60 under fault d)``."""
+
+    __pydantic_config__ = ConfigDict(extra="forbid", strict=True)
+
+    alpha1: Annotated[float, Gt(0)] = 1.0
+    beta1: Annotated[float, Gt(0)] = 1.0
+    p1: Annotated[int, Gt(0)] = 13
+    q1: Annotated[int, Gt(0)] = 9
+    m: Annotated[float, Gt(0)] = 1.0
+    n: Annotated[float, Gt(0)] = 80.0
+
+    def __post_init__(self) -> None:
+        if self.p1 % 2 == 0 or self.q1 % 2 == 0 or not (1 < self.p1 / self.q1 < 2):
+            raise ValueError("SMDO needs p1, q1 odd with 1 < p1/q1 < 2")
+
+
+class SlidingModeDisturbanceObserver:
+    """Discrete SMDO; one :meth:`update` per control step, before the control law runs."""
+
+    def __init__(self, gains: ObserverGains, inertia: np.ndarray) -> None:
+        self.gains = gains
+        self.inertia = np.asarray(inertia, dtype=float)
+        self.inverse_inertia = np.linalg.inv(self.inertia)
+        self.reset()
+
+    def reset(self) -> None:
+        self.delta: np.ndarray | None = None
+        self.s1 = np.zeros(3)
+        self._error = np.zeros(3)
+        self._rate = np.zeros(3)
+        self.surface = np.zeros(3)
+
+    @property
+    def estimate(self) -> np.ndarray:
+        """Lumped disturbance torque estimate ``D_hat = Ip s1`` (20)."""
+        return self.inertia @ self.s1
+
+    def update(self, rate: np.ndarray, previous_torque: np.ndarray, dt: float) -> np.ndarray:
+        """Take the rate measured now and the torque commanded over the last step; return ``D_hat``."""
+        g = self.gains
+        rate = np.asarray(rate, dtype=float)
+        if self.delta is None:
+            self.delta = rate.copy()
+            self._rate = rate.copy()
+            return self.estimate
+        exponent = g.p1 / g.q1
+        model = self.inverse_inertia @ (previous_torque - cross(self._rate, self.inertia @ self._rate))
+        self.delta = self.delta + dt * (
+            model - g.alpha1 * self._error - g.beta1 * sig_power(self._error, exponent) + self.s1
+        )
+        error = self.delta - rate
+        error_rate = (error - self._error) / dt
+        self.surface = g.alpha1 * error + error_rate + g.beta1 * sig_power(error, exponent)
+        self.s1 = self.s1 + dt * (-g.m * self.surface - g.n * np.sign(self.surface))
+        self._error = error
+        self._rate = rate
+        return self.estimate

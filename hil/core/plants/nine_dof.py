@@ -1,0 +1,327 @@
+"""The 9-DOF parafoil-substage plant (paper (1)), with the step interface of the second-order one.
+
+The right-hand side and RK4 live in :mod:`hil.core.plants.nine_dof_kernel`, compiled by numba: a 12x12
+solve per derivative in plain numpy costs about 30 us of call overhead alone, four times per step,
+while the real-time plant has 1 ms per step on a machine it shares (``bench/bench_nine_dof.py``).
+
+:class:`NineDofModel` packs a :class:`~hil.core.parafoil.params.ParameterSet` and :class:`NineDofOptions`
+into arrays once; :class:`NineDofPlant` holds the state and steps it. :func:`find_trim` settles the
+model into its steady glide (or steady turn) by simulation, and :func:`glide_quantities` reads the
+trim quantities out of a state.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from typing import Annotated
+
+import numpy as np
+from annotated_types import Ge, Interval, Len
+from pydantic import ConfigDict
+
+from hil.core.parafoil.params import ParameterSet
+from hil.core.plants import nine_dof_kernel as kernel
+from hil.core.plants.base import Measurement
+
+_STRICT = ConfigDict(extra="forbid", strict=True)
+Vector3 = Annotated[list[float], Len(3, 3)]
+Brake = Annotated[float, Interval(ge=0.0, le=1.0)]
+
+
+@dataclass(frozen=True)
+class Gust:
+    """A 1-cosine gust added to the constant wind: ``A (1 - cos(2 pi (t - t0)/T)) / 2`` on [t0, t0+T]."""
+
+    __pydantic_config__ = _STRICT
+    amplitude_m_s: Vector3 = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    start_s: Annotated[float, Ge(0)] = 0.0
+    duration_s: Annotated[float, Ge(0)] = 0.0  # 0 = no gust
+
+
+@dataclass(frozen=True)
+class NineDofOptions:
+    """What a scenario may change about the 9-DOF model without editing the parameter set."""
+
+    __pydantic_config__ = _STRICT
+    aerodynamics: bool = True
+    wind_m_s: Vector3 = field(default_factory=lambda: [0.0, 0.0, 0.0])  # inertial NED
+    gust: Gust = Gust()
+    brakes: Annotated[list[Brake], Len(2, 2)] = field(default_factory=lambda: [0.0, 0.0])  # left, right
+    panels: Annotated[int, Ge(0)] | None = None  # None = the parameter set's choice
+    joint_stiffness_N_m_rad: Annotated[float, Ge(0)] | None = None
+    joint_damping_N_m_s_rad: Annotated[float, Ge(0)] | None = None
+
+
+def _rotation_y(angle: float) -> np.ndarray:
+    """Frame rotation about y (parent components to child components)."""
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([[c, 0.0, -s], [0.0, 1.0, 0.0], [s, 0.0, c]])
+
+
+def _rotation_x(angle: float) -> np.ndarray:
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, s], [0.0, -s, c]])
+
+
+def panel_geometry(span: float, arc_height: float, n_panels: int, rigging: float):
+    """Panel centres (p axes, relative to the canopy CG), axes and brake weights on a circular arc.
+
+    The arc has chord ``span`` and height ``arc_height``; panels are equal in angle. A panel's
+    axes are the canopy axes (rigging) turned about x by minus its arc angle, so that its lift
+    leans inboard. Brakes act on the outer half of each side, ramping from 0 at the quarter span
+    to 1 at the tip.
+    """
+    rig = _rotation_y(rigging)
+    positions = np.zeros((n_panels, 3))
+    rotations = np.zeros((n_panels, 3, 3))
+    brakes = np.zeros((n_panels, 2))
+    if arc_height > 0:
+        radius = (arc_height**2 + (span / 2.0) ** 2) / (2.0 * arc_height)
+        half_angle = math.asin(min(1.0, span / 2.0 / radius))
+    else:
+        radius, half_angle = math.inf, 0.0
+    angles = -half_angle + (np.arange(n_panels) + 0.5) * (2.0 * half_angle / n_panels)
+    for i, angle in enumerate(angles):
+        if math.isinf(radius):
+            y, z = -span / 2.0 + (i + 0.5) * span / n_panels, 0.0
+        else:
+            y, z = radius * math.sin(angle), radius * (1.0 - math.cos(angle))
+        positions[i] = (0.0, y, z)
+        rotations[i] = _rotation_x(-angle) @ rig
+        reach = abs(y) / (span / 2.0)
+        weight = max(0.0, min(1.0, (reach - 0.5) / 0.5))
+        brakes[i, 0 if y < 0 else 1] = weight
+    positions[:, 2] -= positions[:, 2].mean()
+    positions = positions @ rig  # canopy axes to p axes: rig^T v, row-wise
+    return positions, rotations, brakes
+
+
+class NineDofModel:
+    """A parameter set and options packed into the kernel's arrays (built once)."""
+
+    def __init__(self, params: ParameterSet, options: NineDofOptions | None = None) -> None:
+        self.params = params
+        self.options = options = options or NineDofOptions()
+        canopy, payload, env = params.canopy, params.payload, params.environment
+        rigging = math.radians(canopy.rigging_angle_deg)
+        rig = _rotation_y(rigging)
+        apparent_mass, apparent_inertia = params.apparent()
+        self.apparent_mass = rig.T @ np.diag(apparent_mass) @ rig  # I_F in p axes
+        self.inertia_p = np.diag(canopy.inertia_kg_m2) + rig.T @ np.diag(apparent_inertia) @ rig  # J_p
+        self.inertia_b = np.diag(payload.inertia_kg_m2)
+        self.r_p = np.array(canopy.joint_to_cg_m, dtype=float)
+        self.r_b = np.array(payload.joint_to_cg_m, dtype=float)
+        n_panels = canopy.panels if options.panels is None else options.panels
+        if n_panels:
+            self.panel_pos, self.panel_rot, self.panel_brake = panel_geometry(
+                canopy.span_m, canopy.arc_height_m, n_panels, rigging
+            )
+        else:
+            self.panel_pos = np.zeros((1, 3))
+            self.panel_rot = np.zeros((1, 3, 3))
+            self.panel_brake = np.zeros((1, 2))
+        sc = np.zeros(kernel.N_SCALARS)
+        sc[kernel.M_B] = payload.mass_kg
+        sc[kernel.M_P] = canopy.mass_kg + canopy.enclosed_air_kg
+        sc[kernel.M_W] = canopy.mass_kg
+        sc[kernel.GRAV] = env.gravity_m_s2
+        sc[kernel.RHO] = env.air_density_kg_m3
+        sc[kernel.AREA] = canopy.area_m2
+        sc[kernel.SPAN] = canopy.span_m
+        sc[kernel.CHORD] = canopy.chord_m
+        sc[kernel.RIG_COS] = math.cos(rigging)
+        sc[kernel.RIG_SIN] = math.sin(rigging)
+        sc[kernel.PAYLOAD_DRAG] = payload.drag_area_m2 * payload.drag_coefficient
+        joint = params.joint
+        sc[kernel.JOINT_K] = (
+            joint.stiffness_N_m_rad
+            if options.joint_stiffness_N_m_rad is None
+            else options.joint_stiffness_N_m_rad
+        )
+        sc[kernel.JOINT_C] = (
+            joint.damping_N_m_s_rad
+            if options.joint_damping_N_m_s_rad is None
+            else options.joint_damping_N_m_s_rad
+        )
+        sc[kernel.WIND : kernel.WIND + 3] = options.wind_m_s
+        sc[kernel.GUST : kernel.GUST + 3] = options.gust.amplitude_m_s
+        sc[kernel.GUST_START] = options.gust.start_s
+        sc[kernel.GUST_DURATION] = options.gust.duration_s
+        sc[kernel.AERO_ON] = 1.0 if options.aerodynamics else 0.0
+        sc[kernel.PANELS] = n_panels
+        self.scalars = sc
+        aero = canopy.aerodynamics
+        self.coefficients = np.array([getattr(aero, name) for name in kernel.COEFFICIENTS], dtype=float)
+        self.brakes = np.array(options.brakes, dtype=float)
+
+    @property
+    def total_weight_mass(self) -> float:
+        return self.params.payload.mass_kg + self.params.canopy.mass_kg
+
+    def _arrays(self):
+        return (
+            self.scalars,
+            self.coefficients,
+            self.inertia_b,
+            self.inertia_p,
+            self.apparent_mass,
+            self.r_b,
+            self.r_p,
+            self.panel_pos,
+            self.panel_rot,
+            self.panel_brake,
+        )
+
+    def derivative(self, t: float, x: np.ndarray, torque: np.ndarray, brakes: np.ndarray | None = None):
+        b = self.brakes if brakes is None else np.asarray(brakes, float)
+        return kernel.derivative(t, x, np.asarray(torque, float), b, *self._arrays())
+
+    def accelerations(self, t: float, x: np.ndarray, torque: np.ndarray, brakes: np.ndarray | None = None):
+        """``(z, M_C)``: the solved ``[dw_b, dw_p, a_C, F_C]`` and the joint moment."""
+        b = self.brakes if brakes is None else np.asarray(brakes, float)
+        return kernel.solve_accelerations(t, x, np.asarray(torque, float), b, *self._arrays())
+
+    def step(self, t: float, x: np.ndarray, torque: np.ndarray, dt: float, brakes: np.ndarray | None = None):
+        b = self.brakes if brakes is None else np.asarray(brakes, float)
+        return kernel.rk4_step(t, x, dt, np.asarray(torque, float), b, *self._arrays())
+
+    def run(self, t: float, x: np.ndarray, dt: float, steps: int, torque=None, brakes=None) -> np.ndarray:
+        tq = np.zeros(3) if torque is None else np.asarray(torque, float)
+        b = self.brakes if brakes is None else np.asarray(brakes, float)
+        return kernel.run_steps(t, x, dt, steps, tq, b, *self._arrays())
+
+    def analytic_guess(self) -> np.ndarray:
+        """A starting state near the steady glide: level attitude, velocity along an L/D of 4."""
+        p = self.params
+        gamma = math.atan(0.25)
+        aero = p.canopy.aerodynamics
+        cl = max(0.2, aero.CL0 + aero.CLa * 0.1)
+        speed = math.sqrt(
+            2.0
+            * self.total_weight_mass
+            * p.environment.gravity_m_s2
+            / (p.environment.air_density_kg_m3 * p.canopy.area_m2 * cl)
+        )
+        x = np.zeros(18)
+        x[9] = speed * math.cos(gamma)
+        x[11] = speed * math.sin(gamma)
+        return x
+
+
+def euler_rate_vector(attitude: np.ndarray, rate: np.ndarray) -> np.ndarray:
+    return np.array(kernel.euler_rates(attitude[0], attitude[1], rate[0], rate[1], rate[2]))
+
+
+
+
+def find_trim(model: NineDofModel, settle_s: float = 300.0, dt: float = 0.01) -> np.ndarray:
+    """Settle into steady flight by simulation (the model's own damping), position reset to zero.
+
+    Gusts are ignored here (the search runs with the gust switched off).
+    """
+    if model.options.gust.duration_s > 0:
+        model = NineDofModel(model.params, replace(model.options, gust=Gust()))
+    x = model.run(0.0, model.analytic_guess(), dt, int(round(settle_s / dt)))
+    x = x.copy()
+    x[0:3] = 0.0
+    return x
+
+
+
+
+def glide_quantities(model: NineDofModel, x: np.ndarray) -> dict[str, float]:
+    """Trim quantities of a state, and the analytic steady-glide prediction from its own CL and CD.
+
+    Analytic (ANCHORS checks): ``tan(gamma) = CD_total / CL``, ``V = sqrt(2 m g cos(gamma)/(rho S CL))``,
+    ``V_z = V sin(gamma)``, with ``CD_total = CD + S_b CD_b / S`` and ``m`` the weight mass.
+    """
+    p = model.params
+    rho, area = p.environment.air_density_kg_m3, p.canopy.area_m2
+    wind = model.scalars[kernel.WIND : kernel.WIND + 3]
+    rel = x[9:12] - wind
+    speed = float(np.linalg.norm(rel))
+    sink = float(x[11])
+    horizontal = float(math.hypot(x[9], x[10]))
+    rigging = math.radians(p.canopy.rigging_angle_deg)
+    tp = kernel.direction_cosines(x[3], x[4], x[5])
+    va = tp @ rel + np.cross(x[12:15], model.r_p)
+    vc = _rotation_y(rigging) @ va
+    alpha = math.atan2(vc[2], vc[0])
+    aero = p.canopy.aerodynamics
+    brakes = model.brakes
+    d_sym = min(brakes)
+    cl = aero.CL0 + aero.CLa * alpha + aero.CLds * d_sym
+    cd = aero.CD0 + aero.CDa2 * alpha**2 + aero.CDds * d_sym
+    cd_total = cd + p.payload.drag_area_m2 * p.payload.drag_coefficient / area
+    gamma_pred = math.atan2(cd_total, cl) if cl > 0 else math.nan
+    weight = model.total_weight_mass * p.environment.gravity_m_s2
+    speed_pred = math.sqrt(2.0 * weight * math.cos(gamma_pred) / (rho * area * cl)) if cl > 0 else math.nan
+    rates_p = euler_rate_vector(x[3:6], x[12:15])
+    rates_b = euler_rate_vector(x[6:9], x[15:18])
+    return {
+        "airspeed_m_s": speed,
+        "sink_rate_m_s": sink,
+        "horizontal_speed_m_s": horizontal,
+        "glide_ratio": horizontal / sink if sink > 0 else math.inf,
+        "glide_angle_deg": math.degrees(math.atan2(sink, horizontal)),
+        "alpha_canopy_deg": math.degrees(alpha),
+        "pitch_parafoil_deg": math.degrees(x[4]),
+        "pitch_substage_deg": math.degrees(x[7]),
+        "roll_parafoil_deg": math.degrees(x[3]),
+        "roll_substage_deg": math.degrees(x[6]),
+        "relative_yaw_deg": math.degrees(x[5] - x[8]),
+        "turn_rate_deg_s": math.degrees(rates_b[2]),
+        "turn_rate_parafoil_deg_s": math.degrees(rates_p[2]),
+        "CL": cl,
+        "CD_total": cd_total,
+        "analytic_glide_ratio": cl / cd_total if cd_total > 0 else math.inf,
+        "analytic_airspeed_m_s": speed_pred,
+        "analytic_sink_rate_m_s": speed_pred * math.sin(gamma_pred),
+    }
+
+
+class NineDofPlant:
+    """The 9-DOF model as a plant block: state, one RK4 step with the torque held, measurement.
+
+    The measurement is the parafoil's Euler attitude and its time derivative (what the controller's
+    second-order model (3) calls ``Theta_p`` and ``w_p``). The torque acts on the parafoil in body
+    axes. The plant starts from ``initial_state`` (default: the trim of its options), with the
+    parafoil and substage yaw offset by ``initial_attitude[2]``.
+    """
+
+    def __init__(
+        self,
+        model: NineDofModel,
+        initial_state: np.ndarray | None = None,
+        initial_attitude: np.ndarray | None = None,
+    ) -> None:
+        self.model = model
+        if initial_state is None:
+            initial_state = find_trim(model)
+        x0 = np.array(initial_state, dtype=float)
+        if initial_attitude is not None:
+            offset = np.asarray(initial_attitude, float)
+            # roll and pitch of trim are kept; a yaw offset turns the whole system
+            x0[5] += offset[2]
+            x0[8] += offset[2]
+            c, s = math.cos(offset[2]), math.sin(offset[2])
+            vx, vy = x0[9], x0[10]
+            x0[9], x0[10] = c * vx - s * vy, s * vx + c * vy
+        self._initial = x0
+        self.state = x0.copy()
+        self.time = 0.0
+        self._tau = np.zeros(3)
+
+    def reset(self) -> None:
+        self.state = self._initial.copy()
+        self.time = 0.0
+
+    def step(self, torque: np.ndarray, dt: float) -> None:
+        self._tau[:] = torque
+        self.state = self.model.step(self.time, self.state, self._tau, dt)
+        self.time += dt
+
+    def measurement(self) -> Measurement:
+        x = self.state
+        return Measurement(x[3:6].copy(), euler_rate_vector(x[3:6], x[12:15]))

@@ -1,0 +1,235 @@
+"""The UDP endpoint of the bench processes and its wall-clock wait strategies.
+
+**Absolute schedule.** Step ``k`` is due at ``t0 + k h`` on the monotonic clock. Waiting never
+accumulates drift, because each deadline is computed from ``t0``, never from the previous wake-up.
+Three wait strategies (ANCHORS "Real-time plant and controller over UDP"; measured here by
+``bench/bench_timers.py``):
+
+- ``sleep``: ``select`` with a timeout to the deadline (the kernel's timer slack decides);
+- ``spin`` (default, measured best here): busy-poll the socket until the deadline (one core);
+- ``hybrid``: ``select`` until ``spin_margin`` before the deadline, then busy-poll.
+
+While waiting, the socket is watched: datagrams are handled the moment they arrive. That lets
+the plant timestamp a delivered torque precisely (loop latency) without a second thread.
+"""
+
+from __future__ import annotations
+
+import os
+import select
+import socket
+import time
+from collections.abc import Callable
+
+from hil.io.protocol import LinkStats, MessageType, encode
+
+STRATEGIES = ("hybrid", "sleep", "spin")
+
+def parse_address(text: str) -> tuple[str, int]:
+    """``HOST:PORT`` -> ``(host, port)``; a clear error otherwise."""
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit():
+        raise ValueError(f"address {text!r} is not HOST:PORT")
+    return host, int(port)
+
+
+class PeriodicArrival:
+    """Predicts when the next datagram of a periodic sender arrives, from its step numbers.
+
+    The phase ``arrival - step h`` is tracked by its minimum (the arrivals that were not delayed
+    by this process's own wake-up); a jump of more than ``reset_ns`` (the sender paused or
+    restarted) starts it afresh. ``expected(step)`` is the earliest arrival of that step.
+    """
+
+    def __init__(self, period_ns: int, reset_ns: int = 5_000_000) -> None:
+        self.period_ns, self.reset_ns = period_ns, reset_ns
+        self.phase: int | None = None
+        self.last_step = -1
+
+    def observe(self, step: int, arrival_ns: int) -> None:
+        phase = arrival_ns - step * self.period_ns
+        if self.phase is None or phase < self.phase or phase - self.phase > self.reset_ns:
+            self.phase = phase
+        self.last_step = step
+
+    def expected(self) -> int | None:
+        if self.phase is None:
+            return None
+        return self.phase + (self.last_step + 1) * self.period_ns
+
+
+class Endpoint:
+    """One bound UDP socket with its receive counters and a sequence number per destination."""
+
+    def __init__(
+        self,
+        bind: tuple[str, int],
+        name: str,
+        warn=print,
+        busy_poll: bool = False,
+        key: bytes | None = None,
+        rate_limit_pps: float = 20000.0,
+    ) -> None:
+        self.name = name
+        self.key = key
+        # Per-source token bucket: a flood from one address is dropped before it is decoded, so it
+        # cannot starve the loop. 20,000/s with a burst of 2,000 is 20 times a 1 kHz peer's rate.
+        self.rate_limit_pps = rate_limit_pps
+        self._buckets: dict = {}
+        self.rate_limited = 0
+        # busy_poll: wait for datagrams by polling with sched_yield instead of sleeping in select.
+        # Costs a core while waiting, saves the wake-up of a halted vCPU (lockstep speed).
+        self.busy_poll = busy_poll
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 21)
+        self.sock.bind(bind)
+        self.sock.setblocking(False)
+        self.address = self.sock.getsockname()
+        if self.address[0] not in ("127.0.0.1", "localhost") and key is None:
+            warn(f"{name}: bound to {self.address[0]}, not loopback, without a key: anyone on that network "
+                 "can send it datagrams (use --key-file)")  # fmt: skip
+        self.stats: dict[str, LinkStats] = {}
+        self.sent: dict[str, int] = {}
+        self.copy_to: tuple[str, int] | None = None  # the recorder: gets a copy of every datagram
+        self.telemetry_errors = 0
+        self._seq: dict[str, int] = {}
+        self.on_peer: Callable[[str, dict], None] | None = None  # first contact of a source (LinkStats)
+
+    def link(self, name: str) -> LinkStats:
+        if name not in self.stats:
+            self.stats[name] = LinkStats(name, key=self.key, on_peer=self.on_peer)
+        return self.stats[name]
+
+    def _allowed(self, source) -> bool:
+        now = time.monotonic()
+        tokens, last = self._buckets.get(source, (2000.0, now))
+        tokens = min(2000.0, tokens + (now - last) * self.rate_limit_pps)
+        if tokens < 1.0:
+            self._buckets[source] = (tokens, now)
+            self.rate_limited += 1
+            return False
+        self._buckets[source] = (tokens - 1.0, now)
+        return True
+
+    def send(self, link: str, address, kind: MessageType, step: int, sim_time_ns: int, **payload) -> int:
+        seq = self._seq.get(link, 0)
+        self._seq[link] = seq + 1
+        data = encode(kind, seq, step, sim_time_ns, key=self.key, **payload)
+        try:
+            self.sock.sendto(data, address)
+            self.sent[link] = self.sent.get(link, 0) + 1
+        except OSError:
+            pass  # a full buffer or an unreachable peer must not stop the loop
+        if self.copy_to is not None and kind != MessageType.CONTROL:
+            self.copy(data)
+        return seq
+
+    def copy(self, data: bytes) -> None:
+        """Send ``data`` to the recorder; never blocks, never raises (counted instead)."""
+        try:
+            self.sock.sendto(data, self.copy_to)
+        except OSError:
+            self.telemetry_errors += 1
+
+    def telemetry(self, kind: MessageType, step: int, sim_time_ns: int, values) -> None:
+        if self.copy_to is not None:
+            seq = self._seq.get("telemetry", 0)
+            self._seq["telemetry"] = seq + 1
+            self.copy(encode(kind, seq, step, sim_time_ns, values=values, key=self.key))
+
+    def receive_all(self, handle: Callable[[bytes, tuple], None]) -> int:
+        """Hand every pending datagram to ``handle``; return how many there were."""
+        count = 0
+        while True:
+            try:
+                data, source = self.sock.recvfrom(4096)
+            except (BlockingIOError, InterruptedError):
+                return count
+            except OSError:
+                return count  # e.g. ICMP port unreachable surfaced on Linux
+            count += 1
+            if self._allowed(source):
+                handle(data, source)
+
+    def wait_readable(self, timeout_s: float) -> bool:
+        if timeout_s <= 0:
+            return False
+        if self.busy_poll:
+            end = time.monotonic() + timeout_s
+            sock = [self.sock]
+            while True:
+                readable, _, _ = select.select(sock, [], [], 0)
+                if readable:
+                    return True
+                if time.monotonic() > end:
+                    return False
+                os.sched_yield()
+        readable, _, _ = select.select([self.sock], [], [], timeout_s)
+        return bool(readable)
+
+    def wait_expected(self, expected_ns: int, margin_ns: int, timeout_s: float) -> bool:
+        """Wait for a datagram expected at ``expected_ns`` (monotonic): sleep in ``select`` until
+        ``margin_ns`` before it, then busy-poll (with ``sched_yield``) until one arrives or the
+        expected time is a margin past, then sleep again up to ``timeout_s``.
+
+        A periodic peer's datagram then finds this process awake, without the wake-up of a halted
+        vCPU, at the cost of about ``2 margin / period`` of a core."""
+        now = time.monotonic_ns()
+        early = expected_ns - margin_ns - now
+        if early > 0 and self._select(early / 1e9):
+            return True
+        end = expected_ns + margin_ns
+        sock = [self.sock]
+        while time.monotonic_ns() < end:
+            readable, _, _ = select.select(sock, [], [], 0)
+            if readable:
+                return True
+            os.sched_yield()
+        return self._select(timeout_s)
+
+    def _select(self, timeout_s: float) -> bool:
+        readable, _, _ = select.select([self.sock], [], [], timeout_s)
+        return bool(readable)
+
+    def wait_until(
+        self, deadline_ns: int, handle: Callable[[bytes, tuple], None], strategy: str, spin_margin_ns: int
+    ) -> None:
+        """Wait for ``deadline_ns`` (monotonic) while handling datagrams as they arrive."""
+        clock = time.monotonic_ns
+        if strategy != "spin":
+            margin = 0 if strategy == "sleep" else spin_margin_ns
+            while True:
+                remaining = deadline_ns - margin - clock()
+                if remaining <= 0:
+                    break
+                if self.wait_readable(remaining / 1e9):
+                    self.receive_all(handle)
+        while clock() < deadline_ns:
+            self.receive_all(handle)
+        self.receive_all(handle)
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+class PeriodicReceiver:
+    """Mixin of the controller and the bridge: wait for the next datagram of a periodic sender.
+
+    Needs ``self.endpoint``, ``self.arrivals`` (:class:`PeriodicArrival`) and ``self.args``
+    (``--poll``, ``--spin-margin-us``).
+    """
+
+    def waiter(self, deadline: float | None = None) -> bool:
+        """Wait for the next datagram (see ``--poll``); True when one is readable. Never past
+        ``deadline`` (monotonic s), the moment the peer would count as silent: its silence is
+        then noticed at the timeout itself, not up to one 20 ms wait later."""
+        limit = 0.02
+        if deadline is not None:
+            limit = min(limit, max(0.0, deadline - time.monotonic()) + 1e-4)
+        expected = self.arrivals.expected()
+        if self.args.poll == "expect" and expected is not None:
+            margin = int(self.args.spin_margin_us * 1000)
+            return self.endpoint.wait_expected(expected, margin, limit)
+        return self.endpoint.wait_readable(limit)
+
+

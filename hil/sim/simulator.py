@@ -1,0 +1,125 @@
+"""In-process closed-loop simulator: fixed step, RK4 plant with the torque held over the step.
+
+Per step ``k`` (``t_k = k h``):
+
+1. the plant gives its measurement; the reference gives ``x1d`` and its derivatives;
+2. the control stack (SMDO update, law, compensation) gives the commanded torque ``tau``;
+3. the actuator delivers ``tau_c = eta tau_{k-N} + T'_e`` (fault model (6), delay of N steps);
+4. the disturbance ``tau_d`` is drawn; the true lumped disturbance is
+   ``D = tau_c - tau + tau_d`` (SPEC 3: ``(eta - 1) tau + T'_e + tau_d`` when N = 0);
+5. the plant advances one RK4 step under ``tau_c + tau_d``.
+
+On the 9-DOF plant, the true lumped disturbance is what the controller's second-order model (3)
+does not explain: ``D = Ip dw/dt + w x (Ip w) - tau`` with the controller's ``Ip``, ``w`` the
+measured attitude rate and ``dw/dt`` its central difference. It then includes the model mismatch
+(aerodynamics, joint, substage) besides the faults and ``tau_d``.
+
+Deterministic for a given scenario and seed. The lockstep and real-time benches step the same blocks.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from hil.config.scenario import RunBlocks, Scenario, build_run
+from hil.core.plants.second_order import SecondOrderPlant
+
+
+@dataclass
+class SimulationResult:
+    """Time series of one closed-loop run; arrays are (steps, 3) unless noted."""
+
+    scenario: str
+    controller: str
+    observer: bool
+    time: np.ndarray  # (steps,)
+    attitude: np.ndarray
+    rate: np.ndarray
+    reference: np.ndarray
+    reference_rate: np.ndarray
+    commanded_torque: np.ndarray
+    delivered_torque: np.ndarray
+    disturbance_torque: np.ndarray
+    lumped_disturbance: np.ndarray  # true D
+    disturbance_estimate: np.ndarray  # D_hat (zeros without observer)
+    law_bound: np.ndarray  # (steps,) the law's own prescribed bound (NaN if it has none)
+    breached: np.ndarray  # (steps, 3) bool, the law's funnel clamped the error
+    efficiency: np.ndarray  # eta per axis
+    bias: np.ndarray  # T'_e per axis
+
+    @property
+    def error(self) -> np.ndarray:
+        return self.attitude - self.reference
+
+
+def simulate_blocks(blocks: RunBlocks, steps: int, dt: float, scenario_name: str = "") -> SimulationResult:
+    """Run the closed loop of :mod:`hil.sim.simulator` for ``steps`` fixed steps of ``dt``."""
+    plant, control, actuator = blocks.plant, blocks.control, blocks.actuator
+    reference, disturbance = blocks.reference, blocks.disturbance
+    for block in (plant, control, actuator, reference, disturbance):
+        block.reset()
+    shape = (steps, 3)
+    out = {
+        name: np.zeros(shape)
+        for name in (
+            "attitude rate reference reference_rate commanded_torque delivered_torque "
+            "disturbance_torque lumped_disturbance disturbance_estimate efficiency bias"
+        ).split()
+    }
+    law_bound = np.full(steps, np.nan)
+    breached = np.zeros(shape, dtype=bool)
+    time = np.arange(steps) * dt
+    schedule = actuator.schedule
+    for k in range(steps):
+        t = time[k]
+        measurement = plant.measurement()
+        ref = reference.sample(t)
+        command = control.step(t, measurement, ref, dt)
+        delivered = actuator.deliver(t, command.torque)
+        tau_d = disturbance.sample(t)
+        efficiency, bias = schedule.at(t)
+        out["attitude"][k] = measurement.attitude
+        out["rate"][k] = measurement.attitude_rate
+        out["reference"][k] = ref.attitude
+        out["reference_rate"][k] = ref.rate
+        out["commanded_torque"][k] = command.torque
+        out["delivered_torque"][k] = delivered
+        out["disturbance_torque"][k] = tau_d
+        out["lumped_disturbance"][k] = delivered - command.torque + tau_d
+        out["disturbance_estimate"][k] = command.disturbance_estimate
+        out["efficiency"][k] = efficiency
+        out["bias"][k] = bias
+        if command.bound is not None:
+            law_bound[k] = command.bound[0]
+            breached[k] = command.breached
+        plant.step(delivered + tau_d, dt)
+    if not isinstance(plant, SecondOrderPlant):
+        out["lumped_disturbance"] = model_mismatch_disturbance(
+            out["rate"], out["commanded_torque"], control.law.inertia, dt
+        )
+    return SimulationResult(
+        scenario=scenario_name,
+        controller=blocks.controller_name,
+        observer=blocks.observer_enabled,
+        time=time,
+        law_bound=law_bound,
+        breached=breached,
+        **out,
+    )
+
+
+def model_mismatch_disturbance(rate: np.ndarray, torque: np.ndarray, inertia: np.ndarray, dt: float):
+    """``D = Ip dw/dt + w x (Ip w) - tau`` per step (rows), ``dw/dt`` by central differences."""
+    if len(rate) < 2:
+        return np.zeros_like(rate)
+    acceleration = np.gradient(rate, dt, axis=0)
+    momentum = rate @ inertia.T
+    return acceleration @ inertia.T + np.cross(rate, momentum) - torque
+
+
+def simulate(scenario: Scenario, controller: str, observer: bool) -> SimulationResult:
+    """Build and run one (controller, observer) case of a scenario."""
+    blocks = build_run(scenario, controller, observer)
+    return simulate_blocks(blocks, scenario.steps, scenario.scenario.step_s, scenario.scenario.name)

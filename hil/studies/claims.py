@@ -1,0 +1,393 @@
+"""The paper's claims (SPEC section 8), each decided from the project's own runs.
+
+Each claim has an id, the paper's text, the rule the project uses to decide it (stated before the
+numbers), ``reproduced`` (True/False, or None when the runs it needs are missing) and the numbers.
+A claim that does not reproduce is reported as such.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+INF = math.inf
+FAULTS = ("a", "b", "c", "d")
+ESTIMATE_TOLERANCE = 0.10  # "accurately": RMS error below 10 % of the RMS fault torque
+
+
+def _settle(run: dict) -> float:
+    return INF if run["settling_time_s"] is None else run["settling_time_s"]
+
+
+class _Runs:
+    def __init__(self, runs: list[dict]) -> None:
+        self.index = {(r["scenario"], r["controller"], r["smdo"]): r for r in runs}
+
+    def get(self, scenario: str, controller: str, smdo: bool) -> dict | None:
+        return self.index.get((scenario, controller, smdo))
+
+
+def _claim(cid: str, text: str, rule: str, checks: list[tuple[bool, dict]] | None) -> dict:
+    if not checks:
+        return {
+            "id": cid,
+            "text": text,
+            "rule": rule,
+            "reproduced": None,
+            "numbers": [],
+            "note": "the runs this claim needs were not part of this report",
+        }
+    return {
+        "id": cid,
+        "text": text,
+        "rule": rule,
+        "reproduced": all(ok for ok, _ in checks),
+        "numbers": [dict(n, holds=ok) for ok, n in checks],
+    }
+
+
+def _each(runs: _Runs, scenarios, controllers, smdos, fn: Callable) -> list[tuple[bool, dict]] | None:
+    out = []
+    for sc in scenarios:
+        for smdo in smdos:
+            rs = [runs.get(sc, c, smdo) for c in controllers]
+            if any(r is None for r in rs):
+                return None
+            out.append(fn(sc, smdo, *rs))
+    return out
+
+
+def _degradation(runs: _Runs, b2: list[str]) -> list[tuple[bool, dict]] | None:
+    checks = []
+    for controller in ("bsmc", "pbc"):
+        for smdo in (True, False):
+            by_fault = [runs.get(sc, controller, smdo) for sc in b2]
+            if any(r is None for r in by_fault):
+                return None
+            rms = {f: r["rms_error_after_tf_rad"] for f, r in zip(FAULTS, by_fault, strict=True)}
+            checks.append(
+                (rms["d"] > rms["a"], {"controller": controller, "smdo": smdo, "rms_by_fault_rad": rms})
+            )
+    return checks
+
+
+def evaluate_claims(run_list: list[dict], windows: dict[str, dict] | None = None) -> list[dict]:
+    """Decide every claim of SPEC 8 from ``run_list`` (metrics dicts of :mod:`hil.sim.metrics`).
+
+    ``windows`` carries the IV-A2 error maxima before/after the fault onset, computed by the runner.
+    """
+    runs = _Runs(run_list)
+    b2 = [f"iv_b2_fault_{f}" for f in FAULTS]
+    claims = []
+
+    def compare(key: str, settle: bool = False):
+        def fn(sc, o, f, b, p):
+            value = _settle if settle else (lambda r: r[key])
+            return (
+                value(f) < min(value(b), value(p)),
+                {"scenario": sc, "smdo": o, "fpbsmc": f[key], "bsmc": b[key], "pbc": p[key]},
+            )
+
+        return fn
+
+    model_check = (windows or {}).get("iv_a1_model_check")
+    for kind, reading in (
+        ("open_loop", "open loop, the paper's wording: the same torque doublet on both models"),
+        ("closed_loop", "closed loop: FPBSMC + SMDO tracking the same reference on both models"),
+    ):
+        claims.append(
+            _claim(
+                f"IV-A1-{kind.replace('_', '-')}",
+                "The yaw outputs of the 9-DOF model and the second-order model remain consistent (Fig. 5).",
+                f"{reading}; RMS yaw difference at most 10 % of the second-order model's peak yaw",
+                None if model_check is None else [(model_check[kind]["consistent"], dict(model_check[kind]))],
+            )
+        )
+
+    a2 = runs.get("iv_a2_fault_model", "smc", False)
+    w = (windows or {}).get("iv_a2_fault_model")
+    claims.append(
+        _claim(
+            "IV-A2-jump",
+            "SMC: the tracking error changes abruptly when the actuator fault occurs (Fig. 6).",
+            "max |e| over [0.5, 1.0) s is at least 5 times max |e| over [0.3, 0.5) s",
+            None
+            if (a2 is None or w is None)
+            else [
+                (
+                    w["after"] >= 5 * w["before"],
+                    {"max_error_before_rad": w["before"], "max_error_after_rad": w["after"]},
+                )
+            ],
+        )
+    )
+    claims.append(
+        _claim(
+            "IV-A2-fails",
+            "SMC fails to track the desired attitude precisely under the fault (Fig. 6).",
+            "after Tf the SMC error leaves the prescribed bound F(t) for some time",
+            None
+            if a2 is None
+            else [
+                (
+                    a2["time_outside_bound_after_tf_s"] > 0,
+                    {
+                        "time_outside_bound_after_tf_s": a2["time_outside_bound_after_tf_s"],
+                        "peak_error_after_onset_rad": a2["peak_error_after_onset_rad"],
+                    },
+                )
+            ],
+        )
+    )
+
+    b1 = "iv_b1_no_faults"
+    trio = ("fpbsmc", "bsmc", "pbc")
+    claims.append(
+        _claim(
+            "IV-B1-all-track",
+            "Without faults, FPBSMC, BSMC and PBC all track the sinusoid (Fig. 7).",
+            "each controller's final error (max |e| over the last second) is below F_Tf, and its error after Tf never exceeds P0",
+            _each(
+                runs,
+                [b1],
+                trio,
+                [False],
+                lambda sc, o, *rs: (
+                    all(
+                        r["final_error_rad"] < r["settle_band_rad"]
+                        and r["peak_error_after_tf_rad"] < r["P0_rad"]
+                        for r in rs
+                    ),
+                    {f"{c}_final_rad": r["final_error_rad"] for c, r in zip(trio, rs, strict=True)}
+                    | {
+                        f"{c}_peak_after_tf_rad": r["peak_error_after_tf_rad"]
+                        for c, r in zip(trio, rs, strict=True)
+                    }
+                    | {"band_rad": rs[0]["settle_band_rad"]},
+                ),
+            ),
+        )
+    )
+    claims.append(
+        _claim(
+            "IV-B1-faster",
+            "FPBSMC converges faster than BSMC and PBC (Fig. 7b).",
+            "FPBSMC's settling time into the F_Tf band is shorter than both baselines'",
+            _each(runs, [b1], trio, [False], compare("settling_time_s", settle=True)),
+        )
+    )
+    claims.append(
+        _claim(
+            "IV-B1-inside",
+            "FPBSMC's tracking error stays inside the prescribed boundary (Fig. 7b).",
+            "FPBSMC's time outside F(t) is zero",
+            _each(
+                runs,
+                [b1],
+                ["fpbsmc"],
+                [False],
+                lambda sc, o, f: (
+                    f["time_outside_bound_s"] == 0,
+                    {"time_outside_bound_s": f["time_outside_bound_s"]},
+                ),
+            ),
+        )
+    )
+    claims.append(
+        _claim(
+            "IV-B1-final",
+            "FPBSMC's final error is smaller than BSMC's and PBC's (Fig. 7b).",
+            "FPBSMC's final error is below both baselines'",
+            _each(runs, [b1], trio, [False], compare("final_error_rad")),
+        )
+    )
+
+    claims.append(
+        _claim(
+            "IV-B2-peak",
+            "Under faults (a)-(d), FPBSMC's error peak is smaller than BSMC's and PBC's (Figs. 8-11).",
+            "for every fault and SMDO setting, FPBSMC's peak |e| after the fault onset is below both baselines'",
+            _each(runs, b2, trio, [True, False], compare("peak_error_after_onset_rad")),
+        )
+    )
+    claims.append(
+        _claim(
+            "IV-B2-faster",
+            "Under faults, FPBSMC converges faster than BSMC and PBC.",
+            "for every fault and SMDO setting, FPBSMC's settling time into the F_Tf band is the shortest",
+            _each(runs, b2, trio, [True, False], compare("settling_time_s", settle=True)),
+        )
+    )
+    claims.append(
+        _claim(
+            "IV-B2-final",
+            "Under faults, FPBSMC's final error is smaller than BSMC's and PBC's.",
+            "for every fault and SMDO setting, FPBSMC's final error is below both baselines'",
+            _each(runs, b2, trio, [True, False], compare("final_error_rad")),
+        )
+    )
+    claims.append(
+        _claim(
+            "IV-B2-bsmc-leaves",
+            "Under fault (a), BSMC's error seriously exceeds the boundary (Fig. 8b).",
+            "BSMC spends time outside F(t) under fault (a), with or without SMDO",
+            _each(
+                runs,
+                ["iv_b2_fault_a"],
+                ["bsmc"],
+                [True, False],
+                lambda sc, o, b: (
+                    b["time_outside_bound_s"] > 0,
+                    {"smdo": o, "time_outside_bound_s": b["time_outside_bound_s"]},
+                ),
+            ),
+        )
+    )
+    claims.append(
+        _claim(
+            "IV-B2-degrade",
+            "BSMC and PBC degrade as the faults grow, with or without SMDO (Figs. 9-11).",
+            "for BSMC and PBC, with and without SMDO, the RMS error after Tf under (d) exceeds that under (a)",
+            _degradation(runs, b2),
+        )
+    )
+    claims.append(
+        _claim(
+            "IV-B2-fail-d",
+            "Under fault (d), BSMC and PBC fail: the error drastically exceeds the boundary (Fig. 11).",
+            "BSMC and PBC, with and without SMDO, spend time outside F(t) after Tf under (d)",
+            _each(
+                runs,
+                ["iv_b2_fault_d"],
+                ["bsmc", "pbc"],
+                [True, False],
+                lambda sc, o, b, p: (
+                    b["time_outside_bound_after_tf_s"] > 0 and p["time_outside_bound_after_tf_s"] > 0,
+                    {
+                        "smdo": o,
+                        "bsmc_s": b["time_outside_bound_after_tf_s"],
+                        "pbc_s": p["time_outside_bound_after_tf_s"],
+                    },
+                ),
+            ),
+        )
+    )
+    claims.append(
+        _claim(
+            "IV-B2-fpbsmc-no-smdo-d",
+            "Without SMDO, FPBSMC's error exceeds the boundary under fault (d) (Fig. 11).",
+            "FPBSMC without SMDO spends time outside F(t) under (d)",
+            _each(
+                runs,
+                ["iv_b2_fault_d"],
+                ["fpbsmc"],
+                [False],
+                lambda sc, o, f: (
+                    f["time_outside_bound_s"] > 0,
+                    {"time_outside_bound_s": f["time_outside_bound_s"]},
+                ),
+            ),
+        )
+    )
+    claims.append(
+        _claim(
+            "IV-B2-fpbsmc-smdo-inside",
+            "With SMDO, FPBSMC keeps the error inside the boundary under every fault.",
+            "FPBSMC + SMDO spends no time outside F(t) under (a), (b), (c) and (d)",
+            _each(
+                runs,
+                b2,
+                ["fpbsmc"],
+                [True],
+                lambda sc, o, f: (
+                    f["time_outside_bound_s"] == 0,
+                    {"scenario": sc, "time_outside_bound_s": f["time_outside_bound_s"]},
+                ),
+            ),
+        )
+    )
+    claims.append(
+        _claim(
+            "IV-B2-smdo-accurate",
+            "SMDO accurately estimates the lumped disturbance torque (Fig. 12).",
+            f"FPBSMC + SMDO: RMS(D_hat - D_fault) below {ESTIMATE_TOLERANCE:.0%} of RMS(D_fault) for every fault "
+            "(D_fault = D without the white noise, which no observer can follow sample by sample)",
+            _each(
+                runs,
+                b2,
+                ["fpbsmc"],
+                [True],
+                lambda sc, o, f: (
+                    f["fault_estimate_relative_error"] is not None
+                    and f["fault_estimate_relative_error"] < ESTIMATE_TOLERANCE,
+                    {
+                        "scenario": sc,
+                        "fault_estimate_relative_error": f["fault_estimate_relative_error"],
+                        "disturbance_estimate_relative_error": f["disturbance_estimate_relative_error"],
+                    },
+                ),
+            ),
+        )
+    )
+    claims.append(
+        _claim(
+            "IV-B2-smdo-lowers",
+            "SMDO lowers FPBSMC's steady-state error.",
+            "FPBSMC's RMS error after Tf is lower with SMDO than without, for every fault",
+            _each(
+                runs,
+                b2,
+                ["fpbsmc"],
+                [True],
+                lambda sc, o, f: (
+                    f["rms_error_after_tf_rad"] < runs.get(sc, "fpbsmc", False)["rms_error_after_tf_rad"],
+                    {
+                        "scenario": sc,
+                        "with_smdo_rad": f["rms_error_after_tf_rad"],
+                        "without_smdo_rad": runs.get(sc, "fpbsmc", False)["rms_error_after_tf_rad"],
+                    },
+                ),
+            )
+            if all(runs.get(s, "fpbsmc", False) for s in b2)
+            else None,
+        )
+    )
+    claims.append(
+        _claim(
+            "IV-B3-inside",
+            "Chirp under fault (c): FPBSMC + SMDO keeps the error inside the boundary (Fig. 13).",
+            "time outside F(t) is zero",
+            _each(
+                runs,
+                ["iv_b3_chirp"],
+                ["fpbsmc"],
+                [True],
+                lambda sc, o, f: (
+                    f["time_outside_bound_s"] == 0,
+                    {
+                        "time_outside_bound_s": f["time_outside_bound_s"],
+                        "final_error_rad": f["final_error_rad"],
+                    },
+                ),
+            ),
+        )
+    )
+    claims.append(
+        _claim(
+            "IV-B3-estimate",
+            "Chirp under fault (c): SMDO estimates the lumped disturbance accurately (Fig. 13c).",
+            f"RMS(D_hat - D_fault) below {ESTIMATE_TOLERANCE:.0%} of RMS(D_fault)",
+            _each(
+                runs,
+                ["iv_b3_chirp"],
+                ["fpbsmc"],
+                [True],
+                lambda sc, o, f: (
+                    f["fault_estimate_relative_error"] is not None
+                    and f["fault_estimate_relative_error"] < ESTIMATE_TOLERANCE,
+                    {"fault_estimate_relative_error": f["fault_estimate_relative_error"]},
+                ),
+            ),
+        )
+    )
+    return claims

@@ -1,0 +1,254 @@
+"""The recorder: receives every process's telemetry over UDP and writes one MCAP per run, live to Rerun.
+
+The bench processes send a copy of each datagram they send (and the plant a TIMING datagram per
+step) to the recorder's port without blocking (``--recorder HOST:PORT``). The recorder decodes
+them with the same checks as every other receiver and writes them to the MCAP file
+(:class:`hil.io.mcap_log.McapLog`):
+
+- protobuf encoding (schemas from :mod:`hil.io.telemetry`), with Foxglove poses;
+- ``log_time`` is the receive time and ``publish_time`` the header's send time, both ns since the
+  Unix epoch;
+- zstd chunks of ``--chunk-kb`` (default 128 kB, about 0.1 s of a 1 kHz run): a crash loses at
+  most the open chunk;
+- metadata ``run`` (scenario, parameter set, controller, seed, git revision, package versions),
+  and the scenario file as an attachment;
+- events: the fault schedule at the start, the processes' events and link counters at the end.
+
+The same messages go to Rerun through :class:`hil.io.viewer.RerunLogger`. SIGINT, SIGTERM or a STOP
+datagram finishes the file properly. A write error (full disk, unwritable directory) is
+reported in ``recorder.json`` and the log; the recorder then stops writing but keeps draining
+its socket, so no sender is ever blocked by it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import sys
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+from hil.config.scenario import cases, load_scenario
+from hil.io.keys import read_key
+from hil.io.mcap_log import DATA_KINDS, McapLog, body_offsets
+from hil.io.protocol import ControlCode, MessageType
+from hil.io.provenance import git_revision, package_versions
+from hil.io.telemetry import (
+    CLASSES,
+    NAMES,
+    PACKAGE,
+    TOPICS,
+    pose_messages,
+    to_proto,
+)
+from hil.io.viewer import RerunLogger, open_stream
+from hil.realtime.node import Node, add_node_arguments, run_node
+from hil.realtime.transport import Endpoint, parse_address
+
+
+class Recorder:
+    def __init__(self, args: argparse.Namespace, node: Node) -> None:
+        self.args, self.node = args, node
+        if args.idle:  # before any thread exists: Rerun's threads inherit the policy
+            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+        self.scenario = load_scenario(args.scenario)
+        if args.duration:
+            self.scenario = self.scenario.with_duration(args.duration)
+        self.h = 1.0 / args.rate if args.rate else self.scenario.scenario.step_s
+        self.path = Path(args.mcap)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.log = McapLog(self.path, args.chunk_kb * 1024)
+        self.endpoint = Endpoint(
+            parse_address(args.bind),
+            "recorder",
+            warn=node.log.warning,
+            key=read_key(args.key_file) if args.key_file else None,
+            rate_limit_pps=1e6,
+        )
+        self.stats = {kind: self.endpoint.link(NAMES[kind].lower()) for kind in DATA_KINDS}
+        self.other = self.endpoint.link("other")
+        self.stop = False
+        self.offsets = body_offsets(self.scenario)
+        rrd = Path(args.rrd) if args.rrd else self.path.with_suffix(".rrd")
+        stream, self.rerun_where = open_stream(
+            args.rerun, rrd, recording_id=self.path.stem, axes=tuple(self.scenario.scenario.axes)
+        )
+        self.viewer = RerunLogger(
+            stream,
+            self.h,
+            self.offsets,
+            pose_hz=args.pose_hz,
+            scalar_hz=args.rerun_hz,
+            axes=tuple(self.scenario.scenario.axes),
+        )
+        self.pose_every = max(1, int(round(1.0 / (args.pose_hz * self.h))))
+
+    def header(self) -> None:
+        s = self.scenario
+        controller, observer = cases(s)[0]
+        metadata = {
+            "scenario": s.scenario.name,
+            "experiment": s.scenario.experiment,
+            "parameter_set": s.plant.parameter_set,
+            "plant_model": s.plant.model,
+            "controller": self.args.controller or controller,
+            "smdo": str(observer if self.args.smdo is None else self.args.smdo == "on"),
+            "seed": str(s.scenario.seed),
+            "step_s": repr(self.h),
+            "git_revision": git_revision(),
+            "packages": json.dumps(package_versions()),
+        }
+        now = time.time_ns()
+        self.log.guarded(self.log.writer.add_metadata, "run", metadata)
+        if s.source_path and Path(s.source_path).exists():
+            source = Path(s.source_path)
+            self.log.guarded(
+                self.log.writer.add_attachment, now, now, source.name, "application/toml", source.read_bytes()
+            )
+        for segment in s.faults:
+            event = CLASSES["Event"](kind="fault_segment", process="scenario", sim_time_s=segment.start_s,
+                                     detail_json=json.dumps(asdict(segment)))  # fmt: skip
+            self.log.write("/events", f"{PACKAGE}.Event", event, now, now)
+
+    def handle(self, data: bytes, source) -> None:
+        log_ns = time.time_ns()
+        kind = data[5] if len(data) > 5 else 0
+        stats = self.stats.get(kind, self.other) if kind in DATA_KINDS else self.other
+        message = stats.accept(data, DATA_KINDS | {MessageType.CONTROL})
+        if message is None:
+            return
+        if message.kind == MessageType.CONTROL:
+            if message.code == ControlCode.STOP:
+                self.stop = True
+            return
+        proto = to_proto(message.kind, message.seq, message.step, message.sim_time_ns, message.send_time_ns,
+                         message.values)  # fmt: skip
+        self.log.write(TOPICS[message.kind], f"{PACKAGE}.{NAMES[message.kind]}", proto, log_ns,
+                       message.send_time_ns, message.seq)  # fmt: skip
+        if message.kind == MessageType.STATE and message.step % self.pose_every == 0:
+            for topic, pose in pose_messages(log_ns, message.values, self.offsets):
+                self.log.write(topic, "foxglove." + type(pose).__name__, pose, log_ns, message.send_time_ns)
+        self.viewer.message(message.kind, message.step, message.values, log_ns, message.send_time_ns)
+
+    def finish(self) -> None:
+        self.endpoint.receive_all(self.handle)
+        self.viewer.close()
+        now = time.time_ns()
+        run_dir = Path(self.args.run_dir) if self.args.run_dir else None
+        if run_dir is not None:
+            for name in ("plant", "controller", "bridge"):
+                path = run_dir / f"{name}.json"
+                if not path.exists():
+                    continue
+                report = json.loads(path.read_text())
+                for e in report.get("events", []):
+                    event = CLASSES["Event"](
+                        kind=e["kind"],
+                        process=name,
+                        sim_time_s=e.get("sim_time_s", 0.0),
+                        detail_json=json.dumps(e, default=float),
+                    )
+                    self.log.write("/events", f"{PACKAGE}.Event", event, e.get("wall_time_ns", now), now)
+            for path in sorted(run_dir.glob("netem-*.json")):  # the applied impairment and its statistics
+                event = CLASSES["Event"](
+                    kind="netem", process=path.stem, sim_time_s=0.0, detail_json=path.read_text()
+                )
+                self.log.write("/events", f"{PACKAGE}.Event", event, now, now)
+            summary = run_dir / "summary.json"
+            if summary.exists():
+                for link, d in json.loads(summary.read_text()).get("links", {}).items():
+                    transit = d.get("transit_us") or {}
+                    msg = CLASSES["LinkStats"](
+                        link=link,
+                        sent=d["sent"],
+                        received=d["received"],
+                        dropped=d["dropped"],
+                        rejected=d["rejected"],
+                        discarded=d["discarded"],
+                        transit_p50_us=transit.get("p50") or 0.0,
+                        transit_p99_us=transit.get("p99") or 0.0,
+                    )
+                    self.log.write("/links", f"{PACKAGE}.LinkStats", msg, now, now)
+        self.log.finish()
+        self.node.report.update(
+            {
+                "mcap": str(self.path),
+                "rerun": self.rerun_where,
+                "messages": self.log.counts,
+                "received": {NAMES[k].lower(): s.received for k, s in self.stats.items()},
+                "lost": {NAMES[k].lower(): s.lost for k, s in self.stats.items()},
+                "rejected": {NAMES[k].lower(): sum(s.rejected.values()) for k, s in self.stats.items()}
+                | {"other": sum(self.other.rejected.values())},
+                "rerun_scalars": self.viewer.logged_scalars,
+                "write_error": self.log.error,
+            }
+        )
+        if self.log.error:
+            self.node.log.error("%s", self.log.error)
+
+    def main(self) -> int:
+        def on_signal(signum, frame):
+            self.stop = True
+
+        if self.args.nice:
+            os.nice(self.args.nice)  # the loop comes first; the 2 MB socket buffer absorbs the lag
+        signal.signal(signal.SIGTERM, on_signal)
+        signal.signal(signal.SIGINT, on_signal)
+        self.header()
+        self.node.ready(self.endpoint.address)
+        self.node.log.info("recording to %s; rerun %s", self.path, self.rerun_where)
+        last_flush = last_data = time.monotonic()
+        try:
+            while not self.stop:
+                if self.endpoint.wait_readable(0.02):
+                    self.endpoint.receive_all(self.handle)
+                    last_data = time.monotonic()
+                elif time.monotonic() - last_data > self.args.exit_after_s:
+                    self.node.log.warning(
+                        "no telemetry for %.0f s: finishing the file", self.args.exit_after_s
+                    )
+                    break
+                if time.monotonic() - last_flush > self.args.flush_s:
+                    self.viewer.flush()
+                    last_flush = time.monotonic()
+        finally:
+            self.finish()
+            self.endpoint.close()
+        return 1 if self.log.error else 0
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", default="demo_realtime")
+    p.add_argument("--rate", type=float)
+    p.add_argument("--duration", type=float)
+    p.add_argument("--controller")
+    p.add_argument("--smdo", choices=["on", "off"])
+    p.add_argument("--bind", default="127.0.0.1:47004")
+    p.add_argument("--mcap", default="logs/record.mcap", help="the MCAP file to write")
+    p.add_argument("--rerun", default="auto", help="auto | connect[=URL] | serve-web | save=PATH | off")
+    p.add_argument("--rrd", help="where auto/save writes the .rrd (default: beside the MCAP)")
+    p.add_argument("--chunk-kb", type=int, default=128)
+    p.add_argument("--pose-hz", type=float, default=50.0, help="3-D poses in MCAP and Rerun")
+    p.add_argument("--rerun-hz", type=float, default=100.0, help="live plot rate (the MCAP keeps every step)")
+    p.add_argument("--nice", type=int, default=10, help="lower the recorder's priority below the loop's")
+    p.add_argument(
+        "--idle",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="SCHED_IDLE: run only on CPU time the bench leaves over (default on)",
+    )
+    p.add_argument("--flush-s", type=float, default=0.1, help="Rerun batch interval")
+    p.add_argument("--exit-after-s", type=float, default=60.0, help="finish after this long without data")
+    p.add_argument("--run-dir", help="run directory whose reports give the events at the end")
+    add_node_arguments(p, ("block",), recorder=False)
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_node("recorder", "hil record", __doc__.splitlines()[0], add_arguments, Recorder, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
