@@ -20,6 +20,7 @@ from hil.bench.launcher import Bench, run_bench
 from hil.bench.options import BenchError, BenchOptions
 from hil.config.scenario import load_scenario
 from hil.io.protocol import FIELDS, ControlCode, MessageType, decode, encode
+from hil.io.telemetry import CLASSES
 from hil.realtime.timing import STALL_MS, torque_age_ms
 from hil.sim.simulator import simulate
 
@@ -288,9 +289,12 @@ def test_the_controller_sees_a_plant_reset_whose_step_0_was_lost(tmp_path):
 @pytest.mark.parametrize("scale", [0.5, 2.0])
 def test_time_scale_paces_the_loop_in_wall_time(tmp_path, scale):
     """At time scale 0.5 each 1 ms step lasts 2 ms of wall time, at 2 it lasts 0.5 ms: the
-    plant's send times of its states (the MCAP's publish_time) are that far apart (the median,
-    which a host stall does not move), the plant makes every step, and the summary names the scale.
-    (The recorder's receive times would not do: it runs at idle priority and reads in bursts.)"""
+    plant's send time of each state (the MCAP's publish_time), less that step's own lateness, is
+    its deadline, and those deadlines lie ``k`` wall periods after the first. A late wake-up is
+    taken out by its lateness, so this holds on a loaded machine too (a plain spacing of send
+    times does not: a catch-up burst after a stall packs late steps together). The plant makes
+    every step, and the summary names the scale. (The recorder's receive times would not do: it
+    runs at idle priority and reads in bursts.)"""
     from mcap.reader import make_reader
 
     bench = Bench(
@@ -306,9 +310,19 @@ def test_time_scale_paces_the_loop_in_wall_time(tmp_path, scale):
     assert summary["time_scale"] == scale and summary["rate_hz"] == 1000.0
     assert summary["steps"] == 400
     with open(bench.mcap_path, "rb") as f:
-        times = [m.publish_time for _, _, m in make_reader(f).iter_messages(topics=["/plant/state"])]
-    spacing_ms = np.median(np.diff(np.sort(times))) / 1e6
-    assert abs(spacing_ms - 1.0 / scale) < 0.05 / scale, spacing_ms
+        sent = {}
+        for _, _, m in make_reader(f).iter_messages(topics=["/plant/state"]):
+            proto = CLASSES["State"]()
+            proto.ParseFromString(m.data)
+            sent[proto.step] = m.publish_time
+    rows = np.load(tmp_path / "run" / "plant.npz")
+    lateness = dict(zip(rows["step"].astype(int).ravel(), rows["lateness_ns"].ravel(), strict=True))
+    steps = np.array(sorted(sent))
+    period_ns = 1e6 / scale
+    # the deadline of step k, on the wall clock, less k periods: the same for every step
+    start = np.array([sent[k] - lateness[k] - k * period_ns for k in steps])
+    spread_us = np.abs(start - np.median(start)) / 1e3
+    assert np.median(spread_us) < 0.05 * period_ns / 1e3, (np.median(spread_us), np.percentile(spread_us, 90))
     assert summary["tracking"]["finite"]
 
 

@@ -91,7 +91,6 @@ class Endpoint:
         self.stats: dict[str, LinkStats] = {}
         self.sent: dict[str, int] = {}
         self.copy_to: tuple[str, int] | None = None  # the recorder: gets a copy of every datagram
-        self.telemetry_errors = 0
         self._seq: dict[str, int] = {}
         self.on_peer: Callable[[str, dict], None] | None = None  # first contact of a source (LinkStats)
 
@@ -125,11 +124,12 @@ class Endpoint:
         return seq
 
     def copy(self, data: bytes) -> None:
-        """Send ``data`` to the recorder; never blocks, never raises (counted instead)."""
+        """Send ``data`` to the recorder; never blocks, never raises. A copy the socket cannot take
+        is dropped: the recorder's counts against each link's ``sent`` show the loss."""
         try:
             self.sock.sendto(data, self.copy_to)
         except OSError:
-            self.telemetry_errors += 1
+            pass
 
     def telemetry(self, kind: MessageType, step: int, sim_time_ns: int, values) -> None:
         if self.copy_to is not None:

@@ -89,14 +89,6 @@ def _mm_into(a, b, out):
             out[i, j] = a[i, 0] * b[0, j] + a[i, 1] * b[1, j] + a[i, 2] * b[2, j]
 
 
-@njit(cache=True, inline="always")
-def _mm(a, b):
-    """``a @ b`` for 3x3 matrices."""
-    out = np.empty((3, 3))
-    _mm_into(a, b, out)
-    return out
-
-
 @njit(cache=True)
 def solve_into(a, b):
     """Solve ``a z = b`` by Gaussian elimination with partial pivoting; ``a`` is overwritten and
@@ -129,13 +121,6 @@ def solve_into(a, b):
         for j in range(row + 1, n):
             total -= a[row, j] * b[j]
         b[row] = total / a[row, row]
-
-
-@njit(cache=True)
-def solve_in_place(a, b):
-    """:func:`solve_into`, returning ``z`` as a new array (``a`` and ``b`` are overwritten)."""
-    solve_into(a, b)
-    return b.copy()
 
 
 @njit(cache=True)
