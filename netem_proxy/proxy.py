@@ -66,9 +66,7 @@ class NetemProxy:
         while True:
             try:
                 data, source = sock.recvfrom(65536)
-            except (BlockingIOError, InterruptedError):
-                return
-            except OSError:
+            except OSError:  # nothing more to read (BlockingIOError), or the socket is gone
                 return
             now = time.monotonic()
             if direction == "forward":
