@@ -1,4 +1,4 @@
-"""Batch simulator and campaign speed (issue 9); prints JSON.
+"""Batch simulator and campaign speed; prints JSON.
 
 Cases, in one run:
 - ``batch_second_order``: FPBSMC + SMDO on the second-order plant, IV-B2 fault (c), 256 members

@@ -7,7 +7,7 @@ control rate). Reported:
 - whether the path kept up, with no drops: every DO_SET_SERVO the bridge sent reached the
   vehicle, and every bench datagram arrived.
 
-The target (issue 7) is to report these figures; the highest rate with no drops is printed.
+There is no pass mark: the figures are reported, and the highest rate with no drops is printed.
 """
 
 from __future__ import annotations

@@ -8,7 +8,7 @@ process to a receiver in this process, three ways in one run:
 
 Reported: the one-way latency of each path (receive time minus the send time stamped in the
 packet, same clock), the added delay (delay path minus direct), and the proxy's own
-scheduling error (release time minus due time). Targets (issue 6): mean added delay within 50 us of
+scheduling error (release time minus due time). Targets: mean added delay within 50 us of
 20 ms; scheduling error p99 <= 200 us; at most 100 us added median with zero delay.
 """
 

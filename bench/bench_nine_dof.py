@@ -8,7 +8,7 @@ Cases, in one run so that their ratios are meaningful on a noisy machine:
 - ``interpreted``: the same kernel source run by the Python interpreter (a child process with
   ``NUMBA_DISABLE_JIT=1``): what the model costs without compilation;
 - ``second_order``: the second-order plant's step, for scale.
-Target (issue 3): median of ``plant`` at most 50 us, i.e. under 5 % of a core at 1 kHz.
+Target: median of ``plant`` at most 50 us, i.e. under 5 % of a core at 1 kHz.
 """
 
 from __future__ import annotations

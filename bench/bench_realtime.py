@@ -12,7 +12,7 @@ Cases, in one run:
 Before and after them, ``host``: ``hil host-check`` for ``--host-seconds`` (the machine's own
 stalls, with nothing of the bench running), so that the figures can be read against the host's.
 
-Targets (issue 4): lateness p99 <= 100 us and p99.9 <= 500 us; overruns <= 0.1 % of steps;
+Targets: lateness p99 <= 100 us and p99.9 <= 500 us; overruns <= 0.1 % of steps;
 loop latency p99 <= 1 ms; lockstep >= 20 x real time. Each is reported met or not, with the figure.
 """
 

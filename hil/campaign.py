@@ -1,4 +1,4 @@
-"""`hil campaign SPEC.toml --out DIR`: fault, latency, parameter and seed sweeps (issue 9).
+"""`hil campaign SPEC.toml --out DIR`: fault, latency, parameter and seed sweeps.
 
 A campaign spec (``hil/campaigns/*.toml``, or any path) has one ``[campaign]`` table and one or more
 ``[[sweep]]`` tables. Each sweep is the product of its axes (scenario, controller, observer, fault,

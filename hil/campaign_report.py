@@ -1,4 +1,4 @@
-"""``DIR/report.md`` of a campaign: summary tables and robustness figures (issue 9).
+"""``DIR/report.md`` of a campaign: summary tables and robustness figures.
 
 For every sweep: each controller's share of runs that keep the prescribed bound and its error
 statistics over the whole grid; per scenario (fault), the mean and spread over the seeds and the

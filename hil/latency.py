@@ -1,4 +1,4 @@
-"""`hil latency-study`: what command-link delay and jitter do to the controllers (issue 6).
+"""`hil latency-study`: what command-link delay and jitter do to the controllers.
 
 The study runs in-process: faster than real time, and exactly repeatable for a seed. The link is
 the same :class:`hil.netem.Impairment` the UDP proxy uses. Each torque command sent at step

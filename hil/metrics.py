@@ -1,4 +1,4 @@
-"""Tracking metrics of a run (the fields of ``summary.json``, issue 2).
+"""Tracking metrics of a run (the fields of ``summary.json``).
 
 All metrics are on the scenario's controlled axes. The *prescribed bound* is the FPBSMC's funnel
 ``F(t)`` of the scenario's gains (paper (25)-(26)) for every controller, so that all are judged

@@ -2,8 +2,8 @@
 
 **Absolute schedule.** Step ``k`` is due at ``t0 + k h`` on the monotonic clock. Waiting never
 accumulates drift, because each deadline is computed from ``t0``, never from the previous wake-up.
-Three wait strategies (ANCHORS "Real-time plant and controller over UDP"; measured here by
-``bench/bench_timers.py``):
+Three wait strategies (ANCHORS "Real-time plant and controller over UDP"; measured here by the
+``timers`` case of ``bench/bench_realtime.py``):
 
 - ``sleep``: ``select`` with a timeout to the deadline (the kernel's timer slack decides);
 - ``spin`` (default, measured best here): busy-poll the socket until the deadline (one core);

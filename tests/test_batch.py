@@ -1,4 +1,4 @@
-"""The batch simulator: every member equals the scalar in-process simulator of its case (issue 9)."""
+"""The batch simulator: every member equals the scalar in-process simulator of its case."""
 
 from __future__ import annotations
 

@@ -98,9 +98,9 @@ def test_realtime_run_closes_the_loop_and_counts_bad_datagrams(tmp_path):
     A stall of the whole machine (measured as lateness, loop latency or torque age above 10 ms)
     feeds the plant stale torque for that long, and the FPBSMC leaves its bound from about 10 ms of
     delay (docs/latency.md). So the bound is judged on the first of up to three runs without a
-    stall; if all three stalled, the test skips and says so, with the figures. (Session 4's CI
-    left the bound for 50 ms with lateness and loop latency under 10 ms: the torque's age, which
-    shows a stall of the controller or the bridge, was not measured then.)
+    stall; if all three stalled, the test skips and says so, with the figures. The torque's age
+    counts too: a stall of the controller or the bridge shows there and not in lateness or loop
+    latency (a CI run on 2026-12-12 left the bound for 50 ms with both under 10 ms).
     """
     stalls = []
     for attempt in range(3):

@@ -1,4 +1,4 @@
-"""`hil campaign`: specs, the Dask runs, the table, resume and errors (issue 9)."""
+"""`hil campaign`: specs, the Dask runs, the table, resume and errors."""
 
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """The `hil` command hands a process's arguments to it whole, options first included.
 
-`hil plant --help` (the README's own example) was refused as "unrecognized arguments" until
-session 5: argparse's REMAINDER does not take an option as its first word.
+argparse's REMAINDER does not take an option as its first word, so `hil plant --help` (the
+README's own example) would be refused as "unrecognized arguments" if argparse parsed it.
 """
 
 from __future__ import annotations

@@ -33,7 +33,7 @@ def test_lumped_disturbance_is_the_spec_expression():
 
 @pytest.mark.parametrize("fault", ["a", "b", "c", "d"])
 def test_fpbsmc_with_smdo_keeps_the_prescribed_bound_under_every_fault(fault):
-    """Issue 2 target (short version of IV-B2; the full 10 s runs are in `hil paper`)."""
+    """The IV-B2 bound under faults (a)-(d), 3 s of each run (the full 10 s runs are in `hil paper`)."""
     scenario = load_scenario(f"iv_b2_fault_{fault}").with_duration(3.0)
     metrics = compute_metrics(scenario, simulate(scenario, "fpbsmc", True))
     assert metrics["time_outside_bound_s"] == 0.0

@@ -7,9 +7,10 @@ compensation. The reference implementation is the Python one:
 :class:`~hil.performance.Funnel` and the :class:`~hil.observer.SlidingModeDisturbanceObserver`.
 This module computes the same step, operation for operation, in a single compiled call: the
 Python stack spends about 130 us per step in numpy calls on 3-vectors, too much for a controller
-that must answer within the plant's 1 ms step on a shared 2-core machine
-(``bench/bench_controller.py``). ``tests/test_compiled_controller.py`` holds the two equal over
-whole runs of every IV-B2 scenario. The batch simulator (:mod:`hil.batch`) calls
+that must answer within the plant's 1 ms step on a shared 2-core machine (measured on this
+machine; ``bench/bench_realtime.py`` reports the compiled step's ``controller_compute_us``).
+``tests/test_compiled_controller.py`` holds the two equal over whole runs of every IV-B2
+scenario. The batch simulator (:mod:`hil.batch`) calls
 :func:`control_step` for every member of a batch.
 
 :class:`CompiledFpbsmcStack` has the interface of ``ControlStack`` (``step``, ``reset``,
