@@ -180,6 +180,7 @@ def test_latency_study_batch_equals_its_scalar_cases(tmp_path):
     assert (tmp_path / "report.md").exists() and (tmp_path / "latency.png").exists()
 
 
+@pytest.mark.cli
 def test_latency_study_with_extra_netem_options(tmp_path):
     """`hil latency-study --netem 'loss 10%'`: every case's link also loses; rows equal run_case;
     a delay of its own, or a bad word, is refused before anything runs (exit 2)."""

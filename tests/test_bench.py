@@ -30,6 +30,7 @@ REQUIRED = {"mode", "rate_hz", "steps", "overruns", "lateness_us", "execution_us
     ("scenario", "duration"),
     [("iv_b2_fault_c", 0.6), ("demo_realtime", 0.4)],  # second-order + ideal; 9-DOF + BLDC servos
 )
+@pytest.mark.bench
 def test_lockstep_over_udp_equals_the_in_process_simulator(tmp_path, scenario, duration):
     summary = run_bench(
         BenchOptions(scenario=scenario, duration=duration, mode="lockstep", out=str(tmp_path))
@@ -92,6 +93,7 @@ def _realtime_run_with_junk(out):
     return bench, bench.collect(), fired
 
 
+@pytest.mark.bench
 def test_realtime_run_closes_the_loop_and_counts_bad_datagrams(tmp_path):
     """Counters and junk handling on every attempt; the bound on a run the host did not stall.
 
@@ -143,6 +145,7 @@ def test_realtime_run_closes_the_loop_and_counts_bad_datagrams(tmp_path):
     pytest.skip(f"the host stalled in all three runs (longest stall, ms: {stalls})")
 
 
+@pytest.mark.bench
 def test_watchdog_fires_when_the_bridge_dies(tmp_path):
     bench = Bench(BenchOptions(scenario="demo_realtime", duration=2.0, out=str(tmp_path), watchdog_ms=50.0))
     bench.start()
@@ -163,6 +166,7 @@ def test_watchdog_fires_when_the_bridge_dies(tmp_path):
     assert summary["processes"]["bridge"]["exit_code"] != 0
 
 
+@pytest.mark.bench
 def test_launcher_names_the_process_that_failed(tmp_path):
     """A bridge that cannot start (its port is taken) is named, with the reason from its log."""
     blocker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -177,6 +181,7 @@ def test_launcher_names_the_process_that_failed(tmp_path):
     assert "Address already in use" in (tmp_path / "bridge.log").read_text()
 
 
+@pytest.mark.bench
 def test_pause_single_step_resume_and_reset(tmp_path):
     """The control channel: while paused the plant advances exactly one step per SINGLE_STEP;
     RESUME continues on a fresh schedule; RESET restarts the plant, and the controller and the
@@ -232,6 +237,7 @@ def test_link_accounting_counts_the_datagrams_after_the_last_one_received():
     assert _link(4, LinkStats("x").as_dict())["dropped"] == 4  # nothing arrived at all
 
 
+@pytest.mark.bench
 def test_the_controller_sees_a_plant_reset_whose_step_0_was_lost(tmp_path):
     """A real controller process, the test socket as plant and bridge. After 600 steps the plant
     resets; its step 0 is lost, and a pre-reset state arrives in the same burst as step 1. The
@@ -285,6 +291,7 @@ def test_the_controller_sees_a_plant_reset_whose_step_0_was_lost(tmp_path):
 
 
 @pytest.mark.parametrize("scale", [0.5, 2.0])
+@pytest.mark.bench
 def test_time_scale_paces_the_loop_in_wall_time(tmp_path, scale):
     """At time scale 0.5 each 1 ms step lasts 2 ms of wall time, at 2 it lasts 0.5 ms: the
     plant's send times of its states (the MCAP's publish_time) are that far apart (the median,

@@ -72,6 +72,7 @@ def _same(a, b) -> bool:
     return a == b
 
 
+@pytest.mark.dask
 def test_small_campaign_on_a_local_cluster_gives_the_single_run_values(tmp_path):
     spec = load_spec(_spec_file(tmp_path))
     out = tmp_path / "out"
@@ -105,6 +106,7 @@ def test_small_campaign_on_a_local_cluster_gives_the_single_run_values(tmp_path)
     assert "against command delay (ms)" in report and (out / "robust_fault_delay.png").exists()
 
 
+@pytest.mark.dask
 def test_interrupted_campaign_resumes_without_redoing_finished_batches(tmp_path):
     spec = load_spec(_spec_file(tmp_path))
     out = tmp_path / "out"
@@ -204,6 +206,7 @@ duration_s = 1.6
 """
 
 
+@pytest.mark.dask
 def test_a_sweep_impairs_the_command_link_with_any_netem_options(tmp_path):
     spec = load_spec(_spec_file(tmp_path, NETEM, "link.toml"))
     runs = expand(spec)
@@ -222,6 +225,7 @@ def test_a_sweep_impairs_the_command_link_with_any_netem_options(tmp_path):
     assert (tmp_path / "out" / "lossy_netem.png").exists()
 
 
+@pytest.mark.dask
 def test_a_sweep_sets_any_scenario_field(tmp_path):
     """`[sweep.set]`: dotted scenario fields as axes; a missing [servo] table is created."""
     spec = load_spec(_spec_file(tmp_path, SETTINGS, "settings.toml"))
@@ -240,6 +244,7 @@ def test_a_sweep_sets_any_scenario_field(tmp_path):
     assert "against `servo.bandwidth_hz`" in (tmp_path / "out" / "report.md").read_text()
 
 
+@pytest.mark.cli
 def test_cli_reports_a_bad_spec_and_exits_2(tmp_path):
     path = _spec_file(tmp_path, BAD_SPECS[0][0], "bad.toml")
     out = subprocess.run(
@@ -280,6 +285,9 @@ duration_s = 8.0
 """
 
 
+@pytest.mark.dask
+@pytest.mark.cli
+@pytest.mark.timeout(900)  # its own waits add up to 480 s
 def test_ctrl_c_stops_the_cli_and_the_same_command_resumes(tmp_path):
     """A real SIGINT to the whole process group (as a terminal sends it), then the same command."""
     spec = _spec_file(tmp_path, INTERRUPTIBLE, "slow.toml")
@@ -306,6 +314,9 @@ def test_ctrl_c_stops_the_cli_and_the_same_command_resumes(tmp_path):
     assert len(read_table(out / "results.csv")) == 30
 
 
+@pytest.mark.dask
+@pytest.mark.cli
+@pytest.mark.timeout(900)  # its own waits add up to 420 s
 def test_a_worker_killed_mid_campaign_loses_nothing(tmp_path):
     """SIGKILL to a real LocalCluster worker process as soon as it has finished a batch (it has
     taken the next one): Dask gives that batch to a worker again (the nanny restarts the dead
@@ -341,6 +352,7 @@ def test_a_worker_killed_mid_campaign_loses_nothing(tmp_path):
         assert row["keeps_bound"] == (metrics["finite"] and metrics["time_outside_bound_s"] == 0.0)
 
 
+@pytest.mark.dask
 def test_campaign_on_an_existing_dask_cluster(tmp_path):
     """`--scheduler`: a scheduler and a worker started here, on loopback, as docs/campaigns.md says."""
     port = _free_port()
@@ -393,6 +405,8 @@ def test_repository_campaign_spec_covers_the_paper_comparison():
     assert len(loss) == 4 * 10 * 5 and {r.case.netem for r in loss} >= {"", "loss 10%", "loss gemodel 2% 5%"}
 
 
+@pytest.mark.dask
+@pytest.mark.timeout(1200)  # 2640 runs: about a minute, several on a loaded host
 def test_repository_campaign_reproduces_its_committed_report(tmp_path):
     """The whole campaign (2640 runs, ~30 s on 2 workers) against docs/campaigns/iv_b2_comparison."""
     spec = load_spec("iv_b2_comparison")
@@ -418,6 +432,7 @@ def _same_loose(a, b) -> bool:
     return a == b
 
 
+@pytest.mark.dask
 def test_a_failing_batch_is_reported_and_the_rest_is_kept(tmp_path, monkeypatch):
     """A batch that raises on its worker: the others are written, the campaign says which failed
     (exit 1 from the CLI), and the next run computes only that batch."""
@@ -456,6 +471,7 @@ def test_a_failing_batch_is_reported_and_the_rest_is_kept(tmp_path, monkeypatch)
     assert set(again["computed_ids"]) == set(manifest["failed"])
 
 
+@pytest.mark.cli
 def test_dry_run_prints_the_plan_and_runs_nothing(tmp_path):
     path = _spec_file(tmp_path)
     out = subprocess.run(

@@ -13,6 +13,8 @@ import pytest
 
 from hil.cli import PASS_THROUGH
 
+pytestmark = [pytest.mark.cli]  # every test runs `hil` as a subprocess
+
 
 def _hil(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
     return subprocess.run(
@@ -27,6 +29,7 @@ def test_each_process_command_takes_its_own_options(name):
     assert done.stdout.startswith(f"usage: hil {name}")
 
 
+@pytest.mark.bench
 def test_a_process_alone_refuses_a_time_scale_its_watchdog_cannot_follow(tmp_path):
     out = tmp_path / "plant"
     done = _hil("plant", "--time-scale", "0.01", "--autostart", "--bind", "127.0.0.1:0",
@@ -45,6 +48,7 @@ def test_a_process_alone_refuses_a_time_scale_its_watchdog_cannot_follow(tmp_pat
         (["bridge", "--time-scale", "0.5", "--backend", "mavlink"], "servos over MAVLink move in wall time"),
     ],
 )
+@pytest.mark.bench
 def test_each_process_checks_the_time_scale_itself(tmp_path, args, reason):
     done = _hil(*args, "--bind", "127.0.0.1:0", "--out", str(tmp_path / "p"))
     assert done.returncode == 1 and reason in done.stderr

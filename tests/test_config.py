@@ -92,6 +92,7 @@ def test_extends_is_resolved_and_cycles_are_errors(tmp_path):
         load_scenario(tmp_path / "a.toml")
 
 
+@pytest.mark.cli
 def test_cli_reports_config_errors_without_a_traceback(tmp_path):
     path = write(tmp_path, GOOD.replace("duration_s = 1.0", "duration_s = -2.0"))
     out = subprocess.run(

@@ -14,11 +14,14 @@ import subprocess
 import sys
 import time
 
+import pytest
+
 from hil.cli import main
 from hil.hostcheck import describe, host_check, timer_probe
 from hil.realtime import STALL_MS
 
 
+@pytest.mark.cli
 def test_a_spin_probe_sees_the_time_it_was_stopped():
     proc = subprocess.Popen(
         [sys.executable, "-m", "hil.hostcheck", "--probe", "spin", "--seconds", "1.5"],

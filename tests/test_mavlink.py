@@ -25,6 +25,7 @@ def options(tmp_path, **kw) -> BenchOptions:
     return BenchOptions(**{**base, **kw})
 
 
+@pytest.mark.bench
 def test_lockstep_through_the_stand_in_keeps_the_bound(tmp_path):
     summary = run_bench(options(tmp_path, mode="lockstep", duration=2.0), **QUIET)
     assert summary["steps"] == 2000 and summary["missed_frames"] == 0
@@ -44,6 +45,7 @@ def _gain(run_dir) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
     return float(s[window] @ c[window] / (c[window] @ c[window])), t, cmd, servo
 
 
+@pytest.mark.bench
 def test_delivered_torque_comes_from_the_servos_not_the_command(tmp_path):
     """The stand-in's yaw servo moves only half way from 0.5 s (an injected fault, simulated time)
     and lags the command: the bridge reports what the servo did, not the command echoed back."""
@@ -64,6 +66,7 @@ def test_delivered_torque_comes_from_the_servos_not_the_command(tmp_path):
     assert np.abs(servo[early] - cmd[early]).max() > 500.0  # quantised to 1 us and lagging: no echo
 
 
+@pytest.mark.bench
 def test_a_refused_do_set_servo_is_a_clear_error_and_an_event(tmp_path):
     vehicle = tmp_path / "motor.toml"
     from hil.scenario import SCENARIO_DIR
@@ -94,6 +97,7 @@ def test_a_bad_vehicle_file_names_file_field_and_reason(tmp_path):
     ("bridge_key", "vehicle_key", "works"),
     [("same", "same", True), (None, "same", False), ("same", None, False), ("same", "other", False)],
 )
+@pytest.mark.bench
 def test_signing_refuses_unsigned_and_wrongly_signed_on_both_sides(tmp_path, bridge_key, vehicle_key, works):
     keys = {"same": tmp_path / "key", "other": tmp_path / "other"}
     keys["same"].write_text("parafoil bench key")
@@ -121,6 +125,7 @@ def test_signing_refuses_unsigned_and_wrongly_signed_on_both_sides(tmp_path, bri
         assert vehicle["do_set_servo"] == 0
 
 
+@pytest.mark.bench
 def test_heartbeat_loss_makes_the_bridge_fail_safe(tmp_path):
     bench = Bench(options(tmp_path, duration=2.0))
     bench.start()
@@ -139,6 +144,7 @@ def test_heartbeat_loss_makes_the_bridge_fail_safe(tmp_path):
     assert np.all(bridge["servo"][after] == 0.0)  # failsafe: no torque is taken from a dead link
 
 
+@pytest.mark.bench
 def test_manual_mode_from_the_vehicle_rc_input(tmp_path):
     """RC channel 5 high switches to manual at 0.6 s; the yaw stick (channel 4) at 1800 us is 60 %
     of the 2e5 N m full torque: the servos move to it, whatever the controller says."""
@@ -151,6 +157,7 @@ def test_manual_mode_from_the_vehicle_rc_input(tmp_path):
     assert np.allclose(bridge["servo"][late, 2], 0.6 * 2e5, rtol=0.01)
 
 
+@pytest.mark.bench
 def test_a_silent_controller_sends_the_vehicle_servos_to_neutral(tmp_path):
     bench = Bench(options(tmp_path, duration=2.0))
     bench.start()
@@ -163,6 +170,7 @@ def test_a_silent_controller_sends_the_vehicle_servos_to_neutral(tmp_path):
     assert ("bridge", "controller_silent") in kinds and ("bridge", "servos_neutral") in kinds
 
 
+@pytest.mark.bench
 def test_the_stand_in_on_the_simulated_clock_moves_only_when_told_the_time(tmp_path):
     """`hil fake-vehicle --clock sim` over real MAVLink bytes: the servo follows its first-order
     lag (time constant 4 ms) step by step of the SYSTEM_TIME it is sent, reports once per step,

@@ -151,6 +151,7 @@ def test_zero_impairment_through_a_real_proxy_keeps_order_and_loses_nothing():
     assert proxy.impair["forward"].stats.lost == 0 and proxy.impair["forward"].stats.reordered == 0
 
 
+@pytest.mark.bench
 def test_lockstep_step_delay_equals_in_process_actuation_delay(tmp_path):
     n = 5
     summary = run_bench(
@@ -196,6 +197,7 @@ def test_latency_study_link_reproduces_a_fixed_step_delay():
         assert row["rms_error_after_tf_rad"] == pytest.approx(expected["rms_error_after_tf_rad"], rel=1e-12)
 
 
+@pytest.mark.bench
 def test_run_with_netem_reports_the_applied_impairment(tmp_path):
     summary = run_bench(
         BenchOptions(

@@ -83,6 +83,7 @@ def live_run(tmp_path_factory):
     }
 
 
+@pytest.mark.bench
 def test_one_mcap_per_run_with_what_was_sent(live_run):
     summary, mcap = live_run["summary"], live_run["mcap"]
     plant = np.load(live_run["out"] / "plant.npz")
@@ -119,6 +120,7 @@ def test_one_mcap_per_run_with_what_was_sent(live_run):
         assert info.statistics.message_end_time - info.statistics.message_start_time < 10e9
 
 
+@pytest.mark.bench
 def test_live_stream_reaches_a_real_receiver(live_run):
     received = live_run["received"]
     result = verify(received, footers=False)  # a received stream has no footer (it was a stream)
@@ -144,6 +146,7 @@ def test_live_stream_reaches_a_real_receiver(live_run):
     assert len(complete) >= 100, len(complete)  # of 200: the loop ran (most steps complete)
 
 
+@pytest.mark.bench
 def test_replay_gives_the_same_series(live_run):
     out = live_run["tmp"] / "replay.rrd"
     replay(live_run["mcap"], f"save={out}", log=lambda *_: None)
@@ -155,6 +158,7 @@ def test_replay_gives_the_same_series(live_run):
         assert np.allclose(v_live, v_rep, equal_nan=True, rtol=0, atol=0), entity
 
 
+@pytest.mark.bench
 def test_rerun_mcap_import_shows_the_poses_natively(live_run):
     out = live_run["tmp"] / "converted.rrd"
     result = subprocess.run([RERUN, "mcap", "convert", str(live_run["mcap"]), "-o", str(out)],
@@ -168,6 +172,7 @@ def test_rerun_mcap_import_shows_the_poses_natively(live_run):
     assert any("translation" in c.lower() for c in components), components
 
 
+@pytest.mark.bench
 def test_kill_9_of_the_recorder_then_recover(tmp_path):
     bench = Bench(BenchOptions(duration=3.0, out=str(tmp_path / "run"), rerun="off"))
     bench.start()
@@ -194,6 +199,8 @@ def test_kill_9_of_the_recorder_then_recover(tmp_path):
     assert steps == list(range(len(steps))) and len(steps) > 1000  # everything up to the cut, in order
 
 
+@pytest.mark.bench
+@pytest.mark.cli
 def test_sigterm_finishes_the_file(tmp_path):
     out = tmp_path / "run"
     command = [str(BIN / "hil"), "run", "--duration", "30", "--out", str(out), "--rerun", "off"]
@@ -219,6 +226,7 @@ def _read(path: Path) -> str:
     return path.read_text() if path.exists() else ""
 
 
+@pytest.mark.bench
 def test_a_full_disk_is_a_clear_error_and_does_not_stop_the_loop(tmp_path):
     """/dev/full fails every write with ENOSPC, as a full disk does."""
     from hil.bench import BenchError

@@ -75,6 +75,7 @@ def _junk(rng: np.random.Generator, good: bytes) -> bytes:
     return good  # a valid layout with a forged (wrong-key) tag: the most dangerous kind
 
 
+@pytest.mark.bench
 def test_a_flood_at_the_running_plant_moves_nothing(tmp_path):
     """With a key, 5000 random, mutated, truncated and forged DELIVERED datagrams carrying 1e9 N m
     at the plant during a real-time run: no crash, every step taken, and not one forged torque
@@ -112,6 +113,7 @@ def _rate_limited(tmp_path) -> int:
 
 
 @pytest.mark.parametrize("victim", ["controller", "bridge", "recorder"])
+@pytest.mark.bench
 def test_kill_9_of_a_peer_is_noticed_failsafe_applied_and_logged(tmp_path, victim):
     from mcap.reader import make_reader
 
@@ -149,6 +151,7 @@ def test_kill_9_of_a_peer_is_noticed_failsafe_applied_and_logged(tmp_path, victi
             assert make_reader(f).get_summary().statistics.message_count > 1000
 
 
+@pytest.mark.bench
 def test_the_bridge_enforces_its_torque_limit_whatever_the_controller_sends(tmp_path):
     from hil.bench import run_bench
 
@@ -169,8 +172,14 @@ def test_the_bridge_enforces_its_torque_limit_whatever_the_controller_sends(tmp_
 
 
 @pytest.mark.parametrize(
-    "seconds", [pytest.param(5.0, id="ci-5s"), pytest.param(600.0, id="soak-10min", marks=pytest.mark.slow)]
+    "seconds",
+    [
+        pytest.param(5.0, id="ci-5s"),
+        # 10 minutes of run, plus start-up and the summary on a loaded machine
+        pytest.param(600.0, id="soak-10min", marks=[pytest.mark.slow, pytest.mark.timeout(1800)]),
+    ],
 )
+@pytest.mark.bench
 def test_soak(tmp_path, seconds):
     """A long real-time run (CI runs 5 s; `pytest -m slow` runs the 10-minute soak): memory of every
     process grows less than 5 MB from ready to end, and simulated time does not drift from wall

@@ -75,6 +75,7 @@ def test_paper_report_has_every_required_field(tmp_path):
     assert "IV-B3-inside" in (tmp_path / "report.md").read_text()
 
 
+@pytest.mark.cli
 def test_hil_sim_prints_metrics_as_json():
     out = subprocess.run(
         [
