@@ -14,11 +14,12 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 
 from hil.cli import main
 from hil.hostcheck import describe, host_check, timer_probe
-from hil.realtime import STALL_MS
+from hil.realtime import STALL_MS, percentiles
 
 
 @pytest.mark.cli
@@ -63,11 +64,45 @@ def test_the_checks_figures_are_consistent_and_its_verdict_follows_them():
     assert ("NOT fit" in text) == (not result["fit_for_1khz"])
 
 
-def test_the_timer_probe_counts_every_wake_up():
-    result = timer_probe(0.05, period_us=500.0)
+class FakeClock:
+    """``time`` for the probe: a sleep returns ``overshoot_ns`` late, once ``stall_ns`` late."""
+
+    def __init__(self, overshoot_ns: int, stall_at_sleep: int, stall_ns: int) -> None:
+        self.now, self.sleeps = 0, 0
+        self.overshoot_ns, self.stall_at_sleep, self.stall_ns = overshoot_ns, stall_at_sleep, stall_ns
+
+    def monotonic_ns(self) -> int:
+        return self.now
+
+    def sleep(self, seconds: float) -> None:
+        late = self.stall_ns if self.sleeps == self.stall_at_sleep else self.overshoot_ns
+        self.now += round(seconds * 1e9) + late
+        self.sleeps += 1
+
+
+def test_the_timer_probe_measures_each_wake_up_against_its_own_deadline(monkeypatch):
+    """1 ms period, 100 wake-ups; every sleep returns 30 us late, the one of step 20 15 ms late.
+    On the absolute schedule steps 21-34 are then 14, 13, ..., 1 ms late without sleeping, step 35
+    is on time, and steps 36-99 are 30 us late again (84 wake-ups at 30 us in all)."""
+    import hil.hostcheck as hostcheck
+
+    monkeypatch.setattr(hostcheck, "time", FakeClock(30_000, stall_at_sleep=20, stall_ns=15_000_000))
+    result = timer_probe(0.1, period_us=1000.0)
     assert result["wake_ups"] == 100
-    lateness = result["lateness_us"]
-    assert lateness["p50"] <= lateness["p99"] <= lateness["p999"] <= lateness["max"]
+    # sorted: 0, 30 (x84), 1000, 2000, ..., 14000, 15000; numpy's linear interpolation between ranks
+    expected = {"p50": 30.0, "p99": 14010.0, "p999": 14901.0, "max": 15000.0}
+    assert result["lateness_us"] == pytest.approx(expected)
+    assert result["late_over_10ms"] == 5  # 15, 14, 13, 12 and 11 ms; 10 ms is not over STALL_MS
+    assert STALL_MS == 10.0
+
+
+def test_percentiles_of_a_known_sample():
+    """1..1000 (shuffled, with NaN and infinities mixed in, which are dropped): the linear
+    interpolation at rank q (n - 1) gives p50 = 500.5, p90 = 900.1, p99 = 990.01, p999 = 999.001."""
+    sample = np.random.default_rng(1).permutation(np.concatenate([np.arange(1.0, 1001.0), [np.nan, np.inf]]))
+    got = percentiles(np.append(sample, -np.inf), ("p50", "p90", "p99", "p999", "max"))
+    assert got == pytest.approx({"p50": 500.5, "p90": 900.1, "p99": 990.01, "p999": 999.001, "max": 1000.0})
+    assert percentiles(np.array([np.nan]), ("p50", "max")) == {"p50": None, "max": None}
 
 
 def test_the_cli_prints_json_and_refuses_a_bad_length(capsys):

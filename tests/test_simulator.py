@@ -69,7 +69,11 @@ def test_paper_report_has_every_required_field(tmp_path):
     assert chirp["smdo"] is True and chirp["disturbance_estimate_rms_error"] > 0
     claims = {c["id"]: c for c in on_disk["claims"]}
     assert {"id", "text", "reproduced", "numbers"} <= claims["IV-B3-inside"].keys()
-    assert claims["IV-B3-inside"]["reproduced"] in (True, False)
+    # Fig. 13: FPBSMC + SMDO keeps the chirp's error inside F(t) under fault (c), so the claim holds
+    fpbsmc = next(r for r in on_disk["runs"] if r["scenario"] == "iv_b3_chirp" and r["controller"] == "fpbsmc"
+                  and r["smdo"])  # fmt: skip
+    assert fpbsmc["time_outside_bound_s"] == 0.0
+    assert claims["IV-B3-inside"]["reproduced"] is True
     assert claims["IV-B1-faster"]["reproduced"] is None  # its runs were not part of this report
     assert (tmp_path / "iv_b3_chirp.png").stat().st_size > 10_000
     assert "IV-B3-inside" in (tmp_path / "report.md").read_text()
