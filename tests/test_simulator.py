@@ -33,7 +33,7 @@ def test_lumped_disturbance_is_the_spec_expression():
 
 @pytest.mark.parametrize("fault", ["a", "b", "c", "d"])
 def test_fpbsmc_with_smdo_keeps_the_prescribed_bound_under_every_fault(fault):
-    """Issue 2 target (short version of IV-B2; the full 10 s runs are in `hil paper`)."""
+    """The IV-B2 bound under faults (a)-(d), 3 s of each run (the full 10 s runs are in `hil paper`)."""
     scenario = load_scenario(f"iv_b2_fault_{fault}").with_duration(3.0)
     metrics = compute_metrics(scenario, simulate(scenario, "fpbsmc", True))
     assert metrics["time_outside_bound_s"] == 0.0
@@ -69,12 +69,17 @@ def test_paper_report_has_every_required_field(tmp_path):
     assert chirp["smdo"] is True and chirp["disturbance_estimate_rms_error"] > 0
     claims = {c["id"]: c for c in on_disk["claims"]}
     assert {"id", "text", "reproduced", "numbers"} <= claims["IV-B3-inside"].keys()
-    assert claims["IV-B3-inside"]["reproduced"] in (True, False)
+    # Fig. 13: FPBSMC + SMDO keeps the chirp's error inside F(t) under fault (c), so the claim holds
+    fpbsmc = next(r for r in on_disk["runs"] if r["scenario"] == "iv_b3_chirp" and r["controller"] == "fpbsmc"
+                  and r["smdo"])  # fmt: skip
+    assert fpbsmc["time_outside_bound_s"] == 0.0
+    assert claims["IV-B3-inside"]["reproduced"] is True
     assert claims["IV-B1-faster"]["reproduced"] is None  # its runs were not part of this report
     assert (tmp_path / "iv_b3_chirp.png").stat().st_size > 10_000
     assert "IV-B3-inside" in (tmp_path / "report.md").read_text()
 
 
+@pytest.mark.cli
 def test_hil_sim_prints_metrics_as_json():
     out = subprocess.run(
         [
