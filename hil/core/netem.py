@@ -28,6 +28,7 @@ from __future__ import annotations
 import math
 import re
 from dataclasses import asdict, dataclass, field
+from functools import partial
 
 import numpy as np
 from scipy.special import ndtri
@@ -106,102 +107,144 @@ def _is_percent(token: str | None) -> bool:
     return token is not None and bool(re.fullmatch(r"[0-9]*\.?[0-9]+%", token))
 
 
-def parse(text: str) -> NetemSpec:
-    """A netem-style spec (see the module docstring) as a :class:`NetemSpec`; errors are clear."""
-    tokens = text.split()
-    values: dict = {"text": text}
-    i = 0
+class _Tokens:
+    """The words of a spec, read left to right."""
 
-    def take() -> str | None:
-        nonlocal i
-        if i < len(tokens):
-            i += 1
-            return tokens[i - 1]
+    def __init__(self, text: str) -> None:
+        self.text, self.words, self.i = text, text.split(), 0
+
+    def take(self) -> str | None:
+        if self.i < len(self.words):
+            self.i += 1
+            return self.words[self.i - 1]
         return None
 
-    def peek() -> str | None:
-        return tokens[i] if i < len(tokens) else None
+    def peek(self) -> str | None:
+        return self.words[self.i] if self.i < len(self.words) else None
 
-    def need(what: str) -> str:
-        token = take()
+    def need(self, what: str) -> str:
+        token = self.take()
         if token is None:
-            raise NetemError(f"netem spec {text!r}: {what} expected after {tokens[i - 1]!r}")
+            raise self.error(f"{what} expected after {self.words[self.i - 1]!r}")
         return token
 
-    while i < len(tokens):
-        word = take().lower()
-        if word == "delay":
-            values["delay_s"] = _time(need("a delay"), text)
-            if peek() and re.match(r"[0-9.]", peek()) and not _is_percent(peek()):
-                values["jitter_s"] = _time(take(), text)
-                if _is_percent(peek()):
-                    values["delay_correlation"] = _percent(take(), text)
-        elif word == "distribution":
-            name = need("a distribution").lower()
-            if name not in DISTRIBUTIONS:
-                raise NetemError(
-                    f"netem spec {text!r}: distribution {name!r} is not one of {', '.join(DISTRIBUTIONS)}"
-                )
-            values["distribution"] = name
-        elif word == "loss":
-            kind = peek()
-            if kind in ("random", "gemodel"):
-                take()
-            if kind == "gemodel":
-                values["loss_model"] = "gemodel"
-                p = _percent(need("p"), text)
-                values["ge_p"] = p
-                values["ge_r"] = 1.0 - p
-                for key in ("ge_r", "ge_1h", "ge_1k"):
-                    if _is_percent(peek()):
-                        values[key] = _percent(take(), text)
-            elif kind == "state":
-                raise NetemError(
-                    f"netem spec {text!r}: 'loss state' (4-state Markov) is not supported; use gemodel"
-                )
-            else:
-                values["loss_model"] = "random"
-                values["loss"] = _percent(need("a loss percentage"), text)
-                if _is_percent(peek()):
-                    values["loss_correlation"] = _percent(take(), text)
-        elif word in ("duplicate", "corrupt"):
-            values[word] = _percent(need(f"a {word} percentage"), text)
-            if _is_percent(peek()):
-                values[f"{word}_correlation"] = _percent(take(), text)
-        elif word == "reorder":
-            values["reorder"] = _percent(need("a reorder percentage"), text)
-            if _is_percent(peek()):
-                values["reorder_correlation"] = _percent(take(), text)
-            values["reorder_gap"] = 1
-            if peek() == "gap":
-                take()
-                gap = need("a gap")
-                if not gap.isdigit() or int(gap) < 1:
-                    raise NetemError(f"netem spec {text!r}: gap {gap!r} must be a whole number >= 1")
-                values["reorder_gap"] = int(gap)
-        elif word == "rate":
-            token = need("a rate").lower()
-            m = re.fullmatch(r"([0-9]*\.?[0-9]+)([a-z]+)", token)
-            if not m or m.group(2) not in _RATE:
-                raise NetemError(f"netem spec {text!r}: {token!r} is not a rate (e.g. 1mbit, 100kbit)")
-            values["rate_bps"] = float(m.group(1)) * _RATE[m.group(2)]
-        elif word == "limit":
-            token = need("a packet count")
-            if not token.isdigit() or int(token) < 1:
-                raise NetemError(f"netem spec {text!r}: limit {token!r} must be a whole number >= 1")
-            values["limit"] = int(token)
-        elif word == "steps":
-            token = need("a number of steps")
-            if not token.isdigit():
-                raise NetemError(f"netem spec {text!r}: steps {token!r} must be a whole number")
-            values["steps"] = int(token)
-        else:
-            raise NetemError(f"netem spec {text!r}: unknown word {word!r}")
+    def optional_percent(self, values: dict, key: str) -> None:
+        """``values[key]``: the next word when it is a percentage (a correlation, say)."""
+        if _is_percent(self.peek()):
+            values[key] = _percent(self.take(), self.text)
+
+    def error(self, reason: str) -> NetemError:
+        return NetemError(f"netem spec {self.text!r}: {reason}")
+
+
+def _delay(tokens: _Tokens, values: dict) -> None:
+    """``delay D [J [C%]]``"""
+    values["delay_s"] = _time(tokens.need("a delay"), tokens.text)
+    jitter = tokens.peek()
+    if jitter and re.match(r"[0-9.]", jitter) and not _is_percent(jitter):
+        values["jitter_s"] = _time(tokens.take(), tokens.text)
+        tokens.optional_percent(values, "delay_correlation")
+
+
+def _distribution(tokens: _Tokens, values: dict) -> None:
+    """``distribution uniform|normal|pareto|paretonormal``"""
+    name = tokens.need("a distribution").lower()
+    if name not in DISTRIBUTIONS:
+        raise tokens.error(f"distribution {name!r} is not one of {', '.join(DISTRIBUTIONS)}")
+    values["distribution"] = name
+
+
+def _loss(tokens: _Tokens, values: dict) -> None:
+    """``loss [random] P [C%]`` or ``loss gemodel p [r [1-h [1-k]]]``"""
+    kind = tokens.peek()
+    if kind in ("random", "gemodel"):
+        tokens.take()
+    if kind == "gemodel":
+        values["loss_model"] = "gemodel"
+        p = _percent(tokens.need("p"), tokens.text)
+        values["ge_p"] = p
+        values["ge_r"] = 1.0 - p
+        for key in ("ge_r", "ge_1h", "ge_1k"):
+            tokens.optional_percent(values, key)
+    elif kind == "state":
+        raise tokens.error("'loss state' (4-state Markov) is not supported; use gemodel")
+    else:
+        values["loss_model"] = "random"
+        values["loss"] = _percent(tokens.need("a loss percentage"), tokens.text)
+        tokens.optional_percent(values, "loss_correlation")
+
+
+def _chance(word: str, tokens: _Tokens, values: dict) -> None:
+    """``duplicate P [C%]``, ``corrupt P [C%]``"""
+    values[word] = _percent(tokens.need(f"a {word} percentage"), tokens.text)
+    tokens.optional_percent(values, f"{word}_correlation")
+
+
+def _reorder(tokens: _Tokens, values: dict) -> None:
+    """``reorder P [C%] [gap N]``"""
+    values["reorder"] = _percent(tokens.need("a reorder percentage"), tokens.text)
+    tokens.optional_percent(values, "reorder_correlation")
+    values["reorder_gap"] = 1
+    if tokens.peek() == "gap":
+        tokens.take()
+        gap = tokens.need("a gap")
+        if not gap.isdigit() or int(gap) < 1:
+            raise tokens.error(f"gap {gap!r} must be a whole number >= 1")
+        values["reorder_gap"] = int(gap)
+
+
+def _rate(tokens: _Tokens, values: dict) -> None:
+    """``rate R`` (bit, kbit, mbit, gbit; bps, kbps, mbps, gbps: bytes per second)"""
+    token = tokens.need("a rate").lower()
+    m = re.fullmatch(r"([0-9]*\.?[0-9]+)([a-z]+)", token)
+    if not m or m.group(2) not in _RATE:
+        raise tokens.error(f"{token!r} is not a rate (e.g. 1mbit, 100kbit)")
+    values["rate_bps"] = float(m.group(1)) * _RATE[m.group(2)]
+
+
+def _limit(tokens: _Tokens, values: dict) -> None:
+    """``limit N``"""
+    token = tokens.need("a packet count")
+    if not token.isdigit() or int(token) < 1:
+        raise tokens.error(f"limit {token!r} must be a whole number >= 1")
+    values["limit"] = int(token)
+
+
+def _steps(tokens: _Tokens, values: dict) -> None:
+    """``steps N``"""
+    token = tokens.need("a number of steps")
+    if not token.isdigit():
+        raise tokens.error(f"steps {token!r} must be a whole number")
+    values["steps"] = int(token)
+
+
+_KEYWORDS = {
+    "delay": _delay,
+    "distribution": _distribution,
+    "loss": _loss,
+    "duplicate": partial(_chance, "duplicate"),
+    "corrupt": partial(_chance, "corrupt"),
+    "reorder": _reorder,
+    "rate": _rate,
+    "limit": _limit,
+    "steps": _steps,
+}
+"""Each keyword of a spec and the reader of its arguments (into :class:`NetemSpec`'s fields)."""
+
+
+def parse(text: str) -> NetemSpec:
+    """A netem-style spec (see the module docstring) as a :class:`NetemSpec`; errors are clear."""
+    tokens = _Tokens(text)
+    values: dict = {"text": text}
+    while (word := tokens.take()) is not None:
+        keyword = _KEYWORDS.get(word.lower())
+        if keyword is None:
+            raise tokens.error(f"unknown word {word.lower()!r}")
+        keyword(tokens, values)
     spec = NetemSpec(**values)
     if spec.reorder > 0 and spec.delay_s == 0:
-        raise NetemError(f"netem spec {text!r}: reorder needs a delay (as in netem)")
-    if spec.jitter_s > spec.delay_s and spec.distribution == "uniform":
-        pass  # allowed: negative draws are clamped at zero, as netem does
+        raise tokens.error("reorder needs a delay (as in netem)")
+    # a jitter wider than the delay is allowed: negative draws are clamped at zero, as netem does
     return spec
 
 
