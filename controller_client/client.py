@@ -21,7 +21,6 @@ from hil.core.plants.base import Measurement
 from hil.io.protocol import ControlCode, Message, MessageType, StepOrder
 from hil.realtime.node import (
     Node,
-    add_node_arguments,
     link_summary,
     node_endpoint,
     node_scenario,
@@ -29,7 +28,8 @@ from hil.realtime.node import (
     rss_mb,
     run_node,
 )
-from hil.realtime.timing import PEER_TIMEOUT_MS, add_time_scale_argument, percentiles, wall_period_ns
+from hil.realtime.options import CONTROLLER_CLIENT, add_options
+from hil.realtime.timing import percentiles, wall_period_ns
 from hil.realtime.transport import PeriodicArrival, PeriodicReceiver, parse_address
 
 
@@ -212,19 +212,7 @@ class ControllerClient(PeriodicReceiver):
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scenario", default="demo_realtime")
-    p.add_argument("--rate", type=float)
-    add_time_scale_argument(p)
-    p.add_argument("--duration", type=float)
-    p.add_argument(
-        "--controller", choices=["fpbsmc", "smc", "bsmc", "pbc"], help="default: the scenario's first"
-    )
-    p.add_argument("--smdo", choices=["on", "off"], help="default: the scenario's first case")
-    p.add_argument("--bind", default="127.0.0.1:47002")
-    p.add_argument("--bridge", default="127.0.0.1:47003", help="where commands go")
-    p.add_argument("--peer-timeout-ms", type=float, default=PEER_TIMEOUT_MS)
-    p.add_argument("--exit-after-s", type=float, default=30.0, help="give up after this long without states")
-    add_node_arguments(p, ("block", "busy", "expect"))
+    add_options(p, CONTROLLER_CLIENT)  # defined in hil.realtime.options, where `hil run` finds them too
 
 
 def main(argv: list[str] | None = None) -> int:

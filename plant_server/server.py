@@ -32,7 +32,6 @@ from hil.core.plants.nine_dof import NineDofPlant
 from hil.io.protocol import ControlCode, Message, MessageType
 from hil.realtime.node import (
     Node,
-    add_node_arguments,
     link_summary,
     node_endpoint,
     node_scenario,
@@ -40,10 +39,9 @@ from hil.realtime.node import (
     rss_mb,
     run_node,
 )
-from hil.realtime.timing import add_time_scale_argument, percentiles, torque_age_ms, wall_period_ns
-from hil.realtime.transport import STRATEGIES, parse_address
-
-OVERRUN_POLICIES = ("catch_up", "skip", "stop")
+from hil.realtime.options import PLANT, add_options
+from hil.realtime.timing import percentiles, torque_age_ms, wall_period_ns
+from hil.realtime.transport import parse_address
 
 
 def state_payload(plant, tau_d: np.ndarray) -> np.ndarray:
@@ -424,33 +422,7 @@ class PlantServer:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scenario", default="demo_realtime")
-    p.add_argument("--mode", choices=["realtime", "lockstep"], default="realtime")
-    p.add_argument("--rate", type=float, help="step rate in Hz (default: 1 / the scenario's step_s)")
-    add_time_scale_argument(p)
-    p.add_argument("--duration", type=float, help="override the scenario's duration (s)")
-    p.add_argument(
-        "--plant-model", choices=["second_order", "nine_dof"], help="override the scenario's plant"
-    )
-    p.add_argument("--bind", default="127.0.0.1:47001")
-    p.add_argument("--controller", default="127.0.0.1:47002", help="where states go")
-    p.add_argument(
-        "--notify",
-        nargs="*",
-        default=["127.0.0.1:47002", "127.0.0.1:47003"],
-        help="peers told to stop at the end",
-    )
-    p.add_argument("--overrun-policy", choices=OVERRUN_POLICIES, default="catch_up")
-    p.add_argument("--max-overruns", type=int, default=1000, help="for --overrun-policy stop")
-    p.add_argument("--timer", choices=STRATEGIES, default="spin")
-    p.add_argument("--spin-margin-us", type=float, default=200.0)
-    p.add_argument("--watchdog-ms", type=float, default=100.0)
-    p.add_argument("--failsafe", choices=["hold", "zero"], default="hold")
-    p.add_argument("--lockstep-timeout-s", type=float, default=1.0)
-    p.add_argument("--resend-s", type=float, default=0.25)
-    p.add_argument("--peer-dead-s", type=float, default=3.0)
-    p.add_argument("--autostart", action="store_true", help="start without waiting for a START datagram")
-    add_node_arguments(p, ("block", "busy"))
+    add_options(p, PLANT)  # defined in hil.realtime.options, where `hil run` finds them too
 
 
 def main(argv: list[str] | None = None) -> int:

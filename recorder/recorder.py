@@ -45,7 +45,8 @@ from hil.io.telemetry import (
     to_proto,
 )
 from hil.io.viewer import RerunLogger, open_stream
-from hil.realtime.node import Node, add_node_arguments, run_node
+from hil.realtime.node import Node, run_node
+from hil.realtime.options import RECORDER, add_options
 from hil.realtime.transport import Endpoint, parse_address
 
 
@@ -221,29 +222,7 @@ class Recorder:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scenario", default="demo_realtime")
-    p.add_argument("--rate", type=float)
-    p.add_argument("--duration", type=float)
-    p.add_argument("--controller")
-    p.add_argument("--smdo", choices=["on", "off"])
-    p.add_argument("--bind", default="127.0.0.1:47004")
-    p.add_argument("--mcap", default="logs/record.mcap", help="the MCAP file to write")
-    p.add_argument("--rerun", default="auto", help="auto | connect[=URL] | serve-web | save=PATH | off")
-    p.add_argument("--rrd", help="where auto/save writes the .rrd (default: beside the MCAP)")
-    p.add_argument("--chunk-kb", type=int, default=128)
-    p.add_argument("--pose-hz", type=float, default=50.0, help="3-D poses in MCAP and Rerun")
-    p.add_argument("--rerun-hz", type=float, default=100.0, help="live plot rate (the MCAP keeps every step)")
-    p.add_argument("--nice", type=int, default=10, help="lower the recorder's priority below the loop's")
-    p.add_argument(
-        "--idle",
-        action=argparse.BooleanOptionalAction,
-        default=True,
-        help="SCHED_IDLE: run only on CPU time the bench leaves over (default on)",
-    )
-    p.add_argument("--flush-s", type=float, default=0.1, help="Rerun batch interval")
-    p.add_argument("--exit-after-s", type=float, default=60.0, help="finish after this long without data")
-    p.add_argument("--run-dir", help="run directory whose reports give the events at the end")
-    add_node_arguments(p, ("block",), recorder=False)
+    add_options(p, RECORDER)  # defined in hil.realtime.options, where `hil run` finds them too
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -24,7 +24,6 @@ from hil.core.bldc import ServoActuator, ServoConfig
 from hil.io.protocol import ControlCode, Message, MessageType, StepOrder
 from hil.realtime.node import (
     Node,
-    add_node_arguments,
     link_summary,
     node_endpoint,
     node_scenario,
@@ -32,7 +31,8 @@ from hil.realtime.node import (
     rss_mb,
     run_node,
 )
-from hil.realtime.timing import PEER_TIMEOUT_MS, add_time_scale_argument, percentiles, wall_period_ns
+from hil.realtime.options import BRIDGE, add_options
+from hil.realtime.timing import percentiles, wall_period_ns
 from hil.realtime.transport import PeriodicArrival, PeriodicReceiver, parse_address
 
 
@@ -229,45 +229,7 @@ class ServoBridge(PeriodicReceiver):
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scenario", default="demo_realtime")
-    p.add_argument("--rate", type=float)
-    add_time_scale_argument(p)
-    p.add_argument("--duration", type=float)
-    p.add_argument(
-        "--backend",
-        choices=["scenario", "bldc", "ideal", "mavlink"],
-        default="scenario",
-        help="scenario: its [servo] table (ideal actuator if none); bldc: the BLDC emulator; "
-        "ideal: exact (6); mavlink: a vehicle's servos over MAVLink (--device, --vehicle)",
-    )
-    p.add_argument(
-        "--device",
-        default="udpout:127.0.0.1:14550",
-        help="MAVLink: udpout:/udpin:/tcp:HOST:PORT or /dev/tty*",
-    )
-    p.add_argument("--baud", type=int, default=115200, help="MAVLink serial baud rate")
-    p.add_argument("--vehicle", default="standin", help="MAVLink: vehicle file (channel map, limits, trims)")
-    p.add_argument("--signing-key", help="MAVLink 2 signing key file; unsigned packets are then refused")
-    p.add_argument(
-        "--sim-clock",
-        action="store_true",
-        help="MAVLink, lockstep: send SYSTEM_TIME (simulated time) after each step's commands, for a "
-        "vehicle that runs its servos on it (hil fake-vehicle --clock sim); never for a real vehicle",
-    )
-    p.add_argument(
-        "--lockstep", action="store_true", help="MAVLink: wait for the servos' feedback of each command"
-    )
-    p.add_argument("--bind", default="127.0.0.1:47003")
-    p.add_argument("--plant", default="127.0.0.1:47001", help="where delivered torques go")
-    p.add_argument(
-        "--delay-steps",
-        type=int,
-        help="hold each command for N steps (lockstep delay; replaces the scenario's)",
-    )
-    p.add_argument("--torque-limit-Nm", type=float, help="clip every commanded torque to +-this (per axis)")
-    p.add_argument("--peer-timeout-ms", type=float, default=PEER_TIMEOUT_MS)
-    p.add_argument("--exit-after-s", type=float, default=30.0)
-    add_node_arguments(p, ("block", "busy", "expect"))
+    add_options(p, BRIDGE)  # defined in hil.realtime.options, where `hil run` finds them too
 
 
 def main(argv: list[str] | None = None) -> int:

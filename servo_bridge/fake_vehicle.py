@@ -30,6 +30,7 @@ from pathlib import Path
 
 from hil.config.vehicle import SET_SERVO_FUNCTIONS, load_vehicle
 from hil.io.keys import read_key
+from hil.realtime.options import FAKE_VEHICLE, add_options
 from servo_bridge.mavlink_link import connect, drain, mavlink, signing_counts
 
 
@@ -227,26 +228,13 @@ class FakeVehicle:
         return 0
 
 
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_options(p, FAKE_VEHICLE)  # defined in hil.realtime.options, where `hil run` finds them too
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="hil fake-vehicle", description=__doc__.splitlines()[0])
-    parser.add_argument("--device", default="udpin:127.0.0.1:14550")
-    parser.add_argument("--vehicle", default="standin", help="vehicle file (name in hil/vehicles or a path)")
-    parser.add_argument("--signing-key", help="key file; with it, unsigned messages are refused")
-    parser.add_argument(
-        "--fault", action="append", default=[], help="SERVO:stuck[@T] | SERVO:scale=X[@T] | ..."
-    )
-    parser.add_argument("--rc", action="append", default=[], help="scripted RC input CH=PWM[@T]")
-    parser.add_argument(
-        "--ack-every", action="store_true", help="ACK every DO_SET_SERVO, not only confirmed ones"
-    )
-    parser.add_argument(
-        "--clock",
-        choices=["wall", "sim"],
-        default="wall",
-        help="the servos' clock: wall, or the simulated time of the bridge's SYSTEM_TIME (lockstep)",
-    )
-    parser.add_argument("--duration", type=float, help="stop after this many wall-clock seconds")
-    parser.add_argument("--report", help="write message counts and signing counters here at the end")
+    add_arguments(parser)
     args = parser.parse_args(argv)
     try:
         vehicle = FakeVehicle(args)

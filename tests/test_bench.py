@@ -354,3 +354,33 @@ def test_time_outside_the_bound_is_put_down_to_a_stall_only_within_its_window(tm
              loop_latency_ns=np.full(n, np.nan))  # fmt: skip
     assert stall_attribution(outside, tmp_path, 1e-3, time_scale=0.5)["stalls"] == 0
     assert stall_attribution(outside, tmp_path, 1e-3, time_scale=1.0)["stalls"] == 1
+
+
+# The options: each defined once (hil.realtime.options), offered by `hil run` and handed to the
+# processes that have them.
+
+PROCESS_MODULES = {
+    "plant": "plant_server.server",
+    "controller": "controller_client.client",
+    "bridge": "servo_bridge.bridge",
+    "recorder": "recorder.recorder",
+    "vehicle": "servo_bridge.fake_vehicle",
+}
+
+
+def _process_parser(name: str):
+    import argparse
+    import importlib
+
+    parser = argparse.ArgumentParser()
+    importlib.import_module(PROCESS_MODULES[name]).add_arguments(parser)
+    return parser
+
+
+def test_each_process_has_exactly_the_options_of_its_definition():
+    from hil.realtime.options import PROCESS_OPTIONS
+
+    for name, options in PROCESS_OPTIONS.items():
+        actions = [a for a in _process_parser(name)._actions if a.dest != "help"]
+        assert [a.option_strings[0] for a in actions] == [opt.flag for opt in options], name
+        assert [a.default for a in actions] == [opt.default for opt in options], name

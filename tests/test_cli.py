@@ -59,3 +59,13 @@ def test_a_reader_that_leaves_early_gets_no_traceback():
     _, err = proc.communicate(timeout=60)
     assert b"Traceback" not in err and b"BrokenPipeError" not in err, err.decode()
     assert proc.returncode == 1
+
+
+@pytest.mark.parametrize(("command", "process"), [("plant", "plant"), ("controller", "controller"),
+                                                 ("bridge", "bridge"), ("record", "recorder")])  # fmt: skip
+def test_each_process_shows_its_default_port(command, process):
+    from hil.realtime.options import PORTS
+
+    done = _hil(command, "--help")
+    assert done.returncode == 0, done.stderr
+    assert f"127.0.0.1:{PORTS[process]}" in done.stdout.replace("\n", " ")

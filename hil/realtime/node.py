@@ -1,6 +1,6 @@
-"""The common shell of a bench process: its report and row logs, its standard options, its endpoint
-and scenario from the command line, and :func:`run_node`, which turns a crash into a readable log
-and an exit code.
+"""The common shell of a bench process: its report and row logs, its endpoint and scenario from
+the command line (the options: :mod:`hil.realtime.options`), and :func:`run_node`, which turns a
+crash into a readable log and an exit code.
 """
 
 from __future__ import annotations
@@ -133,25 +133,6 @@ class Node:
             if self.out:
                 (self.out / f"{self.name}.json").write_text(json.dumps(self.report, indent=2, default=float))
         return code if self.report.get("ok") else (code or 1)
-
-
-POLL_HELP = {
-    "block": "sleep in select",
-    "busy": "poll with sched_yield (lockstep speed)",
-    "expect": "sleep until --spin-margin-us before the next periodic datagram is due, then poll (real time)",
-}
-
-
-def add_node_arguments(p, poll: tuple[str, ...] = ("block", "busy", "expect"), recorder: bool = True) -> None:
-    """The arguments every bench process shares: how it waits, where telemetry goes, the key, the run dir."""
-    p.add_argument("--poll", choices=poll, default=poll[-1] if "expect" in poll else poll[0],
-                   help="; ".join(f"{k}: {POLL_HELP[k]}" for k in poll))  # fmt: skip
-    if "expect" in poll:
-        p.add_argument("--spin-margin-us", type=float, default=150.0)
-    if recorder:
-        p.add_argument("--recorder", help="HOST:PORT of the recorder (copies of every datagram go there)")
-    p.add_argument("--key-file", help="shared key file: HMAC-authenticate every datagram (docs/security.md)")
-    p.add_argument("--out", help="run directory for NAME.json, NAME.npz and NAME.log")
 
 
 def run_node(name: str, prog: str, description: str, add_arguments, factory, argv=None) -> int:
