@@ -127,29 +127,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from hil.bench.options import BenchError, BenchOptions
     from hil.bench.summary import print_summary
 
-    options = BenchOptions(
-        scenario=args.scenario,
-        duration=args.duration,
-        mode=args.mode,
-        rate=args.rate,
-        time_scale=args.time_scale,
-        controller=args.controller,
-        smdo=args.smdo,
-        backend=args.backend,
-        plant_model=args.plant_model,
-        timer=args.timer,
-        overrun_policy=args.overrun_policy,
-        max_overruns=args.max_overruns,
-        watchdog_ms=args.watchdog_ms,
-        failsafe=args.failsafe,
-        out=args.out,
-        record=not args.no_record,
-        rerun=args.rerun,
-        netem=dict(_netem_pair(text) for text in args.netem),
-        vehicle=args.vehicle,
-        fake_vehicle=args.fake_vehicle,
-        key_file=args.key_file,
-    )
+    options = BenchOptions.from_args(args)
     try:
         summary = run_bench(options)
     except BenchError as exc:
@@ -160,13 +138,6 @@ def _cmd_run(args: argparse.Namespace) -> int:
         Path(args.summary).write_text(json.dumps(summary, indent=2, default=float))
         print(f"summary: {args.summary}")
     return 0
-
-
-def _netem_pair(text: str) -> tuple[str, str]:
-    link, sep, spec = text.partition("=")
-    if not sep:
-        raise SystemExit(f"hil run: --netem {text!r} is not LINK=SPEC")
-    return link.strip(), spec.strip().strip("'\"")
 
 
 def _cmd_replay(args: argparse.Namespace) -> int:
@@ -250,15 +221,17 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from hil.realtime.timing import add_time_scale_argument
+    from hil.bench.options import add_run_arguments
+    from hil.core.controllers import CONTROLLERS
+    from hil.realtime.options import SMDO_SETTINGS
 
     parser = argparse.ArgumentParser(prog="hil", description="parafoil-hil: FPBSMC + SMDO testbench")
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("sim", help="run one scenario in-process and print its metrics")
     p.add_argument("scenario", help="scenario name (see `hil scenarios`) or path to a .toml file")
-    p.add_argument("--controller", choices=["fpbsmc", "smc", "bsmc", "pbc"])
-    p.add_argument("--smdo", choices=["on", "off"])
+    p.add_argument("--controller", choices=tuple(CONTROLLERS), help="only this controller's cases")
+    p.add_argument("--smdo", choices=SMDO_SETTINGS, help="only the cases with (on) or without (off) the SMDO")
     p.add_argument("--duration", type=float, help="override the duration (s)")
     p.add_argument("--seed", type=int, help="override the noise seed")
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
@@ -287,42 +260,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.set_defaults(func=_cmd_model_compare)
 
     p = sub.add_parser("run", help="the real-time UDP bench: plant server, controller client, servo bridge")
-    p.add_argument("--scenario", default="demo_realtime", help="scenario (default: the demo)")
-    p.add_argument("--duration", type=float, help="override the duration (s)")
-    p.add_argument("--mode", choices=["realtime", "lockstep"], default="realtime")
-    p.add_argument("--rate", type=float, help="step rate in Hz (default: the scenario's 1/step_s)")
-    add_time_scale_argument(p)
-    p.add_argument("--controller", choices=["fpbsmc", "smc", "bsmc", "pbc"])
-    p.add_argument("--smdo", choices=["on", "off"])
-    p.add_argument("--backend", choices=["scenario", "bldc", "ideal", "mavlink"], default="scenario")
-    p.add_argument("--vehicle", default="standin", help="mavlink backend: vehicle file")
-    p.add_argument(
-        "--fake-vehicle",
-        action=argparse.BooleanOptionalAction,
-        default=True,
-        help="mavlink backend: start `hil fake-vehicle` as the vehicle (default on)",
-    )
-    p.add_argument("--plant-model", choices=["second_order", "nine_dof"])
-    p.add_argument("--timer", choices=["hybrid", "sleep", "spin"], default="spin")
-    p.add_argument("--overrun-policy", choices=["catch_up", "skip", "stop"], default="catch_up")
-    p.add_argument("--max-overruns", type=int, default=1000)
-    p.add_argument("--watchdog-ms", type=float, default=100.0)
-    p.add_argument("--failsafe", choices=["hold", "zero"], default="hold")
-    p.add_argument("--out", help="run directory (default logs/run-DATE-TIME-SCENARIO)")
+    add_run_arguments(p)  # its own, and the processes' options it forwards (hil.realtime.options)
     p.add_argument("--summary", help="also write the summary JSON here")
-    p.add_argument(
-        "--rerun", default="auto", help="auto (default) | connect[=URL] | serve-web | save=PATH | off"
-    )
-    p.add_argument("--no-record", action="store_true", help="no recorder: no MCAP, no Rerun")
-    p.add_argument("--key-file", help="shared key file: HMAC-authenticate every bench datagram")
-    p.add_argument(
-        "--netem",
-        action="append",
-        default=[],
-        metavar="LINK=SPEC",
-        help="impair a link (state, command, delivered) with a netem spec, e.g. state='delay 20ms 5ms'; "
-        "in lockstep, command='steps N' delays by N whole steps",
-    )
     p.set_defaults(func=_cmd_run)
     for name, (_, text) in PASS_THROUGH.items():  # listed for `hil --help`; main() hands them over
         if name != "record":  # listed after replay and recover, below
@@ -373,7 +312,6 @@ def build_parser() -> argparse.ArgumentParser:
         "--dry-run", action="store_true", help="print the plan (sweeps, runs, batches, done) and stop"
     )
     p.set_defaults(func=_cmd_campaign)
-
 
     p = sub.add_parser("scenarios", help="list the scenarios")
     p.set_defaults(func=_cmd_scenarios)

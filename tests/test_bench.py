@@ -366,6 +366,7 @@ PROCESS_MODULES = {
     "recorder": "recorder.recorder",
     "vehicle": "servo_bridge.fake_vehicle",
 }
+PORTS_OF_A_RUN = {"plant": 41001, "controller": 41002, "bridge": 41003, "recorder": 41004, "vehicle": 41005}
 
 
 def _process_parser(name: str):
@@ -377,6 +378,14 @@ def _process_parser(name: str):
     return parser
 
 
+def _other_value(opt):
+    """A value of ``opt`` that is not its default, as the process's parser would read it back."""
+    if opt.settings.get("choices"):
+        return next(c for c in opt.settings["choices"] if c != opt.default)
+    kind = opt.settings.get("type")
+    return 7 if kind is int else 0.75 if kind else "x.toml"  # float, the time scale; a name or path
+
+
 def test_each_process_has_exactly_the_options_of_its_definition():
     from hil.realtime.options import PROCESS_OPTIONS
 
@@ -384,3 +393,50 @@ def test_each_process_has_exactly_the_options_of_its_definition():
         actions = [a for a in _process_parser(name)._actions if a.dest != "help"]
         assert [a.option_strings[0] for a in actions] == [opt.flag for opt in options], name
         assert [a.default for a in actions] == [opt.default for opt in options], name
+
+
+def test_every_option_hil_run_forwards_is_defined_once_and_offered_as_defined():
+    from hil.bench.options import LAUNCHER_OPTIONS, RUN_OPTIONS
+    from hil.cli import build_parser
+    from hil.realtime.options import PROCESS_OPTIONS
+
+    forwarded = {opt for options in PROCESS_OPTIONS.values() for opt in options if opt.run}
+    assert set(RUN_OPTIONS) == forwarded and len(RUN_OPTIONS) == len(forwarded)
+    dests = [opt.dest for opt in (*RUN_OPTIONS, *LAUNCHER_OPTIONS)]
+    assert len(dests) == len(set(dests)), "two definitions of one `hil run` option"
+    sub = next(a for a in build_parser()._actions if a.dest == "command").choices["run"]
+    offered = {a.dest: a for a in sub._actions}
+    for opt in (*RUN_OPTIONS, *LAUNCHER_OPTIONS):
+        action = offered[opt.dest]
+        assert action.option_strings[0] == opt.flag
+        settings = (opt.default, *(opt.settings.get(key) for key in ("choices", "type", "help")))
+        assert (action.default, action.choices, action.type, action.help) == settings, opt.flag
+
+
+def test_hil_run_with_no_options_is_the_default_bench_options():
+    from hil.cli import build_parser
+
+    args = build_parser().parse_args(["run"])
+    assert BenchOptions.from_args(args) == BenchOptions()
+
+
+@pytest.mark.parametrize("changed", [False, True])
+def test_each_process_receives_the_values_of_the_run_options_it_has(tmp_path, changed):
+    """Every `hil run` option, at its default or not, reaches each process that has it with its
+    value; the launcher's own wiring parses too (the processes' parsers read the whole command)."""
+    from hil.bench.launcher import _command
+    from hil.bench.options import RUN_OPTIONS
+    from hil.realtime.options import PROCESS_OPTIONS
+
+    values = {opt.dest: _other_value(opt) if changed else opt.default for opt in RUN_OPTIONS}
+    if changed:
+        values["backend"] = "mavlink"  # the bridge's and the vehicle's MAVLink wiring too
+    options = BenchOptions(**values)
+    for name in PROCESS_MODULES:
+        command = _command(name, options, PORTS_OF_A_RUN, tmp_path)
+        parsed = _process_parser(name).parse_args(command[3:])
+        for opt in PROCESS_OPTIONS[name]:
+            if opt.run:
+                assert getattr(parsed, opt.dest) == values[opt.dest], (name, opt.flag)
+        if name in ("bridge", "vehicle") and changed:
+            assert parsed.device.endswith(":41005")

@@ -69,3 +69,14 @@ def test_each_process_shows_its_default_port(command, process):
     done = _hil(command, "--help")
     assert done.returncode == 0, done.stderr
     assert f"127.0.0.1:{PORTS[process]}" in done.stdout.replace("\n", " ")
+
+
+def test_hil_run_reads_netem_links_and_refuses_a_spec_without_its_link():
+    from hil.bench.options import BenchOptions
+    from hil.cli import build_parser
+
+    argv = ["run", "--netem", "state='delay 5ms'", "--netem", "command=loss 1%", "--netem", "state=delay 9ms"]
+    options = BenchOptions.from_args(build_parser().parse_args(argv))
+    assert options.netem == {"state": "delay 9ms", "command": "loss 1%"}  # the last spec of a link
+    done = _hil("run", "--netem", "delay 5ms")
+    assert done.returncode == 1 and "--netem 'delay 5ms' is not LINK=SPEC" in done.stderr

@@ -24,85 +24,77 @@ from hil.bench.options import LINKS, MODULES, PROCESSES, BenchError, BenchOption
 from hil.bench.summary import summarise
 from hil.config.scenario import load_scenario
 from hil.io.protocol import ControlCode, MessageType, encode
+from hil.realtime.options import PROCESS_OPTIONS
+
+
+def _at(ports: dict[str, int], name: str) -> str:
+    return f"127.0.0.1:{ports[name]}"
 
 
 def _destination(link: str, ports: dict[str, int]) -> str:
     """Where the sender of ``link`` sends: the receiver, or the link's netem proxy."""
-    return f"127.0.0.1:{ports.get('netem-' + link, ports[LINKS[link][1]])}"
+    return _at(ports, f"netem-{link}" if f"netem-{link}" in ports else LINKS[link][1])
 
 
 def _command(name: str, options: BenchOptions, ports: dict[str, int], out: Path) -> list[str]:
-    addr = {k: f"127.0.0.1:{v}" for k, v in ports.items()}
+    """The command line of process ``name``: each ``hil run`` option it has (its value, unless it is
+    the default), the launcher's wiring of it (addresses, run directory, waits), its extra arguments."""
+    forwarded = [
+        word for opt in PROCESS_OPTIONS[name] if opt.run for word in opt.argv(getattr(options, opt.dest))
+    ]
+    wiring = _WIRING[name](options, ports, out)
+    return [sys.executable, "-m", MODULES[name], *forwarded, *wiring, *options.extra.get(name, [])]
+
+
+def _node(name: str, options: BenchOptions, ports: dict[str, int], out: Path) -> list[str]:
+    """The wiring the plant, the controller and the bridge share: run directory, wait, address, recorder."""
     poll = options.poll or (
         "busy" if options.mode == "lockstep" else ("block" if name == "plant" else "expect")
     )
-    common = ["--scenario", options.scenario, "--out", str(out), "--poll", poll]
-    if options.key_file:
-        common += ["--key-file", str(options.key_file)]
-    if options.duration:
-        common += ["--duration", str(options.duration)]
-    if options.rate:
-        common += ["--rate", str(options.rate)]
-    if options.time_scale != 1.0 and name != "recorder":
-        common += ["--time-scale", repr(float(options.time_scale))]
-    if name == "recorder":
-        mcap = options.mcap or str(out.with_suffix(".mcap"))
-        args = ["--bind", addr["recorder"], "--mcap", mcap, "--rerun", options.rerun, "--run-dir", str(out)]
-        if options.controller:
-            args += ["--controller", options.controller]
-        if options.smdo:
-            args += ["--smdo", options.smdo]
-        common = [c for c in common if c not in ("--poll", poll)]
-        return [sys.executable, "-m", MODULES[name], *common, *args]
-    if options.record:
-        common += ["--recorder", addr["recorder"]]
-    if name == "plant":
-        args = [
-            "--bind",
-            addr["plant"],
-            "--controller",
-            _destination("state", ports),
-            "--notify",
-            addr["controller"],
-            addr["bridge"],
-            "--mode",
-            options.mode,
-            "--timer",
-            options.timer,
-            "--overrun-policy",
-            options.overrun_policy,
-            "--max-overruns",
-            str(options.max_overruns),
-            "--watchdog-ms",
-            str(options.watchdog_ms),
-            "--failsafe",
-            options.failsafe,
-        ]
-        if options.plant_model:
-            args += ["--plant-model", options.plant_model]
-    elif name == "controller":
-        args = ["--bind", addr["controller"], "--bridge", _destination("command", ports)]
-        if options.controller:
-            args += ["--controller", options.controller]
-        if options.smdo:
-            args += ["--smdo", options.smdo]
-    else:
-        args = [
-            "--bind",
-            addr["bridge"],
-            "--plant",
-            _destination("delivered", ports),
-            "--backend",
-            options.backend,
-        ]
-        if options.backend == "mavlink":
-            args += ["--device", f"udpout:127.0.0.1:{ports['vehicle']}", "--vehicle", options.vehicle]
-            if options.mode == "lockstep":
-                args += ["--lockstep"] + (["--sim-clock"] if options.fake_vehicle else [])
-        steps = options.netem_specs().get("command")
-        if steps is not None and steps.steps is not None:
-            args += ["--delay-steps", str(steps.steps)]
-    return [sys.executable, "-m", MODULES[name], *common, *args, *options.extra.get(name, [])]
+    words = ["--out", str(out), "--poll", poll, "--bind", _at(ports, name)]
+    return words + (["--recorder", _at(ports, "recorder")] if options.record else [])
+
+
+def _plant(options: BenchOptions, ports: dict[str, int], out: Path) -> list[str]:
+    notify = ["--notify", _at(ports, "controller"), _at(ports, "bridge")]
+    return [*_node("plant", options, ports, out), "--controller", _destination("state", ports), *notify]
+
+
+def _controller(options: BenchOptions, ports: dict[str, int], out: Path) -> list[str]:
+    return [*_node("controller", options, ports, out), "--bridge", _destination("command", ports)]
+
+
+def _bridge(options: BenchOptions, ports: dict[str, int], out: Path) -> list[str]:
+    words = [*_node("bridge", options, ports, out), "--plant", _destination("delivered", ports)]
+    if options.backend == "mavlink":
+        words += ["--device", f"udpout:{_at(ports, 'vehicle')}"]
+        if options.mode == "lockstep":
+            words += ["--lockstep"] + (["--sim-clock"] if options.fake_vehicle else [])
+    steps = options.netem_specs().get("command")
+    if steps is not None and steps.steps is not None:
+        words += ["--delay-steps", str(steps.steps)]
+    return words
+
+
+def _recorder(options: BenchOptions, ports: dict[str, int], out: Path) -> list[str]:
+    mcap = options.mcap or str(out.with_suffix(".mcap"))
+    return ["--out", str(out), "--bind", _at(ports, "recorder"), "--mcap", mcap, "--run-dir", str(out)]
+
+
+def _vehicle(options: BenchOptions, ports: dict[str, int], out: Path) -> list[str]:
+    clock = ["--clock", "sim"] if options.mode == "lockstep" else []
+    device = f"udpin:{_at(ports, 'vehicle')}"
+    return ["--device", device, "--report", str(out / "vehicle.json"), *clock, *options.vehicle_args]
+
+
+_WIRING = {
+    "plant": _plant,
+    "controller": _controller,
+    "bridge": _bridge,
+    "recorder": _recorder,
+    "vehicle": _vehicle,
+}
+"""What the launcher itself gives each process: where it listens and sends, its run directory, its wait."""
 
 
 def cpu_plan(pin: bool) -> dict[str, set[int]]:
@@ -187,19 +179,7 @@ class Bench:
         )
         plan = cpu_plan(self.options.pin)
         if self.options.backend == "mavlink" and self.options.fake_vehicle:
-            command = [
-                sys.executable,
-                "-m",
-                "servo_bridge.fake_vehicle",
-                "--device",
-                f"udpin:127.0.0.1:{self.ports['vehicle']}",
-                "--vehicle",
-                self.options.vehicle,
-                "--report",
-                str(self.out / "vehicle.json"),
-                *(["--clock", "sim"] if self.options.mode == "lockstep" else []),
-                *self.options.vehicle_args,
-            ]
+            command = _command("vehicle", self.options, self.ports, self.out)
             self._spawn("vehicle", command, plan.get("bridge"), env)
         for i, link in enumerate(self.proxied):
             name = f"netem-{link}"
@@ -471,5 +451,3 @@ def _supervise(procs, bench: Bench, duration_s: float, options: BenchOptions) ->
             procs[name].kill()
             failure = failure or f"{name} did not stop when told to"
     return failure
-
-

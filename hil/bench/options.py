@@ -1,14 +1,21 @@
 """The options of ``hil run`` (:class:`BenchOptions`), the process names and modules it starts, and
 the links between them.
+
+``hil run`` offers the options of its processes that are marked ``run`` in
+:mod:`hil.realtime.options`, from those very definitions, and its own (:data:`LAUNCHER_OPTIONS`);
+:class:`BenchOptions` has one field per option, generated from the same definitions.
 """
 
 from __future__ import annotations
 
+import argparse
 import socket
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, make_dataclass
 from pathlib import Path
+from typing import Any
 
+from hil.realtime.options import PROCESS_OPTIONS, WATCHDOG, Option, option
 from hil.realtime.timing import PEER_TIMEOUT_MS, check_time_scale
 
 PROCESSES = ("plant", "controller", "bridge")
@@ -17,6 +24,7 @@ MODULES = {
     "controller": "controller_client.client",
     "bridge": "servo_bridge.bridge",
     "recorder": "recorder.recorder",
+    "vehicle": "servo_bridge.fake_vehicle",
 }
 
 
@@ -30,37 +38,102 @@ def free_ports(n: int) -> list[int]:
     return ports
 
 
-@dataclass
-class BenchOptions:
-    scenario: str = "demo_realtime"
-    duration: float | None = None
-    mode: str = "realtime"
-    rate: float | None = None
-    time_scale: float = 1.0  # real time: simulated seconds per wall second (0.5 = half speed)
-    controller: str | None = None
-    smdo: str | None = None
-    backend: str = "scenario"
-    plant_model: str | None = None
-    timer: str = "spin"
-    overrun_policy: str = "catch_up"
-    max_overruns: int = 1000
-    watchdog_ms: float = 100.0
-    failsafe: str = "hold"
-    out: str | None = None
+class _NetemLinks(argparse.Action):
+    """``--netem LINK=SPEC``, repeatable: a dict link -> spec (the last spec of a link counts)."""
+
+    def __call__(self, parser, namespace, text, option_string=None) -> None:
+        link, sep, spec = text.partition("=")
+        if not sep:
+            raise SystemExit(f"hil run: --netem {text!r} is not LINK=SPEC")
+        links = {**(getattr(namespace, self.dest) or {}), link.strip(): spec.strip().strip("'\"")}
+        setattr(namespace, self.dest, links)
+
+
+LAUNCHER_OPTIONS = (
+    option("--out", help="run directory (default logs/run-DATE-TIME-SCENARIO)"),
+    option(
+        "--record",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="the recorder process: one MCAP per run, live Rerun (default on; --no-record: neither)",
+    ),
+    option(
+        "--netem",
+        action=_NetemLinks,
+        default={},
+        metavar="LINK=SPEC",
+        help="impair a link (state, command, delivered) with a netem spec, e.g. state='delay 20ms 5ms'; "
+        "in lockstep, command='steps N' delays by N whole steps",
+    ),
+    option(
+        "--fake-vehicle",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="mavlink backend: start `hil fake-vehicle` as the vehicle (default on)",
+    ),
+)
+"""``hil run``'s own options: what it does itself, not what it hands to a process."""
+
+
+def _owners() -> dict[Option, tuple[str, ...]]:
+    """Each option marked ``run``, in the order the processes define them, and the processes that have it."""
+    owners: dict[Option, tuple[str, ...]] = {}
+    for name, options in PROCESS_OPTIONS.items():
+        for opt in options:
+            if opt.run:
+                owners[opt] = (*owners.get(opt, ()), name)
+    return owners
+
+
+OWNERS = _owners()
+RUN_OPTIONS = tuple(OWNERS)
+"""The processes' options that ``hil run`` offers and forwards, each once."""
+
+
+def add_run_arguments(parser: argparse.ArgumentParser) -> None:
+    """``hil run``'s options: its own, then the processes', grouped by the processes they go to."""
+    for opt in LAUNCHER_OPTIONS:
+        opt.add_to(parser)
+    groups: dict[tuple[str, ...], Any] = {}
+    for opt, owners in OWNERS.items():
+        if owners not in groups:
+            groups[owners] = parser.add_argument_group(f"options of the {', '.join(owners)}")
+        opt.add_to(groups[owners])
+
+
+def _field(opt: Option) -> tuple[str, Any, Any]:
+    """The dataclass field of an option: its name and default (a fresh copy of a list or a dict)."""
+    default = opt.default
+    if isinstance(default, list | dict):
+        return opt.dest, Any, field(default_factory=default.copy)
+    return opt.dest, Any, field(default=default)
+
+
+_RunOptions = make_dataclass(
+    "_RunOptions", [_field(opt) for opt in (*LAUNCHER_OPTIONS, *RUN_OPTIONS)], kw_only=True
+)
+
+
+@dataclass(kw_only=True)
+class BenchOptions(_RunOptions):
+    """One field per option of ``hil run`` (generated from :data:`LAUNCHER_OPTIONS` and
+    :data:`RUN_OPTIONS`: the names and defaults of the command line), and the settings below,
+    which only code sets."""
+
     ready_timeout_s: float = 120.0
     # block | busy | expect; default: busy in lockstep; in real time the plant blocks (its timer
     # decides) and the controller and bridge expect the next periodic datagram
     poll: str | None = None
-    record: bool = True  # the recorder process: one MCAP per run, live Rerun
-    rerun: str = "auto"  # auto | connect[=URL] | serve-web | save=PATH | off
     mcap: str | None = None  # default: the run directory's name with .mcap
     pin: bool = True  # plant alone on the first CPU, the other processes on the rest (see cpu_plan)
-    netem: dict[str, str] = field(default_factory=dict)  # link (state|command|delivered) -> netem spec
     netem_seed: int = 1
-    key_file: str | None = None  # shared key: every bench datagram HMAC-authenticated
-    vehicle: str = "standin"  # MAVLink backend: the vehicle file
-    fake_vehicle: bool = True  # MAVLink backend: start `hil fake-vehicle` as the vehicle
     vehicle_args: list[str] = field(default_factory=list)  # extra arguments for the fake vehicle
+    extra: dict[str, list[str]] = field(default_factory=dict)  # per-process extra arguments
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> BenchOptions:
+        """The options of a parsed ``hil run`` command line."""
+        return cls(**{f.name: getattr(args, f.name) for f in fields(cls) if hasattr(args, f.name)})
 
     def netem_specs(self) -> dict:
         """Parsed netem specs per link; errors name the link, the spec and the reason."""
@@ -83,13 +156,11 @@ class BenchOptions:
 
     def check_time_scale(self, step_s: float) -> None:
         """:func:`hil.realtime.timing.check_time_scale` for the whole bench, before anything starts."""
-        timeouts = {"--watchdog-ms": self.watchdog_ms, "the peers' silence timeout": PEER_TIMEOUT_MS}
+        timeouts = {WATCHDOG.flag: self.watchdog_ms, "the peers' silence timeout": PEER_TIMEOUT_MS}
         try:
             check_time_scale(self.time_scale, step_s, timeouts, self.mode, self.backend == "mavlink")
         except ValueError as exc:
             raise BenchError(str(exc)) from None
-
-    extra: dict[str, list[str]] = field(default_factory=dict)  # per-process extra arguments
 
 
 class BenchError(RuntimeError):
@@ -107,5 +178,3 @@ LINKS = {
     "command": ("controller", "bridge"),
     "delivered": ("bridge", "plant"),
 }
-
-

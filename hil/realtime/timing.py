@@ -26,12 +26,15 @@ def percentiles(samples: np.ndarray, keys=("p50", "p99", "p999", "max")) -> dict
     return out
 
 
-PEER_TIMEOUT_MS = 100.0  # the controller's and the bridge's --peer-timeout-ms by default
+PEER_TIMEOUT_MS = 100.0
+"""How long a peer may stay silent (ms of wall time) before a process reacts, by default: the plant's
+--watchdog-ms (its failsafe) and the controller's and the bridge's --peer-timeout-ms (an event)."""
 MIN_TIMEOUT_STEPS = 5  # a silence timeout must span this many wall periods, or every stall fires it
 
 
 def time_scale(text: str) -> float:
-    """``--time-scale``: simulated seconds per wall-clock second in real time (argparse type)."""
+    """``--time-scale``: simulated seconds per wall-clock second in real time (argparse type;
+    the option is :data:`hil.realtime.options.TIME_SCALE`)."""
     import argparse  # noqa: PLC0415
 
     try:
@@ -43,16 +46,6 @@ def time_scale(text: str) -> float:
             f"{text!r}: the time scale must be a positive number (1 = real time)"
         )
     return value
-
-
-def add_time_scale_argument(p) -> None:
-    """``--time-scale`` for every process and for ``hil run``."""
-    p.add_argument(
-        "--time-scale",
-        type=time_scale,
-        default=1.0,
-        help="real time: simulated seconds per wall second (1 = real time, 0.5 = half speed, 2 = twice)",
-    )
 
 
 def check_time_scale(
