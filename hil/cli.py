@@ -222,15 +222,14 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     from hil.bench.options import add_run_arguments
-    from hil.core.controllers import CONTROLLERS
-    from hil.realtime.options import SMDO_SETTINGS
+    from hil.realtime.options import CONTROLLER_NAMES, SMDO_SETTINGS
 
     parser = argparse.ArgumentParser(prog="hil", description="parafoil-hil: FPBSMC + SMDO testbench")
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("sim", help="run one scenario in-process and print its metrics")
     p.add_argument("scenario", help="scenario name (see `hil scenarios`) or path to a .toml file")
-    p.add_argument("--controller", choices=tuple(CONTROLLERS), help="only this controller's cases")
+    p.add_argument("--controller", choices=CONTROLLER_NAMES, help="only this controller's cases")
     p.add_argument("--smdo", choices=SMDO_SETTINGS, help="only the cases with (on) or without (off) the SMDO")
     p.add_argument("--duration", type=float, help="override the duration (s)")
     p.add_argument("--seed", type=int, help="override the noise seed")
