@@ -132,5 +132,3 @@ class ParameterSet:
     def effective_parafoil_inertia(self) -> np.ndarray:
         """The controller's ``Ip`` by default: canopy inertia plus apparent inertia (3x3, diagonal)."""
         return np.diag(np.array(self.canopy.inertia_kg_m2) + self.apparent()[1])
-
-

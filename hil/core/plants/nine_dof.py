@@ -64,7 +64,9 @@ def _rotation_x(angle: float) -> np.ndarray:
     return np.array([[1.0, 0.0, 0.0], [0.0, c, s], [0.0, -s, c]])
 
 
-def panel_geometry(span: float, arc_height: float, n_panels: int, rigging: float):
+def panel_geometry(
+    span: float, arc_height: float, n_panels: int, rigging: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Panel centres (p axes, relative to the canopy CG), axes and brake weights on a circular arc.
 
     The arc has chord ``span`` and height ``arc_height``; panels are equal in angle. A panel's
@@ -159,7 +161,8 @@ class NineDofModel:
     def total_weight_mass(self) -> float:
         return self.params.payload.mass_kg + self.params.canopy.mass_kg
 
-    def _arrays(self):
+    def _arrays(self) -> tuple[np.ndarray, ...]:
+        """The kernel's model arguments after ``t, x, (dt,) tau, brakes``, in its order."""
         return (
             self.scalars,
             self.coefficients,
@@ -173,23 +176,43 @@ class NineDofModel:
             self.panel_brake,
         )
 
-    def derivative(self, t: float, x: np.ndarray, torque: np.ndarray, brakes: np.ndarray | None = None):
+    def derivative(
+        self, t: float, x: np.ndarray, torque: np.ndarray, brakes: np.ndarray | None = None
+    ) -> np.ndarray:
         b = self.brakes if brakes is None else np.asarray(brakes, float)
-        return kernel.derivative(t, x, np.asarray(torque, float), b, *self._arrays())
+        dx: np.ndarray = kernel.derivative(t, x, np.asarray(torque, float), b, *self._arrays())
+        return dx
 
-    def accelerations(self, t: float, x: np.ndarray, torque: np.ndarray, brakes: np.ndarray | None = None):
+    def accelerations(
+        self, t: float, x: np.ndarray, torque: np.ndarray, brakes: np.ndarray | None = None
+    ) -> tuple[np.ndarray, float]:
         """``(z, M_C)``: the solved ``[dw_b, dw_p, a_C, F_C]`` and the joint moment."""
         b = self.brakes if brakes is None else np.asarray(brakes, float)
-        return kernel.solve_accelerations(t, x, np.asarray(torque, float), b, *self._arrays())
+        z_mc: tuple[np.ndarray, float] = kernel.solve_accelerations(
+            t, x, np.asarray(torque, float), b, *self._arrays()
+        )
+        return z_mc
 
-    def step(self, t: float, x: np.ndarray, torque: np.ndarray, dt: float, brakes: np.ndarray | None = None):
+    def step(
+        self, t: float, x: np.ndarray, torque: np.ndarray, dt: float, brakes: np.ndarray | None = None
+    ) -> np.ndarray:
         b = self.brakes if brakes is None else np.asarray(brakes, float)
-        return kernel.rk4_step(t, x, dt, np.asarray(torque, float), b, *self._arrays())
+        stepped: np.ndarray = kernel.rk4_step(t, x, dt, np.asarray(torque, float), b, *self._arrays())
+        return stepped
 
-    def run(self, t: float, x: np.ndarray, dt: float, steps: int, torque=None, brakes=None) -> np.ndarray:
+    def run(
+        self,
+        t: float,
+        x: np.ndarray,
+        dt: float,
+        steps: int,
+        torque: np.ndarray | None = None,
+        brakes: np.ndarray | None = None,
+    ) -> np.ndarray:
         tq = np.zeros(3) if torque is None else np.asarray(torque, float)
         b = self.brakes if brakes is None else np.asarray(brakes, float)
-        return kernel.run_steps(t, x, dt, steps, tq, b, *self._arrays())
+        final: np.ndarray = kernel.run_steps(t, x, dt, steps, tq, b, *self._arrays())
+        return final
 
     def analytic_guess(self) -> np.ndarray:
         """A starting state near the steady glide: level attitude, velocity along an L/D of 4."""
@@ -213,8 +236,6 @@ def euler_rate_vector(attitude: np.ndarray, rate: np.ndarray) -> np.ndarray:
     return np.array(kernel.euler_rates(attitude[0], attitude[1], rate[0], rate[1], rate[2]))
 
 
-
-
 def find_trim(model: NineDofModel, settle_s: float = 300.0, dt: float = 0.01) -> np.ndarray:
     """Settle into steady flight by simulation (the model's own damping), position reset to zero.
 
@@ -226,8 +247,6 @@ def find_trim(model: NineDofModel, settle_s: float = 300.0, dt: float = 0.01) ->
     x = x.copy()
     x[0:3] = 0.0
     return x
-
-
 
 
 def glide_quantities(model: NineDofModel, x: np.ndarray) -> dict[str, float]:

@@ -51,6 +51,11 @@ import math
 
 import numpy as np
 from numba import njit
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+Vec3 = tuple[float, float, float]
+Vector = Vec3 | FloatArray  # a 3-vector: the kernels pass tuples, the batch simulator array rows
 
 # Indices into the scalar parameter vector ``sc``.
 M_B, M_P, M_W, GRAV, RHO, AREA, SPAN, CHORD, RIG_COS, RIG_SIN = range(10)
@@ -66,12 +71,12 @@ COEFFICIENTS = "CL0 CLa CLds CD0 CDa2 CDds CYb Clb Clp Clr Clda Cm0 Cma Cmq Cnb 
 
 
 @njit(cache=True, inline="always")
-def _cross(a0, a1, a2, b0, b1, b2):
+def _cross(a0: float, a1: float, a2: float, b0: float, b1: float, b2: float) -> Vec3:
     return a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
 
 
 @njit(cache=True, inline="always")
-def _mv(m, v):
+def _mv(m: FloatArray, v: Vector) -> Vec3:
     """``m @ v`` for a 3x3 matrix as a tuple, by explicit sums (numba's ``@`` calls BLAS: ~0.2 us
     each, and an array result is a heap allocation)."""
     return (
@@ -82,7 +87,7 @@ def _mv(m, v):
 
 
 @njit(cache=True, inline="always")
-def _mm_into(a, b, out):
+def _mm_into(a: FloatArray, b: FloatArray, out: FloatArray) -> None:
     """``out = a @ b`` for 3x3 matrices."""
     for i in range(3):
         for j in range(3):
@@ -90,7 +95,7 @@ def _mm_into(a, b, out):
 
 
 @njit(cache=True)
-def solve_into(a, b):
+def solve_into(a: FloatArray, b: FloatArray) -> None:
     """Solve ``a z = b`` by Gaussian elimination with partial pivoting; ``a`` is overwritten and
     ``b`` becomes ``z`` (back substitution from the last row, in place: no allocation).
 
@@ -124,7 +129,7 @@ def solve_into(a, b):
 
 
 @njit(cache=True)
-def direction_cosines(phi, theta, psi):
+def direction_cosines(phi: float, theta: float, psi: float) -> FloatArray:
     """``T``: inertial (NED) to body, 3-2-1 Euler sequence."""
     t = np.empty((3, 3))
     direction_cosines_into(phi, theta, psi, t)
@@ -132,7 +137,7 @@ def direction_cosines(phi, theta, psi):
 
 
 @njit(cache=True, inline="always")
-def direction_cosines_into(phi, theta, psi, t):
+def direction_cosines_into(phi: float, theta: float, psi: float, t: FloatArray) -> None:
     """:func:`direction_cosines` into the 3x3 ``t``."""
     cf, sf = math.cos(phi), math.sin(phi)
     ct, st = math.cos(theta), math.sin(theta)
@@ -149,7 +154,7 @@ def direction_cosines_into(phi, theta, psi, t):
 
 
 @njit(cache=True)
-def euler_rates(phi, theta, w0, w1, w2):
+def euler_rates(phi: float, theta: float, w0: float, w1: float, w2: float) -> Vec3:
     """``d(phi, theta, psi)/dt`` from body rates (3-2-1 kinematics)."""
     cf, sf = math.cos(phi), math.sin(phi)
     ct, tt = math.cos(theta), math.tan(theta)
@@ -161,7 +166,7 @@ def euler_rates(phi, theta, w0, w1, w2):
 
 
 @njit(cache=True)
-def wind_at(t, sc):
+def wind_at(t: float, sc: FloatArray) -> tuple[Vec3, Vec3]:
     """Wind (inertial) and its time derivative: constant part plus an optional 1-cosine gust."""
     duration = sc[GUST_DURATION]
     if duration > 0.0:
@@ -179,7 +184,16 @@ def wind_at(t, sc):
 
 
 @njit(cache=True)
-def canopy_loads(va, wp, brakes, sc, coef, pan_pos, pan_rot, pan_brake):
+def canopy_loads(
+    va: Vec3,
+    wp: Vec3,
+    brakes: FloatArray,
+    sc: FloatArray,
+    coef: FloatArray,
+    pan_pos: FloatArray,
+    pan_rot: FloatArray,
+    pan_brake: FloatArray,
+) -> tuple[Vec3, Vec3]:
     """Aerodynamic force and moment on the canopy about its CG, in p axes.
 
     Single point (``sc[PANELS] == 0``): the coefficient model of ANCHORS in canopy axes (p axes
@@ -259,7 +273,22 @@ def canopy_loads(va, wp, brakes, sc, coef, pan_pos, pan_rot, pan_brake):
 
 
 @njit(cache=True)
-def solve_accelerations(t, x, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_pos, pan_rot, pan_brake):
+def solve_accelerations(
+    t: float,
+    x: FloatArray,
+    tau: FloatArray,
+    brakes: FloatArray,
+    sc: FloatArray,
+    coef: FloatArray,
+    ib: FloatArray,
+    jp: FloatArray,
+    i_f: FloatArray,
+    rb: FloatArray,
+    rp: FloatArray,
+    pan_pos: FloatArray,
+    pan_rot: FloatArray,
+    pan_brake: FloatArray,
+) -> tuple[FloatArray, float]:
     """Build the 12x12 system and solve it; return ``z = [dw_b, dw_p, a_C, F_C]`` and the joint moment."""
     m3, a, z = np.empty((N_M3, 3, 3)), np.empty((12, 12)), np.empty(12)
     m_c = accelerations_into(
@@ -273,8 +302,24 @@ N_M3 = 9  # the 3x3 scratch matrices of accelerations_into
 
 @njit(cache=True)
 def accelerations_into(
-    t, x, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_pos, pan_rot, pan_brake, m3, a, z
-):
+    t: float,
+    x: FloatArray,
+    tau: FloatArray,
+    brakes: FloatArray,
+    sc: FloatArray,
+    coef: FloatArray,
+    ib: FloatArray,
+    jp: FloatArray,
+    i_f: FloatArray,
+    rb: FloatArray,
+    rp: FloatArray,
+    pan_pos: FloatArray,
+    pan_rot: FloatArray,
+    pan_brake: FloatArray,
+    m3: FloatArray,
+    a: FloatArray,
+    z: FloatArray,
+) -> float:
     """:func:`solve_accelerations` without a heap allocation: ``z`` (12) receives the solution,
     ``a`` (12x12) and ``m3`` (``N_M3`` x 3 x 3) are scratch; returns the joint moment ``M_C``.
 
@@ -311,7 +356,7 @@ def accelerations_into(
 
     _, _, psi_rate_p = euler_rates(x[3], x[4], wp[0], wp[1], wp[2])
     _, _, psi_rate_b = euler_rates(x[6], x[7], wb[0], wb[1], wb[2])
-    m_c = sc[JOINT_K] * (x[5] - x[8]) + sc[JOINT_C] * (psi_rate_p - psi_rate_b)
+    m_c: float = sc[JOINT_K] * (x[5] - x[8]) + sc[JOINT_C] * (psi_rate_p - psi_rate_b)
 
     rhs = z
     # skew matrices: skew(r) y = r x y
@@ -375,7 +420,22 @@ def accelerations_into(
 
 
 @njit(cache=True)
-def derivative(t, x, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_pos, pan_rot, pan_brake):
+def derivative(
+    t: float,
+    x: FloatArray,
+    tau: FloatArray,
+    brakes: FloatArray,
+    sc: FloatArray,
+    coef: FloatArray,
+    ib: FloatArray,
+    jp: FloatArray,
+    i_f: FloatArray,
+    rb: FloatArray,
+    rp: FloatArray,
+    pan_pos: FloatArray,
+    pan_rot: FloatArray,
+    pan_brake: FloatArray,
+) -> FloatArray:
     """``dx/dt`` of the 18-state model."""
     dx = np.empty(18)
     m3, a, z = np.empty((N_M3, 3, 3)), np.empty((12, 12)), np.empty(12)
@@ -387,8 +447,25 @@ def derivative(t, x, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_pos, pan_ro
 
 @njit(cache=True)
 def derivative_into(
-    t, x, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_pos, pan_rot, pan_brake, m3, a, z, dx
-):
+    t: float,
+    x: FloatArray,
+    tau: FloatArray,
+    brakes: FloatArray,
+    sc: FloatArray,
+    coef: FloatArray,
+    ib: FloatArray,
+    jp: FloatArray,
+    i_f: FloatArray,
+    rb: FloatArray,
+    rp: FloatArray,
+    pan_pos: FloatArray,
+    pan_rot: FloatArray,
+    pan_brake: FloatArray,
+    m3: FloatArray,
+    a: FloatArray,
+    z: FloatArray,
+    dx: FloatArray,
+) -> None:
     """:func:`derivative` into ``dx`` (18), with the scratch of :func:`accelerations_into`."""
     accelerations_into(
         t, x, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_pos, pan_rot, pan_brake, m3, a, z
@@ -402,13 +479,29 @@ def derivative_into(
     dx[6], dx[7], dx[8] = euler_rates(x[6], x[7], x[15], x[16], x[17])
 
 
-def rk4_workspace() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def rk4_workspace() -> tuple[FloatArray, FloatArray, FloatArray]:
     """Scratch for :func:`rk4_into`: ``(m3, a, v)``; ``v`` rows are k1-k4, the stage state, z."""
     return np.empty((N_M3, 3, 3)), np.empty((12, 12)), np.empty((6, 18))
 
 
 @njit(cache=True)
-def rk4_step(t, x, dt, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_pos, pan_rot, pan_brake):
+def rk4_step(
+    t: float,
+    x: FloatArray,
+    dt: float,
+    tau: FloatArray,
+    brakes: FloatArray,
+    sc: FloatArray,
+    coef: FloatArray,
+    ib: FloatArray,
+    jp: FloatArray,
+    i_f: FloatArray,
+    rb: FloatArray,
+    rp: FloatArray,
+    pan_pos: FloatArray,
+    pan_rot: FloatArray,
+    pan_brake: FloatArray,
+) -> FloatArray:
     """One classical RK4 step with ``tau`` and ``brakes`` held (zero-order hold); a new state."""
     out = x.copy()
     m3, a, v = np.empty((N_M3, 3, 3)), np.empty((12, 12)), np.empty((6, 18))
@@ -417,7 +510,26 @@ def rk4_step(t, x, dt, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_pos, pan_
 
 
 @njit(cache=True)
-def rk4_into(t, x, dt, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_pos, pan_rot, pan_brake, m3, a, v):
+def rk4_into(
+    t: float,
+    x: FloatArray,
+    dt: float,
+    tau: FloatArray,
+    brakes: FloatArray,
+    sc: FloatArray,
+    coef: FloatArray,
+    ib: FloatArray,
+    jp: FloatArray,
+    i_f: FloatArray,
+    rb: FloatArray,
+    rp: FloatArray,
+    pan_pos: FloatArray,
+    pan_rot: FloatArray,
+    pan_brake: FloatArray,
+    m3: FloatArray,
+    a: FloatArray,
+    v: FloatArray,
+) -> None:
     """:func:`rk4_step` in place on ``x``, without a heap allocation (scratch: :func:`rk4_workspace`).
     The arithmetic is that of ``x + dt / 6 (k1 + 2 k2 + 2 k3 + k4)`` term by term."""
     k1, k2, k3, k4, xs, z = v[0], v[1], v[2], v[3], v[4], v[5, :12]
@@ -446,7 +558,24 @@ def rk4_into(t, x, dt, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_pos, pan_
 
 
 @njit(cache=True)
-def run_steps(t0, x, dt, steps, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_pos, pan_rot, pan_brake):
+def run_steps(
+    t0: float,
+    x: FloatArray,
+    dt: float,
+    steps: int,
+    tau: FloatArray,
+    brakes: FloatArray,
+    sc: FloatArray,
+    coef: FloatArray,
+    ib: FloatArray,
+    jp: FloatArray,
+    i_f: FloatArray,
+    rb: FloatArray,
+    rp: FloatArray,
+    pan_pos: FloatArray,
+    pan_rot: FloatArray,
+    pan_brake: FloatArray,
+) -> FloatArray:
     """``steps`` RK4 steps with constant inputs; returns the final state (used for trim searches)."""
     t = t0
     for _ in range(steps):

@@ -10,12 +10,20 @@ from __future__ import annotations
 
 import numpy as np
 from numba import njit
+from numpy.typing import NDArray
 
 from hil.core.plants.base import Measurement
 
 
 @njit(cache=True, inline="always")
-def _rhs(x, torque, inertia, inverse, k, row):
+def _rhs(
+    x: NDArray[np.float64],
+    torque: NDArray[np.float64],
+    inertia: NDArray[np.float64],
+    inverse: NDArray[np.float64],
+    k: NDArray[np.float64],
+    row: int,
+) -> None:
     """Right-hand side of (3) at ``x = [Theta, w]`` into ``k[row]``."""
     r0, r1, r2 = x[3], x[4], x[5]
     ip0 = inertia[0, 0] * r0 + inertia[0, 1] * r1 + inertia[0, 2] * r2
@@ -30,7 +38,15 @@ def _rhs(x, torque, inertia, inverse, k, row):
 
 
 @njit(cache=True)
-def rk4_step(x, torque, dt, inertia, inverse, k, xs):
+def rk4_step(
+    x: NDArray[np.float64],
+    torque: NDArray[np.float64],
+    dt: float,
+    inertia: NDArray[np.float64],
+    inverse: NDArray[np.float64],
+    k: NDArray[np.float64],
+    xs: NDArray[np.float64],
+) -> None:
     """One classical RK4 step of (3) in place on ``x`` (6); ``k`` (4, 6) and ``xs`` (6) are scratch."""
     half = 0.5 * dt
     _rhs(x, torque, inertia, inverse, k, 0)
@@ -78,7 +94,8 @@ class SecondOrderPlant:
         """Right-hand side of (3)."""
         k = np.empty((1, 6))
         _rhs(np.asarray(state, float), np.asarray(torque, float), self.inertia, self.inverse_inertia, k, 0)
-        return k[0]
+        rhs: np.ndarray = k[0]
+        return rhs
 
     def step(self, torque: np.ndarray, dt: float) -> None:
         state = self.state.copy()
