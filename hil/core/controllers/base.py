@@ -9,12 +9,12 @@ compensation subtracts ``D_hat`` (a torque); the printed form of (45)/(53) subtr
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal, Protocol
+from typing import Generic, Literal, Protocol, TypeVar, cast
 
 import numpy as np
 
 from hil.core.observer import SlidingModeDisturbanceObserver
-from hil.core.performance import Funnel
+from hil.core.performance import BreachPolicy, Funnel, Performance
 from hil.core.plants.base import Measurement
 from hil.core.references import ReferenceSample
 from hil.core.vectors import cross
@@ -43,7 +43,23 @@ class Controller(Protocol):
     def compute(self, t: float, measurement: Measurement, reference: ReferenceSample) -> ControlOutput: ...
 
 
-class TrackingLaw:
+class PerformanceGains(Protocol):
+    """Gains that define a performance function, with the settings of its funnel (FPBSMC, PBC)."""
+
+    @property
+    def performance(self) -> Performance: ...
+    @property
+    def sigma(self) -> float: ...
+    @property
+    def breach_margin(self) -> float: ...
+    @property
+    def breach_policy(self) -> BreachPolicy: ...
+
+
+GainsT = TypeVar("GainsT", covariant=True)  # gains are frozen: read only
+
+
+class TrackingLaw(Generic[GainsT]):
     """Shell shared by the four laws: gains, the controller's ``Ip``, a funnel when the gains
     define a performance function, and the tracking error ``e = x1 - x1d`` with its rate.
 
@@ -52,15 +68,15 @@ class TrackingLaw:
 
     name = ""
 
-    def __init__(self, gains, inertia: np.ndarray) -> None:
+    def __init__(self, gains: GainsT, inertia: np.ndarray) -> None:
         self.gains = gains
         self.inertia = np.asarray(inertia, dtype=float)
         profile = getattr(gains, "performance", None)
-        self.funnel = (
-            Funnel(profile, gains.sigma, gains.breach_margin, gains.breach_policy)
-            if profile is not None
-            else None
-        )
+        self.funnel: Funnel | None = None
+        if profile is not None:
+            # gains with a performance function carry its funnel's settings too (FPBSMC, PBC)
+            g = cast(PerformanceGains, gains)
+            self.funnel = Funnel(profile, g.sigma, g.breach_margin, g.breach_policy)
 
     def reset(self) -> None:
         if self.funnel is not None:
@@ -90,6 +106,29 @@ def gyroscopic_torque(inertia: np.ndarray, rate: np.ndarray) -> np.ndarray:
 def finite_or_zero(torque: np.ndarray) -> np.ndarray:
     """Last line of defence: a non-finite torque component becomes zero (never reaches a plant)."""
     return np.where(np.isfinite(torque), torque, 0.0)
+
+
+class LawInfo(Protocol):
+    """What a control stack's caller reads from its law."""
+
+    @property
+    def inertia(self) -> np.ndarray: ...
+
+
+class ControlStackLike(Protocol):
+    """What a loop steps: :class:`ControlStack` or its compiled twin,
+    :class:`~hil.core.controllers.compiled.CompiledStack` (the two are interchangeable)."""
+
+    @property
+    def law(self) -> LawInfo: ...
+    @property
+    def rejected_measurements(self) -> int: ...
+
+    def reset(self) -> None: ...
+
+    def step(
+        self, t: float, measurement: Measurement, reference: ReferenceSample, dt: float
+    ) -> ControlOutput: ...
 
 
 class ControlStack:

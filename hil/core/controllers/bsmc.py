@@ -31,7 +31,7 @@ class BsmcGains:
     l1: Annotated[float, Gt(0)] = 50.0
 
 
-class BacksteppingSlidingMode(TrackingLaw):
+class BacksteppingSlidingMode(TrackingLaw[BsmcGains]):
     name = "bsmc"
 
     def law(

@@ -62,7 +62,7 @@ class FpbsmcGains:
         return FiniteTimePerformance(self.P0, self.P_Tf, self.Tf, self.v)
 
 
-class PrescribedPerformanceBacksteppingSlidingMode(TrackingLaw):
+class PrescribedPerformanceBacksteppingSlidingMode(TrackingLaw[FpbsmcGains]):
     """FPBSMC law (53) on a :class:`~hil.core.performance.Funnel` of ``F(t)`` (26)."""
 
     name = "fpbsmc"
@@ -77,6 +77,7 @@ class PrescribedPerformanceBacksteppingSlidingMode(TrackingLaw):
     ) -> ControlOutput:
         g = self.gains
         x2, e1, de1 = rate, error, error_rate
+        assert self.funnel is not None, "FPBSMC gains define F(t): the law always has a funnel"
         tr, width = self.funnel.evaluate(t, e1, de1)
         eps1, deps1, kappa, gamma = tr.epsilon, tr.epsilon_rate, tr.kappa, tr.gamma
         exponent = g.p2 / g.q2

@@ -44,7 +44,7 @@ class PbcGains:
         return ExponentialPerformance(self.rho0, self.rho_inf, self.l2)
 
 
-class PrescribedPerformanceBackstepping(TrackingLaw):
+class PrescribedPerformanceBackstepping(TrackingLaw[PbcGains]):
     name = "pbc"
 
     def law(
@@ -57,6 +57,7 @@ class PrescribedPerformanceBackstepping(TrackingLaw):
     ) -> ControlOutput:
         g = self.gains
         x2, e4, de4 = rate, error, error_rate
+        assert self.funnel is not None, "PBC gains define rho(t): the law always has a funnel"
         tr, width = self.funnel.evaluate(t, e4, de4)
         eps, kappa, gamma = tr.epsilon, tr.kappa, tr.gamma
         virtual_rate = reference.rate + gamma * e4 - g.k4 * eps / kappa

@@ -28,7 +28,7 @@ class SmcGains:
     k_switch: Annotated[float, Ge(0)] = 1.0  # k'
 
 
-class SlidingMode(TrackingLaw):
+class SlidingMode(TrackingLaw[SmcGains]):
     name = "smc"
 
     def law(
