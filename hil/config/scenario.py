@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Literal, Protocol
 
 import numpy as np
 from annotated_types import Ge, Gt, Interval, Len
@@ -20,14 +20,28 @@ from hil import AXES
 from hil.config.loading import PACKAGE_DIR, ConfigError, data_file, load
 from hil.config.parameters import load_parameter_set, trim_state
 from hil.core.bldc import ServoActuator, ServoBank, ServoConfig
-from hil.core.controllers import CONTROLLERS, BsmcGains, ControlStack, FpbsmcGains, PbcGains, SmcGains
+from hil.core.controllers import (
+    CONTROLLERS,
+    BsmcGains,
+    Controller,
+    ControlStack,
+    FpbsmcGains,
+    PbcGains,
+    SmcGains,
+)
+from hil.core.controllers.base import ControlStackLike
 from hil.core.controllers.compiled import CompiledStack
 from hil.core.disturbances import NoDisturbance, WhiteNoiseTorque
 from hil.core.faults import FaultSchedule, FaultSegment, FaultyActuator
 from hil.core.observer import ObserverGains, SlidingModeDisturbanceObserver
 from hil.core.plants.nine_dof import NineDofModel, NineDofOptions, NineDofPlant
 from hil.core.plants.second_order import SecondOrderPlant
-from hil.core.references import ChirpReference, SinusoidReference, TrackingDifferentiatorStep
+from hil.core.references import (
+    ChirpReference,
+    ReferenceSample,
+    SinusoidReference,
+    TrackingDifferentiatorStep,
+)
 
 SCENARIO_DIR = PACKAGE_DIR / "scenarios"
 
@@ -206,20 +220,47 @@ def available_scenarios() -> list[str]:
 # --- building the blocks of one run ------------------------------------------------------------
 
 
+class Reference(Protocol):
+    """A reference block: the desired attitude and its first two derivatives at ``t``."""
+
+    def reset(self) -> None: ...
+
+    def sample(self, t: float) -> ReferenceSample: ...
+
+
+class Disturbance(Protocol):
+    """A disturbance block: the torque ``tau_d`` on the parafoil at ``t``."""
+
+    def reset(self) -> None: ...
+
+    def sample(self, t: float) -> np.ndarray: ...
+
+
+class Actuator(Protocol):
+    """An actuator block: the fault model (6), alone or behind servos or a delayed link."""
+
+    @property
+    def schedule(self) -> FaultSchedule: ...
+
+    def reset(self) -> None: ...
+
+    def deliver(self, t: float, commanded: np.ndarray) -> np.ndarray: ...
+
+
 @dataclass
 class RunBlocks:
     """Everything the closed loop steps for one (controller, observer) case of a scenario."""
 
     plant: SecondOrderPlant | NineDofPlant
-    control: ControlStack
-    actuator: FaultyActuator
-    reference: object
-    disturbance: object
+    control: ControlStackLike
+    actuator: Actuator
+    reference: Reference
+    disturbance: Disturbance
     controller_name: str
     observer_enabled: bool
 
 
-def build_reference(scenario: Scenario):
+def build_reference(scenario: Scenario) -> TrackingDifferentiatorStep | SinusoidReference | ChirpReference:
     ref, mask, h = scenario.reference, scenario.axes_mask, scenario.scenario.step_s
     if isinstance(ref, StepReference):
         return TrackingDifferentiatorStep(
@@ -237,7 +278,7 @@ def build_reference(scenario: Scenario):
     )
 
 
-def build_disturbance(scenario: Scenario):
+def build_disturbance(scenario: Scenario) -> WhiteNoiseTorque | NoDisturbance:
     d = scenario.disturbance
     if d.kind == "white_noise" and d.std_Nm > 0:
         return WhiteNoiseTorque(d.std_Nm, d.sample_time_s, scenario.scenario.seed, scenario.axes_mask)
@@ -248,7 +289,7 @@ def build_fault_schedule(scenario: Scenario) -> FaultSchedule:
     return FaultSchedule(tuple(scenario.faults), scenario.axes_mask)
 
 
-def build_control(scenario: Scenario, controller: str, observer_enabled: bool) -> ControlStack:
+def build_control(scenario: Scenario, controller: str, observer_enabled: bool) -> ControlStackLike:
     """The controller side of a run: law, optional SMDO, compensation form, torque limit."""
     if controller not in CONTROLLERS:
         raise ValueError(f"unknown controller {controller!r}; choose from {sorted(CONTROLLERS)}")
@@ -264,14 +305,14 @@ def build_control(scenario: Scenario, controller: str, observer_enabled: bool) -
             scenario.scenario.torque_limit_Nm,
             mask,
         )
-    law = CONTROLLERS[controller](getattr(scenario.gains, controller), inertia)
+    law: Controller = CONTROLLERS[controller](getattr(scenario.gains, controller), inertia)
     observer = SlidingModeDisturbanceObserver(scenario.gains.smdo, inertia) if observer_enabled else None
     return ControlStack(
         law, observer, scenario.scenario.compensation, scenario.scenario.torque_limit_Nm, output_mask=mask
     )
 
 
-def build_plant(scenario: Scenario, model: str | None = None):
+def build_plant(scenario: Scenario, model: str | None = None) -> NineDofPlant | SecondOrderPlant:
     """The scenario's plant (or ``model`` instead): second-order (3) or the 9-DOF model (1)."""
     model = model or scenario.plant.model
     if model == "nine_dof":
@@ -283,11 +324,15 @@ def build_plant(scenario: Scenario, model: str | None = None):
             np.asarray(scenario.plant.initial_attitude_rad),
         )
     return SecondOrderPlant(
-        scenario.plant_inertia(), scenario.plant.initial_attitude_rad, scenario.plant.initial_rate_rad_s
+        scenario.plant_inertia(),
+        np.asarray(scenario.plant.initial_attitude_rad),
+        np.asarray(scenario.plant.initial_rate_rad_s),
     )
 
 
-def build_actuator(scenario: Scenario, servo: ServoConfig | None | str = "scenario"):
+def build_actuator(
+    scenario: Scenario, servo: ServoConfig | Literal["scenario"] | None = "scenario"
+) -> FaultyActuator | ServoActuator:
     """The actuator block: fault model (6) with the delay, behind the servos when there are any.
 
     ``servo="scenario"`` uses the scenario's ``[servo]``; ``None`` forces the ideal actuator.
