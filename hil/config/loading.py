@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from pydantic import TypeAdapter, ValidationError
+from pydantic_core import ErrorDetails
 
 T = TypeVar("T")
 
@@ -36,8 +37,11 @@ def _merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
     for key, value in override.items():
         base_value = merged.get(key)
         # A table of another ``kind`` (e.g. a chirp over a sinusoid reference) replaces its base.
-        both_tables = isinstance(value, dict) and isinstance(base_value, dict)
-        if both_tables and base_value.get("kind") == value.get("kind"):
+        if (
+            isinstance(value, dict)
+            and isinstance(base_value, dict)
+            and base_value.get("kind") == value.get("kind")
+        ):
             merged[key] = _merge(base_value, value)
         else:
             merged[key] = value
@@ -64,7 +68,7 @@ def read_toml(path: Path, _chain: tuple[Path, ...] = ()) -> dict[str, Any]:
     return _merge(base, data)
 
 
-def _describe(error: dict[str, Any]) -> tuple[str, str]:
+def _describe(error: ErrorDetails) -> tuple[str, str]:
     location = ".".join(str(part) for part in error["loc"]) or "<top>"
     kind, message = error["type"], error["msg"]
     if kind in ("extra_forbidden", "unexpected_keyword_argument"):
@@ -78,7 +82,7 @@ def _describe(error: dict[str, Any]) -> tuple[str, str]:
 
 
 @functools.cache
-def _adapter(schema: type) -> TypeAdapter:
+def _adapter(schema: type) -> TypeAdapter[Any]:
     """One adapter per schema: building one costs ~4 ms (pydantic compiles the schema), and a
     campaign batch of 128 runs loaded its parameter set 256 times (1 s of its 1.7 s)."""
     return TypeAdapter(schema)
@@ -88,7 +92,11 @@ def validate(path: Path | str, data: Any, schema: type[T]) -> T:
     """Validate ``data`` against ``schema``; the first problem becomes a :class:`ConfigError`."""
     try:
         # JSON mode: strict typing (no "1.5" for a float) while tables may fill dataclasses.
-        return _adapter(schema).validate_json(json.dumps(data, default=str))
+        # (``schema`` through a plain ``type``: mypy does not see ``type[T]`` as Hashable, the
+        # cache's argument type; python/mypy#11470)
+        plain: type = schema
+        adapter: TypeAdapter[T] = _adapter(plain)
+        return adapter.validate_json(json.dumps(data, default=str))
     except ValidationError as exc:
         errors = exc.errors()
         field, reason = _describe(errors[0])

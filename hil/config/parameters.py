@@ -16,6 +16,7 @@ from hil.core.plants.nine_dof import NineDofModel, NineDofOptions, find_trim
 
 PARAMS_DIR = PACKAGE_DIR / "params"
 
+
 def load_parameter_set(name_or_path: str | Path) -> ParameterSet:
     """Load ``hil/params/NAME.toml`` or a path to a parameter-set file (read again when the file
     changes; a batch of 128 runs asks for it 256 times)."""
@@ -33,6 +34,7 @@ def _load_parameter_set(path: str, mtime_ns: int) -> ParameterSet:
 
 
 _TRIMS: dict[str, np.ndarray] = {}
+
 
 def trim_state(
     parameter_set: str, options: NineDofOptions | None = None, settle_s: float = 300.0
