@@ -20,10 +20,17 @@ import select
 import socket
 import time
 from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
 
 from hil.io.protocol import LinkStats, MessageType, encode
 
+if TYPE_CHECKING:
+    import argparse
+
 STRATEGIES = ("hybrid", "sleep", "spin")
+
 
 def parse_address(text: str) -> tuple[str, int]:
     """``HOST:PORT`` -> ``(host, port)``; a clear error otherwise."""
@@ -65,7 +72,7 @@ class Endpoint:
         self,
         bind: tuple[str, int],
         name: str,
-        warn=print,
+        warn: Callable[[str], object] = print,
         busy_poll: bool = False,
         key: bytes | None = None,
         rate_limit_pps: float = 20000.0,
@@ -75,7 +82,7 @@ class Endpoint:
         # Per-source token bucket: a flood from one address is dropped before it is decoded, so it
         # cannot starve the loop. 20,000/s with a burst of 2,000 is 20 times a 1 kHz peer's rate.
         self.rate_limit_pps = rate_limit_pps
-        self._buckets: dict = {}
+        self._buckets: dict[tuple[str, int], tuple[float, float]] = {}  # source: (tokens, time)
         self.rate_limited = 0
         # busy_poll: wait for datagrams by polling with sched_yield instead of sleeping in select.
         # Costs a core while waiting, saves the wake-up of a halted vCPU (lockstep speed).
@@ -99,7 +106,7 @@ class Endpoint:
             self.stats[name] = LinkStats(name, key=self.key, on_peer=self.on_peer)
         return self.stats[name]
 
-    def _allowed(self, source) -> bool:
+    def _allowed(self, source: tuple[str, int]) -> bool:
         now = time.monotonic()
         tokens, last = self._buckets.get(source, (2000.0, now))
         tokens = min(2000.0, tokens + (now - last) * self.rate_limit_pps)
@@ -110,7 +117,15 @@ class Endpoint:
         self._buckets[source] = (tokens - 1.0, now)
         return True
 
-    def send(self, link: str, address, kind: MessageType, step: int, sim_time_ns: int, **payload) -> int:
+    def send(
+        self,
+        link: str,
+        address: tuple[str, int],
+        kind: MessageType,
+        step: int,
+        sim_time_ns: int,
+        **payload: Any,
+    ) -> int:
         seq = self._seq.get(link, 0)
         self._seq[link] = seq + 1
         data = encode(kind, seq, step, sim_time_ns, key=self.key, **payload)
@@ -126,12 +141,13 @@ class Endpoint:
     def copy(self, data: bytes) -> None:
         """Send ``data`` to the recorder; never blocks, never raises. A copy the socket cannot take
         is dropped: the recorder's counts against each link's ``sent`` show the loss."""
+        assert self.copy_to is not None, "copy() is called only with a recorder (copy_to) set"
         try:
             self.sock.sendto(data, self.copy_to)
         except OSError:
             pass
 
-    def telemetry(self, kind: MessageType, step: int, sim_time_ns: int, values) -> None:
+    def telemetry(self, kind: MessageType, step: int, sim_time_ns: int, values: np.ndarray) -> None:
         if self.copy_to is not None:
             seq = self._seq.get("telemetry", 0)
             self._seq["telemetry"] = seq + 1
@@ -219,6 +235,10 @@ class PeriodicReceiver:
     (``--poll``, ``--spin-margin-us``).
     """
 
+    endpoint: Endpoint
+    arrivals: PeriodicArrival
+    args: argparse.Namespace
+
     def waiter(self, deadline: float | None = None) -> bool:
         """Wait for the next datagram (see ``--poll``); True when one is readable. Never past
         ``deadline`` (monotonic s), the moment the peer would count as silent: its silence is
@@ -231,5 +251,3 @@ class PeriodicReceiver:
             margin = int(self.args.spin_margin_us * 1000)
             return self.endpoint.wait_expected(expected, margin, limit)
         return self.endpoint.wait_readable(limit)
-
-
