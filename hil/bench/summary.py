@@ -6,18 +6,20 @@ not the controller, explains the time outside the bound.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from hil.bench.options import PROCESSES, BenchOptions
-from hil.config.scenario import build_fault_schedule, build_reference, cases
+from hil.config.scenario import Scenario, build_fault_schedule, build_reference, cases
 from hil.realtime.timing import STALL_MS, torque_age_ms
 from hil.sim.metrics import compute_metrics, outside_bound
 from hil.sim.simulator import SimulationResult, model_mismatch_disturbance
 
 
-def _by_step(steps: np.ndarray, values: np.ndarray, n: int, fill=np.nan) -> np.ndarray:
+def _by_step(steps: np.ndarray, values: np.ndarray, n: int, fill: float = np.nan) -> np.ndarray:
     """Spread per-message rows onto plant steps 0..n-1 (holding the last value over gaps)."""
     shape = (n,) + values.shape[1:]
     out = np.full(shape, fill, dtype=float)
@@ -32,7 +34,7 @@ def _by_step(steps: np.ndarray, values: np.ndarray, n: int, fill=np.nan) -> np.n
 
 
 def tracking_result(
-    scenario, out: Path, controller: str, observer: bool, plant_model: str
+    scenario: Scenario, out: Path, controller: str, observer: bool, plant_model: str
 ) -> SimulationResult | None:
     """Rebuild a :class:`SimulationResult` from the run's logged arrays (ground truth from the plant)."""
     try:
@@ -91,7 +93,7 @@ def tracking_result(
     )
 
 
-def _link(sent: int, receiver: dict | None) -> dict:
+def _link(sent: int, receiver: dict[str, Any] | None) -> dict[str, Any]:
     """One link's accounting: ``sent == received + dropped`` (without duplicates).
 
     ``dropped`` is every datagram that never arrived: the gaps in the receiver's sequence numbers,
@@ -114,7 +116,7 @@ def _link(sent: int, receiver: dict | None) -> dict:
     }
 
 
-def longest_stall_ms(summary: dict) -> float | None:
+def longest_stall_ms(summary: dict[str, Any]) -> float | None:
     """The longest stall of the loop (ms of simulated time), from the plant's three clocks.
 
     Lateness shows a stall of the plant; loop latency one in the answer to a state; the torque's
@@ -160,7 +162,9 @@ def stall_steps(out: Path, step_s: float, time_scale: float = 1.0) -> np.ndarray
     return np.nan_to_num(clocks, nan=0.0).max(axis=0) >= STALL_MS
 
 
-def stall_attribution(outside: np.ndarray, out: Path, step_s: float, time_scale: float = 1.0) -> dict:
+def stall_attribution(
+    outside: np.ndarray, out: Path, step_s: float, time_scale: float = 1.0
+) -> dict[str, float | None]:
     """How much of the time outside the bound followed a stall (within ``STALL_RECOVERY_S``).
 
     ``stalls``: episodes of consecutive stalled steps. ``time_outside_bound_after_stall_s``: the
@@ -183,7 +187,9 @@ def stall_attribution(outside: np.ndarray, out: Path, step_s: float, time_scale:
     }
 
 
-def summarise(scenario, options: BenchOptions, reports: dict, out: Path) -> dict:
+def summarise(
+    scenario: Scenario, options: BenchOptions, reports: dict[str, dict[str, Any]], out: Path
+) -> dict[str, Any]:
     plant, ctrl, bridge = reports["plant"], reports["controller"], reports["bridge"]
     controller, observer = cases(scenario)[0]
     controller = ctrl.get("controller", options.controller or controller)
@@ -258,8 +264,8 @@ def summarise(scenario, options: BenchOptions, reports: dict, out: Path) -> dict
     return summary
 
 
-def print_summary(summary: dict, log=print) -> None:
-    def pct(d):
+def print_summary(summary: dict[str, Any], log: Callable[[str], object] = print) -> None:
+    def pct(d: dict[str, float | None] | None) -> str:
         if not d or all(v is None for v in d.values()):
             return "n/a"
         return " ".join(f"{k} {v:.0f}" for k, v in d.items() if v is not None)
@@ -286,7 +292,7 @@ def print_summary(summary: dict, log=print) -> None:
     t = summary.get("tracking")
     if t:
 
-        def g(key):
+        def g(key: str) -> str:
             v = t.get(key)
             return "n/a" if v is None else f"{v:.3g}"
 
