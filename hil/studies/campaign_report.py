@@ -11,7 +11,10 @@ from __future__ import annotations
 
 import math
 from collections import defaultdict
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+from types import ModuleType
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -26,15 +29,44 @@ AXIS_LABEL = {
 }
 
 
+class _CampaignInfo(Protocol):
+    @property
+    def name(self) -> str: ...
+    @property
+    def title(self) -> str: ...
+    @property
+    def metrics(self) -> Sequence[str]: ...
+
+
+class _Sweep(Protocol):
+    @property
+    def name(self) -> str: ...
+    @property
+    def set(self) -> Mapping[str, Sequence[Any]]: ...
+
+
+class ReportSpec(Protocol):
+    """What the report reads of a :class:`hil.studies.campaign.CampaignSpec` (not imported here:
+    that module imports this one)."""
+
+    @property
+    def campaign(self) -> _CampaignInfo: ...
+    @property
+    def sweep(self) -> Sequence[_Sweep]: ...
+
+
+Value = float | str | None  # a cell of results.csv: a number, a text axis, or missing
+
+
 def label(row: dict) -> str:
     return row["controller"] + (" + SMDO" if row["smdo"] else "")
 
 
-def _number(value) -> float:
+def _number(value: Value) -> float:
     return math.nan if value is None else float(value)
 
 
-def _fmt(value: float, digits: int = 3) -> str:
+def _fmt(value: Value, digits: int = 3) -> str:
     if isinstance(value, str):
         return f"`{value}`"
     if value is None or (isinstance(value, float) and math.isnan(value)):
@@ -59,14 +91,14 @@ def _kept(rows: list[dict]) -> float:
     return sum(bool(r["keeps_bound"]) for r in rows) / len(rows) if rows else math.nan
 
 
-def _group(rows: list[dict], *keys) -> dict:
-    groups: dict = defaultdict(list)
+def _group(rows: list[dict], *keys: str) -> dict[tuple[Any, ...], list[dict]]:
+    groups: dict[tuple[Any, ...], list[dict]] = defaultdict(list)
     for r in rows:
         groups[tuple(r[k] if k != "label" else label(r) for k in keys)].append(r)
     return groups
 
 
-def write_report(spec, rows: list[dict], manifest: dict, out: Path) -> Path:
+def write_report(spec: ReportSpec, rows: list[dict], manifest: dict, out: Path) -> Path:
     info = spec.campaign
     metric = "rms_error_after_tf_rad" if "rms_error_after_tf_rad" in info.metrics else info.metrics[0]
     lines = [
@@ -149,7 +181,7 @@ def write_report(spec, rows: list[dict], manifest: dict, out: Path) -> Path:
                     means[name] = s["mean"]
                     cells.append(f"{_fmt(s['mean'])} ± {_fmt(s['sd'], 2)} ({_kept(group):.0%})")
                 best = {n: m for n, m in means.items() if not math.isnan(m)}
-                winner = min(best, key=best.get) if best else "-"
+                winner = min(best, key=best.__getitem__) if best else "-"
                 lines.append(f"| {scenario} | {fault} | " + " | ".join(cells) + f" | **{winner}** |")
             lines.append("")
             if any(NOMINAL.get(a) in v for a, v in varying.items()):
@@ -170,8 +202,8 @@ def write_report(spec, rows: list[dict], manifest: dict, out: Path) -> Path:
                 "|---|" + "---|" * len(values),
             ]
             for (name,), group in sorted(_group(subset, "label").items()):
-                cells = [_kept([r for r in group if r[axis] == v]) for v in values]
-                lines.append(f"| {name} | " + " | ".join(f"{c:.0%}" for c in cells) + " |")
+                shares = [_kept([r for r in group if r[axis] == v]) for v in values]
+                lines.append(f"| {name} | " + " | ".join(f"{c:.0%}" for c in shares) + " |")
             lines.append("")
             path = out / f"{sweep.name}_{axis}.png"
             _line_figure(subset, axis, values, path)
@@ -192,7 +224,7 @@ def write_report(spec, rows: list[dict], manifest: dict, out: Path) -> Path:
     return out / "report.md"
 
 
-def _plt():
+def _plt() -> ModuleType:
     import matplotlib  # noqa: PLC0415
 
     matplotlib.use("Agg")
@@ -201,7 +233,9 @@ def _plt():
     return plt
 
 
-def _points_figure(rows, scen_keys, labels, metric, path: Path) -> None:
+def _points_figure(
+    rows: list[dict], scen_keys: list[tuple[str, str]], labels: list[str], metric: str, path: Path
+) -> None:
     """Every run's error as a point (one colour per controller), its median as a bar."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(max(8, 0.45 * len(scen_keys) * len(labels)), 4.8))
@@ -210,12 +244,12 @@ def _points_figure(rows, scen_keys, labels, metric, path: Path) -> None:
     for k, name in enumerate(labels):
         color = plt.cm.tab10(k % 10)
         for i, (scenario, fault) in enumerate(scen_keys):
-            values = [
+            errors = [
                 _number(r[metric])
                 for r in rows
                 if r["scenario"] == scenario and r["fault"] == fault and label(r) == name
             ]
-            values = np.array([max(v, 1e-9) for v in values if math.isfinite(v)])
+            values = np.array([max(v, 1e-9) for v in errors if math.isfinite(v)])
             if values.size == 0:
                 continue
             x = i + (k - (len(labels) - 1) / 2) * width
@@ -233,7 +267,7 @@ def _points_figure(rows, scen_keys, labels, metric, path: Path) -> None:
     plt.close(fig)
 
 
-def _line_figure(rows, axis, values, path: Path) -> None:
+def _line_figure(rows: list[dict], axis: str, values: list[Any], path: Path) -> None:
     plt = _plt()
     fig, ax = plt.subplots(figsize=(7, 4.2))
     text = any(isinstance(v, str) for v in values)  # categories, in the spec's order
@@ -256,7 +290,7 @@ def _line_figure(rows, axis, values, path: Path) -> None:
     plt.close(fig)
 
 
-def _heat_figure(rows, scales, delays, path: Path) -> None:
+def _heat_figure(rows: list[dict], scales: list[float], delays: list[float], path: Path) -> None:
     plt = _plt()
     groups = sorted(_group(rows, "label").items())
     fig, axes = plt.subplots(1, len(groups), figsize=(3.2 * len(groups) + 1, 3.4), squeeze=False)

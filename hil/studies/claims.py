@@ -8,7 +8,7 @@ A claim that does not reproduce is reported as such.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 INF = math.inf
 FAULTS = ("a", "b", "c", "d")
@@ -25,6 +25,10 @@ class _Runs:
 
     def get(self, scenario: str, controller: str, smdo: bool) -> dict | None:
         return self.index.get((scenario, controller, smdo))
+
+    def require(self, scenario: str, controller: str, smdo: bool) -> dict:
+        """A run the caller knows is there (it has checked with :meth:`get`)."""
+        return self.index[(scenario, controller, smdo)]
 
 
 def _claim(cid: str, text: str, rule: str, checks: list[tuple[bool, dict]] | None) -> dict:
@@ -46,7 +50,12 @@ def _claim(cid: str, text: str, rule: str, checks: list[tuple[bool, dict]] | Non
     }
 
 
-def _each(runs: _Runs, scenarios, controllers, smdos, fn: Callable) -> list[tuple[bool, dict]] | None:
+Check = Callable[..., tuple[bool, dict]]  # (scenario, smdo, *one run per controller) -> (holds, numbers)
+
+
+def _each(
+    runs: _Runs, scenarios: Sequence[str], controllers: Sequence[str], smdos: Sequence[bool], fn: Check
+) -> list[tuple[bool, dict]] | None:
     out = []
     for sc in scenarios:
         for smdo in smdos:
@@ -61,8 +70,9 @@ def _degradation(runs: _Runs, b2: list[str]) -> list[tuple[bool, dict]] | None:
     checks = []
     for controller in ("bsmc", "pbc"):
         for smdo in (True, False):
-            by_fault = [runs.get(sc, controller, smdo) for sc in b2]
-            if any(r is None for r in by_fault):
+            found = [runs.get(sc, controller, smdo) for sc in b2]
+            by_fault = [r for r in found if r is not None]
+            if len(by_fault) < len(found):
                 return None
             rms = {f: r["rms_error_after_tf_rad"] for f, r in zip(FAULTS, by_fault, strict=True)}
             checks.append(
@@ -80,8 +90,8 @@ def evaluate_claims(run_list: list[dict], windows: dict[str, dict] | None = None
     b2 = [f"iv_b2_fault_{f}" for f in FAULTS]
     claims = []
 
-    def compare(key: str, settle: bool = False):
-        def fn(sc, o, f, b, p):
+    def compare(key: str, settle: bool = False) -> Check:
+        def fn(sc: str, o: bool, f: dict, b: dict, p: dict) -> tuple[bool, dict]:
             value = _settle if settle else (lambda r: r[key])
             return (
                 value(f) < min(value(b), value(p)),
@@ -340,11 +350,11 @@ def evaluate_claims(run_list: list[dict], windows: dict[str, dict] | None = None
                 ["fpbsmc"],
                 [True],
                 lambda sc, o, f: (
-                    f["rms_error_after_tf_rad"] < runs.get(sc, "fpbsmc", False)["rms_error_after_tf_rad"],
+                    f["rms_error_after_tf_rad"] < runs.require(sc, "fpbsmc", False)["rms_error_after_tf_rad"],
                     {
                         "scenario": sc,
                         "with_smdo_rad": f["rms_error_after_tf_rad"],
-                        "without_smdo_rad": runs.get(sc, "fpbsmc", False)["rms_error_after_tf_rad"],
+                        "without_smdo_rad": runs.require(sc, "fpbsmc", False)["rms_error_after_tf_rad"],
                     },
                 ),
             )

@@ -11,14 +11,17 @@ and sets the analytic steady-glide prediction beside the simulated trim.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import replace
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from hil.config.parameters import load_parameter_set
 from hil.config.scenario import Scenario, build_plant, build_run, cases
 from hil.core.plants.nine_dof import NineDofModel, NineDofOptions, find_trim, glide_quantities
-from hil.sim.simulator import simulate_blocks
+from hil.sim.simulator import SimulationResult, simulate_blocks
 
 MODELS = ("second_order", "nine_dof")
 
@@ -36,6 +39,7 @@ def _open_loop(scenario: Scenario, model: str) -> tuple[np.ndarray, np.ndarray]:
     plant = build_plant(scenario, model)
     plant.reset()
     h, steps = scenario.scenario.step_s, scenario.steps
+    assert scenario.model_check is not None, "compare_models runs only scenarios with [model_check]"
     profile = scenario.model_check.torque_profile
     time = np.arange(steps) * h
     attitude = np.zeros((steps, 3))
@@ -45,7 +49,7 @@ def _open_loop(scenario: Scenario, model: str) -> tuple[np.ndarray, np.ndarray]:
     return time, attitude
 
 
-def _closed_loop(scenario: Scenario, model: str):
+def _closed_loop(scenario: Scenario, model: str) -> SimulationResult:
     controller, observer = cases(scenario)[0]
     blocks = build_run(scenario, controller, observer)
     blocks = replace(blocks, plant=build_plant(scenario, model))
@@ -86,7 +90,7 @@ def compare_models(scenario: Scenario) -> dict:
     return {"time": time, "series": series, "numbers": numbers, "consistent_fraction": fraction}
 
 
-def model_check_figure(scenario: Scenario, comparison: dict, path):
+def model_check_figure(scenario: Scenario, comparison: dict, path: Path) -> Path:
     import matplotlib  # noqa: PLC0415
 
     matplotlib.use("Agg")
@@ -119,7 +123,9 @@ def model_check_figure(scenario: Scenario, comparison: dict, path):
     return path
 
 
-def trim_report(parameter_set: str, panels: int | None = None, brakes=(0.1, 0.25, 0.5)) -> dict:
+def trim_report(
+    parameter_set: str, panels: int | None = None, brakes: Sequence[float] = (0.1, 0.25, 0.5)
+) -> dict:
     """Steady glide and steady right turns of the 9-DOF model, with the analytic prediction."""
     params = load_parameter_set(parameter_set)
     base = NineDofOptions(panels=panels)
@@ -127,7 +133,7 @@ def trim_report(parameter_set: str, panels: int | None = None, brakes=(0.1, 0.25
     x = find_trim(model)
     residual = float(np.abs(model.derivative(0.0, x, np.zeros(3))[9:]).max())
     glide = glide_quantities(model, x)
-    report = {
+    report: dict[str, Any] = {
         "parameter_set": parameter_set,
         "panels": int(model.scalars[22]),
         "effective_parafoil_inertia_kg_m2": np.diag(params.effective_parafoil_inertia()).tolist(),

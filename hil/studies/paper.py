@@ -9,8 +9,10 @@ from __future__ import annotations
 import json
 import os
 import time
+from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -40,7 +42,7 @@ def _prepare(name: str, quick: bool) -> Scenario:
     return scenario
 
 
-def _run_scenario(name: str, quick: bool):
+def _run_scenario(name: str, quick: bool) -> tuple[str, dict | list[SimulationResult], float]:
     """Run every case of a scenario; a ``[model_check]`` scenario runs the IV-A1 comparison instead."""
     scenario = _prepare(name, quick)
     start = time.perf_counter()
@@ -56,7 +58,11 @@ def _error_window(result: SimulationResult, axis_mask: np.ndarray, t0: float, t1
 
 
 def run_paper(
-    out: Path, quick: bool = False, jobs: int | None = None, names=PAPER_SCENARIOS, log=print
+    out: Path,
+    quick: bool = False,
+    jobs: int | None = None,
+    names: Sequence[str] = PAPER_SCENARIOS,
+    log: Callable[[str], object] = print,
 ) -> dict:
     """Run the experiments, write the report; return the summary dict."""
     from hil.studies.plots import scenario_figure
@@ -64,7 +70,10 @@ def run_paper(
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
     jobs = jobs or min(len(names), os.cpu_count() or 1)
-    runs, windows, figures, timing = [], {}, {}, {}
+    runs: list[dict[str, Any]] = []
+    windows: dict[str, dict] = {}
+    figures: dict[str, str] = {}
+    timing: dict[str, float] = {}
     with ProcessPoolExecutor(max_workers=jobs) as pool:
         futures = [pool.submit(_run_scenario, name, quick) for name in names]
         for future in futures:
@@ -72,10 +81,12 @@ def run_paper(
             scenario = _prepare(name, quick)
             timing[name] = seconds
             if scenario.model_check is not None:
+                assert isinstance(results, dict), "a [model_check] scenario returns its comparison"
                 windows[name] = results["numbers"]
                 figures[name] = model_check_figure(scenario, results, out / f"{name}.png").name
                 log(f"  {name}: model comparison in {seconds:.1f} s")
                 continue
+            assert isinstance(results, list), "any other scenario returns its runs"
             for result in results:
                 runs.append(compute_metrics(scenario, result))
             if name == "iv_a2_fault_model":
@@ -101,7 +112,7 @@ def run_paper(
     return summary
 
 
-def _fmt(value) -> str:
+def _fmt(value: object) -> str:
     if value is None:
         return "—"
     if isinstance(value, bool):
