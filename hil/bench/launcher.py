@@ -389,7 +389,7 @@ def _wait_ready(procs: dict[str, subprocess.Popen], out: Path, timeout_s: float)
                 raise BenchError(
                     f"{name} exited before it was ready (code {proc.returncode}):\n{_log_tail(out, name)}"
                 )
-        streams = {proc.stdout: name for name, proc in pending.items()}
+        streams = {proc.stdout: name for name, proc in pending.items() if proc.stdout is not None}
         remaining = deadline - time.monotonic()
         if remaining <= 0:
             raise BenchError(f"not ready after {timeout_s:.0f} s: {', '.join(pending)}")

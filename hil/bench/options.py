@@ -13,7 +13,7 @@ import socket
 import time
 from dataclasses import dataclass, field, fields, make_dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from hil.realtime.options import PROCESS_OPTIONS, WATCHDOG, Option, option
 from hil.realtime.timing import PEER_TIMEOUT_MS, check_time_scale
@@ -109,9 +109,16 @@ def _field(opt: Option) -> tuple[str, Any, Any]:
     return opt.dest, Any, field(default=default)
 
 
-_RunOptions = make_dataclass(
-    "_RunOptions", [_field(opt) for opt in (*LAUNCHER_OPTIONS, *RUN_OPTIONS)], kw_only=True
-)
+if TYPE_CHECKING:  # the fields are made at import time from the definitions: typed as Any
+
+    class _RunOptions:
+        def __init__(self, **fields: Any) -> None: ...
+        def __getattr__(self, name: str) -> Any: ...
+
+else:
+    _RunOptions = make_dataclass(
+        "_RunOptions", [_field(opt) for opt in (*LAUNCHER_OPTIONS, *RUN_OPTIONS)], kw_only=True
+    )
 
 
 @dataclass(kw_only=True)

@@ -27,8 +27,10 @@ from __future__ import annotations
 
 import math
 import re
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from functools import partial
+from typing import Any
 
 import numpy as np
 from scipy.special import ndtri
@@ -128,25 +130,28 @@ class _Tokens:
             raise self.error(f"{what} expected after {self.words[self.i - 1]!r}")
         return token
 
-    def optional_percent(self, values: dict, key: str) -> None:
+    def optional_percent(self, values: dict[str, Any], key: str) -> None:
         """``values[key]``: the next word when it is a percentage (a correlation, say)."""
-        if _is_percent(self.peek()):
-            values[key] = _percent(self.take(), self.text)
+        word = self.peek()
+        if word is not None and _is_percent(word):
+            self.i += 1
+            values[key] = _percent(word, self.text)
 
     def error(self, reason: str) -> NetemError:
         return NetemError(f"netem spec {self.text!r}: {reason}")
 
 
-def _delay(tokens: _Tokens, values: dict) -> None:
+def _delay(tokens: _Tokens, values: dict[str, Any]) -> None:
     """``delay D [J [C%]]``"""
     values["delay_s"] = _time(tokens.need("a delay"), tokens.text)
     jitter = tokens.peek()
     if jitter and re.match(r"[0-9.]", jitter) and not _is_percent(jitter):
-        values["jitter_s"] = _time(tokens.take(), tokens.text)
+        tokens.i += 1
+        values["jitter_s"] = _time(jitter, tokens.text)
         tokens.optional_percent(values, "delay_correlation")
 
 
-def _distribution(tokens: _Tokens, values: dict) -> None:
+def _distribution(tokens: _Tokens, values: dict[str, Any]) -> None:
     """``distribution uniform|normal|pareto|paretonormal``"""
     name = tokens.need("a distribution").lower()
     if name not in DISTRIBUTIONS:
@@ -154,7 +159,7 @@ def _distribution(tokens: _Tokens, values: dict) -> None:
     values["distribution"] = name
 
 
-def _loss(tokens: _Tokens, values: dict) -> None:
+def _loss(tokens: _Tokens, values: dict[str, Any]) -> None:
     """``loss [random] P [C%]`` or ``loss gemodel p [r [1-h [1-k]]]``"""
     kind = tokens.peek()
     if kind in ("random", "gemodel"):
@@ -174,13 +179,13 @@ def _loss(tokens: _Tokens, values: dict) -> None:
         tokens.optional_percent(values, "loss_correlation")
 
 
-def _chance(word: str, tokens: _Tokens, values: dict) -> None:
+def _chance(word: str, tokens: _Tokens, values: dict[str, Any]) -> None:
     """``duplicate P [C%]``, ``corrupt P [C%]``"""
     values[word] = _percent(tokens.need(f"a {word} percentage"), tokens.text)
     tokens.optional_percent(values, f"{word}_correlation")
 
 
-def _reorder(tokens: _Tokens, values: dict) -> None:
+def _reorder(tokens: _Tokens, values: dict[str, Any]) -> None:
     """``reorder P [C%] [gap N]``"""
     values["reorder"] = _percent(tokens.need("a reorder percentage"), tokens.text)
     tokens.optional_percent(values, "reorder_correlation")
@@ -193,7 +198,7 @@ def _reorder(tokens: _Tokens, values: dict) -> None:
         values["reorder_gap"] = int(gap)
 
 
-def _rate(tokens: _Tokens, values: dict) -> None:
+def _rate(tokens: _Tokens, values: dict[str, Any]) -> None:
     """``rate R`` (bit, kbit, mbit, gbit; bps, kbps, mbps, gbps: bytes per second)"""
     token = tokens.need("a rate").lower()
     m = re.fullmatch(r"([0-9]*\.?[0-9]+)([a-z]+)", token)
@@ -202,7 +207,7 @@ def _rate(tokens: _Tokens, values: dict) -> None:
     values["rate_bps"] = float(m.group(1)) * _RATE[m.group(2)]
 
 
-def _limit(tokens: _Tokens, values: dict) -> None:
+def _limit(tokens: _Tokens, values: dict[str, Any]) -> None:
     """``limit N``"""
     token = tokens.need("a packet count")
     if not token.isdigit() or int(token) < 1:
@@ -210,7 +215,7 @@ def _limit(tokens: _Tokens, values: dict) -> None:
     values["limit"] = int(token)
 
 
-def _steps(tokens: _Tokens, values: dict) -> None:
+def _steps(tokens: _Tokens, values: dict[str, Any]) -> None:
     """``steps N``"""
     token = tokens.need("a number of steps")
     if not token.isdigit():
@@ -218,7 +223,7 @@ def _steps(tokens: _Tokens, values: dict) -> None:
     values["steps"] = int(token)
 
 
-_KEYWORDS = {
+_KEYWORDS: dict[str, Callable[[_Tokens, dict[str, Any]], None]] = {
     "delay": _delay,
     "distribution": _distribution,
     "loss": _loss,
@@ -235,7 +240,7 @@ _KEYWORDS = {
 def parse(text: str) -> NetemSpec:
     """A netem-style spec (see the module docstring) as a :class:`NetemSpec`; errors are clear."""
     tokens = _Tokens(text)
-    values: dict = {"text": text}
+    values: dict[str, Any] = {"text": text}
     while (word := tokens.take()) is not None:
         keyword = _KEYWORDS.get(word.lower())
         if keyword is None:
@@ -269,7 +274,7 @@ def _standard(distribution: str, u: float) -> float:
         return float(ndtri(u))
     a = PARETO_SHAPE
     mean, sd = a / (a - 1.0), math.sqrt(a / ((a - 1.0) ** 2 * (a - 2.0)))
-    pareto = ((1.0 - u) ** (-1.0 / a) - mean) / sd
+    pareto: float = ((1.0 - u) ** (-1.0 / a) - mean) / sd
     if distribution == "pareto":
         return pareto
     return 0.25 * float(ndtri(u)) + 0.75 * pareto  # paretonormal
@@ -284,9 +289,9 @@ class ImpairmentStats:
     corrupted: int = 0
     reordered: int = 0
     limit_drops: int = 0
-    delays_s: list = field(default_factory=list)  # drawn per released packet
+    delays_s: list[float] = field(default_factory=list)  # drawn per released packet
 
-    def as_dict(self) -> dict:
+    def as_dict(self) -> dict[str, Any]:
         d = asdict(self)
         delays = np.asarray(d.pop("delays_s"))
         if delays.size:

@@ -20,7 +20,7 @@ def percentiles(samples: np.ndarray, keys=("p50", "p99", "p999", "max")) -> dict
     if samples.size == 0:
         return dict.fromkeys(keys)
     table = {"p50": 50.0, "p90": 90.0, "p99": 99.0, "p999": 99.9}
-    out = {}
+    out: dict[str, float | None] = {}
     for key in keys:
         out[key] = float(samples.max()) if key == "max" else float(np.percentile(samples, table[key]))
     return out
