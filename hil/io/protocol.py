@@ -30,12 +30,14 @@ MAGIC = b"PFHL"
 VERSION = 1
 FLAG_CRC = 0x0001  # a CRC-32 (zlib) of everything before it follows the payload
 FLAG_AUTH = 0x0002  # a truncated HMAC-SHA256 tag of everything before it ends the datagram
+FLAGS = {
+    FLAG_CRC: "a CRC-32 (zlib) of everything before it follows the payload",
+    FLAG_AUTH: "a 16-byte HMAC-SHA256 tag of everything before it ends the datagram",
+}
 CRC = struct.Struct("<I")
 TAG_SIZE = 16  # bytes of HMAC-SHA256 kept (128 bits)
 MAX_PEERS = 64  # sources followed by the first-contact diagnostic (a forged-source flood stays bounded)
 REPLAY_WINDOW_NS = 1_000_000_000  # authenticated datagrams older than this behind the newest are replays
-HEADER = struct.Struct("<4sBBHIIqq")
-HEADER_SIZE = HEADER.size  # 32
 
 
 class MessageType(enum.IntEnum):
@@ -55,46 +57,139 @@ class ControlCode(enum.IntEnum):
     STOP = 6
 
 
-# Payload fields of each float64 layout, in order; each name is 3 values (roll, pitch, yaw or x, y, z).
+@dataclass(frozen=True)
+class Slot:
+    """One fixed-size field of the header or the CONTROL payload: its name, ``struct`` code and meaning."""
+
+    name: str
+    code: str
+    meaning: str
+
+
+def _enumerate(members) -> str:
+    return ", ".join(f"{m.value} {m.name}" for m in members)
+
+
+HEADER_FIELDS = (
+    Slot("magic", "4s", f"`{MAGIC.decode()}`"),
+    Slot("version", "B", str(VERSION)),
+    Slot("type", "B", _enumerate(MessageType)),
+    Slot(
+        "flags",
+        "H",
+        "; ".join(f"bit {flag.bit_length() - 1}: {what}" for flag, what in FLAGS.items())
+        + "; other bits reserved",
+    ),
+    Slot("seq", "I", "per sender and link, +1 per datagram; gaps count as lost"),
+    Slot("step", "I", "the plant step `k` this payload belongs to"),
+    Slot("sim_time_ns", "q", "`k h` in ns"),
+    Slot("send_time_ns", "q", "sender's wall clock, ns since the Unix epoch"),
+)
+HEADER = struct.Struct("<" + "".join(slot.code for slot in HEADER_FIELDS))  # <4sBBHIIqq
+HEADER_SIZE = HEADER.size  # 32
+
+
+@dataclass(frozen=True)
+class Field:
+    """One field of a float64 layout: 3 values (roll, pitch, yaw or x, y, z unless ``meaning`` says)."""
+
+    name: str
+    unit: str
+    meaning: str
+
+
+@dataclass(frozen=True)
+class Layout:
+    """A float64 payload: the process that sends it, the one that receives it, and its fields in order.
+
+    The MCAP topic of the layout is ``/sender/type`` (:data:`hil.io.telemetry.TOPICS`)."""
+
+    sender: str
+    receiver: str
+    fields: tuple[Field, ...]
+
+
+LAYOUTS: dict[MessageType, Layout] = {
+    MessageType.STATE: Layout("plant", "controller", (
+        Field("attitude", "rad", "parafoil Euler angles"),
+        Field("attitude_rate", "rad/s", "their time derivative"),
+        Field("body_rate", "rad/s", "parafoil body rates"),
+        Field("substage_attitude", "rad", "substage Euler angles; zeros on the second-order plant"),
+        Field("position", "m", "confluence point, NED"),
+        Field("velocity", "m/s", "confluence point, NED"),
+        Field("disturbance", "N m", "`tau_d` applied by the plant over this step, ground truth"),
+    )),
+    MessageType.COMMAND: Layout("controller", "bridge", (
+        Field("torque", "N m", "commanded torque `tau`"),
+        Field("disturbance_estimate", "N m", "SMDO's `D_hat`"),
+        Field("reference", "rad", "`x1d`"),
+        Field("reference_rate", "rad/s", "`dx1d/dt`"),
+        Field("bound", "rad", "the law's prescribed bound `F(t)` per axis; -1 if the law has none"),
+    )),
+    MessageType.DELIVERED: Layout("bridge", "plant", (
+        Field("delivered", "N m", "`tau_c`, torque on the parafoil"),
+        Field("servo_torque", "N m", "what the servos produced before the scheduled fault"),
+        Field("efficiency", "", "`eta` per axis"),
+        Field("bias", "N m", "`T'_e` per axis"),
+        Field("servo_angle", "rad", "servo output angles"),
+    )),
+    MessageType.TIMING: Layout("plant", "recorder", (
+        Field("timing", "us", "lateness, execution time of this step, loop latency of the last reply; "
+              "-1 if none"),
+        Field("counters", "", "overruns so far, missed frames so far, failsafe active (0/1)"),
+    )),
+}  # fmt: skip
+# Payload field names of each float64 layout, in wire order; each name is 3 values.
 FIELDS: dict[MessageType, tuple[str, ...]] = {
-    MessageType.STATE: (
-        "attitude",  # parafoil Euler angles (rad)
-        "attitude_rate",  # their time derivative (rad/s)
-        "body_rate",  # parafoil body rates (rad/s)
-        "substage_attitude",  # substage Euler angles (rad); zeros on the second-order plant
-        "position",  # confluence point, NED (m)
-        "velocity",  # confluence point, NED (m/s)
-        "disturbance",  # tau_d applied by the plant over this step (N m), ground truth
-    ),
-    MessageType.COMMAND: (
-        "torque",  # commanded torque tau (N m)
-        "disturbance_estimate",  # SMDO's D_hat (N m)
-        "reference",  # x1d (rad)
-        "reference_rate",  # dx1d/dt (rad/s)
-        "bound",  # the law's prescribed bound F(t) per axis (rad); NaN is sent as -1
-    ),
-    MessageType.DELIVERED: (
-        "delivered",  # tau_c, torque on the parafoil (N m)
-        "servo_torque",  # what the servos produced before the scheduled fault (N m)
-        "efficiency",  # eta per axis
-        "bias",  # T'_e per axis (N m)
-        "servo_angle",  # servo output angles (rad)
-    ),
-    MessageType.TIMING: (
-        "timing",  # lateness, execution time of this step, loop latency of the last reply (us)
-        "counters",  # overruns so far, missed frames so far, failsafe active (0/1)
-    ),
+    kind: tuple(f.name for f in layout.fields) for kind, layout in LAYOUTS.items()
 }
-CONTROL_PAYLOAD = struct.Struct("<IId")  # code, reserved, argument
+# The row of each field in its layout's ``values`` (``(n_fields, 3)``).
+INDEX: dict[MessageType, dict[str, int]] = {
+    kind: {name: row for row, name in enumerate(names)} for kind, names in FIELDS.items()
+}
+# The same layouts as numpy structured dtypes: one record of named 3-vectors, the wire bytes.
+DTYPES: dict[MessageType, np.dtype] = {
+    kind: np.dtype([(name, "<f8", (3,)) for name in names]) for kind, names in FIELDS.items()
+}
+CONTROL_FIELDS = (
+    Slot("code", "I", _enumerate(ControlCode)),
+    Slot("reserved", "I", "0"),
+    Slot("argument", "d", "argument of the code"),
+)
+CONTROL_PAYLOAD = struct.Struct("<" + "".join(slot.code for slot in CONTROL_FIELDS))  # <IId
+CONTROL_ROUTES = (("launcher", "plant"), ("plant", "peers"))
 
 
 def payload_size(kind: MessageType) -> int:
     if kind == MessageType.CONTROL:
         return CONTROL_PAYLOAD.size
-    return 8 * 3 * len(FIELDS[kind])
+    return DTYPES[kind].itemsize
 
 
 SIZES = {kind: HEADER_SIZE + payload_size(kind) for kind in MessageType}
+
+
+def payload(kind: MessageType, **fields) -> np.ndarray:
+    """A float layout's ``values`` from its fields by name: ``(n_fields, 3)``, rows in :data:`FIELDS` order.
+
+    Every field of the layout must be given, and no other; each is a 3-vector."""
+    names = FIELDS[kind]
+    if len(fields) != len(names) or not fields.keys() <= INDEX[kind].keys():
+        missing = [n for n in names if n not in fields]
+        unknown = [n for n in fields if n not in INDEX[kind]]
+        raise ValueError(f"{kind.name} payload: missing {missing}, unknown {unknown}")
+    values = np.empty((len(names), 3))
+    for row, name in enumerate(names):
+        values[row] = fields[name]
+    return values
+
+
+def named(kind: MessageType, values: np.ndarray) -> np.ndarray:
+    """The by-name view of a float layout's ``values``: ``named(kind, values)["attitude"]``.
+
+    A 0-d record of :data:`DTYPES` ``[kind]`` sharing the memory of ``values`` (when it is
+    contiguous float64, as decoded and built here): writing a field writes ``values``."""
+    return np.ascontiguousarray(values, dtype=float).reshape(-1).view(DTYPES[kind]).reshape(())
 
 
 class ProtocolError(ValueError):
@@ -112,12 +207,18 @@ class Message:
     step: int
     sim_time_ns: int
     send_time_ns: int
-    values: np.ndarray | None = None  # (n_fields, 3) for float layouts
+    values: np.ndarray | None = None  # (n_fields, 3) for float layouts, rows in FIELDS order
     code: ControlCode | None = None
     argument: float = 0.0
 
     def field(self, name: str) -> np.ndarray:
-        return self.values[FIELDS[self.kind].index(name)]
+        """One field of a float layout by name (its row of ``values``, a view)."""
+        return self.values[INDEX[self.kind][name]]
+
+    @property
+    def fields(self) -> np.ndarray:
+        """Every field by name: ``message.fields["attitude"]`` (:func:`named`, a view of ``values``)."""
+        return named(self.kind, self.values)
 
 
 def now_ns() -> int:
@@ -185,7 +286,8 @@ def encode(
     flags: int = FLAG_CRC,
     key: bytes | None = None,
 ) -> bytes:
-    """One datagram. ``values`` is ``(n_fields, 3)`` (or flat) for the float layouts.
+    """One datagram. ``values`` is ``(n_fields, 3)`` (or flat) for the float layouts, as built by
+    :func:`payload`, or a record of :data:`DTYPES` ``[kind]`` (:func:`named`).
 
     By default a CRC-32 trailer is appended (``FLAG_CRC``); a sender that cannot compute one
     (a minimal Simulink model) clears the flag and omits it, and receivers accept both. With a
@@ -206,7 +308,13 @@ def encode(
     if kind == MessageType.CONTROL:
         body = header + CONTROL_PAYLOAD.pack(int(code), 0, argument)
     else:
-        flat = np.ascontiguousarray(values, dtype="<f8").reshape(-1)
+        try:
+            flat = np.ascontiguousarray(values, dtype="<f8").reshape(-1)
+        except TypeError:  # a record (named()): its floats, if it is one of this layout
+            if getattr(values, "dtype", None) != DTYPES[kind]:
+                got = getattr(values, "dtype", type(values))
+                raise ValueError(f"{kind.name} needs a record of {DTYPES[kind]}, got {got}") from None
+            flat = np.ascontiguousarray(values).reshape(-1).view("<f8")
         if flat.size != 3 * len(FIELDS[kind]):
             raise ValueError(f"{kind.name} needs {3 * len(FIELDS[kind])} values, got {flat.size}")
         body = header + flat.tobytes()
@@ -266,6 +374,8 @@ def decode(data: bytes, expect: set[MessageType] | None = None, key: bytes | Non
     return Message(kind, seq, step, sim_ns, send_ns, values=values.astype(float))
 
 
+# Why a datagram is rejected (LinkStats.rejected): a check of decode, or (with a key) the replay
+# window of LinkStats.
 REJECT_REASONS = (
     "size",
     "magic",
@@ -278,18 +388,39 @@ REJECT_REASONS = (
     "nonfinite",
     "code",
 )
-DROP_REASONS = ("stale", "duplicate", "out_of_order")
+# Why a valid datagram is not used (LinkStats.dropped).
+DROPS = {
+    "stale": "a newer state was already waiting, and the controller always uses the freshest",
+    "duplicate": "the same step again. The receiver resends its last reply, because in lockstep that "
+    "means the reply was lost",
+    "out_of_order": "older than the last step used",
+}
+DROP_REASONS = tuple(DROPS)
+# What the receiving end of a link counts (the LinkStats attributes, and LinkStats.as_dict keys).
+RECEIVER_COUNTERS = {
+    "received": "data datagrams that passed every check",
+    "control": "control datagrams that passed every check",
+    "rejected": "failed a check, by reason: " + ", ".join(f"`{r}`" for r in REJECT_REASONS),
+    "dropped": "valid but not used, by reason: " + ", ".join(f"`{r}`" for r in DROP_REASONS),
+    "lost": "gaps in the sender's sequence numbers (datagrams that never arrived)",
+    "sent": "datagrams sent on the link, filled in by the sending side when the stats are merged",
+}
+# A link as the run reports it (the run summary's ``links``, the MCAP's ``/links`` LinkStats):
+# the receiver's counters with the sender's count, and percentiles of the one-way transit.
+LINK_COUNTERS = {
+    "sent": "datagrams the sender sent",
+    "received": "arrived and passed every check",
+    "dropped": "never arrived: gaps in the sequence numbers, and the ones sent after the last one received",
+    "rejected": "arrived and failed a check",
+    "discarded": "arrived valid and not used (LinkStats.dropped: stale, duplicate, out of order)",
+}
+LINK_TRANSIT = ("p50", "p99")  # percentiles of the one-way transit (us)
 
 
 @dataclass
 class LinkStats:
-    """Counters of one receiving end of a link.
-
-    ``received``: data datagrams that passed every check (``control``: control datagrams).
-    ``rejected``: failed a check (by reason).
-    ``dropped``: valid but not used (stale, duplicate, out of order). ``lost``: gaps in the
-    sender's sequence numbers (datagrams that never arrived).
-    """
+    """Counters of one receiving end of a link: :data:`RECEIVER_COUNTERS` says what each counts
+    (``rejected`` by :data:`REJECT_REASONS`, ``dropped`` by :data:`DROP_REASONS`)."""
 
     name: str
     sent: int = 0  # filled in by the sending side when the stats are merged
