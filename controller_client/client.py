@@ -18,7 +18,7 @@ import numpy as np
 
 from hil.config.scenario import build_control, build_reference, cases
 from hil.core.plants.base import Measurement
-from hil.io.protocol import ControlCode, Message, MessageType, StepOrder
+from hil.io.protocol import ControlCode, Message, MessageType, StepOrder, payload
 from hil.realtime.node import (
     Node,
     add_node_arguments,
@@ -130,7 +130,14 @@ class ControllerClient(PeriodicReceiver):
         bound = np.full(3, -1.0)
         if out.bound is not None:
             bound = np.asarray(out.bound, float)
-        values = np.stack([out.torque, out.disturbance_estimate, ref.attitude, ref.rate, bound])
+        values = payload(
+            MessageType.COMMAND,
+            torque=out.torque,
+            disturbance_estimate=out.disturbance_estimate,
+            reference=ref.attitude,
+            reference_rate=ref.rate,
+            bound=bound,
+        )
         self.endpoint.send(
             "command", self.bridge, MessageType.COMMAND, step, message.sim_time_ns, values=values
         )

@@ -29,7 +29,7 @@ import numpy as np
 
 from hil.config.scenario import build_disturbance, build_plant
 from hil.core.plants.nine_dof import NineDofPlant
-from hil.io.protocol import ControlCode, Message, MessageType
+from hil.io.protocol import FIELDS, INDEX, ControlCode, Message, MessageType, payload
 from hil.realtime.node import (
     Node,
     add_node_arguments,
@@ -44,24 +44,28 @@ from hil.realtime.timing import add_time_scale_argument, percentiles, torque_age
 from hil.realtime.transport import STRATEGIES, parse_address
 
 OVERRUN_POLICIES = ("catch_up", "skip", "stop")
+STATE_ROWS = len(FIELDS[MessageType.STATE])
+DISTURBANCE_ROW = INDEX[MessageType.STATE]["disturbance"]
 
 
 def state_payload(plant, tau_d: np.ndarray) -> np.ndarray:
     """The STATE layout's values (hil.io.protocol.FIELDS) for either plant model."""
-    values = np.zeros((7, 3))
     m = plant.measurement()
-    values[0] = m.attitude
-    values[1] = m.attitude_rate
     if isinstance(plant, NineDofPlant):
-        x = plant.state
-        values[2] = x[12:15]
-        values[3] = x[6:9]
-        values[4] = x[0:3]
-        values[5] = x[9:12]
+        x = plant.state  # the order of the 9-DOF state: hil.core.plants.nine_dof_kernel
+        body_rate, substage_attitude, position, velocity = x[12:15], x[6:9], x[0:3], x[9:12]
     else:
-        values[2] = plant.state[3:6]
-    values[6] = tau_d
-    return values
+        body_rate, substage_attitude, position, velocity = plant.state[3:6], 0.0, 0.0, 0.0
+    return payload(
+        MessageType.STATE,
+        attitude=m.attitude,
+        attitude_rate=m.attitude_rate,
+        body_rate=body_rate,
+        substage_attitude=substage_attitude,
+        position=position,
+        velocity=velocity,
+        disturbance=tau_d,
+    )
 
 
 class PlantServer:
@@ -85,7 +89,7 @@ class PlantServer:
         self.applied = np.zeros((n, 3))
         self.applied_step = np.full(n, -1, dtype=np.int64)
         self.disturbance_log = np.zeros((n, 3))
-        self.truth = np.zeros((n, 7, 3))
+        self.truth = np.zeros((n, STATE_ROWS, 3))
         out = node.out
         self.rows = row_log(
             out,
@@ -95,7 +99,7 @@ class PlantServer:
                 ("applied", 3),
                 ("applied_step", 1),
                 ("disturbance", 3),
-                ("truth", 21),
+                ("truth", 3 * STATE_ROWS),
                 ("lateness_ns", 1),
                 ("execution_ns", 1),
             ],
@@ -170,7 +174,7 @@ class PlantServer:
 
     def advance(self, k: int, torque: np.ndarray, from_step: int) -> None:
         i = k % self.R
-        tau_d = self.truth[i, 6]
+        tau_d = self.truth[i, DISTURBANCE_ROW]
         self.applied[i] = torque
         self.applied_step[i] = from_step
         self.disturbance_log[i] = tau_d
@@ -195,13 +199,12 @@ class PlantServer:
         last = self.latest_step
         loop = self.loop_latency_ns[last % self.R] / 1e3 if last >= 0 else np.nan
         i = k % self.R
-        values = np.array(
-            [
-                [self.lateness_ns[i] / 1e3, self.execution_ns[i] / 1e3, loop if np.isfinite(loop) else -1.0],
-                [self.overruns, self.missed_frames, 1.0 if self.in_failsafe else 0.0],
-            ]
+        timing = np.array([self.lateness_ns[i] / 1e3, self.execution_ns[i] / 1e3, loop])
+        values = payload(
+            MessageType.TIMING,
+            timing=np.where(np.isfinite(timing), timing, -1.0),
+            counters=(self.overruns, self.missed_frames, 1.0 if self.in_failsafe else 0.0),
         )
-        values[0] = np.where(np.isfinite(values[0]), values[0], -1.0)
         self.endpoint.telemetry(MessageType.TIMING, k, int(round(k * self.h * 1e9)), values)
 
     def failsafe_torque(self) -> np.ndarray:
@@ -399,7 +402,7 @@ class PlantServer:
             applied=rows["applied"],
             applied_step=applied_step,
             disturbance=rows["disturbance"],
-            truth=rows["truth"].reshape(-1, 7, 3),
+            truth=rows["truth"].reshape(-1, STATE_ROWS, 3),
             lateness_ns=lateness,
             execution_ns=execution,
             loop_latency_ns=loop[: len(applied_step)],

@@ -21,7 +21,7 @@ import numpy as np
 
 from hil.config.scenario import build_actuator
 from hil.core.bldc import ServoActuator, ServoConfig
-from hil.io.protocol import ControlCode, Message, MessageType, StepOrder
+from hil.io.protocol import ControlCode, Message, MessageType, StepOrder, payload
 from hil.realtime.node import (
     Node,
     add_node_arguments,
@@ -156,7 +156,14 @@ class ServoBridge(PeriodicReceiver):
                 efficiency, bias = self.actuator.bank.motor_efficiency.copy(), np.zeros(3)
         else:
             servo_torque, angles = command, np.zeros(3)
-        values = np.stack([delivered, servo_torque, efficiency, bias, angles])
+        values = payload(
+            MessageType.DELIVERED,
+            delivered=delivered,
+            servo_torque=servo_torque,
+            efficiency=efficiency,
+            bias=bias,
+            servo_angle=angles,
+        )
         self.endpoint.send(
             "delivered", self.plant, MessageType.DELIVERED, step, message.sim_time_ns, values=values
         )

@@ -172,7 +172,7 @@ SIZES = {kind: HEADER_SIZE + payload_size(kind) for kind in MessageType}
 def payload(kind: MessageType, **fields) -> np.ndarray:
     """A float layout's ``values`` from its fields by name: ``(n_fields, 3)``, rows in :data:`FIELDS` order.
 
-    Every field of the layout must be given, and no other; each is a 3-vector."""
+    Every field of the layout must be given, and no other; each is a 3-vector (a scalar fills all 3)."""
     names = FIELDS[kind]
     if len(fields) != len(names) or not fields.keys() <= INDEX[kind].keys():
         missing = [n for n in names if n not in fields]
