@@ -41,6 +41,7 @@ from hil.io.telemetry import (
     NAMES,
     PACKAGE,
     TOPICS,
+    link_stats,
     pose_messages,
     to_proto,
 )
@@ -160,18 +161,7 @@ class Recorder:
             summary = run_dir / "summary.json"
             if summary.exists():
                 for link, d in json.loads(summary.read_text()).get("links", {}).items():
-                    transit = d.get("transit_us") or {}
-                    msg = CLASSES["LinkStats"](
-                        link=link,
-                        sent=d["sent"],
-                        received=d["received"],
-                        dropped=d["dropped"],
-                        rejected=d["rejected"],
-                        discarded=d["discarded"],
-                        transit_p50_us=transit.get("p50") or 0.0,
-                        transit_p99_us=transit.get("p99") or 0.0,
-                    )
-                    self.log.write("/links", f"{PACKAGE}.LinkStats", msg, now, now)
+                    self.log.write("/links", f"{PACKAGE}.LinkStats", link_stats(link, d), now, now)
         self.log.finish()
         self.node.report.update(
             {

@@ -93,3 +93,64 @@ def test_payload_needs_every_field_and_no_other():
         payload(MessageType.TIMING, timing=three, counter=three)
     with pytest.raises(ValueError):
         payload(MessageType.TIMING, timing=three, counters=np.ones(2))  # a field is a 3-vector
+
+
+def test_topics_names_and_the_log_schemas_derive_from_the_layouts():
+    from google.protobuf.descriptor import FieldDescriptor as F
+
+    from hil.io.telemetry import CLASSES, NAMES, TOPICS
+
+    assert TOPICS == {
+        MessageType.STATE: "/plant/state",
+        MessageType.COMMAND: "/controller/command",
+        MessageType.DELIVERED: "/bridge/delivered",
+        MessageType.TIMING: "/plant/timing",
+    }
+    assert NAMES == {MessageType.STATE: "State", MessageType.COMMAND: "Command",
+                     MessageType.DELIVERED: "Delivered", MessageType.TIMING: "Timing"}  # fmt: skip
+    for kind, name in NAMES.items():
+        fields = [(f.name, f.number, f.type) for f in CLASSES[name].DESCRIPTOR.fields]
+        header = [("seq", 1, F.TYPE_UINT32), ("step", 2, F.TYPE_UINT32), ("sim_time_ns", 3, F.TYPE_INT64),
+                  ("send_time_ns", 4, F.TYPE_INT64)]  # fmt: skip
+        assert fields == header + [(n, 5 + i, F.TYPE_MESSAGE) for i, n in enumerate(FIELDS[kind])]
+    links = [(f.name, f.number, f.type) for f in CLASSES["LinkStats"].DESCRIPTOR.fields]
+    assert links == [
+        ("link", 1, F.TYPE_STRING), ("sent", 2, F.TYPE_UINT64), ("received", 3, F.TYPE_UINT64),
+        ("dropped", 4, F.TYPE_UINT64), ("rejected", 5, F.TYPE_UINT64), ("discarded", 6, F.TYPE_UINT64),
+        ("transit_p50_us", 7, F.TYPE_DOUBLE), ("transit_p99_us", 8, F.TYPE_DOUBLE),
+    ]  # fmt: skip
+
+
+@pytest.mark.parametrize("kind", FLOAT_KINDS)
+def test_a_message_goes_to_its_protobuf_field_by_field_name(kind):
+    from hil.io.telemetry import from_proto, to_proto
+
+    values = np.random.default_rng(7).normal(size=(len(FIELDS[kind]), 3))
+    proto = to_proto(kind, 1, 2, 3, 4, values)
+    for row, name in enumerate(FIELDS[kind]):
+        vec = getattr(proto, name)
+        assert [vec.x, vec.y, vec.z] == values[row].tolist()
+    assert np.array_equal(from_proto(kind, proto), values)
+
+
+def test_the_link_counters_are_the_ones_the_run_summary_and_linkstats_keep():
+    """LINK_COUNTERS (the MCAP's /links) name keys of the summary's links; RECEIVER_COUNTERS
+    name LinkStats attributes and report keys; /links messages carry them all."""
+    from hil.bench.summary import _link
+    from hil.io.protocol import LINK_COUNTERS, LINK_TRANSIT, RECEIVER_COUNTERS, LinkStats
+    from hil.io.telemetry import link_stats
+
+    stats = LinkStats("state")
+    report = stats.as_dict()
+    assert all(hasattr(stats, name) and name in report for name in RECEIVER_COUNTERS)
+    assert set(report["rejected_by_reason"]) == set(stats.rejected) and set(stats.dropped) == set(
+        report["dropped_by_reason"]
+    )
+    report.update(received=9, lost=2, dropped=3, rejected=1, last_seq=11, transit_us={"p50": 5.0, "p99": 7.5})
+    link = _link(14, report)
+    assert set(LINK_COUNTERS) <= link.keys() and set(LINK_TRANSIT) <= link["transit_us"].keys()
+    message = link_stats("state", link)
+    assert (message.link, message.sent, message.received, message.dropped, message.rejected,
+            message.discarded, message.transit_p50_us, message.transit_p99_us) == (
+        "state", 14, 9, 2 + 2, 1, 3, 5.0, 7.5)  # fmt: skip
+    assert link_stats("state", {**link, "transit_us": None}).transit_p99_us == 0.0

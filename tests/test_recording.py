@@ -120,6 +120,29 @@ def test_one_mcap_per_run_with_what_was_sent(live_run):
         assert info.statistics.message_end_time - info.statistics.message_start_time < 10e9
 
 
+def test_the_mcap_has_the_documented_topics_and_link_counters(live_run):
+    """Every topic of the run's MCAP, with its schema, is one of LOG_TOPICS (docs/recording.md's
+    table), and each /links message carries its link's counters from the run summary."""
+    from hil.io.protocol import LINK_COUNTERS
+    from hil.io.telemetry import LOG_TOPICS
+
+    links = {}
+    with open(live_run["mcap"], "rb") as f:
+        reader = make_reader(f)
+        info = reader.get_summary()
+        written = {(c.topic, info.schemas[c.schema_id].name) for c in info.channels.values()}
+        for _, _, message in reader.iter_messages(topics=["/links"]):
+            proto = CLASSES["LinkStats"]()
+            proto.ParseFromString(message.data)
+            links[proto.link] = proto
+    assert written == {(topic, schema) for topic, schema, _, _ in LOG_TOPICS}
+    summary = live_run["summary"]["links"]
+    assert set(links) == set(summary) and {"state", "command", "delivered"} <= set(links)
+    for name, proto in links.items():
+        assert {c: getattr(proto, c) for c in LINK_COUNTERS} == {c: summary[name][c] for c in LINK_COUNTERS}
+        assert proto.transit_p50_us == ((summary[name]["transit_us"] or {}).get("p50") or 0.0)
+
+
 def test_live_stream_reaches_a_real_receiver(live_run):
     received = live_run["received"]
     result = verify(received, footers=False)  # a received stream has no footer (it was a stream)

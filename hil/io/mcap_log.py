@@ -11,13 +11,13 @@ import numpy as np
 from mcap.writer import CompressionType, Writer
 
 from hil.config.parameters import load_parameter_set
-from hil.io.protocol import MessageType
+from hil.io.protocol import FIELDS
 from hil.io.telemetry import (
     SCHEMAS,
     file_descriptor_set,
 )
 
-DATA_KINDS = {MessageType.STATE, MessageType.COMMAND, MessageType.DELIVERED, MessageType.TIMING}
+DATA_KINDS = set(FIELDS)  # the float layouts: STATE, COMMAND, DELIVERED, TIMING
 
 
 def body_offsets(scenario) -> tuple[np.ndarray, np.ndarray]:
@@ -87,5 +87,3 @@ class McapLog:
             self.file.close()
         except OSError as exc:
             self.error = self.error or f"closing {self.path}: {exc.strerror or exc}"
-
-

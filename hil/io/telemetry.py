@@ -1,23 +1,13 @@
 """Protobuf schemas of the run log, derived from the wire layouts of :mod:`hil.io.protocol`.
 
-One definition, two encodings: each float layout (``FIELDS``) becomes a protobuf message with the
+One definition, two encodings: each float layout (``LAYOUTS``, ``FIELDS``) becomes a protobuf
+message named after its type (``NAMES``) on the topic ``/sender/type`` (``TOPICS``), with the
 header fields (``seq``, ``step``, ``sim_time_ns``, ``send_time_ns``) and one ``Vector3`` per field,
-built at import time with ``descriptor_pb2``. So the MCAP schema cannot drift from the
-wire layout. Poses go out as the Foxglove schemas ``foxglove.FrameTransform`` and
-``foxglove.PoseInFrame``, which Foxglove and Rerun's MCAP importer show natively.
-
-Topics written by the recorder (:mod:`recorder.recorder`):
-
-| topic | schema | from |
-|---|---|---|
-| ``/plant/state`` | ``parafoil_hil.State`` | plant, every step |
-| ``/controller/command`` | ``parafoil_hil.Command`` | controller, every step |
-| ``/bridge/delivered`` | ``parafoil_hil.Delivered`` | bridge, every step |
-| ``/plant/timing`` | ``parafoil_hil.Timing`` | plant, every step |
-| ``/tf`` | ``foxglove.FrameTransform`` | world -> parafoil and world -> substage, from the state |
-| ``/parafoil/pose``, ``/substage/pose`` | ``foxglove.PoseInFrame`` | from the state |
-| ``/events`` | ``parafoil_hil.Event`` | fault schedule (at start), process events (at the end) |
-| ``/links`` | ``parafoil_hil.LinkStats`` | per-link counters and transit (at the end) |
+built at import time with ``descriptor_pb2``; the ``LinkStats`` message has the link counters of
+``LINK_COUNTERS`` and ``LINK_TRANSIT``. So the MCAP schema cannot drift from the wire layout. Poses
+go out as the Foxglove schemas ``foxglove.FrameTransform`` and ``foxglove.PoseInFrame``, which
+Foxglove and Rerun's MCAP importer show natively. The recorder (:mod:`recorder.recorder`) writes
+the topics of ``LOG_TOPICS``; ``docs/recording.md`` shows them as a table (:mod:`hil.io.protocol_doc`).
 """
 
 from __future__ import annotations
@@ -30,23 +20,45 @@ from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from google.protobuf.descriptor import FileDescriptor
 
-from hil.io.protocol import FIELDS, MessageType
+from hil.io.protocol import (
+    FIELDS,
+    HEADER_FIELDS,
+    LAYOUTS,
+    LINK_COUNTERS,
+    LINK_TRANSIT,
+    MessageType,
+    named,
+    payload,
+)
 
 PACKAGE = "parafoil_hil"
-TOPICS = {
-    MessageType.STATE: "/plant/state",
-    MessageType.COMMAND: "/controller/command",
-    MessageType.DELIVERED: "/bridge/delivered",
-    MessageType.TIMING: "/plant/timing",
-}
-NAMES = {
-    MessageType.STATE: "State",
-    MessageType.COMMAND: "Command",
-    MessageType.DELIVERED: "Delivered",
-    MessageType.TIMING: "Timing",
-}
+# One protobuf message per float layout, named after its type, on the topic /sender/type.
+NAMES = {kind: kind.name.capitalize() for kind in FIELDS}  # State, Command, Delivered, Timing
+TOPICS = {kind: f"/{LAYOUTS[kind].sender}/{kind.name.lower()}" for kind in FIELDS}  # /plant/state, ...
+# The header slots each message keeps (the ones that change from datagram to datagram).
+HEADER_LOGGED = ("seq", "step", "sim_time_ns", "send_time_ns")
+# The LinkStats message: the link's name, its counters, and percentiles of its one-way transit.
+LINK_FIELDS = ("link", *LINK_COUNTERS, *(f"transit_{p}_us" for p in LINK_TRANSIT))
 
 _D = descriptor_pb2.FieldDescriptorProto
+_SCALARS = {"I": _D.TYPE_UINT32, "q": _D.TYPE_INT64}  # struct code of a header slot -> protobuf type
+EVENT_FIELDS = (("kind", _D.TYPE_STRING), ("process", _D.TYPE_STRING), ("sim_time_s", _D.TYPE_DOUBLE),
+                ("detail_json", _D.TYPE_STRING))  # fmt: skip
+_POSES = "from the states, at `--pose-hz`"
+# Every topic of a run's MCAP (the recorder's): topic, schema, content, when. docs/recording.md
+# shows it (hil.io.protocol_doc); tests/test_recording.py holds a run's MCAP to it.
+LOG_TOPICS: tuple[tuple[str, str, str, str], ...] = (
+    *(
+        (TOPICS[k], f"{PACKAGE}.{NAMES[k]}", ", ".join(FIELDS[k]), f"{LAYOUTS[k].sender}, every step")
+        for k in FIELDS
+    ),
+    ("/tf", "foxglove.FrameTransform", "world → parafoil, world → substage", _POSES),
+    ("/parafoil/pose", "foxglove.PoseInFrame", "the canopy's pose in the world", _POSES),
+    ("/substage/pose", "foxglove.PoseInFrame", "the substage's pose in the world", _POSES),
+    ("/events", f"{PACKAGE}.Event", ", ".join(name for name, _ in EVENT_FIELDS),
+     "fault segments at the start; the processes' events (watchdog, missed frames, resets) at the end"),
+    ("/links", f"{PACKAGE}.LinkStats", ", ".join(LINK_FIELDS), "per link, at the end"),
+)  # fmt: skip
 
 
 def _file() -> descriptor_pb2.FileDescriptorProto:
@@ -56,8 +68,7 @@ def _file() -> descriptor_pb2.FileDescriptorProto:
         vec.field.add(name=axis, number=number, type=_D.TYPE_DOUBLE, label=_D.LABEL_OPTIONAL)
     for kind, name in NAMES.items():
         msg = proto.message_type.add(name=name)
-        header = (("seq", _D.TYPE_UINT32), ("step", _D.TYPE_UINT32), ("sim_time_ns", _D.TYPE_INT64),
-                  ("send_time_ns", _D.TYPE_INT64))  # fmt: skip
+        header = [(slot.name, _SCALARS[slot.code]) for slot in HEADER_FIELDS if slot.name in HEADER_LOGGED]
         number = 1
         for field_name, field_type in header:
             msg.field.add(name=field_name, number=number, type=field_type, label=_D.LABEL_OPTIONAL)
@@ -72,19 +83,11 @@ def _file() -> descriptor_pb2.FileDescriptorProto:
             )
             number += 1
     event = proto.message_type.add(name="Event")
-    for number, (field_name, field_type) in enumerate(
-        (("kind", _D.TYPE_STRING), ("process", _D.TYPE_STRING), ("sim_time_s", _D.TYPE_DOUBLE),
-         ("detail_json", _D.TYPE_STRING)),
-        start=1,
-    ):  # fmt: skip
+    for number, (field_name, field_type) in enumerate(EVENT_FIELDS, start=1):
         event.field.add(name=field_name, number=number, type=field_type, label=_D.LABEL_OPTIONAL)
     links = proto.message_type.add(name="LinkStats")
-    for number, (field_name, field_type) in enumerate(
-        (("link", _D.TYPE_STRING), ("sent", _D.TYPE_UINT64), ("received", _D.TYPE_UINT64),
-         ("dropped", _D.TYPE_UINT64), ("rejected", _D.TYPE_UINT64), ("discarded", _D.TYPE_UINT64),
-         ("transit_p50_us", _D.TYPE_DOUBLE), ("transit_p99_us", _D.TYPE_DOUBLE)),
-        start=1,
-    ):  # fmt: skip
+    types = [_D.TYPE_STRING] + [_D.TYPE_UINT64] * len(LINK_COUNTERS) + [_D.TYPE_DOUBLE] * len(LINK_TRANSIT)
+    for number, (field_name, field_type) in enumerate(zip(LINK_FIELDS, types, strict=True), start=1):
         links.field.add(name=field_name, number=number, type=field_type, label=_D.LABEL_OPTIONAL)
     return proto
 
@@ -123,16 +126,32 @@ SCHEMAS = {
 
 
 def to_proto(kind: MessageType, seq: int, step: int, sim_ns: int, send_ns: int, values: np.ndarray):
-    """A decoded wire message as its protobuf message."""
+    """A decoded wire message (``values`` in the rows of ``FIELDS[kind]``) as its protobuf message."""
     msg = CLASSES[NAMES[kind]](seq=seq, step=step, sim_time_ns=sim_ns, send_time_ns=send_ns)
-    for name, row in zip(FIELDS[kind], values, strict=True):
+    fields = named(kind, values)
+    for name in FIELDS[kind]:
         vec = getattr(msg, name)
-        vec.x, vec.y, vec.z = float(row[0]), float(row[1]), float(row[2])
+        vec.x, vec.y, vec.z = (float(v) for v in fields[name])
     return msg
 
 
 def from_proto(kind: MessageType, msg) -> np.ndarray:
-    return np.array([[getattr(msg, n).x, getattr(msg, n).y, getattr(msg, n).z] for n in FIELDS[kind]])
+    """A protobuf message back as the wire message's ``values`` (rows of ``FIELDS[kind]``)."""
+    return payload(kind, **{name: _xyz(getattr(msg, name)) for name in FIELDS[kind]})
+
+
+def _xyz(vec) -> tuple[float, float, float]:
+    return vec.x, vec.y, vec.z
+
+
+def link_stats(link: str, report: dict):
+    """The ``/links`` LinkStats message of one link of the run summary (``summary.json``'s ``links``)."""
+    transit = report.get("transit_us") or {}
+    return CLASSES["LinkStats"](
+        link=link,
+        **{name: report[name] for name in LINK_COUNTERS},
+        **{f"transit_{p}_us": transit.get(p) or 0.0 for p in LINK_TRANSIT},
+    )
 
 
 def quaternion(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
@@ -150,11 +169,10 @@ def quaternion(roll: float, pitch: float, yaw: float) -> tuple[float, float, flo
 
 def body_positions(state: np.ndarray, canopy_offset: np.ndarray, substage_offset: np.ndarray):
     """World (NED) positions of the canopy and substage CGs from a STATE payload (rows of FIELDS)."""
-    position = state[4]
-    att_p, att_b = state[0], state[3]
-    rp = _rotation(att_p) @ canopy_offset
-    rb = _rotation(att_b) @ substage_offset
-    return position + rp, position + rb
+    state = named(MessageType.STATE, state)
+    rp = _rotation(state["attitude"]) @ canopy_offset
+    rb = _rotation(state["substage_attitude"]) @ substage_offset
+    return state["position"] + rp, state["position"] + rb
 
 
 def _rotation(att: np.ndarray) -> np.ndarray:
@@ -172,9 +190,13 @@ def _rotation(att: np.ndarray) -> np.ndarray:
 def pose_messages(log_ns: int, state: np.ndarray, offsets: tuple[np.ndarray, np.ndarray]):
     """``[(topic, message)]``: the FrameTransforms and PoseInFrames of one STATE."""
     canopy, substage = body_positions(state, *offsets)
+    state = named(MessageType.STATE, state)
     out = []
     sec, nsec = divmod(log_ns, 1_000_000_000)
-    for frame, att, pos in (("parafoil", state[0], canopy), ("substage", state[3], substage)):
+    for frame, att, pos in (
+        ("parafoil", state["attitude"], canopy),
+        ("substage", state["substage_attitude"], substage),
+    ):
         q = quaternion(*att)
         tf = FrameTransform(parent_frame_id="world", child_frame_id=frame)
         tf.timestamp.seconds, tf.timestamp.nanos = sec, nsec

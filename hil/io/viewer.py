@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from hil import AXES
-from hil.io.protocol import MessageType
+from hil.io.protocol import MessageType, named
 
 DEFAULT_URL = "rerun+http://127.0.0.1:9876/proxy"
 
@@ -162,7 +162,7 @@ class RerunLogger:
             return
         t = step * self.h
         if kind == MessageType.TIMING:
-            timing = [v if v >= 0 else np.nan for v in values[0]]
+            timing = [v if v >= 0 else np.nan for v in named(kind, values)["timing"]]
             self._add("/timing", t, log_ns, timing)
             return
         row = self.rows.setdefault(step, {})
@@ -176,20 +176,21 @@ class RerunLogger:
             return
         del self.rows[step]
         (state, t_state), (command, t_command), (delivered, t_delivered) = (
-            row[MessageType.STATE], row[MessageType.COMMAND], row[MessageType.DELIVERED]
-        )  # fmt: skip
-        # rows of FIELDS: state[0] attitude, state[6] tau_d; command[0] torque, [1] D_hat,
-        # [2] reference, [4] bound; delivered[0] tau_c, [2] eta, [3] T'_e
-        true = delivered[0] - command[0] + state[6]
+            (named(kind, row[kind][0]), row[kind][1])
+            for kind in (MessageType.STATE, MessageType.COMMAND, MessageType.DELIVERED)
+        )
+        attitude, reference, bound = state["attitude"], command["reference"], command["bound"]
+        # the true disturbance: the fault torque plus the noise (tau_c - tau + tau_d)
+        true = delivered["delivered"] - command["torque"] + state["disturbance"]
         for i, axis in self.axes:
-            bound = command[4][i] if command[4][i] >= 0 else np.nan
-            error = state[0][i] - command[2][i]
-            self._add(f"/attitude/{axis}", t, log_ns, (state[0][i], command[2][i]))
-            self._add(f"/error/{axis}", t, log_ns, (error, bound, -bound))
-            self._add(f"/torque/{axis}", t, log_ns, (command[0][i], delivered[0][i]))
-            self._add(f"/disturbance/{axis}", t, log_ns, (true[i], command[1][i]))
-            self._add(f"/faults/{axis}/eta", t, log_ns, (delivered[2][i],))
-            self._add(f"/faults/{axis}/bias", t, log_ns, (delivered[3][i],))
+            funnel = bound[i] if bound[i] >= 0 else np.nan  # -1: the law has no bound
+            error = attitude[i] - reference[i]
+            self._add(f"/attitude/{axis}", t, log_ns, (attitude[i], reference[i]))
+            self._add(f"/error/{axis}", t, log_ns, (error, funnel, -funnel))
+            self._add(f"/torque/{axis}", t, log_ns, (command["torque"][i], delivered["delivered"][i]))
+            self._add(f"/disturbance/{axis}", t, log_ns, (true[i], command["disturbance_estimate"][i]))
+            self._add(f"/faults/{axis}/eta", t, log_ns, (delivered["efficiency"][i],))
+            self._add(f"/faults/{axis}/bias", t, log_ns, (delivered["bias"][i],))
         self._add("/links", t, log_ns, (t_state, t_command, t_delivered))
 
     def _pose(self, t: float, log_ns: int, state: np.ndarray) -> None:
@@ -197,12 +198,18 @@ class RerunLogger:
 
         rr = self.rr
         canopy, substage = body_positions(state, *self.offsets)
+        state = named(MessageType.STATE, state)
         rr.set_time("sim_time", duration=t, recording=self.stream)
         rr.set_time("wall_time", timestamp=log_ns * 1e-9, recording=self.stream)
-        for name, att, pos in (("parafoil", state[0], canopy), ("substage", state[3], substage)):
+        for name, att, pos in (
+            ("parafoil", state["attitude"], canopy),
+            ("substage", state["substage_attitude"], substage),
+        ):
             pose = rr.Transform3D(translation=pos, quaternion=rr.Quaternion(xyzw=quaternion(*att)))
             rr.log(f"/world/{name}", pose, recording=self.stream)
-        rr.log("/world/risers", rr.LineStrips3D([[canopy, state[4], substage]]), recording=self.stream)
+        rr.log(
+            "/world/risers", rr.LineStrips3D([[canopy, state["position"], substage]]), recording=self.stream
+        )
 
     def flush(self) -> None:
         if self.stream is None:
