@@ -1,7 +1,8 @@
 """The bench's UDP protocol: fixed little-endian layouts a Simulink-style target can also speak.
 
 Every datagram is a 32-byte header followed by a fixed payload of float64 values (or, for the
-control channel, a code and an argument). See ``docs/protocol.md`` for the byte tables.
+control channel, a code and an argument). ``docs/protocol.md`` has the byte tables, rendered from
+the definitions here by :mod:`hil.io.protocol_doc`.
 
 Header ``<4sBBHIIqq``: magic ``b"PFHL"``, version, type, flags, sequence number (per sender and
 link, +1 per datagram), step index ``k`` the payload belongs to, simulation time (ns, ``k h``)
@@ -154,7 +155,7 @@ DTYPES: dict[MessageType, np.dtype] = {
 CONTROL_FIELDS = (
     Slot("code", "I", _enumerate(ControlCode)),
     Slot("reserved", "I", "0"),
-    Slot("argument", "d", "argument of the code"),
+    Slot("argument", "d", "the code's argument; none of the codes uses one (0)"),
 )
 CONTROL_PAYLOAD = struct.Struct("<" + "".join(slot.code for slot in CONTROL_FIELDS))  # <IId
 CONTROL_ROUTES = (("launcher", "plant"), ("plant", "peers"))

@@ -44,7 +44,7 @@ _D = descriptor_pb2.FieldDescriptorProto
 _SCALARS = {"I": _D.TYPE_UINT32, "q": _D.TYPE_INT64}  # struct code of a header slot -> protobuf type
 EVENT_FIELDS = (("kind", _D.TYPE_STRING), ("process", _D.TYPE_STRING), ("sim_time_s", _D.TYPE_DOUBLE),
                 ("detail_json", _D.TYPE_STRING))  # fmt: skip
-_POSES = "from the states, at `--pose-hz`"
+_POSES = "from the states, at `--pose-hz` (50 Hz)"
 # Every topic of a run's MCAP (the recorder's): topic, schema, content, when. docs/recording.md
 # shows it (hil.io.protocol_doc); tests/test_recording.py holds a run's MCAP to it.
 LOG_TOPICS: tuple[tuple[str, str, str, str], ...] = (
