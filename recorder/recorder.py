@@ -34,7 +34,7 @@ from pathlib import Path
 from hil.config.scenario import cases, load_scenario
 from hil.io.keys import read_key
 from hil.io.mcap_log import DATA_KINDS, McapLog, body_offsets
-from hil.io.protocol import ControlCode, MessageType
+from hil.io.protocol import HEADER_OFFSETS, ControlCode, MessageType
 from hil.io.provenance import git_revision, package_versions
 from hil.io.telemetry import (
     CLASSES,
@@ -48,6 +48,8 @@ from hil.io.telemetry import (
 from hil.io.viewer import RerunLogger, open_stream
 from hil.realtime.node import Node, add_node_arguments, run_node
 from hil.realtime.transport import Endpoint, parse_address
+
+TYPE_OFFSET = HEADER_OFFSETS["type"]  # the header byte that says which link a datagram belongs to
 
 
 class Recorder:
@@ -116,7 +118,7 @@ class Recorder:
 
     def handle(self, data: bytes, source) -> None:
         log_ns = time.time_ns()
-        kind = data[5] if len(data) > 5 else 0
+        kind = data[TYPE_OFFSET] if len(data) > TYPE_OFFSET else 0
         stats = self.stats.get(kind, self.other) if kind in DATA_KINDS else self.other
         message = stats.accept(data, DATA_KINDS | {MessageType.CONTROL})
         if message is None:

@@ -12,6 +12,7 @@ from hil.io.protocol import (
     DTYPES,
     FIELDS,
     HEADER,
+    HEADER_OFFSETS,
     HEADER_SIZE,
     INDEX,
     LAYOUTS,
@@ -29,6 +30,8 @@ FLOAT_KINDS = list(FIELDS)
 def test_the_wire_formats_are_the_documented_ones():
     """The header and the CONTROL payload are built from their slots: the same struct formats as ever."""
     assert HEADER.format == "<4sBBHIIqq" and HEADER_SIZE == 32
+    assert HEADER_OFFSETS == {"magic": 0, "version": 4, "type": 5, "flags": 6, "seq": 8, "step": 12,
+                              "sim_time_ns": 16, "send_time_ns": 24}  # fmt: skip
     assert CONTROL_PAYLOAD.format == "<IId"
     assert {k: SIZES[k] for k in MessageType} == {
         MessageType.STATE: 32 + 7 * 24,

@@ -88,6 +88,11 @@ HEADER_FIELDS = (
 )
 HEADER = struct.Struct("<" + "".join(slot.code for slot in HEADER_FIELDS))  # <4sBBHIIqq
 HEADER_SIZE = HEADER.size  # 32
+# The byte offset of each header slot (e.g. "type": 5, to tell a datagram's kind before decoding it).
+HEADER_OFFSETS = {
+    slot.name: struct.calcsize("<" + "".join(s.code for s in HEADER_FIELDS[:i]))
+    for i, slot in enumerate(HEADER_FIELDS)
+}
 
 
 @dataclass(frozen=True)
