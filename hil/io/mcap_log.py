@@ -87,3 +87,5 @@ class McapLog:
             self.file.close()
         except OSError as exc:
             self.error = self.error or f"closing {self.path}: {exc.strerror or exc}"
+
+

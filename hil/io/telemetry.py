@@ -131,7 +131,7 @@ def to_proto(kind: MessageType, seq: int, step: int, sim_ns: int, send_ns: int, 
     fields = named(kind, values)
     for name in FIELDS[kind]:
         vec = getattr(msg, name)
-        vec.x, vec.y, vec.z = (float(v) for v in fields[name])
+        vec.x, vec.y, vec.z = fields[name].tolist()
     return msg
 
 
@@ -169,7 +169,10 @@ def quaternion(roll: float, pitch: float, yaw: float) -> tuple[float, float, flo
 
 def body_positions(state: np.ndarray, canopy_offset: np.ndarray, substage_offset: np.ndarray):
     """World (NED) positions of the canopy and substage CGs from a STATE payload (rows of FIELDS)."""
-    state = named(MessageType.STATE, state)
+    return _positions(named(MessageType.STATE, state), canopy_offset, substage_offset)
+
+
+def _positions(state: np.ndarray, canopy_offset: np.ndarray, substage_offset: np.ndarray):
     rp = _rotation(state["attitude"]) @ canopy_offset
     rb = _rotation(state["substage_attitude"]) @ substage_offset
     return state["position"] + rp, state["position"] + rb
@@ -189,8 +192,8 @@ def _rotation(att: np.ndarray) -> np.ndarray:
 
 def pose_messages(log_ns: int, state: np.ndarray, offsets: tuple[np.ndarray, np.ndarray]):
     """``[(topic, message)]``: the FrameTransforms and PoseInFrames of one STATE."""
-    canopy, substage = body_positions(state, *offsets)
     state = named(MessageType.STATE, state)
+    canopy, substage = _positions(state, *offsets)
     out = []
     sec, nsec = divmod(log_ns, 1_000_000_000)
     for frame, att, pos in (
