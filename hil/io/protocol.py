@@ -180,14 +180,18 @@ def payload(kind: MessageType, **fields) -> np.ndarray:
 
     Every field of the layout must be given, and no other; each is a 3-vector (a scalar fills all 3)."""
     names = FIELDS[kind]
-    if len(fields) != len(names) or not fields.keys() <= INDEX[kind].keys():
-        missing = [n for n in names if n not in fields]
-        unknown = [n for n in fields if n not in INDEX[kind]]
-        raise ValueError(f"{kind.name} payload: missing {missing}, unknown {unknown}")
     values = np.empty((len(names), 3))
-    for row, name in enumerate(names):
-        values[row] = fields[name]
-    return values
+    try:
+        for row, name in enumerate(names):
+            values[row] = fields[name]
+    except KeyError:
+        pass  # a field is missing: said below
+    else:
+        if len(fields) == len(names):  # every field, so no other
+            return values
+    missing = [n for n in names if n not in fields]
+    unknown = [n for n in fields if n not in INDEX[kind]]
+    raise ValueError(f"{kind.name} payload: missing {missing}, unknown {unknown}")
 
 
 def named(kind: MessageType, values: np.ndarray) -> np.ndarray:
