@@ -173,6 +173,7 @@ def payload_size(kind: MessageType) -> int:
 
 
 SIZES = {kind: HEADER_SIZE + payload_size(kind) for kind in MessageType}
+_FLOATS = {kind: payload_size(kind) // 8 for kind in FIELDS}  # float64 values of each layout
 
 
 def payload(kind: MessageType, **fields) -> np.ndarray:
@@ -376,9 +377,7 @@ def decode(data: bytes, expect: set[MessageType] | None = None, key: bytes | Non
         if not np.isfinite(argument):
             raise ProtocolError("nonfinite", "control argument")
         return Message(kind, seq, step, sim_ns, send_ns, code=code, argument=argument)
-    values = np.frombuffer(data, dtype="<f8", count=payload_size(kind) // 8, offset=HEADER_SIZE).reshape(
-        -1, 3
-    )
+    values = np.frombuffer(data, dtype="<f8", count=_FLOATS[kind], offset=HEADER_SIZE).reshape(-1, 3)
     if not np.isfinite(values).all():
         raise ProtocolError("nonfinite", kind.name)
     return Message(kind, seq, step, sim_ns, send_ns, values=values.astype(float))
