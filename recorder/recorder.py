@@ -34,13 +34,14 @@ from pathlib import Path
 from hil.config.scenario import cases, load_scenario
 from hil.io.keys import read_key
 from hil.io.mcap_log import DATA_KINDS, McapLog, body_offsets
-from hil.io.protocol import ControlCode, MessageType
+from hil.io.protocol import HEADER_OFFSETS, ControlCode, MessageType
 from hil.io.provenance import git_revision, package_versions
 from hil.io.telemetry import (
     CLASSES,
     NAMES,
     PACKAGE,
     TOPICS,
+    link_stats,
     pose_messages,
     to_proto,
 )
@@ -48,6 +49,8 @@ from hil.io.viewer import RerunLogger, open_stream
 from hil.realtime.node import Node, run_node
 from hil.realtime.options import RECORDER, add_options
 from hil.realtime.transport import Endpoint, parse_address
+
+TYPE_OFFSET = HEADER_OFFSETS["type"]  # the header byte that says which link a datagram belongs to
 
 
 class Recorder:
@@ -116,7 +119,7 @@ class Recorder:
 
     def handle(self, data: bytes, source) -> None:
         log_ns = time.time_ns()
-        kind = data[5] if len(data) > 5 else 0
+        kind = data[TYPE_OFFSET] if len(data) > TYPE_OFFSET else 0
         stats = self.stats.get(kind, self.other) if kind in DATA_KINDS else self.other
         message = stats.accept(data, DATA_KINDS | {MessageType.CONTROL})
         if message is None:
@@ -161,18 +164,7 @@ class Recorder:
             summary = run_dir / "summary.json"
             if summary.exists():
                 for link, d in json.loads(summary.read_text()).get("links", {}).items():
-                    transit = d.get("transit_us") or {}
-                    msg = CLASSES["LinkStats"](
-                        link=link,
-                        sent=d["sent"],
-                        received=d["received"],
-                        dropped=d["dropped"],
-                        rejected=d["rejected"],
-                        discarded=d["discarded"],
-                        transit_p50_us=transit.get("p50") or 0.0,
-                        transit_p99_us=transit.get("p99") or 0.0,
-                    )
-                    self.log.write("/links", f"{PACKAGE}.LinkStats", msg, now, now)
+                    self.log.write("/links", f"{PACKAGE}.LinkStats", link_stats(link, d), now, now)
         self.log.finish()
         self.node.report.update(
             {
