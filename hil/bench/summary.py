@@ -14,9 +14,12 @@ import numpy as np
 
 from hil.bench.options import PROCESSES, BenchOptions
 from hil.config.scenario import Scenario, build_fault_schedule, build_reference, cases
+from hil.io.protocol import INDEX, MessageType
 from hil.realtime.timing import STALL_MS, torque_age_ms
 from hil.sim.metrics import compute_metrics, outside_bound
 from hil.sim.simulator import SimulationResult, model_mismatch_disturbance
+
+STATE_ROW = INDEX[MessageType.STATE]  # the row of each STATE field in the plant's logged truth
 
 
 def _by_step(steps: np.ndarray, values: np.ndarray, n: int, fill: float = np.nan) -> np.ndarray:
@@ -47,7 +50,8 @@ def tracking_result(
         return None
     h = scenario.scenario.step_s
     time_s = np.arange(n) * h
-    truth = plant["truth"]
+    truth = plant["truth"]  # (steps, STATE rows, 3): each step's STATE payload
+    attitude, rate = truth[:, STATE_ROW["attitude"]], truth[:, STATE_ROW["attitude_rate"]]
     reference = build_reference(scenario)
     reference.reset()
     ref = np.array([reference.sample(t).attitude for t in time_s])
@@ -70,15 +74,15 @@ def tracking_result(
         lumped = applied - commanded + disturbance
     else:
         inertia = scenario.plant_inertia() * scenario.plant.controller_inertia_scale
-        lumped = model_mismatch_disturbance(truth[:, 1], commanded, inertia, h)
+        lumped = model_mismatch_disturbance(rate, commanded, inertia, h)
     law_bound = np.where(bound[:, 0] >= 0, bound[:, 0], np.nan)
     return SimulationResult(
         scenario=scenario.scenario.name,
         controller=controller,
         observer=observer,
         time=time_s,
-        attitude=truth[:, 0],
-        rate=truth[:, 1],
+        attitude=attitude,
+        rate=rate,
         reference=ref,
         reference_rate=ref_rate,
         commanded_torque=commanded,
