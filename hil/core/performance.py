@@ -6,16 +6,22 @@
   ``gamma`` that the FPBSMC law (53) needs (SPEC section 4).
 * :class:`Funnel` holds one performance profile per axis and the project's defined behaviour on a
   funnel breach (SPEC section 9), see :class:`Funnel`.
+* :func:`finite_time_value` and :func:`exponential_value` are the same two functions compiled, at
+  one instant: the compiled control step (:mod:`hil.core.controllers.compiled`) evaluates its
+  funnel with them, and the metrics (:mod:`hil.sim.metrics`) judge every run against ``F(t)`` of
+  (26) without resets with the first.
 
-All functions broadcast over numpy arrays (per axis, and over a leading batch axis).
+The classes broadcast over numpy arrays (per axis, and over a leading batch axis).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
+from numba import njit
 
 # Floor on r = (Tf - t)/Tf when evaluating d2F/dt2 ~ r^(k-2). For v < 1/2, k - 2 < 0 and the exact
 # second derivative is unbounded (but integrable) as t -> Tf. Sampled times never reach r = 0 with
@@ -99,6 +105,34 @@ class ExponentialPerformance:
 
 
 Performance = FiniteTimePerformance | ExponentialPerformance
+
+
+@njit(cache=True)
+def finite_time_value(
+    t: float, initial: float, final: float, settling_time: float, shape: float
+) -> tuple[float, float, float]:
+    """``F, dF/dt, d2F/dt2`` of the finite-time function (26) at ``t``, as
+    :class:`FiniteTimePerformance` (``r`` floored at ``_R_FLOOR``); ``F_Tf, 0, 0`` from ``Tf`` on."""
+    k = 1.0 / (1.0 - shape)
+    span = initial - final
+    r = min(max((settling_time - t) / settling_time, _R_FLOOR), 1.0)
+    if t < settling_time:
+        return (
+            r**k * span + final,
+            -(k / settling_time) * r ** (k - 1.0) * span,
+            (k * (k - 1.0) / settling_time**2) * r ** (k - 2.0) * span,
+        )
+    return final, 0.0, 0.0
+
+
+@njit(cache=True)
+def exponential_value(
+    t: float, initial: float, final: float, rate_constant: float
+) -> tuple[float, float, float]:
+    """``rho, drho/dt, d2rho/dt2`` of the PBC's exponential function (57) at ``t``, as
+    :class:`ExponentialPerformance`."""
+    decay = (initial - final) * math.exp(-rate_constant * t)
+    return decay + final, -rate_constant * decay, rate_constant**2 * decay
 
 
 @dataclass(frozen=True)
