@@ -96,3 +96,71 @@ def test_hil_sim_prints_metrics_as_json():
     )
     (metrics,) = json.loads(out.stdout)
     assert metrics["controller"] == "fpbsmc" and metrics["time_outside_bound_s"] == 0.0
+
+
+def _metrics_by_numpy(scenario, result) -> dict:
+    """The metrics computed independently, by whole-array numpy expressions (the accumulator of
+    hil.sim.metrics must give the same numbers)."""
+    from hil.sim.metrics import outside_bound
+
+    mask = scenario.axes_mask.astype(bool)
+    h, t = scenario.scenario.step_s, result.time
+    error = result.error[:, mask]
+    magnitude = np.abs(error).max(axis=1)
+    outside = outside_bound(scenario, result)
+    after_tf = t >= scenario.gains.fpbsmc.Tf
+    window = t >= t[-1] - scenario.metrics.final_window_s
+    band = scenario.metrics.settle_band_rad or scenario.gains.fpbsmc.P_Tf
+    unsettled = np.nonzero(magnitude > band)[0]
+    settling = 0.0 if unsettled.size == 0 else (None if unsettled[-1] == len(t) - 1 else t[unsettled[-1] + 1])
+    faulty = [f for f in scenario.faults if f.efficiency < 1 or f.bias_amplitude_Nm or f.bias_offset_Nm]
+    starts = [f.start_s for f in faulty]
+    onset = min(starts, default=None)
+    after_onset = t >= onset if onset is not None else np.zeros_like(t, dtype=bool)
+    out = {
+        "duration_s": t[-1] + h,
+        "peak_error_rad": magnitude.max(),
+        "fault_onset_s": onset,
+        "peak_error_after_onset_rad": magnitude[after_onset].max() if after_onset.any() else None,
+        "peak_error_after_tf_rad": magnitude[after_tf].max(),
+        "rms_error_after_tf_rad": np.sqrt(np.mean(error[after_tf] ** 2)),
+        "final_error_rad": magnitude[window].max(),
+        "settling_time_s": settling,
+        "time_outside_bound_s": outside.sum() * h,
+        "time_outside_bound_after_tf_s": (outside & after_tf).sum() * h,
+        "breach_steps": int(result.breached[:, mask].any(axis=1).sum()),
+        "peak_torque_Nm": np.abs(result.commanded_torque[:, mask]).max(),
+        "finite": bool(np.isfinite(result.commanded_torque).all() and np.isfinite(result.attitude).all()),
+    }
+    if result.observer:
+        lumped, estimate = result.lumped_disturbance[:, mask], result.disturbance_estimate[:, mask]
+        fault = lumped - result.disturbance_torque[:, mask]
+        rms = np.sqrt(np.mean((estimate - lumped) ** 2))
+        out["disturbance_estimate_rms_error"] = rms
+        out["disturbance_estimate_relative_error"] = rms / np.sqrt(np.mean(lumped**2))
+        out["fault_estimate_relative_error"] = np.sqrt(np.mean((estimate - fault) ** 2)) / np.sqrt(
+            np.mean(fault**2)
+        )
+    return out
+
+
+@pytest.mark.parametrize(
+    ("name", "controller", "observer"),
+    [("iv_b2_fault_c", "fpbsmc", True), ("iv_b2_fault_d", "bsmc", False), ("iv_a2_fault_model", "smc", False),
+     ("demo_realtime", "fpbsmc", True)],
+)  # fmt: skip
+def test_metrics_accumulator_equals_whole_array_numpy(name, controller, observer):
+    from hil.sim.metrics import METRIC_NAMES
+
+    scenario = load_scenario(name).with_duration(2.5)
+    result = simulate(scenario, controller, observer)
+    metrics = compute_metrics(scenario, result)
+    assert set(METRIC_NAMES) <= metrics.keys()
+    expected = _metrics_by_numpy(scenario, result)
+    if controller == "bsmc":  # the bound's test bites: BSMC leaves the bound under fault (d)
+        assert expected["time_outside_bound_s"] > 0 and expected["breach_steps"] == 0
+    for key, value in expected.items():
+        if value is None or isinstance(value, bool | int):
+            assert metrics[key] == value, key
+        else:
+            assert metrics[key] == pytest.approx(float(value), rel=1e-12, abs=1e-300), key

@@ -22,6 +22,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from hil.config.scenario import RunBlocks, Scenario, build_run
 from hil.core.plants.second_order import SecondOrderPlant
@@ -110,13 +111,48 @@ def simulate_blocks(blocks: RunBlocks, steps: int, dt: float, scenario_name: str
     )
 
 
+@njit(cache=True)
+def mismatch_torque(inertia, rate, acceleration, torque, out) -> None:
+    """``D = Ip dw/dt + w x (Ip w) - tau`` of one step into ``out``: what the controller's model (3)
+    does not explain of the measured motion."""
+    m0 = inertia[0, 0] * rate[0] + inertia[0, 1] * rate[1] + inertia[0, 2] * rate[2]
+    m1 = inertia[1, 0] * rate[0] + inertia[1, 1] * rate[1] + inertia[1, 2] * rate[2]
+    m2 = inertia[2, 0] * rate[0] + inertia[2, 1] * rate[1] + inertia[2, 2] * rate[2]
+    gyro0 = rate[1] * m2 - rate[2] * m1
+    gyro1 = rate[2] * m0 - rate[0] * m2
+    gyro2 = rate[0] * m1 - rate[1] * m0
+    for i in range(3):
+        push = (
+            inertia[i, 0] * acceleration[0]
+            + inertia[i, 1] * acceleration[1]
+            + inertia[i, 2] * acceleration[2]
+        )
+        gyro = gyro0 if i == 0 else (gyro1 if i == 1 else gyro2)
+        out[i] = push + gyro - torque[i]
+
+
+@njit(cache=True)
+def _mismatch_series(inertia, rate, acceleration, torque, out) -> None:
+    for k in range(rate.shape[0]):
+        mismatch_torque(inertia, rate[k], acceleration[k], torque[k], out[k])
+
+
 def model_mismatch_disturbance(rate: np.ndarray, torque: np.ndarray, inertia: np.ndarray, dt: float):
-    """``D = Ip dw/dt + w x (Ip w) - tau`` per step (rows), ``dw/dt`` by central differences."""
+    """``D = Ip dw/dt + w x (Ip w) - tau`` per step (rows), ``dw/dt`` by central differences
+    (one-sided at the ends, as ``np.gradient``)."""
+    rate = np.ascontiguousarray(rate, dtype=float)
     if len(rate) < 2:
         return np.zeros_like(rate)
+    out = np.empty_like(rate)
     acceleration = np.gradient(rate, dt, axis=0)
-    momentum = rate @ inertia.T
-    return acceleration @ inertia.T + np.cross(rate, momentum) - torque
+    _mismatch_series(
+        np.ascontiguousarray(inertia, dtype=float),
+        rate,
+        acceleration,
+        np.ascontiguousarray(torque, dtype=float),
+        out,
+    )
+    return out
 
 
 def simulate(scenario: Scenario, controller: str, observer: bool) -> SimulationResult:

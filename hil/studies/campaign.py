@@ -41,26 +41,12 @@ from hil.core.faults import FaultSegment
 from hil.core.netem import NetemError
 from hil.sim.batch import BatchCase, BatchSimulator, batch_key, general_link, run_cost
 from hil.sim.link import command_link_text
+from hil.sim.metrics import METRIC_NAMES, keeps_bound
 
 CAMPAIGN_DIR = PACKAGE_DIR / "campaigns"
 _STRICT = ConfigDict(extra="forbid", strict=True)
 
-MetricName = Literal[
-    "peak_error_rad",
-    "peak_error_after_onset_rad",
-    "peak_error_after_tf_rad",
-    "rms_error_after_tf_rad",
-    "final_error_rad",
-    "settling_time_s",
-    "time_outside_bound_s",
-    "time_outside_bound_after_tf_s",
-    "breach_steps",
-    "peak_torque_Nm",
-    "finite",
-    "disturbance_estimate_rms_error",
-    "disturbance_estimate_relative_error",
-    "fault_estimate_relative_error",
-]
+MetricName = Literal[METRIC_NAMES]  # the measured metrics of hil.sim.metrics
 DEFAULT_METRICS = [
     "rms_error_after_tf_rad",
     "peak_error_after_onset_rad",
@@ -410,11 +396,6 @@ def rows_of(batch: Batch, outcome: dict, metric_names: list[str]) -> list[dict]:
         row["keeps_bound"] = keeps_bound(metrics)
         rows.append(row)
     return rows
-
-
-def keeps_bound(metrics: dict) -> bool:
-    """The run stays inside the prescribed bound ``F(t)`` (25)-(26) at every step, and finite."""
-    return bool(metrics["finite"]) and metrics["time_outside_bound_s"] == 0.0
 
 
 # --- running -----------------------------------------------------------------------------------
