@@ -4,7 +4,10 @@
 * :class:`SinusoidReference`, ``A sin(w t + phase) + offset`` (IV-B1, IV-B2).
 * :class:`ChirpReference`, a linear chirp with linearly varying amplitude (IV-B3; E4: our choice).
 
-Each reference acts on the axes in ``axes_mask`` and is zero on the others.
+Each reference acts on the axes in ``axes_mask`` and is zero on the others. All three are one
+compiled kernel, :func:`reference_sample`, over a parameter record (``REFERENCE_PARAMETERS``) and a
+state record (``REFERENCE_STATE``, the TD's): the blocks here call it once per sample, the batch
+simulator once per member and step.
 """
 
 from __future__ import annotations
@@ -29,7 +32,7 @@ class ReferenceSample:
 def fhan(x1: float, x2: float, speed: float, filter_factor: float) -> float:
     """Han's time-optimal synthesis function ``fhan(x1, x2, r, h0)`` (SPEC section 7).
 
-    Compiled, so that the batch simulator (:mod:`hil.sim.batch`) calls this very function."""
+    Compiled: the reference kernel :func:`reference_sample` calls it."""
     d = speed * filter_factor
     d0 = filter_factor * d
     y = x1 + filter_factor * x2
@@ -43,7 +46,103 @@ def fhan(x1: float, x2: float, speed: float, filter_factor: float) -> float:
     return -speed * a / d
 
 
-class TrackingDifferentiatorStep:
+# --- the compiled reference: one kernel over a parameter record and a state record ----------------
+
+STEP, SINUSOID, CHIRP = 0, 1, 2  # reference kinds
+
+REFERENCE_PARAMETERS = np.dtype(
+    [
+        ("kind", np.int64),  # STEP (through the TD), SINUSOID or CHIRP
+        ("axes_mask", np.float64, (3,)),  # the reference acts on these axes and is zero on the others
+        # STEP: a step of ``final`` at ``start``, smoothed by Han's TD of step ``td_step``, speed
+        # factor ``speed`` (r) and filter factor ``filter_factor`` (h0)
+        ("final", np.float64),
+        ("start", np.float64),
+        ("td_step", np.float64),
+        ("speed", np.float64),
+        ("filter_factor", np.float64),
+        # SINUSOID: amplitude sin(frequency t + phase) + offset; CHIRP: amplitude to amplitude_end,
+        # frequency to frequency_end over sweep
+        ("amplitude", np.float64),
+        ("frequency", np.float64),
+        ("phase", np.float64),
+        ("offset", np.float64),
+        ("amplitude_end", np.float64),
+        ("frequency_end", np.float64),
+        ("sweep", np.float64),
+    ],
+    align=True,
+)
+# the TD's state: v1 (x1d), v2 (dx1d/dt) and the index of the next TD step
+REFERENCE_STATE = np.dtype([("v1", np.float64), ("v2", np.float64), ("step", np.int64)], align=True)
+
+
+@njit(cache=True)
+def _td_advance(p, state, t: float) -> float:
+    """Advance Han's discrete TD (SPEC 7) through every step ``t_k`` with ``(k + 1/2) h <= t``;
+    return ``fhan`` at ``t`` (the output's ``d2x1d/dt2``)."""
+    h = p.td_step
+    while (state.step + 0.5) * h <= t:
+        t_k = state.step * h
+        target = p.final if t_k >= p.start else 0.0
+        f = fhan(state.v1 - target, state.v2, p.speed, p.filter_factor)
+        v1 = state.v1 + h * state.v2
+        state.v2 = state.v2 + h * f
+        state.v1 = v1
+        state.step += 1
+    target = p.final if t >= p.start else 0.0
+    return fhan(state.v1 - target, state.v2, p.speed, p.filter_factor)
+
+
+@njit(cache=True)
+def reference_sample(p, state, t: float, out) -> None:
+    """``x1d, dx1d/dt, d2x1d/dt2`` at ``t`` on the masked axes into the rows of ``out`` (3, 3): the
+    TD step (SPEC 7), the sinusoid or the chirp of record ``p``; advances the TD's ``state``.
+
+    The one definition of the references: the blocks below and the batch simulator
+    (:mod:`hil.sim.batch`) call it."""
+    if p.kind == STEP:
+        f = _td_advance(p, state, t)
+        x, dx, ddx = state.v1, state.v2, f
+    elif p.kind == SINUSOID:
+        x, dx, ddx = sinusoid(p.amplitude, p.frequency, p.phase, p.offset, t)
+    else:
+        x, dx, ddx = chirp(p.amplitude, p.amplitude_end, p.frequency, p.frequency_end, p.sweep, t)
+    for i in range(3):
+        out[0, i] = x * p.axes_mask[i]
+        out[1, i] = dx * p.axes_mask[i]
+        out[2, i] = ddx * p.axes_mask[i]
+
+
+@njit(cache=True)
+def _sample_block(parameters, state, t: float, out) -> None:
+    """:func:`reference_sample` for a block's one-element records (a Python call passes arrays)."""
+    reference_sample(parameters[0], state[0], t, out)
+
+
+class _CompiledReference:
+    """A reference block over the kernel :func:`reference_sample`: ``sample(t)`` and ``reset()``."""
+
+    def __init__(self, kind: int, axes_mask, **fields: float) -> None:
+        self.mask = np.asarray(axes_mask, dtype=float)
+        self.parameters = np.zeros(1, REFERENCE_PARAMETERS)
+        self.parameters["kind"] = kind
+        self.parameters["axes_mask"] = self.mask
+        for name, value in fields.items():
+            self.parameters[name] = value
+        self.state = np.zeros(1, REFERENCE_STATE)
+        self._out = np.zeros((3, 3))
+
+    def reset(self) -> None:
+        self.state[:] = np.zeros(1, REFERENCE_STATE)
+
+    def sample(self, t: float) -> ReferenceSample:
+        out = self._out
+        _sample_block(self.parameters, self.state, float(t), out)
+        return ReferenceSample(out[0].copy(), out[1].copy(), out[2].copy())
+
+
+class TrackingDifferentiatorStep(_CompiledReference):
     """A step of height ``final_rad`` at ``start_s`` smoothed by Han's discrete TD.
 
     ``v1(k+1) = v1 + h v2``, ``v2(k+1) = v2 + h fhan(v1 - v, v2, r, h0)`` with step ``h``; the
@@ -65,45 +164,26 @@ class TrackingDifferentiatorStep:
         self.speed = speed_factor
         self.filter_factor = filter_steps * step_s
         self.start = start_s
-        self.mask = np.asarray(axes_mask, dtype=float)
-        self.reset()
-
-    def reset(self) -> None:
-        self._v1 = 0.0
-        self._v2 = 0.0
-        self._k = 0
-
-    def _target(self, t: float) -> float:
-        return self.final if t >= self.start else 0.0
-
-    def sample(self, t: float) -> ReferenceSample:
-        while (self._k + 0.5) * self.h <= t:
-            t_k = self._k * self.h
-            f = fhan(self._v1 - self._target(t_k), self._v2, self.speed, self.filter_factor)
-            self._v1, self._v2 = self._v1 + self.h * self._v2, self._v2 + self.h * f
-            self._k += 1
-        f = fhan(self._v1 - self._target(t), self._v2, self.speed, self.filter_factor)
-        return ReferenceSample(self._v1 * self.mask, self._v2 * self.mask, f * self.mask)
+        super().__init__(
+            STEP, axes_mask, final=final_rad, start=start_s, td_step=step_s, speed=speed_factor,
+            filter_factor=self.filter_factor,
+        )  # fmt: skip
 
 
-class SinusoidReference:
+class SinusoidReference(_CompiledReference):
     """``x1d = A sin(w t + phase) + offset`` on the masked axes (E3: ``phase = -0.15`` rad)."""
 
     def __init__(
         self, amplitude_rad: float, frequency_rad_s: float, phase_rad: float, offset_rad: float, axes_mask
     ) -> None:
         self.a, self.w, self.phase, self.offset = amplitude_rad, frequency_rad_s, phase_rad, offset_rad
-        self.mask = np.asarray(axes_mask, dtype=float)
-
-    def reset(self) -> None:
-        pass
-
-    def sample(self, t: float) -> ReferenceSample:
-        x, dx, ddx = sinusoid(self.a, self.w, self.phase, self.offset, t)
-        return ReferenceSample(x * self.mask, dx * self.mask, ddx * self.mask)
+        super().__init__(
+            SINUSOID, axes_mask, amplitude=amplitude_rad, frequency=frequency_rad_s, phase=phase_rad,
+            offset=offset_rad,
+        )  # fmt: skip
 
 
-class ChirpReference:
+class ChirpReference(_CompiledReference):
     """Linear chirp with linear amplitude ramp over ``sweep_s`` (IV-B3; E4: our reading).
 
     ``x1d = A(t) sin(phi(t))`` with ``A(t) = A0 + (A1 - A0) t/T`` and
@@ -123,14 +203,10 @@ class ChirpReference:
         self.a0, self.a1 = amplitude_start_rad, amplitude_end_rad
         self.w0, self.w1 = frequency_start_rad_s, frequency_end_rad_s
         self.sweep = sweep_s
-        self.mask = np.asarray(axes_mask, dtype=float)
-
-    def reset(self) -> None:
-        pass
-
-    def sample(self, t: float) -> ReferenceSample:
-        x, dx, ddx = chirp(self.a0, self.a1, self.w0, self.w1, self.sweep, t)
-        return ReferenceSample(x * self.mask, dx * self.mask, ddx * self.mask)
+        super().__init__(
+            CHIRP, axes_mask, amplitude=amplitude_start_rad, amplitude_end=amplitude_end_rad,
+            frequency=frequency_start_rad_s, frequency_end=frequency_end_rad_s, sweep=sweep_s,
+        )  # fmt: skip
 
 
 @njit(cache=True)
