@@ -4,18 +4,39 @@
 windings, ``T'_e`` the magnetic bias torque. A schedule is a list of segments, each valid from its
 start time until the next one starts; a segment's bias is ``amplitude sin(frequency t + phase) +
 offset`` (the form of (55) and (58)-(61)).
+
+The schedule, the actuation delay and (6) are compiled kernels over records: a table of segments
+(``FAULT_SEGMENT``) and a delay line (``DELAY_LINE`` with its buffer). :class:`FaultSchedule` and
+:class:`FaultyActuator` call them once per step, the batch simulator (:mod:`hil.sim.batch`) once
+per member and step: one definition of the fault model.
 """
 
 from __future__ import annotations
 
-from bisect import bisect_right
-from collections import deque
+import math
 from dataclasses import dataclass, field
 from typing import Annotated
 
 import numpy as np
 from annotated_types import Ge, Interval
+from numba import njit
 from pydantic import ConfigDict
+
+# one segment of a schedule; a table is padded with segments that never start (start = inf)
+FAULT_SEGMENT = np.dtype(
+    [
+        ("start", np.float64),
+        ("efficiency", np.float64),  # eta, (7)
+        ("bias_amplitude", np.float64),
+        ("bias_frequency", np.float64),
+        ("bias_phase", np.float64),
+        ("bias_offset", np.float64),
+    ],
+    align=True,
+)
+# the actuation delay of whole steps: its length and how many commands went in so far; the
+# buffer beside it holds the last ``delay_steps + 1`` commands, a ring indexed by the count
+DELAY_LINE = np.dtype([("delay_steps", np.int64), ("count", np.int64)], align=True)
 
 
 @dataclass(frozen=True)
@@ -38,6 +59,71 @@ class FaultSegment:
         )
 
 
+def segment_table(segments, size: int | None = None) -> np.ndarray:
+    """The ``FAULT_SEGMENT`` records of ``segments``, padded to ``size`` with segments that never start."""
+    table = np.zeros(max(len(segments), size or 0), FAULT_SEGMENT)
+    table["start"] = math.inf
+    table["efficiency"] = 1.0
+    for row, s in zip(table, segments, strict=False):
+        row["start"], row["efficiency"] = s.start_s, s.efficiency
+        row["bias_amplitude"], row["bias_frequency"] = s.bias_amplitude_Nm, s.bias_frequency_rad_s
+        row["bias_phase"], row["bias_offset"] = s.bias_phase_rad, s.bias_offset_Nm
+    return table
+
+
+@njit(cache=True)
+def fault_at(segments, axes_mask, t: float, efficiency, bias) -> None:
+    """``eta`` and ``T'_e`` of (6)-(7) per axis at ``t`` into ``efficiency`` and ``bias``: the last
+    segment started by ``t`` (segments in order of start), on the masked axes; healthy before any."""
+    index = -1
+    for s in range(segments.shape[0]):
+        if segments[s].start <= t:
+            index = s
+    for i in range(3):
+        efficiency[i] = 1.0
+        bias[i] = 0.0
+    if index >= 0:
+        seg = segments[index]
+        b = seg.bias_amplitude * math.sin(seg.bias_frequency * t + seg.bias_phase) + seg.bias_offset
+        for i in range(3):
+            if axes_mask[i] > 0:
+                efficiency[i] = seg.efficiency
+            bias[i] = b * axes_mask[i]
+
+
+@njit(cache=True)
+def delay_line_step(line, buffer, command, applied) -> None:
+    """Put ``command`` into the delay line; write the command of ``delay_steps`` steps ago into
+    ``applied`` (zero before there is one)."""
+    depth = line.delay_steps
+    k = line.count
+    write = k % (depth + 1)
+    for i in range(3):
+        buffer[write, i] = command[i]
+    read = (k - depth) % (depth + 1)
+    for i in range(3):
+        applied[i] = buffer[read, i] if k >= depth else 0.0
+    line.count = k + 1
+
+
+@njit(cache=True)
+def faulty_delivery(
+    segments, axes_mask, line, buffer, t: float, command, efficiency, bias, delivered
+) -> None:
+    """The fault model (6) behind the actuation delay: ``tau_c = eta(t) tau_{k-N} + T'_e(t)``, with
+    ``eta`` and ``T'_e`` written into ``efficiency`` and ``bias``."""
+    delay_line_step(line, buffer, command, delivered)
+    fault_at(segments, axes_mask, t, efficiency, bias)
+    for i in range(3):
+        delivered[i] = efficiency[i] * delivered[i] + bias[i]
+
+
+@njit(cache=True)
+def _faulty_block(segments, axes_mask, line, buffer, t: float, command, efficiency, bias, delivered) -> None:
+    """:func:`faulty_delivery` for a block's one-element delay-line record."""
+    faulty_delivery(segments, axes_mask, line[0], buffer, t, command, efficiency, bias, delivered)
+
+
 @dataclass(frozen=True)
 class FaultSchedule:
     """A piecewise fault schedule applied to the axes in ``axes_mask`` (others stay healthy)."""
@@ -46,19 +132,18 @@ class FaultSchedule:
     axes_mask: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]))
 
     def __post_init__(self) -> None:
-        starts = tuple(s.start_s for s in self.segments)
-        if list(starts) != sorted(starts):
+        starts = [s.start_s for s in self.segments]
+        if starts != sorted(starts):
             raise ValueError("fault segments must be in order of start time")
-        object.__setattr__(self, "_starts", starts)  # looked up every step: computed once
+        # looked up every step: the kernel's records, made once
+        object.__setattr__(self, "table", segment_table(self.segments, 1))
+        object.__setattr__(self, "mask", np.ascontiguousarray(self.axes_mask, dtype=float))
 
     def at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        """``(eta, T'_e)`` per axis at time ``t``."""
-        index = bisect_right(self._starts, t) - 1
-        if index < 0:
-            return np.ones(3), np.zeros(3)
-        segment = self.segments[index]
-        efficiency = np.where(self.axes_mask > 0, segment.efficiency, 1.0)
-        return efficiency, segment.bias(t) * self.axes_mask
+        """``(eta, T'_e)`` per axis at time ``t`` (:func:`fault_at`)."""
+        efficiency, bias = np.empty(3), np.empty(3)
+        fault_at(self.table, self.mask, float(t), efficiency, bias)
+        return efficiency, bias
 
 
 class FaultyActuator:
@@ -76,10 +161,15 @@ class FaultyActuator:
         self.reset()
 
     def reset(self) -> None:
-        self._pipeline: deque[np.ndarray] = deque([np.zeros(3)] * self.delay_steps)
+        self.line = np.zeros(1, DELAY_LINE)
+        self.line["delay_steps"] = self.delay_steps
+        self.buffer = np.zeros((self.delay_steps + 1, 3))
+        self._efficiency, self._bias = np.empty(3), np.empty(3)
 
     def deliver(self, t: float, commanded: np.ndarray) -> np.ndarray:
-        self._pipeline.append(np.asarray(commanded, dtype=float))
-        applied = self._pipeline.popleft()
-        efficiency, bias = self.schedule.at(t)
-        return efficiency * applied + bias
+        delivered = np.empty(3)
+        _faulty_block(
+            self.schedule.table, self.schedule.mask, self.line, self.buffer, float(t),
+            np.asarray(commanded, dtype=float), self._efficiency, self._bias, delivered,
+        )  # fmt: skip
+        return delivered
