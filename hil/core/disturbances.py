@@ -3,6 +3,9 @@
 As Simulink's band-limited white noise block: a new independent normal sample every
 ``sample_time_s``, held in between, with standard deviation ``std_Nm`` (noise power
 ``std^2 * sample_time``). Seeded, so a run repeats exactly.
+
+The noise is open-loop: ``sample(t)`` gives one step's torque (the scalar loop, the plant server),
+``samples(times)`` a chunk of steps at once (the batch simulator), from the same draws.
 """
 
 from __future__ import annotations
@@ -24,15 +27,29 @@ class WhiteNoiseTorque:
 
     def reset(self) -> None:
         self._rng = np.random.default_rng(self.seed)
-        self._index = -1
+        self._index = -1  # the sample interval of the value held
         self._value = np.zeros(3)
+
+    def _draw(self, count: int) -> np.ndarray:
+        """The next ``count`` samples, one row each."""
+        return self.std * self._rng.standard_normal((count, 3)) * self.mask
 
     def sample(self, t: float) -> np.ndarray:
         index = int(np.floor(t / self.sample_time + 1e-9))
-        while self._index < index:
-            self._value = self.std * self._rng.standard_normal(3) * self.mask
-            self._index += 1
+        if index > self._index:
+            self._value = self._draw(index - self._index)[-1]
+            self._index = index
         return self._value
+
+    def samples(self, times: np.ndarray) -> np.ndarray:
+        """``sample(t)`` for each of ``times`` (rising), one row each."""
+        index = np.floor(np.asarray(times, dtype=float) / self.sample_time + 1e-9).astype(np.int64)
+        fresh = max(0, int(index[-1]) - self._index)
+        table = np.concatenate([self._value[None, :], self._draw(fresh)])
+        rows = table[index - self._index]
+        self._index += fresh
+        self._value = table[-1]
+        return rows
 
 
 class NoDisturbance:
@@ -43,3 +60,6 @@ class NoDisturbance:
 
     def sample(self, t: float) -> np.ndarray:
         return np.zeros(3)
+
+    def samples(self, times: np.ndarray) -> np.ndarray:
+        return np.zeros((len(times), 3))
