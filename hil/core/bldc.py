@@ -89,141 +89,191 @@ class ServoConfig:
         return 1.0 / (1.0 + COPPER_ALPHA * (temperature_C - self.reference_temperature_C))
 
 
-# parameter vector layout for the compiled step
-(P_R0, P_L, P_KT, P_J, P_B, P_V, P_N, P_KL, P_KP, P_KD, P_TRAVEL, P_QUANT) = range(12)
+# one servo channel as the compiled step sees it: its geometry, the motor, gearbox and potentiometer
+# of its config, the position-loop gains, and the winding resistance and rotor field torque of the
+# run (``R0`` and 0, or with ``fault_source = "physical"``, ``R(T_w)`` and ``T_field``)
+SERVO_CHANNEL = np.dtype(
+    [
+        ("ideal", np.bool_),  # dynamics = "ideal": theta = theta_d, the torque passes unchanged
+        ("effectiveness", np.float64),  # K_s, torque on the parafoil per radian of output
+        ("travel", np.float64),
+        ("substeps", np.int64),
+        ("nominal_resistance", np.float64),  # R0, the driver's calibration
+        ("resistance", np.float64),  # R in the run
+        ("field_torque", np.float64),  # T_field in the run
+        ("inductance", np.float64),
+        ("torque_constant", np.float64),  # k_t = k_e
+        ("rotor_inertia", np.float64),
+        ("viscous_friction", np.float64),
+        ("supply", np.float64),
+        ("gear_ratio", np.float64),
+        ("load_stiffness", np.float64),
+        ("kp", np.float64),
+        ("kd", np.float64),
+        ("pot_quantum", np.float64),  # one potentiometer count, rad
+    ],
+    align=True,
+)
+# one channel's state: the motor (current, speed, angle) and what the bridge reports of its last
+# period (output-angle command and output angle, the measured T_er / T_ed)
+SERVO_STATE = np.dtype(
+    [
+        ("current", np.float64),
+        ("speed", np.float64),
+        ("motor_angle", np.float64),
+        ("command", np.float64),
+        ("angle", np.float64),
+        ("motor_efficiency", np.float64),
+    ],
+    align=True,
+)
 
 
-def pack(config: ServoConfig) -> np.ndarray:
+def servo_channel(config: ServoConfig) -> np.ndarray:
+    """The ``SERVO_CHANNEL`` record of one config (a one-element array)."""
+    rec = np.zeros(1, SERVO_CHANNEL)
+    rec["ideal"] = config.dynamics == "ideal"
+    rec["effectiveness"] = config.effectiveness_Nm_per_rad
+    rec["travel"] = config.travel_rad
+    rec["substeps"] = config.substeps
+    rec["nominal_resistance"] = config.resistance_ohm
+    rec["resistance"] = config.resistance_ohm
+    if config.fault_source == "physical":
+        rec["resistance"] = config.resistance_ohm / config.efficiency_from_temperature(
+            config.winding_temperature_C
+        )
+        rec["field_torque"] = config.field_torque_Nm
     kp, kd = config.gains()
-    quantum = 2.0 * config.travel_rad / (2**config.pot_bits)
-    return np.array(
-        [
-            config.resistance_ohm,
-            config.inductance_H,
-            config.torque_constant_Nm_A,
-            config.rotor_inertia_kg_m2,
-            config.viscous_friction_Nm_s,
-            config.supply_V,
-            config.gear_ratio,
-            config.load_stiffness_Nm_rad,
-            kp,
-            kd,
-            config.travel_rad,
-            quantum,
-        ]
-    )
+    rec["inductance"] = config.inductance_H
+    rec["torque_constant"] = config.torque_constant_Nm_A
+    rec["rotor_inertia"] = config.rotor_inertia_kg_m2
+    rec["viscous_friction"] = config.viscous_friction_Nm_s
+    rec["supply"] = config.supply_V
+    rec["gear_ratio"] = config.gear_ratio
+    rec["load_stiffness"] = config.load_stiffness_Nm_rad
+    rec["kp"], rec["kd"] = kp, kd
+    rec["pot_quantum"] = 2.0 * config.travel_rad / (2**config.pot_bits)
+    return rec
+
+
+def initial_servo_state(channels: int = 3) -> np.ndarray:
+    """The ``SERVO_STATE`` of servos at rest (no period run yet: ``T_er / T_ed`` reads 1)."""
+    state = np.zeros(channels, SERVO_STATE)
+    state["motor_efficiency"] = 1.0
+    return state
 
 
 @njit(cache=True)
-def _motor_rates(i, omega, angle, volts, resistance, field, p):
-    n = p[P_N]
+def _motor_rates(i, omega, angle, volts, c):
+    """The average-value motor (4)-(5) with the gearbox and line load: ``di/dt, dOmega/dt, dangle/dt``."""
+    n = c.gear_ratio
     theta = angle / n
-    load = p[P_KL] * theta / n
-    di = (volts - resistance * i - p[P_KT] * omega) / p[P_L]
-    domega = (p[P_KT] * i + field - load - p[P_B] * omega) / p[P_J]
+    load = c.load_stiffness * theta / n
+    di = (volts - c.resistance * i - c.torque_constant * omega) / c.inductance
+    domega = (c.torque_constant * i + c.field_torque - load - c.viscous_friction * omega) / c.rotor_inertia
     return di, domega, omega
 
 
 @njit(cache=True)
-def servo_period(state, theta_cmd, resistance, field, dt, substeps, p, log):
-    """Advance one servo by one control period; ``state = [i, Omega, motor angle]`` in place.
+def servo_period(c, state, theta_cmd: float, dt: float) -> float:
+    """Advance one servo of channel ``c`` by one control period of ``dt``; ``state`` in place.
 
-    ``log`` receives ``[T_ed, T_er]`` averaged over the period (for the measured ``eta``).
-    Returns the output angle at the end of the period.
+    ``state.motor_efficiency`` receives the period's mean ``T_er`` over its mean ``T_ed`` (1 when
+    the motor idled). Returns the output angle at the end of the period.
     """
+    substeps = c.substeps
     h = dt / substeps
-    n = p[P_N]
-    r0, kt = p[P_R0], p[P_KT]
-    feedforward = p[P_KL] / n
+    n = c.gear_ratio
+    r0, kt = c.nominal_resistance, c.torque_constant
+    feedforward = c.load_stiffness / n
     ted_sum = 0.0
     ter_sum = 0.0
     for _ in range(substeps):
-        i, omega, angle = state[0], state[1], state[2]
+        i, omega, angle = state.current, state.speed, state.motor_angle
         theta = angle / n
-        u_f = math.floor(theta / p[P_QUANT] + 0.5) * p[P_QUANT]  # potentiometer
-        ted = feedforward * theta_cmd + p[P_KP] * (theta_cmd - u_f) - p[P_KD] * omega / n
+        u_f = math.floor(theta / c.pot_quantum + 0.5) * c.pot_quantum  # potentiometer
+        ted = feedforward * theta_cmd + c.kp * (theta_cmd - u_f) - c.kd * omega / n
         volts = r0 * ted / kt + kt * omega
-        volts = max(-p[P_V], min(p[P_V], volts))
+        volts = max(-c.supply, min(c.supply, volts))
         # RK4 on (i, Omega, angle) with V held over the substep
-        a1, b1, c1 = _motor_rates(i, omega, angle, volts, resistance, field, p)
-        a2, b2, c2 = _motor_rates(
-            i + 0.5 * h * a1, omega + 0.5 * h * b1, angle + 0.5 * h * c1, volts, resistance, field, p
-        )
-        a3, b3, c3 = _motor_rates(
-            i + 0.5 * h * a2, omega + 0.5 * h * b2, angle + 0.5 * h * c2, volts, resistance, field, p
-        )
-        a4, b4, c4 = _motor_rates(i + h * a3, omega + h * b3, angle + h * c3, volts, resistance, field, p)
-        state[0] = i + h / 6.0 * (a1 + 2 * a2 + 2 * a3 + a4)
-        state[1] = omega + h / 6.0 * (b1 + 2 * b2 + 2 * b3 + b4)
-        state[2] = angle + h / 6.0 * (c1 + 2 * c2 + 2 * c3 + c4)
+        a1, b1, c1 = _motor_rates(i, omega, angle, volts, c)
+        a2, b2, c2 = _motor_rates(i + 0.5 * h * a1, omega + 0.5 * h * b1, angle + 0.5 * h * c1, volts, c)
+        a3, b3, c3 = _motor_rates(i + 0.5 * h * a2, omega + 0.5 * h * b2, angle + 0.5 * h * c2, volts, c)
+        a4, b4, c4 = _motor_rates(i + h * a3, omega + h * b3, angle + h * c3, volts, c)
+        state.current = i + h / 6.0 * (a1 + 2 * a2 + 2 * a3 + a4)
+        state.speed = omega + h / 6.0 * (b1 + 2 * b2 + 2 * b3 + b4)
+        state.motor_angle = angle + h / 6.0 * (c1 + 2 * c2 + 2 * c3 + c4)
         # travel stops: the output cannot pass its end stops
-        limit = p[P_TRAVEL] * n
-        if state[2] > limit:
-            state[2] = limit
-            state[1] = min(state[1], 0.0)
-        elif state[2] < -limit:
-            state[2] = -limit
-            state[1] = max(state[1], 0.0)
+        limit = c.travel * n
+        if state.motor_angle > limit:
+            state.motor_angle = limit
+            state.speed = min(state.speed, 0.0)
+        elif state.motor_angle < -limit:
+            state.motor_angle = -limit
+            state.speed = max(state.speed, 0.0)
         ted_sum += ted
-        ter_sum += kt * state[0]
-    log[0] = ted_sum / substeps
-    log[1] = ter_sum / substeps
-    return state[2] / n
+        ter_sum += kt * state.current
+    ted_mean = ted_sum / substeps
+    ter_mean = ter_sum / substeps
+    state.motor_efficiency = ter_mean / ted_mean if abs(ted_mean) > 1e-9 else 1.0
+    return state.motor_angle / n
+
+
+@njit(cache=True)
+def servo_delivery(channels, states, torque, dt: float, out) -> None:
+    """What the servos of ``channels`` put on the parafoil for the commanded ``torque`` over one
+    period, into ``out``: ``theta_d = tau / K_s`` clipped to the travel, the servo's own loop and
+    motor, ``K_s theta`` (an ideal channel passes the torque unchanged)."""
+    for axis in range(channels.shape[0]):
+        c, state = channels[axis], states[axis]
+        k_s = c.effectiveness
+        if c.ideal:
+            state.command = torque[axis] / k_s
+            state.angle = state.command
+            out[axis] = torque[axis]
+            continue
+        theta_cmd = max(-c.travel, min(c.travel, torque[axis] / k_s))
+        state.command = theta_cmd
+        state.angle = servo_period(c, state, theta_cmd, dt)
+        out[axis] = k_s * state.angle
 
 
 class ServoBank:
     """Three servo channels (roll, pitch, yaw), each with its own config and state.
 
-    ``deliver(t, torque, dt)`` returns the torque the servos actually put on the parafoil (before the
-    scheduled fault). ``angles`` holds the output angles, ``motor_efficiency`` the measured
-    ``T_er / T_ed`` of the last period (1 where the motor was idle).
+    ``deliver(torque, dt)`` returns the torque the servos actually put on the parafoil (before the
+    scheduled fault), by the compiled :func:`servo_delivery` (the batch simulator's too).
+    ``angles`` holds the output angles, ``motor_efficiency`` the measured ``T_er / T_ed`` of the
+    last period (1 where the motor was idle).
     """
 
     def __init__(self, configs: tuple[ServoConfig, ServoConfig, ServoConfig]) -> None:
         self.configs = configs
-        self.params = [pack(c) for c in configs]
+        self.channels = np.concatenate([servo_channel(c) for c in configs])
         self.reset()
 
     def reset(self) -> None:
-        self.states = [np.zeros(3) for _ in self.configs]
-        self.angles = np.zeros(3)
-        self.commands = np.zeros(3)
-        self.currents = np.zeros(3)
-        self.motor_efficiency = np.ones(3)
-        self._log = np.zeros(2)
+        self.states = initial_servo_state(len(self.configs))
+
+    @property
+    def angles(self) -> np.ndarray:
+        return self.states["angle"]
+
+    @property
+    def commands(self) -> np.ndarray:
+        return self.states["command"]
+
+    @property
+    def currents(self) -> np.ndarray:
+        return self.states["current"]
+
+    @property
+    def motor_efficiency(self) -> np.ndarray:
+        return self.states["motor_efficiency"]
 
     def deliver(self, torque: np.ndarray, dt: float) -> np.ndarray:
         out = np.zeros(3)
-        for axis, config in enumerate(self.configs):
-            k_s = config.effectiveness_Nm_per_rad
-            if config.dynamics == "ideal":
-                self.commands[axis] = torque[axis] / k_s
-                self.angles[axis] = self.commands[axis]
-                out[axis] = torque[axis]
-                continue
-            theta_cmd = max(-config.travel_rad, min(config.travel_rad, torque[axis] / k_s))
-            self.commands[axis] = theta_cmd
-            resistance, field = config.resistance_ohm, 0.0
-            if config.fault_source == "physical":
-                resistance = config.resistance_ohm / config.efficiency_from_temperature(
-                    config.winding_temperature_C
-                )
-                field = config.field_torque_Nm
-            theta = servo_period(
-                self.states[axis],
-                theta_cmd,
-                resistance,
-                field,
-                dt,
-                config.substeps,
-                self.params[axis],
-                self._log,
-            )
-            self.angles[axis] = theta
-            self.currents[axis] = self.states[axis][0]
-            ted, ter = self._log
-            self.motor_efficiency[axis] = ter / ted if abs(ted) > 1e-9 else 1.0
-            out[axis] = k_s * theta
+        servo_delivery(self.channels, self.states, np.asarray(torque, float), float(dt), out)
         return out
 
 

@@ -1,62 +1,78 @@
-"""Vectorised batch simulator: N closed-loop runs stepped at once, arrays with a leading batch axis.
+"""Vectorised batch simulator: N closed-loop runs stepped at once, records with a leading batch axis.
 
 Every member is one case: a scenario (plant, reference, faults, noise seed, gains, the controller's
-``Ip``), a controller, the SMDO on or off, and a netem command link. Each member
-computes exactly the closed loop of :mod:`hil.sim.simulator` (same order of operations per step):
+``Ip``), a controller, the SMDO on or off, and a netem command link. Each member computes exactly
+the closed loop of :mod:`hil.sim.simulator`, by the kernels its blocks call (same order per step):
 
 1. measurement of the plant (second-order (3) or 9-DOF (1));
-2. reference ``x1d`` and derivatives (Han's TD step, sinusoid or chirp, SPEC 7);
-3. the compiled control step (:func:`hil.core.controllers.compiled.control_step`: SMDO (9)-(20),
-   the law (53), (54), (56) or (57), E1 compensation, mask, limit);
-4. the command link of :class:`hil.sim.link.DelayedLink` (the netem draws of any spec, arrival in
-   whole steps, the newest arrived command applied); the BLDC servos of
-   :class:`hil.core.bldc.ServoActuator` when the scenario has ``[servo]`` (the same compiled
-   :func:`hil.core.bldc.servo_period`); then the fault model (6) with its pipeline delay (not with
+2. reference ``x1d`` and derivatives (the TD step per SPEC 7, a sinusoid or a chirp:
+   :func:`hil.core.references.reference_sample`);
+3. the control step (:func:`hil.core.controllers.compiled.control_step`: SMDO (9)-(20), the law
+   (53), (54), (56) or (57), E1 compensation, mask, limit);
+4. the command link (:func:`hil.sim.link.link_step`, the newest arrived command applied); the BLDC
+   servos when the scenario has ``[servo]`` (:func:`hil.core.bldc.servo_delivery`); then the fault
+   model (6) with its delay (:func:`hil.core.faults.faulty_delivery`; not with
    ``fault_source = "physical"``, as in ``ServoActuator``);
-5. ``tau_d`` (band-limited white noise, seeded as :class:`hil.core.disturbances.WhiteNoiseTorque`);
-6. one RK4 step of the plant under ``tau_c + tau_d``.
+5. ``tau_d`` (band-limited white noise, :class:`hil.core.disturbances.WhiteNoiseTorque`);
+6. one RK4 step of the plant under ``tau_c + tau_d``;
+7. the metrics of :mod:`hil.sim.metrics`, accumulated (:func:`hil.sim.metrics.accumulate_tracking`
+   and :func:`hil.sim.metrics.accumulate_estimate`: no per-step arrays).
 
-The state of all members lives in arrays ``(N, ...)``; one compiled call advances every member over
-a chunk of steps (members outer, steps inner: each member's state stays in cache). Open-loop
-random draws (noise, link delays and losses) are made per chunk from the same generators the
-scalar blocks use, so member ``i`` equals the scalar run of case ``i`` (``tests/test_batch.py``:
-to 1e-9).
-
-The metrics of :func:`hil.sim.metrics.compute_metrics` are accumulated while stepping (no per-step
-arrays), and per-step traces are kept only when asked (``record=True``).
+The state of all members lives in one record array ``(N,)`` of ``MEMBER`` records, each made of the
+records of its blocks, beside three arrays whose size varies between batches (fault segments,
+delay buffers, command rings); one compiled call advances every member over a chunk of steps
+(members outer, steps inner: each member's state stays in cache). Open-loop random draws (noise,
+link delays and losses) are made per chunk by the very objects the scalar blocks use, so member
+``i`` equals the scalar run of case ``i`` (``tests/test_batch.py``: to 1e-9). Per-step traces are
+kept only when asked (``record=True``).
 """
 
 from __future__ import annotations
 
-import heapq
-import math
 from dataclasses import dataclass, replace
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
 
-from hil.config.scenario import ChirpConfig, Scenario, SinusoidConfig, StepReference, build_plant, build_run
-from hil.core.bldc import pack, servo_period
+from hil.config.scenario import Scenario, build_disturbance, build_plant, build_reference, build_run
+from hil.core.bldc import SERVO_CHANNEL, SERVO_STATE, initial_servo_state, servo_channel, servo_delivery
 from hil.core.controllers.compiled import (
-    L_KIND,
-    LAW_FPBSMC,
-    LAW_PBC,
-    N_PARAMS,
-    N_STATE,
-    O_ON,
-    S_PREV,
-    S_S1,
+    CONTROL_OUTPUT,
+    CONTROL_PARAMETERS,
+    CONTROL_STATE,
     control_parameters,
     control_step,
+    hold_output,
     initial_control_state,
 )
-from hil.core.netem import Impairment, NetemSpec, parse
+from hil.core.faults import DELAY_LINE, fault_at, faulty_delivery, segment_table
+from hil.core.netem import Impairment, parse
 from hil.core.plants import nine_dof_kernel as kernel
 from hil.core.plants.second_order import SecondOrderPlant
 from hil.core.plants.second_order import rk4_step as second_order_step
-from hil.core.references import chirp, fhan, sinusoid
-from hil.sim.link import COMMAND_DATAGRAM, DelayedLink, command_link_text
-from hil.sim.simulator import SimulationResult, model_mismatch_disturbance, simulate_blocks
+from hil.core.references import REFERENCE_PARAMETERS, REFERENCE_STATE, reference_sample
+from hil.sim.link import (
+    LINK_STATE,
+    CommandArrivals,
+    DelayedLink,
+    command_link_text,
+    command_ring,
+    grown_ring,
+    link_state,
+    link_step,
+    plain,
+)
+from hil.sim.metrics import (
+    METRIC_CONFIG,
+    METRIC_SUMS,
+    accumulate_estimate,
+    accumulate_tracking,
+    initial_sums,
+    metric_config,
+    metrics_from_sums,
+)
+from hil.sim.simulator import SimulationResult, mismatch_torque, model_mismatch_disturbance, simulate_blocks
 
 # --- a case ------------------------------------------------------------------------------------
 
@@ -104,327 +120,283 @@ def simulate_case(case: BatchCase) -> SimulationResult:
     return simulate_blocks(scalar_blocks(case), sc.steps, sc.scenario.step_s, sc.scenario.name)
 
 
-# --- per-member parameter layouts --------------------------------------------------------------
+# --- the records of a member -------------------------------------------------------------------
 
-REF_TD, REF_SINE, REF_CHIRP = 0, 1, 2
-# reference parameters: TD (final, h, speed, filter_factor, start); sine (a, w, phase, offset);
-# chirp (a0, a1, w0, w1, sweep)
-N_REF = 5
-# reference state: v1, v2, k
-# fault segment columns
-SEG_START, SEG_EFF, SEG_AMP, SEG_FREQ, SEG_PHASE, SEG_OFFSET = range(6)
+SECOND_ORDER, NINE_DOF = 0, 1  # plant kinds
 
-# metric configuration per member
-(MC_TF, MC_BAND, MC_ONSET, MC_WINDOW_START, MC_P0, MC_PTF, MC_V, MC_SIGMA, MC_OBSERVER) = range(9)
-N_MC = 9
-# metric accumulators per member
-(M_PEAK, M_PEAK_ONSET, M_PEAK_TF, M_SQ_TF, M_N_TF, M_FINAL, M_LAST_UNSETTLED, M_OUTSIDE,
- M_OUTSIDE_TF, M_BREACH, M_PEAK_TORQUE, M_NONFINITE, M_RES_SQ, M_D_SQ, M_FAULT_SQ, M_FAULTRES_SQ,
- M_N_D, M_BRANCH_SET) = range(18)  # fmt: skip
-M_BRANCH = 18  # 18:21 the prescribed bound's branch per axis (sign of the first error)
-N_M = 21
-
-# 9-DOF lumped-disturbance lag (central differences need the next rate): per member
-# prev rate (k-1), prev2 rate (k-2), and for step k-1: command, D_hat, tau_d
-LAG_R1, LAG_R2, LAG_CMD, LAG_DHAT, LAG_TAUD = 0, 3, 6, 9, 12
-N_LAG = 15
-
-# trace channels (record=True), each (N, steps, 3)
-TRACES = (
+# the plant: its state (second order: the first 6 of the 18), time, and the second-order model's Ip
+PLANT = np.dtype(
+    [
+        ("state", np.float64, (18,)),
+        ("time", np.float64),
+        ("inertia", np.float64, (3, 3)),
+        ("inverse_inertia", np.float64, (3, 3)),
+    ],
+    align=True,
+)
+# what stands between the link and the plant: the servos (if any), and the fault model (6) on its axes
+ACTUATOR = np.dtype(
+    [("servos", np.bool_), ("physical_faults", np.bool_), ("fault_mask", np.float64, (3,))], align=True
+)
+# the 9-DOF's true lumped disturbance needs the next step's rate (central differences): the rate of
+# steps k-1 and k-2, and of step k-1 the command, D_hat and tau_d
+LUMPED_LAG = np.dtype(
+    [
+        ("rate", np.float64, (3,)),
+        ("rate_before", np.float64, (3,)),
+        ("torque", np.float64, (3,)),
+        ("estimate", np.float64, (3,)),
+        ("disturbance", np.float64, (3,)),
+    ],
+    align=True,
+)
+# one step's scratch values (shared by the members, one after the other)
+WORK = np.dtype(
+    [
+        ("attitude", np.float64, (3,)),
+        ("rate", np.float64, (3,)),
+        ("reference", np.float64, (3, 3)),  # x1d, dx1d/dt, d2x1d/dt2
+        ("servo_torque", np.float64, (3,)),
+        ("efficiency", np.float64, (3,)),
+        ("bias", np.float64, (3,)),
+        ("delivered", np.float64, (3,)),
+        ("disturbance", np.float64, (3,)),  # tau_d
+        ("torque", np.float64, (3,)),  # on the plant: delivered + tau_d
+        ("lumped", np.float64, (3,)),
+        ("acceleration", np.float64, (3,)),
+        ("slopes", np.float64, (4, 6)),  # the second-order RK4's stages
+        ("probe", np.float64, (6,)),
+        ("nine_dof_matrices", np.float64, (kernel.N_M3, 3, 3)),  # the 9-DOF RK4's scratch
+        ("nine_dof_system", np.float64, (12, 12)),
+        ("nine_dof_stages", np.float64, (6, 18)),
+        ("control", CONTROL_OUTPUT),  # the control step's output
+    ],
+    align=True,
+)
+# the per-step traces (record=True), as SimulationResult's series
+TRACE_SERIES = (
     "attitude rate reference reference_rate commanded_torque delivered_torque disturbance_torque "
-    "disturbance_estimate efficiency bias breached"
+    "disturbance_estimate efficiency bias"
 ).split()
-(T_ATT, T_RATE, T_REF, T_REF_RATE, T_CMD, T_DEL, T_TAUD, T_DHAT, T_EFF, T_BIAS, T_BREACHED) = range(11)
+TRACE = np.dtype(
+    [(name, np.float64, (3,)) for name in TRACE_SERIES]
+    + [("breached", np.uint8, (3,)), ("law_bound", np.float64)],
+    align=True,
+)
+# one member: the records of its blocks. What varies in size between batches lives beside it, one
+# row per member: the fault segments (FAULT_SEGMENT), the delay line's buffer (longest delay + 1, 3)
+# and the ring of commands in flight (COMMAND_RING)
+MEMBER = np.dtype(
+    [
+        ("plant", PLANT),
+        ("control", CONTROL_PARAMETERS),
+        ("control_state", CONTROL_STATE),
+        ("reference", REFERENCE_PARAMETERS),
+        ("reference_state", REFERENCE_STATE),
+        ("link", LINK_STATE),
+        ("actuator", ACTUATOR),
+        ("servo_channels", SERVO_CHANNEL, (3,)),
+        ("servo_states", SERVO_STATE, (3,)),
+        ("delay_line", DELAY_LINE),
+        ("metric_config", METRIC_CONFIG),
+        ("metric_sums", METRIC_SUMS),
+        ("lag", LUMPED_LAG),
+    ],
+    align=True,
+)
 
 
-# --- compiled pieces ---------------------------------------------------------------------------
+class Chunk(NamedTuple):
+    """The open-loop inputs of a chunk of steps: per member and step, the step the command sent then
+    arrives at, and ``tau_d``."""
+
+    arrivals: np.ndarray  # (N, steps) int64
+    disturbance: np.ndarray  # (N, steps, 3)
 
 
-@njit(cache=True)
-def _reference(kind, rp, rs, t, out):
-    """Write ``x1d, dx1d, d2x1d`` (unmasked scalars) into ``out``; advance the TD state ``rs``."""
-    if kind == REF_TD:
-        final, h, speed, ff, start = rp[0], rp[1], rp[2], rp[3], rp[4]
-        while (rs[2] + 0.5) * h <= t:
-            t_k = rs[2] * h
-            target = final if t_k >= start else 0.0
-            f = fhan(rs[0] - target, rs[1], speed, ff)
-            v1 = rs[0] + h * rs[1]
-            v2 = rs[1] + h * f
-            rs[0] = v1
-            rs[1] = v2
-            rs[2] += 1.0
-        target = final if t >= start else 0.0
-        out[0] = rs[0]
-        out[1] = rs[1]
-        out[2] = fhan(rs[0] - target, rs[1], speed, ff)
-    elif kind == REF_SINE:
-        out[0], out[1], out[2] = sinusoid(rp[0], rp[1], rp[2], rp[3], t)
+class NineDofArrays(NamedTuple):
+    """The 9-DOF model's parameter arrays (:func:`hil.core.plants.nine_dof_kernel.rk4_into`)."""
+
+    brakes: np.ndarray
+    scalars: np.ndarray
+    coefficients: np.ndarray
+    inertia_b: np.ndarray
+    inertia_p: np.ndarray
+    apparent_mass: np.ndarray
+    r_b: np.ndarray
+    r_p: np.ndarray
+    panel_pos: np.ndarray
+    panel_rot: np.ndarray
+    panel_brake: np.ndarray
+
+
+def _unused_nine_dof() -> NineDofArrays:
+    return NineDofArrays(
+        np.zeros(2), np.zeros(kernel.N_SCALARS), np.zeros(len(kernel.COEFFICIENTS)), np.eye(3), np.eye(3),
+        np.zeros((3, 3)), np.zeros(3), np.zeros(3), np.zeros((1, 3)), np.zeros((1, 3, 3)), np.zeros((1, 2)),
+    )  # fmt: skip
+
+
+# --- the compiled closed loop ------------------------------------------------------------------
+
+
+@njit(cache=True, inline="always")
+def _measure(plant_kind, plant, attitude, rate):
+    """The attitude and its rate: the second-order state, or the 9-DOF parafoil's Euler angles and
+    their time derivative."""
+    x = plant.state
+    if plant_kind == SECOND_ORDER:
+        for i in range(3):
+            attitude[i] = x[i]
+            rate[i] = x[3 + i]
     else:
-        out[0], out[1], out[2] = chirp(rp[0], rp[1], rp[2], rp[3], rp[4], t)
+        for i in range(3):
+            attitude[i] = x[3 + i]
+        rate[0], rate[1], rate[2] = kernel.euler_rates(x[3], x[4], x[12], x[13], x[14])
 
 
-@njit(cache=True)
-def _bound_value(t, p0, ptf, tf, v):
-    """``F(t)`` of (26) without resets: the prescribed bound the metrics judge every law against."""
-    if t < tf:
-        k = 1.0 / (1.0 - v)
-        r = min(max((tf - t) / tf, 1e-9), 1.0)
-        return r**k * (p0 - ptf) + ptf
-    return ptf
+@njit(cache=True, inline="always")
+def _actuate(t, dt, member, faults, delay_buffer, work):
+    """The applied command through the servos (if any), then the fault model (6) behind its delay:
+    ``work.delivered``, with ``eta`` and ``T'_e`` of the schedule in ``work.efficiency``, ``work.bias``."""
+    actuator = member.actuator
+    applied = member.link.applied
+    if actuator.servos:
+        servo_delivery(member.servo_channels, member.servo_states, applied, dt, work.servo_torque)
+    else:
+        for i in range(3):
+            work.servo_torque[i] = applied[i]
+    if actuator.physical_faults:  # the faults come from the motors themselves
+        fault_at(faults, actuator.fault_mask, t, work.efficiency, work.bias)
+        for i in range(3):
+            work.delivered[i] = work.servo_torque[i]
+    else:
+        faulty_delivery(
+            faults, actuator.fault_mask, member.delay_line, delay_buffer, t, work.servo_torque,
+            work.efficiency, work.bias, work.delivered,
+        )  # fmt: skip
 
 
-@njit(cache=True)
-def _lumped_metrics(m, acc, mc, mask, rate, cmd, dhat, taud, inertia):
-    """Accumulate the D-estimate sums for one step with ``dw/dt = acc`` (9-DOF plant)."""
-    ip_rate = kernel._mv(inertia, rate)
-    gyro = kernel._cross(rate[0], rate[1], rate[2], ip_rate[0], ip_rate[1], ip_rate[2])
-    ia = kernel._mv(inertia, acc)
+@njit(cache=True, inline="always")
+def _plant_step(plant_kind, plant, nine_dof, work, dt):
+    """One RK4 step of the plant under ``work.torque``, held over the step."""
+    if plant_kind == SECOND_ORDER:
+        second_order_step(
+            plant.state, work.torque, dt, plant.inertia, plant.inverse_inertia, work.slopes, work.probe
+        )
+    else:
+        nd = nine_dof
+        kernel.rk4_into(
+            plant.time, plant.state, dt, work.torque, nd.brakes, nd.scalars, nd.coefficients, nd.inertia_b,
+            nd.inertia_p, nd.apparent_mass, nd.r_b, nd.r_p, nd.panel_pos, nd.panel_rot, nd.panel_brake,
+            work.nine_dof_matrices, work.nine_dof_system, work.nine_dof_stages,
+        )  # fmt: skip
+        plant.time += dt
+
+
+@njit(cache=True, inline="always")
+def _lagged_estimate(k, dt, steps, config, sums, inertia, lag, work, out, tau_d):
+    """The D_hat sums of the 9-DOF: step ``k - 1``'s true D (:func:`hil.sim.simulator.mismatch_torque`)
+    once step ``k``'s rate is known, ``dw/dt`` by ``np.gradient``'s rule; the last step one-sided."""
+    if k >= 1:
+        for i in range(3):
+            if k == 1:
+                work.acceleration[i] = (work.rate[i] - lag.rate[i]) / dt
+            else:
+                work.acceleration[i] = (work.rate[i] - lag.rate_before[i]) / (2.0 * dt)
+        mismatch_torque(inertia, lag.rate, work.acceleration, lag.torque, work.lumped)
+        accumulate_estimate(config, sums, lag.estimate, work.lumped, lag.disturbance)
     for i in range(3):
-        if mask[i] > 0:
-            d = ia[i] + gyro[i] - cmd[i]
-            fault = d - taud[i]
-            m[M_RES_SQ] += (dhat[i] - d) ** 2
-            m[M_D_SQ] += d * d
-            m[M_FAULT_SQ] += fault * fault
-            m[M_FAULTRES_SQ] += (dhat[i] - fault) ** 2
-            m[M_N_D] += 1.0
+        lag.rate_before[i] = lag.rate[i]
+        lag.rate[i] = work.rate[i]
+        lag.torque[i] = out.torque[i]
+        lag.estimate[i] = out.disturbance_estimate[i]
+        lag.disturbance[i] = tau_d[i]
+    if k == steps - 1 and steps >= 2:
+        for i in range(3):
+            work.acceleration[i] = (lag.rate[i] - lag.rate_before[i]) / dt
+        mismatch_torque(inertia, lag.rate, work.acceleration, lag.torque, work.lumped)
+        accumulate_estimate(config, sums, lag.estimate, work.lumped, lag.disturbance)
+
+
+@njit(cache=True, inline="always")
+def _accumulate(k, t, dt, steps, plant_kind, member, work, tau_d):
+    """The step's metrics (:mod:`hil.sim.metrics`); with the SMDO, ``D_hat`` against the true D:
+    ``tau_c - tau + tau_d`` on the second-order plant (SPEC 3), the model mismatch on the 9-DOF."""
+    config, sums, out = member.metric_config, member.metric_sums, work.control
+    accumulate_tracking(config, sums, t, work.attitude, work.reference[0], out.torque, out.breached)
+    control = member.control
+    if not control.observer_on:
+        return
+    if plant_kind == SECOND_ORDER:
+        for i in range(3):
+            work.lumped[i] = work.delivered[i] - out.torque[i] + tau_d[i]
+        accumulate_estimate(config, sums, out.disturbance_estimate, work.lumped, tau_d)
+    else:
+        _lagged_estimate(k, dt, steps, config, sums, control.inertia, member.lag, work, out, tau_d)
+
+
+@njit(cache=True, inline="always")
+def _record(row, work):
+    """One step's traces."""
+    out, tau_d = work.control, work.disturbance
+    for i in range(3):
+        row.attitude[i] = work.attitude[i]
+        row.rate[i] = work.rate[i]
+        row.reference[i] = work.reference[0, i]
+        row.reference_rate[i] = work.reference[1, i]
+        row.commanded_torque[i] = out.torque[i]
+        row.delivered_torque[i] = work.delivered[i]
+        row.disturbance_torque[i] = tau_d[i]
+        row.disturbance_estimate[i] = out.disturbance_estimate[i]
+        row.efficiency[i] = work.efficiency[i]
+        row.bias[i] = work.bias[i]
+        row.breached[i] = out.breached[i]
+    row.law_bound = out.bound[0]
+
+
+@njit(cache=True, inline="always")
+def closed_loop_step(
+    k, dt, steps, plant_kind, nine_dof, member, faults, delay_buffer, link_ring, arrival, work
+):
+    """Step ``k`` of one member: the closed loop of :mod:`hil.sim.simulator`, by its blocks' kernels.
+    ``arrival``: the step the command sent now arrives at; ``work.disturbance``: tau_d."""
+    t = k * dt
+    plant, out, tau_d = member.plant, work.control, work.disturbance
+    _measure(plant_kind, plant, work.attitude, work.rate)
+    reference_sample(member.reference, member.reference_state, t, work.reference)
+    params, state, ref = member.control, member.control_state, work.reference
+    if not control_step(t, work.attitude, work.rate, ref[0], ref[1], ref[2], dt, params, state, out):
+        hold_output(params, state, out)
+    link_step(link_ring, member.link, k, out.torque, arrival)
+    _actuate(t, dt, member, faults, delay_buffer, work)
+    for i in range(3):
+        work.torque[i] = work.delivered[i] + tau_d[i]
+    _plant_step(plant_kind, plant, nine_dof, work, dt)
+    _accumulate(k, t, dt, steps, plant_kind, member, work, tau_d)
 
 
 @njit(cache=True)
 def _advance(
-    k0, k1, steps, dt, plant_kind,
-    x, plant_time, so_inertia, so_inverse, nd_brakes, nd_sc, nd_coef, nd_ib, nd_jp, nd_if, nd_rb, nd_rp,
-    nd_pp, nd_pr, nd_pb,
-    cp, c_inertia, c_inverse, c_mask, cst,
-    ref_kind, ref_p, ref_mask, ref_state,
-    segs, n_segs, fault_mask, pipe, pipe_len,
-    link_cmd, link_arrival, link_applied, link_applied_step, arrivals,
-    servo_on, servo_kind, servo_p, servo_ks, servo_travel, servo_substeps, servo_res, servo_field,
-    servo_physical, servo_state,
-    tau_d,
-    mc, metric_mask, mets, lag,
-    record, traces, bounds,
-):  # fmt: skip
-    """Advance every member from step ``k0`` to ``k1`` (exclusive). ``arrivals`` and ``tau_d`` hold
-    the chunk's link arrival steps and disturbance torques, ``(N, k1 - k0[, 3])``."""
-    n = x.shape[0]
-    out = np.zeros((6, 3))
-    ref = np.zeros(3)
-    att = np.empty(3)
-    rate = np.empty(3)
-    ra = np.empty(3)
-    rr = np.empty(3)
-    racc = np.empty(3)
-    tau = np.empty(3)
-    eff = np.empty(3)
-    bias = np.empty(3)
-    delivered = np.empty(3)
-    rk = np.empty((4, 6))
-    xs = np.empty(6)
-    servo_out = np.empty(3)
-    servo_log = np.zeros(2)
-    nd_m3, nd_a, nd_v = np.empty((kernel.N_M3, 3, 3)), np.empty((12, 12)), np.empty((6, 18))  # 9-DOF scratch
-    p_ring = link_cmd.shape[1]
-    for mbr in range(n):
-        p = cp[mbr]
-        st = cst[mbr]
-        law = int(p[L_KIND])
-        funnel = law == LAW_FPBSMC or law == LAW_PBC
-        met = mets[mbr]
-        cfg = mc[mbr]
-        mmask = metric_mask[mbr]
+    k0, dt, steps, plant_kind, nine_dof, members, faults, delay_buffer, link_ring, chunk, work, traces
+):
+    """Advance every member over the chunk of steps from ``k0``; ``chunk``: the chunk's open-loop
+    inputs; the traces of every step into ``traces`` when it has a row per member."""
+    k1 = k0 + chunk.arrivals.shape[1]
+    w = work[0]
+    record = traces.shape[0] > 0
+    for m in range(members.shape[0]):
+        member, segments, buffer, ring = members[m], faults[m], delay_buffer[m], link_ring[m]
+        arrivals, disturbance = chunk.arrivals[m], chunk.disturbance[m]
         for k in range(k0, k1):
-            t = k * dt
             j = k - k0
-            # 1. measurement
-            if plant_kind == 0:
-                for i in range(3):
-                    att[i] = x[mbr, i]
-                    rate[i] = x[mbr, 3 + i]
-            else:
-                for i in range(3):
-                    att[i] = x[mbr, 3 + i]
-                rate[0], rate[1], rate[2] = kernel.euler_rates(
-                    x[mbr, 3], x[mbr, 4], x[mbr, 12], x[mbr, 13], x[mbr, 14]
-                )
-            # 2. reference
-            _reference(ref_kind[mbr], ref_p[mbr], ref_state[mbr], t, ref)
             for i in range(3):
-                ra[i] = ref[0] * ref_mask[mbr, i]
-                rr[i] = ref[1] * ref_mask[mbr, i]
-                racc[i] = ref[2] * ref_mask[mbr, i]
-            # 3. control
-            ok = control_step(
-                t, att, rate, ra, rr, racc, dt, p, c_inertia[mbr], c_inverse[mbr], c_mask[mbr], st, out
+                w.disturbance[i] = disturbance[j, i]
+            closed_loop_step(
+                k, dt, steps, plant_kind, nine_dof, member, segments, buffer, ring, arrivals[j], w
             )
-            if not ok:
-                held = kernel._mv(c_inertia[mbr], st[S_S1 : S_S1 + 3])
-                for i in range(3):
-                    out[0, i] = st[S_PREV + i]
-                    out[1, i] = held[i] if p[O_ON] > 0 else 0.0
-                    out[3, i] = 0.0
-            # 4. command link (hil.sim.link.DelayedLink), the servos, the fault model (6) with its pipeline
-            slot = k % p_ring
-            for i in range(3):
-                link_cmd[mbr, slot, i] = out[0, i]
-            link_arrival[mbr, slot] = arrivals[mbr, j]
-            newest = -1
-            for q in range(p_ring):
-                send = k - ((slot - q) % p_ring)
-                if send >= 0 and link_arrival[mbr, q] == k and send > newest:
-                    newest = send
-            if newest > link_applied_step[mbr]:
-                link_applied_step[mbr] = newest
-                for i in range(3):
-                    link_applied[mbr, i] = link_cmd[mbr, newest % p_ring, i]
-            for i in range(3):
-                servo_out[i] = link_applied[mbr, i]
-            if servo_on[mbr]:  # hil.core.bldc.ServoBank.deliver
-                for i in range(3):
-                    if servo_kind[mbr, i] == 0:
-                        continue
-                    k_s = servo_ks[mbr, i]
-                    travel = servo_travel[mbr, i]
-                    theta_cmd = max(-travel, min(travel, link_applied[mbr, i] / k_s))
-                    theta = servo_period(
-                        servo_state[mbr, i], theta_cmd, servo_res[mbr, i], servo_field[mbr, i], dt,
-                        servo_substeps[mbr, i], servo_p[mbr, i], servo_log,
-                    )  # fmt: skip
-                    servo_out[i] = k_s * theta
-            depth = pipe_len[mbr]
-            wslot = k % (depth + 1)
-            for i in range(3):
-                pipe[mbr, wslot, i] = servo_out[i]
-            rslot = (k - depth) % (depth + 1)
-            # fault schedule: the last segment started by t
-            index = -1
-            for s in range(n_segs[mbr]):
-                if segs[mbr, s, SEG_START] <= t:
-                    index = s
-            for i in range(3):
-                eff[i] = 1.0
-                bias[i] = 0.0
-            if index >= 0:
-                seg = segs[mbr, index]
-                b = seg[SEG_AMP] * math.sin(seg[SEG_FREQ] * t + seg[SEG_PHASE]) + seg[SEG_OFFSET]
-                for i in range(3):
-                    if fault_mask[mbr, i] > 0:
-                        eff[i] = seg[SEG_EFF]
-                    bias[i] = b * fault_mask[mbr, i]
-            for i in range(3):
-                if servo_physical[mbr]:  # the faults come from the motors themselves
-                    delivered[i] = servo_out[i]
-                else:
-                    applied = pipe[mbr, rslot, i] if k >= depth else 0.0
-                    delivered[i] = eff[i] * applied + bias[i]
-            # 5. disturbance; 6. plant
-            for i in range(3):
-                tau[i] = delivered[i] + tau_d[mbr, j, i]
-            if plant_kind == 0:
-                second_order_step(x[mbr], tau, dt, so_inertia[mbr], so_inverse[mbr], rk, xs)
-            else:
-                kernel.rk4_into(
-                    plant_time[mbr], x[mbr], dt, tau, nd_brakes, nd_sc, nd_coef, nd_ib, nd_jp, nd_if,
-                    nd_rb, nd_rp, nd_pp, nd_pr, nd_pb, nd_m3, nd_a, nd_v,
-                )  # fmt: skip
-                plant_time[mbr] += dt
-            # --- metrics (hil.sim.metrics.compute_metrics, accumulated) ----------------------------
-            if met[M_BRANCH_SET] == 0.0:
-                for i in range(3):
-                    met[M_BRANCH + i] = 1.0 if att[i] - ra[i] >= 0.0 else 0.0
-                met[M_BRANCH_SET] = 1.0
-            width = _bound_value(t, cfg[MC_P0], cfg[MC_PTF], cfg[MC_TF], cfg[MC_V])
-            magnitude = 0.0
-            outside = False
-            breached = False
-            peak_torque = 0.0
-            sq = 0.0
-            for i in range(3):
-                e = att[i] - ra[i]
-                if not (math.isfinite(out[0, i]) and math.isfinite(att[i])):
-                    met[M_NONFINITE] = 1.0
-                if mmask[i] > 0:
-                    magnitude = max(magnitude, abs(e))
-                    upper = met[M_BRANCH + i] > 0.5
-                    lo = cfg[MC_SIGMA] if upper else 1.0
-                    hi = 1.0 if upper else cfg[MC_SIGMA]
-                    if e < -lo * width or e > hi * width:
-                        outside = True
-                    if funnel and ok and out[3, i] > 0.5:
-                        breached = True
-                    peak_torque = max(peak_torque, abs(out[0, i]))
-                    sq += e * e
-            met[M_PEAK] = max(met[M_PEAK], magnitude)
-            if t >= cfg[MC_ONSET]:
-                met[M_PEAK_ONSET] = max(met[M_PEAK_ONSET], magnitude)
-            if t >= cfg[MC_TF]:
-                met[M_PEAK_TF] = max(met[M_PEAK_TF], magnitude)
-                met[M_SQ_TF] += sq
-                met[M_N_TF] += 1.0
-                if outside:
-                    met[M_OUTSIDE_TF] += 1.0
-            if t >= cfg[MC_WINDOW_START]:
-                met[M_FINAL] = max(met[M_FINAL], magnitude)
-            if magnitude > cfg[MC_BAND]:
-                met[M_LAST_UNSETTLED] = k
-            if outside:
-                met[M_OUTSIDE] += 1.0
-            if breached:
-                met[M_BREACH] += 1.0
-            met[M_PEAK_TORQUE] = max(met[M_PEAK_TORQUE], peak_torque)
-            if cfg[MC_OBSERVER] > 0:
-                if plant_kind == 0:
-                    for i in range(3):
-                        if mmask[i] > 0:
-                            d = delivered[i] - out[0, i] + tau_d[mbr, j, i]
-                            fault = d - tau_d[mbr, j, i]
-                            met[M_RES_SQ] += (out[1, i] - d) ** 2
-                            met[M_D_SQ] += d * d
-                            met[M_FAULT_SQ] += fault * fault
-                            met[M_FAULTRES_SQ] += (out[1, i] - fault) ** 2
-                            met[M_N_D] += 1.0
-                else:
-                    lg = lag[mbr]
-                    if k >= 1:  # step k-1 is complete now: dw/dt by np.gradient's rule
-                        acc = np.empty(3)
-                        for i in range(3):
-                            if k == 1:
-                                acc[i] = (rate[i] - lg[LAG_R1 + i]) / dt
-                            else:
-                                acc[i] = (rate[i] - lg[LAG_R2 + i]) / (2.0 * dt)
-                        _lumped_metrics(
-                            met, acc, cfg, mmask, lg[LAG_R1 : LAG_R1 + 3], lg[LAG_CMD : LAG_CMD + 3],
-                            lg[LAG_DHAT : LAG_DHAT + 3], lg[LAG_TAUD : LAG_TAUD + 3], c_inertia[mbr],
-                        )  # fmt: skip
-                    for i in range(3):
-                        lg[LAG_R2 + i] = lg[LAG_R1 + i]
-                        lg[LAG_R1 + i] = rate[i]
-                        lg[LAG_CMD + i] = out[0, i]
-                        lg[LAG_DHAT + i] = out[1, i]
-                        lg[LAG_TAUD + i] = tau_d[mbr, j, i]
-                    if k == steps - 1 and steps >= 2:  # the last step: one-sided difference
-                        acc = np.empty(3)
-                        for i in range(3):
-                            acc[i] = (lg[LAG_R1 + i] - lg[LAG_R2 + i]) / dt
-                        _lumped_metrics(
-                            met, acc, cfg, mmask, lg[LAG_R1 : LAG_R1 + 3], lg[LAG_CMD : LAG_CMD + 3],
-                            lg[LAG_DHAT : LAG_DHAT + 3], lg[LAG_TAUD : LAG_TAUD + 3], c_inertia[mbr],
-                        )  # fmt: skip
             if record:
-                for i in range(3):
-                    traces[mbr, T_ATT, k, i] = att[i]
-                    traces[mbr, T_RATE, k, i] = rate[i]
-                    traces[mbr, T_REF, k, i] = ra[i]
-                    traces[mbr, T_REF_RATE, k, i] = rr[i]
-                    traces[mbr, T_CMD, k, i] = out[0, i]
-                    traces[mbr, T_DEL, k, i] = delivered[i]
-                    traces[mbr, T_TAUD, k, i] = tau_d[mbr, j, i]
-                    traces[mbr, T_DHAT, k, i] = out[1, i]
-                    traces[mbr, T_EFF, k, i] = eff[i]
-                    traces[mbr, T_BIAS, k, i] = bias[i]
-                    traces[mbr, T_BREACHED, k, i] = 1.0 if (funnel and ok and out[3, i] > 0.5) else 0.0
-                bounds[mbr, k] = out[2, 0] if (funnel and ok) else math.nan
+                _record(traces[m, k], w)
 
 
 # --- the batch ---------------------------------------------------------------------------------
@@ -441,15 +413,9 @@ def _plant_key(scenario: Scenario):
     return ("second_order",)
 
 
-def _vectorised(spec: NetemSpec, dt: float) -> bool:
-    """Delay and uniform jitter only, never up to the queue limit: the link's draws vectorise."""
-    plain = NetemSpec(delay_s=spec.delay_s, jitter_s=spec.jitter_s, text=spec.text, limit=spec.limit)
-    return spec == plain and math.ceil((spec.delay_s + spec.jitter_s) / dt) + 2 < spec.limit
-
-
 def general_link(case: BatchCase) -> bool:
     """The case's command link is drawn per step in Python (loss, duplicates, ...): a costlier run."""
-    return bool(case.link_text) and not _vectorised(parse(case.link_text), case.scenario.scenario.step_s)
+    return bool(case.link_text) and not plain(parse(case.link_text), case.scenario.scenario.step_s)
 
 
 # Relative cost of one member-step, for sizing and ordering a campaign's batches (not for any
@@ -479,8 +445,7 @@ class BatchResult:
 
     cases: list[BatchCase]
     metrics: list[dict]
-    traces: np.ndarray | None  # (N, channels, steps, 3)
-    bounds: np.ndarray | None  # (N, steps)
+    traces: np.ndarray | None  # TRACE records (N, steps)
     dt: float
 
     def member(self, i: int) -> SimulationResult:
@@ -489,8 +454,7 @@ class BatchResult:
             raise ValueError("run the batch with record=True to get per-step results")
         case, tr = self.cases[i], self.traces[i]
         sc = case.scenario
-        steps = tr.shape[1]
-        series = {name: tr[c].copy() for c, name in enumerate(TRACES) if name != "breached"}
+        series = {name: tr[name].copy() for name in TRACE_SERIES}
         if sc.plant.model == "second_order":
             lumped = series["delivered_torque"] - series["commanded_torque"] + series["disturbance_torque"]
         else:
@@ -500,10 +464,10 @@ class BatchResult:
             scenario=sc.scenario.name,
             controller=case.controller,
             observer=case.observer,
-            time=np.arange(steps) * self.dt,
+            time=np.arange(len(tr)) * self.dt,
             lumped_disturbance=lumped,
-            law_bound=self.bounds[i].copy(),
-            breached=tr[T_BREACHED] > 0.5,
+            law_bound=tr["law_bound"].copy(),
+            breached=tr["breached"] > 0,
             **series,
         )
 
@@ -522,323 +486,111 @@ class BatchSimulator:
         first = cases[0].scenario
         self.dt = first.scenario.step_s
         self.steps = first.steps
-        self.plant_kind = 1 if first.plant.model == "nine_dof" else 0
+        self.plant_kind = NINE_DOF if first.plant.model == "nine_dof" else SECOND_ORDER
         self._build()
 
-    # -- arrays -------------------------------------------------------------------------------
+    # -- records ------------------------------------------------------------------------------
 
     def _build(self) -> None:
-        n, cases = len(self.cases), self.cases
-        dt = self.dt
-        self.x = np.zeros((n, 18))
-        self.plant_time = np.zeros(n)
-        self.so_inertia = np.zeros((n, 3, 3))
-        self.so_inverse = np.zeros((n, 3, 3))
-        self.cp = np.zeros((n, N_PARAMS))
-        self.c_inertia = np.zeros((n, 3, 3))
-        self.c_inverse = np.zeros((n, 3, 3))
-        self.c_mask = np.ones((n, 3))
-        self.cst = np.zeros((n, N_STATE))
-        self.ref_kind = np.zeros(n, dtype=np.int64)
-        self.ref_p = np.zeros((n, N_REF))
-        self.ref_mask = np.zeros((n, 3))
-        self.ref_state = np.zeros((n, 3))
-        max_segs = max(1, max(len(c.scenario.faults) for c in cases))
-        self.segs = np.zeros((n, max_segs, 6))
-        self.n_segs = np.zeros(n, dtype=np.int64)
-        self.fault_mask = np.zeros((n, 3))
-        depth = np.array([c.scenario.scenario.actuation_delay_steps for c in cases], dtype=np.int64)
-        self.pipe_len = depth
-        self.pipe = np.zeros((n, int(depth.max()) + 1, 3))
-        self.mc = np.zeros((n, N_MC))
-        self.metric_mask = np.zeros((n, 3))
-        self.mets = np.zeros((n, N_M))
-        self.mets[:, M_LAST_UNSETTLED] = -1.0
-        self.lag = np.zeros((n, N_LAG))
-        self.servo_on = np.zeros(n, dtype=np.bool_)
-        self.servo_kind = np.zeros((n, 3), dtype=np.int64)
-        self.servo_p = np.zeros((n, 3, 12))
-        self.servo_ks = np.ones((n, 3))
-        self.servo_travel = np.ones((n, 3))
-        self.servo_substeps = np.ones((n, 3), dtype=np.int64)
-        self.servo_res = np.zeros((n, 3))
-        self.servo_field = np.zeros((n, 3))
-        self.servo_physical = np.zeros(n, dtype=np.bool_)
-        self.servo_state = np.zeros((n, 3, 3))
-        self.links = []
+        n, cases, dt = len(self.cases), self.cases, self.dt
+        segments = max(1, max(len(c.scenario.faults) for c in cases))
+        depth = max(c.scenario.scenario.actuation_delay_steps for c in cases)
+        self.members = np.zeros(n, MEMBER)
+        self.members["servo_states"] = initial_servo_state(n * 3).reshape(n, 3)
+        self.members["link"] = link_state((n,))
+        self.members["metric_sums"] = initial_sums((n,))
+        self.faults = np.stack([segment_table(c.scenario.faults, segments) for c in cases])
+        self.delay_buffer = np.zeros((n, depth + 1, 3))
+        self.links: list[CommandArrivals | None] = []
         self.noise = []
         ring = 1
-        nine_dof = None
+        self.nine_dof = _unused_nine_dof()
         for m, case in enumerate(cases):
             sc = case.scenario
             info = sc.scenario
-            plant = build_plant(sc)
-            if isinstance(plant, SecondOrderPlant):
-                self.x[m, :6] = plant.state
-                self.so_inertia[m] = plant.inertia
-                self.so_inverse[m] = plant.inverse_inertia
-            else:
-                self.x[m] = plant.state
-                nine_dof = plant.model
-            inertia = np.ascontiguousarray(
-                sc.plant_inertia() * sc.plant.controller_inertia_scale, dtype=float
-            )
-            gains = getattr(sc.gains, case.controller)
-            self.cp[m] = control_parameters(
-                case.controller, gains, sc.gains.smdo if case.observer else None, info.compensation,
-                info.torque_limit_Nm,
+            self._plant(m, sc)
+            inertia = sc.plant_inertia() * sc.plant.controller_inertia_scale
+            control = control_parameters(
+                case.controller, getattr(sc.gains, case.controller), sc.gains.smdo if case.observer else None,
+                info.compensation, info.torque_limit_Nm, inertia,
+                sc.axes_mask if info.control_axes == "tracked" else None,
             )  # fmt: skip
-            self.cst[m] = initial_control_state(self.cp[m])
-            self.c_inertia[m] = inertia
-            self.c_inverse[m] = np.linalg.inv(inertia)
-            if info.control_axes == "tracked":
-                self.c_mask[m] = sc.axes_mask
-            self._reference(m, sc)
+            self.members["control"][m] = control[0]
+            self.members["control_state"][m] = initial_control_state(control)[0]
+            self.members["reference"][m] = build_reference(sc).parameters[0]
+            self.members["actuator"]["fault_mask"][m] = sc.axes_mask
+            self.members["delay_line"]["delay_steps"][m] = info.actuation_delay_steps
             self._servos(m, sc)
-            for s, seg in enumerate(sc.faults):
-                self.segs[m, s] = [
-                    seg.start_s, seg.efficiency, seg.bias_amplitude_Nm, seg.bias_frequency_rad_s,
-                    seg.bias_phase_rad, seg.bias_offset_Nm,
-                ]  # fmt: skip
-            self.n_segs[m] = len(sc.faults)
-            self.fault_mask[m] = sc.axes_mask
-            # metrics configuration (hil.sim.metrics)
-            g = sc.gains.fpbsmc
-            onset = min(
-                (f.start_s for f in sc.faults if f.efficiency < 1 or f.bias_amplitude_Nm or f.bias_offset_Nm),
-                default=math.inf,
-            )
-            t_last = (self.steps - 1) * dt
-            self.mc[m] = [
-                g.Tf, sc.metrics.settle_band_rad or g.P_Tf, onset, t_last - sc.metrics.final_window_s,
-                g.P0, g.P_Tf, g.v, g.sigma, 1.0 if case.observer else 0.0,
-            ]  # fmt: skip
-            self.metric_mask[m] = sc.axes_mask
-            # command link and noise generators (the scalar blocks' own draws)
+            self.members["metric_config"][m] = metric_config(sc, (self.steps - 1) * dt)[0]
+            # command link and noise: the scalar blocks' own draws
             spec = parse(case.link_text) if case.link_text else None
             if spec is not None:  # the ring holds the commands in flight: the longest delay, in steps
-                ring = max(ring, int(math.ceil((spec.delay_s + spec.jitter_s) / dt)) + 2)
-            self.links.append(self._link_stream(spec, case.link_rng_seed, dt))
-            d = sc.disturbance
-            self.noise.append(
-                {"rng": np.random.default_rng(info.seed), "drawn": 0, "last": np.zeros(3), "std": d.std_Nm,
-                 "sample": d.sample_time_s, "mask": sc.axes_mask.astype(float)}
-                if d.kind == "white_noise" and d.std_Nm > 0 else None
-            )  # fmt: skip
-        self.link_cmd = np.zeros((n, ring, 3))
-        self.link_arrival = np.full((n, ring), -1, dtype=np.int64)
-        self.link_applied = np.zeros((n, 3))
-        self.link_applied_step = np.full(n, -1, dtype=np.int64)
-        if nine_dof is not None:
-            self.nine_dof = (nine_dof.brakes, *nine_dof._arrays())
-        else:
-            unused = (np.zeros(2), np.zeros(kernel.N_SCALARS), np.zeros(len(kernel.COEFFICIENTS)))
-            unused += (np.eye(3), np.eye(3), np.zeros((3, 3)), np.zeros(3), np.zeros(3))
-            self.nine_dof = (*unused, np.zeros((1, 3)), np.zeros((1, 3, 3)), np.zeros((1, 2)))
+                ring = max(ring, int(np.ceil((spec.delay_s + spec.jitter_s) / dt)) + 2)
+            self.links.append(CommandArrivals(spec, case.link_rng_seed, dt) if spec is not None else None)
+            self.noise.append(build_disturbance(sc))
+        self.link_ring = command_ring(ring, (n,))
+        self.work = np.zeros(1, WORK)
         self.k = 0
 
-    def _reference(self, m: int, sc: Scenario) -> None:
-        ref, h = sc.reference, sc.scenario.step_s
-        self.ref_mask[m] = sc.axes_mask
-        if isinstance(ref, StepReference):
-            self.ref_kind[m] = REF_TD
-            self.ref_p[m] = [ref.final_rad, h, ref.speed_factor, ref.filter_steps * h, ref.start_s]
-        elif isinstance(ref, SinusoidConfig):
-            self.ref_kind[m] = REF_SINE
-            self.ref_p[m, :4] = [ref.amplitude_rad, ref.frequency_rad_s, ref.phase_rad, ref.offset_rad]
-        elif isinstance(ref, ChirpConfig):
-            self.ref_kind[m] = REF_CHIRP
-            self.ref_p[m] = [
-                ref.amplitude_start_rad, ref.amplitude_end_rad, ref.frequency_start_rad_s,
-                ref.frequency_end_rad_s, ref.sweep_s,
-            ]  # fmt: skip
-        else:  # pragma: no cover - the scenario schema admits no other kind
-            raise BatchError(f"reference kind {type(ref).__name__} is not in the batch simulator")
+    def _plant(self, m: int, sc: Scenario) -> None:
+        plant, records = build_plant(sc), self.members["plant"]
+        if isinstance(plant, SecondOrderPlant):
+            records["state"][m, :6] = plant.state
+            records["inertia"][m] = plant.inertia
+            records["inverse_inertia"][m] = plant.inverse_inertia
+        else:
+            records["state"][m] = plant.state
+            self.nine_dof = NineDofArrays(plant.model.brakes, *plant.model._arrays())
 
     def _servos(self, m: int, sc: Scenario) -> None:
         """The scenario's ``[servo]`` on all three channels, as :func:`hil.config.scenario.build_actuator`."""
         config = sc.servo
         if config is None:
             return
-        self.servo_on[m] = True
-        self.servo_physical[m] = config.fault_source == "physical"
-        for i in range(3):
-            self.servo_kind[m, i] = 0 if config.dynamics == "ideal" else 1
-            self.servo_ks[m, i] = config.effectiveness_Nm_per_rad
-            self.servo_travel[m, i] = config.travel_rad
-            self.servo_substeps[m, i] = config.substeps
-            if config.dynamics != "ideal":
-                self.servo_p[m, i] = pack(config)
-            resistance, field = config.resistance_ohm, 0.0
-            if config.fault_source == "physical":
-                resistance = config.resistance_ohm / config.efficiency_from_temperature(
-                    config.winding_temperature_C
-                )
-                field = config.field_torque_Nm
-            self.servo_res[m, i] = resistance
-            self.servo_field[m, i] = field
+        self.members["actuator"]["servos"][m] = True
+        self.members["actuator"]["physical_faults"][m] = config.fault_source == "physical"
+        self.members["servo_channels"][m] = servo_channel(config)[0]
 
-    @staticmethod
-    def _link_stream(spec, seed: int, dt: float):
-        """The command link's open-loop draws, as :class:`hil.sim.link.DelayedLink` makes them.
+    @property
+    def link_cmd(self) -> np.ndarray:
+        """The commands in flight, ``(N, ring, 3)``."""
+        return self.link_ring["command"]
 
-        Delay with uniform jitter only (the common case): vectorised, the draws
-        :class:`hil.core.netem.Impairment` makes (five at construction, then one per packet when it
-        jitters). Any other netem spec (loss, duplicates, corruption, reordering, rate, limit,
-        correlations, distributions): that member's own ``Impairment``, called per step exactly as
-        the scalar link calls it. Either way the link does not depend on the loop, so its arrival
-        steps are drawn a chunk ahead."""
-        if spec is None:
-            return None
-        if _vectorised(spec, dt):
-            rng = np.random.default_rng(seed)
-            rng.random(5)
-            return {"rng": rng, "delay": spec.delay_s, "jitter": spec.jitter_s}
-        return {"impairment": Impairment(spec, seed), "pending": []}  # pending: arrival steps (a heap)
-
-    @staticmethod
-    def _general_arrivals(link: dict, k0: int, k1: int, dt: float, out: np.ndarray) -> None:
-        """``out[j]``: the step at which the command sent at step ``k0 + j`` first arrives intact,
-        -1 if never (:meth:`hil.sim.link.DelayedLink.deliver`, step by step)."""
-        impairment, pending = link["impairment"], link["pending"]
-        for j in range(k1 - k0):
-            k = k0 + j
-            t = k * dt
-            while pending and pending[0] <= k:
-                heapq.heappop(pending)
-            impairment.queued = len(pending)
-            first = -1
-            for due, packet in impairment.schedule(COMMAND_DATAGRAM, t):
-                if packet != COMMAND_DATAGRAM:
-                    continue  # corrupted: dropped by the CRC
-                arrival = k + max(0, math.ceil((due - t) / dt - 1e-9))
-                heapq.heappush(pending, arrival)
-                first = arrival if first < 0 else min(first, arrival)
-            out[j] = first
-
-    def _grow_link_ring(self, size: int) -> None:
-        """A longer ring of commands in flight, at a chunk boundary: each kept command moves to its
-        send step's slot in the new ring."""
-        old_cmd, old_arrival = self.link_cmd, self.link_arrival
-        ring = old_cmd.shape[1]
-        n = old_cmd.shape[0]
-        self.link_cmd = np.zeros((n, size, 3))
-        self.link_arrival = np.full((n, size), -1, dtype=np.int64)
-        for send in range(max(0, self.k - ring), self.k):
-            self.link_cmd[:, send % size] = old_cmd[:, send % ring]
-            self.link_arrival[:, send % size] = old_arrival[:, send % ring]
-
-    def _chunk_inputs(self, k0: int, k1: int) -> tuple[np.ndarray, np.ndarray]:
+    def _chunk_inputs(self, k0: int, k1: int) -> Chunk:
         n, dt = len(self.cases), self.dt
-        t = np.arange(k0, k1) * dt
-        arrivals = np.tile(np.arange(k0, k1, dtype=np.int64), (n, 1))
-        tau_d = np.zeros((n, k1 - k0, 3))
+        steps = np.arange(k0, k1, dtype=np.int64)
+        t = steps * dt
+        arrivals = np.tile(steps, (n, 1))
+        disturbance = np.zeros((n, k1 - k0, 3))
         for m in range(n):
-            link = self.links[m]
-            if link is not None and "impairment" in link:
-                self._general_arrivals(link, k0, k1, dt, arrivals[m])
-            elif link is not None:
-                if link["jitter"] > 0:
-                    u = link["rng"].random(k1 - k0)
-                    value = np.maximum(0.0, link["delay"] + link["jitter"] * (2.0 * u - 1.0))
-                else:
-                    value = np.full(k1 - k0, link["delay"])
-                due = t + value
-                arrivals[m] += np.maximum(0, np.ceil((due - t) / dt - 1e-9)).astype(np.int64)
-            noise = self.noise[m]
-            if noise is not None:
-                index = np.floor(t / noise["sample"] + 1e-9).astype(np.int64)
-                fresh = max(0, int(index[-1]) + 1 - noise["drawn"])
-                drawn = (noise["std"] * noise["rng"].standard_normal((fresh, 3))) * noise["mask"]
-                table = np.concatenate([noise["last"][None, :], drawn])
-                tau_d[m] = table[index - (noise["drawn"] - 1)]
-                noise["drawn"] += fresh
-                noise["last"] = table[-1]
-        lag = int((arrivals - np.arange(k0, k1)).max(initial=0))  # lost commands (-1) lag less than 0
-        if lag + 2 > self.link_cmd.shape[1]:  # a command stays in flight longer than the ring holds
-            self._grow_link_ring(max(lag + 2, 2 * self.link_cmd.shape[1]))
-        return arrivals, tau_d
+            if self.links[m] is not None:
+                arrivals[m] = self.links[m].between(k0, k1)
+            disturbance[m] = self.noise[m].samples(t)
+        lag = int((arrivals - steps).max(initial=0))  # lost commands (-1) lag less than 0
+        size = self.link_ring.shape[1]
+        if lag + 2 > size:  # a command stays in flight longer than the ring holds
+            self.link_ring = grown_ring(self.link_ring, max(lag + 2, 2 * size), k0)
+        return Chunk(arrivals, disturbance)
 
     # -- running ------------------------------------------------------------------------------
 
     def run(self, chunk_steps: int = 1000, progress=None) -> BatchResult:
         """Step every member to the end; ``progress(done_steps, steps)`` after each chunk."""
         n = len(self.cases)
-        traces = np.zeros((n, len(TRACES), self.steps, 3)) if self.record else np.zeros((1, 1, 1, 1))
-        bounds = np.zeros((n, self.steps)) if self.record else np.zeros((1, 1))
+        traces = np.zeros((n, self.steps) if self.record else (0, 0), TRACE)
         while self.k < self.steps:
             k1 = min(self.steps, self.k + chunk_steps)
-            arrivals, tau_d = self._chunk_inputs(self.k, k1)
+            chunk = self._chunk_inputs(self.k, k1)
             _advance(
-                self.k, k1, self.steps, self.dt, self.plant_kind,
-                self.x, self.plant_time, self.so_inertia, self.so_inverse, *self.nine_dof,
-                self.cp, self.c_inertia, self.c_inverse, self.c_mask, self.cst,
-                self.ref_kind, self.ref_p, self.ref_mask, self.ref_state,
-                self.segs, self.n_segs, self.fault_mask, self.pipe, self.pipe_len,
-                self.link_cmd, self.link_arrival, self.link_applied, self.link_applied_step, arrivals,
-                self.servo_on, self.servo_kind, self.servo_p, self.servo_ks, self.servo_travel,
-                self.servo_substeps, self.servo_res, self.servo_field, self.servo_physical, self.servo_state,
-                tau_d, self.mc, self.metric_mask, self.mets, self.lag,
-                self.record, traces, bounds,
+                self.k, self.dt, self.steps, self.plant_kind, self.nine_dof, self.members, self.faults,
+                self.delay_buffer, self.link_ring, chunk, self.work, traces,
             )  # fmt: skip
             self.k = k1
             if progress is not None:
                 progress(self.k, self.steps)
-        return BatchResult(
-            self.cases,
-            [self._metrics(m) for m in range(n)],
-            traces if self.record else None,
-            bounds if self.record else None,
-            self.dt,
-        )
-
-    def _metrics(self, m: int) -> dict:
-        """Member ``m``'s accumulators as the dict of :func:`hil.sim.metrics.compute_metrics`."""
-        case, met, cfg = self.cases[m], self.mets[m], self.mc[m]
-        sc = case.scenario
-        h, steps = self.dt, self.steps
-        t_last = (steps - 1) * h
-        n_axes = int(self.metric_mask[m].sum())
-        onset = None if math.isinf(cfg[MC_ONSET]) else float(cfg[MC_ONSET])
-        last = int(met[M_LAST_UNSETTLED])
-        settling = 0.0 if last < 0 else (None if last == steps - 1 else float((last + 1) * h))
-        after_tf = met[M_N_TF] > 0
-        out = {
-            "scenario": sc.scenario.name,
-            "experiment": sc.scenario.experiment,
-            "controller": case.controller,
-            "smdo": bool(case.observer),
-            "duration_s": float(t_last + h),
-            "peak_error_rad": float(met[M_PEAK]),
-            "fault_onset_s": onset,
-            "peak_error_after_onset_rad": float(met[M_PEAK_ONSET])
-            if onset is not None and onset <= t_last
-            else None,
-            "peak_error_after_tf_rad": float(met[M_PEAK_TF]) if after_tf else None,
-            "P0_rad": sc.gains.fpbsmc.P0,
-            "rms_error_after_tf_rad": float(np.sqrt(met[M_SQ_TF] / (met[M_N_TF] * n_axes)))
-            if after_tf
-            else None,
-            "final_error_rad": float(met[M_FINAL]),
-            "settle_band_rad": float(cfg[MC_BAND]),
-            "settling_time_s": settling,
-            "time_outside_bound_s": float(met[M_OUTSIDE] * h),
-            "time_outside_bound_after_tf_s": float(met[M_OUTSIDE_TF] * h),
-            "breach_steps": int(met[M_BREACH]),
-            "peak_torque_Nm": float(met[M_PEAK_TORQUE]),
-            "finite": not bool(met[M_NONFINITE]),
-            "disturbance_estimate_rms_error": None,
-            "disturbance_estimate_relative_error": None,
-            "fault_estimate_relative_error": None,
-        }
-        if case.observer and met[M_N_D] > 0:
-            count = met[M_N_D]
-            rms_residual = float(np.sqrt(met[M_RES_SQ] / count))
-            rms_true = float(np.sqrt(met[M_D_SQ] / count))
-            rms_fault = float(np.sqrt(met[M_FAULT_SQ] / count))
-            out["disturbance_estimate_rms_error"] = rms_residual
-            out["disturbance_estimate_relative_error"] = rms_residual / rms_true if rms_true > 0 else None
-            out["fault_estimate_relative_error"] = (
-                float(np.sqrt(met[M_FAULTRES_SQ] / count)) / rms_fault if rms_fault > 0 else None
-            )
-        return out
+        sums = self.members["metric_sums"]
+        metrics = [
+            metrics_from_sums(c.scenario, c.controller, c.observer, sums[m], self.dt)
+            for m, c in enumerate(self.cases)
+        ]
+        return BatchResult(self.cases, metrics, traces if self.record else None, self.dt)

@@ -15,6 +15,15 @@ measured attitude rate and ``dw/dt`` its central difference. It then includes th
 (aerodynamics, joint, substage) besides the faults and ``tau_d``.
 
 Deterministic for a given scenario and seed. The lockstep and real-time benches step the same blocks.
+
+Each block steps a compiled kernel over its parameter and state records, the same kernel the batch
+simulator (:mod:`hil.sim.batch`) calls for each of its members: the reference (the TD step, SPEC 7,
+:func:`hil.core.references.reference_sample`), the control stack
+(:func:`hil.core.controllers.compiled.control_step`), the command link
+(:func:`hil.sim.link.link_step`), the servos (:func:`hil.core.bldc.servo_delivery`), the fault model
+(6) with its delay (:func:`hil.core.faults.faulty_delivery`) and the plant's RK4 step. The loop here
+stays a loop over blocks, not the batch's N = 1: the real-time processes step the same blocks one
+at a time in three processes, and the Python control laws (the readable reference) run in it too.
 """
 
 from __future__ import annotations

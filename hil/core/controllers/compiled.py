@@ -10,7 +10,10 @@ Python stack spends about 130 us per step in numpy calls on 3-vectors, too much 
 that must answer within the plant's 1 ms step on a shared 2-core machine
 (``bench/bench_controller.py``). ``tests/test_compiled_controller.py`` holds the two equal over
 whole runs of every IV-B2 scenario. The batch simulator (:mod:`hil.sim.batch`) calls
-:func:`control_step` for every member of a batch.
+:func:`control_step` for every member of a batch, and :class:`CompiledStack` calls it for the
+scalar simulator and the real-time controller: one compiled step over three records, the
+parameters (``CONTROL_PARAMETERS``), the state (``CONTROL_STATE``) and the output
+(``CONTROL_OUTPUT``).
 
 :class:`CompiledFpbsmcStack` has the interface of ``ControlStack`` (``step``, ``reset``,
 ``law.inertia``, ``rejected_measurements``, ``observer``), so it drops in wherever a control stack
@@ -27,33 +30,94 @@ from numba import njit
 from hil.core.controllers.base import ControlOutput
 from hil.core.controllers.fpbsmc import FpbsmcGains
 from hil.core.observer import ObserverGains
-from hil.core.performance import _R_FLOOR
+from hil.core.performance import exponential_value, finite_time_value
 
-# parameter vector
-(G_C, G_ALPHA2, G_BETA2, G_EXP2, G_LAMBDA, G_MU, G_P0, G_PTF, G_TF, G_V, G_SIGMA, G_PHI,
- G_MARGIN, G_RESET, G_RESET_FRACTION, O_ALPHA1, O_BETA1, O_EXP1, O_M, O_N, O_ON, C_PRINTED,
- C_LIMIT) = range(23)  # fmt: skip
-# the law and its baseline gains; the funnel profile (G_P0, G_PTF, G_TF, G_V above: F0, F_Tf, Tf, v
-# of (26), or rho0, rho_inf, l2 of the PBC's rho(t) with F_KIND = 1)
-L_KIND, F_KIND, SMC_K, SMC_W, SMC_KS, B_K1, B_K2, B_K3, B_L1, P_K4, P_K5 = range(23, 34)
-N_PARAMS = 34
 LAW_FPBSMC, LAW_SMC, LAW_BSMC, LAW_PBC = 0, 1, 2, 3
 LAWS = {"fpbsmc": LAW_FPBSMC, "smc": LAW_SMC, "bsmc": LAW_BSMC, "pbc": LAW_PBC}
+FINITE_TIME, EXPONENTIAL = 0, 1  # the funnel's profile: F(t) of (26), or rho(t) of (57)
 
-# state vector
-S_BRANCH = 0  # 0:3 upper branch (1.0 / 0.0)
-S_BRANCH_SET = 3
-S_ORIGIN = 4  # 4:7
-S_INITIAL = 7  # 7:10 current funnel F0 per axis
-S_BREACHES = 10
-S_DELTA = 11  # 11:14
-S_S1 = 14  # 14:17
-S_ERR = 17  # 17:20
-S_RATE = 20  # 20:23
-S_OBS_SET = 23
-S_SURF = 24  # 24:27 observer surface
-S_PREV = 27  # 27:30 previous torque
-N_STATE = 30
+# the parameters of one control stack
+CONTROL_PARAMETERS = np.dtype(
+    [
+        ("law", np.int64),  # LAW_FPBSMC, LAW_SMC, LAW_BSMC or LAW_PBC
+        ("inertia", np.float64, (3, 3)),  # the controller's Ip
+        ("inverse_inertia", np.float64, (3, 3)),
+        ("output_mask", np.float64, (3,)),  # the torque on the other axes is zero
+        ("torque_limit", np.float64),  # 0: none
+        ("printed_compensation", np.bool_),  # E1: subtract Ip^-1 D_hat (as printed) instead of D_hat
+        # FPBSMC (53)
+        ("c", np.float64),
+        ("alpha2", np.float64),
+        ("beta2", np.float64),
+        ("exponent2", np.float64),  # p2 / q2
+        ("lambda_", np.float64),
+        ("mu", np.float64),
+        ("boundary_layer", np.float64),  # Phi of sat
+        # the funnel of the FPBSMC (F(t), (26)) or of the PBC (rho(t), (57)), and its breach policy
+        ("funnel_profile", np.int64),  # FINITE_TIME or EXPONENTIAL
+        ("initial_width", np.float64),  # F0 = P0, or rho0
+        ("final_width", np.float64),  # F_Tf = P_Tf, or rho_inf
+        ("settling_time", np.float64),  # Tf
+        ("shape", np.float64),  # v
+        ("decay_rate", np.float64),  # l2
+        ("sigma", np.float64),
+        ("breach_margin", np.float64),
+        ("reset_on_breach", np.bool_),
+        ("reset_fraction", np.float64),
+        # the baselines: SMC (54), BSMC (56), PBC (57)
+        ("smc_k", np.float64),
+        ("smc_w", np.float64),
+        ("smc_switch", np.float64),  # k'
+        ("bsmc_k1", np.float64),
+        ("bsmc_k2", np.float64),
+        ("bsmc_k3", np.float64),
+        ("bsmc_l1", np.float64),
+        ("pbc_k4", np.float64),
+        ("pbc_k5", np.float64),
+        # the SMDO (9)-(20)
+        ("observer_on", np.bool_),
+        ("alpha1", np.float64),
+        ("beta1", np.float64),
+        ("exponent1", np.float64),  # p1 / q1
+        ("reaching_gain", np.float64),  # m
+        ("switching_gain", np.float64),  # n
+    ],
+    align=True,
+)
+
+# the state of one control stack: the funnel per axis, the SMDO, the torque of the last step
+CONTROL_STATE = np.dtype(
+    [
+        # the branch of (25), fixed by the sign of the first error (1: e(0) >= 0; numba's nested
+        # arrays in records cannot be boolean)
+        ("upper_branch", np.uint8, (3,)),
+        ("branch_set", np.bool_),
+        ("funnel_origin", np.float64, (3,)),  # the funnel restarted at this time (reset policy)
+        ("funnel_initial", np.float64, (3,)),  # ... from this width
+        ("breaches", np.int64),
+        ("observer_started", np.bool_),
+        ("delta", np.float64, (3,)),  # the SMDO's states delta and s1
+        ("s1", np.float64, (3,)),
+        ("observer_error", np.float64, (3,)),  # e = delta - x2 of the last step
+        ("observer_rate", np.float64, (3,)),  # x2 of the last step
+        ("observer_surface", np.float64, (3,)),  # s (16)
+        ("previous_torque", np.float64, (3,)),
+    ],
+    align=True,
+)
+
+# what one step gives
+CONTROL_OUTPUT = np.dtype(
+    [
+        ("torque", np.float64, (3,)),
+        ("disturbance_estimate", np.float64, (3,)),  # D_hat = Ip s1 (20)
+        ("bound", np.float64, (3,)),  # the funnel's width (NaN for SMC and BSMC, or a held step)
+        ("breached", np.uint8, (3,)),  # 1: the funnel clamped the error or restarted
+        ("surface", np.float64, (3,)),
+        ("epsilon", np.float64, (3,)),
+    ],
+    align=True,
+)
 
 
 @njit(cache=True, inline="always")
@@ -73,20 +137,9 @@ def _sign(x):
 @njit(cache=True)
 def _performance(tau, f0, p):
     """``F, dF/dt, d2F/dt2`` of (26), or ``rho`` of (57), at ``tau`` (time since the funnel's origin)."""
-    if p[F_KIND] > 0:
-        decay = (f0 - p[G_PTF]) * math.exp(-p[G_TF] * tau)
-        return decay + p[G_PTF], -p[G_TF] * decay, p[G_TF] ** 2 * decay
-    k = 1.0 / (1.0 - p[G_V])
-    tf = p[G_TF]
-    span = f0 - p[G_PTF]
-    r = min(max((tf - tau) / tf, _R_FLOOR), 1.0)
-    if tau < tf:
-        return (
-            r**k * span + p[G_PTF],
-            -(k / tf) * r ** (k - 1.0) * span,
-            (k * (k - 1.0) / tf**2) * r ** (k - 2.0) * span,
-        )
-    return p[G_PTF], 0.0, 0.0
+    if p.funnel_profile == EXPONENTIAL:
+        return exponential_value(tau, f0, p.final_width, p.decay_rate)
+    return finite_time_value(tau, f0, p.final_width, p.settling_time, p.shape)
 
 
 @njit(cache=True, inline="always")
@@ -95,173 +148,217 @@ def _row(m, i, v0, v1, v2):
     return m[i, 0] * v0 + m[i, 1] * v1 + m[i, 2] * v2
 
 
-@njit(cache=True)
-def control_step(t, att, rate, ref_att, ref_rate, ref_acc, dt, p, inertia, inverse, mask, st, out):
-    """One control step of the law ``p[L_KIND]``; mutates ``st``; writes ``out`` rows: torque,
-    D_hat, funnel width (NaN for SMC and BSMC), breached, surface, epsilon. Returns False (nothing
-    changed) for a non-finite measurement.
+@njit(cache=True, inline="always")
+def _observer_update(p, st, rate, dt, estimate):
+    """The SMDO (9)-(20) with the rate now and the torque of the last step; ``D_hat`` into ``estimate``.
 
-    Allocation-free (scalars and the rows of ``out``): the batch simulator calls it once per member
-    and step, where a 3-vector allocation costs as much as the arithmetic.
-    """
-    for i in range(3):
-        if not (math.isfinite(att[i]) and math.isfinite(rate[i])):
-            return False
-    # --- SMDO (9)-(20): update with the rate now and the torque of the last step ---------------
-    if p[O_ON] > 0:
-        if st[S_OBS_SET] == 0.0:
-            for i in range(3):
-                st[S_DELTA + i] = rate[i]
-                st[S_RATE + i] = rate[i]
-            st[S_OBS_SET] = 1.0
-        else:
-            a1, b1, e1x = p[O_ALPHA1], p[O_BETA1], p[O_EXP1]
-            r0, r1, r2 = st[S_RATE], st[S_RATE + 1], st[S_RATE + 2]
-            ip0, ip1, ip2 = (
-                _row(inertia, 0, r0, r1, r2),
-                _row(inertia, 1, r0, r1, r2),
-                _row(inertia, 2, r0, r1, r2),
-            )
-            d0 = st[S_PREV] - (r1 * ip2 - r2 * ip1)
-            d1 = st[S_PREV + 1] - (r2 * ip0 - r0 * ip2)
-            d2 = st[S_PREV + 2] - (r0 * ip1 - r1 * ip0)
-            for i in range(3):
-                model = _row(inverse, i, d0, d1, d2)
-                e_old = st[S_ERR + i]
-                st[S_DELTA + i] = st[S_DELTA + i] + dt * (
-                    model - a1 * e_old - b1 * _sig(e_old, e1x) + st[S_S1 + i]
-                )
-                err = st[S_DELTA + i] - rate[i]
-                err_rate = (err - e_old) / dt
-                surface = a1 * err + err_rate + b1 * _sig(err, e1x)
-                st[S_SURF + i] = surface
-                st[S_S1 + i] = st[S_S1 + i] + dt * (-p[O_M] * surface - p[O_N] * _sign(surface))
-                st[S_ERR + i] = err
-                st[S_RATE + i] = rate[i]
-        s0, s1, s2 = st[S_S1], st[S_S1 + 1], st[S_S1 + 2]
+    ``de/dt`` is the backward difference of ``e`` over the step (:mod:`hil.core.observer`)."""
+    inertia = p.inertia
+    if not st.observer_started:
         for i in range(3):
-            out[1, i] = _row(inertia, i, s0, s1, s2)
+            st.delta[i] = rate[i]
+            st.observer_rate[i] = rate[i]
+        st.observer_started = True
     else:
+        a1, b1, e1x = p.alpha1, p.beta1, p.exponent1
+        r0, r1, r2 = st.observer_rate[0], st.observer_rate[1], st.observer_rate[2]
+        ip0, ip1, ip2 = (
+            _row(inertia, 0, r0, r1, r2),
+            _row(inertia, 1, r0, r1, r2),
+            _row(inertia, 2, r0, r1, r2),
+        )
+        d0 = st.previous_torque[0] - (r1 * ip2 - r2 * ip1)
+        d1 = st.previous_torque[1] - (r2 * ip0 - r0 * ip2)
+        d2 = st.previous_torque[2] - (r0 * ip1 - r1 * ip0)
         for i in range(3):
-            out[1, i] = 0.0
-    # --- the law, axis by axis; out[0] holds ``inner`` (torque = Ip inner + x2 x (Ip x2)) --------
-    law = int(p[L_KIND])
-    if law == LAW_FPBSMC or law == LAW_PBC:
-        if st[S_BRANCH_SET] == 0.0:
-            for i in range(3):
-                st[S_BRANCH + i] = 1.0 if att[i] - ref_att[i] >= 0.0 else 0.0
-            st[S_BRANCH_SET] = 1.0
-    sigma, margin = p[G_SIGMA], p[G_MARGIN]
-    c, alpha2, beta2, exp2 = p[G_C], p[G_ALPHA2], p[G_BETA2], p[G_EXP2]
+            model = _row(p.inverse_inertia, i, d0, d1, d2)
+            e_old = st.observer_error[i]
+            st.delta[i] = st.delta[i] + dt * (model - a1 * e_old - b1 * _sig(e_old, e1x) + st.s1[i])  # (19)
+            err = st.delta[i] - rate[i]
+            err_rate = (err - e_old) / dt
+            surface = a1 * err + err_rate + b1 * _sig(err, e1x)  # (16)
+            st.observer_surface[i] = surface
+            st.s1[i] = st.s1[i] + dt * (
+                -p.reaching_gain * surface - p.switching_gain * _sign(surface)
+            )  # (17)
+            st.observer_error[i] = err
+            st.observer_rate[i] = rate[i]
+    s0, s1, s2 = st.s1[0], st.s1[1], st.s1[2]
     for i in range(3):
-        e = att[i] - ref_att[i]
-        de = rate[i] - ref_rate[i]
-        out[3, i] = 0.0
-        if law == LAW_SMC:  # (54)
-            s2 = p[SMC_W] * e + de
-            out[0, i] = -p[SMC_K] * s2 - p[SMC_KS] * _sign(s2) - p[SMC_W] * de + ref_acc[i]
-            out[2, i] = math.nan
-            out[4, i] = s2
-            out[5, i] = 0.0
-            continue
-        if law == LAW_BSMC:  # (56)
-            k1, l1 = p[B_K1], p[B_L1]
-            virtual_rate = -k1 * e + ref_rate[i]
-            s3 = l1 * e + (rate[i] - virtual_rate)
-            out[0, i] = -p[B_K2] * s3 - p[B_K3] * _sign(s3) - (k1 + l1) * de + ref_acc[i] - e
-            out[2, i] = math.nan
-            out[4, i] = s3
-            out[5, i] = 0.0
-            continue
-        # --- funnel (26) or (57) with the breach policy, transformation (28)-(34) --------------
-        f, df, d2f = _performance(t - st[S_ORIGIN + i], st[S_INITIAL + i], p)
-        upper = st[S_BRANCH + i] > 0.5
-        lo = sigma if upper else 1.0
-        hi = 1.0 if upper else sigma
-        pad = margin * (lo + hi)
-        normalised = e / f
-        breach = normalised <= -lo + pad or normalised >= hi - pad
-        if breach:
-            st[S_BREACHES] += 1.0
-            if p[G_RESET] > 0:
-                side = hi if normalised > 0 else lo
-                width = abs(e) / (p[G_RESET_FRACTION] * side)
-                st[S_INITIAL + i] = max(width, 1.01 * p[G_PTF])
-                st[S_ORIGIN + i] = t
-                f, df, d2f = _performance(t - st[S_ORIGIN + i], st[S_INITIAL + i], p)
-                normalised = e / f
-        clamped = min(max(normalised, -lo + pad), hi - pad)
-        if clamped != normalised:
-            breach = True
-        out[3, i] = 1.0 if breach else 0.0
-        a = lo + clamped
-        b = hi - clamped
-        eps = math.log(a / lo) - math.log(b / hi)
-        d_t = 1.0 / a + 1.0 / b
-        d2_t = -1.0 / a**2 + 1.0 / b**2
-        gamma = df / f
-        kappa = d_t / f
-        drift = de - e * gamma
-        eps_rate = kappa * drift
-        kappa_rate = d2_t * (drift / f) / f - kappa * gamma
-        gamma_rate = d2f / f - gamma**2
-        if law == LAW_PBC:  # (57) with E2
-            k4 = p[P_K4]
-            virtual_rate = ref_rate[i] + gamma * e - k4 * eps / kappa
-            virtual_acceleration = (
-                ref_acc[i]
-                + gamma_rate * e
-                + gamma * de
-                - k4 * ((de - e * gamma) - eps * kappa_rate / kappa**2)
-            )
-            rate_error = rate[i] - virtual_rate
-            out[0, i] = virtual_acceleration - kappa * eps - p[P_K5] * rate_error
-            out[4, i] = 0.0
-        else:  # FPBSMC (53)
-            surface = alpha2 * eps + (c * eps + eps_rate) + beta2 * _sig(eps, exp2)
-            sat = min(max(surface / p[G_PHI], -1.0), 1.0)
-            bracket = (
-                -(alpha2 + c) * eps_rate
-                - kappa_rate * de
-                + kappa * ref_acc[i]
-                + kappa_rate * e * gamma
-                + kappa * de * gamma
-                + kappa * e * gamma_rate
-                - beta2 * exp2 * abs(eps) ** (exp2 - 1.0) * eps_rate
-                - p[G_LAMBDA] * surface
-                - p[G_MU] * sat
-            )
-            out[0, i] = bracket / kappa
-            out[4, i] = surface
-        out[2, i] = f
-        out[5, i] = eps
-    # --- torque, compensation (E1), finiteness, mask, limit ------------------------------------
+        estimate[i] = _row(inertia, i, s0, s1, s2)  # (20)
+
+
+@njit(cache=True, inline="always")
+def _baseline_inner(p, i, e, de, rate_i, ref_rate_i, ref_acc_i, out):
+    """SMC (54) or BSMC (56) on axis ``i``: the bracket that :func:`_torque` multiplies by ``Ip``,
+    into ``out.torque``."""
+    if p.law == LAW_SMC:
+        s2 = p.smc_w * e + de
+        out.torque[i] = -p.smc_k * s2 - p.smc_switch * _sign(s2) - p.smc_w * de + ref_acc_i
+        out.surface[i] = s2
+    else:
+        k1, l1 = p.bsmc_k1, p.bsmc_l1
+        virtual_rate = -k1 * e + ref_rate_i
+        s3 = l1 * e + (rate_i - virtual_rate)
+        out.torque[i] = -p.bsmc_k2 * s3 - p.bsmc_k3 * _sign(s3) - (k1 + l1) * de + ref_acc_i - e
+        out.surface[i] = s3
+    out.bound[i] = math.nan
+    out.epsilon[i] = 0.0
+
+
+@njit(cache=True, inline="always")
+def _funnel_inner(t, p, st, i, e, de, rate_i, ref_rate_i, ref_acc_i, out):
+    """FPBSMC (53) or PBC (57) on axis ``i`` through the funnel (26) or (57) with its breach policy
+    (SPEC 9) and the transformation (28)-(34); the bracket that :func:`_torque` multiplies by ``Ip``,
+    into ``out.torque``."""
+    sigma, margin = p.sigma, p.breach_margin
+    f, df, d2f = _performance(t - st.funnel_origin[i], st.funnel_initial[i], p)
+    upper = st.upper_branch[i] > 0
+    lo = sigma if upper else 1.0
+    hi = 1.0 if upper else sigma
+    pad = margin * (lo + hi)
+    normalised = e / f
+    breach = normalised <= -lo + pad or normalised >= hi - pad
+    if breach:
+        st.breaches += 1
+        if p.reset_on_breach:
+            side = hi if normalised > 0 else lo
+            width = abs(e) / (p.reset_fraction * side)
+            st.funnel_initial[i] = max(width, 1.01 * p.final_width)
+            st.funnel_origin[i] = t
+            f, df, d2f = _performance(t - st.funnel_origin[i], st.funnel_initial[i], p)
+            normalised = e / f
+    clamped = min(max(normalised, -lo + pad), hi - pad)
+    if clamped != normalised:
+        breach = True
+    out.breached[i] = 1 if breach else 0
+    a = lo + clamped
+    b = hi - clamped
+    eps = math.log(a / lo) - math.log(b / hi)
+    d_t = 1.0 / a + 1.0 / b
+    d2_t = -1.0 / a**2 + 1.0 / b**2
+    gamma = df / f
+    kappa = d_t / f
+    drift = de - e * gamma
+    eps_rate = kappa * drift
+    kappa_rate = d2_t * (drift / f) / f - kappa * gamma
+    gamma_rate = d2f / f - gamma**2
+    if p.law == LAW_PBC:  # (57) with E2
+        k4 = p.pbc_k4
+        virtual_rate = ref_rate_i + gamma * e - k4 * eps / kappa
+        virtual_acceleration = (
+            ref_acc_i + gamma_rate * e + gamma * de - k4 * ((de - e * gamma) - eps * kappa_rate / kappa**2)
+        )
+        rate_error = rate_i - virtual_rate
+        out.torque[i] = virtual_acceleration - kappa * eps - p.pbc_k5 * rate_error
+        out.surface[i] = 0.0
+    else:  # FPBSMC (53)
+        alpha2, c, beta2, exp2 = p.alpha2, p.c, p.beta2, p.exponent2
+        surface = alpha2 * eps + (c * eps + eps_rate) + beta2 * _sig(eps, exp2)  # (39)
+        sat = min(max(surface / p.boundary_layer, -1.0), 1.0)
+        bracket = (
+            -(alpha2 + c) * eps_rate
+            - kappa_rate * de
+            + kappa * ref_acc_i
+            + kappa_rate * e * gamma
+            + kappa * de * gamma
+            + kappa * e * gamma_rate
+            - beta2 * exp2 * abs(eps) ** (exp2 - 1.0) * eps_rate
+            - p.lambda_ * surface
+            - p.mu * sat
+        )
+        out.torque[i] = bracket / kappa
+        out.surface[i] = surface
+    out.bound[i] = f
+    out.epsilon[i] = eps
+
+
+@njit(cache=True, inline="always")
+def _torque(p, st, rate, out):
+    """``Ip inner + x2 x (Ip x2)``, the E1 compensation, finiteness, mask and limit, into ``out.torque``."""
+    inertia = p.inertia
     w0, w1, w2 = rate[0], rate[1], rate[2]
     ip0, ip1, ip2 = _row(inertia, 0, w0, w1, w2), _row(inertia, 1, w0, w1, w2), _row(inertia, 2, w0, w1, w2)
-    n0, n1, n2 = out[0, 0], out[0, 1], out[0, 2]
+    n0, n1, n2 = out.torque[0], out.torque[1], out.torque[2]
     torque0 = _row(inertia, 0, n0, n1, n2) + (w1 * ip2 - w2 * ip1)
     torque1 = _row(inertia, 1, n0, n1, n2) + (w2 * ip0 - w0 * ip2)
     torque2 = _row(inertia, 2, n0, n1, n2) + (w0 * ip1 - w1 * ip0)
-    if p[O_ON] > 0:
-        h0, h1, h2 = out[1, 0], out[1, 1], out[1, 2]
-        if p[C_PRINTED] > 0:
-            torque0 -= _row(inverse, 0, h0, h1, h2)
-            torque1 -= _row(inverse, 1, h0, h1, h2)
-            torque2 -= _row(inverse, 2, h0, h1, h2)
+    if p.observer_on:
+        h0, h1, h2 = out.disturbance_estimate[0], out.disturbance_estimate[1], out.disturbance_estimate[2]
+        if p.printed_compensation:
+            torque0 -= _row(p.inverse_inertia, 0, h0, h1, h2)
+            torque1 -= _row(p.inverse_inertia, 1, h0, h1, h2)
+            torque2 -= _row(p.inverse_inertia, 2, h0, h1, h2)
         else:
             torque0 -= h0
             torque1 -= h1
             torque2 -= h2
-    limit = p[C_LIMIT]
+    limit = p.torque_limit
     for i in range(3):
         value = torque0 if i == 0 else (torque1 if i == 1 else torque2)
         value = value if math.isfinite(value) else 0.0
-        value = value * mask[i]
+        value = value * p.output_mask[i]
         if limit > 0:
             value = min(max(value, -limit), limit)
-        out[0, i] = value
-        st[S_PREV + i] = value
+        out.torque[i] = value
+        st.previous_torque[i] = value
+
+
+@njit(cache=True)
+def control_step(t, att, rate, ref_att, ref_rate, ref_acc, dt, p, st, out):
+    """One control step of the law ``p.law`` with parameters ``p``: the SMDO (9)-(20), the law
+    (53), (54), (56) or (57), the E1 compensation, mask and limit; mutates the state ``st`` and
+    writes the ``CONTROL_OUTPUT`` record ``out``. Returns False (nothing changed, ``out``
+    untouched) for a non-finite measurement.
+
+    Allocation-free: the batch simulator calls it once per member and step, where a 3-vector
+    allocation costs as much as the arithmetic.
+    """
+    for i in range(3):
+        if not (math.isfinite(att[i]) and math.isfinite(rate[i])):
+            return False
+    if p.observer_on:
+        _observer_update(p, st, rate, dt, out.disturbance_estimate)
+    else:
+        for i in range(3):
+            out.disturbance_estimate[i] = 0.0
+    funnel = p.law == LAW_FPBSMC or p.law == LAW_PBC
+    if funnel and not st.branch_set:
+        for i in range(3):
+            st.upper_branch[i] = 1 if att[i] - ref_att[i] >= 0.0 else 0
+        st.branch_set = True
+    # the law, axis by axis; out.torque holds ``inner`` (torque = Ip inner + x2 x (Ip x2))
+    for i in range(3):
+        e = att[i] - ref_att[i]
+        de = rate[i] - ref_rate[i]
+        out.breached[i] = 0
+        if funnel:
+            _funnel_inner(t, p, st, i, e, de, rate[i], ref_rate[i], ref_acc[i], out)
+        else:
+            _baseline_inner(p, i, e, de, rate[i], ref_rate[i], ref_acc[i], out)
+    _torque(p, st, rate, out)
     return True
+
+
+@njit(cache=True)
+def hold_output(p, st, out):
+    """The output of a step whose measurement was rejected: the last torque and ``D_hat`` held, no
+    bound, no breach."""
+    s0, s1, s2 = st.s1[0], st.s1[1], st.s1[2]
+    for i in range(3):
+        out.torque[i] = st.previous_torque[i]
+        out.disturbance_estimate[i] = _row(p.inertia, i, s0, s1, s2) if p.observer_on else 0.0
+        out.bound[i] = math.nan
+        out.breached[i] = 0
+
+
+@njit(cache=True)
+def _stack_step(t, att, rate, ref_att, ref_rate, ref_acc, dt, params, state, output):
+    """:func:`control_step` (or :func:`hold_output`) on a block's one-element records."""
+    ok = control_step(t, att, rate, ref_att, ref_rate, ref_acc, dt, params[0], state[0], output[0])
+    if not ok:
+        hold_output(params[0], state[0], output[0])
+    return ok
 
 
 def control_parameters(
@@ -270,42 +367,49 @@ def control_parameters(
     observer_gains: ObserverGains | None,
     compensation: str = "corrected",
     torque_limit_Nm: float | None = None,
+    inertia: np.ndarray | None = None,
+    output_mask: np.ndarray | None = None,
 ) -> np.ndarray:
-    """The parameter vector of :func:`control_step` for one law (``gains``: that law's gains)."""
+    """The ``CONTROL_PARAMETERS`` record (one-element array) of one law (``gains``: that law's gains)."""
     if controller not in LAWS:
         raise ValueError(f"unknown controller {controller!r}; choose from {sorted(LAWS)}")
-    p = np.zeros(N_PARAMS)
-    p[L_KIND] = LAWS[controller]
+    rec = np.zeros(1, CONTROL_PARAMETERS)
+    p = rec[0]
+    p["law"] = LAWS[controller]
+    inertia = np.eye(3) if inertia is None else np.asarray(inertia, dtype=float)
+    p["inertia"], p["inverse_inertia"] = inertia, np.linalg.inv(inertia)
+    p["output_mask"] = np.ones(3) if output_mask is None else np.asarray(output_mask, float)
     g = gains
     if controller == "fpbsmc":
-        p[[G_C, G_ALPHA2, G_BETA2, G_LAMBDA, G_MU, G_P0, G_PTF, G_TF, G_V, G_PHI]] = [
-            g.c, g.alpha2, g.beta2, g.lambda_, g.mu, g.P0, g.P_Tf, g.Tf, g.v, g.boundary_layer,
-        ]  # fmt: skip
-        p[G_EXP2] = g.p2 / g.q2
+        p["c"], p["alpha2"], p["beta2"], p["exponent2"] = g.c, g.alpha2, g.beta2, g.p2 / g.q2
+        p["lambda_"], p["mu"], p["boundary_layer"] = g.lambda_, g.mu, g.boundary_layer
+        p["funnel_profile"] = FINITE_TIME
+        p["initial_width"], p["final_width"], p["settling_time"], p["shape"] = g.P0, g.P_Tf, g.Tf, g.v
     elif controller == "pbc":
-        p[F_KIND] = 1.0
-        p[[G_P0, G_PTF, G_TF, P_K4, P_K5]] = [g.rho0, g.rho_inf, g.l2, g.k4, g.k5]
+        p["funnel_profile"] = EXPONENTIAL
+        p["initial_width"], p["final_width"], p["decay_rate"] = g.rho0, g.rho_inf, g.l2
+        p["pbc_k4"], p["pbc_k5"] = g.k4, g.k5
     elif controller == "smc":
-        p[[SMC_K, SMC_W, SMC_KS]] = [g.k, g.w, g.k_switch]
+        p["smc_k"], p["smc_w"], p["smc_switch"] = g.k, g.w, g.k_switch
     else:
-        p[[B_K1, B_K2, B_K3, B_L1]] = [g.k1, g.k2, g.k3, g.l1]
+        p["bsmc_k1"], p["bsmc_k2"], p["bsmc_k3"], p["bsmc_l1"] = g.k1, g.k2, g.k3, g.l1
     if controller in ("fpbsmc", "pbc"):
-        p[[G_SIGMA, G_MARGIN]] = [g.sigma, g.breach_margin]
-        p[G_RESET] = 1.0 if g.breach_policy == "reset" else 0.0
-        p[G_RESET_FRACTION] = 0.5
+        p["sigma"], p["breach_margin"] = g.sigma, g.breach_margin
+        p["reset_on_breach"] = g.breach_policy == "reset"
+        p["reset_fraction"] = 0.5
     o = observer_gains or ObserverGains()
-    p[[O_ALPHA1, O_BETA1, O_M, O_N]] = [o.alpha1, o.beta1, o.m, o.n]
-    p[O_EXP1] = o.p1 / o.q1
-    p[O_ON] = 1.0 if observer_gains is not None else 0.0
-    p[C_PRINTED] = 1.0 if compensation == "printed" else 0.0
-    p[C_LIMIT] = torque_limit_Nm or 0.0
-    return p
+    p["alpha1"], p["beta1"], p["exponent1"] = o.alpha1, o.beta1, o.p1 / o.q1
+    p["reaching_gain"], p["switching_gain"] = o.m, o.n
+    p["observer_on"] = observer_gains is not None
+    p["printed_compensation"] = compensation == "printed"
+    p["torque_limit"] = torque_limit_Nm or 0.0
+    return rec
 
 
-def initial_control_state(p: np.ndarray) -> np.ndarray:
-    """The state of :func:`control_step` after a reset: the funnel at its initial width."""
-    state = np.zeros(N_STATE)
-    state[S_INITIAL : S_INITIAL + 3] = p[G_P0]
+def initial_control_state(params: np.ndarray) -> np.ndarray:
+    """The ``CONTROL_STATE`` (one-element array) after a reset: the funnel at its initial width."""
+    state = np.zeros(1, CONTROL_STATE)
+    state["funnel_initial"] = params["initial_width"][0]
     return state
 
 
@@ -325,11 +429,14 @@ class _ObserverView:
 
     @property
     def estimate(self) -> np.ndarray:
-        return self._stack.law.inertia @ self._stack.state[S_S1 : S_S1 + 3]
+        return self._stack.law.inertia @ self._stack.state[0]["s1"]
 
 
 class CompiledStack:
-    """A law + optional SMDO + compensation + mask + limit, compiled; drop-in for ControlStack."""
+    """A law + optional SMDO + compensation + mask + limit, compiled; drop-in for ControlStack.
+
+    Its parameters, state and output are the records ``CONTROL_PARAMETERS``, ``CONTROL_STATE`` and
+    ``CONTROL_OUTPUT`` of :func:`control_step` (one-element arrays)."""
 
     def __init__(
         self,
@@ -343,14 +450,18 @@ class CompiledStack:
     ) -> None:
         inertia = np.ascontiguousarray(inertia, dtype=float)
         self.law = _LawView(controller, gains, inertia)
-        self.inverse = np.linalg.inv(inertia)
         self.observer_gains = observer_gains
         self.observer = _ObserverView(self) if observer_gains is not None else None
         self.compensation = compensation
         self.torque_limit = torque_limit_Nm
-        self.mask = np.ones(3) if output_mask is None else np.asarray(output_mask, float)
-        self.params = control_parameters(controller, gains, observer_gains, compensation, torque_limit_Nm)
-        self._out = np.zeros((6, 3))
+        self.params = control_parameters(
+            controller, gains, observer_gains, compensation, torque_limit_Nm, inertia, output_mask
+        )
+        self.inverse = self.params["inverse_inertia"][0]
+        self.mask = self.params["output_mask"][0]
+        self._out = np.zeros(1, CONTROL_OUTPUT)
+        self._fields = {name: self._out[name][0] for name in CONTROL_OUTPUT.names}  # views, read each step
+        self._funnel = controller in ("fpbsmc", "pbc")
         self.reset()
 
     def reset(self) -> None:
@@ -359,11 +470,11 @@ class CompiledStack:
 
     @property
     def breach_count(self) -> int:
-        return int(self.state[S_BREACHES])
+        return int(self.state[0]["breaches"])
 
     def step(self, t: float, measurement, reference, dt: float) -> ControlOutput:
         out = self._out
-        ok = control_step(
+        ok = _stack_step(
             float(t),
             np.asarray(measurement.attitude, float),
             np.asarray(measurement.attitude_rate, float),
@@ -372,25 +483,22 @@ class CompiledStack:
             np.asarray(reference.acceleration, float),
             float(dt),
             self.params,
-            self.law.inertia,
-            self.inverse,
-            self.mask,
             self.state,
             out,
         )
+        o = self._fields
         if not ok:
             self.rejected_measurements += 1
-            held = self.observer.estimate if self.observer is not None else np.zeros(3)
             return ControlOutput(
-                self.state[S_PREV : S_PREV + 3].copy(), held, diagnostics={"rejected": np.ones(1)}
+                o["torque"].copy(), o["disturbance_estimate"].copy(), diagnostics={"rejected": np.ones(1)}
             )
-        funnel = self.params[L_KIND] in (LAW_FPBSMC, LAW_PBC)
+        funnel = self._funnel
         return ControlOutput(
-            torque=out[0].copy(),
-            disturbance_estimate=out[1].copy(),
-            bound=out[2].copy() if funnel else None,
-            breached=out[3] > 0.5 if funnel else None,
-            diagnostics={"epsilon": out[5].copy(), "surface": out[4].copy()},
+            torque=o["torque"].copy(),
+            disturbance_estimate=o["disturbance_estimate"].copy(),
+            bound=o["bound"].copy() if funnel else None,
+            breached=o["breached"] > 0 if funnel else None,
+            diagnostics={"epsilon": o["epsilon"].copy(), "surface": o["surface"].copy()},
         )
 
 
