@@ -5,15 +5,15 @@ PBC (57, on the funnel of ``rho(t)``), each with the optional SMDO (9)-(20) and 
 compensation. The reference implementation is the Python one:
 :class:`~hil.core.controllers.base.ControlStack` with the law classes, the
 :class:`~hil.core.performance.Funnel` and the :class:`~hil.core.observer.SlidingModeDisturbanceObserver`.
-This module computes the same step, operation for operation, in a single compiled call: the
-Python stack spends about 130 us per step in numpy calls on 3-vectors, too much for a controller
-that must answer within the plant's 1 ms step on a shared 2-core machine (measured on this
-machine; ``bench/bench_realtime.py`` reports the compiled step's ``controller_compute_us``).
-``tests/test_compiled_controller.py`` holds the two equal over whole runs of every IV-B2 scenario. The batch simulator (:mod:`hil.sim.batch`) calls
-:func:`control_step` for every member of a batch, and :class:`CompiledStack` calls it for the
-scalar simulator and the real-time controller: one compiled step over three records, the
-parameters (``CONTROL_PARAMETERS``), the state (``CONTROL_STATE``) and the output
-(``CONTROL_OUTPUT``).
+This module computes the same step, operation for operation, in a single compiled call: the Python
+stack spends about 130 us per step in numpy calls on 3-vectors, too much for a controller that must
+answer within the plant's 1 ms step on a shared 2-core machine (measured on this machine;
+``bench/bench_realtime.py`` reports the compiled step's ``controller_compute_us``).
+``tests/test_compiled_controller.py`` holds the two equal over whole runs of every IV-B2 scenario.
+The batch simulator (:mod:`hil.sim.batch`) calls :func:`control_step` for every member of a batch,
+and :class:`CompiledStack` calls it for the scalar simulator and the real-time controller: one
+compiled step over three records, the parameters (``CONTROL_PARAMETERS``), the state
+(``CONTROL_STATE``) and the output (``CONTROL_OUTPUT``).
 
 :class:`CompiledStack` has the interface of ``ControlStack`` (``step``, ``reset``,
 ``law.inertia``, ``rejected_measurements``, ``observer``), so it drops in wherever a control stack
@@ -28,7 +28,6 @@ import numpy as np
 from numba import njit
 
 from hil.core.controllers.base import ControlOutput
-from hil.core.controllers.fpbsmc import FpbsmcGains
 from hil.core.observer import ObserverGains
 from hil.core.performance import exponential_value, finite_time_value
 
