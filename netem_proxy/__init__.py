@@ -1,2 +1,2 @@
-"""The impairment proxy process: UDP on loopback through :mod:`hil.core.netem`, one impairment per direction.
-"""
+"""The impairment proxy process: UDP on loopback through :mod:`hil.core.netem`, one impairment
+per direction."""

@@ -61,7 +61,7 @@ class ServoBridge(PeriodicReceiver):
             from hil.config.scenario import build_fault_schedule
             from hil.config.vehicle import load_vehicle
             from hil.core.faults import FaultyActuator
-            from servo_bridge.mavlink_backend import MavlinkServos  # noqa: PLC0415
+            from servo_bridge.mavlink_backend import MavlinkServos
 
             faulty = FaultyActuator(
                 build_fault_schedule(self.scenario), self.scenario.scenario.actuation_delay_steps

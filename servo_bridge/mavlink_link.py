@@ -12,7 +12,7 @@ import os
 
 os.environ.setdefault("MAVLINK20", "1")
 
-from pymavlink import mavutil  # noqa: E402
+from pymavlink import mavutil
 
 mavutil.set_dialect("ardupilotmega")
 mavlink = mavutil.mavlink

@@ -436,7 +436,7 @@ def _same_loose(a, b) -> bool:
 def test_a_failing_batch_is_reported_and_the_rest_is_kept(tmp_path, monkeypatch):
     """A batch that raises on its worker: the others are written, the campaign says which failed
     (exit 1 from the CLI), and the next run computes only that batch."""
-    from dask.distributed import LocalCluster  # noqa: PLC0415
+    from dask.distributed import LocalCluster
 
     import hil.studies.campaign as campaign
 

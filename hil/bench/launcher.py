@@ -213,7 +213,7 @@ class Bench:
         self.procs[name] = subprocess.Popen(
             command,
             stdout=subprocess.PIPE,
-            stderr=open(self.out / f"{name}.stderr", "w"),  # noqa: SIM115  (lives as long as the process)
+            stderr=open(self.out / f"{name}.stderr", "w"),
             env=env,
             text=True,
             start_new_session=True,

@@ -101,7 +101,7 @@ class Vehicle:
 
 def load_vehicle(name_or_path: str | Path) -> Vehicle:
     path = data_file(name_or_path, VEHICLE_DIR)
-    from dataclasses import replace  # noqa: PLC0415
+    from dataclasses import replace
 
     return replace(load(path, Vehicle), source_path=str(path))
 

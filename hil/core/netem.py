@@ -390,5 +390,3 @@ class Impairment:
             out.append((due, packet))
         self.stats.delivered += len(out)
         return out
-
-

@@ -49,7 +49,7 @@ def replay(path: Path, mode: str, speed: float = 0.0, scalar_hz: float = 100.0, 
     try:
         scenario = load_scenario(meta["scenario"])
         axes, offsets = tuple(scenario.scenario.axes), body_offsets(scenario)
-    except Exception:  # noqa: BLE001  (an unknown scenario still replays, on yaw)
+    except Exception:
         pass
     stream, where = open_stream(mode, path.with_suffix(".replay.rrd"), recording_id=path.stem, axes=axes)
     viewer = RerunLogger(stream, step_s, offsets, scalar_hz=scalar_hz, axes=axes)

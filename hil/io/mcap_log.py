@@ -25,7 +25,7 @@ def body_offsets(scenario) -> tuple[np.ndarray, np.ndarray]:
     try:
         params = load_parameter_set(scenario.plant.parameter_set)
         return np.array(params.canopy.joint_to_cg_m), np.array(params.payload.joint_to_cg_m)
-    except Exception:  # noqa: BLE001  (a pose offset is cosmetic)
+    except Exception:
         return np.array([0.0, 0.0, -20.0]), np.array([0.0, 0.0, 1.6])
 
 
@@ -34,7 +34,7 @@ class McapLog:
 
     def __init__(self, path: Path, chunk_size: int) -> None:
         self.path = path
-        self.file = open(path, "wb")  # noqa: SIM115  (closed in finish)
+        self.file = open(path, "wb")
         self.writer = Writer(self.file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self.schemas: dict[str, int] = {}
         self.channels: dict[str, int] = {}
@@ -87,5 +87,3 @@ class McapLog:
             self.file.close()
         except OSError as exc:
             self.error = self.error or f"closing {self.path}: {exc.strerror or exc}"
-
-

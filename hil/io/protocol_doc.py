@@ -112,7 +112,7 @@ def counters() -> str:
 
 
 def topics() -> str:
-    from hil.io.telemetry import LOG_TOPICS  # noqa: PLC0415  (protobuf: only the topics need it)
+    from hil.io.telemetry import LOG_TOPICS
 
     rows = ((f"`{topic}`", f"`{schema}`", content, when) for topic, schema, content, when in LOG_TOPICS)
     return "\n".join(_table(("topic", "schema", "fields", "when"), rows))

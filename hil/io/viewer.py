@@ -42,7 +42,7 @@ def viewer_listening(host: str = "127.0.0.1", port: int = 9876, timeout: float =
 
 
 def blueprint(axes: tuple[str, ...] = ("yaw",)):
-    import rerun.blueprint as rrb  # noqa: PLC0415
+    import rerun.blueprint as rrb
 
     def series(root: str, name: str):
         return [rrb.TimeSeriesView(origin=f"/{root}/{a}", name=f"{name} ({a})") for a in axes]
@@ -71,7 +71,7 @@ def open_stream(mode: str, rrd_path: Path | None, recording_id: str, axes=("yaw"
     """A Rerun recording stream with its sink(s), or ``None`` for ``off``; returns (stream, where)."""
     if mode == "off":
         return None, "off"
-    import rerun as rr  # noqa: PLC0415
+    import rerun as rr
 
     stream = rr.RecordingStream("parafoil-hil", recording_id=recording_id)
     bp = blueprint(tuple(axes))
@@ -120,7 +120,7 @@ class RerunLogger:
         self.rows: dict[int, dict] = {}
         self.logged_scalars = 0
         if stream is not None:
-            import rerun as rr  # noqa: PLC0415
+            import rerun as rr
 
             self.rr = rr
             length, width, height = canopy_size

@@ -34,7 +34,7 @@ class RowLog:
         self.width = sum(w for _, w in names)
         # 64 kB buffer: each flush is a small copy into the page cache (about 0.25 s of plant rows),
         # never a long write on the real-time path
-        self.file = open(self.path, "wb", buffering=1 << 16)  # noqa: SIM115  (closed in read)
+        self.file = open(self.path, "wb", buffering=1 << 16)
         self.rows = 0
 
     def append(self, *parts) -> None:
@@ -56,7 +56,7 @@ class RowLog:
 
 def row_log(out: Path | None, name: str, names: list[tuple[str, int]]) -> RowLog:
     """A :class:`RowLog` in the run directory, or in a temporary file when there is none."""
-    import tempfile  # noqa: PLC0415
+    import tempfile
 
     directory = out if out is not None else Path(tempfile.mkdtemp(prefix="hil-"))
     return RowLog(directory / f".{name}.rows", names)
@@ -123,7 +123,7 @@ class Node:
         except KeyboardInterrupt:
             self.report["ok"] = False
             self.report["error"] = "interrupted"
-        except Exception as exc:  # noqa: BLE001  (any failure must leave a report)
+        except Exception as exc:
             self.report["ok"] = False
             self.report["error"] = f"{type(exc).__name__}: {exc}"
             self.log.error("failed:\n%s", traceback.format_exc())
@@ -137,7 +137,7 @@ class Node:
 
 def run_node(name: str, prog: str, description: str, add_arguments, factory, argv=None) -> int:
     """Parse the arguments, build the process object inside the node's guard, run it."""
-    import argparse  # noqa: PLC0415
+    import argparse
 
     parser = argparse.ArgumentParser(prog=prog, description=description)
     add_arguments(parser)

@@ -35,7 +35,7 @@ MIN_TIMEOUT_STEPS = 5  # a silence timeout must span this many wall periods, or 
 def time_scale(text: str) -> float:
     """``--time-scale``: simulated seconds per wall-clock second in real time (argparse type;
     the option is :data:`hil.realtime.options.TIME_SCALE`)."""
-    import argparse  # noqa: PLC0415
+    import argparse
 
     try:
         value = float(text)
@@ -101,5 +101,3 @@ def torque_age_ms(applied_step: np.ndarray, step_s: float) -> np.ndarray:
     applied_step = np.asarray(applied_step, dtype=float)
     age = np.arange(len(applied_step)) - applied_step
     return np.where(applied_step >= 0, age * step_s * 1e3, np.nan)
-
-

@@ -419,13 +419,13 @@ def _workers_gone(client, seen: set[int]) -> list[int]:
     """The worker pids in ``seen`` that are no longer among the cluster's workers."""
     try:
         alive = set(client.run(os.getpid, wait=True).values())
-    except Exception:  # noqa: BLE001 - a cluster that is going away: nothing to say
+    except Exception:
         return []
     return sorted(seen - alive)
 
 
 def _client(scheduler: str | None, workers: int):
-    from dask.distributed import Client, LocalCluster  # noqa: PLC0415 - heavy import, only here
+    from dask.distributed import Client, LocalCluster
 
     if scheduler:
         return Client(scheduler, timeout="20s"), None
@@ -476,8 +476,8 @@ def run_campaign(
     interrupted = False
     failed: dict[str, str] = {}
     if pending:
-        from dask.distributed import as_completed  # noqa: PLC0415
-        from tqdm import tqdm  # noqa: PLC0415
+        from dask.distributed import as_completed
+        from tqdm import tqdm
 
         client, cluster = _client(scheduler, workers)
         bar = tqdm(
@@ -601,8 +601,8 @@ def _shown_path(path: str) -> str:
 
 def write_table(rows: list[dict], path: Path) -> None:
     """``rows`` as CSV (the union of their columns: sweeps may set other fields), written atomically."""
-    import csv  # noqa: PLC0415
-    import io  # noqa: PLC0415
+    import csv
+    import io
 
     text = io.StringIO(newline="")
     writer = csv.DictWriter(text, fieldnames=list(dict.fromkeys(k for row in rows for k in row)), restval="")
@@ -614,7 +614,7 @@ def write_table(rows: list[dict], path: Path) -> None:
 
 def read_table(path: Path) -> list[dict]:
     """``results.csv`` back as rows with numbers, booleans and empty cells as None."""
-    import csv  # noqa: PLC0415
+    import csv
 
     def value(text: str):
         if text == "":

@@ -225,10 +225,10 @@ def write_report(spec: ReportSpec, rows: list[dict], manifest: dict, out: Path) 
 
 
 def _plt() -> ModuleType:
-    import matplotlib  # noqa: PLC0415
+    import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt  # noqa: PLC0415
+    import matplotlib.pyplot as plt
 
     return plt
 

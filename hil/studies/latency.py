@@ -180,10 +180,10 @@ def _report(summary: dict) -> str:
 
 
 def _figure(rows: list[dict], controllers, path: Path) -> None:
-    import matplotlib  # noqa: PLC0415
+    import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt  # noqa: PLC0415
+    import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
     for c in controllers:

@@ -91,10 +91,10 @@ def compare_models(scenario: Scenario) -> dict:
 
 
 def model_check_figure(scenario: Scenario, comparison: dict, path: Path) -> Path:
-    import matplotlib  # noqa: PLC0415
+    import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt  # noqa: PLC0415
+    import matplotlib.pyplot as plt
 
     t = comparison["time"]
     fig, axes = plt.subplots(2, 2, figsize=(12, 7), sharex=True)
