@@ -16,12 +16,11 @@ repos:
         language: system
         types_or: [python, pyi]
         require_serial: true
-      # The tree does not pass mypy yet, so this hook runs only when asked:
-      #   pre-commit run --hook-stage manual mypy --all-files
+      # mypy over the whole library, as tests/test_lint.py runs it (its config: pyproject.toml)
       - id: mypy
         name: mypy
-        entry: mypy
+        entry: mypy hil
         language: system
-        types_or: [python, pyi]
+        pass_filenames: false
+        files: ^hil/
         require_serial: true
-        stages: [manual]

@@ -27,8 +27,11 @@ paper-quick: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
+# What tests/test_lint.py checks, alone: ruff, the format, mypy.
 lint: $(STAMP)
 	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+	$(BIN)/mypy hil
 
 paper: $(STAMP)
 	$(BIN)/hil paper --out logs/paper
