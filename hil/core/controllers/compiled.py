@@ -26,10 +26,23 @@ import math
 
 import numpy as np
 from numba import njit
+from numpy.typing import NDArray
 
 from hil.core.controllers.base import ControlOutput
+from hil.core.controllers.bsmc import BsmcGains
+from hil.core.controllers.fpbsmc import FpbsmcGains
+from hil.core.controllers.pbc import PbcGains
+from hil.core.controllers.smc import SmcGains
 from hil.core.observer import ObserverGains
 from hil.core.performance import exponential_value, finite_time_value
+from hil.core.plants.base import Measurement
+from hil.core.references import ReferenceSample
+
+FloatArray = NDArray[np.float64]
+# The kernels take one record (``np.record``: a structured scalar whose fields are attributes, as
+# numba's records are) or a one-element array of them (a block's, ``RecordArray``).
+RecordArray = NDArray[np.void]
+LawGains = FpbsmcGains | SmcGains | BsmcGains | PbcGains  # the gains of the law ``controller`` names
 
 LAW_FPBSMC, LAW_SMC, LAW_BSMC, LAW_PBC = 0, 1, 2, 3
 LAWS = {"fpbsmc": LAW_FPBSMC, "smc": LAW_SMC, "bsmc": LAW_BSMC, "pbc": LAW_PBC}
@@ -120,35 +133,40 @@ CONTROL_OUTPUT = np.dtype(
 
 
 @njit(cache=True, inline="always")
-def _sig(x, a):
+def _sig(x: float, a: float) -> float:
+    power: float  # float ** float is Any to mypy (a negative base gives a complex)
     if x > 0:
-        return abs(x) ** a
+        power = abs(x) ** a
+        return power
     if x < 0:
-        return -(abs(x) ** a)
+        power = abs(x) ** a
+        return -power
     return 0.0
 
 
 @njit(cache=True, inline="always")
-def _sign(x):
+def _sign(x: float) -> float:
     return 1.0 if x > 0 else (-1.0 if x < 0 else 0.0)
 
 
 @njit(cache=True)
-def _performance(tau, f0, p):
+def _performance(tau: float, f0: float, p: np.record) -> tuple[float, float, float]:
     """``F, dF/dt, d2F/dt2`` of (26), or ``rho`` of (57), at ``tau`` (time since the funnel's origin)."""
     if p.funnel_profile == EXPONENTIAL:
         return exponential_value(tau, f0, p.final_width, p.decay_rate)
-    return finite_time_value(tau, f0, p.final_width, p.settling_time, p.shape)
+    # p["shape"], not p.shape: to a type checker that is the scalar's own (empty) shape
+    return finite_time_value(tau, f0, p.final_width, p.settling_time, p["shape"])
 
 
 @njit(cache=True, inline="always")
-def _row(m, i, v0, v1, v2):
+def _row(m: FloatArray, i: int, v0: float, v1: float, v2: float) -> float:
     """Row ``i`` of ``m @ v`` (explicit sums: no BLAS call, no allocation)."""
-    return m[i, 0] * v0 + m[i, 1] * v1 + m[i, 2] * v2
+    row: float = m[i, 0] * v0 + m[i, 1] * v1 + m[i, 2] * v2
+    return row
 
 
 @njit(cache=True, inline="always")
-def _observer_update(p, st, rate, dt, estimate):
+def _observer_update(p: np.record, st: np.record, rate: FloatArray, dt: float, estimate: FloatArray) -> None:
     """The SMDO (9)-(20) with the rate now and the torque of the last step; ``D_hat`` into ``estimate``.
 
     ``de/dt`` is the backward difference of ``e`` over the step (:mod:`hil.core.observer`)."""
@@ -188,7 +206,16 @@ def _observer_update(p, st, rate, dt, estimate):
 
 
 @njit(cache=True, inline="always")
-def _baseline_inner(p, i, e, de, rate_i, ref_rate_i, ref_acc_i, out):
+def _baseline_inner(
+    p: np.record,
+    i: int,
+    e: float,
+    de: float,
+    rate_i: float,
+    ref_rate_i: float,
+    ref_acc_i: float,
+    out: np.record,
+) -> None:
     """SMC (54) or BSMC (56) on axis ``i``: the bracket that :func:`_torque` multiplies by ``Ip``,
     into ``out.torque``."""
     if p.law == LAW_SMC:
@@ -206,7 +233,18 @@ def _baseline_inner(p, i, e, de, rate_i, ref_rate_i, ref_acc_i, out):
 
 
 @njit(cache=True, inline="always")
-def _funnel_inner(t, p, st, i, e, de, rate_i, ref_rate_i, ref_acc_i, out):
+def _funnel_inner(
+    t: float,
+    p: np.record,
+    st: np.record,
+    i: int,
+    e: float,
+    de: float,
+    rate_i: float,
+    ref_rate_i: float,
+    ref_acc_i: float,
+    out: np.record,
+) -> None:
     """FPBSMC (53) or PBC (57) on axis ``i`` through the funnel (26) or (57) with its breach policy
     (SPEC 9) and the transformation (28)-(34); the bracket that :func:`_torque` multiplies by ``Ip``,
     into ``out.torque``."""
@@ -273,7 +311,7 @@ def _funnel_inner(t, p, st, i, e, de, rate_i, ref_rate_i, ref_acc_i, out):
 
 
 @njit(cache=True, inline="always")
-def _torque(p, st, rate, out):
+def _torque(p: np.record, st: np.record, rate: FloatArray, out: np.record) -> None:
     """``Ip inner + x2 x (Ip x2)``, the E1 compensation, finiteness, mask and limit, into ``out.torque``."""
     inertia = p.inertia
     w0, w1, w2 = rate[0], rate[1], rate[2]
@@ -304,7 +342,18 @@ def _torque(p, st, rate, out):
 
 
 @njit(cache=True)
-def control_step(t, att, rate, ref_att, ref_rate, ref_acc, dt, p, st, out):
+def control_step(
+    t: float,
+    att: FloatArray,
+    rate: FloatArray,
+    ref_att: FloatArray,
+    ref_rate: FloatArray,
+    ref_acc: FloatArray,
+    dt: float,
+    p: np.record,
+    st: np.record,
+    out: np.record,
+) -> bool:
     """One control step of the law ``p.law`` with parameters ``p``: the SMDO (9)-(20), the law
     (53), (54), (56) or (57), the E1 compensation, mask and limit; mutates the state ``st`` and
     writes the ``CONTROL_OUTPUT`` record ``out``. Returns False (nothing changed, ``out``
@@ -340,7 +389,7 @@ def control_step(t, att, rate, ref_att, ref_rate, ref_acc, dt, p, st, out):
 
 
 @njit(cache=True)
-def hold_output(p, st, out):
+def hold_output(p: np.record, st: np.record, out: np.record) -> None:
     """The output of a step whose measurement was rejected: the last torque and ``D_hat`` held, no
     bound, no breach."""
     s0, s1, s2 = st.s1[0], st.s1[1], st.s1[2]
@@ -352,7 +401,18 @@ def hold_output(p, st, out):
 
 
 @njit(cache=True)
-def _stack_step(t, att, rate, ref_att, ref_rate, ref_acc, dt, params, state, output):
+def _stack_step(
+    t: float,
+    att: FloatArray,
+    rate: FloatArray,
+    ref_att: FloatArray,
+    ref_rate: FloatArray,
+    ref_acc: FloatArray,
+    dt: float,
+    params: RecordArray,
+    state: RecordArray,
+    output: RecordArray,
+) -> bool:
     """:func:`control_step` (or :func:`hold_output`) on a block's one-element records."""
     ok = control_step(t, att, rate, ref_att, ref_rate, ref_acc, dt, params[0], state[0], output[0])
     if not ok:
@@ -362,7 +422,7 @@ def _stack_step(t, att, rate, ref_att, ref_rate, ref_acc, dt, params, state, out
 
 def control_parameters(
     controller: str,
-    gains,
+    gains: LawGains,
     observer_gains: ObserverGains | None,
     compensation: str = "corrected",
     torque_limit_Nm: float | None = None,
@@ -378,21 +438,26 @@ def control_parameters(
     inertia = np.eye(3) if inertia is None else np.asarray(inertia, dtype=float)
     p["inertia"], p["inverse_inertia"] = inertia, np.linalg.inv(inertia)
     p["output_mask"] = np.ones(3) if output_mask is None else np.asarray(output_mask, float)
-    g = gains
+    g = gains  # the gains of the law named (a scenario's gains.<controller>)
     if controller == "fpbsmc":
+        assert isinstance(g, FpbsmcGains)
         p["c"], p["alpha2"], p["beta2"], p["exponent2"] = g.c, g.alpha2, g.beta2, g.p2 / g.q2
         p["lambda_"], p["mu"], p["boundary_layer"] = g.lambda_, g.mu, g.boundary_layer
         p["funnel_profile"] = FINITE_TIME
         p["initial_width"], p["final_width"], p["settling_time"], p["shape"] = g.P0, g.P_Tf, g.Tf, g.v
     elif controller == "pbc":
+        assert isinstance(g, PbcGains)
         p["funnel_profile"] = EXPONENTIAL
         p["initial_width"], p["final_width"], p["decay_rate"] = g.rho0, g.rho_inf, g.l2
         p["pbc_k4"], p["pbc_k5"] = g.k4, g.k5
     elif controller == "smc":
+        assert isinstance(g, SmcGains)
         p["smc_k"], p["smc_w"], p["smc_switch"] = g.k, g.w, g.k_switch
     else:
+        assert isinstance(g, BsmcGains)
         p["bsmc_k1"], p["bsmc_k2"], p["bsmc_k3"], p["bsmc_l1"] = g.k1, g.k2, g.k3, g.l1
     if controller in ("fpbsmc", "pbc"):
+        assert isinstance(g, FpbsmcGains | PbcGains)
         p["sigma"], p["breach_margin"] = g.sigma, g.breach_margin
         p["reset_on_breach"] = g.breach_policy == "reset"
         p["reset_fraction"] = 0.5
@@ -415,7 +480,7 @@ def initial_control_state(params: np.ndarray) -> np.ndarray:
 class _LawView:
     """What callers read from ``stack.law``: its name, gains and the controller's ``Ip``."""
 
-    def __init__(self, name: str, gains, inertia: np.ndarray) -> None:
+    def __init__(self, name: str, gains: LawGains, inertia: np.ndarray) -> None:
         self.name = name
         self.gains = gains
         self.inertia = inertia
@@ -428,7 +493,8 @@ class _ObserverView:
 
     @property
     def estimate(self) -> np.ndarray:
-        return self._stack.law.inertia @ self._stack.state[0]["s1"]
+        s1: FloatArray = self._stack.state[0]["s1"]
+        return self._stack.law.inertia @ s1
 
 
 class CompiledStack:
@@ -440,7 +506,7 @@ class CompiledStack:
     def __init__(
         self,
         controller: str,
-        gains,
+        gains: LawGains,
         inertia: np.ndarray,
         observer_gains: ObserverGains | None,
         compensation: str = "corrected",
@@ -459,6 +525,7 @@ class CompiledStack:
         self.inverse = self.params["inverse_inertia"][0]
         self.mask = self.params["output_mask"][0]
         self._out = np.zeros(1, CONTROL_OUTPUT)
+        assert CONTROL_OUTPUT.names is not None  # a structured dtype has field names
         self._fields = {name: self._out[name][0] for name in CONTROL_OUTPUT.names}  # views, read each step
         self._funnel = controller in ("fpbsmc", "pbc")
         self.reset()
@@ -471,7 +538,9 @@ class CompiledStack:
     def breach_count(self) -> int:
         return int(self.state[0]["breaches"])
 
-    def step(self, t: float, measurement, reference, dt: float) -> ControlOutput:
+    def step(
+        self, t: float, measurement: Measurement, reference: ReferenceSample, dt: float
+    ) -> ControlOutput:
         out = self._out
         ok = _stack_step(
             float(t),
