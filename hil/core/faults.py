@@ -14,13 +14,18 @@ per member and step: one definition of the fault model.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Annotated
 
 import numpy as np
 from annotated_types import Ge, Interval
 from numba import njit
+from numpy.typing import NDArray
 from pydantic import ConfigDict
+
+FloatArray = NDArray[np.float64]
+RecordArray = NDArray[np.void]  # records of a structured dtype; one of them is an ``np.record``
 
 # one segment of a schedule; a table is padded with segments that never start (start = inf)
 FAULT_SEGMENT = np.dtype(
@@ -54,12 +59,13 @@ class FaultSegment:
 
     def bias(self, t: float) -> float:
         """Magnetic bias torque ``T'_e(t)`` of this segment."""
-        return self.bias_amplitude_Nm * np.sin(self.bias_frequency_rad_s * t + self.bias_phase_rad) + (
+        bias: float = self.bias_amplitude_Nm * np.sin(self.bias_frequency_rad_s * t + self.bias_phase_rad) + (
             self.bias_offset_Nm
         )
+        return bias
 
 
-def segment_table(segments, size: int | None = None) -> np.ndarray:
+def segment_table(segments: Sequence[FaultSegment], size: int | None = None) -> np.ndarray:
     """The ``FAULT_SEGMENT`` records of ``segments``, padded to ``size`` with segments that never start."""
     table = np.zeros(max(len(segments), size or 0), FAULT_SEGMENT)
     table["start"] = math.inf
@@ -72,7 +78,9 @@ def segment_table(segments, size: int | None = None) -> np.ndarray:
 
 
 @njit(cache=True)
-def fault_at(segments, axes_mask, t: float, efficiency, bias) -> None:
+def fault_at(
+    segments: RecordArray, axes_mask: FloatArray, t: float, efficiency: FloatArray, bias: FloatArray
+) -> None:
     """``eta`` and ``T'_e`` of (6)-(7) per axis at ``t`` into ``efficiency`` and ``bias``: the last
     segment started by ``t`` (segments in order of start), on the masked axes; healthy before any."""
     index = -1
@@ -92,7 +100,7 @@ def fault_at(segments, axes_mask, t: float, efficiency, bias) -> None:
 
 
 @njit(cache=True)
-def delay_line_step(line, buffer, command, applied) -> None:
+def delay_line_step(line: np.record, buffer: FloatArray, command: FloatArray, applied: FloatArray) -> None:
     """Put ``command`` into the delay line; write the command of ``delay_steps`` steps ago into
     ``applied`` (zero before there is one)."""
     depth = line.delay_steps
@@ -108,7 +116,15 @@ def delay_line_step(line, buffer, command, applied) -> None:
 
 @njit(cache=True)
 def faulty_delivery(
-    segments, axes_mask, line, buffer, t: float, command, efficiency, bias, delivered
+    segments: RecordArray,
+    axes_mask: FloatArray,
+    line: np.record,
+    buffer: FloatArray,
+    t: float,
+    command: FloatArray,
+    efficiency: FloatArray,
+    bias: FloatArray,
+    delivered: FloatArray,
 ) -> None:
     """The fault model (6) behind the actuation delay: ``tau_c = eta(t) tau_{k-N} + T'_e(t)``, with
     ``eta`` and ``T'_e`` written into ``efficiency`` and ``bias``."""
@@ -119,7 +135,17 @@ def faulty_delivery(
 
 
 @njit(cache=True)
-def _faulty_block(segments, axes_mask, line, buffer, t: float, command, efficiency, bias, delivered) -> None:
+def _faulty_block(
+    segments: RecordArray,
+    axes_mask: FloatArray,
+    line: RecordArray,
+    buffer: FloatArray,
+    t: float,
+    command: FloatArray,
+    efficiency: FloatArray,
+    bias: FloatArray,
+    delivered: FloatArray,
+) -> None:
     """:func:`faulty_delivery` for a block's one-element delay-line record."""
     faulty_delivery(segments, axes_mask, line[0], buffer, t, command, efficiency, bias, delivered)
 
@@ -130,12 +156,14 @@ class FaultSchedule:
 
     segments: tuple[FaultSegment, ...] = field(default_factory=tuple)
     axes_mask: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]))
+    # the kernel's records, made once by __post_init__ (looked up every step)
+    table: np.ndarray = field(init=False, repr=False, compare=False)
+    mask: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         starts = [s.start_s for s in self.segments]
         if starts != sorted(starts):
             raise ValueError("fault segments must be in order of start time")
-        # looked up every step: the kernel's records, made once
         object.__setattr__(self, "table", segment_table(self.segments, 1))
         object.__setattr__(self, "mask", np.ascontiguousarray(self.axes_mask, dtype=float))
 
