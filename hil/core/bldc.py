@@ -41,7 +41,13 @@ from typing import Annotated, Literal
 import numpy as np
 from annotated_types import Ge, Gt, Interval
 from numba import njit
+from numpy.typing import NDArray
 from pydantic import ConfigDict
+
+from hil.core.faults import FaultyActuator
+
+FloatArray = NDArray[np.float64]
+RecordArray = NDArray[np.void]  # records of a structured dtype; one of them is an ``np.record``
 
 _STRICT = ConfigDict(extra="forbid", strict=True)
 COPPER_ALPHA = 0.00393  # 1/K, temperature coefficient of copper resistance
@@ -164,7 +170,9 @@ def initial_servo_state(channels: int = 3) -> np.ndarray:
 
 
 @njit(cache=True)
-def _motor_rates(i, omega, angle, volts, c):
+def _motor_rates(
+    i: float, omega: float, angle: float, volts: float, c: np.record
+) -> tuple[float, float, float]:
     """The average-value motor (4)-(5) with the gearbox and line load: ``di/dt, dOmega/dt, dangle/dt``."""
     n = c.gear_ratio
     theta = angle / n
@@ -175,7 +183,7 @@ def _motor_rates(i, omega, angle, volts, c):
 
 
 @njit(cache=True)
-def servo_period(c, state, theta_cmd: float, dt: float) -> float:
+def servo_period(c: np.record, state: np.record, theta_cmd: float, dt: float) -> float:
     """Advance one servo of channel ``c`` by one control period of ``dt``; ``state`` in place.
 
     ``state.motor_efficiency`` receives the period's mean ``T_er`` over its mean ``T_ed`` (1 when
@@ -200,27 +208,31 @@ def servo_period(c, state, theta_cmd: float, dt: float) -> float:
         a2, b2, c2 = _motor_rates(i + 0.5 * h * a1, omega + 0.5 * h * b1, angle + 0.5 * h * c1, volts, c)
         a3, b3, c3 = _motor_rates(i + 0.5 * h * a2, omega + 0.5 * h * b2, angle + 0.5 * h * c2, volts, c)
         a4, b4, c4 = _motor_rates(i + h * a3, omega + h * b3, angle + h * c3, volts, c)
-        state.current = i + h / 6.0 * (a1 + 2 * a2 + 2 * a3 + a4)
-        state.speed = omega + h / 6.0 * (b1 + 2 * b2 + 2 * b3 + b4)
-        state.motor_angle = angle + h / 6.0 * (c1 + 2 * c2 + 2 * c3 + c4)
+        current: float = i + h / 6.0 * (a1 + 2 * a2 + 2 * a3 + a4)
+        speed: float = omega + h / 6.0 * (b1 + 2 * b2 + 2 * b3 + b4)
+        motor_angle: float = angle + h / 6.0 * (c1 + 2 * c2 + 2 * c3 + c4)
         # travel stops: the output cannot pass its end stops
         limit = c.travel * n
-        if state.motor_angle > limit:
-            state.motor_angle = limit
-            state.speed = min(state.speed, 0.0)
-        elif state.motor_angle < -limit:
-            state.motor_angle = -limit
-            state.speed = max(state.speed, 0.0)
+        if motor_angle > limit:
+            motor_angle = limit
+            speed = min(speed, 0.0)
+        elif motor_angle < -limit:
+            motor_angle = -limit
+            speed = max(speed, 0.0)
+        state.current, state.speed, state.motor_angle = current, speed, motor_angle
         ted_sum += ted
-        ter_sum += kt * state.current
+        ter_sum += kt * current
     ted_mean = ted_sum / substeps
     ter_mean = ter_sum / substeps
     state.motor_efficiency = ter_mean / ted_mean if abs(ted_mean) > 1e-9 else 1.0
-    return state.motor_angle / n
+    output_angle: float = state.motor_angle / n
+    return output_angle
 
 
 @njit(cache=True)
-def servo_delivery(channels, states, torque, dt: float, out) -> None:
+def servo_delivery(
+    channels: RecordArray, states: RecordArray, torque: FloatArray, dt: float, out: FloatArray
+) -> None:
     """What the servos of ``channels`` put on the parafoil for the commanded ``torque`` over one
     period, into ``out``: ``theta_d = tau / K_s`` clipped to the travel, the servo's own loop and
     motor, ``K_s theta`` (an ideal channel passes the torque unchanged)."""
@@ -286,7 +298,7 @@ class ServoActuator:
     faults come from the motors themselves.
     """
 
-    def __init__(self, bank: ServoBank, faulty, dt: float) -> None:
+    def __init__(self, bank: ServoBank, faulty: FaultyActuator, dt: float) -> None:
         self.bank = bank
         self.faulty = faulty
         self.schedule = faulty.schedule
