@@ -11,18 +11,19 @@ The noise is open-loop: ``sample(t)`` gives one step's torque (the scalar loop, 
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import ArrayLike, NDArray
 
 
 class WhiteNoiseTorque:
     """Held normal samples on the masked axes; ``sample(t)`` must move forward in time."""
 
-    def __init__(self, std_Nm: float, sample_time_s: float, seed: int, axes_mask) -> None:
+    def __init__(self, std_Nm: float, sample_time_s: float, seed: int, axes_mask: ArrayLike) -> None:
         if std_Nm < 0 or sample_time_s <= 0:
             raise ValueError("white noise needs std >= 0 and sample time > 0")
         self.std = std_Nm
         self.sample_time = sample_time_s
         self.seed = seed
-        self.mask = np.asarray(axes_mask, dtype=float)
+        self.mask: NDArray[np.float64] = np.asarray(axes_mask, dtype=float)
         self.reset()
 
     def reset(self) -> None:

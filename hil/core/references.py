@@ -17,6 +17,10 @@ from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
+from numpy.typing import ArrayLike, NDArray
+
+FloatArray = NDArray[np.float64]
+RecordArray = NDArray[np.void]  # records of a structured dtype; one of them is an ``np.record``
 
 
 @dataclass(frozen=True)
@@ -78,7 +82,7 @@ REFERENCE_STATE = np.dtype([("v1", np.float64), ("v2", np.float64), ("step", np.
 
 
 @njit(cache=True)
-def _td_advance(p, state, t: float) -> float:
+def _td_advance(p: np.record, state: np.record, t: float) -> float:
     """Advance Han's discrete TD (SPEC 7) through every step ``t_k`` with ``(k + 1/2) h <= t``;
     return ``fhan`` at ``t`` (the output's ``d2x1d/dt2``)."""
     h = p.td_step
@@ -95,7 +99,7 @@ def _td_advance(p, state, t: float) -> float:
 
 
 @njit(cache=True)
-def reference_sample(p, state, t: float, out) -> None:
+def reference_sample(p: np.record, state: np.record, t: float, out: FloatArray) -> None:
     """``x1d, dx1d/dt, d2x1d/dt2`` at ``t`` on the masked axes into the rows of ``out`` (3, 3): the
     TD step (SPEC 7), the sinusoid or the chirp of record ``p``; advances the TD's ``state``.
 
@@ -115,7 +119,7 @@ def reference_sample(p, state, t: float, out) -> None:
 
 
 @njit(cache=True)
-def _sample_block(parameters, state, t: float, out) -> None:
+def _sample_block(parameters: RecordArray, state: RecordArray, t: float, out: FloatArray) -> None:
     """:func:`reference_sample` for a block's one-element records (a Python call passes arrays)."""
     reference_sample(parameters[0], state[0], t, out)
 
@@ -123,7 +127,7 @@ def _sample_block(parameters, state, t: float, out) -> None:
 class _CompiledReference:
     """A reference block over the kernel :func:`reference_sample`: ``sample(t)`` and ``reset()``."""
 
-    def __init__(self, kind: int, axes_mask, **fields: float) -> None:
+    def __init__(self, kind: int, axes_mask: ArrayLike, **fields: float) -> None:
         self.mask = np.asarray(axes_mask, dtype=float)
         self.parameters = np.zeros(1, REFERENCE_PARAMETERS)
         self.parameters["kind"] = kind
@@ -174,7 +178,12 @@ class SinusoidReference(_CompiledReference):
     """``x1d = A sin(w t + phase) + offset`` on the masked axes (E3: ``phase = -0.15`` rad)."""
 
     def __init__(
-        self, amplitude_rad: float, frequency_rad_s: float, phase_rad: float, offset_rad: float, axes_mask
+        self,
+        amplitude_rad: float,
+        frequency_rad_s: float,
+        phase_rad: float,
+        offset_rad: float,
+        axes_mask: ArrayLike,
     ) -> None:
         self.a, self.w, self.phase, self.offset = amplitude_rad, frequency_rad_s, phase_rad, offset_rad
         super().__init__(
@@ -198,7 +207,7 @@ class ChirpReference(_CompiledReference):
         frequency_start_rad_s: float,
         frequency_end_rad_s: float,
         sweep_s: float,
-        axes_mask,
+        axes_mask: ArrayLike,
     ) -> None:
         self.a0, self.a1 = amplitude_start_rad, amplitude_end_rad
         self.w0, self.w1 = frequency_start_rad_s, frequency_end_rad_s
