@@ -14,7 +14,9 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from mcap.exceptions import McapError
@@ -37,14 +39,16 @@ def run_metadata(path: Path) -> dict[str, str]:
     return {}
 
 
-def replay(path: Path, mode: str, speed: float = 0.0, scalar_hz: float = 100.0, log=print) -> dict:
+def replay(
+    path: Path, mode: str, speed: float = 0.0, scalar_hz: float = 100.0, log: Callable[[str], object] = print
+) -> dict[str, Any]:
     """Replay ``path`` into Rerun (``mode`` as for ``hil run --rerun``); returns counts."""
     from hil.config.scenario import load_scenario
     from hil.io.mcap_log import body_offsets
 
     meta = run_metadata(path)
     step_s = float(meta.get("step_s", "0.001"))
-    axes = ("yaw",)
+    axes: tuple[str, ...] = ("yaw",)
     offsets = (np.array([0.0, 0.0, -20.0]), np.array([0.0, 0.0, 1.6]))
     try:
         scenario = load_scenario(meta["scenario"])
@@ -78,7 +82,7 @@ def replay(path: Path, mode: str, speed: float = 0.0, scalar_hz: float = 100.0, 
     return {"messages": counts, "rerun": where, "scalars": viewer.logged_scalars}
 
 
-def recover(path: Path, out: Path | None = None, log=print) -> dict:
+def recover(path: Path, out: Path | None = None, log: Callable[[str], object] = print) -> dict[str, Any]:
     """Write a finished copy of a truncated MCAP; report what came back and what was lost."""
     out = out or path.with_name(path.stem + ".recovered.mcap")
     schemas: dict[int, Schema] = {}
@@ -116,8 +120,8 @@ def recover(path: Path, out: Path | None = None, log=print) -> dict:
             )
             for cid, c in channels.items()
         }
-        for m in metadata:
-            writer.add_metadata(m.name, m.metadata)
+        for md in metadata:
+            writer.add_metadata(md.name, md.metadata)
         for a in attachments:
             writer.add_attachment(a.log_time, a.create_time, a.name, a.media_type, a.data)
         for m in messages:

@@ -22,10 +22,13 @@ import struct
 import time
 import zlib
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
+from numpy.typing import ArrayLike
+
+Address = tuple[str, int]  # a sender's (host, port): the endpoints are IPv4
 
 MAGIC = b"PFHL"
 VERSION = 1
@@ -67,7 +70,7 @@ class Slot:
     meaning: str
 
 
-def _enumerate(members) -> str:
+def _enumerate(members: Iterable[enum.Enum]) -> str:
     return ", ".join(f"{m.value} {m.name}" for m in members)
 
 
@@ -176,7 +179,7 @@ SIZES = {kind: HEADER_SIZE + payload_size(kind) for kind in MessageType}
 _FLOATS = {kind: payload_size(kind) // 8 for kind in FIELDS}  # float64 values of each layout
 
 
-def payload(kind: MessageType, **fields) -> np.ndarray:
+def payload(kind: MessageType, **fields: ArrayLike) -> np.ndarray:
     """A float layout's ``values`` from its fields by name: ``(n_fields, 3)``, rows in :data:`FIELDS` order.
 
     Every field of the layout must be given, and no other; each is a 3-vector (a scalar fills all 3)."""
@@ -224,11 +227,13 @@ class Message:
 
     def field(self, name: str) -> np.ndarray:
         """One field of a float layout by name (its row of ``values``, a view)."""
+        assert self.values is not None, f"{self.kind.name} has no float layout"
         return self.values[INDEX[self.kind][name]]
 
     @property
     def fields(self) -> np.ndarray:
         """Every field by name: ``message.fields["attitude"]`` (:func:`named`, a view of ``values``)."""
+        assert self.values is not None, f"{self.kind.name} has no float layout"
         return named(self.kind, self.values)
 
 
@@ -317,6 +322,7 @@ def encode(
         now_ns() if send_time_ns is None else send_time_ns,
     )
     if kind == MessageType.CONTROL:
+        assert code is not None, "a CONTROL datagram needs a code"
         body = header + CONTROL_PAYLOAD.pack(int(code), 0, argument)
     else:
         try:
@@ -332,6 +338,7 @@ def encode(
     if flags & FLAG_CRC:
         body += CRC.pack(zlib.crc32(body))
     if flags & FLAG_AUTH:
+        assert key is not None, "FLAG_AUTH needs a key"
         body += hmac.new(key, body, hashlib.sha256).digest()[:TAG_SIZE]
     return body
 
@@ -469,7 +476,7 @@ class LinkStats:
         newest[0] = max(newest[0], message.send_time_ns)
         return False
 
-    def accept(self, data: bytes, expect: set[MessageType], source=None) -> Message | None:
+    def accept(self, data: bytes, expect: set[MessageType], source: Address | None = None) -> Message | None:
         """Decode, count, and return the message, or ``None`` if it was rejected.
 
         ``source`` (the sender's address) feeds the first-contact diagnostic (``on_peer``)."""
@@ -504,7 +511,7 @@ class LinkStats:
                 self._last_seq = message.seq
         return message
 
-    def _first_contact(self, source, message: Message, size: int) -> None:
+    def _first_contact(self, source: Address, message: Message, size: int) -> None:
         if source in self.peers or len(self.peers) >= MAX_PEERS:  # the hot path: one dict lookup
             return
         where = f"{source[0]}:{source[1]}"
@@ -522,7 +529,7 @@ class LinkStats:
         if self.on_peer is not None:
             self.on_peer("peer_connected", {**info, "sim_time_s": self._sim_time_s})
 
-    def _first_rejection(self, source, reason: str, detail: str, size: int) -> None:
+    def _first_rejection(self, source: Address, reason: str, detail: str, size: int) -> None:
         key = (source, reason)
         if key in self._rejections_seen or len(self._rejections_seen) >= MAX_PEERS * 4:
             return

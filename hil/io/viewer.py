@@ -23,12 +23,18 @@ from __future__ import annotations
 
 import socket
 from collections import defaultdict
+from collections.abc import Iterable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from hil import AXES
 from hil.io.protocol import MessageType, named
+
+if TYPE_CHECKING:  # imported where used: a run without a viewer never loads rerun
+    import rerun as rr
+    import rerun.blueprint as rrb
 
 DEFAULT_URL = "rerun+http://127.0.0.1:9876/proxy"
 
@@ -41,10 +47,10 @@ def viewer_listening(host: str = "127.0.0.1", port: int = 9876, timeout: float =
         return False
 
 
-def blueprint(axes: tuple[str, ...] = ("yaw",)):
+def blueprint(axes: tuple[str, ...] = ("yaw",)) -> rrb.Blueprint:
     import rerun.blueprint as rrb
 
-    def series(root: str, name: str):
+    def series(root: str, name: str) -> list[rrb.TimeSeriesView]:
         return [rrb.TimeSeriesView(origin=f"/{root}/{a}", name=f"{name} ({a})") for a in axes]
 
     return rrb.Blueprint(
@@ -67,7 +73,9 @@ def blueprint(axes: tuple[str, ...] = ("yaw",)):
     )
 
 
-def open_stream(mode: str, rrd_path: Path | None, recording_id: str, axes=("yaw",)):
+def open_stream(
+    mode: str, rrd_path: Path, recording_id: str, axes: Iterable[str] = ("yaw",)
+) -> tuple[rr.RecordingStream | None, str]:
     """A Rerun recording stream with its sink(s), or ``None`` for ``off``; returns (stream, where)."""
     if mode == "off":
         return None, "off"
@@ -100,7 +108,7 @@ class RerunLogger:
 
     def __init__(
         self,
-        stream,
+        stream: rr.RecordingStream | None,
         step_s: float,
         offsets: tuple[np.ndarray, np.ndarray],
         canopy_size: tuple[float, float, float] = (10.0, 30.0, 1.5),
@@ -116,7 +124,7 @@ class RerunLogger:
         self.axes = [(AXES.index(a), a) for a in axes]
         self.offsets = offsets
         self.pose_every = max(1, int(round(1.0 / (pose_hz * step_s))))
-        self.columns: dict[str, list[tuple[float, int, float]]] = defaultdict(list)
+        self.columns: dict[str, list[tuple[float, ...]]] = defaultdict(list)  # (sim_s, wall_ns, *values)
         self.rows: dict[int, dict] = {}
         self.logged_scalars = 0
         if stream is not None:
@@ -153,7 +161,7 @@ class RerunLogger:
         rr.log("/links", rr.SeriesLines(names=["state", "command", "delivered"]), static=True,
                recording=self.stream)  # fmt: skip
 
-    def _add(self, entity: str, sim_s: float, wall_ns: int, values) -> None:
+    def _add(self, entity: str, sim_s: float, wall_ns: int, values: Iterable[float]) -> None:
         self.columns[entity].append((sim_s, wall_ns, *values))
 
     def message(self, kind: MessageType, step: int, values: np.ndarray, log_ns: int, send_ns: int) -> None:
