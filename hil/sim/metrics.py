@@ -15,16 +15,20 @@ simulator (:mod:`hil.sim.batch`) calls the same two kernels while it steps, with
 from __future__ import annotations
 
 import math
+from typing import Literal, get_args
 
 import numpy as np
 from numba import njit
+from numpy.typing import ArrayLike, DTypeLike, NDArray
 
 from hil.config.scenario import Scenario
 from hil.core.performance import bound_limits, finite_time_value
 from hil.sim.simulator import SimulationResult
 
+FloatArray = NDArray[np.float64]
+
 # the measured metrics, in the order of the dict (a campaign picks its columns among them)
-METRIC_NAMES = (
+MetricName = Literal[
     "peak_error_rad",
     "peak_error_after_onset_rad",
     "peak_error_after_tf_rad",
@@ -39,7 +43,8 @@ METRIC_NAMES = (
     "disturbance_estimate_rms_error",
     "disturbance_estimate_relative_error",
     "fault_estimate_relative_error",
-)
+]
+METRIC_NAMES: tuple[MetricName, ...] = get_args(MetricName)
 
 # what the accumulator needs to know of a run
 METRIC_CONFIG = np.dtype(
@@ -127,7 +132,15 @@ def settle_band(scenario: Scenario) -> float:
 
 
 @njit(cache=True)
-def accumulate_tracking(config, sums, t: float, attitude, reference, torque, breached) -> None:
+def accumulate_tracking(
+    config: np.record,
+    sums: np.record,
+    t: float,
+    attitude: FloatArray,
+    reference: FloatArray,
+    torque: FloatArray,
+    breached: NDArray[np.uint8],
+) -> None:
     """Add the step at ``t`` to ``sums``: the error ``attitude - reference`` against the prescribed
     bound ``-lo F(t) < e < hi F(t)`` of (25)-(26) (``F`` without resets), the settling, the
     commanded ``torque`` and the law's ``breached`` flags (on the controlled axes), finiteness
@@ -136,8 +149,9 @@ def accumulate_tracking(config, sums, t: float, attitude, reference, torque, bre
     if sums.steps == 0:
         for i in range(3):
             sums.upper_branch[i] = 1 if attitude[i] - reference[i] >= 0.0 else 0
+    # config["shape"], not config.shape: to a type checker that is the scalar's own (empty) shape
     width = finite_time_value(
-        t, config.initial_width, config.final_width, config.settling_time, config.shape
+        t, config.initial_width, config.final_width, config.settling_time, config["shape"]
     )[0]
     magnitude = 0.0
     squared = 0.0
@@ -182,7 +196,9 @@ def accumulate_tracking(config, sums, t: float, attitude, reference, torque, bre
 
 
 @njit(cache=True)
-def accumulate_estimate(config, sums, estimate, lumped, disturbance) -> None:
+def accumulate_estimate(
+    config: np.record, sums: np.record, estimate: FloatArray, lumped: FloatArray, disturbance: FloatArray
+) -> None:
     """Add one step of the SMDO's ``estimate`` of the true lumped disturbance ``lumped`` (D), and
     of its fault part ``D - tau_d`` (``disturbance``: tau_d), on the controlled axes."""
     for i in range(3):
@@ -197,7 +213,18 @@ def accumulate_estimate(config, sums, estimate, lumped, disturbance) -> None:
 
 
 @njit(cache=True)
-def _accumulate_run(config, sums, time, attitude, reference, torque, breached, estimate, lumped, disturbance):
+def _accumulate_run(
+    config: np.record,
+    sums: np.record,
+    time: FloatArray,
+    attitude: FloatArray,
+    reference: FloatArray,
+    torque: FloatArray,
+    breached: NDArray[np.uint8],
+    estimate: FloatArray,
+    lumped: FloatArray,
+    disturbance: FloatArray,
+) -> None:
     """Every step of a recorded run (``estimate`` with no rows: no SMDO)."""
     for k in range(time.shape[0]):
         accumulate_tracking(config, sums, time[k], attitude[k], reference[k], torque[k], breached[k])
@@ -205,7 +232,9 @@ def _accumulate_run(config, sums, time, attitude, reference, torque, breached, e
             accumulate_estimate(config, sums, estimate[k], lumped[k], disturbance[k])
 
 
-def metrics_from_sums(scenario: Scenario, controller: str, observer: bool, sums, step_s: float) -> dict:
+def metrics_from_sums(
+    scenario: Scenario, controller: str, observer: bool, sums: np.void, step_s: float
+) -> dict:
     """The metrics dict of a run of ``scenario`` from its ``METRIC_SUMS`` record ``sums``."""
     onset = fault_onset(scenario)
     n_axes = int(scenario.axes_mask.astype(bool).sum())
@@ -263,7 +292,7 @@ def compute_metrics(scenario: Scenario, result: SimulationResult) -> dict:
     """The metrics of a recorded run: the accumulator over its steps."""
     rows = len(result.time)
 
-    def series(values, dtype=float):
+    def series(values: ArrayLike, dtype: DTypeLike = float) -> np.ndarray:
         return np.ascontiguousarray(values, dtype=dtype).reshape(rows, 3)
 
     config = metric_config(scenario, float(result.time[-1]))
@@ -303,4 +332,6 @@ def outside_bound(scenario: Scenario, result: SimulationResult) -> np.ndarray:
     mask = scenario.axes_mask.astype(bool)
     error = result.error[:, mask]
     lower, upper = prescribed_bounds(scenario, result)
-    return ((error < lower[:, mask]) | (error > upper[:, mask])).any(axis=1)
+    outside = (error < lower[:, mask]) | (error > upper[:, mask])
+    # asarray (the same array): to numpy's stubs any(axis=1) may be a scalar; of a 2-D array it is not
+    return np.asarray(outside.any(axis=1))
