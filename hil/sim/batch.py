@@ -29,13 +29,22 @@ kept only when asked (``record=True``).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import NamedTuple
 
 import numpy as np
 from numba import njit
+from numpy.typing import NDArray
 
-from hil.config.scenario import Scenario, build_disturbance, build_plant, build_reference, build_run
+from hil.config.scenario import (
+    RunBlocks,
+    Scenario,
+    build_disturbance,
+    build_plant,
+    build_reference,
+    build_run,
+)
 from hil.core.bldc import SERVO_CHANNEL, SERVO_STATE, initial_servo_state, servo_channel, servo_delivery
 from hil.core.controllers.compiled import (
     CONTROL_OUTPUT,
@@ -74,6 +83,9 @@ from hil.sim.metrics import (
 )
 from hil.sim.simulator import SimulationResult, mismatch_torque, model_mismatch_disturbance, simulate_blocks
 
+FloatArray = NDArray[np.float64]
+RecordArray = NDArray[np.void]  # records of a structured dtype; one of them is an ``np.record``
+
 # --- a case ------------------------------------------------------------------------------------
 
 
@@ -105,7 +117,7 @@ class BatchCase:
         return command_link_text(self.delay_ms, self.jitter_ms, self.netem)
 
 
-def scalar_blocks(case: BatchCase):
+def scalar_blocks(case: BatchCase) -> RunBlocks:
     """The blocks of the scalar simulator for ``case`` (the command link only when it impairs)."""
     blocks = build_run(case.scenario, case.controller, case.observer)
     if case.link_text:
@@ -241,7 +253,7 @@ def _unused_nine_dof() -> NineDofArrays:
 
 
 @njit(cache=True, inline="always")
-def _measure(plant_kind, plant, attitude, rate):
+def _measure(plant_kind: int, plant: np.record, attitude: FloatArray, rate: FloatArray) -> None:
     """The attitude and its rate: the second-order state, or the 9-DOF parafoil's Euler angles and
     their time derivative."""
     x = plant.state
@@ -256,7 +268,9 @@ def _measure(plant_kind, plant, attitude, rate):
 
 
 @njit(cache=True, inline="always")
-def _actuate(t, dt, member, faults, delay_buffer, work):
+def _actuate(
+    t: float, dt: float, member: np.record, faults: RecordArray, delay_buffer: FloatArray, work: np.record
+) -> None:
     """The applied command through the servos (if any), then the fault model (6) behind its delay:
     ``work.delivered``, with ``eta`` and ``T'_e`` of the schedule in ``work.efficiency``, ``work.bias``."""
     actuator = member.actuator
@@ -278,7 +292,9 @@ def _actuate(t, dt, member, faults, delay_buffer, work):
 
 
 @njit(cache=True, inline="always")
-def _plant_step(plant_kind, plant, nine_dof, work, dt):
+def _plant_step(
+    plant_kind: int, plant: np.record, nine_dof: NineDofArrays, work: np.record, dt: float
+) -> None:
     """One RK4 step of the plant under ``work.torque``, held over the step."""
     if plant_kind == SECOND_ORDER:
         second_order_step(
@@ -295,7 +311,18 @@ def _plant_step(plant_kind, plant, nine_dof, work, dt):
 
 
 @njit(cache=True, inline="always")
-def _lagged_estimate(k, dt, steps, config, sums, inertia, lag, work, out, tau_d):
+def _lagged_estimate(
+    k: int,
+    dt: float,
+    steps: int,
+    config: np.record,
+    sums: np.record,
+    inertia: FloatArray,
+    lag: np.record,
+    work: np.record,
+    out: np.record,
+    tau_d: FloatArray,
+) -> None:
     """The D_hat sums of the 9-DOF: step ``k - 1``'s true D (:func:`hil.sim.simulator.mismatch_torque`)
     once step ``k``'s rate is known, ``dw/dt`` by ``np.gradient``'s rule; the last step one-sided."""
     if k >= 1:
@@ -320,7 +347,16 @@ def _lagged_estimate(k, dt, steps, config, sums, inertia, lag, work, out, tau_d)
 
 
 @njit(cache=True, inline="always")
-def _accumulate(k, t, dt, steps, plant_kind, member, work, tau_d):
+def _accumulate(
+    k: int,
+    t: float,
+    dt: float,
+    steps: int,
+    plant_kind: int,
+    member: np.record,
+    work: np.record,
+    tau_d: FloatArray,
+) -> None:
     """The step's metrics (:mod:`hil.sim.metrics`); with the SMDO, ``D_hat`` against the true D:
     ``tau_c - tau + tau_d`` on the second-order plant (SPEC 3), the model mismatch on the 9-DOF."""
     config, sums, out = member.metric_config, member.metric_sums, work.control
@@ -337,7 +373,7 @@ def _accumulate(k, t, dt, steps, plant_kind, member, work, tau_d):
 
 
 @njit(cache=True, inline="always")
-def _record(row, work):
+def _record(row: np.record, work: np.record) -> None:
     """One step's traces."""
     out, tau_d = work.control, work.disturbance
     for i in range(3):
@@ -357,8 +393,18 @@ def _record(row, work):
 
 @njit(cache=True, inline="always")
 def closed_loop_step(
-    k, dt, steps, plant_kind, nine_dof, member, faults, delay_buffer, link_ring, arrival, work
-):
+    k: int,
+    dt: float,
+    steps: int,
+    plant_kind: int,
+    nine_dof: NineDofArrays,
+    member: np.record,
+    faults: RecordArray,
+    delay_buffer: FloatArray,
+    link_ring: RecordArray,
+    arrival: int,
+    work: np.record,
+) -> None:
     """Step ``k`` of one member: the closed loop of :mod:`hil.sim.simulator`, by its blocks' kernels.
     ``arrival``: the step the command sent now arrives at; ``work.disturbance``: tau_d."""
     t = k * dt
@@ -378,8 +424,19 @@ def closed_loop_step(
 
 @njit(cache=True)
 def _advance(
-    k0, dt, steps, plant_kind, nine_dof, members, faults, delay_buffer, link_ring, chunk, work, traces
-):
+    k0: int,
+    dt: float,
+    steps: int,
+    plant_kind: int,
+    nine_dof: NineDofArrays,
+    members: RecordArray,
+    faults: RecordArray,
+    delay_buffer: FloatArray,
+    link_ring: RecordArray,
+    chunk: Chunk,
+    work: RecordArray,
+    traces: RecordArray,
+) -> None:
     """Advance every member over the chunk of steps from ``k0``; ``chunk``: the chunk's open-loop
     inputs; the traces of every step into ``traces`` when it has a row per member."""
     k1 = k0 + chunk.arrivals.shape[1]
@@ -406,7 +463,7 @@ class BatchError(ValueError):
     """A set of cases that cannot share one batch, or a case the batch cannot run."""
 
 
-def _plant_key(scenario: Scenario):
+def _plant_key(scenario: Scenario) -> tuple[object, ...]:
     plant = scenario.plant
     if plant.model == "nine_dof":
         return ("nine_dof", plant.parameter_set, repr(plant.nine_dof), tuple(plant.initial_attitude_rad))
@@ -433,7 +490,7 @@ def run_cost(case: BatchCase) -> float:
     )
 
 
-def batch_key(case: BatchCase) -> tuple:
+def batch_key(case: BatchCase) -> tuple[object, ...]:
     """Cases with the same key can share a batch: same step, steps and plant model."""
     sc = case.scenario
     return (sc.scenario.step_s, sc.steps, _plant_key(sc))
@@ -563,8 +620,9 @@ class BatchSimulator:
         arrivals = np.tile(steps, (n, 1))
         disturbance = np.zeros((n, k1 - k0, 3))
         for m in range(n):
-            if self.links[m] is not None:
-                arrivals[m] = self.links[m].between(k0, k1)
+            link = self.links[m]
+            if link is not None:
+                arrivals[m] = link.between(k0, k1)
             disturbance[m] = self.noise[m].samples(t)
         lag = int((arrivals - steps).max(initial=0))  # lost commands (-1) lag less than 0
         size = self.link_ring.shape[1]
@@ -574,7 +632,9 @@ class BatchSimulator:
 
     # -- running ------------------------------------------------------------------------------
 
-    def run(self, chunk_steps: int = 1000, progress=None) -> BatchResult:
+    def run(
+        self, chunk_steps: int = 1000, progress: Callable[[int, int], object] | None = None
+    ) -> BatchResult:
         """Step every member to the end; ``progress(done_steps, steps)`` after each chunk."""
         n = len(self.cases)
         traces = np.zeros((n, self.steps) if self.record else (0, 0), TRACE)
