@@ -28,9 +28,10 @@ import json
 import math
 import os
 import time
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import TYPE_CHECKING, Annotated
 
 from annotated_types import Ge, Gt, Len
 from pydantic import ConfigDict
@@ -41,13 +42,15 @@ from hil.core.faults import FaultSegment
 from hil.core.netem import NetemError
 from hil.sim.batch import BatchCase, BatchSimulator, batch_key, general_link, run_cost
 from hil.sim.link import command_link_text
-from hil.sim.metrics import METRIC_NAMES, keeps_bound
+from hil.sim.metrics import MetricName, keeps_bound
+
+if TYPE_CHECKING:  # imported where used: planning a campaign needs no cluster
+    from dask.distributed import Client, LocalCluster
 
 CAMPAIGN_DIR = PACKAGE_DIR / "campaigns"
 _STRICT = ConfigDict(extra="forbid", strict=True)
 
-MetricName = Literal[METRIC_NAMES]  # the measured metrics of hil.sim.metrics
-DEFAULT_METRICS = [
+DEFAULT_METRICS: list[MetricName] = [
     "rms_error_after_tf_rad",
     "peak_error_after_onset_rad",
     "final_error_rad",
@@ -242,7 +245,7 @@ def _scenario_reference(spec_file: Path, scenario: str) -> str | Path:
     return scenario
 
 
-def scaled_faults(segments, scale: float) -> list[FaultSegment]:
+def scaled_faults(segments: Iterable[FaultSegment], scale: float) -> list[FaultSegment]:
     """Each segment's departure from health times ``scale`` (``eta`` kept in [0, 1])."""
     return [
         replace(
@@ -350,7 +353,9 @@ def plan_batches(runs: list[Run], batch_size: int, workers: int) -> list[Batch]:
     return batches
 
 
-def _plan(spec: CampaignSpec, out: Path, workers: int | None, batch_size: int | None):
+def _plan(
+    spec: CampaignSpec, out: Path, workers: int | None, batch_size: int | None
+) -> tuple[int, list[Run], list[Batch], set[str]]:
     """``(workers, runs, batches, ids of the batches out already holds)`` of a campaign."""
     info = spec.campaign
     workers = workers or info.workers or os.cpu_count() or 1
@@ -387,7 +392,7 @@ def run_batch_task(cases: list[BatchCase]) -> dict:
     return {"metrics": result.metrics, "wall_s": wall, "simulated_s": simulated, "pid": os.getpid()}
 
 
-def rows_of(batch: Batch, outcome: dict, metric_names: list[str]) -> list[dict]:
+def rows_of(batch: Batch, outcome: dict, metric_names: Sequence[str]) -> list[dict]:
     rows = []
     for run, metrics in zip(batch.runs, outcome["metrics"], strict=True):
         row = {"sweep": run.sweep, "run_id": run.run_id, **run.values}
@@ -415,7 +420,7 @@ def _write_atomic(path: Path, text: str) -> None:
     tmp.replace(path)
 
 
-def _workers_gone(client, seen: set[int]) -> list[int]:
+def _workers_gone(client: Client, seen: set[int]) -> list[int]:
     """The worker pids in ``seen`` that are no longer among the cluster's workers."""
     try:
         alive = set(client.run(os.getpid, wait=True).values())
@@ -424,7 +429,7 @@ def _workers_gone(client, seen: set[int]) -> list[int]:
     return sorted(seen - alive)
 
 
-def _client(scheduler: str | None, workers: int):
+def _client(scheduler: str | None, workers: int) -> tuple[Client, LocalCluster | None]:
     from dask.distributed import Client, LocalCluster
 
     if scheduler:
@@ -449,7 +454,7 @@ def run_campaign(
     batch_size: int | None = None,
     progress: bool = True,
     stop_after_batches: int | None = None,
-    log=print,
+    log: Callable[[str], object] = print,
 ) -> dict:
     """Run (or resume) a campaign into ``out``; return the manifest of ``campaign.json``.
 
@@ -489,7 +494,7 @@ def run_campaign(
             smoothing=0.1,
         )
         try:
-            by_key, futures = {}, []
+            by_key, submitted = {}, []
             for batch in pending:
                 future = client.submit(
                     run_batch_task,
@@ -499,8 +504,9 @@ def run_campaign(
                     priority=round(sum(run_cost(r.case) for r in batch.runs)),  # costliest first
                 )
                 by_key[future.key] = batch
-                futures.append(future)
-            futures = as_completed(futures)
+                submitted.append(future)
+            futures = as_completed(submitted)
+            del submitted  # as_completed holds the futures now: each is let go once handled
             for future in futures:
                 batch = by_key[future.key]
                 try:
@@ -616,7 +622,7 @@ def read_table(path: Path) -> list[dict]:
     """``results.csv`` back as rows with numbers, booleans and empty cells as None."""
     import csv
 
-    def value(text: str):
+    def value(text: str) -> bool | int | float | str | None:
         if text == "":
             return None
         if text in ("True", "False"):
