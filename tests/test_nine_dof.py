@@ -58,8 +58,8 @@ def test_scaled_set_reproduces_the_published_glide_ratio():
 
 def _energy_and_impulse(m: NineDofModel, x: np.ndarray) -> tuple[float, np.ndarray]:
     """Total mechanical energy (bodies, apparent mass and inertia, gravity) and linear impulse."""
-    sc = m.scalars
-    m_b, m_p, m_w, g = sc[kernel.M_B], sc[kernel.M_P], sc[kernel.M_W], sc[kernel.GRAV]
+    sc = m.parameters[()]
+    m_b, m_p, m_w, g = sc.mass_substage, sc.mass_parafoil, sc.mass_parafoil_structure, sc.gravity
     tp = kernel.direction_cosines(*x[3:6])
     tb = kernel.direction_cosines(*x[6:9])
     vc, wp, wb = x[9:12], x[12:15], x[15:18]
@@ -117,8 +117,8 @@ def test_joint_constraint_holds_over_a_long_run():
     )
     x = trim_state("heavy")
     dt, steps = 0.001, 60_000
-    sc = m.scalars
-    m_b, g, rho = sc[kernel.M_B], sc[kernel.GRAV], sc[kernel.RHO]
+    sc = m.parameters[()]
+    m_b, g, rho = sc.mass_substage, sc.gravity, sc.air_density
 
     def cg_velocity(state):
         tb = kernel.direction_cosines(*state[6:9])
@@ -129,7 +129,7 @@ def test_joint_constraint_holds_over_a_long_run():
         tb = kernel.direction_cosines(*state[6:9])
         wind, _ = kernel.wind_at(t, sc)
         vb = tb @ (state[9:12] - wind) + np.cross(state[15:18], m.r_b)
-        drag = -0.5 * rho * sc[kernel.PAYLOAD_DRAG] * np.linalg.norm(vb) * vb
+        drag = -0.5 * rho * sc.payload_drag * np.linalg.norm(vb) * vb
         return (m_b * g * np.array([0.0, 0.0, 1.0]) + tb.T @ drag + z[9:12]) / m_b
 
     v_newton = cg_velocity(x)

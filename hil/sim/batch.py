@@ -215,26 +215,15 @@ class Chunk(NamedTuple):
 
 
 class NineDofArrays(NamedTuple):
-    """The 9-DOF model's parameter arrays (:func:`hil.core.plants.nine_dof_kernel.rk4_into`)."""
+    """The 9-DOF model's arguments (:func:`hil.core.plants.nine_dof_kernel.rk4_into`)."""
 
     brakes: np.ndarray
-    scalars: np.ndarray
-    coefficients: np.ndarray
-    inertia_b: np.ndarray
-    inertia_p: np.ndarray
-    apparent_mass: np.ndarray
-    r_b: np.ndarray
-    r_p: np.ndarray
-    panel_pos: np.ndarray
-    panel_rot: np.ndarray
-    panel_brake: np.ndarray
+    model: np.ndarray  # 0-d MODEL
+    panels: np.ndarray  # PANEL rows
 
 
 def _unused_nine_dof() -> NineDofArrays:
-    return NineDofArrays(
-        np.zeros(2), np.zeros(kernel.N_SCALARS), np.zeros(len(kernel.COEFFICIENTS)), np.eye(3), np.eye(3),
-        np.zeros((3, 3)), np.zeros(3), np.zeros(3), np.zeros((1, 3)), np.zeros((1, 3, 3)), np.zeros((1, 2)),
-    )  # fmt: skip
+    return NineDofArrays(np.zeros(2), np.zeros((), kernel.MODEL), np.zeros(0, kernel.PANEL))
 
 
 # --- the compiled closed loop ------------------------------------------------------------------
@@ -287,8 +276,7 @@ def _plant_step(plant_kind, plant, nine_dof, work, dt):
     else:
         nd = nine_dof
         kernel.rk4_into(
-            plant.time, plant.state, dt, work.torque, nd.brakes, nd.scalars, nd.coefficients, nd.inertia_b,
-            nd.inertia_p, nd.apparent_mass, nd.r_b, nd.r_p, nd.panel_pos, nd.panel_rot, nd.panel_brake,
+            plant.time, plant.state, dt, work.torque, nd.brakes, nd.model, nd.panels,
             work.nine_dof_matrices, work.nine_dof_system, work.nine_dof_stages,
         )  # fmt: skip
         plant.time += dt

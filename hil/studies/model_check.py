@@ -135,7 +135,7 @@ def trim_report(
     glide = glide_quantities(model, x)
     report: dict[str, Any] = {
         "parameter_set": parameter_set,
-        "panels": int(model.scalars[22]),
+        "panels": int(model.parameters["panels"]),
         "effective_parafoil_inertia_kg_m2": np.diag(params.effective_parafoil_inertia()).tolist(),
         "glide": {k: float(v) for k, v in glide.items()},
         "glide_residual": residual,

@@ -5,9 +5,9 @@ solve per derivative in plain numpy costs about 30 us of call overhead alone, fo
 while the real-time plant has 1 ms per step on a machine it shares (``bench/bench_nine_dof.py``).
 
 :class:`NineDofModel` packs a :class:`~hil.core.parafoil.params.ParameterSet` and :class:`NineDofOptions`
-into arrays once; :class:`NineDofPlant` holds the state and steps it. :func:`find_trim` settles the
-model into its steady glide (or steady turn) by simulation, and :func:`glide_quantities` reads the
-trim quantities out of a state.
+into the kernel's records once (``MODEL``, ``PANEL``); :class:`NineDofPlant` holds the state and
+steps it. :func:`find_trim` settles the model into its steady glide (or steady turn) by simulation,
+and :func:`glide_quantities` reads the trim quantities out of a state.
 """
 
 from __future__ import annotations
@@ -100,7 +100,10 @@ def panel_geometry(
 
 
 class NineDofModel:
-    """A parameter set and options packed into the kernel's arrays (built once)."""
+    """A parameter set and options packed into the kernel's records (built once): ``record``, the
+    0-d MODEL array (its ``parameters`` and ``coefficients`` as 0-d views), and ``panels``, the
+    PANEL rows (none for single-point aerodynamics). ``inertia_b``, ``inertia_p``,
+    ``apparent_mass``, ``r_b`` and ``r_p`` are views of the record's mass properties."""
 
     def __init__(self, params: ParameterSet, options: NineDofOptions | None = None) -> None:
         self.params = params
@@ -109,72 +112,66 @@ class NineDofModel:
         rigging = math.radians(canopy.rigging_angle_deg)
         rig = _rotation_y(rigging)
         apparent_mass, apparent_inertia = params.apparent()
-        self.apparent_mass = rig.T @ np.diag(apparent_mass) @ rig  # I_F in p axes
-        self.inertia_p = np.diag(canopy.inertia_kg_m2) + rig.T @ np.diag(apparent_inertia) @ rig  # J_p
-        self.inertia_b = np.diag(payload.inertia_kg_m2)
-        self.r_p = np.array(canopy.joint_to_cg_m, dtype=float)
-        self.r_b = np.array(payload.joint_to_cg_m, dtype=float)
+        record = self.record = np.zeros((), kernel.MODEL)
+        record["apparent_mass"] = rig.T @ np.diag(apparent_mass) @ rig  # I_F in p axes
+        record["inertia_parafoil"] = np.diag(canopy.inertia_kg_m2) + rig.T @ np.diag(apparent_inertia) @ rig
+        record["inertia_substage"] = np.diag(payload.inertia_kg_m2)
+        record["joint_to_parafoil_cg"] = canopy.joint_to_cg_m
+        record["joint_to_substage_cg"] = payload.joint_to_cg_m
+        self.apparent_mass = record["apparent_mass"]
+        self.inertia_p = record["inertia_parafoil"]
+        self.inertia_b = record["inertia_substage"]
+        self.r_p = record["joint_to_parafoil_cg"]
+        self.r_b = record["joint_to_substage_cg"]
         n_panels = canopy.panels if options.panels is None else options.panels
+        self.panels = np.zeros(n_panels, kernel.PANEL)
         if n_panels:
-            self.panel_pos, self.panel_rot, self.panel_brake = panel_geometry(
+            self.panels["position"], self.panels["axes"], self.panels["brake_weights"] = panel_geometry(
                 canopy.span_m, canopy.arc_height_m, n_panels, rigging
             )
-        else:
-            self.panel_pos = np.zeros((1, 3))
-            self.panel_rot = np.zeros((1, 3, 3))
-            self.panel_brake = np.zeros((1, 2))
-        sc = np.zeros(kernel.N_SCALARS)
-        sc[kernel.M_B] = payload.mass_kg
-        sc[kernel.M_P] = canopy.mass_kg + canopy.enclosed_air_kg
-        sc[kernel.M_W] = canopy.mass_kg
-        sc[kernel.GRAV] = env.gravity_m_s2
-        sc[kernel.RHO] = env.air_density_kg_m3
-        sc[kernel.AREA] = canopy.area_m2
-        sc[kernel.SPAN] = canopy.span_m
-        sc[kernel.CHORD] = canopy.chord_m
-        sc[kernel.RIG_COS] = math.cos(rigging)
-        sc[kernel.RIG_SIN] = math.sin(rigging)
-        sc[kernel.PAYLOAD_DRAG] = payload.drag_area_m2 * payload.drag_coefficient
+        p = self.parameters = record["parameters"]
+        p["mass_substage"] = payload.mass_kg
+        p["mass_parafoil"] = canopy.mass_kg + canopy.enclosed_air_kg
+        p["mass_parafoil_structure"] = canopy.mass_kg
+        p["gravity"] = env.gravity_m_s2
+        p["air_density"] = env.air_density_kg_m3
+        p["area"] = canopy.area_m2
+        p["span"] = canopy.span_m
+        p["chord"] = canopy.chord_m
+        p["rigging_cos"] = math.cos(rigging)
+        p["rigging_sin"] = math.sin(rigging)
+        p["payload_drag"] = payload.drag_area_m2 * payload.drag_coefficient
         joint = params.joint
-        sc[kernel.JOINT_K] = (
+        p["joint_stiffness"] = (
             joint.stiffness_N_m_rad
             if options.joint_stiffness_N_m_rad is None
             else options.joint_stiffness_N_m_rad
         )
-        sc[kernel.JOINT_C] = (
+        p["joint_damping"] = (
             joint.damping_N_m_s_rad
             if options.joint_damping_N_m_s_rad is None
             else options.joint_damping_N_m_s_rad
         )
-        sc[kernel.WIND : kernel.WIND + 3] = options.wind_m_s
-        sc[kernel.GUST : kernel.GUST + 3] = options.gust.amplitude_m_s
-        sc[kernel.GUST_START] = options.gust.start_s
-        sc[kernel.GUST_DURATION] = options.gust.duration_s
-        sc[kernel.AERO_ON] = 1.0 if options.aerodynamics else 0.0
-        sc[kernel.PANELS] = n_panels
-        self.scalars = sc
+        p["wind"] = options.wind_m_s
+        p["gust"] = options.gust.amplitude_m_s
+        p["gust_start"] = options.gust.start_s
+        p["gust_duration"] = options.gust.duration_s
+        p["aerodynamics_on"] = options.aerodynamics
+        p["panels"] = n_panels
         aero = canopy.aerodynamics
-        self.coefficients = np.array([getattr(aero, name) for name in kernel.COEFFICIENTS], dtype=float)
+        self.coefficients = record["coefficients"]
+        for name in kernel.COEFFICIENT_NAMES:
+            self.coefficients[name] = getattr(aero, name)
         self.brakes = np.array(options.brakes, dtype=float)
 
     @property
     def total_weight_mass(self) -> float:
         return self.params.payload.mass_kg + self.params.canopy.mass_kg
 
-    def _arrays(self) -> tuple[np.ndarray, ...]:
-        """The kernel's model arguments after ``t, x, (dt,) tau, brakes``, in its order."""
-        return (
-            self.scalars,
-            self.coefficients,
-            self.inertia_b,
-            self.inertia_p,
-            self.apparent_mass,
-            self.r_b,
-            self.r_p,
-            self.panel_pos,
-            self.panel_rot,
-            self.panel_brake,
-        )
+    def _arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """The kernel's model arguments after ``t, x, (dt,) tau, brakes``: the 0-d MODEL array and
+        the PANEL rows."""
+        return self.record, self.panels
 
     def derivative(
         self, t: float, x: np.ndarray, torque: np.ndarray, brakes: np.ndarray | None = None
@@ -257,7 +254,7 @@ def glide_quantities(model: NineDofModel, x: np.ndarray) -> dict[str, float]:
     """
     p = model.params
     rho, area = p.environment.air_density_kg_m3, p.canopy.area_m2
-    wind = model.scalars[kernel.WIND : kernel.WIND + 3]
+    wind = model.parameters["wind"]
     rel = x[9:12] - wind
     speed = float(np.linalg.norm(rel))
     sink = float(x[11])

@@ -48,6 +48,7 @@ no Froude-Krylov (fluid acceleration) force.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 from numba import njit
@@ -57,17 +58,71 @@ FloatArray = NDArray[np.float64]
 Vec3 = tuple[float, float, float]
 Vector = Vec3 | FloatArray  # a 3-vector: the kernels pass tuples, the batch simulator array rows
 
-# Indices into the scalar parameter vector ``sc``.
-M_B, M_P, M_W, GRAV, RHO, AREA, SPAN, CHORD, RIG_COS, RIG_SIN = range(10)
-PAYLOAD_DRAG, JOINT_K, JOINT_C = 10, 11, 12
-WIND = 13  # 13:16 constant wind, inertial NED (m/s)
-GUST = 16  # 16:19 gust amplitude vector; 19 start (s); 20 duration (s) of a 1-cosine gust
-GUST_START, GUST_DURATION, AERO_ON, PANELS = 19, 20, 21, 22
-N_SCALARS = 23
+# The model's records (built by hil.core.plants.nine_dof.NineDofModel). The kernels called from
+# Python (solve_accelerations, derivative, rk4_step, rk4_into, run_steps) take the model as a 0-d
+# MODEL array and the panels as a PANEL array, and read the record as ``model[()]``: numba
+# dispatches a record scalar (numpy.record) about 4 us slower than a 0-d array. The helpers take
+# the records themselves and read them by field, ``params.air_density``.
 
-# Indices into the aerodynamic coefficient vector ``coef`` (ANCHORS "Aerodynamics, single point").
-COEFFICIENTS = "CL0 CLa CLds CD0 CDa2 CDds CYb Clb Clp Clr Clda Cm0 Cma Cmq Cnb Cnp Cnr Cnda".split()
-(CL0, CLA, CLDS, CD0, CDA2, CDDS, CYB, CLB, CLP, CLR, CLDA, CM0, CMA, CMQ, CNB, CNP, CNR, CNDA) = range(18)
+
+def _record(fields: list[tuple[Any, ...]]) -> np.dtype[np.void]:
+    """An aligned structured dtype whose elements are ``numpy.record``: read by attribute in the
+    interpreter (``NUMBA_DISABLE_JIT=1``, bench/bench_nine_dof.py) as in numba."""
+    return np.dtype((np.record, np.dtype(fields, align=True)))
+
+
+# The model's scalar parameters.
+PARAMETERS = _record(
+    [
+        ("mass_substage", np.float64),  # m_b (kg)
+        ("mass_parafoil", np.float64),  # m_p, inertial: structure plus enclosed air (kg)
+        ("mass_parafoil_structure", np.float64),  # m_w, what weighs: buoyancy cancels the air (kg)
+        ("gravity", np.float64),  # g (m/s^2)
+        ("air_density", np.float64),  # rho (kg/m^3)
+        ("area", np.float64),  # canopy reference area S (m^2)
+        ("span", np.float64),  # b (m)
+        ("chord", np.float64),  # c (m)
+        ("rigging_cos", np.float64),  # cos, sin of the rigging angle (p axes to canopy axes)
+        ("rigging_sin", np.float64),
+        ("payload_drag", np.float64),  # drag area times drag coefficient of the substage, S_b CD_b (m^2)
+        ("joint_stiffness", np.float64),  # K of M_C (N m/rad)
+        ("joint_damping", np.float64),  # C of M_C (N m s/rad)
+        ("wind", np.float64, (3,)),  # constant wind, inertial NED (m/s)
+        ("gust", np.float64, (3,)),  # amplitude of the 1-cosine gust, inertial NED (m/s)
+        ("gust_start", np.float64),  # (s)
+        ("gust_duration", np.float64),  # (s); 0 = no gust
+        ("aerodynamics_on", np.bool_),  # False: no aerodynamic loads at all
+        ("panels", np.int64),  # 0 = single-point aerodynamics; else the number of PANEL rows
+    ]
+)
+# The aerodynamic coefficients (ANCHORS "Aerodynamics, single point"; the multi-panel polar uses
+# CL0 CLa CLds CD0 CDa2 CDds Cm0), per rad and per unit brake deflection, named as in the parameter
+# set (hil.core.parafoil.params).
+COEFFICIENT_NAMES = "CL0 CLa CLds CD0 CDa2 CDds CYb Clb Clp Clr Clda Cm0 Cma Cmq Cnb Cnp Cnr Cnda".split()
+AERO_COEFFICIENTS = _record([(name, np.float64) for name in COEFFICIENT_NAMES])
+# The whole model: the two records above and the mass properties.
+MODEL = _record(
+    [
+        ("parameters", PARAMETERS),
+        ("coefficients", AERO_COEFFICIENTS),
+        ("inertia_substage", np.float64, (3, 3)),  # I_b about the substage CG, b axes (kg m^2)
+        ("inertia_parafoil", np.float64, (3, 3)),  # J_p = I_p + I_M about the canopy CG, p axes (kg m^2)
+        ("apparent_mass", np.float64, (3, 3)),  # I_F, p axes (kg)
+        ("joint_to_substage_cg", np.float64, (3,)),  # r_b, b axes (m)
+        ("joint_to_parafoil_cg", np.float64, (3,)),  # r_p, p axes (m)
+    ]
+)
+# One canopy panel of the multi-panel aerodynamics (none for single-point).
+PANEL = _record(
+    [
+        ("position", np.float64, (3,)),  # centre relative to the canopy CG, p axes (m)
+        ("axes", np.float64, (3, 3)),  # rotation p axes -> panel axes
+        ("brake_weights", np.float64, (2,)),  # deflection per unit left, right brake
+    ]
+)
+
+Record = Any  # one record of the dtypes above (numba: a Record; Python: a numpy.record)
+RecordArray = NDArray[np.record]  # an array of them: the 0-d MODEL, the (n,) PANEL rows
 
 
 @njit(cache=True, inline="always")
@@ -166,46 +221,38 @@ def euler_rates(phi: float, theta: float, w0: float, w1: float, w2: float) -> Ve
 
 
 @njit(cache=True)
-def wind_at(t: float, sc: FloatArray) -> tuple[Vec3, Vec3]:
-    """Wind (inertial) and its time derivative: constant part plus an optional 1-cosine gust."""
-    duration = sc[GUST_DURATION]
+def wind_at(t: float, params: Record) -> tuple[Vec3, Vec3]:
+    """Wind (inertial) and its time derivative: constant part plus an optional 1-cosine gust;
+    ``params``: a PARAMETERS record."""
+    wind, gust = params.wind, params.gust
+    duration = params.gust_duration
     if duration > 0.0:
-        s = (t - sc[GUST_START]) / duration
+        s = (t - params.gust_start) / duration
         if 0.0 <= s <= 1.0:
             shape = 0.5 * (1.0 - math.cos(2.0 * math.pi * s))
             slope = math.pi * math.sin(2.0 * math.pi * s) / duration
-            wind = (
-                sc[WIND] + sc[GUST] * shape,
-                sc[WIND + 1] + sc[GUST + 1] * shape,
-                sc[WIND + 2] + sc[GUST + 2] * shape,
-            )
-            return wind, (sc[GUST] * slope, sc[GUST + 1] * slope, sc[GUST + 2] * slope)
-    return (sc[WIND], sc[WIND + 1], sc[WIND + 2]), (0.0, 0.0, 0.0)
+            gusty = (wind[0] + gust[0] * shape, wind[1] + gust[1] * shape, wind[2] + gust[2] * shape)
+            return gusty, (gust[0] * slope, gust[1] * slope, gust[2] * slope)
+    return (wind[0], wind[1], wind[2]), (0.0, 0.0, 0.0)
 
 
 @njit(cache=True)
 def canopy_loads(
-    va: Vec3,
-    wp: Vec3,
-    brakes: FloatArray,
-    sc: FloatArray,
-    coef: FloatArray,
-    pan_pos: FloatArray,
-    pan_rot: FloatArray,
-    pan_brake: FloatArray,
+    va: Vec3, wp: Vec3, brakes: FloatArray, params: Record, aero: Record, panels: RecordArray
 ) -> tuple[Vec3, Vec3]:
-    """Aerodynamic force and moment on the canopy about its CG, in p axes.
+    """Aerodynamic force and moment on the canopy about its CG, in p axes; ``params``: PARAMETERS,
+    ``aero``: AERO_COEFFICIENTS, ``panels``: the PANEL rows.
 
-    Single point (``sc[PANELS] == 0``): the coefficient model of ANCHORS in canopy axes (p axes
+    Single point (``params.panels == 0``): the coefficient model of ANCHORS in canopy axes (p axes
     turned by the rigging angle). Multi-panel: each panel has its own position on the arc, its own
     axes (rigging and cant), local velocity ``v_a + w x r_i`` and the per-panel lift and drag
     polar; the brakes deflect the outer panels; the moment is the sum of ``r_i x F_i``.
     """
-    rho = sc[RHO]
+    rho = params.air_density
     d_left, d_right = brakes[0], brakes[1]
-    n_panels = int(sc[PANELS])
+    n_panels = params.panels
     if n_panels == 0:
-        c, s = sc[RIG_COS], sc[RIG_SIN]
+        c, s = params.rigging_cos, params.rigging_sin
         u = c * va[0] - s * va[2]
         v = va[1]
         w = s * va[0] + c * va[2]
@@ -219,14 +266,14 @@ def canopy_loads(
         beta = math.asin(max(-1.0, min(1.0, v / speed)))
         d_sym = min(d_left, d_right)
         d_asym = d_right - d_left
-        cl = coef[CL0] + coef[CLA] * alpha + coef[CLDS] * d_sym
-        cd = coef[CD0] + coef[CDA2] * alpha * alpha + coef[CDDS] * d_sym
-        cy = coef[CYB] * beta
-        b, ch = sc[SPAN], sc[CHORD]
-        c_roll = coef[CLB] * beta + b / (2.0 * speed) * (coef[CLP] * p + coef[CLR] * r) + coef[CLDA] * d_asym
-        c_pitch = coef[CM0] + coef[CMA] * alpha + ch / (2.0 * speed) * coef[CMQ] * q
-        c_yaw = coef[CNB] * beta + b / (2.0 * speed) * (coef[CNP] * p + coef[CNR] * r) + coef[CNDA] * d_asym
-        half_rho_s = 0.5 * rho * sc[AREA]
+        cl = aero.CL0 + aero.CLa * alpha + aero.CLds * d_sym
+        cd = aero.CD0 + aero.CDa2 * alpha * alpha + aero.CDds * d_sym
+        cy = aero.CYb * beta
+        b, ch = params.span, params.chord
+        c_roll = aero.Clb * beta + b / (2.0 * speed) * (aero.Clp * p + aero.Clr * r) + aero.Clda * d_asym
+        c_pitch = aero.Cm0 + aero.Cma * alpha + ch / (2.0 * speed) * aero.Cmq * q
+        c_yaw = aero.Cnb * beta + b / (2.0 * speed) * (aero.Cnp * p + aero.Cnr * r) + aero.Cnda * d_asym
+        half_rho_s = 0.5 * rho * params.area
         fx = half_rho_s * speed * (cl * w - cd * u)
         fy = half_rho_s * speed * (-cd * v) + half_rho_s * speed * speed * cy
         fz = half_rho_s * speed * (-cl * u - cd * w)
@@ -236,13 +283,14 @@ def canopy_loads(
         force = (c * fx + s * fz, fy, -s * fx + c * fz)
         return force, (c * mx + s * mz, my, -s * mx + c * mz)
     f0, f1, f2, m0, m1, m2 = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
-    panel_area = sc[AREA] / n_panels
-    ch = sc[CHORD]
+    panel_area = params.area / n_panels
+    ch = params.chord
     for i in range(n_panels):
-        rx, ry, rz = pan_pos[i, 0], pan_pos[i, 1], pan_pos[i, 2]
+        panel = panels[i]
+        position, rot, weights = panel.position, panel.axes, panel.brake_weights
+        rx, ry, rz = position[0], position[1], position[2]
         ex, ey, ez = _cross(wp[0], wp[1], wp[2], rx, ry, rz)
         vx, vy, vz = va[0] + ex, va[1] + ey, va[2] + ez
-        rot = pan_rot[i]
         u = rot[0, 0] * vx + rot[0, 1] * vy + rot[0, 2] * vz
         v = rot[1, 0] * vx + rot[1, 1] * vy + rot[1, 2] * vz
         w = rot[2, 0] * vx + rot[2, 1] * vy + rot[2, 2] * vz
@@ -250,14 +298,14 @@ def canopy_loads(
         if speed < 1e-6:
             continue
         alpha = math.atan2(w, u)
-        deflection = pan_brake[i, 0] * d_left + pan_brake[i, 1] * d_right
-        cl = coef[CL0] + coef[CLA] * alpha + coef[CLDS] * deflection
-        cd = coef[CD0] + coef[CDA2] * alpha * alpha + coef[CDDS] * deflection
+        deflection = weights[0] * d_left + weights[1] * d_right
+        cl = aero.CL0 + aero.CLa * alpha + aero.CLds * deflection
+        cd = aero.CD0 + aero.CDa2 * alpha * alpha + aero.CDds * deflection
         k = 0.5 * rho * panel_area * speed
         fx = k * (cl * w - cd * u)
         fy = k * (-cd * v)
         fz = k * (-cl * u - cd * w)
-        my = k * speed * ch * coef[CM0]
+        my = k * speed * ch * aero.Cm0
         # panel axes to p axes: rot^T
         gx = rot[0, 0] * fx + rot[1, 0] * fy + rot[2, 0] * fz
         gy = rot[0, 1] * fx + rot[1, 1] * fy + rot[2, 1] * fz
@@ -274,26 +322,12 @@ def canopy_loads(
 
 @njit(cache=True)
 def solve_accelerations(
-    t: float,
-    x: FloatArray,
-    tau: FloatArray,
-    brakes: FloatArray,
-    sc: FloatArray,
-    coef: FloatArray,
-    ib: FloatArray,
-    jp: FloatArray,
-    i_f: FloatArray,
-    rb: FloatArray,
-    rp: FloatArray,
-    pan_pos: FloatArray,
-    pan_rot: FloatArray,
-    pan_brake: FloatArray,
+    t: float, x: FloatArray, tau: FloatArray, brakes: FloatArray, model: RecordArray, panels: RecordArray
 ) -> tuple[FloatArray, float]:
-    """Build the 12x12 system and solve it; return ``z = [dw_b, dw_p, a_C, F_C]`` and the joint moment."""
+    """Build the 12x12 system and solve it; return ``z = [dw_b, dw_p, a_C, F_C]`` and the joint moment.
+    ``model``: the 0-d MODEL array; ``panels``: the PANEL rows."""
     m3, a, z = np.empty((N_M3, 3, 3)), np.empty((12, 12)), np.empty(12)
-    m_c = accelerations_into(
-        t, x, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_pos, pan_rot, pan_brake, m3, a, z
-    )
+    m_c = accelerations_into(t, x, tau, brakes, model[()], panels, m3, a, z)
     return z, m_c
 
 
@@ -306,34 +340,30 @@ def accelerations_into(
     x: FloatArray,
     tau: FloatArray,
     brakes: FloatArray,
-    sc: FloatArray,
-    coef: FloatArray,
-    ib: FloatArray,
-    jp: FloatArray,
-    i_f: FloatArray,
-    rb: FloatArray,
-    rp: FloatArray,
-    pan_pos: FloatArray,
-    pan_rot: FloatArray,
-    pan_brake: FloatArray,
+    model: Record,
+    panels: RecordArray,
     m3: FloatArray,
     a: FloatArray,
     z: FloatArray,
 ) -> float:
-    """:func:`solve_accelerations` without a heap allocation: ``z`` (12) receives the solution,
-    ``a`` (12x12) and ``m3`` (``N_M3`` x 3 x 3) are scratch; returns the joint moment ``M_C``.
+    """:func:`solve_accelerations` without a heap allocation, on the MODEL record ``model``: ``z``
+    (12) receives the solution, ``a`` (12x12) and ``m3`` (``N_M3`` x 3 x 3) are scratch; returns
+    the joint moment ``M_C``.
 
     3-vectors are tuples: the batch simulator calls this four times per member and step.
     """
+    params = model.parameters
+    ib, jp, i_f = model.inertia_substage, model.inertia_parafoil, model.apparent_mass
+    rb, rp = model.joint_to_substage_cg, model.joint_to_parafoil_cg
     tp, tb = m3[0], m3[1]
     direction_cosines_into(x[3], x[4], x[5], tp)
     direction_cosines_into(x[6], x[7], x[8], tb)
     wp = (x[12], x[13], x[14])
     wb = (x[15], x[16], x[17])
-    wind, wind_rate = wind_at(t, sc)
+    wind, wind_rate = wind_at(t, params)
     rel = (x[9] - wind[0], x[10] - wind[1], x[11] - wind[2])
-    g = sc[GRAV]
-    m_b, m_p, m_w = sc[M_B], sc[M_P], sc[M_W]
+    g = params.gravity
+    m_b, m_p, m_w = params.mass_substage, params.mass_parafoil, params.mass_parafoil_structure
 
     # air-relative velocity of each CG, body axes
     tp_rel = _mv(tp, rel)
@@ -344,10 +374,10 @@ def accelerations_into(
     vb = (tb_rel[0] + wxr_b[0], tb_rel[1] + wxr_b[1], tb_rel[2] + wxr_b[2])
 
     # loads
-    if sc[AERO_ON] > 0.0:
-        f_ap, m_ap = canopy_loads(va, wp, brakes, sc, coef, pan_pos, pan_rot, pan_brake)
+    if params.aerodynamics_on:
+        f_ap, m_ap = canopy_loads(va, wp, brakes, params, model.coefficients, panels)
         speed_b = math.sqrt(vb[0] * vb[0] + vb[1] * vb[1] + vb[2] * vb[2])
-        drag = -0.5 * sc[RHO] * sc[PAYLOAD_DRAG] * speed_b
+        drag = -0.5 * params.air_density * params.payload_drag * speed_b
         f_ab = (drag * vb[0], drag * vb[1], drag * vb[2])
     else:
         f_ap = (0.0, 0.0, 0.0)
@@ -356,7 +386,7 @@ def accelerations_into(
 
     _, _, psi_rate_p = euler_rates(x[3], x[4], wp[0], wp[1], wp[2])
     _, _, psi_rate_b = euler_rates(x[6], x[7], wb[0], wb[1], wb[2])
-    m_c: float = sc[JOINT_K] * (x[5] - x[8]) + sc[JOINT_C] * (psi_rate_p - psi_rate_b)
+    m_c: float = params.joint_stiffness * (x[5] - x[8]) + params.joint_damping * (psi_rate_p - psi_rate_b)
 
     rhs = z
     # skew matrices: skew(r) y = r x y
@@ -421,27 +451,12 @@ def accelerations_into(
 
 @njit(cache=True)
 def derivative(
-    t: float,
-    x: FloatArray,
-    tau: FloatArray,
-    brakes: FloatArray,
-    sc: FloatArray,
-    coef: FloatArray,
-    ib: FloatArray,
-    jp: FloatArray,
-    i_f: FloatArray,
-    rb: FloatArray,
-    rp: FloatArray,
-    pan_pos: FloatArray,
-    pan_rot: FloatArray,
-    pan_brake: FloatArray,
+    t: float, x: FloatArray, tau: FloatArray, brakes: FloatArray, model: RecordArray, panels: RecordArray
 ) -> FloatArray:
-    """``dx/dt`` of the 18-state model."""
+    """``dx/dt`` of the 18-state model (``model``: the 0-d MODEL array; ``panels``: the PANEL rows)."""
     dx = np.empty(18)
     m3, a, z = np.empty((N_M3, 3, 3)), np.empty((12, 12)), np.empty(12)
-    derivative_into(
-        t, x, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_pos, pan_rot, pan_brake, m3, a, z, dx
-    )
+    derivative_into(t, x, tau, brakes, model[()], panels, m3, a, z, dx)
     return dx
 
 
@@ -451,25 +466,16 @@ def derivative_into(
     x: FloatArray,
     tau: FloatArray,
     brakes: FloatArray,
-    sc: FloatArray,
-    coef: FloatArray,
-    ib: FloatArray,
-    jp: FloatArray,
-    i_f: FloatArray,
-    rb: FloatArray,
-    rp: FloatArray,
-    pan_pos: FloatArray,
-    pan_rot: FloatArray,
-    pan_brake: FloatArray,
+    model: Record,
+    panels: RecordArray,
     m3: FloatArray,
     a: FloatArray,
     z: FloatArray,
     dx: FloatArray,
 ) -> None:
-    """:func:`derivative` into ``dx`` (18), with the scratch of :func:`accelerations_into`."""
-    accelerations_into(
-        t, x, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_pos, pan_rot, pan_brake, m3, a, z
-    )
+    """:func:`derivative` into ``dx`` (18) on the MODEL record ``model``, with the scratch of
+    :func:`accelerations_into`."""
+    accelerations_into(t, x, tau, brakes, model, panels, m3, a, z)
     for i in range(3):
         dx[i] = x[9 + i]
         dx[9 + i] = z[6 + i]
@@ -491,21 +497,14 @@ def rk4_step(
     dt: float,
     tau: FloatArray,
     brakes: FloatArray,
-    sc: FloatArray,
-    coef: FloatArray,
-    ib: FloatArray,
-    jp: FloatArray,
-    i_f: FloatArray,
-    rb: FloatArray,
-    rp: FloatArray,
-    pan_pos: FloatArray,
-    pan_rot: FloatArray,
-    pan_brake: FloatArray,
+    model: RecordArray,
+    panels: RecordArray,
 ) -> FloatArray:
-    """One classical RK4 step with ``tau`` and ``brakes`` held (zero-order hold); a new state."""
+    """One classical RK4 step with ``tau`` and ``brakes`` held (zero-order hold); a new state.
+    ``model``: the 0-d MODEL array; ``panels``: the PANEL rows."""
     out = x.copy()
     m3, a, v = np.empty((N_M3, 3, 3)), np.empty((12, 12)), np.empty((6, 18))
-    rk4_into(t, out, dt, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_pos, pan_rot, pan_brake, m3, a, v)
+    rk4_into(t, out, dt, tau, brakes, model, panels, m3, a, v)
     return out
 
 
@@ -516,16 +515,8 @@ def rk4_into(
     dt: float,
     tau: FloatArray,
     brakes: FloatArray,
-    sc: FloatArray,
-    coef: FloatArray,
-    ib: FloatArray,
-    jp: FloatArray,
-    i_f: FloatArray,
-    rb: FloatArray,
-    rp: FloatArray,
-    pan_pos: FloatArray,
-    pan_rot: FloatArray,
-    pan_brake: FloatArray,
+    model: RecordArray,
+    panels: RecordArray,
     m3: FloatArray,
     a: FloatArray,
     v: FloatArray,
@@ -533,25 +524,18 @@ def rk4_into(
     """:func:`rk4_step` in place on ``x``, without a heap allocation (scratch: :func:`rk4_workspace`).
     The arithmetic is that of ``x + dt / 6 (k1 + 2 k2 + 2 k3 + k4)`` term by term."""
     k1, k2, k3, k4, xs, z = v[0], v[1], v[2], v[3], v[4], v[5, :12]
+    record = model[()]
     half = 0.5 * dt
-    derivative_into(
-        t, x, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_pos, pan_rot, pan_brake, m3, a, z, k1
-    )
+    derivative_into(t, x, tau, brakes, record, panels, m3, a, z, k1)
     for i in range(18):
         xs[i] = x[i] + half * k1[i]
-    derivative_into(
-        t + half, xs, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_pos, pan_rot, pan_brake, m3, a, z, k2
-    )
+    derivative_into(t + half, xs, tau, brakes, record, panels, m3, a, z, k2)
     for i in range(18):
         xs[i] = x[i] + half * k2[i]
-    derivative_into(
-        t + half, xs, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_pos, pan_rot, pan_brake, m3, a, z, k3
-    )
+    derivative_into(t + half, xs, tau, brakes, record, panels, m3, a, z, k3)
     for i in range(18):
         xs[i] = x[i] + dt * k3[i]
-    derivative_into(
-        t + dt, xs, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_pos, pan_rot, pan_brake, m3, a, z, k4
-    )
+    derivative_into(t + dt, xs, tau, brakes, record, panels, m3, a, z, k4)
     sixth = dt / 6.0
     for i in range(18):
         x[i] = x[i] + sixth * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
@@ -565,20 +549,12 @@ def run_steps(
     steps: int,
     tau: FloatArray,
     brakes: FloatArray,
-    sc: FloatArray,
-    coef: FloatArray,
-    ib: FloatArray,
-    jp: FloatArray,
-    i_f: FloatArray,
-    rb: FloatArray,
-    rp: FloatArray,
-    pan_pos: FloatArray,
-    pan_rot: FloatArray,
-    pan_brake: FloatArray,
+    model: RecordArray,
+    panels: RecordArray,
 ) -> FloatArray:
     """``steps`` RK4 steps with constant inputs; returns the final state (used for trim searches)."""
     t = t0
     for _ in range(steps):
-        x = rk4_step(t, x, dt, tau, brakes, sc, coef, ib, jp, i_f, rb, rp, pan_pos, pan_rot, pan_brake)
+        x = rk4_step(t, x, dt, tau, brakes, model, panels)
         t += dt
     return x
