@@ -29,6 +29,7 @@ import numpy as np
 
 from hil.config.scenario import build_disturbance, build_plant
 from hil.core.plants.nine_dof import NineDofPlant
+from hil.core.plants.nine_dof_kernel import ATTITUDE_B, POSITION, RATE_P, VELOCITY, part
 from hil.io.protocol import FIELDS, INDEX, ControlCode, Message, MessageType, payload
 from hil.realtime.node import (
     Node,
@@ -51,8 +52,9 @@ def state_payload(plant, tau_d: np.ndarray) -> np.ndarray:
     """The STATE layout's values (hil.io.protocol.FIELDS) for either plant model."""
     m = plant.measurement()
     if isinstance(plant, NineDofPlant):
-        x = plant.state  # the order of the 9-DOF state: hil.core.plants.nine_dof_kernel
-        body_rate, substage_attitude, position, velocity = x[12:15], x[6:9], x[0:3], x[9:12]
+        x = plant.state
+        body_rate, substage_attitude = part(x, RATE_P), part(x, ATTITUDE_B)
+        position, velocity = part(x, POSITION), part(x, VELOCITY)
     else:
         body_rate, substage_attitude, position, velocity = plant.state[3:6], 0.0, 0.0, 0.0
     return payload(

@@ -23,6 +23,7 @@ from pydantic import ConfigDict
 from hil.core.parafoil.params import ParameterSet
 from hil.core.plants import nine_dof_kernel as kernel
 from hil.core.plants.base import Measurement
+from hil.core.plants.nine_dof_kernel import ATTITUDE_B, ATTITUDE_P, POSITION, RATE_B, RATE_P, VELOCITY, part
 
 _STRICT = ConfigDict(extra="forbid", strict=True)
 Vector3 = Annotated[list[float], Len(3, 3)]
@@ -223,9 +224,9 @@ class NineDofModel:
             * p.environment.gravity_m_s2
             / (p.environment.air_density_kg_m3 * p.canopy.area_m2 * cl)
         )
-        x = np.zeros(18)
-        x[9] = speed * math.cos(gamma)
-        x[11] = speed * math.sin(gamma)
+        x = np.zeros(kernel.N_STATE)
+        x[VELOCITY] = speed * math.cos(gamma)  # north
+        x[VELOCITY + 2] = speed * math.sin(gamma)  # down
         return x
 
 
@@ -242,7 +243,7 @@ def find_trim(model: NineDofModel, settle_s: float = 300.0, dt: float = 0.01) ->
         model = NineDofModel(model.params, replace(model.options, gust=Gust()))
     x = model.run(0.0, model.analytic_guess(), dt, int(round(settle_s / dt)))
     x = x.copy()
-    x[0:3] = 0.0
+    part(x, POSITION)[:] = 0.0
     return x
 
 
@@ -254,14 +255,16 @@ def glide_quantities(model: NineDofModel, x: np.ndarray) -> dict[str, float]:
     """
     p = model.params
     rho, area = p.environment.air_density_kg_m3, p.canopy.area_m2
+    attitude_p, attitude_b = part(x, ATTITUDE_P), part(x, ATTITUDE_B)
+    velocity, rate_p, rate_b = part(x, VELOCITY), part(x, RATE_P), part(x, RATE_B)
     wind = model.parameters["wind"]
-    rel = x[9:12] - wind
+    rel = velocity - wind
     speed = float(np.linalg.norm(rel))
-    sink = float(x[11])
-    horizontal = float(math.hypot(x[9], x[10]))
+    sink = float(velocity[2])
+    horizontal = float(math.hypot(velocity[0], velocity[1]))
     rigging = math.radians(p.canopy.rigging_angle_deg)
-    tp = kernel.direction_cosines(x[3], x[4], x[5])
-    va = tp @ rel + np.cross(x[12:15], model.r_p)
+    tp = kernel.direction_cosines(attitude_p[0], attitude_p[1], attitude_p[2])
+    va = tp @ rel + np.cross(rate_p, model.r_p)
     vc = _rotation_y(rigging) @ va
     alpha = math.atan2(vc[2], vc[0])
     aero = p.canopy.aerodynamics
@@ -273,8 +276,8 @@ def glide_quantities(model: NineDofModel, x: np.ndarray) -> dict[str, float]:
     gamma_pred = math.atan2(cd_total, cl) if cl > 0 else math.nan
     weight = model.total_weight_mass * p.environment.gravity_m_s2
     speed_pred = math.sqrt(2.0 * weight * math.cos(gamma_pred) / (rho * area * cl)) if cl > 0 else math.nan
-    rates_p = euler_rate_vector(x[3:6], x[12:15])
-    rates_b = euler_rate_vector(x[6:9], x[15:18])
+    rates_p = euler_rate_vector(attitude_p, rate_p)
+    rates_b = euler_rate_vector(attitude_b, rate_b)
     return {
         "airspeed_m_s": speed,
         "sink_rate_m_s": sink,
@@ -282,11 +285,11 @@ def glide_quantities(model: NineDofModel, x: np.ndarray) -> dict[str, float]:
         "glide_ratio": horizontal / sink if sink > 0 else math.inf,
         "glide_angle_deg": math.degrees(math.atan2(sink, horizontal)),
         "alpha_canopy_deg": math.degrees(alpha),
-        "pitch_parafoil_deg": math.degrees(x[4]),
-        "pitch_substage_deg": math.degrees(x[7]),
-        "roll_parafoil_deg": math.degrees(x[3]),
-        "roll_substage_deg": math.degrees(x[6]),
-        "relative_yaw_deg": math.degrees(x[5] - x[8]),
+        "pitch_parafoil_deg": math.degrees(attitude_p[1]),
+        "pitch_substage_deg": math.degrees(attitude_b[1]),
+        "roll_parafoil_deg": math.degrees(attitude_p[0]),
+        "roll_substage_deg": math.degrees(attitude_b[0]),
+        "relative_yaw_deg": math.degrees(attitude_p[2] - attitude_b[2]),
         "turn_rate_deg_s": math.degrees(rates_b[2]),
         "turn_rate_parafoil_deg_s": math.degrees(rates_p[2]),
         "CL": cl,
@@ -319,11 +322,12 @@ class NineDofPlant:
         if initial_attitude is not None:
             offset = np.asarray(initial_attitude, float)
             # roll and pitch of trim are kept; a yaw offset turns the whole system
-            x0[5] += offset[2]
-            x0[8] += offset[2]
+            x0[ATTITUDE_P + 2] += offset[2]
+            x0[ATTITUDE_B + 2] += offset[2]
             c, s = math.cos(offset[2]), math.sin(offset[2])
-            vx, vy = x0[9], x0[10]
-            x0[9], x0[10] = c * vx - s * vy, s * vx + c * vy
+            velocity = part(x0, VELOCITY)
+            vx, vy = velocity[0], velocity[1]
+            velocity[0], velocity[1] = c * vx - s * vy, s * vx + c * vy
         self._initial = x0
         self.state = x0.copy()
         self.time = 0.0
@@ -339,5 +343,5 @@ class NineDofPlant:
         self.time += dt
 
     def measurement(self) -> Measurement:
-        x = self.state
-        return Measurement(x[3:6].copy(), euler_rate_vector(x[3:6], x[12:15]))
+        attitude = part(self.state, ATTITUDE_P)
+        return Measurement(attitude.copy(), euler_rate_vector(attitude, part(self.state, RATE_P)))

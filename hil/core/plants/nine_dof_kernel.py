@@ -4,17 +4,18 @@ Two rigid bodies, the parafoil ``p`` (canopy with lines, enclosed air and appare
 substage ``b``, joined at the confluence point ``C``. Formulation after Slegers & Costello (2003,
 Eq. 4) and Montalvo & Costello (2015, Eq. 17), written here from the physics, not copied:
 
-State (18), in this order::
+State (18), in this order (offsets of its 3-vectors: ``POSITION`` ... ``RATE_B`` below)::
 
-    x[0:3]   position of C, inertial NED (m)
-    x[3:6]   Euler angles of p (roll, pitch, yaw; 3-2-1)
-    x[6:9]   Euler angles of b
-    x[9:12]  velocity of C, inertial NED (m/s)
-    x[12:15] body rates of p (rad/s, p axes)
-    x[15:18] body rates of b (rad/s, b axes)
+    x[0:3]   position of C, inertial NED (m)                   POSITION
+    x[3:6]   Euler angles of p (roll, pitch, yaw; 3-2-1)       ATTITUDE_P
+    x[6:9]   Euler angles of b                                 ATTITUDE_B
+    x[9:12]  velocity of C, inertial NED (m/s)                 VELOCITY
+    x[12:15] body rates of p (rad/s, p axes)                   RATE_P
+    x[15:18] body rates of b (rad/s, b axes)                   RATE_B
 
 Unknowns of the one 12x12 linear solve per derivative: ``z = [dw_b, dw_p, a_C, F_C]`` with ``F_C``
-the joint force on the substage (inertial axes; the parafoil feels ``-F_C``). Rows:
+the joint force on the substage (inertial axes; the parafoil feels ``-F_C``), at the offsets
+``Z_DW_B``, ``Z_DW_P``, ``Z_A_C``, ``Z_F_C``. Rows:
 
 1. substage force (b axes)::
 
@@ -57,6 +58,18 @@ from numpy.typing import NDArray
 FloatArray = NDArray[np.float64]
 Vec3 = tuple[float, float, float]
 Vector = Vec3 | FloatArray  # a 3-vector: the kernels pass tuples, the batch simulator array rows
+
+# The state x: offsets of its 3-vectors (the layout above), and its size.
+POSITION, ATTITUDE_P, ATTITUDE_B, VELOCITY, RATE_P, RATE_B = 0, 3, 6, 9, 12, 15
+N_STATE = 18
+# The unknowns z of the 12x12 solve: offsets of dw_b, dw_p, a_C and F_C.
+Z_DW_B, Z_DW_P, Z_A_C, Z_F_C = 0, 3, 6, 9
+
+
+def part(x: FloatArray, offset: int) -> FloatArray:
+    """The 3-vector of ``x`` at ``offset``, a view (Python code; the kernels read tuples)."""
+    return x[offset : offset + 3]
+
 
 # The model's records (built by hil.core.plants.nine_dof.NineDofModel). The kernels called from
 # Python (solve_accelerations, derivative, rk4_step, rk4_into, run_steps) take the model as a 0-d
@@ -320,6 +333,12 @@ def canopy_loads(
     return (f0, f1, f2), (m0, m1, m2)
 
 
+@njit(cache=True, inline="always")
+def _three(x: FloatArray, offset: int) -> Vec3:
+    """The 3-vector of ``x`` at ``offset`` (``POSITION`` ... ``RATE_B``), as a tuple."""
+    return x[offset], x[offset + 1], x[offset + 2]
+
+
 @njit(cache=True)
 def solve_accelerations(
     t: float, x: FloatArray, tau: FloatArray, brakes: FloatArray, model: RecordArray, panels: RecordArray
@@ -355,13 +374,16 @@ def accelerations_into(
     params = model.parameters
     ib, jp, i_f = model.inertia_substage, model.inertia_parafoil, model.apparent_mass
     rb, rp = model.joint_to_substage_cg, model.joint_to_parafoil_cg
+    phi_p, theta_p, psi_p = _three(x, ATTITUDE_P)
+    phi_b, theta_b, psi_b = _three(x, ATTITUDE_B)
     tp, tb = m3[0], m3[1]
-    direction_cosines_into(x[3], x[4], x[5], tp)
-    direction_cosines_into(x[6], x[7], x[8], tb)
-    wp = (x[12], x[13], x[14])
-    wb = (x[15], x[16], x[17])
+    direction_cosines_into(phi_p, theta_p, psi_p, tp)
+    direction_cosines_into(phi_b, theta_b, psi_b, tb)
+    wp = _three(x, RATE_P)
+    wb = _three(x, RATE_B)
+    v_c = _three(x, VELOCITY)
     wind, wind_rate = wind_at(t, params)
-    rel = (x[9] - wind[0], x[10] - wind[1], x[11] - wind[2])
+    rel = (v_c[0] - wind[0], v_c[1] - wind[1], v_c[2] - wind[2])
     g = params.gravity
     m_b, m_p, m_w = params.mass_substage, params.mass_parafoil, params.mass_parafoil_structure
 
@@ -384,9 +406,9 @@ def accelerations_into(
         m_ap = (0.0, 0.0, 0.0)
         f_ab = (0.0, 0.0, 0.0)
 
-    _, _, psi_rate_p = euler_rates(x[3], x[4], wp[0], wp[1], wp[2])
-    _, _, psi_rate_b = euler_rates(x[6], x[7], wb[0], wb[1], wb[2])
-    m_c: float = params.joint_stiffness * (x[5] - x[8]) + params.joint_damping * (psi_rate_p - psi_rate_b)
+    _, _, psi_rate_p = euler_rates(phi_p, theta_p, wp[0], wp[1], wp[2])
+    _, _, psi_rate_b = euler_rates(phi_b, theta_b, wb[0], wb[1], wb[2])
+    m_c: float = params.joint_stiffness * (psi_p - psi_b) + params.joint_damping * (psi_rate_p - psi_rate_b)
 
     rhs = z
     # skew matrices: skew(r) y = r x y
@@ -454,10 +476,19 @@ def derivative(
     t: float, x: FloatArray, tau: FloatArray, brakes: FloatArray, model: RecordArray, panels: RecordArray
 ) -> FloatArray:
     """``dx/dt`` of the 18-state model (``model``: the 0-d MODEL array; ``panels``: the PANEL rows)."""
-    dx = np.empty(18)
+    dx = np.empty(N_STATE)
     m3, a, z = np.empty((N_M3, 3, 3)), np.empty((12, 12)), np.empty(12)
     derivative_into(t, x, tau, brakes, model[()], panels, m3, a, z, dx)
     return dx
+
+
+@njit(cache=True, inline="always")
+def _euler_rates_into(x: FloatArray, attitude: int, rate: int, dx: FloatArray) -> None:
+    """``dx`` at ``attitude``: the Euler angle rates of the angles at ``attitude`` and the body rates
+    at ``rate``."""
+    dx[attitude], dx[attitude + 1], dx[attitude + 2] = euler_rates(
+        x[attitude], x[attitude + 1], x[rate], x[rate + 1], x[rate + 2]
+    )
 
 
 @njit(cache=True)
@@ -477,17 +508,17 @@ def derivative_into(
     :func:`accelerations_into`."""
     accelerations_into(t, x, tau, brakes, model, panels, m3, a, z)
     for i in range(3):
-        dx[i] = x[9 + i]
-        dx[9 + i] = z[6 + i]
-        dx[12 + i] = z[3 + i]
-        dx[15 + i] = z[i]
-    dx[3], dx[4], dx[5] = euler_rates(x[3], x[4], x[12], x[13], x[14])
-    dx[6], dx[7], dx[8] = euler_rates(x[6], x[7], x[15], x[16], x[17])
+        dx[POSITION + i] = x[VELOCITY + i]
+        dx[VELOCITY + i] = z[Z_A_C + i]
+        dx[RATE_P + i] = z[Z_DW_P + i]
+        dx[RATE_B + i] = z[Z_DW_B + i]
+    _euler_rates_into(x, ATTITUDE_P, RATE_P, dx)
+    _euler_rates_into(x, ATTITUDE_B, RATE_B, dx)
 
 
 def rk4_workspace() -> tuple[FloatArray, FloatArray, FloatArray]:
     """Scratch for :func:`rk4_into`: ``(m3, a, v)``; ``v`` rows are k1-k4, the stage state, z."""
-    return np.empty((N_M3, 3, 3)), np.empty((12, 12)), np.empty((6, 18))
+    return np.empty((N_M3, 3, 3)), np.empty((12, 12)), np.empty((6, N_STATE))
 
 
 @njit(cache=True)
@@ -503,7 +534,7 @@ def rk4_step(
     """One classical RK4 step with ``tau`` and ``brakes`` held (zero-order hold); a new state.
     ``model``: the 0-d MODEL array; ``panels``: the PANEL rows."""
     out = x.copy()
-    m3, a, v = np.empty((N_M3, 3, 3)), np.empty((12, 12)), np.empty((6, 18))
+    m3, a, v = np.empty((N_M3, 3, 3)), np.empty((12, 12)), np.empty((6, N_STATE))
     rk4_into(t, out, dt, tau, brakes, model, panels, m3, a, v)
     return out
 
@@ -527,17 +558,17 @@ def rk4_into(
     record = model[()]
     half = 0.5 * dt
     derivative_into(t, x, tau, brakes, record, panels, m3, a, z, k1)
-    for i in range(18):
+    for i in range(N_STATE):
         xs[i] = x[i] + half * k1[i]
     derivative_into(t + half, xs, tau, brakes, record, panels, m3, a, z, k2)
-    for i in range(18):
+    for i in range(N_STATE):
         xs[i] = x[i] + half * k2[i]
     derivative_into(t + half, xs, tau, brakes, record, panels, m3, a, z, k3)
-    for i in range(18):
+    for i in range(N_STATE):
         xs[i] = x[i] + dt * k3[i]
     derivative_into(t + dt, xs, tau, brakes, record, panels, m3, a, z, k4)
     sixth = dt / 6.0
-    for i in range(18):
+    for i in range(N_STATE):
         x[i] = x[i] + sixth * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
 
 
