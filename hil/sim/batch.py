@@ -247,13 +247,14 @@ def _measure(plant_kind: int, plant: np.record, attitude: FloatArray, rate: Floa
     their time derivative."""
     x = plant.state
     if plant_kind == SECOND_ORDER:
-        for i in range(3):
+        for i in range(3):  # (3): attitude, then its rate
             attitude[i] = x[i]
             rate[i] = x[3 + i]
     else:
+        a, w = kernel.ATTITUDE_P, kernel.RATE_P
         for i in range(3):
-            attitude[i] = x[3 + i]
-        rate[0], rate[1], rate[2] = kernel.euler_rates(x[3], x[4], x[12], x[13], x[14])
+            attitude[i] = x[a + i]
+        rate[0], rate[1], rate[2] = kernel.euler_rates(x[a], x[a + 1], x[w], x[w + 1], x[w + 2])
 
 
 @njit(cache=True, inline="always")
