@@ -77,8 +77,10 @@ class ServoBridge(PeriodicReceiver):
                 signing_key=args.signing_key,
                 sim_clock=args.sim_clock,
             )
+            self.local_actuator = faulty  # the part of the actuation that runs in this process
         else:
             self.actuator = build_actuator(self.scenario, servo)
+            self.local_actuator = self.actuator
         # enforced here whatever the controller sends: the scenario's limit, --torque-limit-Nm, and
         # always a sanity cap of 1e8 N m (20 times the largest torque any paper scenario commands)
         limits = [1e8, args.torque_limit_Nm, self.scenario.scenario.torque_limit_Nm]
@@ -174,9 +176,11 @@ class ServoBridge(PeriodicReceiver):
         self.order.use(message)
 
     def main(self) -> int:
-        if not hasattr(self.actuator, "servo_angles"):
-            self.actuator.deliver(0.0, np.zeros(3))  # compile the servo kernel before saying ready
-            self.actuator.reset()
+        # Compile (or load) the compiled kernels of the fault model and the servos before saying
+        # ready: a first call costs about 0.3 s, which would age the first torques. Over MAVLink only
+        # the local fault model runs here; the vehicle gets nothing before the run.
+        self.local_actuator.deliver(0.0, np.zeros(3))
+        self.local_actuator.reset()
         self.node.ready(self.endpoint.address)
         last = time.monotonic()
         started, silent = False, False
