@@ -10,6 +10,7 @@ on a shared host the minimum is the figure that the code, not the neighbours, se
 from __future__ import annotations
 
 import argparse
+import json
 import timeit
 
 import numpy as np
@@ -28,8 +29,8 @@ def main() -> None:
     args = p.parse_args()
     n, r = args.number, args.repeat
     rng = np.random.default_rng(0)
-    columns = ("encode", "decode", "payload(**)", "field", "named")
-    print(f"{'us per call':12s}" + "".join(f"{c:>13s}" for c in columns))
+    columns = ("encode", "decode", "payload", "field", "named")
+    out: dict[str, dict[str, float]] = {}
     for kind, names in FIELDS.items():
         fields = {name: rng.normal(size=3) for name in names}
         values = payload(kind, **fields)
@@ -42,7 +43,8 @@ def main() -> None:
             best_us(lambda: message.field(names[-1]), n, r),  # noqa: B023
             best_us(lambda: named(kind, values)[names[-1]], n, r),  # noqa: B023
         )
-        print(f"{kind.name:12s}" + "".join(f"{f:13.2f}" for f in figures))
+        out[kind.name] = {c: round(f, 3) for c, f in zip(columns, figures, strict=True)}
+    print(json.dumps({"unit": "us per call (best of --repeat)", "number": n, "repeat": r, **out}, indent=2))
 
 
 if __name__ == "__main__":

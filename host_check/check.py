@@ -11,7 +11,7 @@ without the bench: nothing but the probes runs.
   and records how late each wake-up is.
 - The CPU steal time from ``/proc/stat`` over the spin phase, where the kernel reports it.
 
-The verdict compares the longest stall with ``hil.bench.launcher.STALL_MS`` (10 ms): a stall that long is
+The verdict compares the longest stall with ``hil.realtime.timing.STALL_MS`` (10 ms): a stall that long is
 enough to cost the FPBSMC its bound (docs/latency.md).
 """
 

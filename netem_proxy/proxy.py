@@ -130,7 +130,9 @@ class NetemProxy:
 def main(argv: list[str] | None = None) -> int:
     from hil.realtime.transport import parse_address
 
-    parser = argparse.ArgumentParser(prog="hil netem", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="hil netem", description="a UDP proxy on loopback with one netem impairment per direction"
+    )
     parser.add_argument("--listen", required=True, help="HOST:PORT the senders send to")
     parser.add_argument("--forward", required=True, help="HOST:PORT the packets go on to")
     parser.add_argument("--reverse", default="", help="spec for the replies (default: none)")
