@@ -23,7 +23,7 @@ from pathlib import Path
 from hil.config.scenario import build_run, load_scenario
 from hil.core.netem import Impairment, parse
 from hil.sim.link import DelayedLink, command_link_text
-from hil.sim.metrics import compute_metrics
+from hil.sim.metrics import compute_metrics, keeps_bound
 from hil.sim.simulator import simulate_blocks
 
 DELAYS_MS = (0.0, 2.0, 5.0, 10.0, 20.0, 50.0)
@@ -66,10 +66,6 @@ def _row(controller: str, delay_ms: float, jitter_ms: float, text: str, m: dict)
         "breach_steps": m["breach_steps"],
         "finite": m["finite"],
     }
-
-
-def keeps_bound(row: dict) -> bool:
-    return bool(row["finite"]) and row["time_outside_bound_s"] == 0.0
 
 
 def study(
