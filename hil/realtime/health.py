@@ -79,7 +79,9 @@ def classify(kind: str) -> str:
     return HEALTHY
 
 
-def verdict(events: Iterable[Mapping[str, Any]], extra: Iterable[tuple[str, str]] = ()) -> tuple[str, list[str]]:
+def verdict(
+    events: Iterable[Mapping[str, Any]], extra: Iterable[tuple[str, str]] = ()
+) -> tuple[str, list[str]]:
     """The verdict of a run and its reasons (one line each, most severe first).
 
     ``events`` are the processes' event records (``kind`` and optionally ``process``); ``extra`` are
