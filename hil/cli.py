@@ -123,21 +123,43 @@ def _cmd_model_compare(args: argparse.Namespace) -> int:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from hil.bench.launcher import run_bench
+    from hil.bench.launcher import RunFailed, run_bench
     from hil.bench.options import BenchError, BenchOptions
     from hil.bench.summary import print_summary
+    from hil.realtime import health
 
     options = BenchOptions.from_args(args)
+    failure = None
     try:
         summary = run_bench(options)
+    except RunFailed as exc:  # the run happened: its summary, then why it failed
+        summary, failure = exc.summary, exc
     except BenchError as exc:
         print(f"hil run failed: {exc}", file=sys.stderr)
         return 1
     print_summary(summary)
+    for error in summary.get("write_errors") or []:
+        print(f"hil run: {error}", file=sys.stderr)
     if args.summary:
         Path(args.summary).write_text(json.dumps(summary, indent=2, default=float))
         print(f"summary: {args.summary}")
-    return 0
+    if failure is not None:
+        print(f"hil run failed: {failure}", file=sys.stderr)
+        return failure.exit_code
+    return health.exit_code(summary["verdict"])
+
+
+def _run_epilog() -> str:
+    from hil.realtime import health
+
+    codes = "\n".join(f"  {code}  {text}" for code, text in sorted(health.EXIT_MEANINGS.items()))
+    return (
+        "The summary's first line is the verdict: healthy, degraded (the loop closed, but not at every "
+        "step)\nor failed, with its reasons (docs/integrity.md).\n\nexit codes:\n" + codes
+    )
+
+
+_RUN_EPILOG = _run_epilog()
 
 
 def _cmd_replay(args: argparse.Namespace) -> int:
@@ -258,7 +280,12 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--plot", help="write the figure to this PNG")
     q.set_defaults(func=_cmd_model_compare)
 
-    p = sub.add_parser("run", help="the real-time UDP bench: plant server, controller client, servo bridge")
+    p = sub.add_parser(
+        "run",
+        help="the real-time UDP bench: plant server, controller client, servo bridge",
+        epilog=_RUN_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     add_run_arguments(p)  # its own, and the processes' options it forwards (hil.realtime.options)
     p.add_argument("--summary", help="also write the summary JSON here")
     p.set_defaults(func=_cmd_run)

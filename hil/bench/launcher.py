@@ -3,9 +3,14 @@
 The launcher picks free loopback ports, starts the three processes (each its own Python
 process, exactly as ``hil plant`` / ``hil controller`` / ``hil bridge`` would run on three
 hosts), waits until each says ``READY``, sends ``START`` to the plant, and waits for the run to
-end. If a process dies, the launcher stops the others and names the one that died and why.
+end.
 
-The summary of a run is :func:`hil.bench.summary.summarise`.
+If a process dies, the launcher names the one that died first, from the exit statuses and the
+order it saw them in (it polls every few milliseconds and stamps each exit), gives the others a
+grace to notice by their own peer timeouts, tells them to stop (CONTROL STOP, then SIGTERM, which
+each process turns into a report), and only kills what is still running after that. The summary
+is always written, with every report that exists (:func:`hil.bench.summary.summarise`), and
+``hil run`` exits with the code of :mod:`hil.realtime.health`.
 """
 
 from __future__ import annotations
@@ -21,10 +26,35 @@ import time
 from pathlib import Path
 
 from hil.bench.options import LINKS, MODULES, PROCESSES, BenchError, BenchOptions, _default_out, free_ports
-from hil.bench.summary import summarise
+from hil.bench.summary import set_verdict, summarise
 from hil.config.scenario import load_scenario
 from hil.io.protocol import ControlCode, MessageType, encode
+from hil.realtime import health
+from hil.realtime.node import fill_reserved, read_report, reserve_file
 from hil.realtime.options import PROCESS_OPTIONS
+
+POLL_S = 0.005
+"""How often the launcher polls its children's exit statuses while the run goes on."""
+GRACE_S = 1.0
+"""After a process died: how long the others get to notice it by their own peer timeouts (100 ms
+by default) and record it, before the launcher tells them to stop."""
+STOP_WAIT_S = 5.0
+"""How long a process told to stop (CONTROL STOP) gets to finish and write its report."""
+TERM_WAIT_S = 3.0
+"""How long a process sent SIGTERM gets to write its report before it is killed."""
+SUMMARY_RESERVE_BYTES = 4 << 20
+"""Space reserved for summary.json before the run starts, so that a disk filled by the run still
+takes the summary."""
+
+
+class RunFailed(BenchError):
+    """The run happened, and it failed: a process died (exit code 4) or its verdict is ``failed``
+    (exit code 3). ``summary`` is the run's summary, written to the run directory."""
+
+    def __init__(self, message: str, summary: dict, exit_code: int) -> None:
+        super().__init__(message)
+        self.summary = summary
+        self.exit_code = exit_code
 
 
 def _at(ports: dict[str, int], name: str) -> str:
@@ -111,9 +141,32 @@ def cpu_plan(pin: bool) -> dict[str, set[int]]:
 
 def _read_report(out: Path, name: str) -> dict:
     path = out / f"{name}.json"
-    if not path.exists():
-        return {"ok": False, "error": "no report written (killed?)"}
-    return json.loads(path.read_text())
+    report = read_report(path)
+    if report is None:
+        if path.exists():
+            return {"ok": False, "error": f"report {path} unreadable"}
+        return {"ok": False, "error": "no report written (killed, or the disk was full?)"}
+    return report
+
+
+def _write_json(path: Path, data: dict, reserved: Path | None = None) -> str | None:
+    """Write ``data`` to ``path`` whole or not at all (into ``reserved`` space if given, or a
+    temporary file, then renamed). The error in words, or ``None``."""
+    text = json.dumps(data, indent=2, default=float).encode()
+    try:
+        if reserved is not None and reserved.exists() and len(text) <= SUMMARY_RESERVE_BYTES:
+            fill_reserved(reserved, text)
+            os.replace(reserved, path)
+        else:
+            temporary = path.with_name(f".{path.name}.tmp")
+            try:
+                temporary.write_bytes(text)
+                os.replace(temporary, path)
+            finally:
+                temporary.unlink(missing_ok=True)
+        return None
+    except OSError as exc:
+        return f"cannot write {path}: {exc.strerror or exc}"
 
 
 def _log_tail(out: Path, name: str, lines: int = 8) -> str:
@@ -145,6 +198,7 @@ class Bench:
             probe.unlink()
         except OSError as exc:
             raise BenchError(f"cannot write the run directory {self.out}: {exc.strerror or exc}") from None
+        self.summary_reserve = reserve_file(self.out / ".summary.json.reserve", SUMMARY_RESERVE_BYTES)
         self.specs = options.netem_specs()
         step_s = 1.0 / options.rate if options.rate else scenario.scenario.step_s
         options.check_time_scale(step_s)
@@ -157,7 +211,11 @@ class Bench:
         self.ports = dict(zip(names, free_ports(len(names)), strict=True))
         self.procs: dict[str, subprocess.Popen] = {}
         self.failure: str | None = None
+        self.died = False  # a process died (hil run: exit code 4)
+        self.first_dead: str | None = None
         self.launcher_events: list[dict] = []  # what the launcher itself saw (a process dying)
+        self.exits: dict[str, tuple[int, float]] = {}  # name -> (exit code, when it was seen)
+        self.stopped_by_launcher: set[str] = set()  # sent SIGTERM or SIGKILL by the launcher
         self.launcher = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.started = time.monotonic()
         self.key = None
@@ -220,9 +278,9 @@ class Bench:
             preexec_fn=(lambda c=cpus: os.sched_setaffinity(0, c)) if cpus else None,
         )
 
-    def control(self, code: ControlCode, seq: int = 0) -> None:
+    def control(self, code: ControlCode, seq: int = 0, to: str = "plant") -> None:
         self.launcher.sendto(
-            encode(MessageType.CONTROL, seq, 0, 0, code=code, key=self.key), self.address("plant")
+            encode(MessageType.CONTROL, seq, 0, 0, code=code, key=self.key), self.address(to)
         )
 
     @property
@@ -251,15 +309,15 @@ class Bench:
         return report
 
     def kill(self) -> None:
-        for name, proc in self.procs.items():
-            if proc.poll() is None:
-                if name == "vehicle" or name.startswith("netem-"):  # let them write their reports
-                    proc.terminate()
-                    try:
-                        proc.wait(3)
-                        continue
-                    except subprocess.TimeoutExpired:
-                        pass
+        """Stop every child still running: SIGTERM (each writes its report), then SIGKILL."""
+        alive = [proc for proc in self.procs.values() if proc.poll() is None]
+        for proc in alive:
+            proc.terminate()
+        deadline = time.monotonic() + TERM_WAIT_S
+        for proc in alive:
+            try:
+                proc.wait(max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait(5)
 
@@ -278,6 +336,7 @@ class Bench:
         return reports
 
     def collect(self) -> dict:
+        """Stop what still runs, read every report there is, write and return the summary."""
         netem = self.stop_proxies()
         vehicle = self.procs.get("vehicle")
         if vehicle is not None and vehicle.poll() is None:
@@ -286,19 +345,15 @@ class Bench:
                 vehicle.wait(10)
             except subprocess.TimeoutExpired:
                 vehicle.kill()
-        for name in PROCESSES:
-            proc = self.procs.get(name)
-            if proc is not None and proc.poll() is None:
-                proc.kill()
-                proc.wait(5)
+        _stop(self, [name for name in PROCESSES if name in self.procs])
         reports = {name: _read_report(self.out, name) for name in PROCESSES}
         for name in PROCESSES:
             reports[name]["exit_code"] = self.procs[name].returncode if name in self.procs else None
-        summary = summarise(self.scenario, self.options, reports, self.out)
-        summary["events"] += self.launcher_events
+        summary = summarise(self.scenario, self.options, reports, self.out, self.launcher_events)
         summary["wall_time_s"] = time.monotonic() - self.started
-        if (self.out / "vehicle.json").exists():
-            summary["vehicle"] = json.loads((self.out / "vehicle.json").read_text())
+        vehicle_report = read_report(self.out / "vehicle.json")
+        if vehicle_report is not None:
+            summary["vehicle"] = vehicle_report
         if self.specs:
             summary["netem"] = {
                 link: {
@@ -307,7 +362,7 @@ class Bench:
                 }
                 for link, spec in self.specs.items()
             }
-        (self.out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
+        self._save(summary, self.summary_reserve)  # the recorder reads its link counters
         recorder = self.stop_recorder()
         if recorder is not None:
             summary["recording"] = {
@@ -320,14 +375,26 @@ class Bench:
                 "exit_code": recorder.get("exit_code"),
                 "error": recorder.get("error"),
             }
-            (self.out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
+            set_verdict(summary)
+            self._save(summary)
         self.kill()
         self.launcher.close()
+        for leftover in self.out.glob(".*.json.reserve"):  # of a process that never wrote its report
+            leftover.unlink(missing_ok=True)
         return summary
+
+    def _save(self, summary: dict, reserved: Path | None = None) -> None:
+        """summary.json, whole or not at all; a write error goes into the summary and its verdict."""
+        error = _write_json(self.out / "summary.json", summary, reserved)
+        if error is not None:
+            summary.setdefault("write_errors", []).append(error)
+            set_verdict(summary)
 
 
 def run_bench(options: BenchOptions, log=print) -> dict:
-    """Run the processes; return the summary (raises :class:`BenchError` if one failed).
+    """Run the processes; return the summary. :class:`RunFailed` (with the summary and the exit
+    code) when a process died or the verdict is ``failed``; :class:`BenchError` when the run could
+    not start.
 
     SIGINT or SIGTERM during the run stops it the normal way: the plant is told to stop, the
     peers and the recorder finish, the MCAP file is closed properly. ``summary["interrupted"]``
@@ -356,27 +423,23 @@ def run_bench(options: BenchOptions, log=print) -> dict:
     summary = bench.collect()
     if interrupted:
         summary["interrupted"] = interrupted[0]
-        (bench.out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
-    if bench.failure:
-        raise BenchError(bench.failure)
-    recording = summary.get("recording") or {}
-    if recording.get("write_error") or recording.get("exit_code", 0) != 0:
-        reason = (
-            recording.get("write_error")
-            or recording.get("error")
-            or f"exit code {recording.get('exit_code')}"
-        )
-        raise BenchError(
-            f"the recorder could not write the log: {reason}. The run itself completed "
-            f"({summary['steps']} steps; summary in {bench.out}/summary.json)"
-        )
-    bad = [n for n in PROCESSES if summary["processes"][n]["exit_code"] != 0]
-    if bad:
-        name = bad[0]
-        p = summary["processes"][name]
-        raise BenchError(
-            f"{name} exited with code {p['exit_code']}: {p['error']}\n" + _log_tail(bench.out, name)
-        )
+        bench._save(summary)
+    crashed = [
+        n
+        for n in PROCESSES
+        if summary["processes"][n]["exit_code"] not in (None, health.EXIT_OK, health.EXIT_LOOP_FAILED)
+    ]
+    if bench.died or crashed:
+        name = bench.first_dead or crashed[0]
+        p = summary["processes"].get(name, {})
+        message = bench.failure or f"{name} ended with {health.describe_exit(p.get('exit_code'))}"
+        if p.get("error"):
+            message += f": {p['error']}"
+        tail = _log_tail(bench.out, name)
+        raise RunFailed(message + ("\n" + tail if tail else ""), summary, health.EXIT_PEER_DIED)
+    if summary["verdict"] == health.FAILED_VERDICT:
+        reasons = "; ".join(summary["verdict_reasons"])
+        raise RunFailed(f"the loop failed: {reasons}", summary, health.EXIT_LOOP_FAILED)
     return summary
 
 
@@ -400,54 +463,128 @@ def _wait_ready(procs: dict[str, subprocess.Popen], out: Path, timeout_s: float)
                 pending.pop(streams[stream])
 
 
+def _loop_part(name: str) -> bool:
+    """The processes the closed loop runs through (the recorder only watches it)."""
+    return name in PROCESSES or name == "vehicle" or name.startswith("netem-")
+
+
+def _seen_exits(procs: dict[str, subprocess.Popen], exits: dict[str, tuple[int, float]]) -> list[str]:
+    """Poll every child; stamp each exit not seen before with the time it was seen."""
+    now = time.monotonic()
+    new = []
+    for name, proc in procs.items():
+        if name not in exits and proc.poll() is not None:
+            exits[name] = (proc.returncode, now)
+            new.append(name)
+    return new
+
+
+def _normal(code: int) -> bool:
+    """An exit that a process chose: 0, or 3 (it recorded that the loop failed)."""
+    return code in (health.EXIT_OK, health.EXIT_LOOP_FAILED)
+
+
+def _first_dead(exits: dict[str, tuple[int, float]]) -> str | None:
+    """The loop process seen dying first (a signal or an exit code other than 0 and 3); within
+    one poll, the first in the order of the loop (plant, controller, bridge, the rest)."""
+    order = {name: i for i, name in enumerate(PROCESSES)}
+    dead = [(t, order.get(name, len(order)), name) for name, (code, t) in exits.items() if not _normal(code)]
+    dead = [item for item in dead if _loop_part(item[2])]
+    return min(dead)[2] if dead else None
+
+
+def _died(bench: Bench, name: str, code: int, first: bool) -> None:
+    bench.launcher_events.append(
+        {
+            "kind": "process_died",
+            "process": name,
+            "exit_code": code,
+            "exit": health.describe_exit(code),
+            "first": first,
+            "wall_time_ns": time.time_ns(),
+            "sim_time_s": None,
+        }
+    )
+
+
+def _watch(bench: Bench, seconds: float, names: list[str] | None = None) -> None:
+    """Keep stamping exits for ``seconds``, or until every one of ``names`` has ended."""
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        _seen_exits(bench.procs, bench.exits)
+        if names is not None and all(n in bench.exits for n in names):
+            return
+        time.sleep(POLL_S)
+
+
+def _stop(bench: Bench, names: list[str]) -> list[str]:
+    """Stop the processes ``names`` that still run: CONTROL STOP (they finish and write their
+    reports), then SIGTERM (they write their reports), then SIGKILL. The ones it had to kill."""
+    alive = [n for n in names if bench.procs[n].poll() is None]
+    if not alive:
+        _seen_exits(bench.procs, bench.exits)
+        return []
+    for name in alive:
+        bench.control(ControlCode.STOP, seq=3, to=name)
+    _watch(bench, STOP_WAIT_S, alive)
+    alive = [n for n in alive if bench.procs[n].poll() is None]
+    for name in alive:
+        bench.stopped_by_launcher.add(name)
+        bench.procs[name].terminate()
+    _watch(bench, TERM_WAIT_S, alive)
+    killed = [n for n in alive if bench.procs[n].poll() is None]
+    for name in killed:
+        bench.procs[name].kill()
+        bench.procs[name].wait(5)
+    _seen_exits(bench.procs, bench.exits)
+    return killed
+
+
 def _supervise(procs, bench: Bench, duration_s: float, options: BenchOptions) -> str | None:
-    """Wait for the plant to finish. If a peer dies first, give the others a second to notice it
-    by themselves (their watchdogs and failsafes are part of what a run shows), then stop the
-    plant and name the peer. A dead recorder is recorded; the run goes on without a log."""
+    """Wait for the run to end; the failure in words, or None.
+
+    The plant ending is the end of the run: the controller and the bridge got its STOP and
+    follow (they may end a little before it, while it saves its arrays). A loop process that
+    ends with a signal or an exit code other than 0 and 3 died: the first one is named, the others get
+    :data:`GRACE_S` to notice it by their own peer timeouts, then are told to stop
+    (:func:`_stop`), so that their reports are written. A dead recorder is recorded; the run goes
+    on without a log."""
     limit = time.monotonic() + duration_s * (50.0 if options.mode == "lockstep" else 3.0) + 60.0
     failure = None
-    stop_at = None
-    plant = procs["plant"]
-    recorder_seen_dead = False
-    while plant.poll() is None:
-        for name in ("controller", "bridge"):
-            code = procs[name].poll()
-            if code is not None and code != 0 and failure is None:
-                failure = f"{name} died during the run (exit code {code})"
-                bench.launcher_events.append(
-                    {
-                        "kind": f"{name}_died",
-                        "process": "launcher",
-                        "exit_code": code,
-                        "wall_time_ns": time.time_ns(),
-                        "sim_time_s": None,
-                    }
-                )
-                stop_at = time.monotonic() + 1.0
-        recorder = procs.get("recorder")
-        if recorder is not None and not recorder_seen_dead and recorder.poll() is not None:
-            recorder_seen_dead = True
+    while True:
+        new = _seen_exits(procs, bench.exits)
+        if "recorder" in new:
             bench.launcher_events.append(
                 {
                     "kind": "recorder_died",
                     "process": "launcher",
-                    "exit_code": recorder.returncode,
+                    "exit_code": bench.exits["recorder"][0],
                     "wall_time_ns": time.time_ns(),
                     "sim_time_s": None,
                 }
             )
-        if stop_at is not None and time.monotonic() > stop_at:
-            bench.control(ControlCode.STOP, seq=1)
-            stop_at = None
+        if "plant" in new or any(_loop_part(n) and not _normal(bench.exits[n][0]) for n in new):
+            break  # the end of the run, or a death (a peer's normal exit follows the plant's STOP)
         if time.monotonic() > limit:
-            failure = failure or "the plant did not finish in time"
-            plant.kill()
+            failure = "the plant did not finish in time"
             break
-        time.sleep(0.01)
-    for name in ("controller", "bridge"):
-        try:
-            procs[name].wait(10)
-        except subprocess.TimeoutExpired:
-            procs[name].kill()
-            failure = failure or f"{name} did not stop when told to"
+        time.sleep(POLL_S)
+    first = _first_dead(bench.exits)
+    if first is not None:
+        code = bench.exits[first][0]
+        bench.died, bench.first_dead = True, first
+        failure = f"{first} died first ({health.describe_exit(code)})"
+        _died(bench, first, code, first=True)
+        _watch(bench, GRACE_S)  # the others notice by their own timeouts, and record it
+    elif "plant" in bench.exits:
+        _watch(bench, 2.0, [n for n in PROCESSES if n in procs])  # they follow the plant's STOP
+    running = [n for n in PROCESSES if n in procs and procs[n].poll() is None]
+    killed = _stop(bench, ["plant", *[n for n in running if n != "plant"]] if "plant" in running else running)
+    for name, (code, _) in sorted(bench.exits.items(), key=lambda item: item[1][1]):
+        if name == first or not _loop_part(name) or name in bench.stopped_by_launcher:
+            continue
+        if not _normal(code):
+            _died(bench, name, code, first=False)
+    for name in killed:
+        failure = failure or f"{name} did not stop when told to (STOP, then SIGTERM)"
     return failure

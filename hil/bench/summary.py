@@ -1,7 +1,8 @@
 """The summary of a ``hil run``: it merges the three reports (``DIR/{plant,controller,bridge}.json``)
 with the tracking metrics computed from the logged arrays (``DIR/*.npz``) by the same
-:func:`hil.sim.metrics.compute_metrics` as the in-process simulator, and says when a host stall,
-not the controller, explains the time outside the bound.
+:func:`hil.sim.metrics.compute_metrics` as the in-process simulator, says when a host stall,
+not the controller, explains the time outside the bound, and gives the run's verdict
+(:func:`judge`: ``healthy``, ``degraded`` or ``failed``, :mod:`hil.realtime.health`).
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import numpy as np
 from hil.bench.options import PROCESSES, BenchOptions
 from hil.config.scenario import Scenario, build_fault_schedule, build_reference, cases
 from hil.io.protocol import INDEX, MessageType
+from hil.realtime import health
 from hil.realtime.timing import STALL_MS, torque_age_ms
 from hil.sim.metrics import compute_metrics, outside_bound
 from hil.sim.simulator import SimulationResult, model_mismatch_disturbance
@@ -191,9 +193,175 @@ def stall_attribution(
     }
 
 
+def failsafe_steps(
+    plant: dict[str, np.ndarray], events: list[dict[str, Any]], step_s: float
+) -> tuple[np.ndarray, str]:
+    """Per step: did the plant apply its failsafe torque instead of a delivered one? And where
+    that came from.
+
+    The plant's own per-step flag (``failsafe`` in ``plant.npz``) when it logs one. Otherwise it
+    is rebuilt from the plant's events: each lockstep ``missed_frame``, and, in real time, each
+    stretch from a ``watchdog`` event to the next ``watchdog_recovered`` (or the end of the run)."""
+    n = len(plant["step"])
+    if "failsafe" in plant:
+        return np.asarray(plant["failsafe"], dtype=bool)[:n], "plant.npz"
+    flag = np.zeros(n, dtype=bool)
+    for event in events:
+        if event.get("kind") == "missed_frame" and event.get("step") is not None:
+            if 0 <= int(event["step"]) < n:
+                flag[int(event["step"])] = True
+    start = None
+    for event in sorted(events, key=lambda e: e.get("wall_time_ns", 0)):
+        if event.get("kind") == "watchdog" and start is None:
+            start = int(event.get("step", round(event.get("sim_time_s", 0.0) / step_s)))
+        elif event.get("kind") == "watchdog_recovered" and start is not None:
+            end = int(round(event.get("sim_time_s", 0.0) / step_s))
+            flag[max(start, 0) : max(end, start)] = True
+            start = None
+    if start is not None:
+        flag[max(start, 0) :] = True
+    return flag, "derived from the plant's events"
+
+
+def _longest_run(flag: np.ndarray) -> int:
+    """The longest stretch of consecutive True values."""
+    if not flag.any():
+        return 0
+    edges = np.diff(np.concatenate([[0], flag.astype(np.int8), [0]]))
+    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+    return int((ends - starts).max())
+
+
+def _first_nonfinite(values: np.ndarray) -> int | None:
+    """The first step (row) with a non-finite value, or None."""
+    bad = ~np.isfinite(np.asarray(values, dtype=float).reshape(len(values), -1)).all(axis=1)
+    return int(np.argmax(bad)) if bad.any() else None
+
+
+def loop_integrity(out: Path, plant_report: dict[str, Any], events: list[dict[str, Any]], step_s: float):
+    """What the plant's logged arrays say about the loop, whatever events were recorded:
+    the time in failsafe (total and longest stretch, against the limit), and the first step
+    whose ground truth or applied torque is non-finite. ``(figures, per-step failsafe flag)``;
+    ``(None, None)`` without arrays."""
+    try:
+        with np.load(out / "plant.npz") as data:
+            plant = {k: data[k] for k in data.files}
+    except (OSError, ValueError):
+        return None, None
+    flag, source = failsafe_steps(plant, [e for e in events if e.get("process") == "plant"], step_s)
+    limit_ms = plant_report.get("failsafe_limit_ms") or health.FAILSAFE_LIMIT_MS
+    figures = {
+        "failsafe_s": float(np.count_nonzero(flag) * step_s),
+        "failsafe_longest_s": float(_longest_run(flag) * step_s),
+        "failsafe_limit_s": float(limit_ms) / 1e3,
+        "failsafe_source": source,
+        "first_nonfinite_step": {
+            "truth": _first_nonfinite(plant["truth"]) if len(plant["step"]) else None,
+            "applied": _first_nonfinite(plant["applied"]) if len(plant["step"]) else None,
+        },
+    }
+    return figures, flag
+
+
+def _process_findings(summary: dict[str, Any], died: set[str]) -> list[tuple[str, str]]:
+    """Failed for each loop process that exited non-zero, was killed or wrote no report; degraded
+    for a recorder that could not write."""
+    found: list[tuple[str, str]] = []
+    for name, p in (summary.get("processes") or {}).items():
+        code = p.get("exit_code")
+        if name in died:
+            continue  # the launcher's process_died event says it
+        if code not in (None, health.EXIT_OK):
+            reason = f"{name} ended with {health.describe_exit(code)}"
+            found.append((health.FAILED_VERDICT, reason + (f": {p['error']}" if p.get("error") else "")))
+        elif p.get("error") and "no report" in str(p.get("error")):
+            found.append((health.DEGRADED_VERDICT, f"{name}: {p['error']}"))
+    rec = summary.get("recording") or {}
+    if rec.get("write_error"):
+        text = health.DEGRADED["log_write_failed"]
+        found.append((health.DEGRADED_VERDICT, f"log_write_failed: {text} (recorder: {rec['write_error']})"))
+    elif rec and rec.get("exit_code") not in (None, health.EXIT_OK):
+        found.append(
+            (
+                health.DEGRADED_VERDICT,
+                f"the recorder ended with {health.describe_exit(rec.get('exit_code'))}: "
+                "the log is incomplete",
+            )
+        )
+    return found
+
+
+def judge(summary: dict[str, Any]) -> tuple[str, list[str]]:
+    """The verdict of a run and its reasons (:func:`hil.realtime.health.verdict`), from its summary.
+
+    From the events every process recorded (and the launcher's ``process_died``), and from what
+    the summary measured itself: no step at all, a non-finite value in the plant's logged truth
+    or applied torque, the failsafe held longer than its limit (failed); any time in failsafe, a
+    host stall of ``STALL_MS`` or more, skipped periods, a log that could not be written
+    (degraded); a process that exited non-zero or was killed (failed)."""
+    events = summary.get("events") or []
+    kinds = {e.get("kind") for e in events}
+    died = {str(e.get("process")) for e in events if e.get("kind") == "process_died"}
+    extra = _process_findings(summary, died)
+    F, D = health.FAILED_VERDICT, health.DEGRADED_VERDICT
+    if not summary.get("steps"):
+        extra.append((F, "no steps: the plant ran no step"))
+    loop = summary.get("loop") or {}
+    for what, step in (loop.get("first_nonfinite_step") or {}).items():
+        if step is not None:
+            extra.append((F, f"non-finite {what}: the plant's logged {what} is non-finite from step {step}"))
+    longest, limit = loop.get("failsafe_longest_s") or 0.0, loop.get("failsafe_limit_s")
+    if limit is not None and longest > limit and "failsafe_limit" not in kinds:
+        extra.append(
+            (F, f"failsafe_limit: {health.FAILED['failsafe_limit']} ({longest:.3g} s > {limit:.3g} s)")
+        )
+    if loop.get("failsafe_s"):
+        extra.append(
+            (
+                D,
+                f"failsafe: the plant applied its failsafe for {loop['failsafe_s']:.3g} s "
+                f"(longest {longest:.3g} s)",
+            )
+        )
+    stall = summary.get("longest_stall_ms")
+    if stall is not None and stall >= STALL_MS:
+        extra.append(
+            (
+                D,
+                f"host_stall: {health.DEGRADED['host_stall']} for up to {stall:.0f} ms "
+                f"(from {STALL_MS:g} ms the bound can be lost)",
+            )
+        )
+    if summary.get("skipped_periods"):
+        extra.append((D, f"skipped periods: the plant skipped {summary['skipped_periods']} periods"))
+    return health.verdict(events, extra)
+
+
+def _count_failsafe_as_outside(
+    tracking: dict[str, Any], outside: np.ndarray, failsafe: np.ndarray | None, scenario: Scenario
+) -> np.ndarray:
+    """Time in failsafe counts as time outside the bound: the loop was not closed, whatever the
+    error was. ``tracking``'s times outside the bound (all, after ``T_f``) are recounted."""
+    if failsafe is None or len(failsafe) != len(outside):
+        return outside
+    both = outside | failsafe
+    h = scenario.scenario.step_s
+    after_tf = np.arange(len(both)) * h >= scenario.gains.fpbsmc.Tf
+    tracking["time_outside_bound_s"] = float(np.count_nonzero(both) * h)
+    tracking["time_outside_bound_after_tf_s"] = float(np.count_nonzero(both & after_tf) * h)
+    tracking["time_in_failsafe_s"] = float(np.count_nonzero(failsafe) * h)
+    return both
+
+
 def summarise(
-    scenario: Scenario, options: BenchOptions, reports: dict[str, dict[str, Any]], out: Path
+    scenario: Scenario,
+    options: BenchOptions,
+    reports: dict[str, dict[str, Any]],
+    out: Path,
+    launcher_events: list[dict[str, Any]] | None = None,
 ) -> dict[str, Any]:
+    """The summary of a run from its reports and arrays, with its verdict (:func:`judge`).
+    ``launcher_events`` are what the launcher saw itself (a process that died)."""
     plant, ctrl, bridge = reports["plant"], reports["controller"], reports["bridge"]
     controller, observer = cases(scenario)[0]
     controller = ctrl.get("controller", options.controller or controller)
@@ -208,21 +376,24 @@ def summarise(
         ),
     }
     model = plant.get("plant_model") or options.plant_model or scenario.plant.model
+    events = [dict(e, process=name) for name in PROCESSES for e in reports[name].get("events", [])]
+    events += launcher_events or []
+    loop, failsafe = loop_integrity(out, plant, events, scenario.scenario.step_s)
     result = tracking_result(scenario, out, controller, observer, model)
     tracking = None
     if result is not None:
         short = scenario.with_duration(len(result.time) * scenario.scenario.step_s)
         tracking = compute_metrics(short, result)
+        outside = _count_failsafe_as_outside(tracking, outside_bound(short, result), failsafe, short)
         if plant.get("mode") == "realtime":
             tracking.update(
                 stall_attribution(
-                    outside_bound(short, result),
+                    outside,
                     out,
                     scenario.scenario.step_s,
                     plant.get("time_scale") or 1.0,
                 )
             )
-    events = [dict(e, process=name) for name in PROCESSES for e in reports[name].get("events", [])]
     steps = plant.get("steps", 0)
     summary = {
         "scenario": scenario.scenario.name,
@@ -246,6 +417,7 @@ def summarise(
         "applied_from_same_step": plant.get("applied_from_same_step"),
         "links": links,
         "tracking": tracking,
+        "loop": loop,
         "failsafe_events": [e for e in events if e["kind"] in ("watchdog", "missed_frame", "overrun_limit")],
         "events": events,
         "processes": {
@@ -265,7 +437,16 @@ def summarise(
         "run_dir": str(out),
     }
     summary["longest_stall_ms"] = longest_stall_ms(summary) if summary["mode"] == "realtime" else None
+    set_verdict(summary)
     return summary
+
+
+def set_verdict(summary: dict[str, Any]) -> None:
+    """Put the verdict first in the summary (again after the summary changed, e.g. the recording)."""
+    verdict, reasons = judge(summary)
+    rest = {k: v for k, v in summary.items() if k not in ("verdict", "verdict_reasons")}
+    summary.clear()
+    summary.update({"verdict": verdict, "verdict_reasons": reasons, **rest})
 
 
 def print_summary(summary: dict[str, Any], log: Callable[[str], object] = print) -> None:
@@ -274,15 +455,20 @@ def print_summary(summary: dict[str, Any], log: Callable[[str], object] = print)
             return "n/a"
         return " ".join(f"{k} {v:.0f}" for k, v in d.items() if v is not None)
 
+    reasons = summary.get("verdict_reasons") or []
+    log(f"verdict: {summary.get('verdict', '?')}" + (f" ({'; '.join(reasons)})" if reasons else ""))
+    rate = summary.get("rate_hz")
     log(
-        f"  mode {summary['mode']}, {summary['rate_hz']:g} Hz"
+        f"  mode {summary['mode']}, "
+        + (f"{rate:g} Hz" if rate is not None else "rate n/a")
         + (
             f" at time scale {summary['time_scale']:g}"
             if summary.get("time_scale") not in (None, 1.0)
             else ""
         )
         + f", {summary['steps']} steps, "
-        f"{summary['overruns']} overruns, {summary['missed_frames']} missed frames"
+        f"{summary['overruns']} overruns, {summary.get('skipped_periods') or 0} skipped periods, "
+        f"{summary['missed_frames']} missed frames"
     )
     log(f"  lateness (us):       {pct(summary['lateness_us'])}")
     log(f"  execution (us):      {pct(summary['execution_us'])}")
@@ -319,7 +505,14 @@ def print_summary(summary: dict[str, Any], log: Callable[[str], object] = print)
             f"and torque age; from {STALL_MS:g} ms the bound can be lost, docs/latency.md): "
             "the tracking figures include it"
         )
-    log(f"  failsafe events: {len(summary['failsafe_events'])}; run directory {summary['run_dir']}")
+    loop = summary.get("loop") or {}
+    failsafe = (
+        f" ({loop['failsafe_s']:.3g} s in failsafe, longest {loop['failsafe_longest_s']:.3g} s, "
+        f"limit {loop['failsafe_limit_s']:.3g} s; counted as outside the bound)"
+        if loop.get("failsafe_s")
+        else ""
+    )
+    log(f"  failsafe events: {len(summary['failsafe_events'])}{failsafe}; run directory {summary['run_dir']}")
     rec = summary.get("recording")
     if rec:
         total = sum((rec.get("messages") or {}).values())

@@ -42,6 +42,10 @@ EXIT_MEANINGS = {
     EXIT_PEER_DIED: "a bench process died or was killed",
 }
 
+FAILSAFE_LIMIT_MS = 500.0
+"""How long (ms of simulated time) the loop may be held in failsafe at a stretch before the run is
+``failed``, by default (the plant's ``--failsafe-limit-ms``; its report's ``failsafe_limit_ms``)."""
+
 FAILED: dict[str, str] = {
     "state_nonfinite": "the plant's state went non-finite",
     "state_out_of_envelope": "the plant's state left its physical envelope",
@@ -110,7 +114,25 @@ def verdict(
     return VERDICTS[reasons[0][0]], [text for _, text in reasons]
 
 
-def exit_code(run_verdict: str) -> int:
+def exit_code(run_verdict: str, died: bool = False) -> int:
     """The exit code of a run that ended, from its verdict (a process that died is decided by the
-    launcher: :data:`EXIT_PEER_DIED`)."""
+    launcher: ``died`` gives :data:`EXIT_PEER_DIED`)."""
+    if died:
+        return EXIT_PEER_DIED
     return EXIT_LOOP_FAILED if run_verdict == FAILED_VERDICT else EXIT_OK
+
+
+def describe_exit(code: int | None) -> str:
+    """``exit 3, the loop failed`` / ``exit -9, killed by SIGKILL``: a process's exit status in words."""
+    if code is None:
+        return "still running"
+    if code < 0:
+        import signal
+
+        try:
+            name = signal.Signals(-code).name
+        except ValueError:
+            name = f"signal {-code}"
+        return f"exit {code}, killed by {name}"
+    meaning = EXIT_MEANINGS.get(code)
+    return f"exit {code}" + (f", {meaning}" if meaning and code != EXIT_OK else "")
