@@ -332,6 +332,8 @@ def judge(summary: dict[str, Any]) -> tuple[str, list[str]]:
                 f"(from {STALL_MS:g} ms the bound can be lost)",
             )
         )
+    for error in summary.get("write_errors") or []:  # the launcher's own: the summary file
+        extra.append((D, f"log_write_failed: {health.DEGRADED['log_write_failed']} (launcher: {error})"))
     if summary.get("skipped_periods"):
         extra.append((D, f"skipped periods: the plant skipped {summary['skipped_periods']} periods"))
     return health.verdict(events, extra)
