@@ -123,7 +123,7 @@ def _cmd_model_compare(args: argparse.Namespace) -> int:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from hil.bench.launcher import RunFailed, run_bench
+    from hil.bench.launcher import RunFailed, RunRefused, run_bench
     from hil.bench.options import BenchError, BenchOptions
     from hil.bench.summary import print_summary
     from hil.realtime import health
@@ -134,6 +134,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
         summary = run_bench(options)
     except RunFailed as exc:  # the run happened: its summary, then why it failed
         summary, failure = exc.summary, exc
+    except RunRefused as exc:  # before anything started
+        print(f"hil run: {exc}", file=sys.stderr)
+        return health.EXIT_USAGE
     except BenchError as exc:
         print(f"hil run failed: {exc}", file=sys.stderr)
         return 1

@@ -46,7 +46,7 @@ from hil.io.telemetry import (
     to_proto,
 )
 from hil.io.viewer import RerunLogger, open_stream
-from hil.realtime.node import Node, run_node
+from hil.realtime.node import Node, UsageError, read_report, run_node
 from hil.realtime.options import RECORDER, add_options
 from hil.realtime.transport import Endpoint, parse_address
 
@@ -63,8 +63,11 @@ class Recorder:
             self.scenario = self.scenario.with_duration(args.duration)
         self.h = 1.0 / args.rate if args.rate else self.scenario.scenario.step_s
         self.path = Path(args.mcap)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.log = McapLog(self.path, args.chunk_kb * 1024)
+        try:  # an unwritable place is one line before anything starts, not a traceback
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self.log = McapLog(self.path, args.chunk_kb * 1024)
+        except OSError as exc:
+            raise UsageError(f"--mcap {self.path}: cannot write there: {exc.strerror or exc}") from None
         self.endpoint = Endpoint(
             parse_address(args.bind),
             "recorder",
@@ -144,10 +147,9 @@ class Recorder:
         run_dir = Path(self.args.run_dir) if self.args.run_dir else None
         if run_dir is not None:
             for name in ("plant", "controller", "bridge"):
-                path = run_dir / f"{name}.json"
-                if not path.exists():
+                report = read_report(run_dir / f"{name}.json")
+                if report is None:  # not written (a process killed, a full disk)
                     continue
-                report = json.loads(path.read_text())
                 for e in report.get("events", []):
                     event = CLASSES["Event"](
                         kind=e["kind"],
@@ -157,13 +159,16 @@ class Recorder:
                     )
                     self.log.write("/events", f"{PACKAGE}.Event", event, e.get("wall_time_ns", now), now)
             for path in sorted(run_dir.glob("netem-*.json")):  # the applied impairment and its statistics
+                netem = read_report(path)
+                if netem is None:
+                    continue
                 event = CLASSES["Event"](
-                    kind="netem", process=path.stem, sim_time_s=0.0, detail_json=path.read_text()
+                    kind="netem", process=path.stem, sim_time_s=0.0, detail_json=json.dumps(netem)
                 )
                 self.log.write("/events", f"{PACKAGE}.Event", event, now, now)
-            summary = run_dir / "summary.json"
-            if summary.exists():
-                for link, d in json.loads(summary.read_text()).get("links", {}).items():
+            summary = read_report(run_dir / "summary.json") or {}
+            if summary:
+                for link, d in summary.get("links", {}).items():
                     self.log.write("/links", f"{PACKAGE}.LinkStats", link_stats(link, d), now, now)
         self.log.finish()
         self.node.report.update(

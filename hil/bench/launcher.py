@@ -47,6 +47,11 @@ SUMMARY_RESERVE_BYTES = 4 << 20
 takes the summary."""
 
 
+class RunRefused(BenchError):
+    """The run was refused before anything started (a bad option, an unwritable run directory or
+    MCAP location): ``hil run`` exits 2 with this one line."""
+
+
 class RunFailed(BenchError):
     """The run happened, and it failed: a process died (exit code 4) or its verdict is ``failed``
     (exit code 3). ``summary`` is the run's summary, written to the run directory."""
@@ -149,6 +154,22 @@ def _read_report(out: Path, name: str) -> dict:
     return report
 
 
+def _check_writable(path: Path, option: str) -> None:
+    """:class:`BenchError` (one line: the option, the path, the reason) when ``path`` cannot be
+    written: its directory is missing and cannot be made, is read-only, or is not a directory."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        if path.exists():
+            with open(path, "ab"):
+                pass
+        else:
+            probe = path.with_name(f".{path.name}.write-test")
+            probe.write_bytes(b"")
+            probe.unlink()
+    except OSError as exc:
+        raise BenchError(f"{option} {path}: cannot write there: {exc.strerror or exc}") from None
+
+
 def _write_json(path: Path, data: dict, reserved: Path | None = None) -> str | None:
     """Write ``data`` to ``path`` whole or not at all (into ``reserved`` space if given, or a
     temporary file, then renamed). The error in words, or ``None``."""
@@ -198,6 +219,8 @@ class Bench:
             probe.unlink()
         except OSError as exc:
             raise BenchError(f"cannot write the run directory {self.out}: {exc.strerror or exc}") from None
+        if options.record:
+            _check_writable(Path(options.mcap) if options.mcap else self.out.with_suffix(".mcap"), "--mcap")
         self.summary_reserve = reserve_file(self.out / ".summary.json.reserve", SUMMARY_RESERVE_BYTES)
         self.specs = options.netem_specs()
         step_s = 1.0 / options.rate if options.rate else scenario.scenario.step_s
@@ -400,7 +423,10 @@ def run_bench(options: BenchOptions, log=print) -> dict:
     peers and the recorder finish, the MCAP file is closed properly. ``summary["interrupted"]``
     names the signal.
     """
-    bench = Bench(options)
+    try:
+        bench = Bench(options)
+    except BenchError as exc:
+        raise RunRefused(str(exc)) from None
     interrupted: list[str] = []
 
     def on_signal(signum, frame):

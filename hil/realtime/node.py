@@ -244,6 +244,11 @@ class Terminated(Exception):
     """SIGTERM arrived: the process stops where it is, and its guard still writes the report."""
 
 
+class UsageError(Exception):
+    """A bad option or an unusable path, found before the process started its loop: one line
+    (naming the option, the value and the reason), exit code 2, no traceback."""
+
+
 def read_report(path: Path) -> dict[str, Any] | None:
     """A process's JSON report, or ``None`` when there is none (not written, or unreadable)."""
     try:
@@ -363,6 +368,10 @@ class Node:
         except Terminated as exc:
             self.report["error"] = str(exc)
             code = health.EXIT_CRASH
+        except UsageError as exc:
+            self.report["error"] = str(exc)
+            self.log.error("%s", exc)
+            code = health.EXIT_USAGE
         except Exception as exc:
             self.report["error"] = f"{type(exc).__name__}: {exc}"
             self.log.error("failed:\n%s", traceback.format_exc())
