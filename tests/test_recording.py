@@ -255,16 +255,15 @@ def _read(path: Path) -> str:
 
 @pytest.mark.bench
 def test_a_full_disk_is_a_clear_error_and_does_not_stop_the_loop(tmp_path):
-    """/dev/full fails every write with ENOSPC, as a full disk does."""
-    from hil.bench.options import BenchError
-
+    """/dev/full fails every write with ENOSPC, as a full disk does: the recorder's failure is a
+    log write failure (a degraded verdict that names it), the run itself completes."""
     options = BenchOptions(duration=1.5, out=str(tmp_path / "run"), rerun="off", mcap="/dev/full")
-    with pytest.raises(BenchError) as info:
-        run_bench(options, log=lambda *_: None)
-    assert "No space left on device" in str(info.value)
+    returned = run_bench(options, log=lambda *_: None)
     import json
 
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["verdict"] == returned["verdict"] == "degraded"
+    assert any("recorder" in r and "No space left on device" in r for r in summary["verdict_reasons"])
     assert summary["steps"] == 1500 and summary["links"]["state"]["received"] == 1500
 
 
