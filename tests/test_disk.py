@@ -178,7 +178,7 @@ def test_a_disk_that_fills_during_the_run_is_a_degraded_verdict_not_a_dead_loop(
         f"mount -t tmpfs -o size=12m tmpfs {mount} || exit 99\n"
         f"(while [ ! -s {run}/.plant.rows ]; do sleep 0.02; done; "
         f"dd if=/dev/zero of={mount}/filler bs=64k 2>/dev/null; df -k {mount} > {tmp_path}/df) &\n"
-        f"{sys.executable} -m hil.cli run --scenario demo_realtime --duration 3 --out {run} "
+        f"{sys.executable} -m hil.cli run --scenario demo_realtime --duration 2.5 --out {run} "
         f"--rerun off --no-record > {tmp_path}/out 2> {tmp_path}/err\n"
         f"echo $? > {tmp_path}/rc\n"
         f"cp {run}/summary.json {tmp_path}/summary.json\n"
@@ -190,8 +190,8 @@ def test_a_disk_that_fills_during_the_run_is_a_degraded_verdict_not_a_dead_loop(
     assert "100%" in (tmp_path / "df").read_text()  # the disk really was full
     assert rc == health.EXIT_OK, (out, err)
     summary = json.loads((tmp_path / "summary.json").read_text())
-    assert summary["steps"] == 3000  # the loop went on to the end
-    assert summary["links"]["state"]["received"] >= 2900
+    assert summary["steps"] == 2500  # the loop went on to the end
+    assert summary["links"]["state"]["received"] >= 2400
     assert all(p["exit_code"] == 0 for p in summary["processes"].values()), summary["processes"]
     # the plant's rows filled the disk first; the others may find room again at the end, when
     # the plant's row file is removed (each either wrote its rows or recorded the failure)

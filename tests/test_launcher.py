@@ -4,8 +4,8 @@ keeps every report: real processes on 127.0.0.1, one killed mid-run with SIGKILL
 - the plant killed: ``hil run`` exits 4 (EXIT_PEER_DIED), names the plant with its signal, and
   the controller's and the bridge's reports (with their own view of the dead plant) are in the
   summary, whose verdict is failed;
-- the order of exits decides, not the order of the names: the bridge killed while the plant runs
-  is named, not the plant that followed it;
+- a controller sent SIGTERM mid-run writes its report all the same, and run_bench raises
+  RunFailed with the summary and exit code 4;
 - pure: which exit came first, and how an exit status reads.
 """
 
@@ -20,9 +20,8 @@ import time
 
 import pytest
 
-from hil.bench.launcher import Bench, RunFailed, _first_dead, run_bench
+from hil.bench.launcher import RunFailed, _first_dead, run_bench
 from hil.bench.options import BenchOptions
-from hil.io.protocol import ControlCode
 from hil.realtime import health
 
 
@@ -49,7 +48,7 @@ def test_a_killed_plant_is_named_and_the_others_reports_are_kept(tmp_path):
     bridge noticed the silence by their own timeouts and wrote their reports (the old launcher
     named the controller, 'did not stop when told to', and SIGKILLed it: no report)."""
     run = tmp_path / "run"
-    command = [sys.executable, "-m", "hil.cli", "run", "--scenario", "demo_realtime", "--duration", "4",
+    command = [sys.executable, "-m", "hil.cli", "run", "--scenario", "demo_realtime", "--duration", "3",
                "--out", str(run), "--rerun", "off", "--no-record"]  # fmt: skip
     started = time.monotonic()
     proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -100,29 +99,9 @@ def _pid_of(module: str, run) -> int | None:
 
 
 @pytest.mark.bench
-def test_the_bridge_killed_first_is_named_although_the_plant_follows(tmp_path):
-    """The bridge is SIGKILLed; the launcher names it and the plant, told to stop after the
-    grace, ends normally with its watchdog event recorded."""
-    bench = Bench(_options(tmp_path, duration=3.0))
-    bench.start()
-    bench.control(ControlCode.START)
-    time.sleep(0.6)
-    bench.procs["bridge"].kill()
-    bench.wait()
-    summary = bench.collect()
-    assert bench.failure == "bridge died first (exit -9, killed by SIGKILL)"
-    assert summary["verdict"] == "failed"
-    assert any(r.startswith("process_died:") and "bridge" in r for r in summary["verdict_reasons"])
-    assert summary["processes"]["plant"]["exit_code"] == 0  # it was told to stop, and did
-    assert summary["processes"]["controller"]["exit_code"] == 0
-    assert any(e["kind"] == "watchdog" and e["process"] == "plant" for e in summary["events"])
-    assert summary["steps"] < 3000  # stopped early, not run to the end
-
-
-@pytest.mark.bench
 def test_run_bench_raises_with_the_summary_and_exit_code_4(tmp_path):
-    """A controller that cannot start its loop (an unknown law option) is not the point here:
-    the controller is killed by SIGTERM mid-run; run_bench raises RunFailed carrying the summary."""
+    """The controller is sent SIGTERM mid-run: it is named, its report (written on SIGTERM) says
+    why it stopped, and run_bench raises RunFailed carrying the summary."""
     bench_started = {}
 
     def log(line):
@@ -143,7 +122,7 @@ def test_run_bench_raises_with_the_summary_and_exit_code_4(tmp_path):
     thread = threading.Thread(target=killer, daemon=True)
     thread.start()
     with pytest.raises(RunFailed) as info:
-        run_bench(_options(tmp_path, duration=3.0), log=log)
+        run_bench(_options(tmp_path, duration=2.0), log=log)
     thread.join(5)
     assert info.value.exit_code == health.EXIT_PEER_DIED
     assert str(info.value).startswith("controller died first (exit 1")

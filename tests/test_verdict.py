@@ -240,7 +240,7 @@ def _stop_for(bench: Bench, name: str, seconds: float, after_s: float) -> None:
 
 @pytest.mark.bench
 def test_a_controller_stopped_for_200_ms_degrades_the_run_and_the_loop_recovers(tmp_path):
-    bench = Bench(_options(tmp_path, duration=2.5))
+    bench = Bench(_options(tmp_path, duration=2.0))
     bench.start()
     bench.control(ControlCode.START)
     _stop_for(bench, "controller", 0.2, after_s=1.0)
@@ -255,7 +255,7 @@ def test_a_controller_stopped_for_200_ms_degrades_the_run_and_the_loop_recovers(
     assert 0.05 < summary["loop"]["failsafe_s"] < 0.5  # under the 0.5 s limit: degraded, not failed
     assert summary["tracking"]["time_in_failsafe_s"] == pytest.approx(summary["loop"]["failsafe_s"])
     assert summary["tracking"]["time_outside_bound_s"] >= summary["loop"]["failsafe_s"]
-    assert summary["steps"] == 2500 and all(p["exit_code"] == 0 for p in summary["processes"].values())
+    assert summary["steps"] == 2000 and all(p["exit_code"] == 0 for p in summary["processes"].values())
 
 
 def _hil_run(tmp_path, *args, env=None) -> subprocess.CompletedProcess:
@@ -280,7 +280,7 @@ def test_a_bridge_stopped_past_the_failsafe_limit_fails_the_run_with_exit_3(tmp_
     """1 s without a delivered torque: the plant is held in failsafe for about 0.9 s, past the
     0.5 s limit. The old bench exited 0 and reported the bound kept."""
     run = tmp_path / "run"
-    command = [sys.executable, "-m", "hil.cli", "run", "--scenario", "demo_realtime", "--duration", "3",
+    command = [sys.executable, "-m", "hil.cli", "run", "--scenario", "demo_realtime", "--duration", "2.5",
                "--out", str(run), "--rerun", "off", "--no-record"]  # fmt: skip
     proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:

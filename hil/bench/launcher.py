@@ -53,8 +53,8 @@ class RunRefused(BenchError):
 
 
 class RunFailed(BenchError):
-    """The run happened, and it failed: a process died (exit code 4) or its verdict is ``failed``
-    (exit code 3). ``summary`` is the run's summary, written to the run directory."""
+    """The run happened, and a process died or crashed in it (``exit_code`` 4, EXIT_PEER_DIED).
+    ``summary`` is the run's summary, written to the run directory, verdict ``failed``."""
 
     def __init__(self, message: str, summary: dict, exit_code: int) -> None:
         super().__init__(message)
@@ -415,9 +415,10 @@ class Bench:
 
 
 def run_bench(options: BenchOptions, log=print) -> dict:
-    """Run the processes; return the summary. :class:`RunFailed` (with the summary and the exit
-    code) when a process died or the verdict is ``failed``; :class:`BenchError` when the run could
-    not start.
+    """Run the processes; return the summary, whatever its verdict (``hil run`` exits with
+    :func:`hil.realtime.health.exit_code` of it). :class:`RunFailed` (with the summary and exit
+    code 4) when a process died or crashed; :class:`RunRefused` when the run was refused before
+    anything started; :class:`BenchError` when a process could not start.
 
     SIGINT or SIGTERM during the run stops it the normal way: the plant is told to stop, the
     peers and the recorder finish, the MCAP file is closed properly. ``summary["interrupted"]``
@@ -463,9 +464,6 @@ def run_bench(options: BenchOptions, log=print) -> dict:
             message += f": {p['error']}"
         tail = _log_tail(bench.out, name)
         raise RunFailed(message + ("\n" + tail if tail else ""), summary, health.EXIT_PEER_DIED)
-    if summary["verdict"] == health.FAILED_VERDICT:
-        reasons = "; ".join(summary["verdict_reasons"])
-        raise RunFailed(f"the loop failed: {reasons}", summary, health.EXIT_LOOP_FAILED)
     return summary
 
 
