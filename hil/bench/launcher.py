@@ -525,6 +525,8 @@ def _died(bench: Bench, name: str, code: int, first: bool) -> None:
             "exit_code": code,
             "exit": health.describe_exit(code),
             "first": first,
+            # when the launcher saw it end, from its start (it polls every POLL_S)
+            "seen_at_s": round(bench.exits[name][1] - bench.started, 4) if name in bench.exits else None,
             "wall_time_ns": time.time_ns(),
             "sim_time_s": None,
         }
