@@ -117,6 +117,7 @@ SERVO_CHANNEL = np.dtype(
         ("kp", np.float64),
         ("kd", np.float64),
         ("pot_quantum", np.float64),  # one potentiometer count, rad
+        ("max_substep", np.float64),  # the longest substep the integration takes, s
     ],
     align=True,
 )
@@ -159,7 +160,27 @@ def servo_channel(config: ServoConfig) -> np.ndarray:
     rec["load_stiffness"] = config.load_stiffness_Nm_rad
     rec["kp"], rec["kd"] = kp, kd
     rec["pot_quantum"] = 2.0 * config.travel_rad / (2**config.pot_bits)
+    rec["max_substep"] = max_substep(config, float(rec["resistance"][0]), kd)
     return rec
+
+
+def max_substep(config: ServoConfig, resistance: float, kd: float) -> float:
+    """The longest substep that keeps the explicit RK4 and the servo's sampled loop stable and
+    accurate: a quarter of the fastest time constant of the chain, the electrical ``L / R``, the
+    speed loop's ``N J / Kd`` and the position loop's ``1 / (2 pi f_bw)``.
+
+    RK4 is stable for ``|lambda h| < 2.78`` on a real pole; at a quarter of the time constant the
+    step is inside that by a factor of 11, and the sampled PD loop loses under 1 % of its phase
+    margin. Defaults: ``L / R`` = 0.4 ms gives 0.1 ms, twice the 50 us of a 1 kHz period's 20
+    substeps, so the normal path takes its configured substeps unchanged.
+    """
+    n, j = config.gear_ratio, config.rotor_inertia_kg_m2
+    fastest = max(
+        resistance / config.inductance_H,
+        kd / (n * j),
+        2.0 * math.pi * config.bandwidth_hz,
+    )
+    return 0.25 / fastest
 
 
 def initial_servo_state(channels: int = 3) -> np.ndarray:
@@ -182,16 +203,35 @@ def _motor_rates(
     return di, domega, omega
 
 
+MAX_SUBSTEPS = 100_000
+"""The most substeps one call integrates (10 s of the default servo's 0.1 ms substeps): a longer
+period integrates its last ``MAX_SUBSTEPS * max_substep`` seconds, by which time a servo holding one
+command has long settled (its slowest mode, the 40 Hz position loop, decays in about 4 ms; a full
+slew across the travel takes about 20 ms)."""
+
+
 @njit(cache=True)
 def servo_period(c: np.record, state: np.record, theta_cmd: float, dt: float) -> float:
-    """Advance one servo of channel ``c`` by one control period of ``dt``; ``state`` in place.
+    """Advance one servo of channel ``c`` by a period of ``dt`` (any length); ``state`` in place.
+
+    The period is split into ``c.substeps`` RK4 substeps, or more when that would make a substep
+    longer than ``c.max_substep`` (a gap of several control periods): the stiff electrical mode
+    then stays inside RK4's stability region whatever the period (:func:`max_substep`). A period
+    that is not positive (or not a number) advances nothing.
 
     ``state.motor_efficiency`` receives the period's mean ``T_er`` over its mean ``T_ed`` (1 when
     the motor idled). Returns the output angle at the end of the period.
     """
-    substeps = c.substeps
-    h = dt / substeps
     n = c.gear_ratio
+    if not dt > 0.0:
+        unchanged: float = state.motor_angle / n
+        return unchanged
+    substeps = c.substeps
+    span = dt
+    if dt > substeps * c.max_substep:
+        substeps = min(int(math.ceil(dt / c.max_substep)), MAX_SUBSTEPS)
+        span = min(dt, substeps * c.max_substep)
+    h = span / substeps
     r0, kt = c.nominal_resistance, c.torque_constant
     feedforward = c.load_stiffness / n
     ted_sum = 0.0
@@ -244,10 +284,22 @@ def servo_delivery(
             state.angle = state.command
             out[axis] = torque[axis]
             continue
-        theta_cmd = max(-c.travel, min(c.travel, torque[axis] / k_s))
+        wanted = torque[axis] / k_s
+        # a command that is not a number holds the last one (a real servo keeps its set point)
+        theta_cmd = max(-c.travel, min(c.travel, wanted)) if math.isfinite(wanted) else state.command
         state.command = theta_cmd
         state.angle = servo_period(c, state, theta_cmd, dt)
         out[axis] = k_s * state.angle
+
+
+@njit(cache=True)
+def servo_hold(channels: RecordArray, states: RecordArray, dt: float) -> None:
+    """Advance the servos of ``channels`` by ``dt`` on the commands they hold (``state.command``):
+    what they do between two commands when commands stop coming for a while."""
+    for axis in range(channels.shape[0]):
+        c, state = channels[axis], states[axis]
+        if not c.ideal:
+            state.angle = servo_period(c, state, state.command, dt)
 
 
 class ServoBank:
@@ -287,6 +339,10 @@ class ServoBank:
         out = np.zeros(3)
         servo_delivery(self.channels, self.states, np.asarray(torque, float), float(dt), out)
         return out
+
+    def hold(self, dt: float) -> None:
+        """Let ``dt`` pass with each servo on the command it holds (:func:`servo_hold`)."""
+        servo_hold(self.channels, self.states, float(dt))
 
 
 class ServoActuator:
