@@ -6,8 +6,12 @@ servos' physical faults). Backend ``ideal``: no servo dynamics, ``tau_c = eta ta
 which is what the in-process simulator does for the paper's scenarios.
 
 Commands older than the last one used are dropped (duplicate or out of order). A gap of ``n``
-steps advances the servos by ``n h``. When commands stop for ``peer_timeout_ms`` an event is
-recorded; the plant's watchdog decides what the vehicle feels.
+steps is integrated, not jumped: the servos run ``(n - 1) h`` on the command they hold, then one
+period on the new one (:func:`hil.core.bldc.servo_hold`, sound for any gap). A torque beyond the
+limit is clipped to it (counted, ``commands_clipped``); a non-finite one never gets past
+:func:`hil.io.protocol.decode`. When commands stop for ``peer_timeout_ms`` an event is recorded
+and the stretch is counted as failsafe time (``failsafe_s``, ``failsafe_longest_s``, simulated
+seconds); the plant's watchdog decides what the vehicle feels.
 """
 
 from __future__ import annotations
@@ -34,6 +38,22 @@ from hil.realtime.node import (
 from hil.realtime.options import BRIDGE, add_options
 from hil.realtime.timing import percentiles, wall_period_ns
 from hil.realtime.transport import PeriodicArrival, PeriodicReceiver, parse_address
+
+
+class SilenceLog:
+    """The stretches the controller was silent (longer than the peer timeout), in simulated time:
+    the steps between the last command before the silence and the first after it."""
+
+    def __init__(self) -> None:
+        self.total_s = 0.0
+        self.longest_s = 0.0
+
+    def add(self, seconds: float) -> None:
+        self.total_s += seconds
+        self.longest_s = max(self.longest_s, seconds)
+
+    def end(self, last_step: int, step: int, h: float) -> None:
+        self.add(max(step - last_step - 1, 0) * h)
 
 
 class ServoBridge(PeriodicReceiver):
@@ -92,6 +112,8 @@ class ServoBridge(PeriodicReceiver):
         self.stop = False
         self.queue: list[Message] = []
         self.last_values: np.ndarray | None = None
+        self.clipped = 0
+        self.silences = SilenceLog()
         self.records = row_log(
             node.out,
             "bridge",
@@ -144,9 +166,11 @@ class ServoBridge(PeriodicReceiver):
             return
         periods = 1 if self.order.last_step < 0 else step - self.order.last_step
         t = step * self.h
-        command = np.clip(message.field("torque"), -self.torque_limit, self.torque_limit)
+        command = self.bounded(message.field("torque"))
         if isinstance(self.actuator, ServoActuator):
-            self.actuator.dt = periods * self.h
+            self.actuator.dt = self.h
+            if periods > 1:
+                self.actuator.bank.hold((periods - 1) * self.h)  # the gap, on the commands held
         delivered = self.actuator.deliver(t, command)
         efficiency, bias = self.actuator.schedule.at(t)
         if hasattr(self.actuator, "servo_angles"):  # MAVLink: servo outputs reported in us
@@ -175,6 +199,13 @@ class ServoBridge(PeriodicReceiver):
         )
         self.order.use(message)
 
+    def bounded(self, torque: np.ndarray) -> np.ndarray:
+        """The commanded torque clipped to the limit (each clip counted): the servos never see more."""
+        command = np.clip(torque, -self.torque_limit, self.torque_limit)
+        if not np.array_equal(command, torque):
+            self.clipped += 1
+        return command
+
     def main(self) -> int:
         # Compile (or load) the compiled kernels of the fault model and the servos before saying
         # ready: a first call costs about 0.3 s, which would age the first torques. Over MAVLink only
@@ -183,7 +214,7 @@ class ServoBridge(PeriodicReceiver):
         self.local_actuator.reset()
         self.node.ready(self.endpoint.address)
         last = time.monotonic()
-        started, silent = False, False
+        started, silent, last_silent_step = False, False, -1
         timeout_s = self.args.peer_timeout_ms / 1e3
         while not self.stop:
             if self.waiter(last + timeout_s if started and not silent else None):
@@ -192,14 +223,15 @@ class ServoBridge(PeriodicReceiver):
                 queue, self.queue = self.queue, []
                 for message in queue:
                     self.process(message)
-                last, started = time.monotonic(), True
                 if silent:
                     silent = False
+                    self.silences.end(last_silent_step, self.order.last_step, self.h)
                     self.node.event("controller_recovered", self.order.last_step * self.h)
+                last, started = time.monotonic(), True
                 continue
             quiet = time.monotonic() - last
             if started and not silent and quiet > timeout_s:
-                silent = True
+                silent, last_silent_step = True, self.order.last_step
                 self.node.event(
                     "controller_silent", max(self.order.last_step, 0) * self.h, silent_ms=quiet * 1e3
                 )
@@ -210,6 +242,8 @@ class ServoBridge(PeriodicReceiver):
         self.endpoint.receive_all(self.handle)
         for message in self.queue:
             self.process(message)
+        if silent:  # silent to the end: the stretch so far, at the run's time scale
+            self.silences.add((time.monotonic() - last) * float(self.args.time_scale))
         self.finish()
         return 0
 
@@ -227,6 +261,9 @@ class ServoBridge(PeriodicReceiver):
                 "servo_dynamics": getattr(self.actuator, "bank", None)
                 and self.actuator.bank.configs[0].dynamics,
                 "commands_used": int(len(arrays["step"])),
+                "commands_clipped": self.clipped,
+                "failsafe_s": self.silences.total_s,
+                "failsafe_longest_s": self.silences.longest_s,
                 "rate_limited": self.endpoint.rate_limited,
                 "reply_us": percentiles(arrays["reply_ns"] * 1e-3, ("p50", "p99", "max")),
                 "servo_angle_abs_max_rad": percentiles(np.abs(angles).max(axis=1), ("p50", "max")),
