@@ -17,6 +17,15 @@ the skipped periods are counted) or ``stop`` (halt when the count reaches ``max_
 **Watchdog**: when no delivered torque has arrived for ``watchdog_ms``, the plant applies its
 failsafe (``hold`` the last torque or ``zero``) and records an event; a later arrival records the
 recovery. Lockstep misses (no reply within ``lockstep_timeout_s``) apply the failsafe for that step.
+
+**Gates** (:mod:`hil.core.plausibility`, ``docs/integrity.md``): a delivered torque that is not
+finite or beyond what the actuator chain can deliver is refused (counted; ``torque_rejected``
+events, at most one per simulated second); the failsafe is applied until a good one arrives. The
+time in failsafe (watchdog, missed frames, refused torques) is reported, per step in the arrays
+(``failsafe``) and in total; one stretch longer than ``--failsafe-limit-ms`` records
+``failsafe_limit``. The state is checked after every step: non-finite or outside the envelope
+stops the run (``state_nonfinite`` / ``state_out_of_envelope``, exit code 3) after telling the
+peers to stop and writing the report.
 """
 
 from __future__ import annotations
@@ -29,8 +38,17 @@ import numpy as np
 
 from hil.config.scenario import build_disturbance, build_plant
 from hil.core.plants.nine_dof import NineDofPlant
-from hil.core.plants.nine_dof_kernel import ATTITUDE_B, POSITION, RATE_P, VELOCITY, part
+from hil.core.plants.nine_dof_kernel import ATTITUDE_B, ATTITUDE_P, POSITION, RATE_B, RATE_P, VELOCITY, part
+from hil.core.plausibility import (
+    ENVELOPE,
+    EventThrottle,
+    command_limit,
+    delivered_torque_limit,
+    state_violation,
+    torque_violation,
+)
 from hil.io.protocol import FIELDS, INDEX, ControlCode, Message, MessageType, payload
+from hil.realtime.health import EXIT_LOOP_FAILED, EXIT_OK
 from hil.realtime.node import (
     Node,
     link_summary,
@@ -69,6 +87,51 @@ def state_payload(plant, tau_d: np.ndarray) -> np.ndarray:
     )
 
 
+class PlantGates:
+    """The plant's limits and its failsafe accounting (:mod:`hil.core.plausibility`).
+
+    The delivered-torque limit: the command limit (``--torque-limit-Nm``, the scenario's
+    ``torque_limit_Nm``, at most the bridge's 1e8 N m cap) at full efficiency plus the schedule's
+    largest fault bias, with 10 % margin (:func:`delivered_torque_limit`)."""
+
+    def __init__(self, scenario, args: argparse.Namespace, h: float) -> None:
+        limit = command_limit(args.torque_limit_Nm, scenario.scenario.torque_limit_Nm)
+        bias = max((abs(f.bias_amplitude_Nm) + abs(f.bias_offset_Nm) for f in scenario.faults), default=0.0)
+        self.torque_limit = delivered_torque_limit(limit, bias)
+        self.refused = EventThrottle(1.0)
+        self.h = h
+        self.limit_steps = args.failsafe_limit_ms / 1e3 / h
+        self.steps = 0  # steps in failsafe, all stretches
+        self.stretch_steps = 0  # the current stretch
+        self.longest_steps = 0
+        self.over_limit = 0  # stretches longer than the limit
+        self.state_failure: str | None = None
+
+    def failsafe_step(self, failsafe: bool) -> bool:
+        """Count one step; True when this step makes the first stretch longer than the limit."""
+        if not failsafe:
+            self.stretch_steps = 0
+            return False
+        self.steps += 1
+        self.stretch_steps += 1
+        self.longest_steps = max(self.longest_steps, self.stretch_steps)
+        crossed = self.stretch_steps > self.limit_steps >= self.stretch_steps - 1
+        if crossed:
+            self.over_limit += 1
+        return crossed and self.over_limit == 1
+
+    def report(self) -> dict:
+        return {
+            "torque_limit_Nm": self.torque_limit,
+            "torque_rejected": self.refused.count,
+            "failsafe_s": self.steps * self.h,
+            "failsafe_longest_s": self.longest_steps * self.h,
+            "failsafe_limit_s": self.limit_steps * self.h,
+            "failsafe_over_limit": self.over_limit,
+            "state_failure": self.state_failure,
+        }
+
+
 class PlantServer:
     def __init__(self, args: argparse.Namespace, node: Node) -> None:
         self.args, self.node = args, node
@@ -103,6 +166,7 @@ class PlantServer:
                 ("truth", 3 * STATE_ROWS),
                 ("lateness_ns", 1),
                 ("execution_ns", 1),
+                ("failsafe", 1),
             ],
         )
         self.replies = row_log(out, "plant-replies", [("step", 1), ("loop_latency_ns", 1)])
@@ -121,6 +185,9 @@ class PlantServer:
         self.missed_frames = 0
         self.resent = 0
         self.k = 0
+        self.gates = PlantGates(self.scenario, args, self.h)
+        self.latest_refused = False  # the newest delivered torque was refused: failsafe until the next
+        self.failsafe_log = np.zeros(n, dtype=bool)
 
     # --- datagrams --------------------------------------------------------------------------
     def handle(self, data: bytes, source) -> None:
@@ -136,6 +203,8 @@ class PlantServer:
             return
         if message.step <= self.latest_step:
             self.link.drop("duplicate" if message.step == self.latest_step else "out_of_order")
+            return
+        if self.refuse_torque(message):
             return
         self.latest_step = message.step
         self.latest_torque = message.field("delivered").copy()
@@ -173,13 +242,71 @@ class PlantServer:
             "state", self.controller, MessageType.STATE, k, int(round(k * self.h * 1e9)), values=values
         )
 
-    def advance(self, k: int, torque: np.ndarray, from_step: int) -> None:
+    def refuse_torque(self, message: Message) -> bool:
+        """The delivered-torque gate: a refused torque still answers its step (the failsafe is
+        applied for it) but never reaches the plant."""
+        reason = torque_violation(message.field("delivered"), self.gates.torque_limit)
+        self.latest_refused = reason is not None
+        if reason is None:
+            return False
+        self.latest_step = message.step
+        gates = self.gates
+        if gates.refused.record(self.k * self.h):
+            self.node.event(
+                "torque_rejected",
+                self.k * self.h,
+                step=int(message.step),
+                reason=reason,
+                limit_Nm=gates.torque_limit,
+                count=gates.refused.count,
+            )
+        return True
+
+    def chosen_torque(self) -> tuple[np.ndarray, bool]:
+        """The torque to apply now, and whether it is the failsafe (watchdog or a refused torque)."""
+        if self.in_failsafe or self.latest_refused:
+            return self.failsafe_torque(), True
+        return self.latest_torque, False
+
+    def advance(self, k: int, torque: np.ndarray, from_step: int, failsafe: bool = False) -> None:
         i = k % self.R
         tau_d = self.truth[i, DISTURBANCE_ROW]
         self.applied[i] = torque
         self.applied_step[i] = from_step
         self.disturbance_log[i] = tau_d
+        self.failsafe_log[i] = failsafe
+        if self.gates.failsafe_step(failsafe):
+            self.node.event(
+                "failsafe_limit",
+                k * self.h,
+                step=k,
+                stretch_ms=self.gates.stretch_steps * self.h * 1e3,
+                limit_ms=self.args.failsafe_limit_ms,
+            )
         self.plant.step(torque + tau_d, self.h)
+        self.check_state(k)
+
+    def check_state(self, k: int) -> None:
+        """The plant's own state after the step: non-finite or out of the envelope stops the run."""
+        x = self.plant.state
+        if isinstance(self.plant, NineDofPlant):
+            attitude = x[ATTITUDE_P : ATTITUDE_B + 3]
+            rate = np.concatenate((x[RATE_P : RATE_P + 3], x[RATE_B : RATE_B + 3]))
+            violation = state_violation(attitude, rate, x[VELOCITY : VELOCITY + 3], ENVELOPE)
+        else:
+            violation = state_violation(x[:3], x[3:6], None, ENVELOPE)
+        if violation is None:
+            return
+        self.gates.state_failure = violation
+        self.stop_requested = True
+        finite = np.where(np.isfinite(x), x, 0.0)
+        self.node.event(
+            violation,
+            (k + 1) * self.h,
+            step=k,
+            attitude_abs_max=float(np.abs(finite[:6]).max()),
+            envelope={"attitude_rad": ENVELOPE.attitude_rad, "rate_rad_s": ENVELOPE.rate_rad_s},
+        )
 
     def log_step(self, k: int) -> None:
         i = k % self.R
@@ -191,6 +318,7 @@ class PlantServer:
             self.truth[i],
             self.lateness_ns[i],
             self.execution_ns[i],
+            self.failsafe_log[i],
         )
 
     def send_timing(self, k: int) -> None:
@@ -226,6 +354,8 @@ class PlantServer:
         self.k = 0
         self.latest_step = -1
         self.latest_torque = np.zeros(3)
+        self.latest_refused = False
+        self.gates.stretch_steps = 0
         self.reset_requested = False
 
     # --- loops --------------------------------------------------------------------------------
@@ -262,8 +392,8 @@ class PlantServer:
             self.lateness_ns[k % self.R] = start - deadline
             self.watchdog(start)
             self.send_state(k)
-            torque = self.failsafe_torque() if self.in_failsafe else self.latest_torque
-            self.advance(k, torque, self.latest_step)
+            torque, failsafe = self.chosen_torque()
+            self.advance(k, torque, self.latest_step, failsafe)
             end = clock()
             self.execution_ns[k % self.R] = end - start
             self.send_timing(k)
@@ -318,7 +448,8 @@ class PlantServer:
             if self.reset_requested or self.stop_requested:
                 continue
             if self.latest_step == k:
-                self.advance(k, self.latest_torque, k)
+                torque, failsafe = self.chosen_torque()
+                self.advance(k, torque, k, failsafe)
             else:
                 self.missed_frames += 1
                 self.node.event("missed_frame", k * self.h, step=k, failsafe=self.args.failsafe)
@@ -327,7 +458,7 @@ class PlantServer:
                         f"no delivered torque for {self.args.peer_dead_s} s at step {k}: "
                         "bridge or controller dead"
                     )
-                self.advance(k, self.failsafe_torque(), -1)
+                self.advance(k, self.failsafe_torque(), -1, True)
             self.execution_ns[k % self.R] = clock() - start
             self.send_timing(k)
             self.k += 1
@@ -377,6 +508,7 @@ class PlantServer:
                 "timer": self.args.timer,
                 "missed_frames": int(self.missed_frames),
                 "state_resent": int(self.resent),
+                **self.gates.report(),
                 "lateness_us": percentiles(lateness * us),
                 # drift between simulated and wall time: the last step's start against its deadline,
                 # and the smallest lateness of the last 1000 steps (a drift moves even the best step;
@@ -407,6 +539,7 @@ class PlantServer:
             lateness_ns=lateness,
             execution_ns=execution,
             loop_latency_ns=loop[: len(applied_step)],
+            failsafe=rows["failsafe"] > 0.5,
         )
 
     def main(self) -> int:
@@ -424,7 +557,7 @@ class PlantServer:
         finally:
             self.finish()
             self.endpoint.close()
-        return 0
+        return EXIT_LOOP_FAILED if self.gates.state_failure else EXIT_OK
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -25,6 +25,7 @@ import numpy as np
 
 from hil.config.scenario import build_actuator
 from hil.core.bldc import ServoActuator, ServoConfig
+from hil.core.plausibility import command_limit
 from hil.io.protocol import ControlCode, Message, MessageType, StepOrder, payload
 from hil.realtime.node import (
     Node,
@@ -103,8 +104,7 @@ class ServoBridge(PeriodicReceiver):
             self.local_actuator = self.actuator
         # enforced here whatever the controller sends: the scenario's limit, --torque-limit-Nm, and
         # always a sanity cap of 1e8 N m (20 times the largest torque any paper scenario commands)
-        limits = [1e8, args.torque_limit_Nm, self.scenario.scenario.torque_limit_Nm]
-        self.torque_limit = min(v for v in limits if v is not None)
+        self.torque_limit = command_limit(args.torque_limit_Nm, self.scenario.scenario.torque_limit_Nm)
         self.endpoint = node_endpoint(args, "bridge", node)
         self.plant = parse_address(args.plant)
         self.link = self.endpoint.link("command")

@@ -184,6 +184,14 @@ WATCHDOG = option(
     default=PEER_TIMEOUT_MS,
     help="apply the failsafe after this long without a delivered torque (ms of wall time)",
 )
+TORQUE_LIMIT = option(
+    "--torque-limit-Nm",
+    run=True,
+    type=float,
+    help="the actuator's command limit per axis: the bridge clips every commanded torque to it, the "
+    "plant refuses a delivered torque beyond what the chain can then deliver (docs/integrity.md; "
+    "default: the scenario's torque_limit_Nm, capped at 1e8)",
+)
 PLANT = (
     SCENARIO,
     option(
@@ -217,6 +225,14 @@ PLANT = (
     ),
     WATCHDOG,
     option("--failsafe", run=True, choices=FAILSAFES, default="hold", help="the torque the watchdog applies"),
+    option(
+        "--failsafe-limit-ms",
+        run=True,
+        type=float,
+        default=500.0,
+        help="a failsafe stretch longer than this (ms of simulated time) fails the run's verdict",
+    ),
+    TORQUE_LIMIT,
     option(
         "--lockstep-timeout-s", type=float, default=1.0, help="lockstep: a step's wait for its torque (s)"
     ),
@@ -275,7 +291,7 @@ BRIDGE = (
         type=int,
         help="hold each command for N steps (lockstep delay; replaces the scenario's)",
     ),
-    option("--torque-limit-Nm", type=float, help="clip every commanded torque to +-this (per axis)"),
+    TORQUE_LIMIT,
     PEER_TIMEOUT,
     EXIT_AFTER,
     *node_options(("block", "busy", "expect")),

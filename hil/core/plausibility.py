@@ -1,0 +1,194 @@
+"""Plausibility gates: what a value must satisfy before it reaches the dynamics or the control stack.
+
+Pure logic, no I/O; the plant server and the controller client apply it (``docs/integrity.md``,
+"Plausibility gates").
+
+- :class:`Envelope`: the physical envelope of the plant's state. A state outside it is not a
+  parafoil any longer (the models are not valid there), so the run stops: ``state_nonfinite`` or
+  ``state_out_of_envelope`` (:func:`state_violation`).
+- :func:`delivered_torque_limit` and :func:`torque_violation`: the largest torque the actuator chain
+  can deliver, and the check of one delivered torque against it (``torque_rejected``).
+- :class:`MeasurementGate`: the controller's check of one measurement (attitude and rate) before the
+  SMDO sees it: finite, inside the envelope, and no jump a body cannot make in the time since the
+  last accepted measurement (``measurement_rejected``).
+- :class:`EventThrottle`: count every rejection, record the first and then at most one event per
+  second of simulated time, so that a flood cannot grow the event list without bound.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+COMMAND_CAP_NM = 1e8
+"""The servo bridge's sanity cap on a commanded torque (N m per axis, 20 times the largest torque a
+paper scenario commands); the bridge clips every command to it or to a lower limit."""
+TORQUE_MARGIN = 1.1
+"""The delivered-torque limit is this much above what the chain can put out: room for rounding, a
+servo's small overshoot and the MAVLink backend's pulse-width quantisation, nothing more."""
+
+
+@dataclass(frozen=True)
+class Envelope:
+    """The physical envelope of the plant's state (the same for both plant models).
+
+    - ``attitude_rad``: every Euler angle (roll, pitch, yaw; the substage's too on the 9-DOF model).
+      Yaw is not wrapped and adds up over turns, so the bound is 100 rad (16 turns), far beyond any
+      scenario (the paper's references stay within 0.7 rad);
+    - ``rate_rad_s``: every body or Euler rate. 50 rad/s is 8 turns a second; a 300 m^2 canopy
+      turns at well under 1 rad/s (the paper's runs stay under 12 rad/s, the fastest a baseline
+      with an unlimited torque);
+    - ``speed_m_s``: the speed of the confluence point (9-DOF model): the speed of sound, beyond
+      which the model's incompressible aerodynamics mean nothing (a trim glide is about 20 m/s).
+    """
+
+    attitude_rad: float = 100.0
+    rate_rad_s: float = 50.0
+    speed_m_s: float = 340.0
+
+
+ENVELOPE = Envelope()
+
+
+def state_violation(
+    attitude: np.ndarray, rate: np.ndarray, velocity: np.ndarray | None, envelope: Envelope
+) -> str | None:
+    """``state_nonfinite``, ``state_out_of_envelope`` (the event kinds of :mod:`hil.realtime.health`)
+    or ``None`` for a state inside ``envelope``. ``attitude`` and ``rate``: every Euler angle and
+    every rate of the state (both bodies of the 9-DOF model); ``velocity``: the 9-DOF model's."""
+    if velocity is None:
+        velocity = ZERO
+    if not (np.isfinite(attitude).all() and np.isfinite(rate).all() and np.isfinite(velocity).all()):
+        return "state_nonfinite"
+    if np.abs(attitude).max() > envelope.attitude_rad or np.abs(rate).max() > envelope.rate_rad_s:
+        return "state_out_of_envelope"
+    if float(velocity @ velocity) > envelope.speed_m_s**2:
+        return "state_out_of_envelope"
+    return None
+
+
+ZERO = np.zeros(3)
+
+
+def command_limit(*limits: float | None) -> float:
+    """The limit a commanded torque is clipped to: the smallest of those given and the sanity cap."""
+    return min([COMMAND_CAP_NM, *(v for v in limits if v is not None)])
+
+
+def delivered_torque_limit(command_limit_Nm: float, largest_bias_Nm: float) -> float:
+    """The largest torque per axis the actuator chain can deliver, with :data:`TORQUE_MARGIN`.
+
+    The fault model (6) gives ``tau_c = eta tau + T'_e`` with ``eta`` in [0, 1] and ``tau`` clipped
+    to the command limit (servos deliver at most ``K_s`` times their travel, within that), so
+    ``|tau_c| <= limit + max |T'_e|``."""
+    return TORQUE_MARGIN * (command_limit_Nm + abs(largest_bias_Nm))
+
+
+def torque_violation(torque: ArrayLike, limit: float) -> str | None:
+    """``nonfinite``, ``beyond_limit`` or ``None`` for a delivered torque (per axis) within ``limit``."""
+    values = np.asarray(torque, float)
+    if not np.isfinite(values).all():
+        return "nonfinite"
+    if np.abs(values).max() > limit:
+        return "beyond_limit"
+    return None
+
+
+@dataclass(frozen=True)
+class MeasurementLimits:
+    """What the controller accepts of one measurement (``attitude``, ``attitude_rate``).
+
+    ``acceleration_rad_s2``: the largest angular acceleration a body can have:
+    :data:`ACCELERATION_FACTOR` times the delivered-torque limit plus ten standard deviations of the
+    disturbance torque, over the smallest principal inertia. The rate may change by at most that
+    times the time since the last accepted measurement, and the attitude by at most
+    ``ATTITUDE_FACTOR (|rate| + acceleration dt) dt``: what the body can do in that time.
+    """
+
+    envelope: Envelope
+    acceleration_rad_s2: float
+
+    @classmethod
+    def for_plant(
+        cls, inertia: np.ndarray, torque_limit_Nm: float, disturbance_std_Nm: float
+    ) -> MeasurementLimits:
+        smallest = float(np.linalg.eigvalsh(np.asarray(inertia, float)).min())
+        acceleration = ACCELERATION_FACTOR * (torque_limit_Nm + 10.0 * disturbance_std_Nm) / smallest
+        return cls(ENVELOPE, acceleration)
+
+
+ACCELERATION_FACTOR = 10.0
+"""Head room of the jump check over the torque's own acceleration: the 9-DOF model's aerodynamic and
+joint moments add to the control torque (measured: the largest step-to-step rate change of the
+paper's scenarios in process is under 1/30 of the bound with the demo's servos, and under 1/70
+of it with the bridge's cap, ``tests/test_gates.py``)."""
+ATTITUDE_FACTOR = 2.0
+FLOOR = 1e-9  # rounding: a jump this small is always allowed
+
+
+class MeasurementGate:
+    """The controller's check of each measurement before the SMDO sees it (:class:`MeasurementLimits`).
+
+    A rejected measurement leaves the last accepted one as the reference: the allowed jump grows
+    with the time since, so a real body that moved while measurements were refused is accepted
+    again."""
+
+    def __init__(self, limits: MeasurementLimits) -> None:
+        self.limits = limits
+        self.reset()
+
+    def reset(self) -> None:
+        self.last_attitude: np.ndarray | None = None
+        self.last_rate = np.zeros(3)
+        self.last_time = 0.0
+
+    def check(self, t: float, attitude: ArrayLike, rate: ArrayLike) -> str | None:
+        """``None`` (accepted, and now the reference) or the reason: ``nonfinite``,
+        ``attitude_bound``, ``rate_bound``, ``rate_jump``, ``attitude_jump``."""
+        att, w = np.asarray(attitude, float), np.asarray(rate, float)
+        reason = self._reason(t, att, w)
+        if reason is None:
+            self.last_attitude, self.last_rate, self.last_time = att.copy(), w.copy(), t
+        return reason
+
+    def _reason(self, t: float, att: np.ndarray, w: np.ndarray) -> str | None:
+        if not (np.isfinite(att).all() and np.isfinite(w).all()):
+            return "nonfinite"
+        envelope = self.limits.envelope
+        if np.abs(att).max() > envelope.attitude_rad:
+            return "attitude_bound"
+        if np.abs(w).max() > envelope.rate_rad_s:
+            return "rate_bound"
+        if self.last_attitude is None:
+            return None
+        dt = t - self.last_time
+        if dt <= 0:  # a restarted plant (reset) or the same step: only the bounds apply
+            return None
+        reach = self.limits.acceleration_rad_s2 * dt
+        if np.abs(w - self.last_rate).max() > reach + FLOOR:
+            return "rate_jump"
+        moved = ATTITUDE_FACTOR * (np.abs(self.last_rate) + reach) * dt + FLOOR
+        if (np.abs(att - self.last_attitude) > moved).any():
+            return "attitude_jump"
+        return None
+
+
+class EventThrottle:
+    """Counts every occurrence; :meth:`record` says whether this one is recorded as an event: the
+    first, then at most one per ``interval_s`` of simulated time (the counts go with each event)."""
+
+    def __init__(self, interval_s: float = 1.0) -> None:
+        self.interval_s = interval_s
+        self.count = 0
+        self.recorded = 0
+        self._last: float | None = None
+
+    def record(self, sim_time_s: float) -> bool:
+        self.count += 1
+        if self._last is not None and abs(sim_time_s - self._last) < self.interval_s:
+            return False
+        self._last = sim_time_s
+        self.recorded += 1
+        return True
