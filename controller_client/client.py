@@ -6,6 +6,14 @@ same step again as a *duplicate*. A state sent after the last one used (a newer 
 with an earlier step means the plant was reset (:class:`hil.io.protocol.StepOrder`): the control
 stack and the reference restart.
 Across a gap of ``n`` steps the SMDO integrates over ``n h``, so the controller keeps working.
+
+**Gates** (:mod:`hil.core.plausibility`, ``docs/integrity.md``): a measurement that is not finite,
+outside the envelope or a jump no body can make since the last accepted one is rejected before the
+SMDO sees it (counted; ``measurement_rejected`` events, at most one per simulated second); the
+controller then sends its last command again for that step, so the bridge keeps getting finite
+commands. A restarted SMDO (its state would have gone non-finite) records ``observer_reset``. A
+law that returns a non-finite torque records ``command_nonfinite``: nothing is sent for that step,
+and the process exits with code 3 at the end.
 """
 
 from __future__ import annotations
@@ -18,7 +26,15 @@ import numpy as np
 
 from hil.config.scenario import build_control, build_reference, cases
 from hil.core.plants.base import Measurement
-from hil.io.protocol import ControlCode, Message, MessageType, StepOrder, payload
+from hil.core.plausibility import (
+    EventThrottle,
+    MeasurementGate,
+    MeasurementLimits,
+    command_limit,
+    delivered_torque_limit,
+)
+from hil.io.protocol import FIELDS, ControlCode, Message, MessageType, StepOrder, payload
+from hil.realtime.health import EXIT_LOOP_FAILED, EXIT_OK
 from hil.realtime.node import (
     Node,
     link_summary,
@@ -31,6 +47,59 @@ from hil.realtime.node import (
 from hil.realtime.options import CONTROLLER_CLIENT, add_options
 from hil.realtime.timing import percentiles, wall_period_ns
 from hil.realtime.transport import PeriodicArrival, PeriodicReceiver, parse_address
+
+
+class ControllerGates:
+    """The controller's gates and counters: the measurement gate (:class:`MeasurementGate`, its
+    limits from the plant's inertia, the scenario's actuator (its torque limit, or its BLDC servos'
+    ``K_s`` times their travel, under the bridge's cap) and the disturbance), SMDO restarts, and
+    non-finite commands."""
+
+    def __init__(self, scenario) -> None:
+        bias = max((abs(f.bias_amplitude_Nm) + abs(f.bias_offset_Nm) for f in scenario.faults), default=0.0)
+        servo = scenario.servo  # the scenario's servos deliver at most K_s times their travel
+        servo_limit = (
+            servo.effectiveness_Nm_per_rad * servo.travel_rad if servo and servo.dynamics == "bldc" else None
+        )
+        torque = delivered_torque_limit(command_limit(scenario.scenario.torque_limit_Nm, servo_limit), bias)
+        noise = scenario.disturbance.std_Nm if scenario.disturbance.kind == "white_noise" else 0.0
+        self.limits = MeasurementLimits.for_plant(scenario.plant_inertia(), torque, noise)
+        self.measurement = MeasurementGate(self.limits)
+        self.rejected = EventThrottle(1.0)
+        self.resets = EventThrottle(1.0)
+        self.nonfinite = EventThrottle(1.0)
+        self.nonfinite_commands = 0
+
+    @staticmethod
+    def observer_resets(control) -> int:
+        observer = getattr(control, "observer", None)
+        return int(getattr(observer, "resets", 0))
+
+    def after_step(self, node: Node, control, before: int, t: float, step: int) -> None:
+        restarted = self.observer_resets(control) - before
+        if restarted > 0 and self.resets.record(t):  # every restart counted, events rate-limited
+            node.event("observer_reset", t, step=step, count=self.resets.count)
+
+    def command_finite(self, node: Node, values: np.ndarray, t: float, step: int) -> bool:
+        """A command with a non-finite value is not sent (``command_nonfinite``; exit code 3)."""
+        if np.isfinite(values).all():
+            return True
+        self.nonfinite_commands += 1
+        if self.nonfinite.record(t):
+            bad = [
+                name
+                for name, row in zip(FIELDS[MessageType.COMMAND], values, strict=True)
+                if not np.isfinite(row).all()
+            ]
+            node.event("command_nonfinite", t, step=step, fields=bad, count=self.nonfinite.count)
+        return False
+
+    def report(self) -> dict:
+        return {
+            "measurement_acceleration_limit_rad_s2": self.limits.acceleration_rad_s2,
+            "observer_resets": self.resets.count,
+            "commands_nonfinite": self.nonfinite_commands,
+        }
 
 
 class ControllerClient(PeriodicReceiver):
@@ -71,6 +140,7 @@ class ControllerClient(PeriodicReceiver):
         self.silent = False
         self.resets = 0
         self.last_values: np.ndarray | None = None
+        self.gates = ControllerGates(self.scenario)
 
     def handle(self, data: bytes, source) -> None:
         message = self.link.accept(data, {MessageType.STATE, MessageType.CONTROL}, source)
@@ -95,6 +165,7 @@ class ControllerClient(PeriodicReceiver):
         self.control.reset()
         self.reference.reset()
         self.order.reset()
+        self.gates.measurement.reset()
         self.resets += 1
         self.node.event("plant_reset", 0.0)
 
@@ -124,9 +195,13 @@ class ControllerClient(PeriodicReceiver):
         t = step * self.h
         start = time.perf_counter_ns()
         measurement = Measurement(message.field("attitude").copy(), message.field("attitude_rate").copy())
+        if not self.plausible(message, t, measurement):
+            return
         ref = self.reference.sample(t)
+        resets = self.gates.observer_resets(self.control)
         out = self.control.step(t, measurement, ref, dt)
         computed = time.perf_counter_ns()
+        self.gates.after_step(self.node, self.control, resets, t, step)
         bound = np.full(3, -1.0)
         if out.bound is not None:
             bound = np.asarray(out.bound, float)
@@ -138,6 +213,9 @@ class ControllerClient(PeriodicReceiver):
             reference_rate=ref.rate,
             bound=bound,
         )
+        if not self.gates.command_finite(self.node, values, t, step):
+            self.order.use(message)
+            return
         self.endpoint.send(
             "command", self.bridge, MessageType.COMMAND, step, message.sim_time_ns, values=values
         )
@@ -157,6 +235,28 @@ class ControllerClient(PeriodicReceiver):
             time.monotonic_ns() - self.last_arrival_ns,
         )
         self.order.use(message)
+
+    def plausible(self, message: Message, t: float, measurement: Measurement) -> bool:
+        """The measurement gate, before the SMDO sees anything: a rejected measurement is not used
+        (the next step's dt spans it) and the last command goes out again for its step."""
+        reason = self.gates.measurement.check(t, measurement.attitude, measurement.attitude_rate)
+        if reason is None:
+            return True
+        rejected = self.gates.rejected
+        if rejected.record(t):
+            self.node.event(
+                "measurement_rejected", t, step=int(message.step), reason=reason, count=rejected.count
+            )
+        if self.last_values is not None:
+            self.endpoint.send(
+                "command",
+                self.bridge,
+                MessageType.COMMAND,
+                message.step,
+                message.sim_time_ns,
+                values=self.last_values,
+            )
+        return False
 
     def main(self) -> int:
         # warm up the control stack (first-call costs) on a copy of nothing: reset afterwards
@@ -189,7 +289,7 @@ class ControllerClient(PeriodicReceiver):
                 raise RuntimeError(f"no state from the plant for {silent_for:.1f} s")
         self.endpoint.receive_all(self.handle)
         self.finish()
-        return 0
+        return EXIT_LOOP_FAILED if self.gates.nonfinite_commands else EXIT_OK
 
     def finish(self) -> None:
         self.node.report["rss_mb_before_save"] = rss_mb()
@@ -206,7 +306,8 @@ class ControllerClient(PeriodicReceiver):
                 "steps_controlled": int(len(arrays["step"])),
                 "resets": self.resets,
                 "rate_limited": self.endpoint.rate_limited,
-                "rejected_measurements": int(self.control.rejected_measurements),
+                "rejected_measurements": int(self.control.rejected_measurements) + self.gates.rejected.count,
+                **self.gates.report(),
                 "compute_us": percentiles(compute, ("p50", "p99", "max")),  # the control step alone
                 "reply_us": percentiles(reply, ("p50", "p99", "max")),  # state arrival to command sent
                 "links": {

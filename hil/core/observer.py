@@ -15,6 +15,11 @@ choice: a backward difference of ``e`` over one step, i.e. the measured rate's c
 as SPEC's check ``s = s1 - Ip^-1 D`` requires, one step late. States are integrated by forward
 Euler at the control step.
 
+A step that would leave ``delta``, ``s1`` or ``e`` non-finite (an absurd rate or torque) restarts
+the observer at that measurement instead, as at its first step (``D_hat = 0``; counted in
+``resets``): its state is never non-finite. The compiled stack does the same
+(:mod:`hil.core.controllers.compiled`).
+
 Measured property of this discrete form: the sign law makes ``s1`` chatter by about ``n h`` per
 step, so ``D_hat`` chatters by about ``n h Ip`` on every axis, disturbed or not (3.2e3 N m in yaw,
 1.1e4 N m in roll for the heavy set at ``n = 80``, ``h = 1 ms``), with no bias
@@ -59,6 +64,7 @@ class SlidingModeDisturbanceObserver:
         self.gains = gains
         self.inertia = np.asarray(inertia, dtype=float)
         self.inverse_inertia = np.linalg.inv(self.inertia)
+        self.resets = 0
         self.reset()
 
     def reset(self) -> None:
@@ -92,4 +98,13 @@ class SlidingModeDisturbanceObserver:
         self.s1 = self.s1 + dt * (-g.m * self.surface - g.n * np.sign(self.surface))
         self._error = error
         self._rate = rate
+        if not (np.isfinite(self.delta).all() and np.isfinite(self.s1).all() and np.isfinite(error).all()):
+            self.restart(rate)
         return self.estimate
+
+    def restart(self, rate: np.ndarray) -> None:
+        """Start again at this measurement, as at the first step (``D_hat = 0``); counted."""
+        self.reset()
+        self.delta = rate.copy()
+        self._rate = rate.copy()
+        self.resets += 1

@@ -114,6 +114,7 @@ CONTROL_STATE = np.dtype(
         ("observer_rate", np.float64, (3,)),  # x2 of the last step
         ("observer_surface", np.float64, (3,)),  # s (16)
         ("previous_torque", np.float64, (3,)),
+        ("observer_resets", np.int64),  # the SMDO restarted: a step would have made it non-finite
     ],
     align=True,
 )
@@ -166,10 +167,35 @@ def _row(m: FloatArray, i: int, v0: float, v1: float, v2: float) -> float:
 
 
 @njit(cache=True, inline="always")
+def _observer_finite(st: np.record) -> bool:
+    for i in range(3):
+        if not (
+            math.isfinite(st.delta[i]) and math.isfinite(st.s1[i]) and math.isfinite(st.observer_error[i])
+        ):
+            return False
+    return True
+
+
+@njit(cache=True)
+def _observer_restart(st: np.record, rate: FloatArray) -> None:
+    """Restart the SMDO at this measurement, as at its first step (``D_hat = 0``): what a step that
+    would have made its state non-finite does instead (counted in ``observer_resets``)."""
+    for i in range(3):
+        st.delta[i] = rate[i]
+        st.observer_rate[i] = rate[i]
+        st.s1[i] = 0.0
+        st.observer_error[i] = 0.0
+        st.observer_surface[i] = 0.0
+    st.observer_resets += 1
+
+
+@njit(cache=True, inline="always")
 def _observer_update(p: np.record, st: np.record, rate: FloatArray, dt: float, estimate: FloatArray) -> None:
     """The SMDO (9)-(20) with the rate now and the torque of the last step; ``D_hat`` into ``estimate``.
 
-    ``de/dt`` is the backward difference of ``e`` over the step (:mod:`hil.core.observer`)."""
+    ``de/dt`` is the backward difference of ``e`` over the step (:mod:`hil.core.observer`). A step
+    that would leave ``delta``, ``s1`` or ``e`` non-finite restarts the observer instead
+    (:func:`_observer_restart`): its state is never non-finite."""
     inertia = p.inertia
     if not st.observer_started:
         for i in range(3):
@@ -200,6 +226,8 @@ def _observer_update(p: np.record, st: np.record, rate: FloatArray, dt: float, e
             )  # (17)
             st.observer_error[i] = err
             st.observer_rate[i] = rate[i]
+        if not _observer_finite(st):
+            _observer_restart(st, rate)
     s0, s1, s2 = st.s1[0], st.s1[1], st.s1[2]
     for i in range(3):
         estimate[i] = _row(inertia, i, s0, s1, s2)  # (20)
@@ -495,6 +523,12 @@ class _ObserverView:
     def estimate(self) -> np.ndarray:
         s1: FloatArray = self._stack.state[0]["s1"]
         return self._stack.law.inertia @ s1
+
+    @property
+    def resets(self) -> int:
+        """How often the SMDO was restarted since the stack's last reset (its state would have
+        gone non-finite)."""
+        return int(self._stack.state[0]["observer_resets"])
 
 
 class CompiledStack:
