@@ -81,6 +81,10 @@ class SlidingModeDisturbanceObserver:
 
     def update(self, rate: np.ndarray, previous_torque: np.ndarray, dt: float) -> np.ndarray:
         """Take the rate measured now and the torque commanded over the last step; return ``D_hat``."""
+        with np.errstate(over="ignore", invalid="ignore"):  # an overflow restarts the observer
+            return self._update(rate, previous_torque, dt)
+
+    def _update(self, rate: np.ndarray, previous_torque: np.ndarray, dt: float) -> np.ndarray:
         g = self.gains
         rate = np.asarray(rate, dtype=float)
         if self.delta is None:
