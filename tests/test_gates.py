@@ -368,3 +368,26 @@ def test_a_state_of_1e300_is_rejected_by_the_running_controller(tmp_path):
     assert report["rejected_measurements"] == 4 and report["observer_resets"] == 0
     kinds = [(e["kind"], e.get("reason")) for e in report["events"] if e["kind"] == "measurement_rejected"]
     assert kinds == [("measurement_rejected", "attitude_bound")]  # 4 in 0.3 s: one event
+
+
+def test_the_adversarial_benchmark_in_process_finds_nothing():
+    """bench/bench_adversarial.py's in-process part, short (the benchmark runs 1,000 sequences)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "bench_adversarial", ROOT / "bench" / "bench_adversarial.py"
+    )
+    assert spec is not None and spec.loader is not None
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    servo = bench.servo(10, seed=2)
+    assert servo["nonfinite_values"] == 0 and servo["angles_beyond_travel"] == 0
+    plant = bench.plant(20, seed=2)
+    assert (
+        plant["nonfinite_state_values"] == 0
+        and plant["wrong_decisions"] == 0
+        and plant["torques_refused"] > 100
+    )
+    controller = bench.controller(10, seed=2)
+    assert controller["nonfinite_commands"] == 0
+    assert controller["absurd_accepted"] == 0 and controller["plausible_rejected"] == 0
