@@ -203,11 +203,11 @@ def _motor_rates(
     return di, domega, omega
 
 
-MAX_SUBSTEPS = 100_000
-"""The most substeps one call integrates (10 s of the default servo's 0.1 ms substeps): a longer
-period integrates its last ``MAX_SUBSTEPS * max_substep`` seconds, by which time a servo holding one
-command has long settled (its slowest mode, the 40 Hz position loop, decays in about 4 ms; a full
-slew across the travel takes about 20 ms)."""
+MAX_SUBSTEPS = 10_000
+"""The most substeps one call integrates (1 s of the default servo's 0.1 ms substeps, about 30 ms of
+compute for three channels): a longer period integrates its last ``MAX_SUBSTEPS * max_substep``
+seconds, by which time a servo holding one command has long settled (its slowest mode, the 40 Hz
+position loop, decays in about 4 ms; a full slew across the travel takes about 20 ms)."""
 
 
 @njit(cache=True)

@@ -15,9 +15,9 @@ choice: a backward difference of ``e`` over one step, i.e. the measured rate's c
 as SPEC's check ``s = s1 - Ip^-1 D`` requires, one step late. States are integrated by forward
 Euler at the control step.
 
-A step that would leave ``delta``, ``s1`` or ``e`` non-finite (an absurd rate or torque) restarts
-the observer at that measurement instead, as at its first step (``D_hat = 0``; counted in
-``resets``): its state is never non-finite. The compiled stack does the same
+A step that would leave ``delta``, ``s1``, ``e`` or ``D_hat`` non-finite (an absurd rate or
+torque, a gap far too long for the forward Euler) restarts the observer at that measurement
+instead, as at its first step (``D_hat = 0``; counted in ``resets``): its state is never non-finite. The compiled stack does the same
 (:mod:`hil.core.controllers.compiled`).
 
 Measured property of this discrete form: the sign law makes ``s1`` chatter by about ``n h`` per
@@ -102,7 +102,8 @@ class SlidingModeDisturbanceObserver:
         self.s1 = self.s1 + dt * (-g.m * self.surface - g.n * np.sign(self.surface))
         self._error = error
         self._rate = rate
-        if not (np.isfinite(self.delta).all() and np.isfinite(self.s1).all() and np.isfinite(error).all()):
+        finite = np.isfinite(self.delta).all() and np.isfinite(self.s1).all() and np.isfinite(error).all()
+        if not (finite and np.isfinite(self.estimate).all()):
             self.restart(rate)
         return self.estimate
 

@@ -194,7 +194,7 @@ def _observer_update(p: np.record, st: np.record, rate: FloatArray, dt: float, e
     """The SMDO (9)-(20) with the rate now and the torque of the last step; ``D_hat`` into ``estimate``.
 
     ``de/dt`` is the backward difference of ``e`` over the step (:mod:`hil.core.observer`). A step
-    that would leave ``delta``, ``s1`` or ``e`` non-finite restarts the observer instead
+    that would leave ``delta``, ``s1``, ``e`` or ``D_hat`` non-finite restarts the observer instead
     (:func:`_observer_restart`): its state is never non-finite."""
     inertia = p.inertia
     if not st.observer_started:
@@ -231,6 +231,10 @@ def _observer_update(p: np.record, st: np.record, rate: FloatArray, dt: float, e
     s0, s1, s2 = st.s1[0], st.s1[1], st.s1[2]
     for i in range(3):
         estimate[i] = _row(inertia, i, s0, s1, s2)  # (20)
+    if not (math.isfinite(estimate[0]) and math.isfinite(estimate[1]) and math.isfinite(estimate[2])):
+        _observer_restart(st, rate)  # s1 finite but Ip s1 overflows
+        for i in range(3):
+            estimate[i] = 0.0
 
 
 @njit(cache=True, inline="always")
