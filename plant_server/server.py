@@ -290,8 +290,8 @@ class PlantServer:
         """The plant's own state after the step: non-finite or out of the envelope stops the run."""
         x = self.plant.state
         if isinstance(self.plant, NineDofPlant):
-            attitude = x[ATTITUDE_P : ATTITUDE_B + 3]
-            rate = np.concatenate((x[RATE_P : RATE_P + 3], x[RATE_B : RATE_B + 3]))
+            # both bodies' Euler angles, and both bodies' rates: adjacent in the state (views)
+            attitude, rate = x[ATTITUDE_P : ATTITUDE_B + 3], x[RATE_P : RATE_B + 3]
             violation = state_violation(attitude, rate, x[VELOCITY : VELOCITY + 3], ENVELOPE)
         else:
             violation = state_violation(x[:3], x[3:6], None, ENVELOPE)

@@ -118,6 +118,7 @@ SERVO_CHANNEL = np.dtype(
         ("kd", np.float64),
         ("pot_quantum", np.float64),  # one potentiometer count, rad
         ("max_substep", np.float64),  # the longest substep the integration takes, s
+        ("settle_span", np.float64),  # of a longer period only its last this many seconds are run
     ],
     align=True,
 )
@@ -161,7 +162,21 @@ def servo_channel(config: ServoConfig) -> np.ndarray:
     rec["kp"], rec["kd"] = kp, kd
     rec["pot_quantum"] = 2.0 * config.travel_rad / (2**config.pot_bits)
     rec["max_substep"] = max_substep(config, float(rec["resistance"][0]), kd)
+    rec["settle_span"] = settle_span(config)
     return rec
+
+
+def settle_span(config: ServoConfig) -> float:
+    """How long a servo on one command takes to settle, generously: 0.25 s, or 20 time constants
+    of the position loop, or five full slews across the travel at the no-load speed, whichever is
+    longest (defaults: 0.25 s against 88 ms and 104 ms). Of a longer period the servo runs only
+    its last ``settle_span`` seconds: the state it ends in is the same, and one call costs at most
+    ``settle_span / max_substep`` substeps (2,500 with the defaults, about 10 ms for three channels)
+    whatever the gap."""
+    w = 2.0 * math.pi * config.bandwidth_hz
+    no_load_speed = config.supply_V / config.torque_constant_Nm_A / config.gear_ratio  # output, rad/s
+    slew = 2.0 * config.travel_rad / no_load_speed
+    return max(0.25, 20.0 / (config.damping_ratio * w), 5.0 * slew)
 
 
 def max_substep(config: ServoConfig, resistance: float, kd: float) -> float:
@@ -203,21 +218,15 @@ def _motor_rates(
     return di, domega, omega
 
 
-MAX_SUBSTEPS = 10_000
-"""The most substeps one call integrates (1 s of the default servo's 0.1 ms substeps, about 30 ms of
-compute for three channels): a longer period integrates its last ``MAX_SUBSTEPS * max_substep``
-seconds, by which time a servo holding one command has long settled (its slowest mode, the 40 Hz
-position loop, decays in about 4 ms; a full slew across the travel takes about 20 ms)."""
-
-
 @njit(cache=True)
 def servo_period(c: np.record, state: np.record, theta_cmd: float, dt: float) -> float:
     """Advance one servo of channel ``c`` by a period of ``dt`` (any length); ``state`` in place.
 
     The period is split into ``c.substeps`` RK4 substeps, or more when that would make a substep
     longer than ``c.max_substep`` (a gap of several control periods): the stiff electrical mode
-    then stays inside RK4's stability region whatever the period (:func:`max_substep`). A period
-    that is not positive (or not a number) advances nothing.
+    then stays inside RK4's stability region whatever the period (:func:`max_substep`). Of a
+    period longer than ``c.settle_span`` only its last ``settle_span`` seconds are run
+    (:func:`settle_span`). A period that is not positive (or not a number) advances nothing.
 
     ``state.motor_efficiency`` receives the period's mean ``T_er`` over its mean ``T_ed`` (1 when
     the motor idled). Returns the output angle at the end of the period.
@@ -227,10 +236,9 @@ def servo_period(c: np.record, state: np.record, theta_cmd: float, dt: float) ->
         unchanged: float = state.motor_angle / n
         return unchanged
     substeps = c.substeps
-    span = dt
-    if dt > substeps * c.max_substep:
-        substeps = min(int(math.ceil(dt / c.max_substep)), MAX_SUBSTEPS)
-        span = min(dt, substeps * c.max_substep)
+    span = min(dt, c.settle_span)
+    if span > substeps * c.max_substep:
+        substeps = int(math.ceil(span / c.max_substep))
     h = span / substeps
     r0, kt = c.nominal_resistance, c.torque_constant
     feedforward = c.load_stiffness / n

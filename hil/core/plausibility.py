@@ -17,10 +17,14 @@ Pure logic, no I/O; the plant server and the controller client apply it (``docs/
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numba import njit
+from numpy.typing import ArrayLike, NDArray
+
+FloatArray = NDArray[np.float64]
 
 COMMAND_CAP_NM = 1e8
 """The servo bridge's sanity cap on a commanded torque (N m per axis, 20 times the largest torque a
@@ -52,21 +56,53 @@ class Envelope:
 ENVELOPE = Envelope()
 
 
+STATE_VIOLATIONS = (None, "state_nonfinite", "state_out_of_envelope")
+"""What :func:`state_code` returns, by index: the event kinds of :mod:`hil.realtime.health`."""
+
+
+@njit(cache=True)
+def state_code(
+    attitude: FloatArray,
+    rate: FloatArray,
+    velocity: FloatArray,
+    attitude_limit: float,
+    rate_limit: float,
+    speed_limit: float,
+) -> int:
+    """0: inside the envelope; 1: a value is not finite; 2: outside the envelope (compiled: the
+    plant checks every step)."""
+    outside = False
+    for v in attitude:
+        if not math.isfinite(v):
+            return 1
+        outside = outside or abs(v) > attitude_limit
+    for v in rate:
+        if not math.isfinite(v):
+            return 1
+        outside = outside or abs(v) > rate_limit
+    speed2 = 0.0
+    for v in velocity:
+        if not math.isfinite(v):
+            return 1
+        speed2 += v * v
+    return 2 if outside or speed2 > speed_limit * speed_limit else 0
+
+
 def state_violation(
-    attitude: np.ndarray, rate: np.ndarray, velocity: np.ndarray | None, envelope: Envelope
+    attitude: FloatArray, rate: FloatArray, velocity: FloatArray | None, envelope: Envelope
 ) -> str | None:
-    """``state_nonfinite``, ``state_out_of_envelope`` (the event kinds of :mod:`hil.realtime.health`)
-    or ``None`` for a state inside ``envelope``. ``attitude`` and ``rate``: every Euler angle and
-    every rate of the state (both bodies of the 9-DOF model); ``velocity``: the 9-DOF model's."""
-    if velocity is None:
-        velocity = ZERO
-    if not (np.isfinite(attitude).all() and np.isfinite(rate).all() and np.isfinite(velocity).all()):
-        return "state_nonfinite"
-    if np.abs(attitude).max() > envelope.attitude_rad or np.abs(rate).max() > envelope.rate_rad_s:
-        return "state_out_of_envelope"
-    if float(velocity @ velocity) > envelope.speed_m_s**2:
-        return "state_out_of_envelope"
-    return None
+    """``state_nonfinite``, ``state_out_of_envelope`` or ``None`` for a state inside ``envelope``.
+    ``attitude`` and ``rate``: every Euler angle and every rate of the state (both bodies of the
+    9-DOF model); ``velocity``: the 9-DOF model's (``None``: the second-order model has none)."""
+    code = state_code(
+        attitude,
+        rate,
+        ZERO if velocity is None else velocity,
+        envelope.attitude_rad,
+        envelope.rate_rad_s,
+        envelope.speed_m_s,
+    )
+    return STATE_VIOLATIONS[code]
 
 
 ZERO = np.zeros(3)
@@ -86,14 +122,23 @@ def delivered_torque_limit(command_limit_Nm: float, largest_bias_Nm: float) -> f
     return TORQUE_MARGIN * (command_limit_Nm + abs(largest_bias_Nm))
 
 
+@njit(cache=True)
+def torque_code(torque: FloatArray, limit: float) -> int:
+    """0: finite and within ``limit`` on every axis; 1: not finite; 2: beyond the limit."""
+    beyond = False
+    for v in torque:
+        if not math.isfinite(v):
+            return 1
+        beyond = beyond or abs(v) > limit
+    return 2 if beyond else 0
+
+
+TORQUE_VIOLATIONS = (None, "nonfinite", "beyond_limit")
+
+
 def torque_violation(torque: ArrayLike, limit: float) -> str | None:
     """``nonfinite``, ``beyond_limit`` or ``None`` for a delivered torque (per axis) within ``limit``."""
-    values = np.asarray(torque, float)
-    if not np.isfinite(values).all():
-        return "nonfinite"
-    if np.abs(values).max() > limit:
-        return "beyond_limit"
-    return None
+    return TORQUE_VIOLATIONS[torque_code(np.asarray(torque, np.float64), float(limit))]
 
 
 @dataclass(frozen=True)
@@ -128,6 +173,45 @@ ATTITUDE_FACTOR = 2.0
 FLOOR = 1e-9  # rounding: a jump this small is always allowed
 
 
+MEASUREMENT_VIOLATIONS = (None, "nonfinite", "attitude_bound", "rate_bound", "rate_jump", "attitude_jump")
+"""What :func:`measurement_code` returns, by index."""
+
+
+@njit(cache=True)
+def measurement_code(
+    attitude: FloatArray,
+    rate: FloatArray,
+    last_attitude: FloatArray,
+    last_rate: FloatArray,
+    dt: float,
+    attitude_limit: float,
+    rate_limit: float,
+    acceleration: float,
+) -> int:
+    """The index in :data:`MEASUREMENT_VIOLATIONS` of what is wrong with one measurement (0:
+    nothing), against the last accepted one ``dt`` ago (``dt <= 0``: none, or a restarted plant,
+    so only the bounds apply)."""
+    for i in range(3):
+        if not (math.isfinite(attitude[i]) and math.isfinite(rate[i])):
+            return 1
+    for i in range(3):
+        if abs(attitude[i]) > attitude_limit:
+            return 2
+    for i in range(3):
+        if abs(rate[i]) > rate_limit:
+            return 3
+    if dt <= 0.0:
+        return 0
+    reach = acceleration * dt
+    for i in range(3):
+        if abs(rate[i] - last_rate[i]) > reach + FLOOR:
+            return 4
+    for i in range(3):
+        if abs(attitude[i] - last_attitude[i]) > ATTITUDE_FACTOR * (abs(last_rate[i]) + reach) * dt + FLOOR:
+            return 5
+    return 0
+
+
 class MeasurementGate:
     """The controller's check of each measurement before the SMDO sees it (:class:`MeasurementLimits`).
 
@@ -140,39 +224,31 @@ class MeasurementGate:
         self.reset()
 
     def reset(self) -> None:
-        self.last_attitude: np.ndarray | None = None
-        self.last_rate = np.zeros(3)
+        self._last_attitude = np.zeros(3)
+        self._last_rate = np.zeros(3)
         self.last_time = 0.0
+        self.started = False  # no measurement accepted yet: only the bounds apply
 
     def check(self, t: float, attitude: ArrayLike, rate: ArrayLike) -> str | None:
         """``None`` (accepted, and now the reference) or the reason: ``nonfinite``,
         ``attitude_bound``, ``rate_bound``, ``rate_jump``, ``attitude_jump``."""
-        att, w = np.asarray(attitude, float), np.asarray(rate, float)
-        reason = self._reason(t, att, w)
-        if reason is None:
-            self.last_attitude, self.last_rate, self.last_time = att.copy(), w.copy(), t
-        return reason
-
-    def _reason(self, t: float, att: np.ndarray, w: np.ndarray) -> str | None:
-        if not (np.isfinite(att).all() and np.isfinite(w).all()):
-            return "nonfinite"
-        envelope = self.limits.envelope
-        if np.abs(att).max() > envelope.attitude_rad:
-            return "attitude_bound"
-        if np.abs(w).max() > envelope.rate_rad_s:
-            return "rate_bound"
-        if self.last_attitude is None:
-            return None
-        dt = t - self.last_time
-        if dt <= 0:  # a restarted plant (reset) or the same step: only the bounds apply
-            return None
-        reach = self.limits.acceleration_rad_s2 * dt
-        if np.abs(w - self.last_rate).max() > reach + FLOOR:
-            return "rate_jump"
-        moved = ATTITUDE_FACTOR * (np.abs(self.last_rate) + reach) * dt + FLOOR
-        if (np.abs(att - self.last_attitude) > moved).any():
-            return "attitude_jump"
-        return None
+        att, w = np.asarray(attitude, np.float64), np.asarray(rate, np.float64)
+        limits, envelope = self.limits, self.limits.envelope
+        code = measurement_code(
+            att,
+            w,
+            self._last_attitude,
+            self._last_rate,
+            t - self.last_time if self.started else 0.0,
+            envelope.attitude_rad,
+            envelope.rate_rad_s,
+            limits.acceleration_rad_s2,
+        )
+        if code == 0:
+            self._last_attitude[:] = att
+            self._last_rate[:] = w
+            self.last_time, self.started = t, True
+        return MEASUREMENT_VIOLATIONS[code]
 
 
 class EventThrottle:
