@@ -391,3 +391,82 @@ def test_the_adversarial_benchmark_in_process_finds_nothing():
     controller = bench.controller(10, seed=2)
     assert controller["nonfinite_commands"] == 0
     assert controller["absurd_accepted"] == 0 and controller["plausible_rejected"] == 0
+
+
+def _command(torque) -> np.ndarray:
+    zero = np.zeros(3)
+    return payload(
+        MessageType.COMMAND,
+        torque=torque,
+        disturbance_estimate=zero,
+        reference=zero,
+        reference_rate=zero,
+        bound=zero,
+    )
+
+
+class _Events:
+    def __init__(self) -> None:
+        self.events: list[tuple[str, dict]] = []
+
+    def event(self, kind: str, sim_time_s: float, **detail) -> None:
+        self.events.append((kind, detail))
+
+
+def test_a_non_finite_command_is_never_sent_and_fails_the_controller():
+    """A law that returns a non-finite torque (a user-supplied one: the compiled laws replace it
+    with zero): the COMMAND is not sent, ``command_nonfinite`` is recorded (rate-limited), and the
+    client's exit code will be 3."""
+    from controller_client.client import ControllerGates
+
+    gates = ControllerGates(load_scenario("demo_realtime"))
+    node = _Events()
+    zero = np.zeros(3)
+    good = payload(
+        MessageType.COMMAND,
+        torque=zero,
+        disturbance_estimate=zero,
+        reference=zero,
+        reference_rate=zero,
+        bound=zero,
+    )
+    bad = good.copy()
+    bad[0, 2] = np.nan
+    assert gates.command_finite(node, good, 0.0, 0)  # type: ignore[arg-type]
+    assert not gates.command_finite(node, bad, 0.001, 1)  # type: ignore[arg-type]
+    assert not gates.command_finite(node, bad, 0.002, 2)  # type: ignore[arg-type]
+    assert gates.nonfinite_commands == 2
+    assert node.events == [("command_nonfinite", {"step": 1, "fields": ["torque"], "count": 1})]
+
+
+@pytest.mark.bench
+def test_the_bridge_counts_controller_silence_and_clipped_commands(tmp_path):
+    """A standalone bridge: 50 commands, 0.4 s of silence (beyond its 100 ms peer timeout), then
+    commands again from step 450, one of them 1e300 N m. The silence is failsafe time in simulated
+    seconds (steps 50 to 449: 0.4 s); the absurd command is clipped, counted, and every DELIVERED
+    is finite and within the servos' reach."""
+    import time
+
+    peer = _socket()
+    proc, bridge = _spawn(
+        "servo_bridge.bridge",
+        ["--backend", "bldc", "--plant", f"127.0.0.1:{peer.getsockname()[1]}", "--out", str(tmp_path)],
+    )
+    delivered = []
+    try:
+        steps = [*range(50), *range(450, 500)]
+        for seq, step in enumerate(steps, start=1):
+            if step == 450:
+                time.sleep(0.4)
+            torque = [0.0, 1e300, 0.0] if step == 460 else [1e4, 0.0, 0.0]
+            values = _command(torque)
+            peer.sendto(encode(MessageType.COMMAND, seq, step, step * 1_000_000, values=values), bridge)
+            delivered.append(decode(peer.recv(4096), {MessageType.DELIVERED}).field("delivered"))
+        peer.sendto(encode(MessageType.CONTROL, len(steps) + 1, 0, 0, code=ControlCode.STOP), bridge)
+    finally:
+        peer.close()
+    assert _finish(proc) == EXIT_OK
+    report = json.loads((tmp_path / "bridge.json").read_text())
+    assert report["failsafe_s"] == pytest.approx(0.4) and report["failsafe_longest_s"] == pytest.approx(0.4)
+    assert report["commands_clipped"] == 1
+    assert np.isfinite(delivered).all() and np.abs(delivered).max() <= 4e5
