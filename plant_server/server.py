@@ -289,23 +289,36 @@ class PlantServer:
     def check_state(self, k: int) -> None:
         """The plant's own state after the step: non-finite or out of the envelope stops the run."""
         x = self.plant.state
+        velocity = None
         if isinstance(self.plant, NineDofPlant):
             # both bodies' Euler angles, and both bodies' rates: adjacent in the state (views)
             attitude, rate = x[ATTITUDE_P : ATTITUDE_B + 3], x[RATE_P : RATE_B + 3]
-            violation = state_violation(attitude, rate, x[VELOCITY : VELOCITY + 3], ENVELOPE)
+            velocity = x[VELOCITY : VELOCITY + 3]
         else:
-            violation = state_violation(x[:3], x[3:6], None, ENVELOPE)
+            attitude, rate = x[:3], x[3:6]
+        violation = state_violation(attitude, rate, velocity, ENVELOPE)
         if violation is None:
             return
         self.gates.state_failure = violation
         self.stop_requested = True
-        finite = np.where(np.isfinite(x), x, 0.0)
+
+        def largest(values: np.ndarray) -> float:  # of the finite values (JSON has no NaN)
+            finite = np.abs(values[np.isfinite(values)])
+            return float(finite.max()) if finite.size else 0.0
+
         self.node.event(
             violation,
             (k + 1) * self.h,
             step=k,
-            attitude_abs_max=float(np.abs(finite[:6]).max()),
-            envelope={"attitude_rad": ENVELOPE.attitude_rad, "rate_rad_s": ENVELOPE.rate_rad_s},
+            nonfinite_values=int((~np.isfinite(x)).sum()),
+            attitude_abs_max_rad=largest(attitude),
+            rate_abs_max_rad_s=largest(rate),
+            speed_m_s=largest(np.array([np.linalg.norm(velocity)])) if velocity is not None else 0.0,
+            envelope={
+                "attitude_rad": ENVELOPE.attitude_rad,
+                "rate_rad_s": ENVELOPE.rate_rad_s,
+                "speed_m_s": ENVELOPE.speed_m_s,
+            },
         )
 
     def log_step(self, k: int) -> None:
