@@ -15,7 +15,9 @@ jumps), 0 non-finite values reach the plant's state or a servo, and 0 wrong gate
 - ``controller``: sequences of 200 measurements of a turning body (rates up to 0.5 rad/s, as the
   paper's runs) with absurd values, gaps of up to 50 steps and forward jumps of up to 10 s injected, to
   the measurement gate and the compiled FPBSMC + SMDO. Reported: non-finite torques or D_hat
-  (target 0), absurd measurements accepted and plausible ones rejected (target 0 each).
+  (target 0), absurd measurements accepted and plausible ones rejected (target 0 each), and SMDO
+  restarts (the body is open loop: it does not answer the torque, so the SMDO's estimate grows
+  with the command until a step would overflow, and it restarts).
 - ``processes`` (skipped with ``--no-processes``): a real-time run of the demo (``--seconds``)
   while an adversary sends ``--datagrams`` absurd DELIVERED, STATE and COMMAND datagrams (valid
   CRC, steps near the plant's) to the plant, the controller and the bridge. Reported: non-finite
