@@ -16,9 +16,9 @@ as SPEC's check ``s = s1 - Ip^-1 D`` requires, one step late. States are integra
 Euler at the control step.
 
 A step that would leave ``delta``, ``s1``, ``e`` or ``D_hat`` non-finite (an absurd rate or
-torque, a gap far too long for the forward Euler) restarts the observer at that measurement
-instead, as at its first step (``D_hat = 0``; counted in ``resets``): its state is never non-finite. The compiled stack does the same
-(:mod:`hil.core.controllers.compiled`).
+torque, or an estimate grown past what a float holds) restarts the observer at that measurement
+instead, as at its first step (``D_hat = 0``; counted in ``resets``): its state is never
+non-finite. The compiled stack does the same (:mod:`hil.core.controllers.compiled`).
 
 Measured property of this discrete form: the sign law makes ``s1`` chatter by about ``n h`` per
 step, so ``D_hat`` chatters by about ``n h Ip`` on every axis, disturbed or not (3.2e3 N m in yaw,
