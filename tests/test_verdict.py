@@ -353,7 +353,11 @@ def test_a_plant_gone_non_finite_fails_the_run_with_exit_3(tmp_path):
     assert result.returncode == health.EXIT_LOOP_FAILED, (result.stdout, result.stderr)
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["verdict"] == "failed"
+    # the plant's own state gate stops the run at the step before the NaN is logged; without it,
+    # the summary finds the NaN in the logged truth
     first = summary["loop"]["first_nonfinite_step"]["truth"]
-    assert first is not None and 590 <= first <= 600, summary["loop"]
+    stopped = [e for e in summary["events"] if e["kind"] == "state_nonfinite"]
+    assert stopped or (first is not None and 590 <= first <= 600), summary["loop"]
+    assert not stopped or 590 <= stopped[0]["step"] <= 600, stopped
     assert any("non-finite truth" in r or r.startswith("state_nonfinite") for r in summary["verdict_reasons"])
     assert result.stdout.splitlines()[1].startswith("verdict: failed")
