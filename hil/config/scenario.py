@@ -17,6 +17,7 @@ from annotated_types import Ge, Gt, Interval, Len
 from pydantic import ConfigDict, Field
 
 from hil import AXES
+from hil.config.controllers import ControllerTable, resolve_controller
 from hil.config.loading import PACKAGE_DIR, ConfigError, data_file, load
 from hil.config.parameters import load_parameter_set, trim_state
 from hil.core.bldc import ServoActuator, ServoBank, ServoConfig
@@ -29,7 +30,7 @@ from hil.core.controllers import (
     PbcGains,
     SmcGains,
 )
-from hil.core.controllers.base import ControlStackLike
+from hil.core.controllers.base import ControllerSetup, ControlStackLike
 from hil.core.controllers.compiled import CompiledStack
 from hil.core.disturbances import NoDisturbance, WhiteNoiseTorque
 from hil.core.faults import FaultSchedule, FaultSegment, FaultyActuator
@@ -47,7 +48,9 @@ SCENARIO_DIR = PACKAGE_DIR / "scenarios"
 
 _STRICT = ConfigDict(extra="forbid", strict=True)
 Axis = Literal["roll", "pitch", "yaw"]
-ControllerName = Literal["fpbsmc", "smc", "bsmc", "pbc"]
+# A paper's law (fpbsmc, smc, bsmc, pbc), a user's law (package.module:ClassName), a registered short
+# name or the scenario's [controller] name: checked by hil.config.controllers.resolve_controller.
+ControllerName = Annotated[str, Len(1, 200)]
 Vector3 = Annotated[list[float], Len(3, 3)]
 PositiveVector3 = Annotated[list[Annotated[float, Gt(0)]], Len(3, 3)]
 
@@ -64,7 +67,7 @@ class ScenarioInfo:
     # E4: the paper's plots show one channel. The reference, faults and noise act on these axes;
     # the others are regulated to zero.
     axes: Annotated[list[Axis], Len(1, 3)] = field(default_factory=lambda: ["yaw"])
-    controllers: Annotated[list[ControllerName], Len(1, 4)] = field(default_factory=lambda: ["fpbsmc"])
+    controllers: Annotated[list[ControllerName], Len(1, 16)] = field(default_factory=lambda: ["fpbsmc"])
     observer: Annotated[list[bool], Len(1, 2)] = field(default_factory=lambda: [True])
     compensation: Literal["corrected", "printed"] = "corrected"  # E1
     torque_limit_Nm: Annotated[float, Gt(0)] | None = None  # E4: none given; None = unlimited
@@ -178,6 +181,8 @@ class Scenario:
     # Servo dynamics between command and plant (BLDC emulator, paper (4)-(5), Fig. 2); None = the
     # ideal actuator of the paper's simulations (fault model (6) only). One config for all channels.
     servo: ServoConfig | None = None
+    # A user's law and its parameters (hil.config.controllers, docs/controllers.md).
+    controller: ControllerTable | None = None
     source_path: str = ""
 
     @property
@@ -210,6 +215,10 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
             load_parameter_set(scenario.plant.parameter_set)
         except ConfigError as exc:
             raise ConfigError(path, "plant.parameter_set", f"cannot load parameter set: {exc}") from None
+    for i, name in enumerate(scenario.scenario.controllers):
+        resolve_controller(name, scenario.controller, str(path), f"scenario.controllers.{i}")
+    if scenario.controller is not None:
+        resolve_controller(scenario.controller.label, scenario.controller, str(path))
     return scenario
 
 
@@ -290,11 +299,25 @@ def build_fault_schedule(scenario: Scenario) -> FaultSchedule:
 
 
 def build_control(scenario: Scenario, controller: str, observer_enabled: bool) -> ControlStackLike:
-    """The controller side of a run: law, optional SMDO, compensation form, torque limit."""
-    if controller not in CONTROLLERS:
-        raise ValueError(f"unknown controller {controller!r}; choose from {sorted(CONTROLLERS)}")
+    """The controller side of a run: law, optional SMDO, compensation form, torque limit.
+
+    A user's law (:mod:`hil.config.controllers`) always runs in the Python :class:`ControlStack`.
+    """
+    choice = resolve_controller(controller, scenario.controller, scenario.source_path or "<scenario>")
     inertia = scenario.plant_inertia() * scenario.plant.controller_inertia_scale
     mask = scenario.axes_mask if scenario.scenario.control_axes == "tracked" else None
+    if not choice.builtin:
+        setup = ControllerSetup(inertia, scenario.scenario.step_s, scenario.axes_mask)
+        observer = (
+            SlidingModeDisturbanceObserver(scenario.gains.smdo, inertia) if observer_enabled else None
+        )
+        return ControlStack(
+            choice.build(setup),
+            observer,
+            scenario.scenario.compensation,
+            scenario.scenario.torque_limit_Nm,
+            output_mask=mask,
+        )
     if scenario.scenario.implementation == "compiled":
         return CompiledStack(
             controller,

@@ -4,6 +4,11 @@ Every law maps ``(t, measurement, reference)`` to the torque of its equation *wi
 compensation; :class:`ControlStack` subtracts the SMDO estimate. E1 (SPEC 9): the corrected
 compensation subtracts ``D_hat`` (a torque); the printed form of (45)/(53) subtracts
 ``Ip^-1 D_hat``, kept selectable for comparison.
+
+A user's law (docs/controllers.md) is a :class:`UserController`: built from a
+:class:`ControllerSetup` (and its own ``Parameters``), stepped with ``(t, measurement, reference,
+dt)``, reset explicitly. :class:`PluginLaw` makes it a :class:`Controller`, so it runs in the same
+:class:`ControlStack` (SMDO on or off, compensation, mask, limit) as the paper's laws.
 """
 
 from __future__ import annotations
@@ -27,7 +32,7 @@ class ControlOutput:
     """Commanded torque and what a user wants to see beside it."""
 
     torque: np.ndarray
-    disturbance_estimate: np.ndarray
+    disturbance_estimate: np.ndarray = field(default_factory=lambda: np.zeros(3))  # set by the stack
     bound: np.ndarray | None = None  # the law's prescribed bound per axis, if it has one
     breached: np.ndarray | None = None  # per axis, True where the funnel clamped the error
     diagnostics: dict[str, np.ndarray] = field(default_factory=dict)
@@ -41,6 +46,90 @@ class Controller(Protocol):
     def reset(self) -> None: ...
 
     def compute(self, t: float, measurement: Measurement, reference: ReferenceSample) -> ControlOutput: ...
+
+
+@dataclass(frozen=True)
+class ControllerSetup:
+    """What a user's law is built with: what a real controller on this vehicle would know.
+
+    ``inertia``: the controller's model ``Ip`` of (3) (the plant's, times the scenario's
+    ``controller_inertia_scale``), the same matrix the paper's laws get. ``step_s``: the control
+    step ``h``. ``axes_mask``: 1 on the tracked axes (the reference moves only there).
+    """
+
+    inertia: np.ndarray
+    step_s: float
+    axes_mask: np.ndarray
+
+
+class UserController(Protocol):
+    """A user's control law (docs/controllers.md), after python-control's and Drake's systems:
+    explicit state, one call per control step.
+
+    The class is built as ``Law(setup)`` or, when it declares a ``Parameters`` dataclass, as
+    ``Law(setup, parameters)`` with the scenario's ``[controller.parameters]`` checked against it.
+
+    ``step`` reads what the paper's laws read and nothing a real controller could not measure:
+    the measured attitude ``x1`` and rate ``x2`` (``measurement``), the reference ``x1d`` with its
+    first two derivatives (``reference``), the time ``t`` and the time since the previous step
+    ``dt`` (``h``, or ``n h`` across a gap of lost states in real time). It returns the torque
+    (3,) in N m, before the SMDO's compensation, either as an array or as a :class:`ControlOutput`
+    with a ``bound`` (3,) and ``diagnostics`` that the logs and the viewer show. When the SMDO is
+    on, the stack subtracts its estimate ``D_hat`` from that torque (E1), as for the paper's laws.
+    """
+
+    def reset(self) -> None: ...
+
+    def step(
+        self, t: float, measurement: Measurement, reference: ReferenceSample, dt: float
+    ) -> ControlOutput | np.ndarray: ...
+
+
+class LawFailure(RuntimeError):
+    """A control law raised, or returned something other than a finite torque (3,).
+
+    ``kind`` is the event kind of :mod:`hil.realtime.health`: ``law_error`` or ``command_nonfinite``.
+    """
+
+    def __init__(self, kind: str, message: str) -> None:
+        self.kind = kind
+        super().__init__(message)
+
+
+class PluginLaw:
+    """A :class:`UserController` as a :class:`Controller`: the stack's law for a user's class.
+
+    ``dt`` is the time since the law's previous evaluation (``setup.step_s`` after a reset), so a
+    gap of ``n`` steps gives ``n h``. A law that raises, or returns anything but a finite (3,)
+    torque, becomes a :class:`LawFailure` naming the law: never a torque on the plant.
+    """
+
+    def __init__(self, name: str, law: UserController, setup: ControllerSetup) -> None:
+        self.name = name
+        self.user_law = law
+        self.setup = setup
+        self.inertia = np.asarray(setup.inertia, dtype=float)
+        self._last_t: float | None = None
+
+    def reset(self) -> None:
+        self._last_t = None
+        self.user_law.reset()
+
+    def compute(self, t: float, measurement: Measurement, reference: ReferenceSample) -> ControlOutput:
+        dt = self.setup.step_s if self._last_t is None else t - self._last_t
+        self._last_t = t
+        try:
+            out = self.user_law.step(t, measurement, reference, dt)
+        except Exception as exc:  # the user's code: any exception is the law's failure
+            raise LawFailure("law_error", f"{self.name} raised {type(exc).__name__}: {exc}") from exc
+        output = out if isinstance(out, ControlOutput) else ControlOutput(np.asarray(out, dtype=float))
+        torque = np.asarray(output.torque, dtype=float)
+        if torque.shape != (3,):
+            raise LawFailure("law_error", f"{self.name} returned a torque of shape {torque.shape}, not (3,)")
+        if not np.isfinite(torque).all():
+            raise LawFailure("command_nonfinite", f"{self.name} returned a non-finite torque {torque}")
+        output.torque = torque.copy()
+        return output
 
 
 class PerformanceGains(Protocol):
