@@ -6,18 +6,27 @@ same step again as a *duplicate*. A state sent after the last one used (a newer 
 with an earlier step means the plant was reset (:class:`hil.io.protocol.StepOrder`): the control
 stack and the reference restart.
 Across a gap of ``n`` steps the SMDO integrates over ``n h``, so the controller keeps working.
+
+The law runs under a deadline (:class:`LawWatch`): its CPU time per step is timed against
+``--law-budget-us``, and a step over it is a ``law_overrun``; a law that raises (``law_error``) or
+returns a non-finite torque (``command_nonfinite``) gets zero torque for that step and the client
+goes on. All are counted; the first of each kind and at most one per second of simulated time are
+recorded as events (:mod:`hil.realtime.health`: the overrun degrades the run, the others fail it).
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+from array import array
 import time
 
 import numpy as np
 
 from hil.config.scenario import build_control, build_reference, cases
+from hil.core.controllers.base import ControlOutput, ControlStackLike, LawFailure
 from hil.core.plants.base import Measurement
+from hil.core.references import ReferenceSample
 from hil.io.protocol import ControlCode, Message, MessageType, StepOrder, payload
 from hil.realtime.node import (
     Node,
@@ -33,6 +42,69 @@ from hil.realtime.timing import percentiles, wall_period_ns
 from hil.realtime.transport import PeriodicArrival, PeriodicReceiver, parse_address
 
 
+class LawWatch:
+    """The control law's deadline and failures: time each step, count, record rate-limited events.
+
+    The budget is CPU time of this thread (``time.thread_time_ns``): what the law itself spent, not
+    the time the host took the CPU away (a host stall is the plant's ``host_stall``). Wall time is
+    timed too and reported beside it.
+    """
+
+    EVENT_SPACING_S = 1.0  # at most one event of a kind per second of simulated time, after the first
+
+    def __init__(self, node: Node, name: str, budget_ns: int) -> None:
+        self.node, self.name, self.budget_ns = node, name, budget_ns
+        self.counts = {"law_overrun": 0, "law_error": 0, "command_nonfinite": 0}
+        self.last_event_s: dict[str, float] = {}
+        self.cpu_ns = array("q")  # per step, 8 bytes each
+        self.wall_ns = array("q")
+
+    def _count(self, kind: str, t: float, **detail) -> None:
+        self.counts[kind] += 1
+        last = self.last_event_s.get(kind)
+        if last is None or t - last >= self.EVENT_SPACING_S:
+            self.last_event_s[kind] = t
+            self.node.event(kind, t, controller=self.name, count=self.counts[kind], **detail)
+
+    def step(
+        self,
+        control: ControlStackLike,
+        t: float,
+        measurement: Measurement,
+        reference: ReferenceSample,
+        dt: float,
+    ) -> ControlOutput:
+        """One step of the control stack, timed; a failing law gets zero torque for this step."""
+        wall, cpu = time.perf_counter_ns(), time.thread_time_ns()
+        try:
+            out = control.step(t, measurement, reference, dt)
+        except LawFailure as exc:
+            self._count(exc.kind, t, reason=str(exc))
+            out = ControlOutput(np.zeros(3))
+        cpu = time.thread_time_ns() - cpu
+        self.wall_ns.append(time.perf_counter_ns() - wall)
+        self.cpu_ns.append(cpu)
+        if cpu > self.budget_ns:
+            self._count("law_overrun", t, cpu_us=cpu / 1e3, budget_us=self.budget_ns / 1e3)
+        return out
+
+    def report(self) -> dict:
+        return {
+            "controller": self.name,
+            "budget_us": self.budget_ns / 1e3,
+            "cpu_us": percentiles(np.asarray(self.cpu_ns) / 1e3, ("p50", "p99", "max")),
+            "wall_us": percentiles(np.asarray(self.wall_ns) / 1e3, ("p50", "p99", "max")),
+            "overruns": self.counts["law_overrun"],
+            "errors": self.counts["law_error"],
+            "nonfinite": self.counts["command_nonfinite"],
+        }
+
+
+def law_budget_ns(args: argparse.Namespace, period_ns: int) -> int:
+    """``--law-budget-us``, or half the wall period of a step."""
+    return int(args.law_budget_us * 1e3) if args.law_budget_us else period_ns // 2
+
+
 class ControllerClient(PeriodicReceiver):
     def __init__(self, args: argparse.Namespace, node: Node) -> None:
         self.args, self.node = args, node
@@ -44,6 +116,7 @@ class ControllerClient(PeriodicReceiver):
         self.controller_name = args.controller or controller
         self.observer_enabled = observer if args.smdo is None else args.smdo == "on"
         self.control = build_control(self.scenario, self.controller_name, self.observer_enabled)
+        self.law = LawWatch(node, self.controller_name, law_budget_ns(args, self.period_ns))
         self.reference = build_reference(self.scenario)
         self.endpoint = node_endpoint(args, "controller", node)
         self.bridge = parse_address(args.bridge)
@@ -125,7 +198,7 @@ class ControllerClient(PeriodicReceiver):
         start = time.perf_counter_ns()
         measurement = Measurement(message.field("attitude").copy(), message.field("attitude_rate").copy())
         ref = self.reference.sample(t)
-        out = self.control.step(t, measurement, ref, dt)
+        out = self.law.step(self.control, t, measurement, ref, dt)
         computed = time.perf_counter_ns()
         bound = np.full(3, -1.0)
         if out.bound is not None:
@@ -159,9 +232,7 @@ class ControllerClient(PeriodicReceiver):
         self.order.use(message)
 
     def main(self) -> int:
-        # warm up the control stack (first-call costs) on a copy of nothing: reset afterwards
-        self.control.step(0.0, Measurement(np.zeros(3), np.zeros(3)), self.reference.sample(0.0), self.h)
-        self.control.reset()
+        self.warm_up()
         self.reference.reset()
         self.node.ready(self.endpoint.address)
         last_arrival = time.monotonic()
@@ -191,6 +262,15 @@ class ControllerClient(PeriodicReceiver):
         self.finish()
         return 0
 
+    def warm_up(self) -> None:
+        """The control stack's first-call costs, paid before the loop (then reset). A law that fails
+        here fails in the loop too, where it is counted: not here."""
+        try:
+            self.control.step(0.0, Measurement(np.zeros(3), np.zeros(3)), self.reference.sample(0.0), self.h)
+        except LawFailure:
+            pass
+        self.control.reset()
+
     def finish(self) -> None:
         self.node.report["rss_mb_before_save"] = rss_mb()
         arrays = self.records.read()
@@ -208,6 +288,7 @@ class ControllerClient(PeriodicReceiver):
                 "rate_limited": self.endpoint.rate_limited,
                 "rejected_measurements": int(self.control.rejected_measurements),
                 "compute_us": percentiles(compute, ("p50", "p99", "max")),  # the control step alone
+                "law": self.law.report(),  # the law's CPU and wall time per step, overruns, failures
                 "reply_us": percentiles(reply, ("p50", "p99", "max")),  # state arrival to command sent
                 "links": {
                     "state": link_summary(self.link),

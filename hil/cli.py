@@ -8,10 +8,13 @@ import sys
 from pathlib import Path
 
 from hil.config.loading import ConfigError
+from hil.realtime.health import EXIT_LOOP_FAILED
 
 
 def _cmd_sim(args: argparse.Namespace) -> int:
+    from hil.config.controllers import resolve_controller
     from hil.config.scenario import cases, load_scenario
+    from hil.core.controllers.base import LawFailure
     from hil.sim.metrics import compute_metrics
     from hil.sim.simulator import simulate
 
@@ -20,16 +23,25 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         scenario = scenario.with_duration(args.duration)
     if args.seed is not None:
         scenario = scenario.with_seed(args.seed)
+    every = cases(scenario)
+    if args.controller is not None:  # the scenario's cases of that law; any other law in their place
+        resolve_controller(args.controller, scenario.controller)
+        if not any(c == args.controller for c, _ in every):
+            every = [(args.controller, o) for o in scenario.scenario.observer]
     selected = [
         (c, o)
-        for c, o in cases(scenario)
+        for c, o in every
         if (args.controller is None or c == args.controller)
         and (args.smdo is None or o == (args.smdo == "on"))
     ]
     if not selected:
         print(f"error: no case of {args.scenario} matches the filters", file=sys.stderr)
         return 2
-    metrics = [compute_metrics(scenario, simulate(scenario, c, o)) for c, o in selected]
+    try:
+        metrics = [compute_metrics(scenario, simulate(scenario, c, o)) for c, o in selected]
+    except LawFailure as exc:
+        print(f"hil sim: the control law failed ({exc.kind}): {exc}", file=sys.stderr)
+        return EXIT_LOOP_FAILED
     if args.json:
         print(json.dumps(metrics, indent=2))
         return 0
@@ -128,6 +140,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from hil.bench.summary import print_summary
 
     options = BenchOptions.from_args(args)
+    if options.controller is not None:  # a user's law is checked here, before any process starts
+        from hil.config.controllers import resolve_controller
+        from hil.config.scenario import load_scenario
+
+        resolve_controller(options.controller, load_scenario(options.scenario).controller)
     try:
         summary = run_bench(options)
     except BenchError as exc:
@@ -222,14 +239,18 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     from hil.bench.options import add_run_arguments
-    from hil.realtime.options import CONTROLLER_NAMES, SMDO_SETTINGS
+    from hil.realtime.options import SMDO_SETTINGS
 
     parser = argparse.ArgumentParser(prog="hil", description="parafoil-hil: FPBSMC + SMDO testbench")
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("sim", help="run one scenario in-process and print its metrics")
     p.add_argument("scenario", help="scenario name (see `hil scenarios`) or path to a .toml file")
-    p.add_argument("--controller", choices=CONTROLLER_NAMES, help="only this controller's cases")
+    p.add_argument(
+        "--controller",
+        help="only this controller's cases: fpbsmc, smc, bsmc, pbc, package.module:ClassName, a registered "
+        "name, or the scenario's [controller] name (a law the scenario does not list runs in its place)",
+    )
     p.add_argument("--smdo", choices=SMDO_SETTINGS, help="only the cases with (on) or without (off) the SMDO")
     p.add_argument("--duration", type=float, help="override the duration (s)")
     p.add_argument("--seed", type=int, help="override the noise seed")

@@ -182,14 +182,3 @@ def resolve_controller(
         return ControllerChoice(name, cls, law_parameters(cls, table.parameters, origin, "controller.parameters"))
     cls = law_class(name, origin, where)
     return ControllerChoice(name, cls, law_parameters(cls, {}, origin, where))
-
-
-def controller_option(value: str) -> str:
-    """``--controller`` checked on the command line: a bad one is a :class:`ConfigError` (exit 2).
-
-    A name that only a scenario's ``[controller]`` table defines is checked with the scenario.
-    """
-    if is_builtin(value) or (":" not in value and value not in registered_controllers()):
-        return value  # a paper's law, or a [controller] name: checked once the scenario is loaded
-    resolve_controller(value)
-    return value

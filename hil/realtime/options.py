@@ -116,7 +116,10 @@ TIME_SCALE = option(
 )
 DURATION = option("--duration", run=True, type=float, help="override the scenario's duration (s)")
 CONTROLLER = option(
-    "--controller", run=True, choices=CONTROLLER_NAMES, help="the control law (default: the scenario's first)"
+    "--controller",
+    run=True,
+    help="the control law: fpbsmc, smc, bsmc, pbc, a user's package.module:ClassName, a registered name "
+    "or the scenario's [controller] name (docs/controllers.md; default: the scenario's first)",
 )
 SMDO = option(
     "--smdo",
@@ -227,6 +230,13 @@ PLANT = (
     option("--autostart", action="store_true", help="start without waiting for a START datagram"),
     *node_options(("block", "busy")),
 )
+LAW_BUDGET = option(
+    "--law-budget-us",
+    run=True,
+    type=float,
+    help="the control law's budget per step, in CPU time (us): a step over it is a law_overrun "
+    "(default: half the wall period of a step)",
+)
 CONTROLLER_CLIENT = (
     SCENARIO,
     RATE,
@@ -234,6 +244,7 @@ CONTROLLER_CLIENT = (
     DURATION,
     CONTROLLER,
     SMDO,
+    LAW_BUDGET,
     bind("controller"),
     peer("--bridge", "bridge", "commands"),
     PEER_TIMEOUT,

@@ -14,6 +14,10 @@ does not explain: ``D = Ip dw/dt + w x (Ip w) - tau`` with the controller's ``Ip
 measured attitude rate and ``dw/dt`` its central difference. It then includes the model mismatch
 (aerodynamics, joint, substage) besides the faults and ``tau_d``.
 
+A user's law (:mod:`hil.config.controllers`) runs in the same loop; one that raises or returns a
+non-finite torque stops the run with a :class:`~hil.core.controllers.base.LawFailure` naming the
+step.
+
 Deterministic for a given scenario and seed. The lockstep and real-time benches step the same blocks.
 
 Each block steps a compiled kernel over its parameter and state records, the same kernel the batch
@@ -34,6 +38,7 @@ import numpy as np
 from numba import njit
 
 from hil.config.scenario import RunBlocks, Scenario, build_run
+from hil.core.controllers.base import LawFailure
 from hil.core.plants.second_order import SecondOrderPlant
 
 
@@ -86,7 +91,10 @@ def simulate_blocks(blocks: RunBlocks, steps: int, dt: float, scenario_name: str
         t = time[k]
         measurement = plant.measurement()
         ref = reference.sample(t)
-        command = control.step(t, measurement, ref, dt)
+        try:
+            command = control.step(t, measurement, ref, dt)
+        except LawFailure as exc:  # a user's law: say which, when and why, and stop the run
+            raise LawFailure(exc.kind, f"at t = {t:.4g} s (step {k}): {exc}") from exc
         delivered = actuator.deliver(t, command.torque)
         tau_d = disturbance.sample(t)
         efficiency, bias = schedule.at(t)
