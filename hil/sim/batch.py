@@ -25,6 +25,10 @@ delay buffers, command rings); one compiled call advances every member over a ch
 link delays and losses) are made per chunk by the very objects the scalar blocks use, so member
 ``i`` equals the scalar run of case ``i`` (``tests/test_batch.py``: to 1e-9). Per-step traces are
 kept only when asked (``record=True``).
+
+A user's law (:mod:`hil.config.controllers`) is Python that no kernel can call: its members fall
+back to the scalar simulator (:func:`simulate_case`), one after the other, with one line saying so
+and the speed they got (:attr:`BatchResult.fallback`); their results are the scalar runs', exactly.
 """
 
 from __future__ import annotations
@@ -33,10 +37,13 @@ from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import NamedTuple
 
+import time
+
 import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
+from hil.config.controllers import is_builtin
 from hil.config.scenario import (
     RunBlocks,
     Scenario,
@@ -77,6 +84,7 @@ from hil.sim.metrics import (
     METRIC_SUMS,
     accumulate_estimate,
     accumulate_tracking,
+    compute_metrics,
     initial_sums,
     metric_config,
     metrics_from_sums,
@@ -469,13 +477,21 @@ def general_link(case: BatchCase) -> bool:
 # general netem link.
 STEP_COST = {"second_order": 1.0, "nine_dof": 15.0}
 GENERAL_LINK_STEP_COST = 5.0
+SCALAR_STEP_COST = 60.0  # a user's law, stepped by the scalar simulator (PID example: ~40 us a step)
+
+
+def compiled(case: BatchCase) -> bool:
+    """The case's law is one of the paper's, which the batch's kernels run (else: scalar fallback)."""
+    return is_builtin(case.controller)
 
 
 def run_cost(case: BatchCase) -> float:
     """A run's estimated cost in second-order member-steps."""
     sc = case.scenario
     return sc.steps * (
-        STEP_COST.get(sc.plant.model, 1.0) + (GENERAL_LINK_STEP_COST if general_link(case) else 0)
+        STEP_COST.get(sc.plant.model, 1.0)
+        + (GENERAL_LINK_STEP_COST if general_link(case) else 0)
+        + (0 if compiled(case) else SCALAR_STEP_COST)
     )
 
 
@@ -493,6 +509,8 @@ class BatchResult:
     metrics: list[dict]
     traces: np.ndarray | None  # TRACE records (N, steps)
     dt: float
+    # the members that fell back to the scalar simulator: how many, their speed, and the line saying so
+    fallback: dict | None = None
 
     def member(self, i: int) -> SimulationResult:
         """Member ``i`` as a :class:`~hil.sim.simulator.SimulationResult` (needs ``record=True``)."""
@@ -519,21 +537,30 @@ class BatchResult:
 
 
 class BatchSimulator:
-    """N cases stepped together; :meth:`run` returns their metrics (and traces with ``record``)."""
+    """N cases stepped together; :meth:`run` returns their metrics (and traces with ``record``).
 
-    def __init__(self, cases: list[BatchCase], record: bool = False) -> None:
+    The cases of a user's law run in the scalar simulator instead (see the module's docstring);
+    ``log`` gets the line that says so.
+    """
+
+    def __init__(
+        self, cases: list[BatchCase], record: bool = False, log: Callable[[str], object] | None = None
+    ) -> None:
         if not cases:
             raise BatchError("a batch needs at least one case")
         keys = {batch_key(c) for c in cases}
         if len(keys) > 1:
             raise BatchError(f"cases of one batch must share step, duration and plant model; got {keys}")
-        self.cases = list(cases)
+        self.all_cases = list(cases)
+        self.cases = [c for c in cases if compiled(c)]  # the members the kernels step
+        self.log = log
         self.record = record
         first = cases[0].scenario
         self.dt = first.scenario.step_s
         self.steps = first.steps
         self.plant_kind = NINE_DOF if first.plant.model == "nine_dof" else SECOND_ORDER
-        self._build()
+        if self.cases:
+            self._build()
 
     # -- records ------------------------------------------------------------------------------
 
@@ -625,6 +652,13 @@ class BatchSimulator:
         self, chunk_steps: int = 1000, progress: Callable[[int, int], object] | None = None
     ) -> BatchResult:
         """Step every member to the end; ``progress(done_steps, steps)`` after each chunk."""
+        if len(self.cases) < len(self.all_cases):
+            return self._run_with_fallback(chunk_steps, progress)
+        return self._run_compiled(chunk_steps, progress)
+
+    def _run_compiled(
+        self, chunk_steps: int, progress: Callable[[int, int], object] | None
+    ) -> BatchResult:
         n = len(self.cases)
         traces = np.zeros((n, self.steps) if self.record else (0, 0), TRACE)
         while self.k < self.steps:
@@ -643,3 +677,55 @@ class BatchSimulator:
             for m, c in enumerate(self.cases)
         ]
         return BatchResult(self.cases, metrics, traces if self.record else None, self.dt)
+
+    def _run_with_fallback(
+        self, chunk_steps: int, progress: Callable[[int, int], object] | None
+    ) -> BatchResult:
+        """The compiled members in the batch, the user's laws in the scalar simulator, in order."""
+        compiled_result = self._run_compiled(chunk_steps, progress) if self.cases else None
+        scalar = [c for c in self.all_cases if not compiled(c)]
+        started = time.perf_counter()
+        results = [simulate_case(c) for c in scalar]
+        wall = time.perf_counter() - started
+        laws = sorted({c.controller for c in scalar})
+        steps = len(scalar) * self.steps
+        fallback = {
+            "runs": len(scalar),
+            "controllers": laws,
+            "wall_s": wall,
+            "steps_per_s": steps / wall if wall > 0 else None,
+        }
+        fallback["line"] = (
+            f"batch: {', '.join(laws)} cannot be compiled: {len(scalar)} run(s) in the scalar simulator, "
+            f"{steps} steps in {wall:.2f} s ({steps / max(wall, 1e-9):,.0f} steps/s)"
+        )
+        if self.log is not None:
+            self.log(fallback["line"])
+        compiled_metrics = iter(compiled_result.metrics if compiled_result else [])
+        compiled_traces = iter(compiled_result.traces if compiled_result and self.record else [])
+        scalar_results = iter(results)
+        metrics, traces = [], []
+        for case in self.all_cases:
+            if compiled(case):
+                metrics.append(next(compiled_metrics))
+                if self.record:
+                    traces.append(next(compiled_traces))
+            else:
+                result = next(scalar_results)
+                metrics.append(compute_metrics(case.scenario, result))
+                if self.record:
+                    traces.append(_trace_of(result))
+        if progress is not None and not self.cases:
+            progress(self.steps, self.steps)
+        stacked = np.stack(traces) if self.record else None
+        return BatchResult(self.all_cases, metrics, stacked, self.dt, fallback)
+
+
+def _trace_of(result: SimulationResult) -> np.ndarray:
+    """A scalar run's series as the batch's TRACE records (steps,)."""
+    trace = np.zeros(len(result.time), TRACE)
+    for name in TRACE_SERIES:
+        trace[name] = getattr(result, name)
+    trace["breached"] = result.breached
+    trace["law_bound"] = result.law_bound
+    return trace

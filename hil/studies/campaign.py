@@ -40,7 +40,8 @@ from hil.config.loading import PACKAGE_DIR, ConfigError, data_file, load, valida
 from hil.config.scenario import ControllerName, Scenario, load_scenario
 from hil.core.faults import FaultSegment
 from hil.core.netem import NetemError
-from hil.sim.batch import BatchCase, BatchSimulator, batch_key, general_link, run_cost
+from hil.config.controllers import resolve_controller
+from hil.sim.batch import BatchCase, BatchSimulator, batch_key, compiled, general_link, run_cost
 from hil.sim.link import command_link_text
 from hil.sim.metrics import MetricName, keeps_bound
 
@@ -87,7 +88,9 @@ class Sweep:
     __pydantic_config__ = _STRICT
     name: str
     scenario: Annotated[list[str], Len(1, 100)]
-    controller: Annotated[list[ControllerName], Len(1, 4)] = field(default_factory=lambda: ["fpbsmc"])
+    # the paper's laws and users' laws (hil.config.controllers): a user's takes the parameters of
+    # the scenario's [controller] table, when it names that law
+    controller: Annotated[list[ControllerName], Len(1, 16)] = field(default_factory=lambda: ["fpbsmc"])
     observer: Annotated[list[bool], Len(1, 2)] = field(default_factory=lambda: [True])
     fault: Annotated[list[str], Len(1, 100)] = field(default_factory=lambda: ["scenario"])
     fault_scale: Annotated[list[Annotated[float, Ge(0)]], Len(1, 1000)] = field(default_factory=lambda: [1.0])
@@ -307,6 +310,7 @@ def expand(spec: CampaignSpec) -> list[Run]:
                     controller_inertia_scale=sc.plant.controller_inertia_scale * values["inertia_scale"],
                 ),
             ).with_seed(values["seed"])
+            _check_controller(values["controller"], sc, path, sweep.name, cache)
             values["scenario"] = sc.scenario.name
             case = BatchCase(
                 sc,
@@ -323,6 +327,13 @@ def expand(spec: CampaignSpec) -> list[Run]:
     return runs
 
 
+def _check_controller(name: str, scenario: Scenario, path: Path, sweep: str, cache: dict) -> None:
+    """A sweep's controller resolves (a user's law imports, its parameters check), once per scenario."""
+    key = ("controller", name, scenario.source_path)
+    if key not in cache:
+        cache[key] = resolve_controller(name, scenario.controller, str(path), f"sweep {sweep!r}: controller")
+
+
 # --- batches -----------------------------------------------------------------------------------
 
 
@@ -337,10 +348,12 @@ def plan_batches(runs: list[Run], batch_size: int, workers: int) -> list[Batch]:
     batches of ``batch_size`` runs. With 0, each group is cut into at least four batches per worker
     (at most 128 runs each), so that a small but costly group (9-DOF runs) still spreads. Runs
     with a general netem link (drawn step by step, several times the cost) form groups of their
-    own, so that they spread too instead of filling the last batches of their group."""
+    own, so that they spread too instead of filling the last batches of their group; so do the
+    runs of users' laws (the scalar fallback of :class:`hil.sim.batch.BatchSimulator`)."""
     groups: dict[tuple, list[Run]] = {}
     for run in runs:
-        groups.setdefault((batch_key(run.case), general_link(run.case)), []).append(run)
+        key = (batch_key(run.case), general_link(run.case), compiled(run.case))  # users' laws: scalar
+        groups.setdefault(key, []).append(run)
     batches = []
     for group in groups.values():
         size = (
@@ -389,7 +402,13 @@ def run_batch_task(cases: list[BatchCase]) -> dict:
     result = BatchSimulator(cases).run()
     wall = time.perf_counter() - started
     simulated = sum(c.scenario.scenario.duration_s for c in cases)
-    return {"metrics": result.metrics, "wall_s": wall, "simulated_s": simulated, "pid": os.getpid()}
+    return {
+        "metrics": result.metrics,
+        "wall_s": wall,
+        "simulated_s": simulated,
+        "pid": os.getpid(),
+        "fallback": result.fallback,  # users' laws: run by the scalar simulator, with its speed
+    }
 
 
 def rows_of(batch: Batch, outcome: dict, metric_names: Sequence[str]) -> list[dict]:
@@ -516,6 +535,8 @@ def run_campaign(
                     log(f"batch {batch.batch_id} failed: {failed[batch.batch_id]}")
                     bar.update(len(batch.runs))
                     continue
+                if outcome.get("fallback"):
+                    log(f"batch {batch.batch_id}: {outcome['fallback']['line']}")
                 record = {
                     "batch_id": batch.batch_id,
                     "rows": rows_of(batch, outcome, metric_names),

@@ -10,7 +10,9 @@ default distribution). It writes ``DIR/latency.csv``, ``DIR/latency.json``, ``DI
 ``DIR/latency.png``, and states per controller the smallest delay at which it leaves its bound.
 
 All cases run as one batch of :mod:`hil.sim.batch` (equal, member for member, to :func:`run_case`,
-the scalar run with :class:`DelayedLink`), in about a second.
+the scalar run with :class:`DelayedLink`), in about a second. A user's law (``--controllers
+package.module:ClassName``, :mod:`hil.config.controllers`) takes the batch's scalar fallback: the
+study says so, with the speed it got.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import json
 from dataclasses import replace
 from pathlib import Path
 
+from hil.config.controllers import resolve_controller
 from hil.config.scenario import build_run, load_scenario
 from hil.core.netem import Impairment, parse
 from hil.sim.link import DelayedLink, command_link_text
@@ -81,7 +84,6 @@ def study(
 ) -> dict:
     """The sweep, as one batch; ``netem`` adds further options to every case's link
     (``loss 5%``: the delays with a lossy link)."""
-    out.mkdir(parents=True, exist_ok=True)
     cases = [
         (c, d, j)
         for c in controllers
@@ -91,10 +93,13 @@ def study(
     base = load_scenario(scenario)
     if duration:
         base = base.with_duration(duration)
+    for c in controllers:  # a user's law imports and its parameters check, before anything runs
+        resolve_controller(c, base.controller, "--controllers", "controllers")
+    out.mkdir(parents=True, exist_ok=True)
     from hil.sim.batch import BatchCase, BatchSimulator
 
     batch = [BatchCase(base, c, True, d, j, link_seed=seed, netem=netem) for c, d, j in cases]
-    result = BatchSimulator(batch).run()
+    result = BatchSimulator(batch, log=lambda line: log(f"  {line}")).run()
     rows = [
         _row(c, d, j, b.link_text, m) for (c, d, j), b, m in zip(cases, batch, result.metrics, strict=True)
     ]
@@ -123,6 +128,7 @@ def study(
         "netem": netem,
         "rows": rows,
         "first_delay_outside_bound_ms": limits,
+        "scalar_fallback": result.fallback,  # users' laws: how many runs, at what speed
     }
     (out / "latency.json").write_text(json.dumps(summary, indent=2))
     _figure(rows, controllers, out / "latency.png")
@@ -145,7 +151,8 @@ def _report(summary: dict) -> str:
         "",
         "In-process, h = 1 ms; delays quantised up to whole steps; jitter uniform, "
         f"±{summary['jitter_fraction']:.0%} of the delay (netem's default distribution)."
-        + (f" Every link also has `{summary['netem']}`." if summary.get("netem") else ""),
+        + (f" Every link also has `{summary['netem']}`." if summary.get("netem") else "")
+        + (f" {summary['scalar_fallback']['line']}." if summary.get("scalar_fallback") else ""),
         "",
         "| controller | delay (ms) | jitter (ms) | peak |e| after onset (rad) | RMS after Tf (rad) "
         "| outside bound (s) | breaches |",
