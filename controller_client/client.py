@@ -18,8 +18,8 @@ from __future__ import annotations
 
 import argparse
 import sys
-from array import array
 import time
+from array import array
 
 import numpy as np
 

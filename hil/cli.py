@@ -83,6 +83,27 @@ def _cmd_paper(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_compare(args: argparse.Namespace) -> int:
+    from hil.core.controllers.base import LawFailure
+    from hil.studies.compare import compare
+
+    out = Path(args.out)
+    print(
+        f"hil compare: {args.controller} against {args.against}{' (quick)' if args.quick else ''} -> {out}/"
+    )
+    try:
+        summary = compare(args.controller, args.against, out, quick=args.quick, jobs=args.jobs)
+    except LawFailure as exc:
+        print(f"hil compare: the control law failed ({exc.kind}): {exc}", file=sys.stderr)
+        return EXIT_LOOP_FAILED
+    for law in (args.against, args.controller):
+        claims = summary["claims"][law]
+        held = sum(1 for c in claims if c["reproduced"])
+        print(f"  {law}: {held} of {len(claims)} of the paper's claims about FPBSMC hold in its place")
+    print(f"{summary['wall_time_s']:.0f} s; report: {out / 'compare.md'}   summary: {out / 'compare.json'}")
+    return 0
+
+
 def _cmd_scenarios(args: argparse.Namespace) -> int:
     from hil.config.scenario import available_scenarios, load_scenario
 
@@ -262,6 +283,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="shorter runs (each scenario's quick_duration_s)")
     p.add_argument("--jobs", type=int, help="worker processes (default: one per core)")
     p.set_defaults(func=_cmd_paper)
+
+    p = sub.add_parser(
+        "compare",
+        help="a user's law beside a paper's law on IV-B1..IV-B3, with the claims' rules",
+    )
+    p.add_argument(
+        "--controller",
+        required=True,
+        help="the law to test: package.module:ClassName, file.py:ClassName, a registered name (docs/controllers.md)",
+    )
+    p.add_argument("--against", default="fpbsmc", help="the law to compare with (default fpbsmc)")
+    p.add_argument("--out", default="logs/compare", help="output directory (default logs/compare)")
+    p.add_argument("--quick", action="store_true", help="shorter runs (each scenario's quick_duration_s)")
+    p.add_argument("--jobs", type=int, help="worker processes (default: one per core)")
+    p.set_defaults(func=_cmd_compare)
 
     p = sub.add_parser("model", help="the 9-DOF model: trim check, comparison with the second-order model")
     model_sub = p.add_subparsers(dest="model_command", required=True)

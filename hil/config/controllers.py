@@ -85,7 +85,9 @@ def _import_module(module: str, origin: str, where: str):
             spec.loader.exec_module(loaded)
         except Exception as exc:
             del sys.modules[name]
-            raise ConfigError(origin, where, f"importing {module} raised {type(exc).__name__}: {exc}") from None
+            raise ConfigError(
+                origin, where, f"importing {module} raised {type(exc).__name__}: {exc}"
+            ) from None
         return loaded
     try:
         return importlib.import_module(module)
@@ -135,10 +137,12 @@ def law_parameters(cls: type, values: dict[str, Any], origin: str, where: str) -
     if schema is None:
         if values:
             raise ConfigError(
-                origin, where, f"{cls.__name__} declares no Parameters, so it takes none (got {sorted(values)})"
+                origin,
+                where,
+                f"{cls.__name__} declares no Parameters, so it takes none (got {sorted(values)})",
             )
         return None
-    if not dataclasses.is_dataclass(schema):
+    if not (inspect.isclass(schema) and dataclasses.is_dataclass(schema)):
         raise ConfigError(origin, where, f"{cls.__name__}.Parameters must be a dataclass")
     try:
         return validate(origin, values, schema)
@@ -179,6 +183,8 @@ def resolve_controller(
         return ControllerChoice(name)
     if table is not None and name in (table.name, table.law):
         cls = law_class(table.law, origin, "controller.law")
-        return ControllerChoice(name, cls, law_parameters(cls, table.parameters, origin, "controller.parameters"))
+        return ControllerChoice(
+            name, cls, law_parameters(cls, table.parameters, origin, "controller.parameters")
+        )
     cls = law_class(name, origin, where)
     return ControllerChoice(name, cls, law_parameters(cls, {}, origin, where))

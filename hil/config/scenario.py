@@ -308,9 +308,7 @@ def build_control(scenario: Scenario, controller: str, observer_enabled: bool) -
     mask = scenario.axes_mask if scenario.scenario.control_axes == "tracked" else None
     if not choice.builtin:
         setup = ControllerSetup(inertia, scenario.scenario.step_s, scenario.axes_mask)
-        observer = (
-            SlidingModeDisturbanceObserver(scenario.gains.smdo, inertia) if observer_enabled else None
-        )
+        observer = SlidingModeDisturbanceObserver(scenario.gains.smdo, inertia) if observer_enabled else None
         return ControlStack(
             choice.build(setup),
             observer,

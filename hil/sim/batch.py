@@ -33,11 +33,10 @@ and the speed they got (:attr:`BatchResult.fallback`); their results are the sca
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import NamedTuple
-
-import time
 
 import numpy as np
 from numba import njit
@@ -656,9 +655,7 @@ class BatchSimulator:
             return self._run_with_fallback(chunk_steps, progress)
         return self._run_compiled(chunk_steps, progress)
 
-    def _run_compiled(
-        self, chunk_steps: int, progress: Callable[[int, int], object] | None
-    ) -> BatchResult:
+    def _run_compiled(self, chunk_steps: int, progress: Callable[[int, int], object] | None) -> BatchResult:
         n = len(self.cases)
         traces = np.zeros((n, self.steps) if self.record else (0, 0), TRACE)
         while self.k < self.steps:
@@ -689,20 +686,22 @@ class BatchSimulator:
         wall = time.perf_counter() - started
         laws = sorted({c.controller for c in scalar})
         steps = len(scalar) * self.steps
-        fallback = {
+        line = (
+            f"batch: {', '.join(laws)} cannot be compiled: {len(scalar)} run(s) in the scalar simulator, "
+            f"{steps} steps in {wall:.2f} s ({steps / max(wall, 1e-9):,.0f} steps/s)"
+        )
+        fallback: dict[str, object] = {
+            "line": line,
             "runs": len(scalar),
             "controllers": laws,
             "wall_s": wall,
             "steps_per_s": steps / wall if wall > 0 else None,
         }
-        fallback["line"] = (
-            f"batch: {', '.join(laws)} cannot be compiled: {len(scalar)} run(s) in the scalar simulator, "
-            f"{steps} steps in {wall:.2f} s ({steps / max(wall, 1e-9):,.0f} steps/s)"
-        )
         if self.log is not None:
-            self.log(fallback["line"])
+            self.log(line)
         compiled_metrics = iter(compiled_result.metrics if compiled_result else [])
-        compiled_traces = iter(compiled_result.traces if compiled_result and self.record else [])
+        held = compiled_result.traces if compiled_result is not None else None
+        compiled_traces = iter(held if held is not None else [])
         scalar_results = iter(results)
         metrics, traces = [], []
         for case in self.all_cases:

@@ -36,11 +36,11 @@ from typing import TYPE_CHECKING, Annotated
 from annotated_types import Ge, Gt, Len
 from pydantic import ConfigDict
 
+from hil.config.controllers import resolve_controller
 from hil.config.loading import PACKAGE_DIR, ConfigError, data_file, load, validate
 from hil.config.scenario import ControllerName, Scenario, load_scenario
 from hil.core.faults import FaultSegment
 from hil.core.netem import NetemError
-from hil.config.controllers import resolve_controller
 from hil.sim.batch import BatchCase, BatchSimulator, batch_key, compiled, general_link, run_cost
 from hil.sim.link import command_link_text
 from hil.sim.metrics import MetricName, keeps_bound

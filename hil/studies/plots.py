@@ -18,8 +18,16 @@ LABELS = {"fpbsmc": "FPBSMC", "smc": "SMC", "bsmc": "BSMC", "pbc": "PBC"}
 COLORS = {"fpbsmc": "tab:red", "smc": "tab:purple", "bsmc": "tab:blue", "pbc": "tab:green"}
 
 
+USER_COLORS = ("tab:orange", "tab:brown", "tab:pink", "tab:olive", "tab:cyan")
+
+
+def _color(controller: str) -> str:
+    """A paper's law's colour, or a steady one for a user's law (its name's position in a palette)."""
+    return COLORS.get(controller) or USER_COLORS[sum(map(ord, controller)) % len(USER_COLORS)]
+
+
 def _label(r: SimulationResult) -> str:
-    return LABELS[r.controller] + (" + SMDO" if r.observer else "")
+    return LABELS.get(r.controller, r.controller) + (" + SMDO" if r.observer else "")
 
 
 def scenario_figure(scenario: Scenario, results: list[SimulationResult], path: Path) -> Path:
@@ -32,7 +40,7 @@ def scenario_figure(scenario: Scenario, results: list[SimulationResult], path: P
     axes[0].plot(first.time, first.reference[:, axis], "k--", lw=1.2, label="desired")
     for r in results:
         style = "-" if r.observer or not with_observer else ":"
-        axes[0].plot(r.time, r.attitude[:, axis], style, color=COLORS[r.controller], lw=1.0, label=_label(r))
+        axes[0].plot(r.time, r.attitude[:, axis], style, color=_color(r.controller), lw=1.0, label=_label(r))
     axes[0].set_ylabel("attitude (rad)")
     axes[0].set_title(scenario.scenario.title)
     top = 2.0 * scenario.gains.fpbsmc.P0
@@ -44,7 +52,7 @@ def scenario_figure(scenario: Scenario, results: list[SimulationResult], path: P
     axes[1].plot(first.time, lower[:, axis], "k-", lw=0.8)
     for r in results:
         style = "-" if r.observer or not with_observer else ":"
-        axes[1].plot(r.time, r.error[:, axis], style, color=COLORS[r.controller], lw=0.9, label=_label(r))
+        axes[1].plot(r.time, r.error[:, axis], style, color=_color(r.controller), lw=0.9, label=_label(r))
     axes[1].set_yscale("symlog", linthresh=scenario.gains.fpbsmc.P_Tf / 10)
     axes[1].set_ylim(-2 * scenario.gains.fpbsmc.P0, 2 * scenario.gains.fpbsmc.P0)
     axes[1].set_ylabel("tracking error (rad, symlog)")
@@ -58,7 +66,7 @@ def scenario_figure(scenario: Scenario, results: list[SimulationResult], path: P
             axes[2].plot(
                 r.time,
                 r.disturbance_estimate[:, axis],
-                color=COLORS[r.controller],
+                color=_color(r.controller),
                 lw=0.9,
                 label=f"D_hat ({_label(r)})",
             )

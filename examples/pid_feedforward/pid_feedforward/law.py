@@ -56,7 +56,9 @@ class PidFeedForward:
         error = measurement.attitude - reference.attitude
         error_rate = measurement.attitude_rate - reference.rate
         self.integral = np.clip(self.integral + error * dt, -self.limit, self.limit)
-        acceleration = reference.acceleration - self.kd * error_rate - self.kp * error - self.ki * self.integral
+        acceleration = (
+            reference.acceleration - self.kd * error_rate - self.kp * error - self.ki * self.integral
+        )
         rate = measurement.attitude_rate
         torque = self.inertia @ acceleration + np.cross(rate, self.inertia @ rate)
         return ControlOutput(torque, diagnostics={"integral": self.integral.copy()})
