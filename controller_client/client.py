@@ -62,7 +62,7 @@ class LawWatch:
     def _count(self, kind: str, t: float, **detail) -> None:
         self.counts[kind] += 1
         last = self.last_event_s.get(kind)
-        if last is None or t - last >= self.EVENT_SPACING_S:
+        if last is None or t - last >= self.EVENT_SPACING_S - 1e-9:  # steps of h: 1 s within rounding
             self.last_event_s[kind] = t
             self.node.event(kind, t, controller=self.name, count=self.counts[kind], **detail)
 

@@ -291,7 +291,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--controller",
         required=True,
-        help="the law to test: package.module:ClassName, file.py:ClassName, a registered name (docs/controllers.md)",
+        help="the law to test: package.module:ClassName, file.py:ClassName or a registered name",
     )
     p.add_argument("--against", default="fpbsmc", help="the law to compare with (default fpbsmc)")
     p.add_argument("--out", default="logs/compare", help="output directory (default logs/compare)")

@@ -144,6 +144,14 @@ def law_parameters(cls: type, values: dict[str, Any], origin: str, where: str) -
         return None
     if not (inspect.isclass(schema) and dataclasses.is_dataclass(schema)):
         raise ConfigError(origin, where, f"{cls.__name__}.Parameters must be a dataclass")
+    known = {f.name for f in dataclasses.fields(schema)}
+    for key in values:
+        if key not in known:
+            raise ConfigError(
+                origin,
+                f"{where}.{key}",
+                f"unknown key (not a field of {cls.__name__}.Parameters: {sorted(known)})",
+            )
     try:
         return validate(origin, values, schema)
     except ConfigError as exc:

@@ -1,0 +1,389 @@
+"""A user's control law runs everywhere the paper's laws run (docs/controllers.md).
+
+- the example law (examples/pid_feedforward) loads by module path, by entry point and from a
+  scenario's [controller] table with its parameters, and `hil sim` runs it;
+- `hil run --mode lockstep` with it equals `hil sim` to 1e-9 (real processes, real UDP);
+- the batch falls back to the scalar simulator for it, says so, and equals the scalar runs; a
+  campaign sweeps it beside a paper's law; `hil latency-study` takes it;
+- `hil compare` decides the paper's claims for a law in FPBSMC's place: the paper's own FPBSMC
+  through the plug-in path gets FPBSMC's verdicts and metrics;
+- a law that raises, returns NaN or is too slow for 1 kHz: a clear event, its verdict, and a
+  controller client that keeps stepping; in `hil sim`, a one-line message and exit 3;
+- a bad --controller or [controller] table: one line, exit 2, before anything runs.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hil import cli
+from hil.config.controllers import ENTRY_POINT_GROUP, registered_controllers, resolve_controller
+from hil.config.loading import ConfigError
+from hil.config.scenario import build_control, load_scenario
+from hil.core.controllers.base import LawFailure
+from hil.core.plants.base import Measurement
+from hil.realtime.health import EXIT_LOOP_FAILED, EXIT_USAGE, FAILED_VERDICT, HEALTHY, verdict
+from hil.sim.batch import BatchCase, BatchSimulator, simulate_case
+from hil.sim.metrics import compute_metrics
+from hil.sim.simulator import simulate
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLE = ROOT / "examples" / "pid_feedforward"
+LAW = "pid_feedforward.law:PidFeedForward"
+LAWS = Path(__file__).with_name("user_laws.py")
+
+
+def user_law(name: str) -> str:
+    return f"{LAWS}:{name}"
+
+
+@pytest.fixture
+def example(monkeypatch, tmp_path):
+    """The example importable here and in the processes a test starts, and registered as
+    ``pid_ff`` by a dist-info on the path (what `pip install examples/pid_feedforward` makes)."""
+    dist = tmp_path / "site" / "parafoil_hil_pid_feedforward-0.1.0.dist-info"
+    dist.mkdir(parents=True)
+    (dist / "METADATA").write_text(
+        "Metadata-Version: 2.1\nName: parafoil-hil-pid-feedforward\nVersion: 0.1.0\n"
+    )
+    (dist / "entry_points.txt").write_text(f"[{ENTRY_POINT_GROUP}]\npid_ff = {LAW}\n")
+    paths = [str(EXAMPLE), str(dist.parent)]
+    for path in paths:
+        monkeypatch.syspath_prepend(path)
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([*paths, os.environ.get("PYTHONPATH", str(ROOT))]))
+    return tmp_path
+
+
+def _scenario_file(tmp_path: Path, controller_table: str, name: str = "user.toml") -> Path:
+    path = tmp_path / name
+    base = ROOT / "hil" / "scenarios" / "iv_b2_fault_c.toml"
+    path.write_text(f'extends = "{base}"\n\n{controller_table}')
+    return path
+
+
+def _sim(capsys, *argv) -> tuple[int, str, str]:
+    code = cli.main(["sim", *argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_the_example_loads_by_module_path_by_entry_point_and_from_a_controller_table(example, capsys):
+    assert registered_controllers()["pid_ff"] == LAW
+    runs = {}
+    for name in (LAW, "pid_ff"):
+        code, out, err = _sim(
+            capsys, "iv_b2_fault_c", "--controller", name, "--smdo", "on", "--duration", "1", "--json"
+        )
+        assert code == 0, err
+        runs[name] = json.loads(out)[0]
+    assert runs[LAW]["controller"] == LAW and runs["pid_ff"]["controller"] == "pid_ff"
+    keys = ("rms_error_after_tf_rad", "peak_error_after_onset_rad", "final_error_rad")
+    assert [runs[LAW][k] for k in keys] == [runs["pid_ff"][k] for k in keys]  # the same law
+    fpbsmc = compute_metrics(*_with(load_scenario("iv_b2_fault_c").with_duration(1.0), "fpbsmc"))
+    assert runs[LAW]["peak_error_after_onset_rad"] != fpbsmc["peak_error_after_onset_rad"]  # not FPBSMC
+    # a [controller] table: its name in `controllers`, its parameters reach the law
+    slow = _scenario_file(
+        example,
+        '[scenario]\ncontrollers = ["pid"]\nobserver = [true]\nduration_s = 1.0\n\n'
+        f'[controller]\nname = "pid"\nlaw = "{LAW}"\n'
+        "[controller.parameters]\nnatural_frequency_rad_s = 3.0\n",
+    )
+    code, out, err = _sim(capsys, str(slow), "--json")
+    assert code == 0, err
+    tuned = json.loads(out)[0]
+    assert tuned["controller"] == "pid"
+    assert tuned["peak_error_after_onset_rad"] > 1.2 * runs[LAW]["peak_error_after_onset_rad"]  # softer gains
+
+
+def _with(scenario, controller, observer=True):
+    return scenario, simulate(scenario, controller, observer)
+
+
+@pytest.mark.bench
+def test_lockstep_with_the_users_law_equals_hil_sim(example):
+    from hil.bench.launcher import run_bench
+    from hil.bench.options import BenchOptions
+
+    out = example / "run"
+    summary = run_bench(
+        BenchOptions(
+            scenario="iv_b2_fault_c",
+            duration=0.5,
+            mode="lockstep",
+            out=str(out),
+            controller="pid_ff",
+            record=False,
+        )
+    )
+    reference = simulate(load_scenario("iv_b2_fault_c").with_duration(0.5), "pid_ff", True)
+    plant = np.load(out / "plant.npz")
+    assert summary["controller"] == "pid_ff" and summary["steps"] == len(reference.time)
+    assert np.abs(plant["truth"][:, 0] - reference.attitude).max() <= 1e-9
+    assert np.abs(plant["applied"] - reference.delivered_torque).max() <= 1e-9
+    law = json.loads((out / "controller.json").read_text())["law"]
+    assert law["controller"] == "pid_ff" and law["cpu_us"]["p50"] > 0 and law["wall_us"]["p99"] > 0
+    assert law["errors"] == law["nonfinite"] == 0
+    assert verdict([e for e in summary["events"] if e["kind"].startswith(("law_", "command_"))])[0] == HEALTHY
+
+
+def test_the_batch_runs_a_users_law_in_the_scalar_simulator_and_equals_it(example):
+    sc = load_scenario("iv_b2_fault_c").with_duration(0.8)
+    cases = [
+        BatchCase(sc, "fpbsmc", True),
+        BatchCase(sc, LAW, True, delay_ms=2.0),
+        BatchCase(sc, "pbc", False),
+        BatchCase(sc, LAW, False),
+    ]
+    lines: list[str] = []
+    result = BatchSimulator(cases, record=True, log=lines.append).run()
+    assert len(lines) == 1 and LAW in lines[0] and "scalar simulator" in lines[0] and "steps/s" in lines[0]
+    assert result.fallback["runs"] == 2 and result.fallback["steps_per_s"] > 0
+    for i, case in enumerate(cases):
+        scalar = simulate_case(case)
+        assert result.metrics[i] == compute_metrics(sc, scalar)
+        assert np.abs(result.member(i).attitude - scalar.attitude).max() <= 1e-9
+    assert result.metrics[1] != result.metrics[3]  # the link and the SMDO reached the user's law
+    assert BatchSimulator(cases[:1] + cases[2:3]).run().fallback is None  # paper's laws: compiled
+
+
+@pytest.mark.dask
+def test_a_campaign_sweeps_a_users_law_beside_a_papers(example):
+    from hil.studies.campaign import expand, load_spec, read_table, run_campaign
+
+    spec_file = example / "byoc.toml"
+    spec_file.write_text(
+        '[campaign]\nname = "byoc"\n\n[[sweep]]\nname = "laws"\nscenario = ["iv_b2_fault_c"]\n'
+        f'controller = ["fpbsmc", "pid_ff", "{LAW}"]\nobserver = [true]\nseed = [2]\nduration_s = 0.6\n'
+    )
+    spec = load_spec(spec_file)
+    runs = expand(spec)
+    manifest = run_campaign(spec, example / "out", workers=1, progress=False, log=lambda *_: None)
+    assert manifest["complete"]
+    rows = read_table(example / "out" / "results.csv")
+    assert [r["controller"] for r in rows] == ["fpbsmc", "pid_ff", LAW]
+    for row, run in zip(rows, runs, strict=True):
+        expected = compute_metrics(run.case.scenario, simulate_case(run.case))
+        assert row["rms_error_after_tf_rad"] == pytest.approx(expected["rms_error_after_tf_rad"], rel=1e-12)
+    assert (
+        rows[1]["rms_error_after_tf_rad"]
+        == rows[2]["rms_error_after_tf_rad"]
+        != rows[0]["rms_error_after_tf_rad"]
+    )
+    assert "pid_ff" in (example / "out" / "report.md").read_text()
+
+
+def test_the_latency_study_takes_a_users_law(example):
+    from hil.studies.latency import study
+
+    lines: list[str] = []
+    summary = study(
+        "iv_b2_fault_c", example / "lat", (0.0, 5.0), 0.0, ("fpbsmc", "pid_ff"), 1.0, log=lines.append
+    )
+    assert [r["controller"] for r in summary["rows"]] == ["fpbsmc", "fpbsmc", "pid_ff", "pid_ff"]
+    assert summary["scalar_fallback"]["runs"] == 2 and any("scalar simulator" in x for x in lines)
+    assert "scalar simulator" in (example / "lat" / "report.md").read_text()
+
+
+def test_compare_decides_the_claims_for_a_law_in_fpbsmcs_place(tmp_path):
+    """The paper's FPBSMC through the plug-in path (its Python law) gets the built-in's verdicts."""
+    from hil.studies.compare import compare
+
+    law = user_law("PaperFpbsmc")
+    started = time.perf_counter()
+    summary = compare(
+        law, "fpbsmc", tmp_path, jobs=1, log=lambda *_: None, scenarios=("iv_b1_no_faults",), duration=2.5
+    )
+    assert time.perf_counter() - started < 120
+    mine, theirs = summary["claims"][law], summary["claims"]["fpbsmc"]
+    assert [c["id"] for c in mine] == [c["id"] for c in theirs]
+    decided = [c for c in mine if c["reproduced"] is not None]
+    assert {c["id"] for c in decided} == {"IV-B1-all-track", "IV-B1-faster", "IV-B1-inside", "IV-B1-final"}
+    assert [c["reproduced"] for c in mine] == [c["reproduced"] for c in theirs]
+    runs = {(r["controller"], r["smdo"]): r for r in summary["runs"]}
+    for smdo in (True, False):
+        a, b = runs[("fpbsmc", smdo)], runs[(law, smdo)]
+        assert b["rms_error_after_tf_rad"] == pytest.approx(a["rms_error_after_tf_rad"], rel=1e-6, abs=1e-12)
+    report = (tmp_path / "compare.md").read_text()
+    assert "## Claims" in report and "## Head to head" in report and f"`{law}`" in report
+    assert (tmp_path / "iv_b1_no_faults.png").stat().st_size > 10_000
+
+
+def test_compare_of_the_example_differs_from_fpbsmc(example):
+    from hil.studies.compare import compare
+
+    summary = compare("pid_ff", "fpbsmc", example / "cmp", jobs=1, log=lambda *_: None,
+                      scenarios=("iv_b2_fault_c",), duration=2.0)  # fmt: skip
+    runs = {(r["controller"], r["smdo"]): r for r in summary["runs"]}
+    assert set(runs) >= {
+        ("pid_ff", True),
+        ("pid_ff", False),
+        ("fpbsmc", True),
+        ("bsmc", True),
+        ("pbc", False),
+    }
+    # the SMDO compensates the user's law as it does the paper's: fault (c) is followed far better with it
+    assert (
+        runs[("pid_ff", True)]["rms_error_after_tf_rad"]
+        < 0.2 * runs[("pid_ff", False)]["rms_error_after_tf_rad"]
+    )
+    peak = [c for c in summary["claims"]["pid_ff"] if c["id"] == "IV-B2-peak"][0]
+    assert peak["reproduced"] is None  # it needs faults (a)-(d): not decided from (c) alone
+    report = (example / "cmp" / "compare.md").read_text()
+    assert "| iv_b2_fault_c | yes | `fpbsmc` |" in report and "| | | `pid_ff` |" in report
+
+
+# --- a law that fails -----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("name", "kind"), [("RaisingLaw", "law_error"), ("NanLaw", "command_nonfinite")])
+def test_hil_sim_stops_a_failing_law_with_one_line_and_exit_3(capsys, name, kind):
+    code, out, err = _sim(capsys, "iv_b2_fault_c", "--controller", user_law(name), "--duration", "0.2")
+    assert code == EXIT_LOOP_FAILED
+    assert len(err.strip().splitlines()) == 1 and kind in err and "t = 0.05 s (step 50)" in err, err
+    with pytest.raises(LawFailure) as failure:
+        simulate(load_scenario("iv_b2_fault_c").with_duration(0.2), user_law(name), True)
+    assert failure.value.kind == kind
+
+
+class _Node:
+    def __init__(self) -> None:
+        self.events: list[dict] = []
+
+    def event(self, kind, sim_time_s, **detail) -> None:
+        self.events.append({"kind": kind, "sim_time_s": sim_time_s, **detail})
+
+
+def test_the_law_watch_counts_every_failure_and_records_one_event_a_second():
+    from controller_client.client import LawWatch
+
+    scenario = load_scenario("iv_b2_fault_c")
+    stack = build_control(scenario, user_law("NanLaw"), True)
+    node = _Node()
+    watch = LawWatch(node, "nan", budget_ns=-1)  # every step is over a budget below zero
+    zero = Measurement(np.zeros(3), np.zeros(3))
+    from hil.config.scenario import build_reference
+
+    reference = build_reference(scenario)
+    for k in range(2500):
+        t = k * 1e-3
+        out = watch.step(stack, t, zero, reference.sample(t), 1e-3)
+        assert np.isfinite(out.torque).all()
+        if t >= 0.05:
+            assert (out.torque == 0).all()  # the failing step gets zero torque
+    report = watch.report()
+    assert report["nonfinite"] == 2450 and report["overruns"] == 2500
+    assert [e["sim_time_s"] for e in node.events if e["kind"] == "command_nonfinite"] == pytest.approx(
+        [0.05, 1.05, 2.05]
+    )
+    assert [e["sim_time_s"] for e in node.events if e["kind"] == "law_overrun"] == pytest.approx(
+        [0.0, 1.0, 2.0]
+    )
+    assert verdict(node.events)[0] == FAILED_VERDICT
+
+
+@pytest.mark.bench
+@pytest.mark.parametrize(
+    ("name", "kind", "expected"),
+    [
+        ("RaisingLaw", "law_error", "failed"),
+        ("NanLaw", "command_nonfinite", "failed"),
+        ("SlowLaw", "law_overrun", "degraded"),
+    ],
+)
+def test_a_failing_law_in_the_bench_gets_its_event_and_verdict_and_the_client_goes_on(
+    tmp_path, name, kind, expected
+):
+    from hil.bench.launcher import run_bench
+    from hil.bench.options import BenchOptions
+
+    duration = 0.2
+    summary = run_bench(
+        BenchOptions(scenario="iv_b2_fault_c", duration=duration, mode="lockstep", out=str(tmp_path),
+                     controller=user_law(name), record=False)
+    )  # fmt: skip
+    report = json.loads((tmp_path / "controller.json").read_text())
+    assert report["ok"] and report["steps_controlled"] == summary["steps"] == 200  # no crashed client
+    law = report["law"]
+    counted = {"law_error": "errors", "command_nonfinite": "nonfinite", "law_overrun": "overruns"}[kind]
+    failing_steps = 200 if name == "SlowLaw" else 150
+    assert law[counted] == failing_steps
+    events = [e for e in summary["events"] if e["kind"] == kind]
+    assert len(events) == 1 and events[0]["count"] == 1  # the first; the others within a second are counted
+    if name == "SlowLaw":
+        assert law["cpu_us"]["p50"] >= 3000 > law["budget_us"]
+    else:
+        assert "ZeroDivisionError" in events[0]["reason"] or "non-finite" in events[0]["reason"]
+        assert np.abs(np.load(tmp_path / "plant.npz")["applied"][60:]).max() == 0.0  # zero torque
+    assert verdict(summary["events"])[0] == expected
+
+
+# --- bad names and tables -------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("value", "reason"),
+    [
+        ("nosuch", "unknown controller 'nosuch'"),
+        ("nosuch_pkg.law:Law", "cannot import 'nosuch_pkg.law'"),
+        ("hil.core.vectors:Nope", "has no 'Nope'"),
+        ("hil.core.vectors:cross", "is not a class"),
+        ("hil.core.performance:Funnel", "has no step method"),
+        ("missing_file.py:Law", "no file 'missing_file.py'"),
+    ],
+)
+def test_a_bad_controller_option_is_one_line_and_exit_2(capsys, value, reason):
+    code, out, err = _sim(capsys, "iv_b2_fault_c", "--controller", value)
+    assert code == EXIT_USAGE and len(err.strip().splitlines()) == 1 and reason in err, err
+    assert "--controller" in err
+    code = cli.main(["run", "--controller", value, "--duration", "0.1", "--no-record"])
+    assert code == EXIT_USAGE and reason in capsys.readouterr().err  # refused before any process starts
+
+
+PARAMS, P = "[controller.parameters]\n", "controller.parameters"
+
+
+@pytest.mark.parametrize(
+    ("table", "field", "reason"),
+    [
+        (f'law = "{LAW}"\nnam = "x"\n', "controller.nam", "unknown key"),
+        ('name = "x"\n', "controller.law", "required field is missing"),
+        (f'law = "{LAW}"\n{PARAMS}natural_frequency = 3.0\n', f"{P}.natural_frequency", "unknown key"),
+        (f'law = "{LAW}"\n{PARAMS}natural_frequency_rad_s = "fast"\n', f"{P}.natural_frequency_rad_s", "valid number"),
+        (f'law = "{LAW}"\n{PARAMS}damping = -1.0\n', f"{P}.<top>", "damping must be > 0"),
+        (f'law = "{LAWS}:RaisingLaw"\n{PARAMS}gain = 1.0\n', P, "declares no Parameters"),
+        ('law = "nosuch_pkg:Law"\n', "controller.law", "cannot import"),
+    ],
+)  # fmt: skip
+def test_a_bad_controller_table_is_one_line_and_exit_2(example, capsys, table, field, reason):
+    path = _scenario_file(example, "[controller]\n" + table)
+    code, out, err = _sim(capsys, str(path))
+    assert code == EXIT_USAGE and len(err.strip().splitlines()) == 1, err
+    assert str(path) in err and f"field '{field}'" in err and reason in err, err
+    with pytest.raises(ConfigError):
+        load_scenario(path)
+
+
+def test_a_scenario_that_lists_an_unknown_controller_names_the_field(tmp_path, capsys):
+    path = _scenario_file(tmp_path, '[scenario]\ncontrollers = ["fpbsmc", "nosuch"]\n')
+    code, out, err = _sim(capsys, str(path))
+    assert (
+        code == EXIT_USAGE
+        and "field 'scenario.controllers.1'" in err
+        and "unknown controller 'nosuch'" in err
+    )
+
+
+def test_the_stack_wraps_a_users_law_with_the_smdo_as_it_does_the_papers(example):
+    scenario = load_scenario("iv_b2_fault_c")
+    choice = resolve_controller(LAW)
+    assert not choice.builtin and choice.parameters == choice.law.Parameters()
+    on, off = build_control(scenario, LAW, True), build_control(scenario, LAW, False)
+    assert on.observer is not None and off.observer is None
+    assert sys.modules["pid_feedforward.law"].PidFeedForward is choice.law

@@ -1,0 +1,72 @@
+"""Users' laws for tests/test_user_controller.py, loaded by file path (``tests/user_laws.py:NAME``).
+
+Each is a :class:`hil.core.controllers.base.UserController`: a law that raises, one that returns a
+non-finite torque, one too slow for 1 kHz, and the paper's FPBSMC (its Python reference law) through
+the plug-in path, to set beside the built-in one.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from hil.core.controllers import FpbsmcGains, PrescribedPerformanceBacksteppingSlidingMode
+from hil.core.controllers.base import ControllerSetup, ControlOutput
+
+FAIL_AFTER_S = 0.05  # the failing laws work until then, so that the loop is running when they fail
+
+
+class RaisingLaw:
+    def __init__(self, setup: ControllerSetup) -> None:
+        self.inertia = setup.inertia
+
+    def reset(self) -> None:
+        pass
+
+    def step(self, t, measurement, reference, dt):
+        if t >= FAIL_AFTER_S:
+            raise ZeroDivisionError("the user's law divided by zero")
+        return np.zeros(3)
+
+
+class NanLaw(RaisingLaw):
+    def step(self, t, measurement, reference, dt):
+        return np.array([0.0, 0.0, np.nan if t >= FAIL_AFTER_S else 0.0])
+
+
+@dataclass(frozen=True)
+class SlowParameters:
+    cpu_ms: float = 3.0  # CPU time burnt per step
+
+
+class SlowLaw(RaisingLaw):
+    """Burns ``cpu_ms`` of this thread's CPU time per step: too slow for 1 kHz on any host."""
+
+    Parameters = SlowParameters
+
+    def __init__(self, setup: ControllerSetup, parameters: SlowParameters) -> None:
+        super().__init__(setup)
+        self.cpu_ns = int(parameters.cpu_ms * 1e6)
+
+    def step(self, t, measurement, reference, dt):
+        end = time.thread_time_ns() + self.cpu_ns
+        while time.thread_time_ns() < end:
+            pass
+        return np.zeros(3)
+
+
+class PaperFpbsmc:
+    """The paper's FPBSMC (53), its Python reference law, as a user's law (default gains: Table I)."""
+
+    Parameters = FpbsmcGains
+
+    def __init__(self, setup: ControllerSetup, parameters: FpbsmcGains) -> None:
+        self.law = PrescribedPerformanceBacksteppingSlidingMode(parameters, setup.inertia)
+
+    def reset(self) -> None:
+        self.law.reset()
+
+    def step(self, t, measurement, reference, dt) -> ControlOutput:
+        return self.law.compute(t, measurement, reference)
