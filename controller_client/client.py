@@ -117,6 +117,7 @@ class ControllerClient(PeriodicReceiver):
         self.observer_enabled = observer if args.smdo is None else args.smdo == "on"
         self.control = build_control(self.scenario, self.controller_name, self.observer_enabled)
         self.law = LawWatch(node, self.controller_name, law_budget_ns(args, self.period_ns))
+        self.diagnostics: dict[str, tuple[list[int], list[np.ndarray]]] = {}
         self.reference = build_reference(self.scenario)
         self.endpoint = node_endpoint(args, "controller", node)
         self.bridge = parse_address(args.bridge)
@@ -229,7 +230,26 @@ class ControllerClient(PeriodicReceiver):
             computed - start,
             time.monotonic_ns() - self.last_arrival_ns,
         )
+        self.keep_diagnostics(step, out)
         self.order.use(message)
+
+    def keep_diagnostics(self, step: int, out: ControlOutput) -> None:
+        """The law's diagnostics of this step (``ControlOutput.diagnostics``), for the controller's
+        log: ``diagnostic_NAME`` (steps, n) and ``diagnostic_NAME_step`` in ``controller.npz``."""
+        for name, value in out.diagnostics.items():
+            steps, values = self.diagnostics.setdefault(name, ([], []))
+            steps.append(step)
+            values.append(np.asarray(value, dtype=float).ravel())
+
+    def diagnostic_arrays(self) -> dict[str, np.ndarray]:
+        arrays = {}
+        for name, (steps, values) in self.diagnostics.items():
+            if len({v.shape for v in values}) != 1:
+                self.node.log.warning("diagnostic %r changed its size during the run: not saved", name)
+                continue
+            arrays[f"diagnostic_{name}"] = np.stack(values)
+            arrays[f"diagnostic_{name}_step"] = np.asarray(steps, dtype=np.int64)
+        return arrays
 
     def main(self) -> int:
         self.warm_up()
@@ -276,7 +296,7 @@ class ControllerClient(PeriodicReceiver):
         arrays = self.records.read()
         arrays["step"] = arrays["step"].astype(np.int64)
         arrays["breached"] = arrays["breached"] > 0.5
-        self.node.save_arrays(**arrays)
+        self.node.save_arrays(**arrays, **self.diagnostic_arrays())
         compute = arrays["compute_ns"] * 1e-3 if len(arrays["compute_ns"]) else np.array([])
         reply = arrays["reply_ns"] * 1e-3 if len(arrays["reply_ns"]) else np.array([])
         self.node.report.update(

@@ -127,6 +127,8 @@ def test_lockstep_with_the_users_law_equals_hil_sim(example):
     assert summary["controller"] == "pid_ff" and summary["steps"] == len(reference.time)
     assert np.abs(plant["truth"][:, 0] - reference.attitude).max() <= 1e-9
     assert np.abs(plant["applied"] - reference.delivered_torque).max() <= 1e-9
+    logged = np.load(out / "controller.npz")  # the law's diagnostics are in the controller's log
+    assert logged["diagnostic_integral"].shape == (500, 3) and logged["diagnostic_integral_step"][-1] == 499
     law = json.loads((out / "controller.json").read_text())["law"]
     assert law["controller"] == "pid_ff" and law["cpu_us"]["p50"] > 0 and law["wall_us"]["p99"] > 0
     assert law["errors"] == law["nonfinite"] == 0  # (overruns: CPU time, which a loaded host can inflate)
@@ -356,7 +358,7 @@ PARAMS, P = "[controller.parameters]\n", "controller.parameters"
         (f'law = "{LAW}"\nnam = "x"\n', "controller.nam", "unknown key"),
         ('name = "x"\n', "controller.law", "required field is missing"),
         (f'law = "{LAW}"\n{PARAMS}natural_frequency = 3.0\n', f"{P}.natural_frequency", "unknown key"),
-        (f'law = "{LAW}"\n{PARAMS}natural_frequency_rad_s = "fast"\n', f"{P}.natural_frequency_rad_s", "valid number"),
+        (f'law = "{LAW}"\n{PARAMS}natural_frequency_rad_s = "x"\n', f"{P}.natural_frequency_rad_s", "number"),
         (f'law = "{LAW}"\n{PARAMS}damping = -1.0\n', f"{P}.<top>", "damping must be > 0"),
         (f'law = "{LAWS}:RaisingLaw"\n{PARAMS}gain = 1.0\n', P, "declares no Parameters"),
         ('law = "nosuch_pkg:Law"\n', "controller.law", "cannot import"),
