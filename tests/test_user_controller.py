@@ -390,3 +390,17 @@ def test_the_stack_wraps_a_users_law_with_the_smdo_as_it_does_the_papers(example
     on, off = build_control(scenario, LAW, True), build_control(scenario, LAW, False)
     assert on.observer is not None and off.observer is None
     assert sys.modules["pid_feedforward.law"].PidFeedForward is choice.law
+
+
+def test_a_campaign_spec_with_a_law_that_does_not_import_names_the_field(tmp_path):
+    from hil.studies.campaign import load_spec
+
+    spec = tmp_path / "bad.toml"
+    spec.write_text(
+        '[campaign]\nname = "bad"\n[[sweep]]\nname = "a"\nscenario = ["iv_b2_fault_c"]\n'
+        'controller = ["fpbsmc", "nosuch_pkg.law:Law"]\n'
+    )
+    with pytest.raises(ConfigError) as info:
+        load_spec(spec)
+    assert info.value.path == str(spec) and info.value.field == "sweep.0.controller.1"
+    assert "cannot import 'nosuch_pkg.law'" in info.value.reason

@@ -161,10 +161,26 @@ class Run:
 # --- the spec ----------------------------------------------------------------------------------
 
 
+def _check_controllers(path: Path, spec: CampaignSpec) -> None:
+    """Every sweep's controllers resolve, with each of its scenarios' ``[controller]`` tables: a
+    paper's law, or a user's law that imports and whose parameters check (hil.config.controllers)."""
+    for i, sweep in enumerate(spec.sweep):
+        tables = []
+        for name in sweep.scenario:
+            try:
+                tables.append(load_scenario(_scenario_reference(path, name)).controller)
+            except ConfigError:
+                continue  # named with its field by load_spec's scenario check
+        for j, controller in enumerate(sweep.controller):
+            for table in tables or [None]:
+                resolve_controller(controller, table, str(path), f"sweep.{i}.controller.{j}")
+
+
 def load_spec(name_or_path: str | Path) -> CampaignSpec:
     """Load and check a campaign spec; every error names the file, the field and the reason."""
     path = data_file(name_or_path, CAMPAIGN_DIR)
     spec = replace(load(path, CampaignSpec), source_path=str(path))
+    _check_controllers(path, spec)
     names = [s.name for s in spec.sweep]
     for i, name in enumerate(names):
         if names.index(name) != i:
@@ -310,7 +326,6 @@ def expand(spec: CampaignSpec) -> list[Run]:
                     controller_inertia_scale=sc.plant.controller_inertia_scale * values["inertia_scale"],
                 ),
             ).with_seed(values["seed"])
-            _check_controller(values["controller"], sc, path, sweep.name, cache)
             values["scenario"] = sc.scenario.name
             case = BatchCase(
                 sc,
@@ -325,13 +340,6 @@ def expand(spec: CampaignSpec) -> list[Run]:
             values.update(settings)
             runs.append(Run(sweep.name, values, case))
     return runs
-
-
-def _check_controller(name: str, scenario: Scenario, path: Path, sweep: str, cache: dict) -> None:
-    """A sweep's controller resolves (a user's law imports, its parameters check), once per scenario."""
-    key = ("controller", name, scenario.source_path)
-    if key not in cache:
-        cache[key] = resolve_controller(name, scenario.controller, str(path), f"sweep {sweep!r}: controller")
 
 
 # --- batches -----------------------------------------------------------------------------------
