@@ -92,7 +92,9 @@ def _cmd_compare(args: argparse.Namespace) -> int:
         f"hil compare: {args.controller} against {args.against}{' (quick)' if args.quick else ''} -> {out}/"
     )
     try:
-        summary = compare(args.controller, args.against, out, quick=args.quick, jobs=args.jobs)
+        summary = compare(
+            args.controller, args.against, out, quick=args.quick, jobs=args.jobs, parameters=args.parameters
+        )
     except LawFailure as exc:
         print(f"hil compare: the control law failed ({exc.kind}): {exc}", file=sys.stderr)
         return EXIT_LOOP_FAILED
@@ -294,6 +296,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="the law to test: package.module:ClassName, file.py:ClassName or a registered name",
     )
     p.add_argument("--against", default="fpbsmc", help="the law to compare with (default fpbsmc)")
+    p.add_argument(
+        "--parameters",
+        help="a TOML file (a scenario) whose [controller] table gives the law's parameters",
+    )
     p.add_argument("--out", default="logs/compare", help="output directory (default logs/compare)")
     p.add_argument("--quick", action="store_true", help="shorter runs (each scenario's quick_duration_s)")
     p.add_argument("--jobs", type=int, help="worker processes (default: one per core)")

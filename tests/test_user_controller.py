@@ -404,3 +404,20 @@ def test_a_campaign_spec_with_a_law_that_does_not_import_names_the_field(tmp_pat
         load_spec(spec)
     assert info.value.path == str(spec) and info.value.field == "sweep.0.controller.1"
     assert "cannot import 'nosuch_pkg.law'" in info.value.reason
+
+
+def test_compare_takes_the_laws_parameters_from_a_controller_table(example):
+    from hil.studies.compare import compare
+
+    table = f'[controller]\nname = "pid"\nlaw = "{LAW}"\n{PARAMS}natural_frequency_rad_s = 3.0\n'
+    path = _scenario_file(example, table)
+    runs = {}
+    for name, parameters in (("pid", path), (LAW, None)):
+        summary = compare(name, "fpbsmc", example / name.replace(":", "_"), jobs=1, log=lambda *_: None,
+                          scenarios=("iv_b2_fault_c",), duration=1.0, parameters=parameters)  # fmt: skip
+        runs[name] = next(r for r in summary["runs"] if r["controller"] == name and r["smdo"])
+    assert summary["parameters"] is None
+    assert runs["pid"]["peak_error_after_onset_rad"] > 1.2 * runs[LAW]["peak_error_after_onset_rad"]
+    with pytest.raises(ConfigError) as info:
+        compare("pid_ff", "fpbsmc", example / "x", parameters=path)  # the table is for "pid"
+    assert info.value.field == "controller" and "not for --controller 'pid_ff'" in info.value.reason

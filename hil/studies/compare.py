@@ -22,9 +22,11 @@ import os
 import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
 from pathlib import Path
 
-from hil.config.controllers import resolve_controller
+from hil.config.controllers import ControllerTable, resolve_controller
+from hil.config.loading import ConfigError, read_toml, validate
 from hil.config.scenario import Scenario, load_scenario
 from hil.io.provenance import git_revision
 from hil.sim.metrics import compute_metrics
@@ -75,8 +77,27 @@ def plan(scenario: Scenario, controller: str, against: str) -> list[tuple[str, b
     return list(dict.fromkeys(wanted))  # in order, each once
 
 
-def _prepare(name: str, quick: bool, duration: float | None = None) -> Scenario:
+def controller_table(path: str | Path, controller: str) -> ControllerTable:
+    """The ``[controller]`` table of a TOML file (a scenario, or a file of that table alone): the
+    law's parameters for ``hil compare --parameters``. It must name ``controller`` (its name or law)."""
+    data = read_toml(Path(path))
+    if "controller" not in data:
+        raise ConfigError(path, "controller", "no [controller] table (law, name, parameters)")
+    table = validate(path, data["controller"], ControllerTable)
+    if controller not in (table.name, table.law):
+        raise ConfigError(
+            path, "controller", f"the table is for {table.label!r}, not for --controller {controller!r}"
+        )
+    resolve_controller(controller, table, str(path))
+    return table
+
+
+def _prepare(
+    name: str, quick: bool, duration: float | None = None, table: ControllerTable | None = None
+) -> Scenario:
     scenario = load_scenario(name)
+    if table is not None:
+        scenario = replace(scenario, controller=table)
     if duration:
         return scenario.with_duration(duration)
     if quick and scenario.scenario.quick_duration_s is not None:
@@ -84,9 +105,16 @@ def _prepare(name: str, quick: bool, duration: float | None = None) -> Scenario:
     return scenario
 
 
-def _run_scenario(name: str, quick: bool, controller: str, against: str, duration: float | None):
+def _run_scenario(
+    name: str,
+    quick: bool,
+    controller: str,
+    against: str,
+    duration: float | None,
+    table: ControllerTable | None,
+):
     """Every case of one scenario (in a worker process): results, metrics, seconds."""
-    scenario = _prepare(name, quick, duration)
+    scenario = _prepare(name, quick, duration, table)
     started = time.perf_counter()
     results = [simulate(scenario, c, o) for c, o in plan(scenario, controller, against)]
     return name, results, [compute_metrics(scenario, r) for r in results], time.perf_counter() - started
@@ -116,18 +144,20 @@ def compare(
     log: Callable[[str], object] = print,
     scenarios: tuple[str, ...] = SCENARIOS,
     duration: float | None = None,
+    parameters: str | Path | None = None,
 ) -> dict:
     """Run the comparison and write its report; return the summary (``compare.json``).
 
-    ``scenarios`` and ``duration`` narrow it (tests); the report is the paper's with the defaults.
+    ``parameters``: a TOML file whose ``[controller]`` table gives the law's parameters (default:
+    its ``Parameters``' defaults). ``scenarios`` and ``duration`` narrow the comparison (tests);
+    the report is the paper's with the defaults.
     """
     from hil.studies.plots import scenario_figure
 
+    table = None if parameters is None else controller_table(parameters, controller)
     for name, where in ((controller, "controller"), (against, "against")):
-        resolve_controller(name, None, f"--{where}", where)  # before anything runs
+        resolve_controller(name, table, f"--{where}", where)  # before anything runs
     if controller == against:
-        from hil.config.loading import ConfigError
-
         raise ConfigError("--against", "against", f"compare {controller} with another law, not itself")
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
@@ -136,13 +166,15 @@ def compare(
     timing: dict[str, float] = {}
     jobs = jobs or min(len(scenarios), os.cpu_count() or 1)
     with ProcessPoolExecutor(max_workers=jobs) as pool:
-        futures = [pool.submit(_run_scenario, n, quick, controller, against, duration) for n in scenarios]
+        futures = [
+            pool.submit(_run_scenario, n, quick, controller, against, duration, table) for n in scenarios
+        ]
         for future in futures:
             name, results, metrics, seconds = future.result()
             timing[name] = seconds
             runs += metrics
             shown: list[SimulationResult] = [r for r in results if r.controller in (controller, against)]
-            scenario = _prepare(name, quick, duration)
+            scenario = _prepare(name, quick, duration, table)
             figures[name] = scenario_figure(scenario, shown, out / f"{name}.png").name
             log(f"  {name}: {len(results)} runs in {seconds:.1f} s")
     claims = {law: law_claims(runs, law) for law in (against, controller)}
@@ -150,6 +182,7 @@ def compare(
         "controller": controller,
         "against": against,
         "quick": quick,
+        "parameters": None if table is None else {"file": str(parameters), **table.parameters},
         "scenarios": list(scenarios),
         "git_revision": git_revision(),
         "wall_time_s": time.perf_counter() - started,
@@ -199,7 +232,12 @@ def render(summary: dict, figures: dict[str, str]) -> str:
         f"{' --quick' if summary['quick'] else ''}` at git revision `{summary['git_revision']}` "
         f"in {summary['wall_time_s']:.0f} s. Scenarios: "
         + ", ".join(summary["scenarios"])
-        + "; each law with and without the SMDO. Errors on the controlled axis (yaw), in rad.",
+        + "; each law with and without the SMDO. Errors on the controlled axis (yaw), in rad."
+        + (
+            f" `{law}`'s parameters: {summary['parameters']}."
+            if summary.get("parameters")
+            else f" `{law}` runs with its default parameters."
+        ),
         "",
         f"**The paper's claims about FPBSMC, with `{law}` in its place: {held} of {len(mine)} hold.** "
         f"Each rule is the one `hil paper` applies (docs/controllers.md), read with the law in FPBSMC's "
