@@ -36,11 +36,12 @@ from typing import TYPE_CHECKING, Annotated
 from annotated_types import Ge, Gt, Len
 from pydantic import ConfigDict
 
+from hil.config.controllers import resolve_controller
 from hil.config.loading import PACKAGE_DIR, ConfigError, data_file, load, validate
 from hil.config.scenario import ControllerName, Scenario, load_scenario
 from hil.core.faults import FaultSegment
 from hil.core.netem import NetemError
-from hil.sim.batch import BatchCase, BatchSimulator, batch_key, general_link, run_cost
+from hil.sim.batch import BatchCase, BatchSimulator, batch_key, compiled, general_link, run_cost
 from hil.sim.link import command_link_text
 from hil.sim.metrics import MetricName, keeps_bound
 
@@ -87,7 +88,9 @@ class Sweep:
     __pydantic_config__ = _STRICT
     name: str
     scenario: Annotated[list[str], Len(1, 100)]
-    controller: Annotated[list[ControllerName], Len(1, 4)] = field(default_factory=lambda: ["fpbsmc"])
+    # the paper's laws and users' laws (hil.config.controllers): a user's takes the parameters of
+    # the scenario's [controller] table, when it names that law
+    controller: Annotated[list[ControllerName], Len(1, 16)] = field(default_factory=lambda: ["fpbsmc"])
     observer: Annotated[list[bool], Len(1, 2)] = field(default_factory=lambda: [True])
     fault: Annotated[list[str], Len(1, 100)] = field(default_factory=lambda: ["scenario"])
     fault_scale: Annotated[list[Annotated[float, Ge(0)]], Len(1, 1000)] = field(default_factory=lambda: [1.0])
@@ -158,10 +161,26 @@ class Run:
 # --- the spec ----------------------------------------------------------------------------------
 
 
+def _check_controllers(path: Path, spec: CampaignSpec) -> None:
+    """Every sweep's controllers resolve, with each of its scenarios' ``[controller]`` tables: a
+    paper's law, or a user's law that imports and whose parameters check (hil.config.controllers)."""
+    for i, sweep in enumerate(spec.sweep):
+        tables = []
+        for name in sweep.scenario:
+            try:
+                tables.append(load_scenario(_scenario_reference(path, name)).controller)
+            except ConfigError:
+                continue  # named with its field by load_spec's scenario check
+        for j, controller in enumerate(sweep.controller):
+            for table in tables or [None]:
+                resolve_controller(controller, table, str(path), f"sweep.{i}.controller.{j}")
+
+
 def load_spec(name_or_path: str | Path) -> CampaignSpec:
     """Load and check a campaign spec; every error names the file, the field and the reason."""
     path = data_file(name_or_path, CAMPAIGN_DIR)
     spec = replace(load(path, CampaignSpec), source_path=str(path))
+    _check_controllers(path, spec)
     names = [s.name for s in spec.sweep]
     for i, name in enumerate(names):
         if names.index(name) != i:
@@ -337,10 +356,12 @@ def plan_batches(runs: list[Run], batch_size: int, workers: int) -> list[Batch]:
     batches of ``batch_size`` runs. With 0, each group is cut into at least four batches per worker
     (at most 128 runs each), so that a small but costly group (9-DOF runs) still spreads. Runs
     with a general netem link (drawn step by step, several times the cost) form groups of their
-    own, so that they spread too instead of filling the last batches of their group."""
+    own, so that they spread too instead of filling the last batches of their group; so do the
+    runs of users' laws (the scalar fallback of :class:`hil.sim.batch.BatchSimulator`)."""
     groups: dict[tuple, list[Run]] = {}
     for run in runs:
-        groups.setdefault((batch_key(run.case), general_link(run.case)), []).append(run)
+        key = (batch_key(run.case), general_link(run.case), compiled(run.case))  # users' laws: scalar
+        groups.setdefault(key, []).append(run)
     batches = []
     for group in groups.values():
         size = (
@@ -389,7 +410,13 @@ def run_batch_task(cases: list[BatchCase]) -> dict:
     result = BatchSimulator(cases).run()
     wall = time.perf_counter() - started
     simulated = sum(c.scenario.scenario.duration_s for c in cases)
-    return {"metrics": result.metrics, "wall_s": wall, "simulated_s": simulated, "pid": os.getpid()}
+    return {
+        "metrics": result.metrics,
+        "wall_s": wall,
+        "simulated_s": simulated,
+        "pid": os.getpid(),
+        "fallback": result.fallback,  # users' laws: run by the scalar simulator, with its speed
+    }
 
 
 def rows_of(batch: Batch, outcome: dict, metric_names: Sequence[str]) -> list[dict]:
@@ -516,6 +543,8 @@ def run_campaign(
                     log(f"batch {batch.batch_id} failed: {failed[batch.batch_id]}")
                     bar.update(len(batch.runs))
                     continue
+                if outcome.get("fallback"):
+                    log(f"batch {batch.batch_id}: {outcome['fallback']['line']}")
                 record = {
                     "batch_id": batch.batch_id,
                     "rows": rows_of(batch, outcome, metric_names),
