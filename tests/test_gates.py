@@ -279,7 +279,8 @@ def test_a_long_failsafe_stretch_records_failsafe_limit_once(tmp_path):
         _play_bridge(peer, plant, forged, 400)
     finally:
         peer.close()
-    assert _finish(proc) == EXIT_OK  # the run goes on; the verdict turns the event into "failed"
+    # the run goes on to its end; the failed event makes the plant exit 3 (Node.run_guarded)
+    assert _finish(proc) == EXIT_LOOP_FAILED
     report = json.loads((tmp_path / "plant.json").read_text())
     events = [e for e in report["events"] if e["kind"] == "failsafe_limit"]
     assert len(events) == 1 and events[0]["step"] == 150

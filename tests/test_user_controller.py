@@ -312,7 +312,12 @@ def test_a_failing_law_in_the_bench_gets_its_event_and_verdict_and_the_client_go
                      controller=user_law(name), record=False)
     )  # fmt: skip
     report = json.loads((tmp_path / "controller.json").read_text())
-    assert report["ok"] and report["steps_controlled"] == summary["steps"] == 200  # no crashed client
+    # no crashed client: it ran every step and raised nothing (a failed law still makes it exit 3)
+    assert report["steps_controlled"] == summary["steps"] == 200
+    if expected == "failed":
+        assert not report["ok"] and report["error"] == f"the loop failed: {kind}"  # not a traceback
+    else:
+        assert report["ok"] and report.get("error") is None
     law = report["law"]
     counted = {"law_error": "errors", "command_nonfinite": "nonfinite", "law_overrun": "overruns"}[kind]
     failing_steps = 200 if name == "SlowLaw" else 150
@@ -325,6 +330,7 @@ def test_a_failing_law_in_the_bench_gets_its_event_and_verdict_and_the_client_go
         assert "ZeroDivisionError" in events[0]["reason"] or "non-finite" in events[0]["reason"]
         assert np.abs(np.load(tmp_path / "plant.npz")["applied"][60:]).max() == 0.0  # zero torque
     assert verdict(summary["events"])[0] == expected
+    assert summary["verdict"] == expected
 
 
 # --- bad names and tables -------------------------------------------------------------------------
