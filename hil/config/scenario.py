@@ -19,6 +19,14 @@ from pydantic import ConfigDict, Field
 from hil import AXES
 from hil.config.loading import PACKAGE_DIR, ConfigError, data_file, load
 from hil.config.parameters import load_parameter_set, trim_state
+from hil.core.actuation import (
+    BRAKES,
+    Actuation,
+    actuation_parameters,
+    actuation_step,
+    brake_effectiveness,
+    initial_actuation_state,
+)
 from hil.core.bldc import ServoActuator, ServoBank, ServoConfig
 from hil.core.controllers import (
     CONTROLLERS,
@@ -165,6 +173,21 @@ class ModelCheckConfig:
 
 
 @dataclass(frozen=True)
+class ActuatorConfig:
+    """``[actuator]``: what the command becomes before the plant (:mod:`hil.core.actuation`).
+
+    ``ideal``: the paper's unlimited torque. ``limited``: a torque clipped to ``torque_limit_Nm`` and
+    slewed at ``torque_rate_Nm_s`` (defaults: the parameter set's brake envelope at trim).
+    ``brakes``: the torque allocated to the left and right brakes of the parameter set's
+    ``[brakes]`` chain, the moment made by the canopy."""
+
+    __pydantic_config__ = _STRICT
+    kind: Actuation = "ideal"
+    torque_limit_Nm: Annotated[float, Gt(0)] | None = None
+    torque_rate_Nm_s: Annotated[float, Gt(0)] | None = None
+
+
+@dataclass(frozen=True)
 class Scenario:
     __pydantic_config__ = _STRICT
     scenario: ScenarioInfo
@@ -178,6 +201,7 @@ class Scenario:
     # Servo dynamics between command and plant (BLDC emulator, paper (4)-(5), Fig. 2); None = the
     # ideal actuator of the paper's simulations (fault model (6) only). One config for all channels.
     servo: ServoConfig | None = None
+    actuator: ActuatorConfig = ActuatorConfig()
     source_path: str = ""
 
     @property
@@ -199,17 +223,27 @@ class Scenario:
     def with_seed(self, seed: int) -> Scenario:
         return replace(self, scenario=replace(self.scenario, seed=seed))
 
+    def with_actuation(self, kind: Actuation, torque_limit_Nm: float | None = None) -> Scenario:
+        """The scenario under another actuation (``ideal``, ``limited``, ``brakes``)."""
+        limit = self.actuator.torque_limit_Nm if torque_limit_Nm is None else torque_limit_Nm
+        return replace(self, actuator=replace(self.actuator, kind=kind, torque_limit_Nm=limit))
+
 
 def load_scenario(name_or_path: str | Path) -> Scenario:
     """Load ``hil/scenarios/NAME.toml`` or a path; every error names the file and field."""
     path = data_file(name_or_path, SCENARIO_DIR)
     scenario = load(path, Scenario)
     scenario = replace(scenario, source_path=str(path))
-    if scenario.plant.inertia_kg_m2 is None:
+    if scenario.plant.inertia_kg_m2 is None or scenario.actuator.kind != "ideal":
         try:
-            load_parameter_set(scenario.plant.parameter_set)
+            params = load_parameter_set(scenario.plant.parameter_set)
         except ConfigError as exc:
             raise ConfigError(path, "plant.parameter_set", f"cannot load parameter set: {exc}") from None
+        if scenario.actuator.kind != "ideal" and params.brakes is None:
+            raise ConfigError(
+                path, "actuator.kind", f"{scenario.actuator.kind!r} needs a [brakes] chain in parameter set "
+                f"{scenario.plant.parameter_set!r}, which has none",
+            )  # fmt: skip
     return scenario
 
 
@@ -344,11 +378,94 @@ def build_actuator(
     return ServoActuator(ServoBank((config, config, config)), faulty, scenario.scenario.step_s)
 
 
+def trim_effectiveness(scenario: Scenario) -> np.ndarray:
+    """``B`` (3 x 2) of the brakes at the 9-DOF trim of the scenario's parameter set and options."""
+    params, options = load_parameter_set(scenario.plant.parameter_set), scenario.plant.nine_dof
+    model = NineDofModel(params, options)
+    out = np.zeros((3, 2))
+    x = trim_state(scenario.plant.parameter_set, options)
+    brake_effectiveness(0.0, x, model.brakes, model.record[()], model.panels, out)
+    return out
+
+
+def build_actuation(scenario: Scenario) -> np.ndarray:
+    """The ``ACTUATION`` record (one-element array) of the scenario's ``[actuator]``."""
+    config = scenario.actuator
+    if config.kind == "ideal":
+        return actuation_parameters("ideal", weights=scenario.axes_mask)
+    chain = load_parameter_set(scenario.plant.parameter_set).brakes
+    local = scenario.plant.model == "nine_dof"
+    trim_brakes = np.array(scenario.plant.nine_dof.brakes)
+    return actuation_parameters(
+        config.kind, chain, trim_effectiveness(scenario), trim_brakes, scenario.axes_mask, local,
+        config.torque_limit_Nm, config.torque_rate_Nm_s,
+    )  # fmt: skip
+
+
+class ActuationStage:
+    """The ``[actuator]`` between the law and the command link (:mod:`hil.core.actuation`): the torque
+    the actuation applies is what the law and its SMDO see next step (the stack's ``previous_torque``);
+    it then passes the link, the servos and the fault model (6) of ``inner``. Under ``brakes`` the
+    plant receives the deflections and makes the applied torque with its own aerodynamics (9-DOF),
+    or receives the trim effectiveness's torque (second order)."""
+
+    def __init__(
+        self,
+        inner: Actuator,
+        params: np.ndarray,
+        plant: SecondOrderPlant | NineDofPlant,
+        control: ControlStackLike,
+        step_s: float,
+    ) -> None:
+        self.inner, self.params, self.plant, self.control = inner, params, plant, control
+        self.step_s = step_s
+        self.applied = np.zeros(3)
+        self.reset()
+
+    @property
+    def schedule(self) -> FaultSchedule:
+        return self.inner.schedule
+
+    def reset(self) -> None:
+        self.inner.reset()
+        self.state = initial_actuation_state(self.params)
+
+    def deliver(self, t: float, commanded: np.ndarray) -> np.ndarray:
+        p, st, plant = self.params[0], self.state[0], self.plant
+        brakes = p["kind"] == BRAKES
+        if brakes and p["local"] and isinstance(plant, NineDofPlant):
+            m = plant.model
+            brake_effectiveness(
+                plant.time, plant.state, st["brakes"], m.record[()], m.panels, st["effectiveness"]
+            )
+        actuation_step(p, st, np.asarray(commanded, float), self.step_s, self.applied)
+        _feed_back(self.control, self.applied)
+        delivered = self.inner.deliver(t, self.applied)
+        if brakes and isinstance(plant, NineDofPlant):
+            plant.actuate(st["brakes"], self.applied)
+        return delivered
+
+
+def _feed_back(control: ControlStackLike, applied: np.ndarray) -> None:
+    """The applied torque into the stack's memory of its last torque (what the SMDO (9) uses)."""
+    if isinstance(control, CompiledStack):
+        control.state[0]["previous_torque"] = applied
+    elif isinstance(control, ControlStack):
+        control._previous_torque = applied.copy()
+
+
 def build_run(scenario: Scenario, controller: str, observer_enabled: bool) -> RunBlocks:
+    plant = build_plant(scenario)
+    control = build_control(scenario, controller, observer_enabled)
+    actuator: Actuator = build_actuator(scenario)
+    if scenario.actuator.kind != "ideal":
+        actuator = ActuationStage(
+            actuator, build_actuation(scenario), plant, control, scenario.scenario.step_s
+        )
     return RunBlocks(
-        plant=build_plant(scenario),
-        control=build_control(scenario, controller, observer_enabled),
-        actuator=build_actuator(scenario),
+        plant=plant,
+        control=control,
+        actuator=actuator,
         reference=build_reference(scenario),
         disturbance=build_disturbance(scenario),
         controller_name=controller,

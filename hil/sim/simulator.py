@@ -58,6 +58,12 @@ class SimulationResult:
     breached: np.ndarray  # (steps, 3) bool, the law's funnel clamped the error
     efficiency: np.ndarray  # eta per axis
     bias: np.ndarray  # T'_e per axis
+    # the torque the [actuator] applied (hil.core.actuation; what the law and SMDO see); None: the command
+    applied_torque: np.ndarray | None = None
+
+    @property
+    def applied(self) -> np.ndarray:
+        return self.commanded_torque if self.applied_torque is None else self.applied_torque
 
     @property
     def error(self) -> np.ndarray:
@@ -78,6 +84,7 @@ def simulate_blocks(blocks: RunBlocks, steps: int, dt: float, scenario_name: str
             "disturbance_torque lumped_disturbance disturbance_estimate efficiency bias"
         ).split()
     }
+    applied_torque = np.zeros(shape)
     law_bound = np.full(steps, np.nan)
     breached = np.zeros(shape, dtype=bool)
     time = np.arange(steps) * dt
@@ -88,6 +95,7 @@ def simulate_blocks(blocks: RunBlocks, steps: int, dt: float, scenario_name: str
         ref = reference.sample(t)
         command = control.step(t, measurement, ref, dt)
         delivered = actuator.deliver(t, command.torque)
+        applied = getattr(actuator, "applied", command.torque)  # an [actuator] stage's applied torque
         tau_d = disturbance.sample(t)
         efficiency, bias = schedule.at(t)
         out["attitude"][k] = measurement.attitude
@@ -97,7 +105,8 @@ def simulate_blocks(blocks: RunBlocks, steps: int, dt: float, scenario_name: str
         out["commanded_torque"][k] = command.torque
         out["delivered_torque"][k] = delivered
         out["disturbance_torque"][k] = tau_d
-        out["lumped_disturbance"][k] = delivered - command.torque + tau_d
+        applied_torque[k] = applied
+        out["lumped_disturbance"][k] = delivered - applied + tau_d
         out["disturbance_estimate"][k] = command.disturbance_estimate
         out["efficiency"][k] = efficiency
         out["bias"][k] = bias
@@ -107,7 +116,7 @@ def simulate_blocks(blocks: RunBlocks, steps: int, dt: float, scenario_name: str
         plant.step(delivered + tau_d, dt)
     if not isinstance(plant, SecondOrderPlant):
         out["lumped_disturbance"] = model_mismatch_disturbance(
-            out["rate"], out["commanded_torque"], control.law.inertia, dt
+            out["rate"], applied_torque, control.law.inertia, dt
         )
     return SimulationResult(
         scenario=scenario_name,
@@ -116,6 +125,7 @@ def simulate_blocks(blocks: RunBlocks, steps: int, dt: float, scenario_name: str
         time=time,
         law_bound=law_bound,
         breached=breached,
+        applied_torque=applied_torque,
         **out,
     )
 

@@ -14,6 +14,7 @@ import numpy as np
 from annotated_types import Ge, Gt, Len
 from pydantic import ConfigDict
 
+from hil.core.actuation import BrakeChain
 from hil.core.parafoil.apparent_mass import lissaman_brown
 
 _STRICT = ConfigDict(extra="forbid", strict=True)
@@ -112,6 +113,8 @@ class ParameterSet:
     payload: Payload
     environment: Environment = Environment()
     joint: Joint = Joint()
+    # The brake chain (servo -> line -> deflection) and its limits; None: the set has none.
+    brakes: BrakeChain | None = None
 
     def apparent(self) -> tuple[np.ndarray, np.ndarray]:
         """Apparent mass and inertia (diagonals, canopy axes) per the chosen model."""

@@ -332,14 +332,26 @@ class NineDofPlant:
         self.state = x0.copy()
         self.time = 0.0
         self._tau = np.zeros(3)
+        self.brakes = model.brakes.copy()
+        self._brake_torque = np.zeros(3)
 
     def reset(self) -> None:
         self.state = self._initial.copy()
         self.time = 0.0
+        self.brakes = self.model.brakes.copy()
+        self._brake_torque[:] = 0.0
+
+    def actuate(self, brakes: np.ndarray, brake_torque: np.ndarray) -> None:
+        """Brake actuation (:mod:`hil.core.actuation`): hold these deflections (left, right) from the
+        next step on; ``brake_torque``, the part of the received torque the brakes make through the
+        aerodynamics, is no longer applied as a torque."""
+        self.brakes = np.array(brakes, dtype=float)
+        self._brake_torque[:] = brake_torque
 
     def step(self, torque: np.ndarray, dt: float) -> None:
         self._tau[:] = torque
-        self.state = self.model.step(self.time, self.state, self._tau, dt)
+        self._tau -= self._brake_torque
+        self.state = self.model.step(self.time, self.state, self._tau, dt, self.brakes)
         self.time += dt
 
     def measurement(self) -> Measurement:
