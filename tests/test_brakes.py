@@ -217,3 +217,26 @@ def test_actuation_needs_a_brake_chain(tmp_path):
     )
     with pytest.raises(ConfigError, match="actuator.kind"):
         load_scenario(scenario)
+
+
+@pytest.mark.parametrize(
+    ("name", "kind"),
+    [("iv_b2_fault_c", "brakes"), ("iv_b2_fault_c", "limited"), ("demo_realtime", "brakes")],
+)
+def test_batch_member_equals_the_scalar_run_under_limited_actuation(name, kind):
+    """The batch's actuation is the scalar stage's: same applied torque, same attitude, same metrics."""
+    from hil.sim.batch import BatchCase, BatchSimulator, simulate_case
+    from hil.sim.metrics import compute_metrics
+
+    scenario = load_scenario(name).with_actuation(kind).with_duration(0.5)
+    case = BatchCase(scenario, "fpbsmc", True)
+    batch = BatchSimulator([case], record=True).run()
+    scalar = simulate_case(case)
+    member = batch.member(0)
+    np.testing.assert_allclose(member.applied, scalar.applied, rtol=1e-9, atol=1e-6)
+    np.testing.assert_allclose(member.attitude, scalar.attitude, rtol=1e-9, atol=1e-12)
+    metrics = compute_metrics(scenario, scalar)
+    for key in ("peak_error_rad", "peak_applied_torque_Nm", "final_error_rad"):
+        assert batch.metrics[0][key] == pytest.approx(metrics[key], rel=1e-9)
+    assert batch.metrics[0]["actuation"] == kind
+    assert metrics["peak_applied_torque_Nm"] < metrics["peak_torque_Nm"] / 10

@@ -40,10 +40,20 @@ from numpy.typing import NDArray
 from hil.config.scenario import (
     RunBlocks,
     Scenario,
+    build_actuation,
     build_disturbance,
     build_plant,
     build_reference,
     build_run,
+)
+from hil.core.actuation import (
+    ACTUATION,
+    ACTUATION_STATE,
+    BRAKES,
+    IDEAL,
+    actuation_step,
+    brake_effectiveness,
+    initial_actuation_state,
 )
 from hil.core.bldc import SERVO_CHANNEL, SERVO_STATE, initial_servo_state, servo_channel, servo_delivery
 from hil.core.controllers.compiled import (
@@ -169,6 +179,7 @@ WORK = np.dtype(
         ("rate", np.float64, (3,)),
         ("reference", np.float64, (3, 3)),  # x1d, dx1d/dt, d2x1d/dt2
         ("servo_torque", np.float64, (3,)),
+        ("applied", np.float64, (3,)),  # the [actuator]'s applied torque (hil.core.actuation)
         ("efficiency", np.float64, (3,)),
         ("bias", np.float64, (3,)),
         ("delivered", np.float64, (3,)),
@@ -188,7 +199,7 @@ WORK = np.dtype(
 # the per-step traces (record=True), as SimulationResult's series
 TRACE_SERIES = (
     "attitude rate reference reference_rate commanded_torque delivered_torque disturbance_torque "
-    "disturbance_estimate efficiency bias"
+    "disturbance_estimate efficiency bias applied_torque"
 ).split()
 TRACE = np.dtype(
     [(name, np.float64, (3,)) for name in TRACE_SERIES]
@@ -207,6 +218,8 @@ MEMBER = np.dtype(
         ("reference_state", REFERENCE_STATE),
         ("link", LINK_STATE),
         ("actuator", ACTUATOR),
+        ("actuation", ACTUATION),
+        ("actuation_state", ACTUATION_STATE),
         ("servo_channels", SERVO_CHANNEL, (3,)),
         ("servo_states", SERVO_STATE, (3,)),
         ("delay_line", DELAY_LINE),
@@ -264,7 +277,15 @@ def _actuate(
     """The applied command through the servos (if any), then the fault model (6) behind its delay:
     ``work.delivered``, with ``eta`` and ``T'_e`` of the schedule in ``work.efficiency``, ``work.bias``."""
     actuator = member.actuator
-    applied = member.link.applied
+    if member.actuation.kind == IDEAL:  # the paper's torque: what the law sent is what it applied
+        applied = member.link.applied
+        for i in range(3):
+            work.applied[i] = work.control.torque[i]
+    else:
+        applied = work.applied
+        actuation_step(member.actuation, member.actuation_state, member.link.applied, dt, applied)
+        for i in range(3):  # the law and its SMDO see the applied torque, not the command
+            member.control_state.previous_torque[i] = applied[i]
     if actuator.servos:
         servo_delivery(member.servo_channels, member.servo_states, applied, dt, work.servo_torque)
     else:
@@ -283,9 +304,9 @@ def _actuate(
 
 @njit(cache=True, inline="always")
 def _plant_step(
-    plant_kind: int, plant: np.record, nine_dof: NineDofArrays, work: np.record, dt: float
+    plant_kind: int, plant: np.record, nine_dof: NineDofArrays, brakes: FloatArray, work: np.record, dt: float
 ) -> None:
-    """One RK4 step of the plant under ``work.torque``, held over the step."""
+    """One RK4 step of the plant under ``work.torque`` and the 9-DOF's ``brakes``, held over the step."""
     if plant_kind == SECOND_ORDER:
         second_order_step(
             plant.state, work.torque, dt, plant.inertia, plant.inverse_inertia, work.slopes, work.probe
@@ -293,7 +314,7 @@ def _plant_step(
     else:
         nd = nine_dof
         kernel.rk4_into(
-            plant.time, plant.state, dt, work.torque, nd.brakes, nd.model, nd.panels,
+            plant.time, plant.state, dt, work.torque, brakes, nd.model, nd.panels,
             work.nine_dof_matrices, work.nine_dof_system, work.nine_dof_stages,
         )  # fmt: skip
         plant.time += dt
@@ -325,7 +346,7 @@ def _lagged_estimate(
     for i in range(3):
         lag.rate_before[i] = lag.rate[i]
         lag.rate[i] = work.rate[i]
-        lag.torque[i] = out.torque[i]
+        lag.torque[i] = work.applied[i]
         lag.estimate[i] = out.disturbance_estimate[i]
         lag.disturbance[i] = tau_d[i]
     if k == steps - 1 and steps >= 2:
@@ -349,13 +370,15 @@ def _accumulate(
     """The step's metrics (:mod:`hil.sim.metrics`); with the SMDO, ``D_hat`` against the true D:
     ``tau_c - tau + tau_d`` on the second-order plant (SPEC 3), the model mismatch on the 9-DOF."""
     config, sums, out = member.metric_config, member.metric_sums, work.control
-    accumulate_tracking(config, sums, t, work.attitude, work.reference[0], out.torque, out.breached)
+    accumulate_tracking(
+        config, sums, t, work.attitude, work.reference[0], out.torque, work.applied, out.breached
+    )
     control = member.control
     if not control.observer_on:
         return
     if plant_kind == SECOND_ORDER:
         for i in range(3):
-            work.lumped[i] = work.delivered[i] - out.torque[i] + tau_d[i]
+            work.lumped[i] = work.delivered[i] - work.applied[i] + tau_d[i]
         accumulate_estimate(config, sums, out.disturbance_estimate, work.lumped, tau_d)
     else:
         _lagged_estimate(k, dt, steps, config, sums, control.inertia, member.lag, work, out, tau_d)
@@ -376,6 +399,7 @@ def _record(row: np.record, work: np.record) -> None:
         row.disturbance_estimate[i] = out.disturbance_estimate[i]
         row.efficiency[i] = work.efficiency[i]
         row.bias[i] = work.bias[i]
+        row.applied_torque[i] = work.applied[i]
         row.breached[i] = out.breached[i]
     row.law_bound = out.bound[0]
 
@@ -404,10 +428,17 @@ def closed_loop_step(
     if not control_step(t, work.attitude, work.rate, ref[0], ref[1], ref[2], dt, params, state, out):
         hold_output(params, state, out)
     link_step(link_ring, member.link, k, out.torque, arrival)
+    act, act_state = member.actuation, member.actuation_state
+    brakes = act.kind == BRAKES and plant_kind != SECOND_ORDER
+    if brakes and act.local:
+        nd = nine_dof
+        brake_effectiveness(
+            plant.time, plant.state, act_state.brakes, nd.model[()], nd.panels, act_state.effectiveness
+        )
     _actuate(t, dt, member, faults, delay_buffer, work)
-    for i in range(3):
-        work.torque[i] = work.delivered[i] + tau_d[i]
-    _plant_step(plant_kind, plant, nine_dof, work, dt)
+    for i in range(3):  # under brakes the canopy makes the applied torque itself, from the deflections
+        work.torque[i] = work.delivered[i] + tau_d[i] - (work.applied[i] if brakes else 0.0)
+    _plant_step(plant_kind, plant, nine_dof, act_state.brakes, work, dt)
     _accumulate(k, t, dt, steps, plant_kind, member, work, tau_d)
 
 
@@ -502,10 +533,10 @@ class BatchResult:
         sc = case.scenario
         series = {name: tr[name].copy() for name in TRACE_SERIES}
         if sc.plant.model == "second_order":
-            lumped = series["delivered_torque"] - series["commanded_torque"] + series["disturbance_torque"]
+            lumped = series["delivered_torque"] - series["applied_torque"] + series["disturbance_torque"]
         else:
             inertia = sc.plant_inertia() * sc.plant.controller_inertia_scale
-            lumped = model_mismatch_disturbance(series["rate"], series["commanded_torque"], inertia, self.dt)
+            lumped = model_mismatch_disturbance(series["rate"], series["applied_torque"], inertia, self.dt)
         return SimulationResult(
             scenario=sc.scenario.name,
             controller=case.controller,
@@ -566,6 +597,9 @@ class BatchSimulator:
             self.members["reference"][m] = build_reference(sc).parameters[0]
             self.members["actuator"]["fault_mask"][m] = sc.axes_mask
             self.members["delay_line"]["delay_steps"][m] = info.actuation_delay_steps
+            actuation = build_actuation(sc)
+            self.members["actuation"][m] = actuation[0]
+            self.members["actuation_state"][m] = initial_actuation_state(actuation)[0]
             self._servos(m, sc)
             self.members["metric_config"][m] = metric_config(sc, (self.steps - 1) * dt)[0]
             # command link and noise: the scalar blocks' own draws

@@ -26,6 +26,9 @@ from hil.core.performance import bound_limits, finite_time_value
 from hil.sim.simulator import SimulationResult
 
 FloatArray = NDArray[np.float64]
+# A run has diverged once a controlled error exceeds a full turn, or a value goes non-finite: its
+# attitude is lost, whatever the numbers after that. A diverged run is never ``finite: true``.
+DIVERGENCE_RAD = 2.0 * math.pi
 
 # the measured metrics, in the order of the dict (a campaign picks its columns among them)
 MetricName = Literal[
@@ -38,7 +41,11 @@ MetricName = Literal[
     "time_outside_bound_s",
     "time_outside_bound_after_tf_s",
     "breach_steps",
+    "funnel_resets",
+    "first_breach_s",
     "peak_torque_Nm",
+    "peak_applied_torque_Nm",
+    "diverged_at_s",
     "finite",
     "disturbance_estimate_rms_error",
     "disturbance_estimate_relative_error",
@@ -81,8 +88,11 @@ METRIC_SUMS = np.dtype(
         ("steps_outside", np.int64),
         ("steps_outside_after_tf", np.int64),
         ("breach_steps", np.int64),
+        ("first_breach", np.float64),  # the time of the first breached step (inf: none)
         ("peak_torque", np.float64),
+        ("peak_applied_torque", np.float64),
         ("nonfinite", np.bool_),
+        ("diverged_at", np.float64),  # the first step whose error left DIVERGENCE_RAD (inf: never)
         ("estimate_samples", np.int64),  # axis-steps of the D_hat sums
         ("estimate_residual_sq", np.float64),  # (D_hat - D)^2
         ("disturbance_sq", np.float64),  # D^2
@@ -116,7 +126,10 @@ def metric_config(scenario: Scenario, last_time: float) -> np.ndarray:
 
 def initial_sums(shape: tuple[int, ...] = (1,)) -> np.ndarray:
     """``METRIC_SUMS`` of no step yet."""
-    return np.zeros(shape, METRIC_SUMS)
+    sums = np.zeros(shape, METRIC_SUMS)
+    sums["first_breach"] = math.inf
+    sums["diverged_at"] = math.inf
+    return sums
 
 
 def fault_onset(scenario: Scenario) -> float | None:
@@ -139,12 +152,13 @@ def accumulate_tracking(
     attitude: FloatArray,
     reference: FloatArray,
     torque: FloatArray,
+    applied: FloatArray,
     breached: NDArray[np.uint8],
 ) -> None:
     """Add the step at ``t`` to ``sums``: the error ``attitude - reference`` against the prescribed
     bound ``-lo F(t) < e < hi F(t)`` of (25)-(26) (``F`` without resets), the settling, the
-    commanded ``torque`` and the law's ``breached`` flags (on the controlled axes), finiteness
-    (on every axis)."""
+    commanded ``torque``, the ``applied`` torque (of the ``[actuator]``) and the law's ``breached``
+    flags (on the controlled axes), finiteness and divergence (on every axis)."""
     mask = config.axes_mask
     if sums.steps == 0:
         for i in range(3):
@@ -156,16 +170,20 @@ def accumulate_tracking(
     magnitude = 0.0
     squared = 0.0
     peak_torque = 0.0
+    peak_applied = 0.0
     outside = False
     breach = False
     for i in range(3):
         e = attitude[i] - reference[i]
         if not (math.isfinite(torque[i]) and math.isfinite(attitude[i])):
             sums.nonfinite = True
+        if not abs(e) <= DIVERGENCE_RAD and t < sums.diverged_at:
+            sums.diverged_at = t
         if mask[i] > 0:
             magnitude = max(magnitude, abs(e))
             squared += e * e
             peak_torque = max(peak_torque, abs(torque[i]))
+            peak_applied = max(peak_applied, abs(applied[i]))
             upper = sums.upper_branch[i] > 0
             lo = config.sigma if upper else 1.0
             hi = 1.0 if upper else config.sigma
@@ -175,6 +193,7 @@ def accumulate_tracking(
     sums.last_time = t
     sums.peak_error = max(sums.peak_error, magnitude)
     sums.peak_torque = max(sums.peak_torque, peak_torque)
+    sums.peak_applied_torque = max(sums.peak_applied_torque, peak_applied)
     if t >= config.fault_onset:
         sums.peak_error_after_onset = max(sums.peak_error_after_onset, magnitude)
         sums.steps_after_onset += 1
@@ -193,6 +212,8 @@ def accumulate_tracking(
         sums.settled_since = t
     sums.steps_outside += 1 if outside else 0
     sums.breach_steps += 1 if breach else 0
+    if breach and t < sums.first_breach:
+        sums.first_breach = t
 
 
 @njit(cache=True)
@@ -220,6 +241,7 @@ def _accumulate_run(
     attitude: FloatArray,
     reference: FloatArray,
     torque: FloatArray,
+    applied: FloatArray,
     breached: NDArray[np.uint8],
     estimate: FloatArray,
     lumped: FloatArray,
@@ -227,12 +249,70 @@ def _accumulate_run(
 ) -> None:
     """Every step of a recorded run (``estimate`` with no rows: no SMDO)."""
     for k in range(time.shape[0]):
-        accumulate_tracking(config, sums, time[k], attitude[k], reference[k], torque[k], breached[k])
+        accumulate_tracking(
+            config, sums, time[k], attitude[k], reference[k], torque[k], applied[k], breached[k]
+        )
         if estimate.shape[0] > 0:
             accumulate_estimate(config, sums, estimate[k], lumped[k], disturbance[k])
 
 
 def metrics_from_sums(
+    scenario: Scenario, controller: str, observer: bool, sums: np.void, step_s: float
+) -> dict:
+    """The metrics dict of a run of ``scenario`` from its ``METRIC_SUMS`` record ``sums``.
+
+    ``breach_steps``: steps on which the law's funnel was breached; under the ``reset`` policy each
+    is a restart of the funnel (``funnel_resets``), and such a run counts as ``breached`` however
+    bounded it stays. ``first_breach_s``: the first of them; a metric measured after it was
+    measured on a loop whose own funnel had already given way: the metrics whose whole window lies
+    after it are listed in ``after_first_breach`` (the report marks them). ``diverged_at_s``: the
+    first step beyond ``DIVERGENCE_RAD`` (or non-finite); ``finite`` is false from then on.
+    """
+    metrics = _metrics_from_sums(scenario, controller, observer, sums, step_s)
+    funnel = controller in ("fpbsmc", "pbc")
+    first = float(sums["first_breach"])
+    policy = getattr(scenario.gains, controller).breach_policy if funnel else None
+    metrics["breached"] = bool(funnel and sums["breach_steps"] > 0)
+    metrics["breach_policy"] = policy
+    metrics["funnel_resets"] = int(sums["breach_steps"]) if policy == "reset" else 0
+    metrics["first_breach_s"] = first if math.isfinite(first) else None
+    metrics["after_first_breach"] = (
+        [k for k, start in _WINDOWS.items() if _window_start(scenario, start) >= first]
+        if metrics["breached"]
+        else []
+    )
+    diverged = float(sums["diverged_at"])
+    metrics["diverged_at_s"] = diverged if math.isfinite(diverged) else None
+    metrics["finite"] = metrics["finite"] and not math.isfinite(diverged)
+    metrics["peak_applied_torque_Nm"] = float(sums["peak_applied_torque"])
+    metrics["actuation"] = scenario.actuator.kind
+    return metrics
+
+
+# the window each metric is measured on: from t = 0, the fault onset, Tf, or the final window
+_WINDOWS = {
+    "peak_error_rad": "start",
+    "peak_error_after_onset_rad": "onset",
+    "peak_error_after_tf_rad": "tf",
+    "rms_error_after_tf_rad": "tf",
+    "final_error_rad": "final",
+    "settling_time_s": "start",
+    "time_outside_bound_s": "start",
+    "time_outside_bound_after_tf_s": "tf",
+}
+
+
+def _window_start(scenario: Scenario, start: str) -> float:
+    onset = fault_onset(scenario)
+    return {
+        "start": 0.0,
+        "onset": math.inf if onset is None else onset,
+        "tf": scenario.gains.fpbsmc.Tf,
+        "final": scenario.scenario.duration_s - scenario.metrics.final_window_s,
+    }[start]
+
+
+def _metrics_from_sums(
     scenario: Scenario, controller: str, observer: bool, sums: np.void, step_s: float
 ) -> dict:
     """The metrics dict of a run of ``scenario`` from its ``METRIC_SUMS`` record ``sums``."""
@@ -305,6 +385,7 @@ def compute_metrics(scenario: Scenario, result: SimulationResult) -> dict:
         series(result.attitude),
         series(result.reference),
         series(result.commanded_torque),
+        series(result.applied),
         series(result.breached, np.uint8),
         series(result.disturbance_estimate) if result.observer else no_rows,
         series(result.lumped_disturbance) if result.observer else no_rows,

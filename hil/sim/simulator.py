@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from hil.config.scenario import RunBlocks, Scenario, build_run
+from hil.config.scenario import ActuationStage, RunBlocks, Scenario, build_run
 from hil.core.plants.second_order import SecondOrderPlant
 
 
@@ -95,7 +95,7 @@ def simulate_blocks(blocks: RunBlocks, steps: int, dt: float, scenario_name: str
         ref = reference.sample(t)
         command = control.step(t, measurement, ref, dt)
         delivered = actuator.deliver(t, command.torque)
-        applied = getattr(actuator, "applied", command.torque)  # an [actuator] stage's applied torque
+        applied = _applied(actuator, command.torque)
         tau_d = disturbance.sample(t)
         efficiency, bias = schedule.at(t)
         out["attitude"][k] = measurement.attitude
@@ -128,6 +128,14 @@ def simulate_blocks(blocks: RunBlocks, steps: int, dt: float, scenario_name: str
         applied_torque=applied_torque,
         **out,
     )
+
+
+def _applied(actuator: object, command: np.ndarray) -> np.ndarray:
+    """The torque an ``[actuator]`` stage applied (behind a command link too); the command without one."""
+    for block in (actuator, getattr(actuator, "actuator", None)):
+        if isinstance(block, ActuationStage):
+            return block.applied
+    return command
 
 
 @njit(cache=True)
