@@ -55,12 +55,15 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     return 0
 
 
+ACTUATION_ORDER = ("ideal", "limited", "brakes")
+
+
 def _cmd_paper(args: argparse.Namespace) -> int:
     from hil.studies.paper import run_paper
 
     out = Path(args.out)
     print(f"hil paper: running the paper's experiments{' (quick)' if args.quick else ''} -> {out}/")
-    summary = run_paper(out, quick=args.quick, jobs=args.jobs)
+    summary = run_paper(out, quick=args.quick, jobs=args.jobs, actuations=args.actuation or ACTUATION_ORDER)
     claims = summary["claims"]
     for c in claims:
         verdict = {True: "reproduced", False: "NOT reproduced", None: "not run"}[c["reproduced"]]
@@ -240,6 +243,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="logs/paper", help="output directory (default logs/paper)")
     p.add_argument("--quick", action="store_true", help="shorter runs (each scenario's quick_duration_s)")
     p.add_argument("--jobs", type=int, help="worker processes (default: one per core)")
+    p.add_argument(
+        "--actuation",
+        action="append",
+        choices=ACTUATION_ORDER,
+        help="decide the claims under this actuation (repeat for several; the first is the main runs'; "
+        "default: ideal, limited and brakes)",
+    )
     p.set_defaults(func=_cmd_paper)
 
     p = sub.add_parser("model", help="the 9-DOF model: trim check, comparison with the second-order model")

@@ -36,8 +36,10 @@ MetricName = Literal[
     "peak_error_after_onset_rad",
     "peak_error_after_tf_rad",
     "rms_error_after_tf_rad",
+    "rms_error_after_onset_rad",
     "final_error_rad",
     "settling_time_s",
+    "settling_after_onset_s",
     "time_outside_bound_s",
     "time_outside_bound_after_tf_s",
     "breach_steps",
@@ -78,6 +80,8 @@ METRIC_SUMS = np.dtype(
         ("peak_error", np.float64),
         ("peak_error_after_onset", np.float64),
         ("steps_after_onset", np.int64),
+        ("squared_error_after_onset", np.float64),
+        ("unsettled_after_onset", np.bool_),  # left the settle band at or after the fault onset
         ("peak_error_after_tf", np.float64),
         ("squared_error_after_tf", np.float64),
         ("steps_after_tf", np.int64),
@@ -197,6 +201,9 @@ def accumulate_tracking(
     if t >= config.fault_onset:
         sums.peak_error_after_onset = max(sums.peak_error_after_onset, magnitude)
         sums.steps_after_onset += 1
+        sums.squared_error_after_onset += squared
+        if magnitude > config.settle_band:
+            sums.unsettled_after_onset = True
     if t >= config.settling_time:
         sums.peak_error_after_tf = max(sums.peak_error_after_tf, magnitude)
         sums.squared_error_after_tf += squared
@@ -343,9 +350,15 @@ def _metrics_from_sums(
         )
         if after_tf
         else None,
+        "rms_error_after_onset_rad": float(
+            np.sqrt(sums["squared_error_after_onset"] / (sums["steps_after_onset"] * n_axes))
+        )
+        if sums["steps_after_onset"]
+        else None,
         "final_error_rad": float(sums["final_error"]),
         "settle_band_rad": settle_band(scenario),
         "settling_time_s": settling,
+        "settling_after_onset_s": _settling_after_onset(sums, onset),
         "time_outside_bound_s": float(sums["steps_outside"] * step_s),
         "time_outside_bound_after_tf_s": float(sums["steps_outside_after_tf"] * step_s),
         "breach_steps": int(sums["breach_steps"]),
@@ -366,6 +379,16 @@ def _metrics_from_sums(
         rms_fault_residual = float(np.sqrt(sums["fault_residual_sq"] / count))
         metrics["fault_estimate_relative_error"] = rms_fault_residual / rms_fault if rms_fault > 0 else None
     return metrics
+
+
+def _settling_after_onset(sums: np.void, onset: float | None) -> float | None:
+    """The time from the fault onset until the error enters the settle band for good: 0 if it never
+    leaves it after the onset, None if it is outside at the end (or there is no fault)."""
+    if onset is None or not sums["steps_after_onset"] or sums["unsettled_now"]:
+        return None
+    if not sums["unsettled_after_onset"]:
+        return 0.0
+    return max(0.0, float(sums["settled_since"]) - onset)
 
 
 def compute_metrics(scenario: Scenario, result: SimulationResult) -> dict:

@@ -1,8 +1,21 @@
 """The paper's claims (SPEC section 8), each decided from the project's own runs.
 
-Each claim has an id, the paper's text, the rule the project uses to decide it (stated before the
-numbers), ``reproduced`` (True/False, or None when the runs it needs are missing) and the numbers.
-A claim that does not reproduce is reported as such.
+Each claim has an id, the paper's text, the rule the project uses to decide it, ``reproduced``
+(True/False, or None when the runs it needs are missing) and the numbers. A claim that does not
+reproduce is reported as such.
+
+Rules mended after their numbers were seen keep their old rule and its decision beside the new
+one (``old``: rule, decision, the reason for the change), so that no change of rule is silent:
+
+- IV-B2-faster measured settling from t = 0, so the transient before the fault decided it; it now
+  measures settling after the fault onset (``settling_after_onset_s``).
+- IV-B2-final ranked on the last second only, where a controller that made a large excursion just
+  after the fault could "win"; it now ranks the RMS error over the whole window after the fault
+  onset (``rms_error_after_onset_rad``).
+- IV-A1-closed-loop holds whenever the controller tracks on both plants, so it tests the controller,
+  not whether the models agree: it is labelled a controller test (``kind``), its rule unchanged.
+- IV-B1-all-track's final-error part (max |e| over the last second below F_Tf) was set after the
+  IV-B1 numbers were seen; it is kept and marked so (:data:`RULES_SET_AFTER_NUMBERS`).
 """
 
 from __future__ import annotations
@@ -13,10 +26,14 @@ from collections.abc import Callable, Sequence
 INF = math.inf
 FAULTS = ("a", "b", "c", "d")
 ESTIMATE_TOLERANCE = 0.10  # "accurately": RMS error below 10 % of the RMS fault torque
+# the rules set or changed after their numbers were seen (the report says so beside each)
+RULES_SET_AFTER_NUMBERS = ("IV-A1-closed-loop", "IV-B1-all-track", "IV-B2-faster", "IV-B2-final")
 
 
-def _settle(run: dict) -> float:
-    return INF if run["settling_time_s"] is None else run["settling_time_s"]
+def _settle(run: dict, key: str = "settling_time_s") -> float:
+    """A settling time, never settled counting as infinitely slow."""
+    value = run.get(key)
+    return INF if value is None else value
 
 
 class _Runs:
@@ -31,23 +48,36 @@ class _Runs:
         return self.index[(scenario, controller, smdo)]
 
 
-def _claim(cid: str, text: str, rule: str, checks: list[tuple[bool, dict]] | None) -> dict:
+def _claim(
+    cid: str,
+    text: str,
+    rule: str,
+    checks: list[tuple[bool, dict]] | None,
+    old: tuple[str, list[tuple[bool, dict]] | None, str] | None = None,
+    kind: str = "claim",
+) -> dict:
+    """A decided claim; ``old``: the rule it replaced, that rule's checks, and the reason."""
+    claim: dict = {"id": cid, "text": text, "rule": rule, "kind": kind}
     if not checks:
-        return {
-            "id": cid,
-            "text": text,
-            "rule": rule,
+        claim |= {
             "reproduced": None,
             "numbers": [],
             "note": "the runs this claim needs were not part of this report",
         }
-    return {
-        "id": cid,
-        "text": text,
-        "rule": rule,
-        "reproduced": all(ok for ok, _ in checks),
-        "numbers": [dict(n, holds=ok) for ok, n in checks],
-    }
+    else:
+        claim |= {
+            "reproduced": all(ok for ok, _ in checks),
+            "numbers": [dict(n, holds=ok) for ok, n in checks],
+        }
+    claim["rule_set_after_numbers"] = cid in RULES_SET_AFTER_NUMBERS
+    if old is not None:
+        old_rule, old_checks, reason = old
+        claim["old"] = {
+            "rule": old_rule,
+            "reproduced": all(ok for ok, _ in old_checks) if old_checks else None,
+            "reason": reason,
+        }
+    return claim
 
 
 Check = Callable[..., tuple[bool, dict]]  # (scenario, smdo, *one run per controller) -> (holds, numbers)
@@ -81,6 +111,11 @@ def _degradation(runs: _Runs, b2: list[str]) -> list[tuple[bool, dict]] | None:
     return checks
 
 
+def _number(value: float | None) -> float:
+    """A metric to rank by: a missing one (None) ranks last."""
+    return INF if value is None else value
+
+
 def evaluate_claims(run_list: list[dict], windows: dict[str, dict] | None = None) -> list[dict]:
     """Decide every claim of SPEC 8 from ``run_list`` (metrics dicts of :mod:`hil.sim.metrics`).
 
@@ -92,7 +127,7 @@ def evaluate_claims(run_list: list[dict], windows: dict[str, dict] | None = None
 
     def compare(key: str, settle: bool = False) -> Check:
         def fn(sc: str, o: bool, f: dict, b: dict, p: dict) -> tuple[bool, dict]:
-            value = _settle if settle else (lambda r: r[key])
+            value = (lambda r: _settle(r, key)) if settle else (lambda r: _number(r[key]))
             return (
                 value(f) < min(value(b), value(p)),
                 {"scenario": sc, "smdo": o, "fpbsmc": f[key], "bsmc": b[key], "pbc": p[key]},
@@ -103,14 +138,27 @@ def evaluate_claims(run_list: list[dict], windows: dict[str, dict] | None = None
     model_check = (windows or {}).get("iv_a1_model_check")
     for kind, reading in (
         ("open_loop", "open loop, the paper's wording: the same torque doublet on both models"),
-        ("closed_loop", "closed loop: FPBSMC + SMDO tracking the same reference on both models"),
+        (
+            "closed_loop",
+            "CONTROLLER TEST, not a test of the models' agreement (it holds whenever the controller "
+            "tracks on both): FPBSMC + SMDO tracking the same reference on both models",
+        ),
     ):
+        checks = None if model_check is None else [(model_check[kind]["consistent"], dict(model_check[kind]))]
         claims.append(
             _claim(
                 f"IV-A1-{kind.replace('_', '-')}",
                 "The yaw outputs of the 9-DOF model and the second-order model remain consistent (Fig. 5).",
                 f"{reading}; RMS yaw difference at most 10 % of the second-order model's peak yaw",
-                None if model_check is None else [(model_check[kind]["consistent"], dict(model_check[kind]))],
+                checks,
+                None
+                if kind == "open_loop"
+                else (
+                    "the same rule, unlabelled",
+                    checks,
+                    "it cannot fail while the controller tracks on both plants: a controller test",
+                ),
+                "claim" if kind == "open_loop" else "controller test",
             )
         )
 
@@ -224,16 +272,30 @@ def evaluate_claims(run_list: list[dict], windows: dict[str, dict] | None = None
         _claim(
             "IV-B2-faster",
             "Under faults, FPBSMC converges faster than BSMC and PBC.",
-            "for every fault and SMDO setting, FPBSMC's settling time into the F_Tf band is the shortest",
-            _each(runs, b2, trio, [True, False], compare("settling_time_s", settle=True)),
+            "for every fault and SMDO setting, FPBSMC's settling time into the F_Tf band after the fault "
+            "onset is the shortest",
+            _each(runs, b2, trio, [True, False], compare("settling_after_onset_s", settle=True)),
+            (
+                "for every fault and SMDO setting, FPBSMC's settling time into the F_Tf band (from t = 0) "
+                "is the shortest",
+                _each(runs, b2, trio, [True, False], compare("settling_time_s", settle=True)),
+                "settling from t = 0 repeats the transient before the fault; the claim is about the fault",
+            ),
         )
     )
     claims.append(
         _claim(
             "IV-B2-final",
             "Under faults, FPBSMC's final error is smaller than BSMC's and PBC's.",
-            "for every fault and SMDO setting, FPBSMC's final error is below both baselines'",
-            _each(runs, b2, trio, [True, False], compare("final_error_rad")),
+            "for every fault and SMDO setting, FPBSMC's RMS error over the whole window after the fault "
+            "onset is below both baselines'",
+            _each(runs, b2, trio, [True, False], compare("rms_error_after_onset_rad")),
+            (
+                "for every fault and SMDO setting, FPBSMC's final error (max |e| over the last second) is "
+                "below both baselines'",
+                _each(runs, b2, trio, [True, False], compare("final_error_rad")),
+                "the last second alone let a controller with a large excursion after the fault rank first",
+            ),
         )
     )
     claims.append(

@@ -1,7 +1,23 @@
 """`hil paper`: every experiment of SPEC section 8, its metrics, figures and claims.
 
-Writes ``DIR/report.md``, ``DIR/summary.json`` (``runs`` and ``claims``) and one PNG per scenario.
-Scenarios run in parallel worker processes (one per core by default).
+Writes ``DIR/report.md``, ``DIR/summary.json`` (``runs``, ``claims`` and ``variants``) and one PNG per
+scenario. Scenarios run in parallel worker processes (one per core by default).
+
+The main runs (figures, the runs table) are those of the first actuation asked for, with each
+scenario's own breach policy. The claims are then decided again, with the same rules, by the batch
+simulator (:mod:`hil.sim.batch`, equal to the scalar runs to 1e-9) under every actuation asked for
+(``ideal``, ``limited``, ``brakes``: :mod:`hil.core.actuation`) and under both funnel breach
+policies (``reset``, ``clamp``), and once more with PBC at a step where it is stable.
+
+**PBC's stable step.** Near ``e4 = 0`` the PBC's error dynamics under (57) are
+``deps'/dt = kappa' e4' - k4 eps'`` and ``de4'/dt = -kappa' eps' - k5 e4'``: a pair of eigenvalues
+``-(k4 + k5)/2 +- j kappa'`` with ``kappa' = (dT/de')/rho >= 2/rho``. A zero-order hold over a step
+``h`` delays the torque by ``h/2`` on average, and a delay ``tau`` on a loop of frequency
+``kappa'`` removes about ``kappa'^2 tau`` of its damping coefficient ``k4 + k5``; the half of it
+that belongs to each eigenvalue, ``kappa'^2 h / 2`` against ``(k4 + k5) / 2``, gives the bound
+``h < (k4 + k5) / kappa'^2 = (k4 + k5) rho_inf^2 / 4`` (:func:`pbc_stable_step`). Table I
+(``k4 8, k5 12, rho_inf 0.002``): ``h < 2e-5 s``; Table II (``10, 10, 0.005``): ``h < 1.25e-4 s``.
+At h = 1 ms both are far past it.
 """
 
 from __future__ import annotations
@@ -11,13 +27,17 @@ import os
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
 from hil.config.scenario import Scenario, cases, load_scenario
+from hil.core.actuation import ACTUATIONS, Actuation
+from hil.core.performance import BreachPolicy
 from hil.io.provenance import git_revision, package_versions
+from hil.sim.batch import BatchCase, BatchSimulator, batch_key
 from hil.sim.metrics import compute_metrics
 from hil.sim.simulator import SimulationResult, simulate
 from hil.studies.claims import evaluate_claims
@@ -35,16 +55,127 @@ PAPER_SCENARIOS = (
 )
 
 
-def _prepare(name: str, quick: bool) -> Scenario:
+POLICIES: tuple[BreachPolicy, ...] = ("reset", "clamp")
+# the steps PBC may run at, largest first (each divides 1 ms)
+PBC_STEPS = (1e-3, 5e-4, 2e-4, 1e-4, 5e-5, 2e-5, 1e-5, 5e-6, 2e-6, 1e-6)
+
+
+def pbc_stability_bound(scenario: Scenario) -> float:
+    """The largest step (s) at which the sampled PBC keeps its damping: ``(k4 + k5) rho_inf^2 / 4``
+    (module docstring)."""
+    g = scenario.gains.pbc
+    return (g.k4 + g.k5) * g.rho_inf**2 / 4.0
+
+
+def pbc_stable_step(scenario: Scenario) -> float:
+    """The largest of :data:`PBC_STEPS` within the stability bound."""
+    bound = pbc_stability_bound(scenario)
+    return next((h for h in PBC_STEPS if h <= bound), PBC_STEPS[-1])
+
+
+def _prepare(name: str, quick: bool, actuation: str = "ideal") -> Scenario:
     scenario = load_scenario(name)
     if quick and scenario.scenario.quick_duration_s is not None:
         scenario = scenario.with_duration(scenario.scenario.quick_duration_s)
+    if actuation != "ideal":
+        scenario = scenario.with_actuation(cast(Actuation, actuation))
     return scenario
 
 
-def _run_scenario(name: str, quick: bool) -> tuple[str, dict | list[SimulationResult], float]:
+def with_policy(scenario: Scenario, policy: BreachPolicy) -> Scenario:
+    """The scenario with both funnel laws (FPBSMC, PBC) on the breach ``policy``."""
+    gains = scenario.gains
+    return replace(
+        scenario,
+        gains=replace(
+            gains,
+            fpbsmc=replace(gains.fpbsmc, breach_policy=policy),
+            pbc=replace(gains.pbc, breach_policy=policy),
+        ),
+    )
+
+
+def with_step(scenario: Scenario, step_s: float) -> Scenario:
+    return replace(scenario, scenario=replace(scenario.scenario, step_s=step_s))
+
+
+def batch_runs(scenarios: Sequence[Scenario], only: str | None = None) -> tuple[list[dict], dict[str, dict]]:
+    """Every case of ``scenarios`` (or only the controller ``only``) through the batch simulator:
+    the metrics dicts, and the IV-A2 error windows (that scenario's SMC run recorded)."""
+    all_cases = [
+        BatchCase(sc, c, o)
+        for sc in scenarios
+        if sc.model_check is None
+        for c, o in cases(sc)
+        if only in (None, c)
+    ]
+    groups: dict[tuple[object, ...], list[int]] = {}
+    for i, case in enumerate(all_cases):
+        groups.setdefault(batch_key(case), []).append(i)
+    metrics: list[dict] = [{} for _ in all_cases]
+    windows: dict[str, dict] = {}
+    for members in groups.values():
+        group = [all_cases[i] for i in members]
+        record = any(c.scenario.scenario.name == "iv_a2_fault_model" for c in group)
+        result = BatchSimulator(group, record=record).run()
+        for j, i in enumerate(members):
+            metrics[i] = result.metrics[j]
+            case = all_cases[i]
+            if record and case.scenario.scenario.name == "iv_a2_fault_model" and case.controller == "smc":
+                run = result.member(j)
+                mask = case.scenario.axes_mask
+                windows["iv_a2_fault_model"] = {
+                    "before": _error_window(run, mask, 0.3, 0.5),
+                    "after": _error_window(run, mask, 0.5, 1.0),
+                }
+    return metrics, windows
+
+
+def claim_variants(
+    names: Sequence[str], quick: bool, actuations: Sequence[str], model_check: dict | None
+) -> dict[str, dict]:
+    """The claims decided again under every actuation and breach policy, and with PBC at its stable
+    step (ideal actuation, the scenarios' own policy): ``{label: {"claims", "runs", ...}}``."""
+    variants: dict[str, dict] = {}
+    base = [_prepare(n, quick) for n in names]
+    for actuation in actuations:
+        for policy in POLICIES:
+            scenarios = [with_policy(_prepare(n, quick, actuation), policy) for n in names]
+            runs, windows = batch_runs(scenarios)
+            if model_check is not None:
+                windows["iv_a1_model_check"] = model_check
+            variants[f"{actuation}/{policy}"] = {
+                "actuation": actuation,
+                "breach_policy": policy,
+                "claims": evaluate_claims(runs, windows),
+                "runs": runs,
+            }
+    runs, windows = batch_runs(base)
+    steps = {sc.scenario.name: pbc_stable_step(sc) for sc in base if "pbc" in sc.scenario.controllers}
+    fine, _ = batch_runs(
+        [with_step(sc, steps[sc.scenario.name]) for sc in base if sc.scenario.name in steps], "pbc"
+    )
+    merged = [r for r in runs if r["controller"] != "pbc"] + fine
+    if model_check is not None:
+        windows["iv_a1_model_check"] = model_check
+    variants["ideal/PBC at its stable step"] = {
+        "actuation": "ideal",
+        "breach_policy": "scenario",
+        "pbc_step_s": steps,
+        "pbc_stability_bound_s": {
+            sc.scenario.name: pbc_stability_bound(sc) for sc in base if sc.scenario.name in steps
+        },
+        "claims": evaluate_claims(merged, windows),
+        "runs": fine,
+    }
+    return variants
+
+
+def _run_scenario(
+    name: str, quick: bool, actuation: str = "ideal"
+) -> tuple[str, dict | list[SimulationResult], float]:
     """Run every case of a scenario; a ``[model_check]`` scenario runs the IV-A1 comparison instead."""
-    scenario = _prepare(name, quick)
+    scenario = _prepare(name, quick, actuation)
     start = time.perf_counter()
     if scenario.model_check is not None:
         return name, compare_models(scenario), time.perf_counter() - start
@@ -63,8 +194,14 @@ def run_paper(
     jobs: int | None = None,
     names: Sequence[str] = PAPER_SCENARIOS,
     log: Callable[[str], object] = print,
+    actuations: Sequence[str] = tuple(ACTUATIONS),
 ) -> dict:
-    """Run the experiments, write the report; return the summary dict."""
+    """Run the experiments, write the report; return the summary dict. The main runs are under
+    ``actuations[0]``; the claims are decided again under each of ``actuations``."""
+    for kind in actuations:
+        if kind not in ACTUATIONS:
+            raise ValueError(f"unknown actuation {kind!r}; choose from {sorted(ACTUATIONS)}")
+    primary = actuations[0]
     from hil.studies.plots import scenario_figure
 
     out.mkdir(parents=True, exist_ok=True)
@@ -75,10 +212,10 @@ def run_paper(
     figures: dict[str, str] = {}
     timing: dict[str, float] = {}
     with ProcessPoolExecutor(max_workers=jobs) as pool:
-        futures = [pool.submit(_run_scenario, name, quick) for name in names]
+        futures = [pool.submit(_run_scenario, name, quick, primary) for name in names]
         for future in futures:
             name, results, seconds = future.result()
-            scenario = _prepare(name, quick)
+            scenario = _prepare(name, quick, primary)
             timing[name] = seconds
             if scenario.model_check is not None:
                 assert isinstance(results, dict), "a [model_check] scenario returns its comparison"
@@ -97,8 +234,11 @@ def run_paper(
             figures[name] = scenario_figure(scenario, results, out / f"{name}.png").name
             log(f"  {name}: {len(results)} runs in {seconds:.1f} s")
     claims = evaluate_claims(runs, windows)
+    log("  deciding the claims again under each actuation and breach policy, and PBC at its stable step")
+    variants = claim_variants(names, quick, actuations, windows.get("iv_a1_model_check"))
     summary = {
         "quick": quick,
+        "actuation": primary,
         "git_revision": git_revision(),
         "packages": package_versions(),
         "wall_time_s": time.perf_counter() - started,
@@ -106,6 +246,7 @@ def run_paper(
         "runs": runs,
         "model_check": windows.get("iv_a1_model_check"),
         "claims": claims,
+        "variants": variants,
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     (out / "report.md").write_text(render_report(summary, figures))
@@ -122,9 +263,145 @@ def _fmt(value: object) -> str:
     return str(value)
 
 
+_VERDICT = {True: "**yes**", False: "**no**", None: "not run"}
+_SHORT = {True: "yes", False: "no", None: "—"}
+
+
+def _claims_section(summary: dict) -> list[str]:
+    claims = summary["claims"]
+    lines = [
+        "## Claims",
+        "",
+        f"Main runs: actuation `{summary.get('actuation', 'ideal')}`, each scenario's own breach policy. "
+        "*Kind*: a *controller test* cannot tell the models apart, however it comes out. ‡: a rule set or "
+        "changed after its numbers were seen (its old rule and decision are below).",
+        "",
+        "| id | claim | rule | kind | reproduced |",
+        "|---|---|---|---|---|",
+    ]
+    for c in claims:
+        mark = " ‡" if c.get("rule_set_after_numbers") else ""
+        lines.append(
+            f"| {c['id']}{mark} | {c['text']} | {c['rule']} | {c.get('kind', 'claim')} | {_VERDICT[c['reproduced']]} |"
+        )
+    mended = [c for c in claims if c.get("old")]
+    if mended:
+        lines += [
+            "",
+            "### Rules mended, the old decision beside the new",
+            "",
+            "| id | old rule | old decision | new decision | why it changed |",
+            "|---|---|---|---|---|",
+        ]
+        for c in mended:
+            o = c["old"]
+            lines.append(
+                f"| {c['id']} | {o['rule']} | {_SHORT[o['reproduced']]} | {_SHORT[c['reproduced']]} | {o['reason']} |"
+            )
+    return lines
+
+
+def _variants_section(summary: dict) -> list[str]:
+    variants = summary.get("variants") or {}
+    if not variants:
+        return []
+    labels = list(variants)
+    ids = [c["id"] for c in summary["claims"]]
+    decided = {label: {c["id"]: c["reproduced"] for c in v["claims"]} for label, v in variants.items()}
+    actuations = list(
+        dict.fromkeys(v["actuation"] for v in variants.values() if v["breach_policy"] != "scenario")
+    )
+    lines = [
+        "",
+        "## Claims under each actuation and breach policy",
+        "",
+        "The same rules on batch runs (equal to the scalar runs to 1e-9). *ideal*: the paper's unlimited "
+        "torque; *limited*: the torque clipped and slewed to the brakes' envelope at trim; *brakes*: the "
+        "torque allocated to the two brakes (docs/nine-dof.md, Brake actuation). *reset*/*clamp*: the "
+        "funnel breach policy of FPBSMC and PBC. *reset = clamp*: the two policies give the same decision.",
+        "",
+        "| id | " + " | ".join(labels) + " | " + " | ".join(f"{a}: reset = clamp" for a in actuations) + " |",
+        "|---|" + "---|" * (len(labels) + len(actuations)),
+    ]
+    for cid in ids:
+        cells = [_SHORT[decided[label].get(cid)] for label in labels]
+        same = [
+            _SHORT[decided[f"{a}/reset"].get(cid) == decided[f"{a}/clamp"].get(cid)]
+            for a in actuations
+            if f"{a}/reset" in decided and f"{a}/clamp" in decided
+        ]
+        lines.append(f"| {cid} | " + " | ".join(cells) + " | " + " | ".join(same) + " |")
+    lines += [
+        "",
+        "Claims reproduced: "
+        + ", ".join(
+            f"{label} {sum(1 for v in decided[label].values() if v)}/{len(decided[label])}"
+            for label in labels
+        )
+        + ".",
+    ]
+    stable = variants.get("ideal/PBC at its stable step")
+    if stable:
+        lines += [
+            "",
+            "### PBC at its stable step",
+            "",
+            "The sampled PBC keeps its damping for `h < (k4 + k5) rho_inf^2 / 4` (derived in "
+            "`hil/studies/paper.py`). Its runs at the largest step within that bound:",
+            "",
+            "| scenario | bound (s) | step (s) | SMDO | peak after onset | RMS after Tf | final | outside (s) | diverged at (s) |",
+            "|---|---|---|---|---|---|---|---|---|",
+        ]
+        for r in stable["runs"]:
+            name = r["scenario"]
+            lines.append(
+                f"| {name} | {_fmt(stable['pbc_stability_bound_s'][name])} | {_fmt(stable['pbc_step_s'][name])} "
+                f"| {_fmt(r['smdo'])} | {_fmt(r['peak_error_after_onset_rad'])} | {_fmt(r['rms_error_after_tf_rad'])} "
+                f"| {_fmt(r['final_error_rad'])} | {_fmt(r['time_outside_bound_s'])} | {_fmt(r['diverged_at_s'])} |"
+            )
+    return lines
+
+
+def _runs_section(summary: dict) -> list[str]:
+    lines = [
+        "",
+        "## Runs",
+        "",
+        "Errors on the controlled axis (yaw), in rad. *Peak after onset*: after the first fault starts. "
+        "*Final*: max |e| over the last second. *Outside*: time outside the prescribed bound F(t). "
+        "*Breaches*: steps on which the law's own funnel was breached; under the `reset` policy each "
+        "restarted the funnel (*resets*), and such a run counts as breached however bounded it stays; "
+        "a † marks a metric measured wholly after the first breach. *Diverged*: the first time an error "
+        "exceeded a full turn (such a run is never finite). *Torque*: peak commanded / peak applied, N m. "
+        "*D̂ err*: RMS(D̂ − D_fault) / RMS(D_fault).",
+        "",
+        "| scenario | controller | SMDO | peak | peak after onset | RMS after Tf | final | settling (s) "
+        "| outside (s) | breaches (resets, first at s) | diverged (s) | torque | D̂ err |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in summary["runs"]:
+        marked = set(r.get("after_first_breach", []))
+
+        def cell(key: str, run: dict = r, marked: set = marked) -> str:
+            return _fmt(run[key]) + (" †" if key in marked else "")
+
+        breach = str(r["breach_steps"])
+        if r.get("breached"):
+            breach += f" ({r['funnel_resets']}, {_fmt(r['first_breach_s'])})"
+        lines.append(
+            f"| {r['scenario']} | {r['controller']} | {_fmt(r['smdo'])} | {cell('peak_error_rad')} "
+            f"| {cell('peak_error_after_onset_rad')} | {cell('rms_error_after_tf_rad')} | {cell('final_error_rad')} "
+            f"| {cell('settling_time_s')} | {cell('time_outside_bound_s')} | {breach} | {_fmt(r.get('diverged_at_s'))} "
+            f"| {_fmt(r['peak_torque_Nm'])} / {_fmt(r.get('peak_applied_torque_Nm'))} "
+            f"| {_fmt(r['fault_estimate_relative_error'])} |"
+        )
+    return lines
+
+
 def render_report(summary: dict, figures: dict[str, str]) -> str:
     claims = summary["claims"]
     reproduced = sum(1 for c in claims if c["reproduced"])
+    late = [c["id"] for c in claims if c.get("rule_set_after_numbers")]
     lines = [
         "# Reproduction of the paper's simulation experiments",
         "",
@@ -132,57 +409,28 @@ def render_report(summary: dict, figures: dict[str, str]) -> str:
         f"`{summary['git_revision']}` in {summary['wall_time_s']:.0f} s."
         + (" Quick mode shortens runs (see each scenario's `quick_duration_s`)." if summary["quick"] else ""),
         "",
-        f"**{reproduced} of {len(claims)} claims reproduce.** Each claim's rule was fixed before its numbers "
-        "were seen; a claim that does not reproduce is listed as such. Readings of the paper (errata E1-E4) "
-        "are in `docs/readings.md`.",
+        f"**{reproduced} of {len(claims)} claims reproduce** (main runs). Every rule was fixed before its "
+        f"numbers were seen except {', '.join(late) or 'none'} (marked ‡), whose rules were set or changed "
+        "after; their old decisions are listed beside the new. A claim that does not reproduce is listed as "
+        "such. Readings of the paper (errata E1-E4) are in `docs/readings.md`.",
         "",
-        "## Claims",
-        "",
-        "| id | claim | rule | reproduced |",
-        "|---|---|---|---|",
     ]
-    for c in claims:
-        verdict = {True: "**yes**", False: "**no**", None: "not run"}[c["reproduced"]]
-        lines.append(f"| {c['id']} | {c['text']} | {c['rule']} | {verdict} |")
-    lines += ["", "### Numbers behind each claim", ""]
+    lines += _claims_section(summary)
+    lines += _variants_section(summary)
+    lines += ["", "### Numbers behind each claim (main runs)", ""]
     for c in claims:
         lines.append(f"- **{c['id']}** ({_fmt(c['reproduced'])}):")
         for n in c["numbers"]:
             lines.append("  - " + ", ".join(f"{k}={_fmt(v)}" for k, v in n.items()))
-    lines += [
-        "",
-        "## Runs",
-        "",
-        "Errors on the controlled axis (yaw), in rad. *Peak after onset*: after the first fault starts. "
-        "*Final*: max |e| over the last second. *Outside*: time outside the prescribed bound F(t). "
-        "*Breaches*: steps on which the law's own funnel was breached (and reset). *D̂ err*: RMS(D̂ − D_fault) / RMS(D_fault).",
-        "",
-        "| scenario | controller | SMDO | peak | peak after onset | RMS after Tf | final | settling (s) | outside (s) | breaches | D̂ err |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    for r in summary["runs"]:
-        lines.append(
-            "| {scenario} | {controller} | {smdo} | {peak} | {onset} | {rms} | {final} | {settle} | {outside} | {breach} | {d} |".format(
-                scenario=r["scenario"],
-                controller=r["controller"],
-                smdo=_fmt(r["smdo"]),
-                peak=_fmt(r["peak_error_rad"]),
-                onset=_fmt(r["peak_error_after_onset_rad"]),
-                rms=_fmt(r["rms_error_after_tf_rad"]),
-                final=_fmt(r["final_error_rad"]),
-                settle=_fmt(r["settling_time_s"]),
-                outside=_fmt(r["time_outside_bound_s"]),
-                breach=r["breach_steps"],
-                d=_fmt(r["fault_estimate_relative_error"]),
-            )
-        )
+    lines += _runs_section(summary)
     model_check = summary.get("model_check")
     if model_check:
         lines += [
             "",
             "## IV-A1: 9-DOF against second-order yaw (Fig. 5)",
             "",
-            "Heavy parameter set, trimmed glide. Yaw relative to its initial value, in rad.",
+            "Heavy parameter set, trimmed glide. Yaw relative to its initial value, in rad. The model check "
+            "runs once (ideal torque): its closed-loop reading is a controller test.",
             "",
             "| comparison | RMS difference | max difference | second-order peak | 9-DOF peak | consistent |",
             "|---|---|---|---|---|---|",
