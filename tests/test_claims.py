@@ -1,0 +1,139 @@
+"""The claims' rules (hil.studies.claims): every mended rule can fail, a reset run counts as
+breached, a diverged run is never finite, and the breach policy is shown."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from hil.config.scenario import load_scenario
+from hil.sim.batch import BatchCase, BatchSimulator
+from hil.studies.claims import evaluate_claims
+from hil.studies.paper import pbc_stability_bound, pbc_stable_step, with_policy
+
+B2 = [f"iv_b2_fault_{f}" for f in "abcd"]
+
+
+def _run(scenario: str, controller: str, smdo: bool, **metrics: float | None) -> dict:
+    base = {
+        "scenario": scenario,
+        "controller": controller,
+        "smdo": smdo,
+        "settling_time_s": 0.1,
+        "settling_after_onset_s": 0.1,
+        "final_error_rad": 1e-4,
+        "rms_error_after_onset_rad": 1e-4,
+        "rms_error_after_tf_rad": 1e-4,
+        "peak_error_after_onset_rad": 1e-3,
+        "time_outside_bound_s": 0.0,
+        "time_outside_bound_after_tf_s": 0.0,
+        "fault_estimate_relative_error": 0.01,
+        "disturbance_estimate_relative_error": 0.5,
+    }
+    return base | metrics
+
+
+def _b2_runs(fpbsmc: dict, baseline: dict) -> list[dict]:
+    """Every IV-B2 run, FPBSMC with ``fpbsmc``'s metrics and both baselines with ``baseline``'s."""
+    runs = []
+    for sc in B2:
+        for smdo in (True, False):
+            runs.append(_run(sc, "fpbsmc", smdo, **fpbsmc))
+            runs += [_run(sc, c, smdo, **baseline) for c in ("bsmc", "pbc")]
+    return runs
+
+
+def _claim(runs: list[dict], cid: str, windows: dict | None = None) -> dict:
+    return next(c for c in evaluate_claims(runs, windows) if c["id"] == cid)
+
+
+def test_b2_faster_is_decided_after_the_fault_onset_and_can_fail():
+    """FPBSMC settles first from t = 0 (the old rule holds) but last after the fault (the new rule
+    fails); and the other way round."""
+    runs = _b2_runs(
+        {"settling_time_s": 0.05, "settling_after_onset_s": 0.9},
+        {"settling_time_s": 0.5, "settling_after_onset_s": 0.2},
+    )
+    claim = _claim(runs, "IV-B2-faster")
+    assert claim["reproduced"] is False
+    assert claim["old"]["reproduced"] is True
+    runs = _b2_runs(
+        {"settling_time_s": 0.9, "settling_after_onset_s": 0.05},
+        {"settling_time_s": 0.5, "settling_after_onset_s": 0.2},
+    )
+    claim = _claim(runs, "IV-B2-faster")
+    assert claim["reproduced"] is True and claim["old"]["reproduced"] is False
+    # never settled after the fault counts as slowest
+    runs = _b2_runs({"settling_after_onset_s": None}, {"settling_after_onset_s": 3.0})
+    assert _claim(runs, "IV-B2-faster")["reproduced"] is False
+
+
+def test_b2_final_ranks_the_whole_window_after_the_fault_and_can_fail():
+    """FPBSMC has the smallest last-second error (the old rule holds) after a large excursion that
+    makes its RMS over the window after the fault the largest (the new rule fails)."""
+    runs = _b2_runs(
+        {"final_error_rad": 1e-6, "rms_error_after_onset_rad": 0.05},
+        {"final_error_rad": 1e-4, "rms_error_after_onset_rad": 1e-3},
+    )
+    claim = _claim(runs, "IV-B2-final")
+    assert claim["reproduced"] is False
+    assert claim["old"]["reproduced"] is True
+    assert "whole window after the fault" in claim["rule"]
+
+
+def test_a1_closed_loop_is_labelled_a_controller_test_and_can_fail():
+    """The closed-loop reading is a controller test, and it fails when the loops do not agree."""
+    check = {"rms_difference_rad": 0.3, "consistent": False}
+    windows = {"iv_a1_model_check": {"open_loop": dict(check), "closed_loop": dict(check)}}
+    claim = _claim([], "IV-A1-closed-loop", windows)
+    assert claim["kind"] == "controller test"
+    assert "CONTROLLER TEST" in claim["rule"]
+    assert claim["reproduced"] is False
+    assert claim["rule_set_after_numbers"]
+    windows["iv_a1_model_check"]["closed_loop"]["consistent"] = True
+    assert _claim([], "IV-A1-closed-loop", windows)["reproduced"] is True
+
+
+def test_a_reset_run_is_reported_as_breached():
+    """FPBSMC without the SMDO under fault (d): its funnel breaches and resets; the run counts as
+    breached, with its resets and the time of the first, and its post-breach metrics are marked.
+    With the SMDO it never breaches."""
+    scenario = load_scenario("iv_b2_fault_d").with_duration(3.0)
+    result = BatchSimulator([BatchCase(scenario, "fpbsmc", False), BatchCase(scenario, "fpbsmc", True)]).run()
+    reset, clean = result.metrics
+    assert reset["breach_policy"] == "reset"
+    assert reset["breached"] is True
+    assert reset["funnel_resets"] == reset["breach_steps"] > 0
+    assert 0.3 <= reset["first_breach_s"] < 3.0  # after the bias starts
+    assert "final_error_rad" in reset["after_first_breach"]
+    assert reset["finite"] is True
+    assert clean["breached"] is False and clean["funnel_resets"] == 0 and clean["first_breach_s"] is None
+    assert clean["after_first_breach"] == []
+
+
+def test_a_diverged_run_is_never_finite():
+    """PBC at 1 ms in IV-B1 with the clamp policy: its error runs away (under reset a restart of the
+    funnel hides it); the run is not finite and says when it diverged."""
+    scenario = with_policy(load_scenario("iv_b1_no_faults"), "clamp").with_duration(6.0)
+    metrics = BatchSimulator([BatchCase(scenario, "pbc", False)]).run().metrics[0]
+    assert metrics["breach_policy"] == "clamp"
+    assert metrics["funnel_resets"] == 0
+    assert metrics["diverged_at_s"] is not None and 1.0 < metrics["diverged_at_s"] < 6.0
+    assert metrics["finite"] is False
+    assert metrics["peak_error_rad"] > 2 * math.pi
+
+
+def test_pbc_stable_step_follows_the_derived_bound():
+    """``h < (k4 + k5) rho_inf^2 / 4``: Table I (8, 12, 0.002) gives 2e-5 s, Table II (10, 10, 0.005)
+    1.25e-4 s; PBC at the chosen step tracks IV-B1, where at 1 ms it does not."""
+    b1, b2 = load_scenario("iv_b1_no_faults"), load_scenario("iv_b2_fault_c")
+    assert pbc_stability_bound(b1) == pytest.approx(2e-5)
+    assert pbc_stability_bound(b2) == pytest.approx(1.25e-4)
+    assert pbc_stable_step(b1) == 1e-5 and pbc_stable_step(b2) == 1e-4
+    from dataclasses import replace
+
+    short = b1.with_duration(4.0)
+    fine = replace(short, scenario=replace(short.scenario, step_s=pbc_stable_step(b1)))
+    coarse, stable = (BatchSimulator([BatchCase(s, "pbc", False)]).run().metrics[0] for s in (short, fine))
+    assert stable["final_error_rad"] < stable["settle_band_rad"] < coarse["final_error_rad"]
