@@ -74,6 +74,18 @@ def _cmd_paper(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_claim_map(args: argparse.Namespace) -> int:
+    from hil.studies.claim_map import load_claim_map, run_claim_map, summary_line
+
+    spec = load_claim_map(args.spec)
+    out = Path(args.out or f"logs/claim_maps/{spec.claim_map.name}")
+    print(f"hil claim-map: {spec.claim_map.title} -> {out}/")
+    result = run_claim_map(spec, out, log=print if args.verbose else (lambda *_: None))
+    print(summary_line(result))
+    print(f"report: {out / 'report.md'}")
+    return 0
+
+
 def _cmd_scenarios(args: argparse.Namespace) -> int:
     from hil.config.scenario import available_scenarios, load_scenario
 
@@ -251,6 +263,12 @@ def build_parser() -> argparse.ArgumentParser:
         "default: ideal, limited and brakes)",
     )
     p.set_defaults(func=_cmd_paper)
+
+    p = sub.add_parser("claim-map", help="every claim of the paper decided over a grid of settings")
+    p.add_argument("spec", help="claim map name (hil/campaigns/NAME.toml) or path to a .toml file")
+    p.add_argument("--out", help="output directory (default logs/claim_maps/NAME)")
+    p.add_argument("--verbose", action="store_true", help="print every grid point")
+    p.set_defaults(func=_cmd_claim_map)
 
     p = sub.add_parser("model", help="the 9-DOF model: trim check, comparison with the second-order model")
     model_sub = p.add_subparsers(dest="model_command", required=True)
