@@ -27,7 +27,7 @@ import time
 
 import numpy as np
 
-from hil.config.scenario import build_disturbance, build_plant
+from hil.config.scenario import PlantActuation, build_disturbance, build_plant
 from hil.core.plants.nine_dof import NineDofPlant
 from hil.core.plants.nine_dof_kernel import ATTITUDE_B, POSITION, RATE_P, VELOCITY, part
 from hil.io.protocol import FIELDS, INDEX, ControlCode, Message, MessageType, payload
@@ -75,6 +75,7 @@ class PlantServer:
         self.scenario, self.h = node_scenario(args)
         self.steps = int(round(self.scenario.scenario.duration_s / self.h))
         self.plant = build_plant(self.scenario, args.plant_model)
+        self.actuation = PlantActuation(self.scenario, self.plant, self.h)  # the scenario's [actuator]
         self.disturbance = build_disturbance(self.scenario)
         self.endpoint = node_endpoint(args, "plant", node)
         self.controller = parse_address(args.controller)
@@ -176,6 +177,7 @@ class PlantServer:
     def advance(self, k: int, torque: np.ndarray, from_step: int) -> None:
         i = k % self.R
         tau_d = self.truth[i, DISTURBANCE_ROW]
+        torque = self.actuation.torque(torque)
         self.applied[i] = torque
         self.applied_step[i] = from_step
         self.disturbance_log[i] = tau_d
@@ -221,6 +223,7 @@ class PlantServer:
 
     def do_reset(self) -> None:
         self.plant.reset()
+        self.actuation.reset()
         self.disturbance.reset()
         self.node.event("reset", self.k * self.h, step=self.k)
         self.k = 0

@@ -240,3 +240,22 @@ def test_batch_member_equals_the_scalar_run_under_limited_actuation(name, kind):
         assert batch.metrics[0][key] == pytest.approx(metrics[key], rel=1e-9)
     assert batch.metrics[0]["actuation"] == kind
     assert metrics["peak_applied_torque_Nm"] < metrics["peak_torque_Nm"] / 10
+
+
+@pytest.mark.bench
+def test_lockstep_bench_flies_the_nine_dof_by_its_brakes(tmp_path):
+    """The lockstep bench over UDP with ``[actuator] kind = "brakes"``: the plant maps each received
+    torque to the brakes, so what it applies never exceeds what the brakes make at trim (the law asks
+    for far more), and the tracking figures are reported."""
+    from hil.bench.launcher import run_bench
+    from hil.bench.options import BenchOptions
+
+    summary = run_bench(
+        BenchOptions(scenario="demo_brakes", duration=0.4, mode="lockstep", out=str(tmp_path), record=False)
+    )
+    plant = np.load(tmp_path / "plant.npz")
+    assert summary["steps"] == 400 and summary["missed_frames"] == 0
+    yaw = np.abs(plant["applied"][:, 2])
+    assert 0 < yaw.max() <= 9.3e3 * 1.05  # the heavy canopy's full brake, ~9.2e3 N m at trim
+    assert np.isfinite(plant["truth"]).all()
+    assert summary["tracking"]["peak_error_rad"] > 0

@@ -446,6 +446,39 @@ class ActuationStage:
         return delivered
 
 
+class PlantActuation:
+    """The ``[actuator]`` where the plant receives its torque (the real-time and lockstep plant): the
+    received torque becomes the model's input. ``ideal``: unchanged. ``limited``: clipped and slewed.
+    ``brakes``: allocated to the brakes at the plant's state; the 9-DOF then makes the moment with its
+    aerodynamics, the second-order plant receives the trim effectiveness's torque. There the servos
+    and faults (servo bridge) act before the allocation, and the law is not told what was applied."""
+
+    def __init__(self, scenario: Scenario, plant: SecondOrderPlant | NineDofPlant, step_s: float) -> None:
+        self.params, self.plant, self.step_s = build_actuation(scenario), plant, step_s
+        self.kind = scenario.actuator.kind
+        self.applied = np.zeros(3)
+        self.reset()
+
+    def reset(self) -> None:
+        self.state = initial_actuation_state(self.params)
+
+    def torque(self, received: np.ndarray) -> np.ndarray:
+        """The torque to step the plant with (before ``tau_d``), the brakes set on a 9-DOF."""
+        if self.kind == "ideal":
+            return received
+        p, st, plant = self.params[0], self.state[0], self.plant
+        nine_dof = plant if p["kind"] == BRAKES and isinstance(plant, NineDofPlant) else None
+        if nine_dof is not None and p["local"]:
+            m = nine_dof.model
+            brake_effectiveness(
+                nine_dof.time, nine_dof.state, st["brakes"], m.record[()], m.panels, st["effectiveness"]
+            )
+        actuation_step(p, st, np.asarray(received, float), self.step_s, self.applied)
+        if nine_dof is not None:
+            nine_dof.actuate(st["brakes"], self.applied)  # the canopy makes all of it
+        return self.applied.copy()
+
+
 def _feed_back(control: ControlStackLike, applied: np.ndarray) -> None:
     """The applied torque into the stack's memory of its last torque (what the SMDO (9) uses)."""
     if isinstance(control, CompiledStack):
