@@ -137,3 +137,25 @@ def test_pbc_stable_step_follows_the_derived_bound():
     fine = replace(short, scenario=replace(short.scenario, step_s=pbc_stable_step(b1)))
     coarse, stable = (BatchSimulator([BatchCase(s, "pbc", False)]).run().metrics[0] for s in (short, fine))
     assert stable["final_error_rad"] < stable["settle_band_rad"] < coarse["final_error_rad"]
+
+
+def test_claim_map_decides_every_claim_at_every_point(tmp_path):
+    """A torque limit far above every command decides every claim as the unlimited runs do; the
+    brakes' own limit (1e4 N m) turns FPBSMC's IV-B1 bound claim; the report, JSON and a figure per
+    claim are written."""
+    from hil.studies.claim_map import Axis, ClaimMapInfo, ClaimMapSpec, mapped_scenarios, run_claim_map
+    from hil.studies.paper import batch_runs
+
+    spec = ClaimMapSpec(
+        ClaimMapInfo("t", "test", quick=True),
+        [Axis("torque_limit_Nm", [1e4, 1e9]), Axis("slew_time_s", [0.001])],
+    )
+    result = run_claim_map(spec, tmp_path, log=lambda *_: None)
+    low, high = (p["claims"] for p in result["points"])
+    runs, windows = batch_runs(mapped_scenarios(True))
+    ideal = {c["id"]: c["reproduced"] for c in evaluate_claims(runs, windows) if c["reproduced"] is not None}
+    assert high == ideal
+    assert ideal["IV-B1-inside"] is True and low["IV-B1-inside"] is False
+    assert result["runs"] == 2 * len(runs)
+    assert (tmp_path / "IV-B1-inside.png").stat().st_size > 5_000
+    assert "IV-B1-inside" in (tmp_path / "report.md").read_text()
