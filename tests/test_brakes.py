@@ -259,3 +259,19 @@ def test_lockstep_bench_flies_the_nine_dof_by_its_brakes(tmp_path):
     assert 0 < yaw.max() <= 9.3e3 * 1.05  # the heavy canopy's full brake, ~9.2e3 N m at trim
     assert np.isfinite(plant["truth"]).all()
     assert summary["tracking"]["peak_error_rad"] > 0
+
+
+def test_scaled_vehicle_flies_by_its_servos():
+    """The scaled set's servo chain on its 9-DOF: the brakes stay in their travel and the applied yaw
+    torque is of the order of what they make (192 N m at trim; up to 1.8 times that here, as the
+    saturated turn steepens and the airspeed grows), far below the law's command."""
+    from dataclasses import replace
+
+    base = load_scenario("demo_brakes").with_duration(2.0)
+    scenario = replace(base, plant=replace(base.plant, parameter_set="scaled"))
+    blocks = build_run(scenario, "fpbsmc", True)
+    result = simulate_blocks(blocks, scenario.steps, scenario.scenario.step_s)
+    yaw = np.abs(result.applied[:, 2])
+    assert 50 < yaw.max() <= 192 * 2.5
+    assert np.abs(result.commanded_torque[:, 2]).max() > 100 * yaw.max()
+    assert 0.1 < blocks.plant.brakes.max() <= 1.0 and blocks.plant.brakes.min() >= 0.0
