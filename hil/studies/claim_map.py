@@ -34,7 +34,7 @@ from annotated_types import Len
 from pydantic import ConfigDict
 
 from hil.config.loading import PACKAGE_DIR, data_file, load
-from hil.config.scenario import DisturbanceConfig, Scenario
+from hil.config.scenario import ControllerName, DisturbanceConfig, Scenario
 from hil.studies.claims import evaluate_claims
 from hil.studies.paper import PAPER_SCENARIOS, _prepare, batch_runs
 
@@ -56,6 +56,9 @@ class ClaimMapInfo:
     name: str
     title: str
     quick: bool = False  # each scenario's quick_duration_s
+    # "paper": the cases each scenario runs (what the claims need); "all": every controller with and
+    # without the SMDO on every scenario (the claims use their own cases among them)
+    cases: Literal["paper", "all"] = "paper"
 
 
 @dataclass(frozen=True)
@@ -89,15 +92,22 @@ def with_setting(scenario: Scenario, setting: str, value: float) -> Scenario:
     raise ValueError(f"unknown setting {setting!r}")
 
 
-def mapped_scenarios(quick: bool) -> list[Scenario]:
-    return [s for s in (_prepare(n, quick) for n in PAPER_SCENARIOS) if s.model_check is None]
+def mapped_scenarios(quick: bool, all_cases: bool = False) -> list[Scenario]:
+    scenarios = [s for s in (_prepare(n, quick) for n in PAPER_SCENARIOS) if s.model_check is None]
+    if all_cases:
+        controllers: list[ControllerName] = ["fpbsmc", "smc", "bsmc", "pbc"]
+        scenarios = [
+            replace(s, scenario=replace(s.scenario, controllers=controllers, observer=[True, False]))
+            for s in scenarios
+        ]
+    return scenarios
 
 
 def run_claim_map(spec: ClaimMapSpec, out: Path, log: Callable[[str], object] = print) -> dict:
     """Decide every claim at every grid point; write the report, the JSON and the figures."""
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
-    base = mapped_scenarios(spec.claim_map.quick)
+    base = mapped_scenarios(spec.claim_map.quick, spec.claim_map.cases == "all")
     names = [a.setting for a in spec.axis]
     points = []
     runs_total = 0
