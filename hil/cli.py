@@ -67,12 +67,15 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     return 0
 
 
+ACTUATION_ORDER = ("ideal", "limited", "brakes")
+
+
 def _cmd_paper(args: argparse.Namespace) -> int:
     from hil.studies.paper import run_paper
 
     out = Path(args.out)
     print(f"hil paper: running the paper's experiments{' (quick)' if args.quick else ''} -> {out}/")
-    summary = run_paper(out, quick=args.quick, jobs=args.jobs)
+    summary = run_paper(out, quick=args.quick, jobs=args.jobs, actuations=args.actuation or ACTUATION_ORDER)
     claims = summary["claims"]
     for c in claims:
         verdict = {True: "reproduced", False: "NOT reproduced", None: "not run"}[c["reproduced"]]
@@ -103,6 +106,18 @@ def _cmd_compare(args: argparse.Namespace) -> int:
         held = sum(1 for c in claims if c["reproduced"])
         print(f"  {law}: {held} of {len(claims)} of the paper's claims about FPBSMC hold in its place")
     print(f"{summary['wall_time_s']:.0f} s; report: {out / 'compare.md'}   summary: {out / 'compare.json'}")
+    return 0
+
+
+def _cmd_claim_map(args: argparse.Namespace) -> int:
+    from hil.studies.claim_map import load_claim_map, run_claim_map, summary_line
+
+    spec = load_claim_map(args.spec)
+    out = Path(args.out or f"logs/claim_maps/{spec.claim_map.name}")
+    print(f"hil claim-map: {spec.claim_map.title} -> {out}/")
+    result = run_claim_map(spec, out, log=print if args.verbose else (lambda *_: None))
+    print(summary_line(result))
+    print(f"report: {out / 'report.md'}")
     return 0
 
 
@@ -309,6 +324,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="logs/paper", help="output directory (default logs/paper)")
     p.add_argument("--quick", action="store_true", help="shorter runs (each scenario's quick_duration_s)")
     p.add_argument("--jobs", type=int, help="worker processes (default: one per core)")
+    p.add_argument(
+        "--actuation",
+        action="append",
+        choices=ACTUATION_ORDER,
+        help="decide the claims under this actuation (repeat for several; the first is the main runs'; "
+        "default: ideal, limited and brakes)",
+    )
     p.set_defaults(func=_cmd_paper)
 
     p = sub.add_parser(
@@ -329,6 +351,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="shorter runs (each scenario's quick_duration_s)")
     p.add_argument("--jobs", type=int, help="worker processes (default: one per core)")
     p.set_defaults(func=_cmd_compare)
+    p = sub.add_parser("claim-map", help="every claim of the paper decided over a grid of settings")
+    p.add_argument("spec", help="claim map name (hil/campaigns/NAME.toml) or path to a .toml file")
+    p.add_argument("--out", help="output directory (default logs/claim_maps/NAME)")
+    p.add_argument("--verbose", action="store_true", help="print every grid point")
+    p.set_defaults(func=_cmd_claim_map)
 
     p = sub.add_parser("model", help="the 9-DOF model: trim check, comparison with the second-order model")
     model_sub = p.add_subparsers(dest="model_command", required=True)
