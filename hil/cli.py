@@ -1,4 +1,11 @@
-"""The `hil` command."""
+"""The `hil` command.
+
+Every bad configuration or command line ends here as one line on stderr and exit 2
+(:data:`hil.realtime.health.EXIT_USAGE`), before anything starts: argparse's own errors (the
+validators of :mod:`hil.realtime.options`, through :class:`hil.realtime.options.Parser`), a
+:class:`~hil.config.loading.ConfigError` (``hil CMD: FILE: field 'F': reason``) and an
+:class:`~hil.config.loading.OptionError` (``hil CMD: --OPTION: reason``).
+"""
 
 from __future__ import annotations
 
@@ -7,7 +14,7 @@ import json
 import sys
 from pathlib import Path
 
-from hil.config.loading import ConfigError
+from hil.config.loading import ConfigError, OptionError
 
 
 def _cmd_sim(args: argparse.Namespace) -> int:
@@ -128,6 +135,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from hil.bench.summary import print_summary
 
     options = BenchOptions.from_args(args)
+    _check_run(options)  # every usage error before the run directory or a process exists
     try:
         summary = run_bench(options)
     except BenchError as exc:
@@ -140,16 +148,45 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _check_run(options) -> None:
+    """What ``hil run`` refuses before it writes a run directory or starts a process: the scenario
+    and its step count at ``--rate`` and ``--duration``, the netem links, the time scale, the
+    vehicle file and where the run directory goes (the options' own validators ran already)."""
+    from hil.bench.options import BenchError
+    from hil.config.scenario import load_scenario, step_count_problem
+
+    scenario = load_scenario(options.scenario)
+    if options.duration:
+        scenario = scenario.with_duration(options.duration)
+    step_s = 1.0 / options.rate if options.rate else scenario.scenario.step_s
+    problem = step_count_problem(scenario.scenario.duration_s, step_s)
+    if problem:
+        raise OptionError("--rate" if options.rate else "--duration", problem)
+    try:
+        options.netem_specs()
+        options.check_time_scale(step_s)
+    except BenchError as exc:
+        raise OptionError(str(exc).split(" ")[0], str(exc)) from None  # each names its option first
+    if options.backend == "mavlink":
+        from hil.config.vehicle import load_vehicle
+
+        load_vehicle(options.vehicle)
+
+
 def _cmd_replay(args: argparse.Namespace) -> int:
     from hil.io.logfiles import replay
+    from hil.io.viewer import sink_problem
 
-    mode = "auto"
+    mode, flag = "auto", ""
     if args.save:
-        mode = f"save={args.save}"
+        mode, flag = f"save={args.save}", "--save"
     elif args.serve_web:
-        mode = "serve-web"
+        mode, flag = "serve-web", "--serve-web"
     elif args.connect:
-        mode = "connect" if args.connect is True else f"connect={args.connect}"
+        mode, flag = ("connect" if args.connect is True else f"connect={args.connect}"), "--connect"
+    problem = sink_problem(mode) if flag else None  # no viewer, ports taken: before anything is read
+    if problem:
+        raise OptionError(flag, problem)
     replay(Path(args.mcap), mode, speed=args.speed, scalar_hz=args.rerun_hz)
     if args.serve_web:
         print("serving; Ctrl-C to stop")
@@ -166,6 +203,10 @@ def _cmd_replay(args: argparse.Namespace) -> int:
 def _cmd_recover(args: argparse.Namespace) -> int:
     from hil.io.logfiles import recover
 
+    if args.out and Path(args.out).resolve() == Path(args.mcap).resolve():
+        raise OptionError(
+            "--out", f"{args.out} is the input file; the recovered copy needs a name of its own"
+        )
     recover(Path(args.mcap), Path(args.out) if args.out else None)
     return 0
 
@@ -180,12 +221,28 @@ def _cmd_latency_study(args: argparse.Namespace) -> int:
     except NetemError as exc:
         print(f"hil latency-study: --netem: {exc}", file=sys.stderr)
         return 2
+    from tqdm import tqdm
+
+    from hil.config.scenario import load_scenario
+
+    scenario = load_scenario(args.scenario)  # its errors before the progress bar and any output
+    if args.duration:
+        scenario.with_duration(args.duration)
     out = Path(args.out)
     print(f"hil latency-study: {args.scenario} -> {out}/")
-    study(
-        args.scenario, out, tuple(args.delays), args.jitter_fraction, tuple(args.controllers),
-        args.duration, args.seed, netem=args.netem,
-    )  # fmt: skip
+    bar = tqdm(unit="step", desc="latency-study", disable=args.no_progress, smoothing=0.1)
+
+    def progress(done: int, steps: int) -> None:  # the batch's steps, as `hil campaign` shows its runs
+        bar.total = steps
+        bar.update(done - bar.n)
+
+    try:
+        study(
+            args.scenario, out, tuple(args.delays), args.jitter_fraction, tuple(args.controllers),
+            args.duration, args.seed, netem=args.netem, progress=progress,
+        )  # fmt: skip
+    finally:
+        bar.close()
     print(f"report: {out / 'report.md'}")
     return 0
 
@@ -222,24 +279,26 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     from hil.bench.options import add_run_arguments
+    from hil.realtime import options as checks  # the argparse types, defined once
     from hil.realtime.options import CONTROLLER_NAMES, SMDO_SETTINGS
 
-    parser = argparse.ArgumentParser(prog="hil", description="parafoil-hil: FPBSMC + SMDO testbench")
-    sub = parser.add_subparsers(dest="command", required=True)
+    parser = checks.Parser(prog="hil", description="parafoil-hil: FPBSMC + SMDO testbench")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser("sim", help="run one scenario in-process and print its metrics")
     p.add_argument("scenario", help="scenario name (see `hil scenarios`) or path to a .toml file")
     p.add_argument("--controller", choices=CONTROLLER_NAMES, help="only this controller's cases")
     p.add_argument("--smdo", choices=SMDO_SETTINGS, help="only the cases with (on) or without (off) the SMDO")
-    p.add_argument("--duration", type=float, help="override the duration (s)")
-    p.add_argument("--seed", type=int, help="override the noise seed")
+    p.add_argument("--duration", type=checks.SECONDS, help="override the duration (s)")
+    p.add_argument("--seed", type=checks.NON_NEGATIVE_INT, help="override the noise seed")
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
     p.set_defaults(func=_cmd_sim)
 
     p = sub.add_parser("paper", help="run every experiment, write report.md, summary.json and figures")
-    p.add_argument("--out", default="logs/paper", help="output directory (default logs/paper)")
+    p.add_argument("--out", type=checks.output_dir, default="logs/paper", help="output directory")
     p.add_argument("--quick", action="store_true", help="shorter runs (each scenario's quick_duration_s)")
-    p.add_argument("--jobs", type=int, help="worker processes (default: one per core)")
+    p.add_argument("--jobs", type=checks.COUNT, help="worker processes (default: one per core)")
     p.set_defaults(func=_cmd_paper)
 
     p = sub.add_parser("model", help="the 9-DOF model: trim check, comparison with the second-order model")
@@ -247,48 +306,90 @@ def build_parser() -> argparse.ArgumentParser:
     q = model_sub.add_parser(
         "check", help="steady glide and turns of the 9-DOF model, with the analytic glide"
     )
-    q.add_argument("--params", default="heavy", help="parameter set name or .toml path (default heavy)")
-    q.add_argument("--panels", type=int, help="multi-panel aerodynamics with N panels (default: the set's)")
-    q.add_argument("--brakes", type=float, nargs="+", default=[0.1, 0.25, 0.5], help="right-brake settings")
+    q.add_argument("--params", default="heavy", help="parameter set name (hil/params) or .toml path")
+    q.add_argument(
+        "--panels",
+        type=checks.number(0, 200, integer=True),
+        help="multi-panel aerodynamics with N panels, 0 for a single point (default: the set's)",
+    )
+    q.add_argument(
+        "--brakes",
+        type=checks.number(0, 1),
+        nargs="+",
+        default=[0.1, 0.25, 0.5],
+        help="right-brake settings (0 to 1)",
+    )
     q.add_argument("--json", action="store_true", help="print JSON")
     q.set_defaults(func=_cmd_model_check)
     q = model_sub.add_parser("compare", help="IV-A1 (Fig. 5): 9-DOF vs second-order yaw, same inputs")
-    q.add_argument("scenario", nargs="?", default="iv_a1_model_check")
-    q.add_argument("--duration", type=float)
-    q.add_argument("--plot", help="write the figure to this PNG")
+    q.add_argument("scenario", nargs="?", default="iv_a1_model_check", help="scenario name or .toml path")
+    q.add_argument("--duration", type=checks.SECONDS, help="override the scenario's duration (s)")
+    q.add_argument("--plot", type=checks.output_file, help="write the figure to this PNG")
     q.set_defaults(func=_cmd_model_compare)
 
     p = sub.add_parser("run", help="the real-time UDP bench: plant server, controller client, servo bridge")
     add_run_arguments(p)  # its own, and the processes' options it forwards (hil.realtime.options)
-    p.add_argument("--summary", help="also write the summary JSON here")
+    p.add_argument("--summary", type=checks.output_file, help="also write the summary JSON here")
     p.set_defaults(func=_cmd_run)
     for name, (_, text) in PASS_THROUGH.items():  # listed for `hil --help`; main() hands them over
         if name != "record":  # listed after replay and recover, below
             sub.add_parser(name, help=text, add_help=False)
 
     p = sub.add_parser("replay", help="replay a run's MCAP in Rerun, with the live blueprint")
-    p.add_argument("mcap")
+    p.add_argument("mcap", type=checks.mcap_file, help="the run's MCAP file")
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--save", help="write an .rrd here")
+    g.add_argument(
+        "--save",
+        type=checks.output_file,
+        help="write an .rrd here (default: a viewer if one listens, else NAME.replay.rrd)",
+    )
     g.add_argument("--serve-web", action="store_true", help="serve a web viewer on port 9090")
-    g.add_argument("--connect", nargs="?", const=True, help="stream to a viewer (default port 9876, or URL)")
-    p.add_argument("--speed", type=float, default=0.0, help="1 = as recorded, 0 = as fast as possible")
-    p.add_argument("--rerun-hz", type=float, default=100.0, help="plot rate (as the live view)")
+    g.add_argument(
+        "--connect",
+        nargs="?",
+        const=True,
+        metavar="URL",
+        help="stream to a viewer (default port 9876, or URL)",
+    )
+    p.add_argument(
+        "--speed", type=checks.NON_NEGATIVE, default=0.0, help="1 = as recorded, 0 = as fast as possible"
+    )
+    p.add_argument("--rerun-hz", type=checks.POSITIVE, default=100.0, help="plot rate (as the live view)")
     p.set_defaults(func=_cmd_replay)
     p = sub.add_parser("recover", help="write a finished copy of an MCAP cut off by a crash")
-    p.add_argument("mcap")
-    p.add_argument("--out", help="default: NAME.recovered.mcap beside it")
+    p.add_argument("mcap", type=checks.mcap_file, help="the MCAP file that was cut off")
+    p.add_argument(
+        "--out", type=checks.output_file, help="where the copy goes (default: NAME.recovered.mcap beside it)"
+    )
     p.set_defaults(func=_cmd_recover)
     sub.add_parser("record", help=PASS_THROUGH["record"][1], add_help=False)
 
     p = sub.add_parser("latency-study", help="sweep command-link delay and jitter for the controllers")
-    p.add_argument("--scenario", default="iv_b2_fault_c")
-    p.add_argument("--out", default="logs/latency")
-    p.add_argument("--delays", type=float, nargs="+", default=[0, 2, 5, 10, 20, 50], help="ms")
-    p.add_argument("--jitter-fraction", type=float, default=0.25, help="jitter as a fraction of the delay")
-    p.add_argument("--controllers", nargs="+", default=["fpbsmc", "bsmc", "pbc"])
-    p.add_argument("--duration", type=float, help="override the scenario's duration (s)")
-    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--scenario", default="iv_b2_fault_c", help="scenario name or .toml path")
+    p.add_argument("--out", type=checks.output_dir, default="logs/latency", help="output directory")
+    p.add_argument(
+        "--delays",
+        type=checks.number(0, 10_000),
+        nargs="+",
+        default=[0, 2, 5, 10, 20, 50],
+        help="command-link delays (ms)",
+    )
+    p.add_argument(
+        "--jitter-fraction",
+        type=checks.NON_NEGATIVE,
+        default=0.25,
+        help="jitter as a fraction of the delay (0: none)",
+    )
+    p.add_argument(
+        "--controllers",
+        nargs="+",
+        choices=CONTROLLER_NAMES,
+        default=["fpbsmc", "bsmc", "pbc"],
+        help="the laws",
+    )
+    p.add_argument("--duration", type=checks.SECONDS, help="override the scenario's duration (s)")
+    p.add_argument("--seed", type=checks.NON_NEGATIVE_INT, default=1, help="seed of the link's delay draws")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument(
         "--netem",
         default="",
@@ -300,11 +401,24 @@ def build_parser() -> argparse.ArgumentParser:
         "campaign", help="fault, latency, parameter and seed sweeps: vectorised batches on Dask (resumable)"
     )
     p.add_argument("spec", help="campaign name (hil/campaigns/NAME.toml) or path to a .toml file")
-    p.add_argument("--out", required=True, help="output directory (run again with the same one to resume)")
-    p.add_argument("--scheduler", help="address of an existing Dask scheduler (default: a LocalCluster)")
-    p.add_argument("--workers", type=int, help="LocalCluster workers (default: the spec's, else one per CPU)")
     p.add_argument(
-        "--batch-size", type=int, help="runs per batch (default: the spec's, else sized to the workers)"
+        "--out",
+        type=checks.output_dir,
+        required=True,
+        help="output directory (run again with the same one to resume)",
+    )
+    p.add_argument(
+        "--scheduler",
+        type=checks.scheduler_address,
+        help="address of an existing Dask scheduler, tcp://HOST:PORT (default: a LocalCluster)",
+    )
+    p.add_argument(
+        "--workers", type=checks.COUNT, help="LocalCluster workers (default: the spec's, else one per CPU)"
+    )
+    p.add_argument(
+        "--batch-size",
+        type=checks.COUNT,
+        help="runs per batch (default: the spec's, else sized to the workers)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument(
@@ -337,17 +451,35 @@ PASS_THROUGH = {
 }
 
 
+def _version() -> str:
+    """The installed package's version (its metadata), else the one ``pyproject.toml`` gives."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("parafoil-hil")
+    except PackageNotFoundError:  # run from a source tree that was never installed
+        import tomllib
+
+        return tomllib.loads((Path(__file__).parents[1] / "pyproject.toml").read_text())["project"]["version"]
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    if argv and argv[0] in PASS_THROUGH:
-        import importlib
-
-        return importlib.import_module(PASS_THROUGH[argv[0]][0]).main(argv[1:])
-    args = build_parser().parse_args(argv)
+    prog = f"hil {argv[0]}" if argv and not argv[0].startswith("-") else "hil"
     try:
+        if argv and argv[0] in PASS_THROUGH:
+            import importlib
+
+            return importlib.import_module(PASS_THROUGH[argv[0]][0]).main(argv[1:])
+        args = build_parser().parse_args(argv)
         return args.func(args)
-    except ConfigError as exc:
-        print(f"config error: {exc}", file=sys.stderr)
+    except SystemExit as exc:  # argparse: --help and --version (0), a usage error (2), already printed
+        if exc.code is None or isinstance(exc.code, int):
+            return exc.code or 0
+        print(exc.code, file=sys.stderr)
+        return 1
+    except (ConfigError, OptionError) as exc:  # one line, exit 2 (health.EXIT_USAGE), nothing started
+        print(f"{prog}: {exc}", file=sys.stderr)
         return 2
     except BrokenPipeError:  # `hil scenarios | head`: the reader left; no traceback (Python docs' recipe)
         import os

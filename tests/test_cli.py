@@ -83,4 +83,4 @@ def test_hil_run_reads_netem_links_and_refuses_a_spec_without_its_link():
     options = BenchOptions.from_args(build_parser().parse_args(argv))
     assert options.netem == {"state": "delay 9ms", "command": "loss 1%"}  # the last spec of a link
     done = _hil("run", "--netem", "delay 5ms")
-    assert done.returncode == 1 and "--netem 'delay 5ms' is not LINK=SPEC" in done.stderr
+    assert done.returncode == 2 and "--netem: 'delay 5ms' is not LINK=SPEC" in done.stderr

@@ -99,5 +99,5 @@ def test_cli_reports_config_errors_without_a_traceback(tmp_path):
         [sys.executable, "-m", "hil.cli", "sim", str(path)], capture_output=True, text=True, timeout=60
     )
     assert out.returncode == 2
-    assert "config error" in out.stderr and "scenario.duration_s" in out.stderr
+    assert out.stderr.startswith(f"hil sim: {path}: ") and "scenario.duration_s" in out.stderr
     assert "Traceback" not in out.stderr

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field, fields, make_dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from hil.realtime.options import PROCESS_OPTIONS, WATCHDOG, Option, option
+from hil.realtime.options import PROCESS_OPTIONS, WATCHDOG, Option, option, output_dir
 from hil.realtime.timing import PEER_TIMEOUT_MS, check_time_scale
 
 PROCESSES = ("plant", "controller", "bridge")
@@ -44,13 +44,13 @@ class _NetemLinks(argparse.Action):
     def __call__(self, parser, namespace, text, option_string=None) -> None:
         link, sep, spec = text.partition("=")
         if not sep:
-            raise SystemExit(f"hil run: --netem {text!r} is not LINK=SPEC")
+            parser.error(f"--netem: {text!r} is not LINK=SPEC (a link: {', '.join(LINKS)})")
         links = {**(getattr(namespace, self.dest) or {}), link.strip(): spec.strip().strip("'\"")}
         setattr(namespace, self.dest, links)
 
 
 LAUNCHER_OPTIONS = (
-    option("--out", help="run directory (default logs/run-DATE-TIME-SCENARIO)"),
+    option("--out", type=output_dir, help="run directory (default logs/run-DATE-TIME-SCENARIO)"),
     option(
         "--record",
         action=argparse.BooleanOptionalAction,

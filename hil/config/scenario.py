@@ -17,7 +17,8 @@ from annotated_types import Ge, Gt, Interval, Len
 from pydantic import ConfigDict, Field
 
 from hil import AXES
-from hil.config.loading import PACKAGE_DIR, ConfigError, data_file, load
+from hil.config.limits import MAX_DURATION_S, MAX_STEPS
+from hil.config.loading import PACKAGE_DIR, ConfigError, FieldError, data_file, load
 from hil.config.parameters import load_parameter_set, trim_state
 from hil.core.bldc import ServoActuator, ServoBank, ServoConfig
 from hil.core.controllers import (
@@ -49,6 +50,20 @@ _STRICT = ConfigDict(extra="forbid", strict=True)
 Axis = Literal["roll", "pitch", "yaw"]
 ControllerName = Literal["fpbsmc", "smc", "bsmc", "pbc"]
 Vector3 = Annotated[list[float], Len(3, 3)]
+Duration = Annotated[float, Interval(gt=0, le=MAX_DURATION_S)]  # s; at most an hour (hil/config/limits.py)
+
+
+def step_count_problem(duration_s: float, step_s: float) -> str | None:
+    """Why ``duration_s`` at steps of ``step_s`` is too long a run (:data:`MAX_STEPS`), or ``None``."""
+    steps = duration_s / step_s
+    if steps <= MAX_STEPS:
+        return None
+    return (
+        f"{duration_s:g} s at a step of {step_s:g} s is {steps:,.0f} steps; "
+        f"a run has at most {MAX_STEPS:,} (hil/config/limits.py)"
+    )
+
+
 PositiveVector3 = Annotated[list[Annotated[float, Gt(0)]], Len(3, 3)]
 
 
@@ -58,7 +73,7 @@ class ScenarioInfo:
     name: str
     experiment: str  # e.g. "IV-B2"
     title: str
-    duration_s: Annotated[float, Gt(0)]
+    duration_s: Duration
     step_s: Annotated[float, Interval(gt=0, le=0.1)] = 0.001
     seed: Annotated[int, Ge(0)] = 1
     # E4: the paper's plots show one channel. The reference, faults and noise act on these axes;
@@ -76,7 +91,14 @@ class ScenarioInfo:
     # Every law with its SMDO: "compiled" (numba, hil/core/controllers/compiled.py) or "reference" (the
     # Python stack it is tested against, tests/test_compiled_controller.py).
     implementation: Literal["compiled", "reference"] = "compiled"
-    quick_duration_s: Annotated[float, Gt(0)] | None = None  # used by `hil paper --quick`
+    quick_duration_s: Duration | None = None  # used by `hil paper --quick`
+
+    def __post_init__(self) -> None:
+        for name in ("duration_s", "quick_duration_s"):
+            value = getattr(self, name)
+            problem = None if value is None else step_count_problem(value, self.step_s)
+            if problem:
+                raise FieldError(name, problem)
 
 
 @dataclass(frozen=True)
@@ -194,6 +216,16 @@ class Scenario:
         return load_parameter_set(self.plant.parameter_set).effective_parafoil_inertia()
 
     def with_duration(self, duration_s: float) -> Scenario:
+        """This scenario for ``duration_s`` instead (at most an hour, and :data:`MAX_STEPS` steps)."""
+        if not 0 < duration_s <= MAX_DURATION_S:  # also refuses NaN
+            raise ConfigError(
+                self.source_path,
+                "scenario.duration_s",
+                f"{duration_s:g} s: must be in (0, {MAX_DURATION_S:g}] s",
+            )
+        problem = step_count_problem(duration_s, self.scenario.step_s)
+        if problem:
+            raise ConfigError(self.source_path, "scenario.duration_s", problem)
         return replace(self, scenario=replace(self.scenario, duration_s=duration_s))
 
     def with_seed(self, seed: int) -> Scenario:

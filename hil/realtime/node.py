@@ -137,9 +137,9 @@ class Node:
 
 def run_node(name: str, prog: str, description: str, add_arguments, factory, argv=None) -> int:
     """Parse the arguments, build the process object inside the node's guard, run it."""
-    import argparse
+    from hil.realtime.options import Parser  # one-line usage errors, exit 2; defaults shown
 
-    parser = argparse.ArgumentParser(prog=prog, description=description)
+    parser = Parser(prog=prog, description=description)
     add_arguments(parser)
     args = parser.parse_args(argv)
     node = Node(name, args.out)

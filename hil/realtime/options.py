@@ -10,11 +10,16 @@ The groups live here, below the process packages, because the launcher and ``hil
 from __future__ import annotations
 
 import argparse
-from collections.abc import Mapping
+import errno
+import math
+import socket
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from types import MappingProxyType
-from typing import Any
+from typing import Any, NoReturn
 
+from hil.config.limits import MAX_DURATION_S, MAX_RATE_HZ
+from hil.config.loading import output_problem
 from hil.core.controllers import CONTROLLERS
 from hil.realtime.timing import PEER_TIMEOUT_MS, time_scale
 from hil.realtime.transport import STRATEGIES
@@ -86,6 +91,188 @@ def add_options(parser, options: tuple[Option, ...]) -> None:
         opt.add_to(parser)
 
 
+# --- parsing: one-line errors, defaults shown, and the validators of every option ---------------
+
+
+class HelpFormatter(argparse.HelpFormatter):
+    """Each option's help ends with its default, unless it has none or the help already says it."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        default = action.default
+        if (
+            default is None
+            or isinstance(default, bool)
+            or default is argparse.SUPPRESS
+            or (isinstance(default, list | tuple | dict) and not default)
+            or "default" in text.lower()
+            or (not action.option_strings and action.nargs not in ("?", "*"))
+        ):
+            return text
+        shown = " ".join(map(str, default)) if isinstance(default, list | tuple) else "%(default)s"
+        return f"{text} (default: {shown})" if text else f"default: {shown}"
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse with every default shown and a usage error in one line:
+    ``PROG: OPTION: reason (see `PROG --help`)``, exit 2 (:data:`hil.realtime.health.EXIT_USAGE`).
+    Subcommands' parsers are of this class too (argparse makes them of the parent's class)."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("formatter_class", HelpFormatter)
+        super().__init__(*args, **kwargs)
+
+    def error(self, message: str) -> NoReturn:
+        message = " ".join(message.removeprefix("argument ").split())  # one line, whatever argparse says
+        self.exit(2, f"{self.prog}: {message} (see `{self.prog} --help`)\n")
+
+
+def number(
+    low: float | None = None,
+    high: float | None = None,
+    *,
+    above: bool = False,
+    integer: bool = False,
+    unit: str = "",
+) -> Callable[[str], Any]:
+    """An argparse ``type``: a finite number (or integer) ``>= low`` (``> low`` with ``above``) and
+    ``<= high``; NaN and infinities are refused everywhere."""
+    kind = "an integer" if integer else "a number"
+    bounds = [
+        f"{'>' if above else '>='} {low:g}" if low is not None else "",
+        f"<= {high:g}" if high is not None else "",
+    ]
+    wanted = f"{kind} {' and '.join(b for b in bounds if b)}".strip() + (f" ({unit})" if unit else "")
+
+    def parse(text: str) -> Any:
+        try:
+            value = int(text) if integer else float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {kind}") from None
+        inside = math.isfinite(value) and (
+            (low is None or (value > low if above else value >= low)) and (high is None or value <= high)
+        )
+        if not inside:
+            raise argparse.ArgumentTypeError(f"{text!r}: must be {wanted}")
+        return value
+
+    parse.__name__ = wanted
+    return parse
+
+
+POSITIVE = number(0, above=True)
+NON_NEGATIVE = number(0)
+COUNT = number(1, integer=True)
+NON_NEGATIVE_INT = number(0, integer=True)
+SECONDS = number(0, MAX_DURATION_S, above=True, unit="s; at most an hour, hil/config/limits.py")
+RATE_HZ = number(0, MAX_RATE_HZ, above=True, unit="Hz")
+
+
+def _host_port(text: str, lowest_port: int) -> tuple[str, int]:
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not lowest_port <= int(port) <= 65535:
+        raise argparse.ArgumentTypeError(f"{text!r} is not HOST:PORT (a port from {lowest_port} to 65535)")
+    return host, int(port)
+
+
+def peer_address(text: str) -> str:
+    """An argparse ``type``: ``HOST:PORT`` of a peer (port 1 to 65535)."""
+    _host_port(text, 1)
+    return text
+
+
+def bind_address(text: str) -> str:
+    """An argparse ``type``: ``HOST:PORT`` this process can bind (port 0: any free port). It is
+    bound and released here, so that a port in use is a usage error before the process starts."""
+    host, port = _host_port(text, 0)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        try:
+            probe.bind((host, port))
+        except OSError as exc:
+            reason = "in use by another process" if exc.errno == errno.EADDRINUSE else exc.strerror or exc
+            raise argparse.ArgumentTypeError(f"{text}: cannot bind UDP port {port}: {reason}") from None
+    return text
+
+
+def key_file(text: str) -> str:
+    """An argparse ``type``: a readable, non-empty key file (:func:`hil.io.keys.read_key`)."""
+    from hil.io.keys import read_key
+
+    try:
+        read_key(text)
+    except OSError as exc:
+        raise argparse.ArgumentTypeError(f"{text}: cannot read the key file: {exc.strerror or exc}") from None
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise argparse.ArgumentTypeError(f"{text}: not a key file: {exc}") from None
+    return text
+
+
+def output_file(text: str) -> str:
+    """An argparse ``type``: a file this process can write (its directory may not exist yet)."""
+    problem = output_problem(text)
+    if problem:
+        raise argparse.ArgumentTypeError(problem)
+    return text
+
+
+def output_dir(text: str) -> str:
+    """An argparse ``type``: a directory this process can create or write in."""
+    problem = output_problem(text, directory=True)
+    if problem:
+        raise argparse.ArgumentTypeError(problem)
+    return text
+
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"  # the first 8 bytes of every MCAP file (the MCAP specification)
+
+
+def mcap_file(text: str) -> str:
+    """An argparse ``type``: an existing, readable MCAP file (its first bytes are MCAP's magic)."""
+    try:
+        with open(text, "rb") as f:
+            head = f.read(len(MCAP_MAGIC))
+    except OSError as exc:
+        raise argparse.ArgumentTypeError(f"{text}: {exc.strerror or exc}") from None
+    if head != MCAP_MAGIC:
+        raise argparse.ArgumentTypeError(
+            f"{text}: not an MCAP file (it does not start with MCAP's magic bytes)"
+        )
+    return text
+
+
+def rerun_sink(text: str) -> str:
+    """An argparse ``type``: a Rerun sink that can work here (:func:`hil.io.viewer.sink_problem`)."""
+    from hil.io.viewer import sink_problem
+
+    problem = sink_problem(text)
+    if problem:
+        raise argparse.ArgumentTypeError(problem)
+    return text
+
+
+DASK_SCHEMES = ("tcp", "tls", "ws", "wss", "ucx", "inproc")
+
+
+def scheduler_address(text: str) -> str:
+    """An argparse ``type``: a Dask scheduler address, ``[tcp://]HOST:PORT`` (or tls, ws, wss, ucx)."""
+    scheme, sep, rest = text.partition("://")
+    if not sep:
+        scheme, rest = "tcp", text
+    if scheme not in DASK_SCHEMES:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: unknown scheme {scheme!r} (a Dask address is tcp://HOST:PORT; "
+            f"or {', '.join(DASK_SCHEMES[1:])})"
+        )
+    if scheme != "inproc":
+        try:
+            _host_port(rest.rstrip("/"), 1)
+        except argparse.ArgumentTypeError:
+            raise argparse.ArgumentTypeError(
+                f"{text!r} is not a Dask scheduler address (tcp://HOST:PORT)"
+            ) from None
+    return text
+
+
 MODES = ("realtime", "lockstep")
 PLANT_MODELS = ("second_order", "nine_dof")
 OVERRUN_POLICIES = ("catch_up", "skip", "stop")
@@ -106,7 +293,7 @@ SCENARIO = option(
     default="demo_realtime",
     help="scenario name (see `hil scenarios`) or path to a .toml file",
 )
-RATE = option("--rate", run=True, type=float, help="step rate in Hz (default: 1 / the scenario's step_s)")
+RATE = option("--rate", run=True, type=RATE_HZ, help="step rate in Hz (default: 1 / the scenario's step_s)")
 TIME_SCALE = option(
     "--time-scale",
     run=True,
@@ -114,7 +301,7 @@ TIME_SCALE = option(
     default=1.0,
     help="real time: simulated seconds per wall second (1 = real time, 0.5 = half speed, 2 = twice)",
 )
-DURATION = option("--duration", run=True, type=float, help="override the scenario's duration (s)")
+DURATION = option("--duration", run=True, type=SECONDS, help="override the scenario's duration (s)")
 CONTROLLER = option(
     "--controller", run=True, choices=CONTROLLER_NAMES, help="the control law (default: the scenario's first)"
 )
@@ -125,23 +312,29 @@ SMDO = option(
     help="the disturbance observer (default: the scenario's first case)",
 )
 KEY_FILE = option(
-    "--key-file", run=True, help="shared key file: HMAC-authenticate every datagram (docs/security.md)"
+    "--key-file",
+    run=True,
+    type=key_file,
+    help="shared key file: HMAC-authenticate every datagram (docs/security.md)",
 )
-OUT = option("--out", help="run directory for NAME.json, NAME.npz and NAME.log")
+OUT = option("--out", type=output_dir, help="run directory for NAME.json, NAME.npz and NAME.log")
 RECORDER_ADDRESS = option(
-    "--recorder", metavar="HOST:PORT", help="the recorder (copies of every datagram go there)"
+    "--recorder",
+    type=peer_address,
+    metavar="HOST:PORT",
+    help="the recorder (copies of every datagram go there)",
 )
 EXPECT_MARGIN = option(
-    "--spin-margin-us", type=float, default=150.0, help="--poll expect: how early polling starts (us)"
+    "--spin-margin-us", type=NON_NEGATIVE, default=150.0, help="--poll expect: how early polling starts (us)"
 )
 PEER_TIMEOUT = option(
     "--peer-timeout-ms",
-    type=float,
+    type=POSITIVE,
     default=PEER_TIMEOUT_MS,
     help="record an event when the peer stays silent this long (ms of wall time)",
 )
 EXIT_AFTER = option(
-    "--exit-after-s", type=float, default=30.0, help="give up after this long without the peer (s)"
+    "--exit-after-s", type=POSITIVE, default=30.0, help="give up after this long without the peer (s)"
 )
 VEHICLE = option(
     "--vehicle",
@@ -149,15 +342,25 @@ VEHICLE = option(
     default="standin",
     help="MAVLink vehicle file (name in hil/vehicles or a path: channel map, limits, trims)",
 )
-SIGNING_KEY = option("--signing-key", help="MAVLink 2 signing key file; unsigned messages are then refused")
+SIGNING_KEY = option(
+    "--signing-key", type=key_file, help="MAVLink 2 signing key file; unsigned messages are then refused"
+)
 
 
 def bind(process: str) -> Option:
-    return option("--bind", default=address(process), metavar="HOST:PORT", help="where this process receives")
+    return option(
+        "--bind",
+        type=bind_address,
+        default=address(process),
+        metavar="HOST:PORT",
+        help="where this process receives",
+    )
 
 
 def peer(flag: str, process: str, what: str) -> Option:
-    return option(flag, default=address(process), metavar="HOST:PORT", help=f"where {what} go")
+    return option(
+        flag, type=peer_address, default=address(process), metavar="HOST:PORT", help=f"where {what} go"
+    )
 
 
 def node_options(poll: tuple[str, ...], recorder: bool = True) -> tuple[Option, ...]:
@@ -180,7 +383,7 @@ def node_options(poll: tuple[str, ...], recorder: bool = True) -> tuple[Option, 
 WATCHDOG = option(
     "--watchdog-ms",
     run=True,
-    type=float,
+    type=POSITIVE,
     default=PEER_TIMEOUT_MS,
     help="apply the failsafe after this long without a delivered torque (ms of wall time)",
 )
@@ -198,6 +401,7 @@ PLANT = (
     option(
         "--notify",
         nargs="*",
+        type=peer_address,
         default=[address("controller"), address("bridge")],
         metavar="HOST:PORT",
         help="peers told to stop at the end",
@@ -205,24 +409,27 @@ PLANT = (
     option(
         "--overrun-policy", run=True, choices=OVERRUN_POLICIES, default="catch_up", help="after a late step"
     ),
-    option("--max-overruns", run=True, type=int, default=1000, help="for --overrun-policy stop"),
+    option("--max-overruns", run=True, type=COUNT, default=1000, help="for --overrun-policy stop"),
     option(
         "--timer", run=True, choices=STRATEGIES, default="spin", help="how the plant waits for a deadline"
     ),
     option(
         "--spin-margin-us",
-        type=float,
+        type=NON_NEGATIVE,
         default=200.0,
         help="--timer hybrid, spin: how early polling starts (us)",
     ),
     WATCHDOG,
     option("--failsafe", run=True, choices=FAILSAFES, default="hold", help="the torque the watchdog applies"),
     option(
-        "--lockstep-timeout-s", type=float, default=1.0, help="lockstep: a step's wait for its torque (s)"
+        "--lockstep-timeout-s", type=POSITIVE, default=1.0, help="lockstep: a step's wait for its torque (s)"
     ),
-    option("--resend-s", type=float, default=0.25, help="lockstep: resend the state after this long (s)"),
+    option("--resend-s", type=POSITIVE, default=0.25, help="lockstep: resend the state after this long (s)"),
     option(
-        "--peer-dead-s", type=float, default=3.0, help="lockstep: stop after this long without a torque (s)"
+        "--peer-dead-s",
+        type=POSITIVE,
+        default=3.0,
+        help="lockstep: stop after this long without a torque (s)",
     ),
     option("--autostart", action="store_true", help="start without waiting for a START datagram"),
     *node_options(("block", "busy")),
@@ -258,7 +465,7 @@ BRIDGE = (
         default=f"udpout:{HOST}:{MAVLINK_PORT}",
         help="MAVLink: udpout:/udpin:/tcp:HOST:PORT or /dev/tty*",
     ),
-    option("--baud", type=int, default=115200, help="MAVLink serial baud rate"),
+    option("--baud", type=COUNT, default=115200, help="MAVLink serial baud rate"),
     VEHICLE,
     SIGNING_KEY,
     option(
@@ -272,10 +479,10 @@ BRIDGE = (
     peer("--plant", "plant", "delivered torques"),
     option(
         "--delay-steps",
-        type=int,
+        type=NON_NEGATIVE_INT,
         help="hold each command for N steps (lockstep delay; replaces the scenario's)",
     ),
-    option("--torque-limit-Nm", type=float, help="clip every commanded torque to +-this (per axis)"),
+    option("--torque-limit-Nm", type=POSITIVE, help="clip every commanded torque to +-this (per axis)"),
     PEER_TIMEOUT,
     EXIT_AFTER,
     *node_options(("block", "busy", "expect")),
@@ -287,27 +494,34 @@ RECORDER = (
     CONTROLLER,
     SMDO,
     bind("recorder"),
-    option("--mcap", default="logs/record.mcap", help="the MCAP file to write"),
+    option("--mcap", type=output_file, default="logs/record.mcap", help="the MCAP file to write"),
     option(
         "--rerun",
         run=True,
+        type=rerun_sink,
         default="auto",
-        help="auto (default) | connect[=URL] | serve-web | save=PATH | off",
+        help="the live view: auto (a viewer if one listens, else an .rrd) | connect[=URL] | serve-web "
+        "| save=PATH | off",
     ),
-    option("--rrd", help="where auto/save writes the .rrd (default: beside the MCAP)"),
-    option("--chunk-kb", type=int, default=128, help="MCAP chunk size (kB)"),
-    option("--pose-hz", type=float, default=50.0, help="3-D poses in MCAP and Rerun"),
-    option("--rerun-hz", type=float, default=100.0, help="live plot rate (the MCAP keeps every step)"),
-    option("--nice", type=int, default=10, help="lower the recorder's priority below the loop's"),
+    option("--rrd", type=output_file, help="where auto/save writes the .rrd (default: beside the MCAP)"),
+    option("--chunk-kb", type=COUNT, default=128, help="MCAP chunk size (kB)"),
+    option("--pose-hz", type=POSITIVE, default=50.0, help="3-D poses in MCAP and Rerun"),
+    option("--rerun-hz", type=POSITIVE, default=100.0, help="live plot rate (the MCAP keeps every step)"),
+    option(
+        "--nice",
+        type=number(0, 19, integer=True),
+        default=10,
+        help="lower the recorder's priority below the loop's",
+    ),
     option(
         "--idle",
         action=argparse.BooleanOptionalAction,
         default=True,
         help="SCHED_IDLE: run only on CPU time the bench leaves over (default on)",
     ),
-    option("--flush-s", type=float, default=0.1, help="Rerun batch interval (s)"),
-    option("--exit-after-s", type=float, default=60.0, help="finish after this long without data (s)"),
-    option("--run-dir", help="run directory whose reports give the events at the end"),
+    option("--flush-s", type=POSITIVE, default=0.1, help="Rerun batch interval (s)"),
+    option("--exit-after-s", type=POSITIVE, default=60.0, help="finish after this long without data (s)"),
+    option("--run-dir", type=output_dir, help="run directory whose reports give the events at the end"),
     *node_options(("block",), recorder=False),
 )
 FAKE_VEHICLE = (
@@ -323,8 +537,8 @@ FAKE_VEHICLE = (
         default="wall",
         help="the servos' clock: wall, or the simulated time of the bridge's SYSTEM_TIME (lockstep)",
     ),
-    option("--duration", type=float, help="stop after this many wall-clock seconds"),
-    option("--report", help="write message counts and signing counters here at the end"),
+    option("--duration", type=POSITIVE, help="stop after this many wall-clock seconds"),
+    option("--report", type=output_file, help="write message counts and signing counters here at the end"),
 )
 
 PROCESS_OPTIONS: dict[str, tuple[Option, ...]] = {

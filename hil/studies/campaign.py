@@ -33,9 +33,10 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
-from annotated_types import Ge, Gt, Len
+from annotated_types import Ge, Gt, Interval, Len
 from pydantic import ConfigDict
 
+from hil.config.limits import MAX_DURATION_S, MAX_RUNS
 from hil.config.loading import PACKAGE_DIR, ConfigError, data_file, load, validate
 from hil.config.scenario import ControllerName, Scenario, load_scenario
 from hil.core.faults import FaultSegment
@@ -77,7 +78,7 @@ AXES = (
 class SeedRange:
     __pydantic_config__ = _STRICT
     first: Annotated[int, Ge(0)]
-    count: Annotated[int, Ge(1)]
+    count: Annotated[int, Ge(1)]  # at most MAX_RUNS runs in all: load_spec counts them
 
 
 @dataclass(frozen=True)
@@ -101,10 +102,19 @@ class Sweep:
     seed: Annotated[list[Annotated[int, Ge(0)]], Len(1, 100000)] | SeedRange = field(
         default_factory=lambda: [1]
     )
-    duration_s: Annotated[float, Gt(0)] | None = None  # overrides the scenarios' durations
+    # overrides the scenarios' durations
+    duration_s: Annotated[float, Interval(gt=0, le=MAX_DURATION_S)] | None = None
     # any scenario field by its dotted path, e.g. "servo.bandwidth_hz" = [20.0, 40.0]: one more axis
     # each (a missing table such as [servo] is created with its defaults)
     set: dict[str, Annotated[list, Len(1, 1000)]] = field(default_factory=dict)
+
+    @property
+    def run_count(self) -> int:
+        """How many runs the grid has: the product of its axes' lengths (nothing is built)."""
+        seeds = self.seed.count if isinstance(self.seed, SeedRange) else len(self.seed)
+        axes = (self.scenario, self.controller, self.observer, self.fault, self.fault_scale, self.delay_ms,
+                self.jitter_ms, self.netem, self.inertia_scale, *self.set.values())  # fmt: skip
+        return math.prod(len(axis) for axis in axes) * seeds
 
     @property
     def seeds(self) -> list[int]:
@@ -162,6 +172,15 @@ def load_spec(name_or_path: str | Path) -> CampaignSpec:
     """Load and check a campaign spec; every error names the file, the field and the reason."""
     path = data_file(name_or_path, CAMPAIGN_DIR)
     spec = replace(load(path, CampaignSpec), source_path=str(path))
+    runs = [sweep.run_count for sweep in spec.sweep]  # refused before a single run is built
+    if sum(runs) > MAX_RUNS:
+        i = max(range(len(runs)), key=runs.__getitem__)
+        raise ConfigError(
+            path,
+            f"sweep.{i}" if len(runs) > 1 else "sweep",
+            f"{sum(runs):,} runs (sweep {spec.sweep[i].name!r}: {runs[i]:,}); a campaign has at most "
+            f"{MAX_RUNS:,} (hil/config/limits.py)",
+        )
     names = [s.name for s in spec.sweep]
     for i, name in enumerate(names):
         if names.index(name) != i:

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import csv
 import json
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
@@ -78,9 +79,14 @@ def study(
     seed: int = 1,
     log=print,
     netem: str = "",
+    progress: Callable[[int, int], object] | None = None,
 ) -> dict:
     """The sweep, as one batch; ``netem`` adds further options to every case's link
-    (``loss 5%``: the delays with a lossy link)."""
+    (``loss 5%``: the delays with a lossy link). ``progress(done_steps, steps)`` is called as the
+    batch advances (``hil latency-study`` draws its progress bar with it)."""
+    base = load_scenario(scenario)  # a bad scenario or duration before anything is written
+    if duration:
+        base = base.with_duration(duration)
     out.mkdir(parents=True, exist_ok=True)
     cases = [
         (c, d, j)
@@ -88,13 +94,10 @@ def study(
         for d in delays
         for j in ((0.0, jitter_fraction * d) if d and jitter_fraction else (0.0,))
     ]
-    base = load_scenario(scenario)
-    if duration:
-        base = base.with_duration(duration)
     from hil.sim.batch import BatchCase, BatchSimulator
 
     batch = [BatchCase(base, c, True, d, j, link_seed=seed, netem=netem) for c, d, j in cases]
-    result = BatchSimulator(batch).run()
+    result = BatchSimulator(batch).run(progress=progress)
     rows = [
         _row(c, d, j, b.link_text, m) for (c, d, j), b, m in zip(cases, batch, result.metrics, strict=True)
     ]
