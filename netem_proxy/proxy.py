@@ -136,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--listen", required=True, help="HOST:PORT the senders send to")
     parser.add_argument("--forward", required=True, help="HOST:PORT the packets go on to")
     parser.add_argument("--reverse", default="", help="spec for the replies (default: none)")
-    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--seed", type=int, default=1, help="seed of the impairment's draws (default 1)")
     parser.add_argument("--duration", type=float, help="stop after this long (s)")
     parser.add_argument("--report", help="write the statistics JSON here at the end")
     parser.add_argument(

@@ -112,9 +112,14 @@ class Sweep:
     def run_count(self) -> int:
         """How many runs the grid has: the product of its axes' lengths (nothing is built)."""
         seeds = self.seed.count if isinstance(self.seed, SeedRange) else len(self.seed)
-        axes = (self.scenario, self.controller, self.observer, self.fault, self.fault_scale, self.delay_ms,
-                self.jitter_ms, self.netem, self.inertia_scale, *self.set.values())  # fmt: skip
-        return math.prod(len(axis) for axis in axes) * seeds
+        axes: list[Sequence[object]] = [
+            self.scenario, self.controller, self.observer, self.fault, self.fault_scale, self.delay_ms,
+            self.jitter_ms, self.netem, self.inertia_scale, *self.set.values(),
+        ]  # fmt: skip
+        count = seeds
+        for axis in axes:
+            count *= len(axis)
+        return count
 
     @property
     def seeds(self) -> list[int]:

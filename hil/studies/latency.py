@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
@@ -199,7 +200,8 @@ def _figure(rows: list[dict], controllers, path: Path) -> None:
             )
             x = [max(r["delay_ms"], 0.5) for r in subset]
             label = c + (" + jitter" if jittered else "")
-            peak = [min(max(r["peak_error_after_onset_rad"], 1e-6), 10.0) for r in subset]
+            peaks = [r["peak_error_after_onset_rad"] for r in subset]  # None: the run ends before the onset
+            peak = [math.nan if p is None else min(max(p, 1e-6), 10.0) for p in peaks]
             axes[0].plot(x, peak, style, label=label)
             axes[1].plot(x, [r["time_outside_bound_s"] for r in subset], style, label=label)
     axes[0].axhline(10.0, color="k", lw=0.8, ls=":")
