@@ -297,7 +297,14 @@ CASES = [
         ["no_such_set.toml", "not found"],
     ),
     ("model compare --duration nan", ["model", "compare", "--duration", "nan"], ["--duration", "'nan'"]),
+    ("paper --out unwritable", ["paper", "--out", "/proc/hil-paper"], ["--out", "cannot write in /proc"]),
     # the processes alone
+    (
+        "plant --scenario missing",
+        ["plant", "--scenario", "no_such_scenario"],
+        ["--scenario", "no_such_scenario.toml", "file not found"],
+    ),
+    ("record --mcap unwritable", ["record", "--mcap", "/proc/hil.mcap"], ["--mcap", "cannot write in /proc"]),
     ("listed: plant --bind 99999", ["plant", "--bind", "99999"], ["--bind", "'99999' is not HOST:PORT"]),
     ("listed: plant --bind x", ["plant", "--bind", "127.0.0.1:x"], ["--bind", "is not HOST:PORT"]),
     ("plant --bind port 70000", ["plant", "--bind", "127.0.0.1:70000"], ["--bind", "to 65535"]),

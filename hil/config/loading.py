@@ -12,6 +12,7 @@ import functools
 import json
 import math
 import os
+import tempfile
 import tomllib
 from pathlib import Path
 from typing import Any, TypeVar
@@ -129,8 +130,8 @@ class FieldError(ValueError):
 
 def output_problem(path: str | Path, directory: bool = False) -> str | None:
     """Why ``path`` cannot be written as an output file (or, with ``directory``, created as an
-    output directory), or ``None``. Nothing is created: the nearest existing ancestor must be a
-    writable directory."""
+    output directory), or ``None``. Nothing is left behind: the nearest existing ancestor must be a
+    directory in which a probe directory can be made (and is removed at once)."""
     target = Path(path)
     if target.exists() and target.is_dir() != directory:
         return f"{path} is {'a file, not a directory' if directory else 'a directory'}"
@@ -139,8 +140,10 @@ def output_problem(path: str | Path, directory: bool = False) -> str | None:
     parent = next((p for p in target.parents if p.exists()), Path("."))
     if not parent.is_dir():
         return f"{parent} is a file, not a directory (so {path} cannot be made)"
-    if not os.access(parent, os.W_OK | os.X_OK):
-        return f"cannot write in {parent} (permission denied)"
+    try:  # a probe, removed at once: permissions, a read-only or special file system, a full quota
+        os.rmdir(tempfile.mkdtemp(prefix=".hil-write-test-", dir=parent))
+    except OSError as exc:
+        return f"cannot write in {parent}: {exc.strerror or exc}"
     return None
 
 

@@ -175,6 +175,19 @@ def _host_port(text: str, lowest_port: int) -> tuple[str, int]:
     return host, int(port)
 
 
+def scenario_name(text: str) -> str:
+    """An argparse ``type``: a scenario that loads (:func:`hil.config.scenario.load_scenario`); its
+    error names the file, the field and the reason."""
+    from hil.config.loading import ConfigError
+    from hil.config.scenario import load_scenario
+
+    try:
+        load_scenario(text)
+    except ConfigError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
 def peer_address(text: str) -> str:
     """An argparse ``type``: ``HOST:PORT`` of a peer (port 1 to 65535)."""
     _host_port(text, 1)
@@ -290,6 +303,7 @@ POLL_HELP = {
 SCENARIO = option(
     "--scenario",
     run=True,
+    type=scenario_name,
     default="demo_realtime",
     help="scenario name (see `hil scenarios`) or path to a .toml file",
 )
