@@ -173,20 +173,26 @@ def _check_run(options) -> None:
         load_vehicle(options.vehicle)
 
 
-def _cmd_replay(args: argparse.Namespace) -> int:
-    from hil.io.logfiles import replay
-    from hil.io.viewer import sink_problem
+def _check_sink(flag: str, mode: str) -> None:
+    from hil.realtime.options import sink_problem
 
-    mode, flag = "auto", ""
-    if args.save:
-        mode, flag = f"save={args.save}", "--save"
-    elif args.serve_web:
-        mode, flag = "serve-web", "--serve-web"
-    elif args.connect:
-        mode, flag = ("connect" if args.connect is True else f"connect={args.connect}"), "--connect"
-    problem = sink_problem(mode) if flag else None  # no viewer, ports taken: before anything is read
+    problem = sink_problem(mode)
     if problem:
         raise OptionError(flag, problem)
+
+
+def _cmd_replay(args: argparse.Namespace) -> int:
+    from hil.io.logfiles import replay
+
+    if args.connect:  # no viewer listening: refused before anything is read
+        _check_sink("--connect", "connect" if args.connect is True else f"connect={args.connect}")
+    mode = "auto"
+    if args.save:
+        mode = f"save={args.save}"
+    elif args.serve_web:
+        mode = "serve-web"
+    elif args.connect:
+        mode = "connect" if args.connect is True else f"connect={args.connect}"
     replay(Path(args.mcap), mode, speed=args.speed, scalar_hz=args.rerun_hz)
     if args.serve_web:
         print("serving; Ctrl-C to stop")

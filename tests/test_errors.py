@@ -386,25 +386,6 @@ def test_a_port_in_use_is_named_before_the_process_starts(no_processes, capsys):
             assert f"hil {command}: --bind: 127.0.0.1:{port}: cannot bind UDP port {port}: in use" in line
 
 
-def test_serve_web_with_its_port_taken_is_refused(inputs, no_processes, capsys):
-    """``hil replay --serve-web`` while something holds Rerun's web port (or its data port)."""
-    from hil.io.viewer import GRPC_PORT, WEB_PORT
-
-    d, files = inputs
-    with socket.socket() as holder:
-        holder.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        for port in (WEB_PORT, GRPC_PORT):
-            try:
-                holder.bind(("127.0.0.1", port))
-                break
-            except OSError:  # already taken by someone else: the check must refuse it all the same
-                continue
-        holder.listen()
-        code = main(["replay", str(files["good.mcap"]), "--serve-web"])
-        line = _one_line(capsys.readouterr().err)
-    assert code == 2 and "--serve-web: port" in line and "is taken" in line, line
-
-
 def test_the_maximums_are_the_documented_ones():
     """docs/integrity.md gives each maximum; the code has each once (hil/config/limits.py)."""
     from hil.config import limits

@@ -30,7 +30,6 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from hil import AXES
-from hil.config.loading import output_problem
 from hil.io.protocol import MessageType, named
 
 if TYPE_CHECKING:  # imported where used: a run without a viewer never loads rerun
@@ -38,40 +37,6 @@ if TYPE_CHECKING:  # imported where used: a run without a viewer never loads rer
     import rerun.blueprint as rrb
 
 DEFAULT_URL = "rerun+http://127.0.0.1:9876/proxy"
-GRPC_PORT, WEB_PORT = 9876, 9090  # Rerun's defaults: its data server and its web viewer
-SINK_FORMS = "auto | connect[=URL] | serve-web | save=PATH | off"
-
-
-def sink_problem(mode: str) -> str | None:
-    """Why the Rerun sink ``mode`` (``--rerun``, ``hil replay``) cannot work here, or ``None``:
-    an unknown form, ``connect`` with no viewer listening, ``serve-web`` with its ports taken, or
-    ``save`` to a place that cannot be written. Checked before anything starts."""
-    import re
-
-    kind, _, value = mode.partition("=")
-    if mode in ("auto", "off") or (kind == "save" and not value):
-        return None
-    if kind == "connect":
-        url = value or DEFAULT_URL
-        found = re.fullmatch(r"rerun(\+https?)?://([^/:]+):(\d+)(/.*)?", url)
-        if not found or not 0 < int(found.group(3)) < 65536:
-            return f"{url!r} is not a Rerun URL (rerun+http://HOST:PORT/proxy)"
-        host, port = found.group(2), int(found.group(3))
-        if not viewer_listening(host, port):
-            return f"no Rerun viewer listens at {host}:{port} (start one with `rerun`, or use save=PATH)"
-        return None
-    if mode == "serve-web":
-        for port in (GRPC_PORT, WEB_PORT):
-            with socket.socket() as probe:
-                try:
-                    probe.bind(("127.0.0.1", port))
-                except OSError as exc:
-                    what = "web viewer" if port == WEB_PORT else "data server"
-                    return f"port {port} (Rerun's {what}) is taken: {exc.strerror}"
-        return None
-    if kind == "save" and value:
-        return output_problem(value)
-    return f"{mode!r} is not a Rerun sink: {SINK_FORMS}"
 
 
 def viewer_listening(host: str = "127.0.0.1", port: int = 9876, timeout: float = 0.2) -> bool:
@@ -134,7 +99,7 @@ def open_stream(
         stream.set_sinks(rr.FileSink(str(path)), default_blueprint=bp)
         where = f"saved to {path}"
     else:
-        raise ValueError(f"unknown --rerun mode {mode!r}: {SINK_FORMS}")
+        raise ValueError(f"unknown --rerun mode {mode!r}: connect[=URL] | serve-web | save=PATH | off | auto")
     return stream, where
 
 

@@ -253,10 +253,36 @@ def mcap_file(text: str) -> str:
     return text
 
 
-def rerun_sink(text: str) -> str:
-    """An argparse ``type``: a Rerun sink that can work here (:func:`hil.io.viewer.sink_problem`)."""
-    from hil.io.viewer import sink_problem
+RERUN_SINKS = "auto | connect[=URL] | serve-web[=HOST] | save=PATH | off"
 
+
+def sink_problem(mode: str) -> str | None:
+    """Why the Rerun sink ``mode`` (``--rerun``; ``hil replay --connect``) cannot work here, or
+    ``None``: an unknown form, ``connect`` to a URL where no viewer listens, ``save`` to a place
+    that cannot be written. Checked before anything starts."""
+    import re
+
+    from hil.io.viewer import DEFAULT_URL, viewer_listening
+
+    kind, sep, value = mode.partition("=")
+    if mode in ("auto", "off", "save", "serve-web") or (kind == "serve-web" and value):
+        return None
+    if kind == "connect":
+        url = value or DEFAULT_URL
+        found = re.fullmatch(r"rerun(\+https?)?://([^/:]+):(\d+)(/.*)?", url)
+        if not found or not 0 < int(found.group(3)) < 65536:
+            return f"{url!r} is not a Rerun URL (rerun+http://HOST:PORT/proxy)"
+        host, port = found.group(2), int(found.group(3))
+        if not viewer_listening(host, port):
+            return f"no Rerun viewer listens at {host}:{port} (start one with `rerun`, or use save=PATH)"
+        return None
+    if kind == "save" and value:
+        return output_problem(value)
+    return f"{mode!r} is not a Rerun sink: {RERUN_SINKS}"
+
+
+def rerun_sink(text: str) -> str:
+    """An argparse ``type``: a Rerun sink that can work here (:func:`sink_problem`)."""
     problem = sink_problem(text)
     if problem:
         raise argparse.ArgumentTypeError(problem)
@@ -515,7 +541,7 @@ RECORDER = (
         type=rerun_sink,
         default="auto",
         help="the live view: auto (a viewer if one listens, else an .rrd) | connect[=URL] | serve-web "
-        "| save=PATH | off",
+        "| save=PATH | off (checked before the run starts)",
     ),
     option("--rrd", type=output_file, help="where auto/save writes the .rrd (default: beside the MCAP)"),
     option("--chunk-kb", type=COUNT, default=128, help="MCAP chunk size (kB)"),
