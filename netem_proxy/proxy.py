@@ -7,7 +7,6 @@ are tc-netem(8)'s, as :mod:`hil.core.netem` documents them.
 
 from __future__ import annotations
 
-import argparse
 import heapq
 import json
 import math
@@ -128,17 +127,24 @@ class NetemProxy:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from hil.realtime import options as checks  # one-line usage errors; the validators
     from hil.realtime.transport import parse_address
 
-    parser = argparse.ArgumentParser(
+    parser = checks.Parser(
         prog="hil netem", description="a UDP proxy on loopback with one netem impairment per direction"
     )
-    parser.add_argument("--listen", required=True, help="HOST:PORT the senders send to")
-    parser.add_argument("--forward", required=True, help="HOST:PORT the packets go on to")
+    parser.add_argument(
+        "--listen", required=True, type=checks.bind_address, help="HOST:PORT the senders send to"
+    )
+    parser.add_argument(
+        "--forward", required=True, type=checks.peer_address, help="HOST:PORT the packets go on to"
+    )
     parser.add_argument("--reverse", default="", help="spec for the replies (default: none)")
-    parser.add_argument("--seed", type=int, default=1, help="seed of the impairment's draws (default 1)")
-    parser.add_argument("--duration", type=float, help="stop after this long (s)")
-    parser.add_argument("--report", help="write the statistics JSON here at the end")
+    parser.add_argument(
+        "--seed", type=checks.NON_NEGATIVE_INT, default=1, help="seed of the impairment's draws"
+    )
+    parser.add_argument("--duration", type=checks.POSITIVE, help="stop after this long (s)")
+    parser.add_argument("--report", type=checks.output_file, help="write the statistics JSON here at the end")
     parser.add_argument(
         "spec", nargs="*", help="netem spec, e.g. delay 20ms 5ms 25%% distribution normal loss 1%%"
     )

@@ -170,7 +170,9 @@ def test_watchdog_fires_when_the_bridge_dies(tmp_path):
 
 @pytest.mark.bench
 def test_launcher_names_the_process_that_failed(tmp_path):
-    """A bridge that cannot start (its port is taken) is named, with the reason from its log."""
+    """A bridge that cannot start (its port is taken) is named, with the reason it gives: its
+    ``--bind`` is refused as a usage error (exit 2) before the process does anything, so the reason
+    is its one line on stderr."""
     blocker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     blocker.bind(("127.0.0.1", 0))
     port = blocker.getsockname()[1]
@@ -180,7 +182,9 @@ def test_launcher_names_the_process_that_failed(tmp_path):
         run_bench(options)
     blocker.close()
     assert "bridge" in str(info.value)
-    assert "Address already in use" in (tmp_path / "bridge.log").read_text()
+    reason = f"hil bridge: --bind: 127.0.0.1:{port}: cannot bind UDP port {port}: in use by another process"
+    assert reason in (tmp_path / "bridge.stderr").read_text()
+    assert reason in str(info.value)
 
 
 @pytest.mark.bench
@@ -399,12 +403,24 @@ def _process_parser(name: str):
     return parser
 
 
-def _other_value(opt):
-    """A value of ``opt`` that is not its default, as the process's parser would read it back."""
+def _other_value(opt, tmp_path):
+    """A value of ``opt`` that is not its default and that its validator takes (a scenario that
+    loads, a key file that exists...), as the process's parser would read it back."""
+    from hil.realtime.options import key_file
+
     if opt.settings.get("choices"):
         return next(c for c in opt.settings["choices"] if c != opt.default)
+    special = {"--scenario": "iv_b1_no_faults", "--rerun": "off"}
+    if opt.flag in special:
+        return special[opt.flag]
     kind = opt.settings.get("type")
-    return 7 if kind is int else 0.75 if kind else "x.toml"  # float, the time scale; a name or path
+    if kind is key_file:
+        path = tmp_path / "other.key"
+        path.write_text("another passphrase")
+        return str(path)
+    if kind is int or getattr(kind, "__name__", "").startswith("an integer"):
+        return 7
+    return 0.75 if kind else "x.toml"  # float, the time scale; a name or path
 
 
 def test_each_process_has_exactly_the_options_of_its_definition():
@@ -449,7 +465,7 @@ def test_each_process_receives_the_values_of_the_run_options_it_has(tmp_path, ch
     from hil.bench.options import RUN_OPTIONS
     from hil.realtime.options import PROCESS_OPTIONS
 
-    values = {opt.dest: _other_value(opt) if changed else opt.default for opt in RUN_OPTIONS}
+    values = {opt.dest: _other_value(opt, tmp_path) if changed else opt.default for opt in RUN_OPTIONS}
     if changed:
         values["backend"] = "mavlink"  # the bridge's and the vehicle's MAVLink wiring too
     options = BenchOptions(**values)

@@ -319,6 +319,16 @@ CASES = [
     ("record --chunk-kb 0", ["record", "--chunk-kb", "0"], ["--chunk-kb", ">= 1"]),
     ("record --rerun bogus", ["record", "--rerun", "nonsense"], ["--rerun", "not a Rerun sink"]),
     ("record --nice -5", ["record", "--nice", "-5"], ["--nice", ">= 0"]),
+    (
+        "netem --forward bad",
+        ["netem", "--listen", "127.0.0.1:0", "--forward", "nowhere"],
+        ["--forward", "'nowhere' is not HOST:PORT"],
+    ),
+    (
+        "netem --seed -1",
+        ["netem", "--listen", "127.0.0.1:0", "--forward", "127.0.0.1:9", "--seed", "-1"],
+        ["--seed"],
+    ),
 ]
 
 
