@@ -17,14 +17,24 @@ from pathlib import Path
 from hil.config.loading import ConfigError, OptionError
 
 
+def _with_duration(scenario, duration_s: float | None):
+    """``scenario`` for ``--duration`` (when given); a duration that is no run names the option."""
+    from hil.config.scenario import step_count_problem
+
+    if not duration_s:
+        return scenario
+    problem = step_count_problem(duration_s, scenario.scenario.step_s)
+    if problem:
+        raise OptionError("--duration", problem)
+    return scenario.with_duration(duration_s)
+
+
 def _cmd_sim(args: argparse.Namespace) -> int:
     from hil.config.scenario import cases, load_scenario
     from hil.sim.metrics import compute_metrics
     from hil.sim.simulator import simulate
 
-    scenario = load_scenario(args.scenario)
-    if args.duration:
-        scenario = scenario.with_duration(args.duration)
+    scenario = _with_duration(load_scenario(args.scenario), args.duration)
     if args.seed is not None:
         scenario = scenario.with_seed(args.seed)
     selected = [
@@ -118,9 +128,7 @@ def _cmd_model_compare(args: argparse.Namespace) -> int:
     from hil.config.scenario import load_scenario
     from hil.studies.model_check import compare_models, model_check_figure
 
-    scenario = load_scenario(args.scenario)
-    if args.duration:
-        scenario = scenario.with_duration(args.duration)
+    scenario = _with_duration(load_scenario(args.scenario), args.duration)
     comparison = compare_models(scenario)
     numbers = comparison["numbers"]
     if args.plot:
@@ -156,12 +164,13 @@ def _check_run(options) -> None:
     from hil.config.scenario import load_scenario, step_count_problem
 
     scenario = load_scenario(options.scenario)
-    if options.duration:
-        scenario = scenario.with_duration(options.duration)
     step_s = 1.0 / options.rate if options.rate else scenario.scenario.step_s
-    problem = step_count_problem(scenario.scenario.duration_s, step_s)
+    problem = step_count_problem(options.duration or scenario.scenario.duration_s, step_s)
     if problem:
-        raise OptionError("--rate" if options.rate else "--duration", problem)
+        given = [
+            flag for flag, value in (("--rate", options.rate), ("--duration", options.duration)) if value
+        ]
+        raise OptionError(" and ".join(given), problem)  # a scenario's own figures were checked when loaded
     try:
         options.netem_specs()
         options.check_time_scale(step_s)
@@ -231,9 +240,7 @@ def _cmd_latency_study(args: argparse.Namespace) -> int:
 
     from hil.config.scenario import load_scenario
 
-    scenario = load_scenario(args.scenario)  # its errors before the progress bar and any output
-    if args.duration:
-        scenario.with_duration(args.duration)
+    _with_duration(load_scenario(args.scenario), args.duration)  # before the progress bar and any output
     out = Path(args.out)
     print(f"hil latency-study: {args.scenario} -> {out}/")
     bar = tqdm(unit="step", desc="latency-study", disable=args.no_progress, smoothing=0.1)

@@ -153,6 +153,11 @@ CASES = [
         ["run", "--duration", "-5", "--out", "{tmp}/run"],
         ["--duration", "'-5'", "> 0"],
     ),
+    (
+        "run --duration below one step",
+        ["run", "--duration", "0.0001", "--out", "{tmp}/run"],
+        ["hil run: --duration: 0.0001 s is shorter than one step (0.001 s)"],
+    ),
     ("run --duration 1e300", ["run", "--duration", "1e300", "--out", "{tmp}/run"], ["--duration", "<= 3600"]),
     ("listed: run --rate 0", ["run", "--rate", "0", "--out", "{tmp}/run"], ["--rate", "'0'", "> 0"]),
     ("listed: run --rate -1000", ["run", "--rate", "-1000", "--out", "{tmp}/run"], ["--rate", "> 0"]),
@@ -247,6 +252,11 @@ CASES = [
     ),
     # the other commands
     ("listed: sim --duration -1", ["sim", "{good.toml}", "--duration", "-1"], ["--duration", "'-1'"]),
+    (
+        "sim --duration below one step",
+        ["sim", "{good.toml}", "--duration", "1e-5"],
+        ["--duration", "shorter than one step"],
+    ),
     ("sim --seed -1", ["sim", "{good.toml}", "--seed", "-1"], ["--seed", ">= 0"]),
     (
         "listed: latency-study --controllers xyz",

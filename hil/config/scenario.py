@@ -54,8 +54,11 @@ Duration = Annotated[float, Interval(gt=0, le=MAX_DURATION_S)]  # s; at most an 
 
 
 def step_count_problem(duration_s: float, step_s: float) -> str | None:
-    """Why ``duration_s`` at steps of ``step_s`` is too long a run (:data:`MAX_STEPS`), or ``None``."""
+    """Why ``duration_s`` at steps of ``step_s`` is not a run: shorter than one step, or more than
+    :data:`MAX_STEPS` steps; ``None`` when it is one."""
     steps = duration_s / step_s
+    if steps < 0.5:  # Scenario.steps rounds: it would run no step at all
+        return f"{duration_s:g} s is shorter than one step ({step_s:g} s): the run would do nothing"
     if steps <= MAX_STEPS:
         return None
     return (

@@ -38,7 +38,7 @@ from pydantic import ConfigDict
 
 from hil.config.limits import MAX_DURATION_S, MAX_RUNS
 from hil.config.loading import PACKAGE_DIR, ConfigError, data_file, load, validate
-from hil.config.scenario import ControllerName, Scenario, load_scenario
+from hil.config.scenario import ControllerName, Scenario, load_scenario, step_count_problem
 from hil.core.faults import FaultSegment
 from hil.core.netem import NetemError
 from hil.sim.batch import BatchCase, BatchSimulator, batch_key, general_link, run_cost
@@ -199,11 +199,14 @@ def load_spec(name_or_path: str | Path) -> CampaignSpec:
     for i, sweep in enumerate(spec.sweep):
         for j, scenario in enumerate(sweep.scenario):
             try:
-                load_scenario(_scenario_reference(path, scenario))
+                loaded = load_scenario(_scenario_reference(path, scenario))
             except ConfigError as exc:
                 raise ConfigError(
                     path, f"sweep.{i}.scenario.{j}", f"cannot load {scenario!r}: {exc}"
                 ) from None
+            problem = sweep.duration_s and step_count_problem(sweep.duration_s, loaded.scenario.step_s)
+            if problem:
+                raise ConfigError(path, f"sweep.{i}.duration_s", f"for {scenario!r}: {problem}")
         for j, fault in enumerate(sweep.fault):
             if fault not in ("scenario", "none") and fault not in spec.faults:
                 known = ["scenario", "none", *sorted(spec.faults)]
