@@ -104,7 +104,7 @@ class HelpFormatter(argparse.HelpFormatter):
             default is None
             or isinstance(default, bool)
             or default is argparse.SUPPRESS
-            or (isinstance(default, list | tuple | dict) and not default)
+            or (isinstance(default, list | tuple | dict | str) and not default)
             or "default" in text.lower()
             or (not action.option_strings and action.nargs not in ("?", "*"))
         ):
