@@ -66,7 +66,11 @@ def live_run(tmp_path_factory):
         [RERUN, "--serve-grpc", "--port", str(port), "--bind", "127.0.0.1", "--save", str(received)],
         stdout=subprocess.DEVNULL, stderr=open(tmp / "receiver.log", "w"),
     )  # fmt: skip
-    time.sleep(1.5)
+    from hil.io.viewer import viewer_listening
+
+    deadline = time.monotonic() + 60  # `--rerun connect` is refused while nothing listens
+    while not viewer_listening("127.0.0.1", port) and time.monotonic() < deadline:
+        time.sleep(0.1)
     out = tmp / "run"
     summary = run_bench(
         BenchOptions(duration=2.0, out=str(out), rerun=f"connect=rerun+http://127.0.0.1:{port}/proxy"),
