@@ -148,7 +148,9 @@ def test_every_option_of_every_command_has_help_and_shows_its_default():
                 missing.append(f"{name} {flag}")
                 continue
             default = action.default
-            meaningful = default is not None and not isinstance(default, bool) and default not in ([], {}, (), "")
+            meaningful = (
+                default is not None and not isinstance(default, bool) and default not in ([], {}, (), "")
+            )
             shown = (
                 formatter._expand_help(action) if "%" in formatter._get_help_string(action) else action.help
             )
