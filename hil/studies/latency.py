@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import csv
 import json
+import math
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
@@ -81,25 +83,27 @@ def study(
     seed: int = 1,
     log=print,
     netem: str = "",
+    progress: Callable[[int, int], object] | None = None,
 ) -> dict:
     """The sweep, as one batch; ``netem`` adds further options to every case's link
-    (``loss 5%``: the delays with a lossy link)."""
+    (``loss 5%``: the delays with a lossy link). ``progress(done_steps, steps)`` is called as the
+    batch advances (``hil latency-study`` draws its progress bar with it)."""
+    base = load_scenario(scenario)  # a bad scenario or duration before anything is written
+    if duration:
+        base = base.with_duration(duration)
+    for c in controllers:  # a user's law imports and its parameters check, before anything runs
+        resolve_controller(c, base.controller, "--controllers", "controllers")
+    out.mkdir(parents=True, exist_ok=True)
     cases = [
         (c, d, j)
         for c in controllers
         for d in delays
         for j in ((0.0, jitter_fraction * d) if d and jitter_fraction else (0.0,))
     ]
-    base = load_scenario(scenario)
-    if duration:
-        base = base.with_duration(duration)
-    for c in controllers:  # a user's law imports and its parameters check, before anything runs
-        resolve_controller(c, base.controller, "--controllers", "controllers")
-    out.mkdir(parents=True, exist_ok=True)
     from hil.sim.batch import BatchCase, BatchSimulator
 
     batch = [BatchCase(base, c, True, d, j, link_seed=seed, netem=netem) for c, d, j in cases]
-    result = BatchSimulator(batch, log=lambda line: log(f"  {line}")).run()
+    result = BatchSimulator(batch, log=lambda line: log(f"  {line}")).run(progress=progress)
     rows = [
         _row(c, d, j, b.link_text, m) for (c, d, j), b, m in zip(cases, batch, result.metrics, strict=True)
     ]
@@ -203,7 +207,8 @@ def _figure(rows: list[dict], controllers, path: Path) -> None:
             )
             x = [max(r["delay_ms"], 0.5) for r in subset]
             label = c + (" + jitter" if jittered else "")
-            peak = [min(max(r["peak_error_after_onset_rad"], 1e-6), 10.0) for r in subset]
+            peaks = [r["peak_error_after_onset_rad"] for r in subset]  # None: the run ends before the onset
+            peak = [math.nan if p is None else min(max(p, 1e-6), 10.0) for p in peaks]
             axes[0].plot(x, peak, style, label=label)
             axes[1].plot(x, [r["time_outside_bound_s"] for r in subset], style, label=label)
     axes[0].axhline(10.0, color="k", lw=0.8, ls=":")
