@@ -318,9 +318,12 @@ def _cmd_latency_study(args: argparse.Namespace) -> int:
         return 2
     from tqdm import tqdm
 
+    from hil.config.controllers import resolve_controller
     from hil.config.scenario import load_scenario
 
-    _with_duration(load_scenario(args.scenario), args.duration)  # before the progress bar and any output
+    base = _with_duration(load_scenario(args.scenario), args.duration)  # before the bar and any output
+    for name in args.controllers:  # a user's law imports and its parameters check
+        resolve_controller(name, base.controller, "--controllers")
     out = Path(args.out)
     print(f"hil latency-study: {args.scenario} -> {out}/")
     bar = tqdm(unit="step", desc="latency-study", disable=args.no_progress, smoothing=0.1)

@@ -261,7 +261,7 @@ CASES = [
     (
         "listed: latency-study --controllers xyz",
         ["latency-study", "--controllers", "xyz", "--out", "{tmp}/l"],
-        ["--controllers", "invalid choice: 'xyz'"],
+        ["--controllers", "unknown controller 'xyz'"],
     ),
     (
         "latency-study --delays -1",

@@ -182,9 +182,10 @@ class ControllerChoice:
 
 
 def resolve_controller(
-    name: str, table: ControllerTable | None = None, origin: str = "--controller", where: str = "controller"
+    name: str, table: ControllerTable | None = None, origin: str = "--controller", where: str = ""
 ) -> ControllerChoice:
-    """What ``name`` stands for, with a scenario's ``[controller]`` table (its name or its law)."""
+    """What ``name`` stands for, with a scenario's ``[controller]`` table (its name or its law).
+    ``origin`` is the file or the option it came from, ``where`` its field in a file ("" for an option)."""
     if not isinstance(name, str) or not name:
         raise ConfigError(origin, where, f"a controller name must be a non-empty string (got {name!r})")
     if is_builtin(name):

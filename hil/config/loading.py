@@ -34,7 +34,7 @@ class ConfigError(ValueError):
 
     def __init__(self, path: Path | str, field: str, reason: str) -> None:
         self.path, self.field, self.reason = str(path), field, reason
-        super().__init__(f"{path}: field '{field}': {reason}")
+        super().__init__(f"{path}: field '{field}': {reason}" if field else f"{path}: {reason}")
 
 
 def _merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
