@@ -3,15 +3,29 @@ renders, and the byte offsets they give are where an encoded datagram has its va
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import re
 import shutil
 import struct
+import zlib
 
 import numpy as np
 import pytest
 
 from hil.io import protocol_doc
-from hil.io.protocol import FIELDS, FLAG_CRC, ControlCode, MessageType, encode, payload
+from hil.io.protocol import (
+    CHECKS,
+    FIELDS,
+    FLAG_CRC,
+    REJECT_REASONS,
+    ControlCode,
+    MessageType,
+    ProtocolError,
+    decode,
+    encode,
+    payload,
+)
 
 DOC = protocol_doc.ROOT / "docs" / "protocol.md"
 STRUCT = {"4 bytes": "4s", "uint8": "B", "uint16": "H", "uint32": "I", "int64": "q", "float64": "d"}
@@ -94,3 +108,106 @@ def test_the_command_reports_a_stale_doc_and_writes_it(tmp_path, monkeypatch, ca
     assert "+| 4 | uint8 | version | 1 |" in capsys.readouterr().out
     assert protocol_doc.main(["--write"]) == 0 and protocol_doc.main([]) == 0
     assert doc.read_text() == DOC.read_text()
+
+
+KEY = bytes(range(32))
+
+
+def _datagram(kind: MessageType, flags: int) -> bytes:
+    """A datagram of ``kind`` with ``flags``, built from the doc's words alone (CRC, then tag)."""
+    if kind == MessageType.CONTROL:
+        body = encode(kind, 1, 2, 3, code=ControlCode.STOP, flags=0, send_time_ns=0)
+    else:
+        body = encode(kind, 1, 2, 3, values=np.ones((len(FIELDS[kind]), 3)), flags=0, send_time_ns=0)
+    body = body[:6] + struct.pack("<H", flags) + body[8:]
+    if flags & 1:
+        body += struct.pack("<I", zlib.crc32(body))
+    if flags & 2:
+        body += hmac.new(KEY, body, hashlib.sha256).digest()[:16]
+    return body
+
+
+@pytest.mark.parametrize("kind", list(MessageType))
+def test_the_documented_trailers_are_where_the_code_puts_them_and_accepts_them(kind):
+    """Each cell of the byte-by-byte table: the bytes the doc describes are what the senders send
+    (flags 1 without a key, 2 with one) and what a receiver accepts (all four forms; with a key,
+    only the tagged ones)."""
+    rows = {row[0]: row for row in _rows("## The datagram, byte by byte")}
+    row = rows[f"{kind.name} ({int(kind)})"]
+    for flags, cell in enumerate(row[3:7]):
+        data = _datagram(kind, flags)
+        assert cell.endswith(f"{len(data)} bytes"), (flags, cell)
+        spans = {name: (int(a), int(b)) for name, a, b in re.findall(r"(CRC|tag) (\d+)-(\d+)", cell)}
+        if "CRC" in spans:
+            a, b = spans["CRC"]
+            assert data[a : b + 1] == struct.pack("<I", zlib.crc32(data[:a]))
+        if "tag" in spans:
+            a, b = spans["tag"]
+            assert b + 1 == len(data) and data[a:] == hmac.new(KEY, data[:a], hashlib.sha256).digest()[:16]
+        assert decode(data, key=None).kind == kind
+        if flags & 2:
+            assert decode(data, key=KEY).kind == kind
+        else:
+            with pytest.raises(ProtocolError, match="unauthenticated"):
+                decode(data, key=KEY)
+    plain = encode(kind, 1, 2, 3, **_payload(kind))
+    keyed = encode(kind, 1, 2, 3, key=KEY, **_payload(kind))
+    assert struct.unpack_from("<H", plain, 6)[0] == 1 and plain == _datagram(kind, 1)
+    assert struct.unpack_from("<H", keyed, 6)[0] == 2 and keyed == _datagram(kind, 2)
+
+
+def _payload(kind: MessageType) -> dict:
+    if kind == MessageType.CONTROL:
+        return {"code": ControlCode.STOP, "send_time_ns": 0}
+    return {"values": np.ones((len(FIELDS[kind]), 3)), "send_time_ns": 0}
+
+
+def _reason(data: bytes, key: bytes | None = KEY, expect=None) -> str:
+    with pytest.raises(ProtocolError) as info:
+        decode(data, expect=expect, key=key)
+    return info.value.reason
+
+
+def test_the_checks_run_in_the_documented_order():
+    """Datagrams that fail two checks are rejected for the one the doc lists first."""
+    listed = re.findall(r"^\d+\. `(\w+)`", DOC.read_text(), re.M)
+    assert listed == [reason for reason, _ in CHECKS]
+    assert set(listed) == set(REJECT_REASONS)
+    good = _datagram(MessageType.STATE, 3)  # CRC and tag
+
+    def corrupt(data: bytes, at: int, value: int) -> bytes:
+        return data[:at] + bytes([value]) + data[at + 1 :]
+
+    bad_crc = corrupt(good, 200, good[200] ^ 1)  # a wrong CRC under a tag that matches it
+    bad_crc = bad_crc[:204] + hmac.new(KEY, bad_crc[:204], hashlib.sha256).digest()[:16]
+    cases = [  # (reported, also failed, datagram)
+        ("magic", "version", corrupt(corrupt(good, 0, 0), 4, 9)),
+        ("version", "type", corrupt(corrupt(good, 4, 9), 5, 77)),
+        ("type", "size", corrupt(good, 5, 77)[:-1]),  # the exact size needs a known type
+        ("unauthenticated", "checksum", corrupt(_datagram(MessageType.STATE, 1), 200, 0)),
+        ("checksum", "auth", corrupt(bad_crc, 219, bad_crc[219] ^ 1)),
+        ("checksum", "nonfinite", _nonfinite(corrupt_crc=True)),
+        ("auth", "nonfinite", _nonfinite(corrupt_crc=False, wrong_key=True)),
+    ]
+    for reported, also, data in cases:
+        assert listed.index(reported) < len(listed) - 1 - listed[::-1].index(also), (reported, also)
+        assert _reason(data) == reported, (reported, also)
+    assert _reason(bad_crc) == "checksum"  # the tag is right: the CRC is what is wrong
+    assert _reason(corrupt(good, 219, good[219] ^ 1)) == "auth"  # the CRC is right, the tag is not
+    assert _reason(_datagram(MessageType.STATE, 1)[:-1], key=None) == "size"
+
+
+def _nonfinite(corrupt_crc: bool, wrong_key: bool = False) -> bytes:
+    data = bytearray(_datagram(MessageType.STATE, 0))
+    data[6:8] = struct.pack("<H", 3)
+    data[32:40] = struct.pack("<d", float("nan"))
+    data += struct.pack("<I", zlib.crc32(bytes(data)) ^ (1 if corrupt_crc else 0))
+    data += hmac.new(b"x" * 32 if wrong_key else KEY, bytes(data), hashlib.sha256).digest()[:16]
+    return bytes(data)
+
+
+def test_the_documented_default_ports_are_the_processes():
+    from hil.realtime.options import HOST, PORTS
+
+    rows = _rows("## Default ports")
+    assert {row[0].split(" ")[0]: row[1] for row in rows} == {n: f"{HOST}:{p}" for n, p in PORTS.items()}

@@ -32,11 +32,13 @@ Address = tuple[str, int]  # a sender's (host, port): the endpoints are IPv4
 
 MAGIC = b"PFHL"
 VERSION = 1
-FLAG_CRC = 0x0001  # a CRC-32 (zlib) of everything before it follows the payload
-FLAG_AUTH = 0x0002  # a truncated HMAC-SHA256 tag of everything before it ends the datagram
+FLAG_CRC = 0x0001  # a CRC-32 (zlib) of the header and payload follows the payload
+FLAG_AUTH = 0x0002  # a truncated HMAC-SHA256 tag of every byte before it ends the datagram
 FLAGS = {
-    FLAG_CRC: "a CRC-32 (zlib) of everything before it follows the payload",
-    FLAG_AUTH: "a 16-byte HMAC-SHA256 tag of everything before it ends the datagram",
+    FLAG_CRC: "a CRC-32 (zlib) of the header and payload follows the payload (set by the senders here "
+    "without a key)",
+    FLAG_AUTH: "a 16-byte HMAC-SHA256 tag of every byte before it (header, payload, and the CRC if bit 0 "
+    "is set) ends the datagram (set by the senders here with a key, with bit 0 cleared)",
 }
 CRC = struct.Struct("<I")
 TAG_SIZE = 16  # bytes of HMAC-SHA256 kept (128 bits)
@@ -307,7 +309,10 @@ def encode(
 
     By default a CRC-32 trailer is appended (``FLAG_CRC``); a sender that cannot compute one
     (a minimal Simulink model) clears the flag and omits it, and receivers accept both. With a
-    ``key``, the datagram ends with a 16-byte HMAC-SHA256 tag instead (``FLAG_AUTH``).
+    ``key``, the flags are ``FLAG_AUTH`` alone: no CRC, and the datagram ends with a 16-byte
+    HMAC-SHA256 tag of the header and payload (the tag already detects every corruption the CRC
+    would). Receivers also accept ``FLAG_CRC | FLAG_AUTH``: header, payload, CRC, then the tag of
+    all three. ``docs/protocol.md`` shows each layout byte by byte.
     """
     if key is not None:
         flags = FLAG_AUTH
@@ -346,7 +351,10 @@ def encode(
 def decode(data: bytes, expect: set[MessageType] | None = None, key: bytes | None = None) -> Message:
     """Check and decode one datagram, or raise :class:`ProtocolError`.
 
-    With a ``key``, only datagrams with a valid HMAC tag pass (``unauthenticated``, ``auth``).
+    The checks run in the order of :data:`CHECKS` (the first that fails names the reason). With a
+    ``key``, only datagrams with a valid HMAC tag pass (``unauthenticated``, ``auth``); a CRC, if
+    the datagram has one, is checked before the tag, so a wrong CRC is a ``checksum`` reject and a
+    wrong key or a tag over the wrong bytes an ``auth`` one.
     """
     if len(data) < HEADER_SIZE:
         raise ProtocolError("size", f"{len(data)} bytes, header needs {HEADER_SIZE}")
@@ -365,16 +373,16 @@ def decode(data: bytes, expect: set[MessageType] | None = None, key: bytes | Non
     expected = crc_end + (TAG_SIZE if flags & FLAG_AUTH else 0)
     if len(data) != expected:
         raise ProtocolError("size", f"{kind.name} is {expected} bytes, got {len(data)}")
-    if key is not None:
-        if not flags & FLAG_AUTH:
-            raise ProtocolError("unauthenticated", "a key is configured and the datagram has no tag")
-        tag = hmac.new(key, data[:crc_end], hashlib.sha256).digest()[:TAG_SIZE]
-        if not hmac.compare_digest(tag, data[crc_end:]):
-            raise ProtocolError("auth", "HMAC tag mismatch")
+    if key is not None and not flags & FLAG_AUTH:
+        raise ProtocolError("unauthenticated", "a key is configured and the datagram has no tag (flag bit 1)")
     if flags & FLAG_CRC and CRC.unpack_from(data, crc_end - CRC.size)[0] != zlib.crc32(
         data[: crc_end - CRC.size]
     ):
         raise ProtocolError("checksum", "CRC-32 mismatch")
+    if key is not None:
+        tag = hmac.new(key, data[:crc_end], hashlib.sha256).digest()[:TAG_SIZE]
+        if not hmac.compare_digest(tag, data[crc_end:]):
+            raise ProtocolError("auth", "HMAC tag mismatch")
     if kind == MessageType.CONTROL:
         code, _reserved, argument = CONTROL_PAYLOAD.unpack_from(data, HEADER_SIZE)
         try:
@@ -390,6 +398,26 @@ def decode(data: bytes, expect: set[MessageType] | None = None, key: bytes | Non
     return Message(kind, seq, step, sim_ns, send_ns, values=values.astype(float))
 
 
+# Every check a received datagram goes through, in the order they run: the first that fails names
+# the reason it is rejected (LinkStats.rejected, REJECT_REASONS). Endpoint's rate limit comes before
+# them all (counted apart, as rate_limited); docs/protocol.md lists them (hil.io.protocol_doc).
+CHECKS: tuple[tuple[str, str], ...] = (
+    ("size", "at least the 32-byte header"),
+    ("magic", "`PFHL`"),
+    ("version", f"{VERSION}"),
+    ("type", "a known type, and one accepted on this port (a STATE sent to the plant is a `type` reject)"),
+    ("size", "exactly the size of its type, plus 4 with flag bit 0 (CRC) and 16 with flag bit 1 (tag)"),
+    ("unauthenticated", "with a key: flag bit 1 is set (the datagram carries a tag)"),
+    ("checksum", "with flag bit 0: the CRC-32 matches the header and payload"),
+    ("auth", "with a key: the tag is the HMAC-SHA256 (first 16 bytes) of every byte before it"),
+    ("code", "CONTROL: a known control code"),
+    ("nonfinite", "every float of the payload (or the CONTROL argument) is finite"),
+    (
+        "replay",
+        "with a key: not the same (seq, send time) again, and a send time at most "
+        f"{REPLAY_WINDOW_NS / 1e9:g} s behind the newest accepted on the link",
+    ),
+)
 # Why a datagram is rejected (LinkStats.rejected): a check of decode, or (with a key) the replay
 # window of LinkStats.
 REJECT_REASONS = (

@@ -18,8 +18,10 @@ from collections.abc import Callable
 from pathlib import Path
 
 from hil.io.protocol import (
+    CHECKS,
     CONTROL_FIELDS,
     CONTROL_ROUTES,
+    CRC,
     DROPS,
     FIELDS,
     HEADER,
@@ -29,6 +31,8 @@ from hil.io.protocol import (
     LINK_COUNTERS,
     LINK_TRANSIT,
     RECEIVER_COUNTERS,
+    SIZES,
+    TAG_SIZE,
     MessageType,
     Slot,
     payload_size,
@@ -91,6 +95,50 @@ def payloads() -> str:
     return "\n".join(lines + _slots(CONTROL_FIELDS, HEADER_SIZE))
 
 
+def _span(start: int, size: int) -> str:
+    return f"{start}-{start + size - 1}"
+
+
+def datagrams() -> str:
+    """Every type's datagram byte by byte, for each setting of the two trailer flags."""
+    rows = []
+    for kind in (*LAYOUTS, MessageType.CONTROL):
+        end = SIZES[kind]
+        rows.append(
+            (
+                _title(kind),
+                _span(0, HEADER_SIZE),
+                _span(HEADER_SIZE, payload_size(kind)),
+                f"{end} bytes",
+                f"CRC {_span(end, CRC.size)}; {end + CRC.size} bytes",
+                f"tag {_span(end, TAG_SIZE)}; {end + TAG_SIZE} bytes",
+                f"CRC {_span(end, CRC.size)}, tag {_span(end + CRC.size, TAG_SIZE)}; "
+                f"{end + CRC.size + TAG_SIZE} bytes",
+            )
+        )
+    head = (
+        "type",
+        "header",
+        "payload",
+        "flags 0: nothing after the payload",
+        "flags 1: CRC (sent here without a key)",
+        "flags 2: tag (sent here with a key)",
+        "flags 3: CRC and tag (accepted)",
+    )
+    return "\n".join(_table(head, rows))
+
+
+def checks() -> str:
+    lines = [
+        "Before decoding, each receiving socket drops what a single source sends beyond its rate limit "
+        "(counted apart, as `rate_limited`). Then, in this order:",
+        "",
+    ]
+    lines += [f"{i}. `{reason}`: {meaning};" for i, (reason, meaning) in enumerate(CHECKS, start=1)]
+    lines[-1] = lines[-1][:-1] + "."
+    return "\n".join(lines)
+
+
 def drops() -> str:
     lines = ["Valid datagrams that are not used are counted as `dropped` by reason:"]
     lines += [f"- `{reason}`: {meaning};" for reason, meaning in DROPS.items()]
@@ -121,11 +169,16 @@ def topics() -> str:
 SECTIONS: dict[str, Callable[[], str]] = {
     "header": header,
     "payloads": payloads,
+    "datagrams": datagrams,
+    "checks": checks,
     "drops": drops,
     "counters": counters,
     "topics": topics,
 }
-DOCS = {"docs/protocol.md": ("header", "payloads", "drops", "counters"), "docs/recording.md": ("topics",)}
+DOCS = {
+    "docs/protocol.md": ("header", "payloads", "datagrams", "checks", "drops", "counters"),
+    "docs/recording.md": ("topics",),
+}
 
 
 def blocks(text: str) -> list[str]:
