@@ -127,17 +127,42 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from hil.bench.options import BenchError, BenchOptions
     from hil.bench.summary import print_summary
 
+    web = None
+    if args.record and args.rerun.startswith("serve-web"):
+        # the web viewer is this command's, not the recorder's: it keeps the run until Ctrl-C
+        from hil.io.viewer import WebViewer
+
+        web = WebViewer.start(host=args.rerun.partition("=")[2] or "127.0.0.1")
+        args.rerun = f"connect={web.grpc_url}"
+        print(f"hil run: web viewer on {web.url}")
     options = BenchOptions.from_args(args)
     try:
-        summary = run_bench(options)
-    except BenchError as exc:
-        print(f"hil run failed: {exc}", file=sys.stderr)
-        return 1
-    print_summary(summary)
-    if args.summary:
-        Path(args.summary).write_text(json.dumps(summary, indent=2, default=float))
-        print(f"summary: {args.summary}")
-    return 0
+        try:
+            summary = run_bench(options)
+        except BenchError as exc:
+            print(f"hil run failed: {exc}", file=sys.stderr)
+            return 1
+        print_summary(summary)
+        if args.summary:
+            Path(args.summary).write_text(json.dumps(summary, indent=2, default=float))
+            print(f"summary: {args.summary}")
+        if web is not None:
+            _serve_until_interrupted(web.url)
+        return 0
+    finally:
+        if web is not None:
+            web.stop()
+
+
+def _serve_until_interrupted(url: str) -> None:
+    import time
+
+    print(f"serving on {url}; Ctrl-C to stop", flush=True)
+    try:
+        while True:
+            time.sleep(1)
+    except KeyboardInterrupt:
+        pass
 
 
 def _cmd_replay(args: argparse.Namespace) -> int:
@@ -147,19 +172,16 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     if args.save:
         mode = f"save={args.save}"
     elif args.serve_web:
-        mode = "serve-web"
+        mode = f"serve-web={args.serve_web}"
     elif args.connect:
         mode = "connect" if args.connect is True else f"connect={args.connect}"
-    replay(Path(args.mcap), mode, speed=args.speed, scalar_hz=args.rerun_hz)
-    if args.serve_web:
-        print("serving; Ctrl-C to stop")
+    result = replay(Path(args.mcap), mode, speed=args.speed, scalar_hz=args.rerun_hz)
+    web = result["web"]
+    if web is not None:
         try:
-            while True:
-                import time
-
-                time.sleep(1)
-        except KeyboardInterrupt:
-            pass
+            _serve_until_interrupted(web.url)
+        finally:
+            web.stop()
     return 0
 
 
@@ -270,7 +292,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("mcap")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--save", help="write an .rrd here")
-    g.add_argument("--serve-web", action="store_true", help="serve a web viewer on port 9090")
+    g.add_argument(
+        "--serve-web",
+        nargs="?",
+        const="127.0.0.1",
+        metavar="HOST",
+        help="serve a web viewer (port 9090, gRPC 9876, or free ones) on HOST (default 127.0.0.1) "
+        "until Ctrl-C; prints its URL",
+    )
     g.add_argument("--connect", nargs="?", const=True, help="stream to a viewer (default port 9876, or URL)")
     p.add_argument("--speed", type=float, default=0.0, help="1 = as recorded, 0 = as fast as possible")
     p.add_argument("--rerun-hz", type=float, default=100.0, help="plot rate (as the live view)")

@@ -77,7 +77,7 @@ class Recorder:
         self.stop = False
         self.offsets = body_offsets(self.scenario)
         rrd = Path(args.rrd) if args.rrd else self.path.with_suffix(".rrd")
-        stream, self.rerun_where = open_stream(
+        stream, self.rerun_where, self.web = open_stream(
             args.rerun, rrd, recording_id=self.path.stem, axes=tuple(self.scenario.scenario.axes)
         )
         self.viewer = RerunLogger(
@@ -116,6 +116,7 @@ class Recorder:
             event = CLASSES["Event"](kind="fault_segment", process="scenario", sim_time_s=segment.start_s,
                                      detail_json=json.dumps(asdict(segment)))  # fmt: skip
             self.log.write("/events", f"{PACKAGE}.Event", event, now, now)
+            self.viewer.event("fault_segment", "scenario", segment.start_s, asdict(segment), now)
 
     def handle(self, data: bytes, source) -> None:
         log_ns = time.time_ns()
@@ -139,7 +140,6 @@ class Recorder:
 
     def finish(self) -> None:
         self.endpoint.receive_all(self.handle)
-        self.viewer.close()
         now = time.time_ns()
         run_dir = Path(self.args.run_dir) if self.args.run_dir else None
         if run_dir is not None:
@@ -156,6 +156,9 @@ class Recorder:
                         detail_json=json.dumps(e, default=float),
                     )
                     self.log.write("/events", f"{PACKAGE}.Event", event, e.get("wall_time_ns", now), now)
+                    self.viewer.event(
+                        e["kind"], name, e.get("sim_time_s", 0.0), e, e.get("wall_time_ns", now)
+                    )
             for path in sorted(run_dir.glob("netem-*.json")):  # the applied impairment and its statistics
                 event = CLASSES["Event"](
                     kind="netem", process=path.stem, sim_time_s=0.0, detail_json=path.read_text()
@@ -166,6 +169,9 @@ class Recorder:
                 for link, d in json.loads(summary.read_text()).get("links", {}).items():
                     self.log.write("/links", f"{PACKAGE}.LinkStats", link_stats(link, d), now, now)
         self.log.finish()
+        self.viewer.close()
+        if self.web is not None:  # `hil record --rerun serve-web` alone: served while it recorded
+            self.web.stop()
         self.node.report.update(
             {
                 "mcap": str(self.path),

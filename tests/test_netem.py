@@ -224,6 +224,6 @@ def test_run_with_netem_reports_the_applied_impairment(tmp_path):
     assert at_end <= 5
     from mcap.reader import make_reader
 
-    with open(tmp_path / "run.mcap", "rb") as f:
+    with open(tmp_path / "run" / "run.mcap", "rb") as f:  # the MCAP is inside the run directory
         events = [m for _, c, m in make_reader(f).iter_messages(topics=["/events"])]
     assert len(events) >= 5  # three fault segments and two netem reports

@@ -78,7 +78,7 @@ def live_run(tmp_path_factory):
     return {
         "summary": summary,
         "out": out,
-        "mcap": out.with_suffix(".mcap"),
+        "mcap": out / "run.mcap",
         "received": received,
         "tmp": tmp,
     }
@@ -145,44 +145,174 @@ def test_the_mcap_has_the_documented_topics_and_link_counters(live_run):
         assert proto.transit_p50_us == ((summary[name]["transit_us"] or {}).get("p50") or 0.0)
 
 
-@pytest.mark.bench
-def test_live_stream_reaches_a_real_receiver(live_run):
-    received = live_run["received"]
-    result = verify(received, footers=False)  # a received stream has no footer (it was a stream)
-    assert result.returncode == 0, result.stdout + result.stderr
-    names = entities(received)
-    assert {"/attitude/yaw", "/error/yaw", "/torque/yaw", "/disturbance/yaw", "/world/parafoil",
-            "/world/substage", "/timing"} <= names  # fmt: skip
-    t, v = rrd_series(received, "/attitude/yaw")
-    assert v.shape[1] == 2  # measured and reference
-    # one sample per 10th step (100 Hz) that reached the recorder complete: its state, command and
-    # delivered torque (a state the controller skipped as stale has no command), as in the MCAP
-    steps = {}
+def _mcap_steps(mcap: Path) -> dict[str, set[int]]:
+    """The steps of each wire stream in a run's MCAP."""
+    steps: dict[str, set[int]] = {}
     for topic, kind in (("/plant/state", "State"), ("/controller/command", "Command"),
                         ("/bridge/delivered", "Delivered")):  # fmt: skip
         steps[topic] = set()
-        with open(live_run["mcap"], "rb") as f:
+        with open(mcap, "rb") as f:
             for _, _, message in make_reader(f).iter_messages(topics=[topic]):
                 proto = CLASSES[kind]()
                 proto.ParseFromString(message.data)
                 steps[topic].add(proto.step)
-    complete = {k for k in set.intersection(*steps.values()) if k % 10 == 0}
-    assert sorted(t) == sorted(k * 1_000_000 for k in complete)
-    # the loop ran: complete steps reached the viewer. How many of the 200 depends on the host: after
-    # a stall the controller answers only the newest state, so a loaded machine completes fewer.
-    assert complete, "no complete step reached the viewer"
+    return steps
+
+
+def _rows(path: Path, entity: str) -> int:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return sum(
+            c.num_rows for c in rrc.RrdReader(path).stream() if c.entity_path == entity and not c.is_static
+        )
+
+
+@pytest.mark.bench
+def test_live_stream_reaches_a_real_receiver(live_run):
+    """Each stream is plotted as it arrives (every 10th step of it at 100 Hz), whether or not the
+    other streams of that step arrived; only the joined series wait for their halves. Poses at
+    50 Hz, and the events as a text log."""
+    received = live_run["received"]
+    result = verify(received, footers=False)  # a received stream has no footer (it was a stream)
+    assert result.returncode == 0, result.stdout + result.stderr
+    names = entities(received)
+    assert {"/attitude/yaw/measured", "/attitude/yaw/reference", "/error/yaw/e", "/error/yaw/bound",
+            "/torque/yaw/commanded", "/torque/yaw/delivered", "/disturbance/yaw/true",
+            "/disturbance/yaw/estimate", "/faults/yaw/eta", "/faults/yaw/bias", "/world/parafoil",
+            "/world/substage", "/timing", "/links/state", "/events"} <= names  # fmt: skip
+    steps = _mcap_steps(live_run["mcap"])
+    state, command, delivered = (
+        steps[t] for t in ("/plant/state", "/controller/command", "/bridge/delivered")
+    )
+    plotted = {
+        "/attitude/yaw/measured": state,
+        "/attitude/yaw/reference": command,
+        "/torque/yaw/commanded": command,
+        "/torque/yaw/delivered": delivered,
+        "/faults/yaw/eta": delivered,
+        "/error/yaw/e": state & command,
+        "/disturbance/yaw/true": state & command & delivered,
+    }
+    for entity, arrived in plotted.items():
+        t, v = rrd_series(received, entity)
+        assert sorted(t) == sorted(k * 1_000_000 for k in arrived if k % 10 == 0), entity
+        assert v.shape == (len(t),) or v.shape[1:] in ((), (1,)), entity
+    assert len(rrd_series(received, "/attitude/yaw/measured")[0]) == live_run["summary"]["steps"] // 10
+    t, v = rrd_series(received, "/error/yaw/bound")
+    assert v.shape[1] == 2 and np.allclose(v[:, 0], -v[:, 1], equal_nan=True)  # +F and -F
+    # the 3-D view gets a pose per 20th state (50 Hz), not per 200th
+    assert _rows(received, "/world/parafoil") == len([k for k in state if k % 20 == 0])
+    # the fault segments of the scenario (three in fault (c)) and the processes' events
+    assert _rows(received, "/events") >= 3
 
 
 @pytest.mark.bench
 def test_replay_gives_the_same_series(live_run):
     out = live_run["tmp"] / "replay.rrd"
-    replay(live_run["mcap"], f"save={out}", log=lambda *_: None)
+    result = replay(live_run["mcap"], f"save={out}", log=lambda *_: None)
     assert verify(out).returncode == 0
-    for entity in ("/attitude/yaw", "/error/yaw", "/torque/yaw"):
+    for entity in ("/attitude/yaw/measured", "/error/yaw/e", "/torque/yaw/commanded", "/faults/yaw/bias"):
         t_live, v_live = rrd_series(live_run["received"], entity)
         t_rep, v_rep = rrd_series(out, entity)
         assert np.array_equal(t_live, t_rep), entity
         assert np.allclose(v_live, v_rep, equal_nan=True, rtol=0, atol=0), entity
+    assert _rows(out, "/events") == _rows(live_run["received"], "/events")
+    # a recording of its own: opened beside the live one, it is not merged into it
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        (live,) = rrc.RrdReader(live_run["received"]).recordings()
+        (replayed,) = rrc.RrdReader(out).recordings()
+    assert replayed.recording_id == result["recording_id"] != live.recording_id
+    assert replayed.application_id == live.application_id == "parafoil-hil"
+
+
+def _listening(port: int) -> set[str]:
+    """The local addresses (IPv4, hex as /proc/net/tcp has them) listening on ``port``."""
+    found = set()
+    for line in Path("/proc/net/tcp").read_text().splitlines()[1:]:
+        local, state = line.split()[1], line.split()[3]
+        address, _, hex_port = local.partition(":")
+        if state == "0A" and int(hex_port, 16) == port:
+            found.add(address)
+    return found
+
+
+@pytest.mark.bench
+@pytest.mark.cli
+@pytest.mark.timeout(180)
+def test_serve_web_keeps_serving_the_replay_after_it_ends(live_run, tmp_path):
+    """`hil replay --serve-web`: the full URL with ?url=, both servers on 127.0.0.1 only, and a
+    client that connects after the replay has ended still receives all of it, until Ctrl-C."""
+    from urllib.parse import parse_qs, urlparse
+
+    proc = subprocess.Popen([str(BIN / "hil"), "replay", str(live_run["mcap"]), "--serve-web"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)  # fmt: skip
+    client = None
+    try:
+        lines = []
+        while not lines or not lines[-1].startswith("serving on"):
+            line = proc.stdout.readline()
+            assert line, "".join(lines)
+            lines.append(line)
+        url = lines[-1].split()[2].rstrip(";")
+        parsed = urlparse(url)
+        grpc = parse_qs(parsed.query)["url"][0]
+        assert parsed.hostname == "127.0.0.1" and grpc.startswith("rerun+http://127.0.0.1:")
+        grpc_port = int(urlparse(grpc.replace("rerun+http", "http")).port)
+        assert _listening(parsed.port) == {"0100007F"} and _listening(grpc_port) == {"0100007F"}
+        time.sleep(1.0)  # the replay is over: only the server holds the data now
+        saved = tmp_path / "late.rrd"
+        client = subprocess.Popen([RERUN, grpc, "--save", str(saved), "--port", str(free_ports(1)[0]),
+                                   "--bind", "127.0.0.1"], stdout=subprocess.DEVNULL,
+                                  stderr=subprocess.DEVNULL)  # fmt: skip
+        expected = _rows(live_run["received"], "/attitude/yaw/measured")
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            time.sleep(1.0)
+            if saved.exists() and saved.stat().st_size and _rows(saved, "/attitude/yaw/measured") == expected:
+                break
+        assert _rows(saved, "/attitude/yaw/measured") == expected
+        assert proc.poll() is None  # still serving
+    finally:
+        if client is not None:
+            client.send_signal(signal.SIGINT)
+            client.wait(20)
+        proc.send_signal(signal.SIGINT)
+        proc.wait(30)
+    assert proc.returncode == 0
+    time.sleep(0.5)
+    assert not _listening(parsed.port) and not _listening(grpc_port)  # Ctrl-C stopped the servers
+
+
+def _views(container) -> list:
+    views = []
+    for item in getattr(container, "contents", []):
+        views += _views(item) if hasattr(item, "contents") and not hasattr(item, "origin") else [item]
+    return views
+
+
+def test_the_blueprint_and_the_shipped_files(tmp_path):
+    """The blueprint opens on sim_time, with eta and the bias in plots of their own (eta on a
+    fixed 0..1 axis); docs/rerun/*.rbl are what hil.io.viewer writes, for the application ids a
+    run and Rerun's MCAP import (given --application-id parafoil-hil-mcap) carry."""
+    from hil.io import viewer
+
+    bp = viewer.blueprint(("yaw",))
+    assert str(bp.time_panel.timeline) == "sim_time"
+    origins = {str(v.origin): v for v in _views(bp.root_container)}
+    assert {"/faults/yaw/eta", "/faults/yaw/bias", "/events", "/torque/yaw"} <= origins.keys()
+    assert "/faults" not in origins and type(origins["/events"]).__name__ == "TextLogView"
+    written = viewer.save_blueprints(tmp_path)
+    assert {p.name for p in written} == {p.name for p in viewer.BLUEPRINT_DIR.glob("*.rbl")}
+    for path in written:
+        shipped = viewer.BLUEPRINT_DIR / path.name
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            (store,) = rrc.RrdReader(shipped).blueprints()
+        wanted = viewer.MCAP_APPLICATION_ID if "mcap" in path.name else viewer.APPLICATION_ID
+        assert store.kind == "blueprint" and store.application_id == wanted, path.name
+        # the same blueprint (its ids are fresh each time, so the bytes differ a little)
+        assert abs(shipped.stat().st_size - path.stat().st_size) < 0.02 * path.stat().st_size, path.name
 
 
 @pytest.mark.bench
@@ -239,7 +369,7 @@ def test_sigterm_finishes_the_file(tmp_path):
     time.sleep(1.0)
     proc.send_signal(signal.SIGTERM)
     proc.wait(60)
-    with open(out.with_suffix(".mcap"), "rb") as f:
+    with open(out / "run.mcap", "rb") as f:
         info = make_reader(f).get_summary()
     assert info.statistics.message_count > 1000
     import json

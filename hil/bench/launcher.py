@@ -77,8 +77,14 @@ def _bridge(options: BenchOptions, ports: dict[str, int], out: Path) -> list[str
 
 
 def _recorder(options: BenchOptions, ports: dict[str, int], out: Path) -> list[str]:
-    mcap = options.mcap or str(out.with_suffix(".mcap"))
+    mcap = options.mcap or str(run_mcap(out))
     return ["--out", str(out), "--bind", _at(ports, "recorder"), "--mcap", mcap, "--run-dir", str(out)]
+
+
+def run_mcap(out: Path) -> Path:
+    """The MCAP of a run: inside its run directory, named after it (``RUN/RUN.mcap``), as a ROS 2
+    bag keeps its MCAP inside the bag's directory."""
+    return out / f"{out.name}.mcap"
 
 
 def _vehicle(options: BenchOptions, ports: dict[str, int], out: Path) -> list[str]:
@@ -227,7 +233,7 @@ class Bench:
 
     @property
     def mcap_path(self) -> Path:
-        return Path(self._mcap) if self._mcap else self.out.with_suffix(".mcap")
+        return Path(self._mcap) if self._mcap else run_mcap(self.out)
 
     def wait(self) -> None:
         self.failure = _supervise(self.procs, self, self.scenario.scenario.duration_s, self.options)

@@ -131,7 +131,7 @@ class BenchOptions(_RunOptions):
     # block | busy | expect; default: busy in lockstep; in real time the plant blocks (its timer
     # decides) and the controller and bridge expect the next periodic datagram
     poll: str | None = None
-    mcap: str | None = None  # default: the run directory's name with .mcap
+    mcap: str | None = None  # default: RUN/RUN.mcap, inside the run directory (launcher.run_mcap)
     pin: bool = True  # plant alone on the first CPU, the other processes on the rest (see cpu_plan)
     netem_seed: int = 1
     vehicle_args: list[str] = field(default_factory=list)  # extra arguments for the fake vehicle

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import time
+import uuid
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -29,6 +30,7 @@ from hil.io.telemetry import CLASSES, NAMES, from_proto
 from hil.io.viewer import RerunLogger, open_stream
 
 KINDS_BY_SCHEMA = {f"parafoil_hil.{name}": kind for kind, name in NAMES.items()}
+EVENT_SCHEMA = "parafoil_hil.Event"
 
 
 def run_metadata(path: Path) -> dict[str, str]:
@@ -55,13 +57,23 @@ def replay(
         axes, offsets = tuple(scenario.scenario.axes), body_offsets(scenario)
     except Exception:
         pass
-    stream, where = open_stream(mode, path.with_suffix(".replay.rrd"), recording_id=path.stem, axes=axes)
+    # a recording id of its own: a replay opened beside the live recording is not merged into it
+    recording_id = f"{path.stem}-replay-{uuid.uuid4().hex[:8]}"
+    stream, where, web = open_stream(
+        mode, path.with_suffix(".replay.rrd"), recording_id=recording_id, axes=axes
+    )
     viewer = RerunLogger(stream, step_s, offsets, scalar_hz=scalar_hz, axes=axes)
     counts: dict[str, int] = {}
     first_log, start = None, time.monotonic()
     with open(path, "rb") as f:
         reader = make_reader(f)
         for index, (schema, channel, message) in enumerate(reader.iter_messages(log_time_order=True)):
+            if schema is not None and schema.name == EVENT_SCHEMA:
+                event = CLASSES["Event"]()
+                event.ParseFromString(message.data)
+                viewer.event(event.kind, event.process, event.sim_time_s, event.detail_json, message.log_time)
+                counts[channel.topic] = counts.get(channel.topic, 0) + 1
+                continue
             kind = KINDS_BY_SCHEMA.get(schema.name if schema else "")
             if kind is None:
                 continue
@@ -79,7 +91,15 @@ def replay(
                 viewer.flush()
     viewer.close()
     log(f"replayed {sum(counts.values())} messages of {path} -> {where}")
-    return {"messages": counts, "rerun": where, "scalars": viewer.logged_scalars}
+    return {
+        "messages": counts,
+        "rerun": where,
+        "scalars": viewer.logged_scalars,
+        "poses": viewer.logged_poses,
+        "events": viewer.logged_events,
+        "recording_id": recording_id,
+        "web": web,  # serve-web: the WebViewer serving the replay, for the caller to stop
+    }
 
 
 def recover(path: Path, out: Path | None = None, log: Callable[[str], object] = print) -> dict[str, Any]:

@@ -292,7 +292,8 @@ RECORDER = (
         "--rerun",
         run=True,
         default="auto",
-        help="auto (default) | connect[=URL] | serve-web | save=PATH | off",
+        help="auto (default: a viewer on 127.0.0.1:9876 if one listens, else save) | connect[=URL] | "
+        "serve-web[=HOST] (a web viewer on HOST, default 127.0.0.1, until Ctrl-C) | save=PATH | off",
     ),
     option("--rrd", help="where auto/save writes the .rrd (default: beside the MCAP)"),
     option("--chunk-kb", type=int, default=128, help="MCAP chunk size (kB)"),
