@@ -136,6 +136,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
         args.rerun = f"connect={web.grpc_url}"
         print(f"hil run: web viewer on {web.url}")
     options = BenchOptions.from_args(args)
+    if args.record and args.foxglove:
+        from hil.io.foxglove_live import LAYOUT
+
+        print(f"hil run: Foxglove live view on ws://{args.foxglove} (layout {LAYOUT})")
     try:
         try:
             summary = run_bench(options)

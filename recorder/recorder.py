@@ -32,6 +32,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 from hil.config.scenario import cases, load_scenario
+from hil.io.foxglove_live import LAYOUT, FoxgloveLive
 from hil.io.keys import read_key
 from hil.io.mcap_log import DATA_KINDS, McapLog, body_offsets
 from hil.io.protocol import HEADER_OFFSETS, ControlCode, MessageType
@@ -89,6 +90,15 @@ class Recorder:
             axes=tuple(self.scenario.scenario.axes),
         )
         self.pose_every = max(1, int(round(1.0 / (args.pose_hz * self.h))))
+        self.live = FoxgloveLive.at(args.foxglove) if args.foxglove else None
+
+    def write(
+        self, topic: str, schema: str, message, log_time: int, publish_time: int, sequence: int = 0
+    ) -> None:
+        """One message to the MCAP, and to the live Foxglove view if there is one."""
+        self.log.write(topic, schema, message, log_time, publish_time, sequence)
+        if self.live is not None:
+            self.live.write(topic, schema, message, log_time)
 
     def header(self) -> None:
         s = self.scenario
@@ -115,7 +125,7 @@ class Recorder:
         for segment in s.faults:
             event = CLASSES["Event"](kind="fault_segment", process="scenario", sim_time_s=segment.start_s,
                                      detail_json=json.dumps(asdict(segment)))  # fmt: skip
-            self.log.write("/events", f"{PACKAGE}.Event", event, now, now)
+            self.write("/events", f"{PACKAGE}.Event", event, now, now)
             self.viewer.event("fault_segment", "scenario", segment.start_s, asdict(segment), now)
 
     def handle(self, data: bytes, source) -> None:
@@ -131,11 +141,11 @@ class Recorder:
             return
         proto = to_proto(message.kind, message.seq, message.step, message.sim_time_ns, message.send_time_ns,
                          message.values)  # fmt: skip
-        self.log.write(TOPICS[message.kind], f"{PACKAGE}.{NAMES[message.kind]}", proto, log_ns,
+        self.write(TOPICS[message.kind], f"{PACKAGE}.{NAMES[message.kind]}", proto, log_ns,
                        message.send_time_ns, message.seq)  # fmt: skip
         if message.kind == MessageType.STATE and message.step % self.pose_every == 0:
             for topic, pose in pose_messages(log_ns, message.values, self.offsets):
-                self.log.write(topic, "foxglove." + type(pose).__name__, pose, log_ns, message.send_time_ns)
+                self.write(topic, "foxglove." + type(pose).__name__, pose, log_ns, message.send_time_ns)
         self.viewer.message(message.kind, message.step, message.values, log_ns, message.send_time_ns)
 
     def finish(self) -> None:
@@ -155,7 +165,7 @@ class Recorder:
                         sim_time_s=e.get("sim_time_s", 0.0),
                         detail_json=json.dumps(e, default=float),
                     )
-                    self.log.write("/events", f"{PACKAGE}.Event", event, e.get("wall_time_ns", now), now)
+                    self.write("/events", f"{PACKAGE}.Event", event, e.get("wall_time_ns", now), now)
                     self.viewer.event(
                         e["kind"], name, e.get("sim_time_s", 0.0), e, e.get("wall_time_ns", now)
                     )
@@ -163,15 +173,17 @@ class Recorder:
                 event = CLASSES["Event"](
                     kind="netem", process=path.stem, sim_time_s=0.0, detail_json=path.read_text()
                 )
-                self.log.write("/events", f"{PACKAGE}.Event", event, now, now)
+                self.write("/events", f"{PACKAGE}.Event", event, now, now)
             summary = run_dir / "summary.json"
             if summary.exists():
                 for link, d in json.loads(summary.read_text()).get("links", {}).items():
-                    self.log.write("/links", f"{PACKAGE}.LinkStats", link_stats(link, d), now, now)
+                    self.write("/links", f"{PACKAGE}.LinkStats", link_stats(link, d), now, now)
         self.log.finish()
         self.viewer.close()
         if self.web is not None:  # `hil record --rerun serve-web` alone: served while it recorded
             self.web.stop()
+        if self.live is not None:
+            self.live.close()
         self.node.report.update(
             {
                 "mcap": str(self.path),
@@ -182,6 +194,8 @@ class Recorder:
                 "rejected": {NAMES[k].lower(): sum(s.rejected.values()) for k, s in self.stats.items()}
                 | {"other": sum(self.other.rejected.values())},
                 "rerun_scalars": self.viewer.logged_scalars,
+                "foxglove": self.live.url if self.live is not None else None,
+                "foxglove_messages": dict(self.live.counts) if self.live is not None else None,
                 "write_error": self.log.error,
             }
         )
@@ -199,6 +213,8 @@ class Recorder:
         self.header()
         self.node.ready(self.endpoint.address)
         self.node.log.info("recording to %s; rerun %s", self.path, self.rerun_where)
+        if self.live is not None:
+            self.node.log.info("foxglove live view on %s (layout %s)", self.live.url, LAYOUT)
         last_flush = last_data = time.monotonic()
         try:
             while not self.stop:

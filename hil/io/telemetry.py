@@ -52,7 +52,8 @@ LOG_TOPICS: tuple[tuple[str, str, str, str], ...] = (
         (TOPICS[k], f"{PACKAGE}.{NAMES[k]}", ", ".join(FIELDS[k]), f"{LAYOUTS[k].sender}, every step")
         for k in FIELDS
     ),
-    ("/tf", "foxglove.FrameTransform", "world → parafoil, world → substage", _POSES),
+    ("/tf", "foxglove.FrameTransform", "enu → world (the Z-up root frame above the NED world), "
+     "world → parafoil, world → substage", _POSES),
     ("/parafoil/pose", "foxglove.PoseInFrame", "the canopy's pose in the world", _POSES),
     ("/substage/pose", "foxglove.PoseInFrame", "the substage's pose in the world", _POSES),
     ("/events", f"{PACKAGE}.Event", ", ".join(name for name, _ in EVENT_FIELDS),
@@ -190,12 +191,24 @@ def _rotation(att: np.ndarray) -> np.ndarray:
     )
 
 
+# The Z-up root frame: ENU (x east, y north, z up) above the NED ``world`` of the poses. A point of
+# the world (north, east, down) is (east, north, -down) in it: the rotation of 180 degrees about
+# (1, 1, 0)/sqrt(2). Foxglove's 3-D panel draws its display frame with z up, so with ``enu`` as
+# that frame the canopy flies above the substage.
+ROOT_FRAME = "enu"
+NED_IN_ENU = (math.sqrt(0.5), math.sqrt(0.5), 0.0, 0.0)  # (x, y, z, w) of world -> enu
+
+
 def pose_messages(log_ns: int, state: np.ndarray, offsets: tuple[np.ndarray, np.ndarray]):
-    """``[(topic, message)]``: the FrameTransforms and PoseInFrames of one STATE."""
+    """``[(topic, message)]``: the FrameTransforms and PoseInFrames of one STATE, with the
+    ``enu -> world`` transform first (sent with each, so that a viewer joining late has it too)."""
     state = named(MessageType.STATE, state)
     canopy, substage = _positions(state, *offsets)
-    out = []
     sec, nsec = divmod(log_ns, 1_000_000_000)
+    root = FrameTransform(parent_frame_id=ROOT_FRAME, child_frame_id="world")
+    root.timestamp.seconds, root.timestamp.nanos = sec, nsec
+    root.rotation.x, root.rotation.y, root.rotation.z, root.rotation.w = NED_IN_ENU
+    out = [("/tf", root)]
     for frame, att, pos in (
         ("parafoil", state["attitude"], canopy),
         ("substage", state["substage_attitude"], substage),

@@ -120,27 +120,35 @@ def mcap_blueprint(axis: str = "yaw") -> rrb.Blueprint:
     """Plots of a run's MCAP converted by Rerun's own importer (``rerun mcap convert
     --application-id parafoil-hil-mcap``): its entities are the topics, each protobuf message one
     struct component, plotted here field by field (a component mapping with a selector such as
-    ``.attitude.z``), on the importer's ``message_log_time`` timeline."""
+    ``.attitude.z``), on the importer's ``message_log_time`` timeline. The importer draws no
+    geometry for the poses and no text for the events: for those, ``hil replay``."""
     import rerun as rr
     import rerun.blueprint as rrb
     from rerun.blueprint.encodings import VisualizerComponentMapping
 
-    xyz = "xyz"[AXES.index(axis)]
-
-    def plot(topic: str, schema: str, title: str, *fields: str, **settings) -> rrb.TimeSeriesView:
-        mappings = [
-            VisualizerComponentMapping(
-                "Scalars:scalars", "SourceComponent", source_component=f"parafoil_hil.{schema}:message",
-                selector=f".{name}.{xyz}",
+    def plot(
+        topic: str, schema: str, title: str, *fields: str, parts: str = "", **settings
+    ) -> rrb.TimeSeriesView:
+        """One series per field: its component of ``axis``, or each of ``parts`` (e.g. ``"xyz"``)."""
+        chosen = parts or "xyz"[AXES.index(axis)]
+        lines = [
+            rr.SeriesLines(names=[f"{name}.{part}" if parts else name]).visualizer(
+                mappings=[
+                    VisualizerComponentMapping(
+                        "Scalars:scalars",
+                        "SourceComponent",
+                        source_component=f"parafoil_hil.{schema}:message",
+                        selector=f".{name}.{part}",
+                    )
+                ]
             )
             for name in fields
-        ]  # fmt: skip
-        lines = [
-            rr.SeriesLines(names=[name]).visualizer(mappings=[m])
-            for name, m in zip(fields, mappings, strict=True)
+            for part in chosen
         ]
-        return rrb.TimeSeriesView(origin=topic, contents=topic, name=f"{title} ({axis})",
-                                  overrides={topic: lines}, **settings)  # fmt: skip
+        shown = "" if parts else f" ({axis})"
+        return rrb.TimeSeriesView(
+            origin=topic, contents=topic, name=f"{title}{shown}", overrides={topic: lines}, **settings
+        )
 
     return rrb.Blueprint(
         rrb.Horizontal(
@@ -152,12 +160,11 @@ def mcap_blueprint(axis: str = "yaw") -> rrb.Blueprint:
                 plot("/bridge/delivered", "Delivered", "delivered torque (N m)", "delivered"),
             ),
             rrb.Vertical(
-                rrb.Spatial3DView(origin="/", contents=["/tf/**", "/parafoil/**", "/substage/**"],
-                                  name="canopy and substage (/tf, NED)"),
                 plot("/bridge/delivered", "Delivered", "efficiency eta", "efficiency",
                      axis_y=rrb.ScalarAxis(range=(-0.05, 1.05))),
                 plot("/bridge/delivered", "Delivered", "bias T'_e (N m)", "bias"),
-                rrb.TextLogView(origin="/events", name="events"),
+                plot("/plant/timing", "Timing", "step timing (us): x lateness, y execution, z loop latency",
+                     "timing", parts="xyz"),
             ),
         ),
         rrb.TimePanel(timeline="message_log_time"),

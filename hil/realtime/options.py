@@ -296,6 +296,15 @@ RECORDER = (
         "serve-web[=HOST] (a web viewer on HOST, default 127.0.0.1, until Ctrl-C) | save=PATH | off",
     ),
     option("--rrd", help="where auto/save writes the .rrd (default: beside the MCAP)"),
+    option(
+        "--foxglove",
+        run=True,
+        nargs="?",
+        const="127.0.0.1:8765",
+        metavar="HOST:PORT",
+        help="a live Foxglove view: a foxglove-sdk WebSocket server (127.0.0.1:8765 if no address is "
+        "given; default: none)",
+    ),
     option("--chunk-kb", type=int, default=128, help="MCAP chunk size (kB)"),
     option("--pose-hz", type=float, default=50.0, help="3-D poses in MCAP and Rerun"),
     option("--rerun-hz", type=float, default=100.0, help="live plot rate (the MCAP keeps every step)"),
