@@ -218,6 +218,7 @@ def _cmd_latency_study(args: argparse.Namespace) -> int:
 
 def _cmd_campaign(args: argparse.Namespace) -> int:
     from hil.studies.campaign import CampaignFailed, CampaignInterrupted, load_spec, run_campaign
+    from hil.studies.cluster import SchedulerUnreachable
 
     spec = load_spec(args.spec)
     out = Path(args.out)
@@ -240,6 +241,9 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
     except CampaignFailed as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
+    except SchedulerUnreachable as exc:
+        print(f"hil campaign: --scheduler: {exc}", file=sys.stderr)
+        return 2
     except OSError as exc:
         print(f"error: cannot write the campaign's output in {out}: {exc}", file=sys.stderr)
         return 2

@@ -45,7 +45,7 @@ from hil.sim.link import command_link_text
 from hil.sim.metrics import MetricName, keeps_bound
 
 if TYPE_CHECKING:  # imported where used: planning a campaign needs no cluster
-    from dask.distributed import Client, LocalCluster
+    from dask.distributed import Client
 
 CAMPAIGN_DIR = PACKAGE_DIR / "campaigns"
 _STRICT = ConfigDict(extra="forbid", strict=True)
@@ -429,23 +429,6 @@ def _workers_gone(client: Client, seen: set[int]) -> list[int]:
     return sorted(seen - alive)
 
 
-def _client(scheduler: str | None, workers: int) -> tuple[Client, LocalCluster | None]:
-    from dask.distributed import Client, LocalCluster
-
-    if scheduler:
-        return Client(scheduler, timeout="20s"), None
-    cluster = LocalCluster(
-        n_workers=workers,
-        threads_per_worker=1,
-        processes=True,
-        host="127.0.0.1",
-        dashboard_address="127.0.0.1:0",  # its HTTP server starts anyway: a free loopback port
-        silence_logs=40,
-        env={"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"},
-    )
-    return Client(cluster), cluster
-
-
 def run_campaign(
     spec: CampaignSpec,
     out: Path,
@@ -461,9 +444,16 @@ def run_campaign(
     ``stop_after_batches`` ends the run after that many newly computed batches, as an interruption
     would (for tests); the finished batches stay on disk for the next run.
     """
+    from hil.studies.cluster import connect
+
     out = Path(out)
     (out / "batches").mkdir(parents=True, exist_ok=True)
     info = spec.campaign
+    cluster = None
+    if scheduler and workers is None and not (batch_size or info.batch_size):
+        # batches sized for the cluster's worker threads, not for this machine's CPUs
+        cluster = connect(scheduler, 0, log)
+        workers = max(1, cluster.threads())
     workers, runs, batches, done = _plan(spec, out, workers, batch_size)
     pending = [b for b in batches if b.batch_id not in done]
     metric_names = list(info.metrics)
@@ -484,7 +474,8 @@ def run_campaign(
         from dask.distributed import as_completed
         from tqdm import tqdm
 
-        client, cluster = _client(scheduler, workers)
+        cluster = cluster or connect(scheduler, workers, log)
+        client = cluster.client
         bar = tqdm(
             total=len(runs),
             initial=len(runs) - sum(len(b.runs) for b in pending),
@@ -537,9 +528,10 @@ def run_campaign(
         finally:
             bar.close()
             lost = _workers_gone(client, {r["worker_pid"] for r in records})
-            client.close()
-            if cluster is not None:
-                cluster.close()
+            cluster.close()
+            cluster = None
+    if cluster is not None:  # connected to size the batches, and nothing was left to run
+        cluster.close()
     wall = time.perf_counter() - started
     manifest = {
         "campaign": info.name,
