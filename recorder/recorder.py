@@ -14,7 +14,8 @@ them with the same checks as every other receiver and writes them to the MCAP fi
   and the scenario file as an attachment;
 - events: the fault schedule at the start, the processes' events and link counters at the end.
 
-The same messages go to Rerun through :class:`hil.io.viewer.RerunLogger`. SIGINT, SIGTERM or a STOP
+The same messages go to Rerun through :class:`hil.io.viewer.RerunLogger`, and with ``--foxglove``
+to a live Foxglove view (:class:`hil.io.foxglove_live.FoxgloveLive`). SIGINT, SIGTERM or a STOP
 datagram finishes the file properly. A write error (full disk, unwritable directory) is
 reported in ``recorder.json`` and the log; the recorder then stops writing but keeps draining
 its socket, so no sender is ever blocked by it.

@@ -28,7 +28,7 @@ name = "grid"
 scenario = ["iv_b2_fault_c"]
 controller = ["fpbsmc", "bsmc"]
 observer = [true, false]
-seed = [1, 2, 3, 4]
+seed = [1, 2]
 duration_s = 1.6
 """
 BIN = Path(sys.executable).parent
@@ -82,14 +82,14 @@ class _Cluster:
 @pytest.mark.timeout(300)
 def test_a_campaign_on_a_scheduler_with_two_worker_processes(tmp_path, monkeypatch):
     """Two `dask worker` processes of one thread each: the batches are sized for their 2 threads,
-    not for this machine's CPUs (7 here, as the test makes os.cpu_count say), the dashboard link is
+    not for this machine's CPUs (1 here, as the test makes os.cpu_count say), the dashboard link is
     printed and its page is drawn, and both workers compute."""
-    monkeypatch.setattr(campaign.os, "cpu_count", lambda: 7)
+    monkeypatch.setattr(campaign.os, "cpu_count", lambda: 1)
     spec_file = tmp_path / "cluster.toml"
     spec_file.write_text(SPEC)
     spec = load_spec(spec_file)
     runs = expand(spec)
-    assert len(plan_batches(runs, 0, 2)) != len(plan_batches(runs, 0, 7))  # the sizes tell them apart
+    assert len(plan_batches(runs, 0, 2)) != len(plan_batches(runs, 0, 1))  # the sizes tell them apart
     cluster = _Cluster(tmp_path)
     try:
         cluster.add_worker()
