@@ -188,19 +188,42 @@ def _cmd_model_compare(args: argparse.Namespace) -> int:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from hil.bench.launcher import RunFailed, RunRefused, run_bench
-    from hil.bench.options import BenchError, BenchOptions
-    from hil.bench.summary import print_summary
-    from hil.realtime import health
+    from hil.bench.options import BenchOptions
 
     options = BenchOptions.from_args(args)
-    _check_run(options)  # every usage error before the run directory or a process exists
+    _check_run(options)  # every usage error before the run directory, a viewer or a process exists
     if options.controller is not None:  # a user's law is checked here, before any process starts
         from hil.config.controllers import resolve_controller
         from hil.config.scenario import load_scenario
 
         resolve_controller(options.controller, load_scenario(options.scenario).controller)
-    failure = None
+    web = None
+    if args.record and args.rerun.startswith("serve-web"):
+        # the web viewer is this command's, not the recorder's: it keeps the run until Ctrl-C
+        from hil.io.viewer import WebViewer
+
+        web = WebViewer.start(host=args.rerun.partition("=")[2] or "127.0.0.1")
+        args.rerun = f"connect={web.grpc_url}"
+        options = BenchOptions.from_args(args)
+        print(f"hil run: web viewer on {web.url}")
+    if args.record and args.foxglove:
+        from hil.io.foxglove_live import LAYOUT
+
+        print(f"hil run: Foxglove live view on ws://{args.foxglove} (layout {LAYOUT})")
+    try:
+        return _run_and_report(options, args, web)
+    finally:
+        if web is not None:
+            web.stop()
+
+
+def _run_and_report(options, args: argparse.Namespace, web) -> int:
+    from hil.bench.launcher import RunFailed, RunRefused, run_bench
+    from hil.bench.options import BenchError
+    from hil.bench.summary import print_summary
+    from hil.realtime import health
+
+    failure: RunFailed | None = None
     try:
         summary = run_bench(options)
     except RunFailed as exc:  # the run happened: its summary, then why it failed
@@ -217,6 +240,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if args.summary:
         Path(args.summary).write_text(json.dumps(summary, indent=2, default=float))
         print(f"summary: {args.summary}")
+    if web is not None:
+        _serve_until_interrupted(web.url)
     if failure is not None:
         print(f"hil run failed: {failure}", file=sys.stderr)
         return failure.exit_code
@@ -270,6 +295,17 @@ def _check_sink(flag: str, mode: str) -> None:
         raise OptionError(flag, problem)
 
 
+def _serve_until_interrupted(url: str) -> None:
+    import time
+
+    print(f"serving on {url}; Ctrl-C to stop", flush=True)
+    try:
+        while True:
+            time.sleep(1)
+    except KeyboardInterrupt:
+        pass
+
+
 def _cmd_replay(args: argparse.Namespace) -> int:
     from hil.io.logfiles import replay
 
@@ -279,19 +315,16 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     if args.save:
         mode = f"save={args.save}"
     elif args.serve_web:
-        mode = "serve-web"
+        mode = f"serve-web={args.serve_web}"
     elif args.connect:
         mode = "connect" if args.connect is True else f"connect={args.connect}"
-    replay(Path(args.mcap), mode, speed=args.speed, scalar_hz=args.rerun_hz)
-    if args.serve_web:
-        print("serving; Ctrl-C to stop")
+    result = replay(Path(args.mcap), mode, speed=args.speed, scalar_hz=args.rerun_hz)
+    web = result["web"]
+    if web is not None:
         try:
-            while True:
-                import time
-
-                time.sleep(1)
-        except KeyboardInterrupt:
-            pass
+            _serve_until_interrupted(web.url)
+        finally:
+            web.stop()
     return 0
 
 
@@ -345,6 +378,7 @@ def _cmd_latency_study(args: argparse.Namespace) -> int:
 
 def _cmd_campaign(args: argparse.Namespace) -> int:
     from hil.studies.campaign import CampaignFailed, CampaignInterrupted, load_spec, run_campaign
+    from hil.studies.cluster import SchedulerUnreachable
 
     spec = load_spec(args.spec)
     out = Path(args.out)
@@ -367,6 +401,9 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
     except CampaignFailed as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
+    except SchedulerUnreachable as exc:
+        print(f"hil campaign: --scheduler: {exc}", file=sys.stderr)
+        return 2
     except OSError as exc:
         print(f"error: cannot write the campaign's output in {out}: {exc}", file=sys.stderr)
         return 2
@@ -479,7 +516,14 @@ def build_parser() -> argparse.ArgumentParser:
         type=checks.output_file,
         help="write an .rrd here (default: a viewer if one listens, else NAME.replay.rrd)",
     )
-    g.add_argument("--serve-web", action="store_true", help="serve a web viewer on port 9090")
+    g.add_argument(
+        "--serve-web",
+        nargs="?",
+        const="127.0.0.1",
+        metavar="HOST",
+        help="serve a web viewer (port 9090, gRPC 9876, or free ones) on HOST (default 127.0.0.1) "
+        "until Ctrl-C; prints its URL",
+    )
     g.add_argument(
         "--connect",
         nargs="?",

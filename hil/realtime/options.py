@@ -567,10 +567,20 @@ RECORDER = (
         run=True,
         type=rerun_sink,
         default="auto",
-        help="the live view: auto (a viewer if one listens, else an .rrd) | connect[=URL] | serve-web "
-        "| save=PATH | off (checked before the run starts)",
+        help="the live view: auto (a viewer on 127.0.0.1:9876 if one listens, else an .rrd) | connect[=URL] "
+        "| serve-web[=HOST] (a web viewer on HOST, default 127.0.0.1, until Ctrl-C) | save=PATH | off "
+        "(checked before the run starts)",
     ),
     option("--rrd", type=output_file, help="where auto/save writes the .rrd (default: beside the MCAP)"),
+    option(
+        "--foxglove",
+        run=True,
+        nargs="?",
+        const="127.0.0.1:8765",
+        metavar="HOST:PORT",
+        help="a live Foxglove view: a foxglove-sdk WebSocket server (127.0.0.1:8765 if no address is "
+        "given; default: none)",
+    ),
     option("--chunk-kb", type=COUNT, default=128, help="MCAP chunk size (kB)"),
     option("--pose-hz", type=POSITIVE, default=50.0, help="3-D poses in MCAP and Rerun"),
     option("--rerun-hz", type=POSITIVE, default=100.0, help="live plot rate (the MCAP keeps every step)"),
