@@ -198,7 +198,7 @@ def test_a_disk_that_fills_during_the_run_is_a_degraded_verdict_not_a_dead_loop(
     failed = {e["process"] for e in summary["events"] if e["kind"] == "log_write_failed"}
     assert "plant" in failed
     error = next(e["error"] for e in summary["events"] if e["kind"] == "log_write_failed")
-    assert error.endswith(".plant.rows: No space left on device (ENOSPC)")
+    assert error.endswith(".rows: No space left on device (ENOSPC)") and "/.plant" in error, error
     assert summary["verdict"] == "degraded" and summary["verdict_reasons"][0].startswith("log_write_failed:")
     assert out.splitlines()[1].startswith("verdict: degraded (log_write_failed:")
 
@@ -229,7 +229,9 @@ def test_a_read_only_mcap_location_is_one_line_before_the_run_starts(tmp_path):
     assert (tmp_path / "ls").read_text() == ""  # nothing started: no log, no report
     recorder_err = (tmp_path / "rerr").read_text()
     assert "Traceback" not in recorder_err, recorder_err
-    assert recorder_err.strip().endswith(f"--mcap {ro}/x.mcap: cannot write there: Read-only file system")
+    line = recorder_err.strip()
+    assert "\n" not in line and line.startswith("hil record: --mcap: ") and str(ro) in line, line
+    assert "Read-only file system" in line
     assert int((tmp_path / "rrc").read_text()) == health.EXIT_USAGE
 
 

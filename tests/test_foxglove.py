@@ -97,7 +97,14 @@ def test_live_foxglove_view_and_mcap_have_the_frames_with_a_z_up_root(tmp_path):
                     encode(MessageType.STATE, k, 20 * k, 0, values=_state(20 * k)), ("127.0.0.1", udp_port)
                 )
             deadline = time.monotonic() + 20
-            while len(received.get("/plant/state", [])) < 10 or len(received.get("/tf", [])) < 30:
+
+            def got_last() -> bool:  # the state of step 220, the last sent, has arrived
+                states = received.get("/plant/state", [])
+                return bool(states) and np.array_equal(
+                    from_proto(MessageType.STATE, CLASSES["State"].FromString(states[-1])), _state(220)
+                )
+
+            while not got_last() or len(received.get("/tf", [])) < 30:
                 assert time.monotonic() < deadline, {t: len(v) for t, v in received.items()}
                 message = ws.recv(timeout=10)
                 if isinstance(message, bytes) and message[0] == 1:  # message data: op, subscription, time
