@@ -45,7 +45,7 @@ def main() -> None:
             bridge = json.loads((out / "bridge.json").read_text())["mavlink"]
             vehicle = s["vehicle"]
             expected_servo_commands = 3 * bridge["commands_sent"] + 3  # + the confirmed trims at start
-            dropped = sum(link["dropped"] for link in s["links"].values())
+            dropped = sum(link["lost"] for link in s["links"].values())
             rows.append(
                 {
                     "rate_hz": rate,

@@ -69,7 +69,7 @@ def flood(datagrams: int, seconds: float, tmp: Path) -> dict:
         "datagrams": datagrams,
         "offered_per_s": rate,
         "crashes": sum(1 for p in s["processes"].values() if p["exit_code"] != 0),
-        "accepted_from_flood": delivered["received"] - delivered["sent"] + delivered["dropped"],
+        "accepted_from_flood": delivered["received"] - delivered["sent"] + delivered["lost"],
         "rejected": delivered["rejected"],
         "rate_limited": report.get("rate_limited", 0),
         "forged_torque_applied": bool(np.abs(applied).max() >= 1e8),

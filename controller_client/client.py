@@ -48,7 +48,7 @@ class ControllerClient(PeriodicReceiver):
         self.endpoint = node_endpoint(args, "controller", node)
         self.bridge = parse_address(args.bridge)
         self.link = self.endpoint.link("state")
-        self.order = StepOrder()  # new, duplicate, reordered or a plant reset (hil.io.protocol)
+        self.order = StepOrder(self.link)  # new, duplicate, reordered or a plant reset (hil.io.protocol)
         self.stop = False
         self.pending: Message | None = None
         self.records = row_log(
@@ -84,10 +84,10 @@ class ControllerClient(PeriodicReceiver):
         self.arrivals.observe(message.step, self.last_arrival_ns)
         if self.pending is not None:
             if StepOrder.supersedes(message, self.pending):
-                self.link.drop("stale")  # a newer state is here: the older one is not used
+                self.link.discard("stale")  # a newer state is here: the older one is not used
                 self.pending = message
             else:
-                self.link.drop("duplicate" if message.step == self.pending.step else "out_of_order")
+                self.link.discard("duplicate" if message.step == self.pending.step else "out_of_order")
             return
         self.pending = message
 
@@ -105,7 +105,7 @@ class ControllerClient(PeriodicReceiver):
             self.reset()
         elif order != "new":
             if order == "duplicate":
-                self.link.drop("duplicate")
+                self.link.discard("duplicate")
                 if self.last_values is not None:  # the plant resent it: our reply was lost
                     self.endpoint.send(
                         "command",
@@ -116,7 +116,7 @@ class ControllerClient(PeriodicReceiver):
                         values=self.last_values,
                     )
             else:
-                self.link.drop("out_of_order")
+                self.link.discard("out_of_order")
             return
         dt = self.h if self.order.last_step < 0 else (step - self.order.last_step) * self.h
         if self.order.last_step >= 0 and step - self.order.last_step > 1:

@@ -132,11 +132,12 @@ class PlantServer:
             return
         now = time.monotonic_ns()
         if message.step >= self.k + 1 or message.step >= self.steps:
-            self.link.drop("out_of_order")  # a reply to a state never sent: not trusted
+            self.link.discard("out_of_order")  # a reply from before a reset (max_step bounds the rest)
             return
         if message.step <= self.latest_step:
-            self.link.drop("duplicate" if message.step == self.latest_step else "out_of_order")
+            self.link.discard("duplicate" if message.step == self.latest_step else "out_of_order")
             return
+        self.link.use(message)
         self.latest_step = message.step
         self.latest_torque = message.field("delivered").copy()
         self.last_arrival_ns = now
@@ -169,6 +170,7 @@ class PlantServer:
         values = state_payload(self.plant, tau_d)
         self.truth[k % self.R] = values
         self.sent_ns[k % self.R] = time.monotonic_ns()
+        self.link.max_step = k  # from now on a DELIVERED for step k may be taken, never before
         self.endpoint.send(
             "state", self.controller, MessageType.STATE, k, int(round(k * self.h * 1e9)), values=values
         )

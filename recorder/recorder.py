@@ -46,7 +46,7 @@ from hil.io.telemetry import (
     to_proto,
 )
 from hil.io.viewer import RerunLogger, open_stream
-from hil.realtime.node import Node, run_node
+from hil.realtime.node import Node, configure_receiver, run_node
 from hil.realtime.options import RECORDER, add_options
 from hil.realtime.transport import Endpoint, parse_address
 
@@ -72,6 +72,7 @@ class Recorder:
             key=read_key(args.key_file) if args.key_file else None,
             rate_limit_pps=1e6,
         )
+        configure_receiver(self.endpoint, args)
         self.stats = {kind: self.endpoint.link(NAMES[kind].lower()) for kind in DATA_KINDS}
         self.other = self.endpoint.link("other")
         self.stop = False
@@ -121,9 +122,10 @@ class Recorder:
         log_ns = time.time_ns()
         kind = data[TYPE_OFFSET] if len(data) > TYPE_OFFSET else 0
         stats = self.stats.get(kind, self.other) if kind in DATA_KINDS else self.other
-        message = stats.accept(data, DATA_KINDS | {MessageType.CONTROL})
+        message = stats.accept(data, DATA_KINDS | {MessageType.CONTROL}, source)
         if message is None:
             return
+        stats.use(message)  # the recorder keeps every datagram it accepts
         if message.kind == MessageType.CONTROL:
             if message.code == ControlCode.STOP:
                 self.stop = True

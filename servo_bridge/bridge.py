@@ -88,7 +88,7 @@ class ServoBridge(PeriodicReceiver):
         self.endpoint = node_endpoint(args, "bridge", node)
         self.plant = parse_address(args.plant)
         self.link = self.endpoint.link("command")
-        self.order = StepOrder()  # new, duplicate, reordered or a plant reset (hil.io.protocol)
+        self.order = StepOrder(self.link)  # new, duplicate, reordered or a plant reset (hil.io.protocol)
         self.stop = False
         self.queue: list[Message] = []
         self.last_values: np.ndarray | None = None
@@ -129,7 +129,7 @@ class ServoBridge(PeriodicReceiver):
             self.node.event("plant_reset", 0.0)
         elif order != "new":
             if order == "duplicate":
-                self.link.drop("duplicate")
+                self.link.discard("duplicate")
                 if self.last_values is not None:  # resend, do not move the servos again
                     self.endpoint.send(
                         "delivered",
@@ -140,7 +140,7 @@ class ServoBridge(PeriodicReceiver):
                         values=self.last_values,
                     )
             else:
-                self.link.drop("out_of_order")
+                self.link.discard("out_of_order")
             return
         periods = 1 if self.order.last_step < 0 else step - self.order.last_step
         t = step * self.h

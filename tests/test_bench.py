@@ -122,7 +122,7 @@ def test_realtime_run_closes_the_loop_and_counts_bad_datagrams(tmp_path):
         assert links["delivered"]["rejected"] == len(fired["plant"])
         for name, link in links.items():
             assert link["sent"] > 0, name
-            assert link["sent"] == link["received"] + link["dropped"], name  # nothing unaccounted
+            assert link["sent"] == link["received"] + link["lost"], name  # nothing unaccounted
         assert links["state"]["sent"] == summary["steps"]
         # first contact: each process named its peer's layout once, and the junk's reasons once each
         for name, link, kind in (("controller", "state", "STATE"), ("bridge", "command", "COMMAND"),
@@ -224,7 +224,7 @@ def test_pause_single_step_resume_and_reset(tmp_path):
 
 def test_link_accounting_counts_the_datagrams_after_the_last_one_received():
     """The receiver sees gaps only between datagrams that arrived; the ones sent after the last
-    arrival (lost, or in flight when it stopped) are counted as dropped at the end (a CI run once
+    arrival (lost, or in flight when it stopped) are counted as lost at the end (a CI run once
     read sent 913 = received 813 + gaps 99, one short)."""
     from hil.bench.summary import _link
     from hil.io.protocol import LinkStats
@@ -234,9 +234,9 @@ def test_link_accounting_counts_the_datagrams_after_the_last_one_received():
         values = np.zeros((len(FIELDS[MessageType.DELIVERED]), 3))
         receiver.accept(encode(MessageType.DELIVERED, seq, seq, 0, values=values), {MessageType.DELIVERED})
     link = _link(8, receiver.as_dict())
-    assert (link["received"], link["dropped"], link["dropped_at_end"]) == (5, 3, 2)
-    assert link["sent"] == link["received"] + link["dropped"]
-    assert _link(4, LinkStats("x").as_dict())["dropped"] == 4  # nothing arrived at all
+    assert (link["received"], link["lost"], link["lost_at_end"]) == (5, 3, 2)
+    assert link["sent"] == link["received"] + link["lost"]
+    assert _link(4, LinkStats("x").as_dict())["lost"] == 4  # nothing arrived at all
 
 
 @pytest.mark.bench

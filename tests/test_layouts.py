@@ -119,7 +119,7 @@ def test_topics_names_and_the_log_schemas_derive_from_the_layouts():
     links = [(f.name, f.number, f.type) for f in CLASSES["LinkStats"].DESCRIPTOR.fields]
     assert links == [
         ("link", 1, F.TYPE_STRING), ("sent", 2, F.TYPE_UINT64), ("received", 3, F.TYPE_UINT64),
-        ("dropped", 4, F.TYPE_UINT64), ("rejected", 5, F.TYPE_UINT64), ("discarded", 6, F.TYPE_UINT64),
+        ("lost", 4, F.TYPE_UINT64), ("rejected", 5, F.TYPE_UINT64), ("discarded", 6, F.TYPE_UINT64),
         ("transit_p50_us", 7, F.TYPE_DOUBLE), ("transit_p99_us", 8, F.TYPE_DOUBLE),
     ]  # fmt: skip
 
@@ -146,14 +146,16 @@ def test_the_link_counters_are_the_ones_the_run_summary_and_linkstats_keep():
     stats = LinkStats("state")
     report = stats.as_dict()
     assert all(hasattr(stats, name) and name in report for name in RECEIVER_COUNTERS)
-    assert set(report["rejected_by_reason"]) == set(stats.rejected) and set(stats.dropped) == set(
-        report["dropped_by_reason"]
+    assert set(report["rejected_by_reason"]) == set(stats.rejected) and set(stats.discarded) == set(
+        report["discarded_by_reason"]
     )
-    report.update(received=9, lost=2, dropped=3, rejected=1, last_seq=11, transit_us={"p50": 5.0, "p99": 7.5})
+    report.update(
+        received=9, lost=2, discarded=3, rejected=1, last_seq=11, transit_us={"p50": 5.0, "p99": 7.5}
+    )
     link = _link(14, report)
     assert set(LINK_COUNTERS) <= link.keys() and set(LINK_TRANSIT) <= link["transit_us"].keys()
     message = link_stats("state", link)
-    assert (message.link, message.sent, message.received, message.dropped, message.rejected,
+    assert (message.link, message.sent, message.received, message.lost, message.rejected,
             message.discarded, message.transit_p50_us, message.transit_p99_us) == (
         "state", 14, 9, 2 + 2, 1, 3, 5.0, 7.5)  # fmt: skip
     assert link_stats("state", {**link, "transit_us": None}).transit_p99_us == 0.0

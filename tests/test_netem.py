@@ -216,11 +216,11 @@ def test_run_with_netem_reports_the_applied_impairment(tmp_path):
     delivered = summary["netem"]["delivered"]["report"]["forward"]
     assert 0.05 < delivered["lost"] / delivered["packets"] < 0.15
     links = summary["links"]
-    assert links["delivered"]["sent"] == links["delivered"]["received"] + links["delivered"]["dropped"]
-    # every datagram the proxy dropped is counted dropped; beyond those, only the last few of the
+    assert links["delivered"]["sent"] == links["delivered"]["received"] + links["delivered"]["lost"]
+    # every datagram the proxy dropped is counted lost; beyond those, only the last few of the
     # run may be missing (still in flight when the plant stopped, e.g. in a host stall)
-    at_end = links["delivered"]["dropped_at_end"]
-    assert delivered["lost"] <= links["delivered"]["dropped"] <= delivered["lost"] + at_end
+    at_end = links["delivered"]["lost_at_end"]
+    assert delivered["lost"] <= links["delivered"]["lost"] <= delivered["lost"] + at_end
     assert at_end <= 5
     from mcap.reader import make_reader
 

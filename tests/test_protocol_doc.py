@@ -71,12 +71,12 @@ def test_the_documented_control_payload_is_where_it_is():
 
 
 def test_refresh_rewrites_a_stale_block_and_keeps_the_prose():
-    stale = "prose before\n<!-- generated: drops -->\n- `stale`: wrong\n<!-- end -->\nprose after\n"
+    stale = "prose before\n<!-- generated: discards -->\n- `stale`: wrong\n<!-- end -->\nprose after\n"
     fresh = protocol_doc.refresh(stale)
-    assert fresh.startswith("prose before\n<!-- generated: drops -->\n") and fresh.endswith(
+    assert fresh.startswith("prose before\n<!-- generated: discards -->\n") and fresh.endswith(
         "<!-- end -->\nprose after\n"
     )
-    assert "wrong" not in fresh and protocol_doc.drops() in fresh
+    assert "wrong" not in fresh and protocol_doc.discards() in fresh
     assert protocol_doc.refresh(fresh) == fresh
     with pytest.raises(ValueError, match="unknown generated block"):
         protocol_doc.refresh("<!-- generated: nonsense -->\n<!-- end -->\n")

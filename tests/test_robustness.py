@@ -25,11 +25,15 @@ def _state(seq=1, send=1_000_000_000, key=KEY, **kw):
 def test_with_a_key_forged_truncated_replayed_and_late_datagrams_are_rejected():
     stats = LinkStats("state", key=KEY)
     expect = {MessageType.STATE}
-    assert stats.accept(_state(1), expect) is not None  # valid
-    assert stats.accept(_state(3, send=1_000_000_300), expect) is not None
-    assert (
-        stats.accept(_state(2, send=1_000_000_200), expect) is not None
-    )  # reordered inside the window: fine
+
+    def used(data):  # accepted and used by the receiver: only a used datagram moves the replay window
+        message = stats.accept(data, expect)
+        assert message is not None
+        stats.use(message)
+
+    used(_state(1))  # valid
+    used(_state(3, send=1_000_000_300))
+    used(_state(2, send=1_000_000_200))  # reordered inside the window: fine
     cases = {
         "auth": _state(4, send=1_000_000_400, key=OTHER),  # forged: a tag made with another key
         "unauthenticated": _state(5, send=1_000_000_500, key=None),  # no tag at all (CRC only)
@@ -103,7 +107,7 @@ def test_a_flood_at_the_running_plant_moves_nothing(tmp_path):
     assert np.abs(plant["applied"]).max() < 1e8
     delivered = summary["links"]["delivered"]
     assert delivered["rejected"] + _rate_limited(tmp_path) >= n
-    assert delivered["sent"] == delivered["received"] + delivered["dropped"]
+    assert delivered["sent"] == delivered["received"] + delivered["lost"]
     assert summary["tracking"]["finite"]  # the bound itself is the real-time test's (tests/test_bench.py)
 
 

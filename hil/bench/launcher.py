@@ -52,6 +52,7 @@ def _node(name: str, options: BenchOptions, ports: dict[str, int], out: Path) ->
         "busy" if options.mode == "lockstep" else ("block" if name == "plant" else "expect")
     )
     words = ["--out", str(out), "--poll", poll, "--bind", _at(ports, name)]
+    words += ["--control-from", _at(ports, "launcher" if name == "plant" else "plant")]  # stop, pause...
     return words + (["--recorder", _at(ports, "recorder")] if options.record else [])
 
 
@@ -78,7 +79,8 @@ def _bridge(options: BenchOptions, ports: dict[str, int], out: Path) -> list[str
 
 def _recorder(options: BenchOptions, ports: dict[str, int], out: Path) -> list[str]:
     mcap = options.mcap or str(out.with_suffix(".mcap"))
-    return ["--out", str(out), "--bind", _at(ports, "recorder"), "--mcap", mcap, "--run-dir", str(out)]
+    words = ["--out", str(out), "--bind", _at(ports, "recorder"), "--mcap", mcap, "--run-dir", str(out)]
+    return [*words, "--control-from", _at(ports, "launcher")]
 
 
 def _vehicle(options: BenchOptions, ports: dict[str, int], out: Path) -> list[str]:
@@ -158,7 +160,11 @@ class Bench:
         self.procs: dict[str, subprocess.Popen] = {}
         self.failure: str | None = None
         self.launcher_events: list[dict] = []  # what the launcher itself saw (a process dying)
+        # every CONTROL datagram of the launcher leaves from this one address, which the plant and
+        # the recorder are told to trust (--control-from); a datagram from any other is rejected
         self.launcher = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.launcher.bind(("127.0.0.1", 0))
+        self.ports["launcher"] = self.launcher.getsockname()[1]
         self.started = time.monotonic()
         self.key = None
         if options.key_file:

@@ -98,11 +98,13 @@ def tracking_result(
 
 
 def _link(sent: int, receiver: dict[str, Any] | None) -> dict[str, Any]:
-    """One link's accounting: ``sent == received + dropped`` (without duplicates).
+    """One link's accounting, in the words of ``hil.io.protocol.LINK_COUNTERS``: ``sent == received
+    + lost`` (without duplicates, and when the sender's own datagrams were not rejected).
 
-    ``dropped`` is every datagram that never arrived: the gaps in the receiver's sequence numbers,
-    plus ``dropped_at_end``, the ones sent after the last one received. The receiver cannot tell
+    ``lost`` is every datagram that never arrived: the gaps in the receiver's sequence numbers,
+    plus ``lost_at_end``, the ones sent after the last one received. The receiver cannot tell
     whether those were lost or still in flight when it stopped (a host stall at the end of a run).
+    ``rejected`` arrived and failed a check, ``discarded`` arrived valid and was not used.
     """
     receiver = receiver or {}
     last_seq = receiver.get("last_seq")
@@ -111,12 +113,13 @@ def _link(sent: int, receiver: dict[str, Any] | None) -> dict[str, Any]:
         "sent": int(sent),
         "received": int(receiver.get("received", 0)),
         "rejected": int(receiver.get("rejected", 0)),
-        "dropped": int(receiver.get("lost", 0)) + at_end,  # never arrived
-        "dropped_at_end": at_end,  # of those: sent after the last one received (lost or in flight)
-        "discarded": int(receiver.get("dropped", 0)),  # arrived, valid, not used (stale, duplicate, ...)
+        "lost": int(receiver.get("lost", 0)) + at_end,  # never arrived
+        "lost_at_end": at_end,  # of those: sent after the last one received (lost or in flight)
+        "discarded": int(receiver.get("discarded", 0)),  # arrived, valid, not used (stale, duplicate, ...)
+        "resynchronised": int(receiver.get("resynchronised", 0)),
         "transit_us": receiver.get("transit_us"),
         "rejected_by_reason": receiver.get("rejected_by_reason", {}),
-        "discarded_by_reason": receiver.get("dropped_by_reason", {}),
+        "discarded_by_reason": receiver.get("discarded_by_reason", {}),
     }
 
 
@@ -290,7 +293,7 @@ def print_summary(summary: dict[str, Any], log: Callable[[str], object] = print)
     log(f"  torque age (ms):     {pct(summary.get('torque_age_ms'))}")
     for name, link in summary["links"].items():
         log(
-            f"  link {name:10s} sent {link['sent']} received {link['received']} dropped {link['dropped']} "
+            f"  link {name:10s} sent {link['sent']} received {link['received']} lost {link['lost']} "
             f"rejected {link['rejected']} discarded {link['discarded']}"
         )
     t = summary.get("tracking")

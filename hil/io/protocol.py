@@ -21,7 +21,7 @@ import hmac
 import struct
 import time
 import zlib
-from collections import deque
+from collections import OrderedDict, deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
@@ -42,6 +42,12 @@ CRC = struct.Struct("<I")
 TAG_SIZE = 16  # bytes of HMAC-SHA256 kept (128 bits)
 MAX_PEERS = 64  # sources followed by the first-contact diagnostic (a forged-source flood stays bounded)
 REPLAY_WINDOW_NS = 1_000_000_000  # authenticated datagrams older than this behind the newest are replays
+SEQ_WINDOW = (
+    64  # a data datagram is taken up to this many sequence numbers ahead of the newest (and < behind)
+)
+RESYNC_AFTER = 4  # consistent datagrams from one source that move a window somewhere new
+MAX_CANDIDATES = 8  # sources whose far-off datagrams are followed as candidates at once
+LOCKOUT_NS = 100_000_000  # refusing a peer's datagrams this long (wall time) is a lock-out (the peer timeout)
 
 
 class MessageType(enum.IntEnum):
@@ -209,9 +215,10 @@ def named(kind: MessageType, values: np.ndarray) -> np.ndarray:
 class ProtocolError(ValueError):
     """A datagram failed a check; ``reason`` is one of :data:`REJECT_REASONS`."""
 
-    def __init__(self, reason: str, detail: str = "") -> None:
+    def __init__(self, reason: str, detail: str = "", seq: int | None = None) -> None:
         super().__init__(f"{reason}: {detail}" if detail else reason)
         self.reason = reason
+        self.seq = seq  # the datagram's sequence number, when its header and trailer were intact
 
 
 @dataclass
@@ -256,11 +263,17 @@ class StepOrder:
     again (``seq`` 0 at step 0) is a reset too. ``classify`` gives ``"new"``, ``"duplicate"`` (the
     step last used, e.g. a resend), ``"out_of_order"`` or ``"reset"``; ``use`` records the message
     that was used.
+
+    Bound to the receiving ``link`` (:class:`LinkStats`), it follows the link's sequence window: when
+    the window re-synchronises to a peer, the order forgets the sequence number it last used (it may
+    have been a forger's), and ``use`` tells the link which message was used (its replay window).
     """
 
-    def __init__(self) -> None:
+    def __init__(self, link: LinkStats | None = None) -> None:
         self.last_step = -1
         self.last_seq: int | None = None
+        self.link = link
+        self._resyncs = 0
 
     @staticmethod
     def _restarted(message: Message) -> bool:
@@ -274,6 +287,8 @@ class StepOrder:
         )
 
     def classify(self, message: Message) -> str:
+        if self.link is not None and self.link.resyncs != self._resyncs:
+            self._resyncs, self.last_seq = self.link.resyncs, None
         after = self.last_seq is None or seq_after(message.seq, self.last_seq)
         if self.last_step >= 0 and message.step < self.last_step and (after or self._restarted(message)):
             return "reset"
@@ -285,6 +300,8 @@ class StepOrder:
 
     def use(self, message: Message) -> None:
         self.last_step, self.last_seq = message.step, message.seq
+        if self.link is not None:
+            self.link.use(message)
 
     def reset(self) -> None:
         self.last_step = -1
@@ -386,39 +403,50 @@ def decode(data: bytes, expect: set[MessageType] | None = None, key: bytes | Non
         return Message(kind, seq, step, sim_ns, send_ns, code=code, argument=argument)
     values = np.frombuffer(data, dtype="<f8", count=_FLOATS[kind], offset=HEADER_SIZE).reshape(-1, 3)
     if not np.isfinite(values).all():
-        raise ProtocolError("nonfinite", kind.name)
+        raise ProtocolError("nonfinite", kind.name, seq)
     return Message(kind, seq, step, sim_ns, send_ns, values=values.astype(float))
 
 
-# Why a datagram is rejected (LinkStats.rejected): a check of decode, or (with a key) the replay
-# window of LinkStats.
-REJECT_REASONS = (
-    "size",
-    "magic",
-    "version",
-    "type",
-    "unauthenticated",
-    "auth",
-    "replay",
-    "checksum",
-    "nonfinite",
-    "code",
-)
-# Why a valid datagram is not used (LinkStats.dropped).
-DROPS = {
+# Why a datagram is rejected (LinkStats.rejected), in the order the checks run: decode's, then the
+# receiver's (sender, step, windows). docs/protocol.md and docs/security.md list them from here.
+REJECTS = {
+    "size": "shorter than the header, or not exactly the size of its type (with its trailers)",
+    "magic": "not `PFHL`",
+    "version": "not this protocol version",
+    "type": "an unknown type, or one not accepted on this port (a STATE sent to the plant)",
+    "unauthenticated": "with a key: the datagram has no tag",
+    "auth": "with a key: the HMAC tag does not match",
+    "checksum": "the CRC-32 does not match",
+    "code": "CONTROL: an unknown control code",
+    "nonfinite": "a value is NaN or infinite",
+    "control_sender": "CONTROL without a key, from an address other than the one given by `--control-from` "
+    "(`hil run`: the launcher's, or the plant's for its peers)",
+    "unsent_step": "a reply for a step whose STATE the plant has not sent yet",
+    "replay": "with a key: the same (seq, send time) again, or a send time more than 1 s behind the newest "
+    "datagram the receiver used",
+    "future": "with a key: a send time more than 1 s ahead of the newest used one plus the time since; "
+    "held until its sender confirms it",
+    "sequence": f"a `seq` more than {SEQ_WINDOW} from the newest taken; held until its sender confirms it",
+}
+REJECT_REASONS = tuple(REJECTS)
+# Why a valid datagram is not used (LinkStats.discarded).
+DISCARDS = {
     "stale": "a newer state was already waiting, and the controller always uses the freshest",
     "duplicate": "the same step again. The receiver resends its last reply, because in lockstep that "
     "means the reply was lost",
     "out_of_order": "older than the last step used",
 }
-DROP_REASONS = tuple(DROPS)
+DISCARD_REASONS = tuple(DISCARDS)
 # What the receiving end of a link counts (the LinkStats attributes, and LinkStats.as_dict keys).
 RECEIVER_COUNTERS = {
     "received": "data datagrams that passed every check",
     "control": "control datagrams that passed every check",
     "rejected": "failed a check, by reason: " + ", ".join(f"`{r}`" for r in REJECT_REASONS),
-    "dropped": "valid but not used, by reason: " + ", ".join(f"`{r}`" for r in DROP_REASONS),
-    "lost": "gaps in the sender's sequence numbers (datagrams that never arrived)",
+    "discarded": "valid but not used, by reason: " + ", ".join(f"`{r}`" for r in DISCARD_REASONS),
+    "lost": "never arrived: gaps in the sender's sequence numbers (a datagram rejected after its header "
+    "and trailer checked out is not a gap)",
+    "resynchronised": "times a window moved to where its sender confirmed it was "
+    "(event `peer_resynchronised`)",
     "sent": "datagrams sent on the link, filled in by the sending side when the stats are merged",
 }
 # A link as the run reports it (the run summary's ``links``, the MCAP's ``/links`` LinkStats):
@@ -426,90 +454,357 @@ RECEIVER_COUNTERS = {
 LINK_COUNTERS = {
     "sent": "datagrams the sender sent",
     "received": "arrived and passed every check",
-    "dropped": "never arrived: gaps in the sequence numbers, and the ones sent after the last one received",
-    "rejected": "arrived and failed a check",
-    "discarded": "arrived valid and not used (LinkStats.dropped: stale, duplicate, out of order)",
+    "lost": "never arrived: gaps in the sequence numbers, and the ones sent after the last one received "
+    "(`lost_at_end`: lost, or in flight when the receiver stopped)",
+    "rejected": "arrived and failed a check (`rejected_by_reason`)",
+    "discarded": "arrived valid and not used (`discarded_by_reason`: stale, duplicate, out of order)",
 }
 LINK_TRANSIT = ("p50", "p99")  # percentiles of the one-way transit (us)
 
 
+def seq_distance(a: int, b: int) -> int:
+    """How far sequence number ``a`` is after ``b`` (negative: before), modulo 2**32 (RFC 1982)."""
+    d = (a - b) % (1 << 32)
+    return d - (1 << 32) if d >= 1 << 31 else d
+
+
+class Confirmations:
+    """Far-off positions of a window, held per source until one is confirmed.
+
+    A datagram far from a window (its sequence number, or with a key its send time) is not taken: it
+    starts or extends its source's candidate track. When one source has sent :data:`RESYNC_AFTER`
+    consistent datagrams in a row (each a plausible successor of the one before) and the window has
+    taken nothing in the meantime, the window moves there: the peer re-synchronised (it restarted,
+    or the receiver's socket overflowed in a stall). So one datagram never moves a window, and a
+    forger never captures the window of a peer that is still sending. At most ``capacity`` sources
+    are followed; the least recent is forgotten.
+    """
+
+    def __init__(self, needed: int = RESYNC_AFTER, capacity: int = MAX_CANDIDATES) -> None:
+        self.needed, self.capacity = needed, capacity
+        self.tracks: OrderedDict[Address | None, tuple[int, int, int]] = OrderedDict()
+
+    def offer(
+        self, source: Address | None, value: int, moves: int, successor: Callable[[int, int], bool]
+    ) -> bool:
+        """Hold ``value`` from ``source`` (``moves``: what the window has taken so far); True when
+        this value confirms its track, and the window should move to it."""
+        track = self.tracks.pop(source, None)
+        count = 1
+        if track is not None and track[2] == moves and successor(track[0], value):
+            count = track[1] + 1
+        if count >= self.needed:
+            self.tracks.clear()
+            return True
+        self.tracks[source] = (value, count, moves)
+        while len(self.tracks) > self.capacity:
+            self.tracks.popitem(last=False)
+        return False
+
+
+_MASK = (1 << SEQ_WINDOW) - 1
+
+
+class SequenceWindow:
+    """The sequence numbers of one sender on one link, and the gaps among them (``lost``).
+
+    A datagram is taken when its ``seq`` is at most :data:`SEQ_WINDOW` after the newest taken, or
+    less than that before it (reordering); any other is held by :class:`Confirmations`. A bitmask
+    of the last :data:`SEQ_WINDOW` numbers counts each gap once and a late arrival back out of it,
+    so a jump never counts as loss and ``lost`` stays the number of datagrams that never arrived.
+    """
+
+    def __init__(self) -> None:
+        self.newest: int | None = None
+        self.mask = 0  # bit i: number ``newest - i`` arrived (or needs no accounting)
+        self.noted: set[int] = set()  # numbers ahead of ``newest`` that arrived and were rejected
+        self.lost = 0
+        self.moves = 0
+        self.resyncs = 0
+        self.source: Address | None = None  # the sender of ``newest``
+        self.confirmations = Confirmations()
+
+    def check(self, seq: int, source: Address | None) -> str:
+        """``"take"``, ``"resync"`` (take it, the window moves there) or ``"far"`` (held)."""
+        if self.newest is None or -SEQ_WINDOW < seq_distance(seq, self.newest) <= SEQ_WINDOW:
+            return "take"
+
+        def successor(previous: int, value: int) -> bool:
+            return 0 < seq_distance(value, previous) <= SEQ_WINDOW
+
+        return "resync" if self.confirmations.offer(source, seq, self.moves, successor) else "far"
+
+    def take(self, seq: int, source: Address | None = None, resync: bool = False) -> None:
+        self.moves += 1
+        if self.newest is not None and resync and source == self.source:
+            # the same sender jumped ahead (the receiver's socket overflowed): the numbers in between
+            # that were not its confirming datagrams never arrived. From another source (a restart,
+            # or a forger that held the window) the jump says nothing about loss.
+            self.lost += max(0, seq_distance(seq, self.newest) - RESYNC_AFTER)
+        if self.newest is None or resync:
+            self.resyncs += resync
+            self.newest, self.mask, self.noted, self.source = seq, _MASK, set(), source
+            return
+        d = seq_distance(seq, self.newest)
+        if d <= 0:
+            self._arrived(-d)
+            return
+        between = [n for n in self.noted if seq_distance(seq, n) > 0]
+        self.lost += d - 1 - len(between)
+        self.mask = ((self.mask << d) | 1) & _MASK
+        for n in between:
+            if seq_distance(seq, n) < SEQ_WINDOW:
+                self.mask |= 1 << seq_distance(seq, n)
+        self.noted = {n for n in self.noted if seq_distance(n, seq) > 0}
+        self.newest, self.source = seq, source
+
+    def note(self, seq: int) -> None:
+        """A datagram with this number arrived and was rejected after its integrity checks: it is not
+        a gap (it does not move the window)."""
+        if self.newest is None:
+            return
+        d = seq_distance(seq, self.newest)
+        if 0 < d <= SEQ_WINDOW and len(self.noted) < SEQ_WINDOW:
+            self.noted.add(seq)
+        elif -SEQ_WINDOW < d <= 0:
+            self._arrived(-d)
+
+    def _arrived(self, back: int) -> None:
+        bit = 1 << back
+        if not self.mask & bit:
+            self.mask |= bit
+            self.lost = max(0, self.lost - 1)
+
+
+class TimeWindow:
+    """With a key, the send times of one sender's datagrams of one type: the replay window.
+
+    A replay is the same (seq, send time) again, or a send time more than :data:`REPLAY_WINDOW_NS`
+    behind the newest datagram the receiver *used* (``use``): a datagram it discarded, or rejected,
+    never moves the window. A send time more than the window ahead of where the sender's clock has
+    got to (the newest used, plus the receiver's time since) is held as ``future`` until its sender
+    confirms it (:class:`Confirmations`): a peer whose clock stepped forward, never one datagram.
+    """
+
+    def __init__(self) -> None:
+        self.newest: int | None = None
+        self.newest_at = 0  # monotonic receive time (ns) of the newest used
+        self.seen: set[tuple[int, int]] = set()
+        self.order: deque[tuple[int, int]] = deque()
+        self.moves = 0
+        self.confirmations = Confirmations()
+
+    def check(self, message: Message, source: Address | None, now_ns: int) -> str:
+        """``"take"``, ``"resync"``, ``"replay"`` or ``"future"``."""
+        t = message.send_time_ns
+        if (message.seq, t) in self.seen or (self.newest is not None and t < self.newest - REPLAY_WINDOW_NS):
+            return "replay"
+        if self.newest is None or t <= self.newest + (now_ns - self.newest_at) + REPLAY_WINDOW_NS:
+            return "take"
+
+        def successor(previous: int, value: int) -> bool:
+            return previous <= value <= previous + REPLAY_WINDOW_NS
+
+        return "resync" if self.confirmations.offer(source, t, self.moves, successor) else "future"
+
+    def record(self, message: Message) -> None:
+        """An accepted datagram: its exact (seq, send time) is never accepted again."""
+        stamp = (message.seq, message.send_time_ns)
+        self.seen.add(stamp)
+        self.order.append(stamp)
+        if len(self.order) > 4096:
+            self.seen.discard(self.order.popleft())
+
+    def use(self, message: Message, now_ns: int, move: bool = False) -> None:
+        """The receiver used ``message`` (``move``: the window re-synchronised to it)."""
+        self.moves += 1
+        if move or self.newest is None or message.send_time_ns > self.newest:
+            self.newest, self.newest_at = message.send_time_ns, now_ns
+
+
 @dataclass
 class LinkStats:
-    """Counters of one receiving end of a link: :data:`RECEIVER_COUNTERS` says what each counts
-    (``rejected`` by :data:`REJECT_REASONS`, ``dropped`` by :data:`DROP_REASONS`)."""
+    """The receiving end of a link: its checks after decoding, its windows, and its counters
+    (:data:`RECEIVER_COUNTERS`: ``rejected`` by :data:`REJECT_REASONS`, ``discarded`` by
+    :data:`DISCARD_REASONS`).
+
+    The receiver's checks, after :func:`decode`'s: a CONTROL datagram's sender (``control_from``,
+    without a key), a reply's step (``max_step``: the plant raises it as it sends each STATE), the
+    replay window (:class:`TimeWindow`, with a key) and the sequence window
+    (:class:`SequenceWindow`). Nothing rejected moves a window. A receiver that refuses its peer's
+    datagrams for longer than ``lockout_ns`` while they keep arriving (no datagram used meanwhile)
+    reports ``peer_locked_out`` once, through ``on_peer``.
+    """
 
     name: str
     sent: int = 0  # filled in by the sending side when the stats are merged
     received: int = 0
     control: int = 0
     rejected: dict[str, int] = field(default_factory=lambda: dict.fromkeys(REJECT_REASONS, 0))
-    dropped: dict[str, int] = field(default_factory=lambda: dict.fromkeys(DROP_REASONS, 0))
-    lost: int = 0
+    discarded: dict[str, int] = field(default_factory=lambda: dict.fromkeys(DISCARD_REASONS, 0))
     # one-way transit (receive wall clock - header send time), ns; meaningful on one host or
     # with synchronised clocks. A ring of the last ``transit_capacity`` datagrams: memory stays
     # flat on long runs (a growing list cost 22 MB in a 10-minute soak).
     transit_capacity: int = 1 << 16
     key: bytes | None = None  # with a key: authenticated datagrams only, and the replay window
-    _last_seq: int | None = None
-    _transit: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    _transit_count: int = 0
-    _seen: dict = field(default_factory=dict)  # per kind: recent (seq, send time) and the newest time
     # The "fields received" diagnostic: the first datagram accepted from each source, and the
     # first rejection of each reason from each source, are reported once to ``on_peer(kind, info)``
     # (``kind`` peer_connected or peer_rejected), so a new sender (a Simulink target) sees at once
-    # whether its layout is understood, and why not. At most MAX_PEERS sources are followed.
+    # whether its layout is understood, and why not. At most MAX_PEERS sources are followed. The
+    # windows report peer_resynchronised and peer_locked_out the same way.
     on_peer: Callable[[str, dict], None] | None = None
+    control_from: frozenset[Address] | None = None  # who may send CONTROL without a key (None: anyone)
+    max_step: int | None = None  # the last step whose STATE was sent (None: no bound)
+    lockout_ns: int = LOCKOUT_NS
     peers: dict = field(default_factory=dict)  # (host, port) -> the peer_connected info
+    _transit: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    _transit_count: int = 0
     _rejections_seen: set = field(default_factory=set)  # (source, reason)
     _sim_time_s: float = 0.0  # the link's simulated time: the last accepted datagram's
+    _sequence: SequenceWindow = field(default_factory=SequenceWindow)
+    _times: dict = field(default_factory=dict)  # MessageType -> TimeWindow (with a key)
+    _time_resyncs: int = 0
+    _used_any: bool = False
+    _refusing_since: int | None = None  # monotonic ns of the first refusal since the last use
+    _refused: int = 0
+    _locked_out: bool = False
 
-    def _replayed(self, message: Message) -> bool:
-        """Replay window (with a key): the same (seq, send time) again, or older than the window."""
-        seen, order, newest = self._seen.setdefault(message.kind, (set(), deque(), [0]))
-        stamp = (message.seq, message.send_time_ns)
-        if stamp in seen or message.send_time_ns < newest[0] - REPLAY_WINDOW_NS:
-            return True
-        seen.add(stamp)
-        order.append(stamp)
-        if len(order) > 4096:
-            seen.discard(order.popleft())
-        newest[0] = max(newest[0], message.send_time_ns)
-        return False
+    @property
+    def lost(self) -> int:
+        return self._sequence.lost
+
+    @property
+    def resyncs(self) -> int:
+        """How often the sequence window re-synchronised (:class:`StepOrder` follows it)."""
+        return self._sequence.resyncs
+
+    @property
+    def resynchronised(self) -> int:
+        """How often a window (sequence, or with a key the replay window) re-synchronised."""
+        return self._sequence.resyncs + self._time_resyncs
+
+    @property
+    def last_seq(self) -> int | None:
+        return self._sequence.newest
 
     def accept(self, data: bytes, expect: set[MessageType], source: Address | None = None) -> Message | None:
-        """Decode, count, and return the message, or ``None`` if it was rejected.
+        """Decode, check, count, and return the message, or ``None`` if it was rejected.
 
-        ``source`` (the sender's address) feeds the first-contact diagnostic (``on_peer``)."""
+        ``source`` (the sender's address) feeds the sender check of CONTROL, the windows'
+        candidates and the first-contact diagnostic (``on_peer``)."""
         try:
             message = decode(data, expect, self.key)
         except ProtocolError as exc:
-            self.rejected[exc.reason] += 1
-            if source is not None:
-                self._first_rejection(source, exc.reason, str(exc), len(data))
-            return None
-        if self.key is not None and self._replayed(message):
-            self.rejected["replay"] += 1
-            if source is not None:
-                self._first_rejection(source, "replay", "replayed or older than the window", len(data))
-            return None
+            if exc.seq is not None:  # header and trailer intact: its number arrived, not a gap
+                self._sequence.note(exc.seq)
+            return self._reject(exc.reason, str(exc), source, len(data))
+        now = time.monotonic_ns()
+        control = message.kind == MessageType.CONTROL
+        reason, resync_time, resync_seq = self._check(message, source, control, now)
+        if reason is not None:
+            if reason in ("unsent_step", "future"):
+                self._sequence.note(message.seq)
+            return self._reject(reason, REJECTS[reason], source, len(data))
         self._sim_time_s = message.sim_time_ns / 1e9
+        if self.key is not None:
+            window = self._times[message.kind]
+            window.record(message)
+            if resync_time or control:  # a CONTROL datagram is used as it is accepted
+                window.use(message, now, move=resync_time)
+        if resync_time:
+            self._time_resyncs += 1
+            self._resynchronised(source, "time", message)
         if source is not None:
             self._first_contact(source, message, len(data))
-        if message.kind == MessageType.CONTROL:
+        if control:
             self.control += 1
-        else:
-            self.received += 1
-            if self._transit.size == 0:
-                self._transit = np.zeros(self.transit_capacity)
-            self._transit[self._transit_count % self.transit_capacity] = time.time_ns() - message.send_time_ns
-            self._transit_count += 1
-            if self._last_seq is not None and message.seq > self._last_seq + 1:
-                self.lost += message.seq - self._last_seq - 1
-            elif self._last_seq is not None and message.seq < self._last_seq and self.lost > 0:
-                self.lost -= 1  # it was counted lost when the gap opened, and came late
-            if self._last_seq is None or message.seq > self._last_seq:
-                self._last_seq = message.seq
+            return message
+        self.received += 1
+        if self._transit.size == 0:
+            self._transit = np.zeros(self.transit_capacity)
+        self._transit[self._transit_count % self.transit_capacity] = time.time_ns() - message.send_time_ns
+        self._transit_count += 1
+        self._sequence.take(message.seq, source, resync_seq)
+        if resync_seq:
+            self._resynchronised(source, "sequence", message)
         return message
+
+    def _check(
+        self, message: Message, source: Address | None, control: bool, now: int
+    ) -> tuple[str | None, bool, bool]:
+        """The receiver's checks, in order: (the reason it fails, or None; whether the replay window,
+        and the sequence window, move to it). Only candidate tracks change here."""
+        if control and self.control_from is not None and self.key is None and source not in self.control_from:
+            return "control_sender", False, False
+        if not control and self.max_step is not None and message.step > self.max_step:
+            return "unsent_step", False, False
+        resync_time = False
+        if self.key is not None:
+            verdict = self._times.setdefault(message.kind, TimeWindow()).check(message, source, now)
+            if verdict in ("replay", "future"):
+                return verdict, False, False
+            resync_time = verdict == "resync"
+        resync_seq = False
+        if not control:
+            verdict = self._sequence.check(message.seq, source)
+            if verdict == "far":
+                return "sequence", False, False
+            resync_seq = verdict == "resync"
+        return None, resync_time, resync_seq
+
+    def use(self, message: Message) -> None:
+        """The receiver used ``message`` (applied, controlled, recorded): its replay window may move,
+        and the receiver is not refusing its peer."""
+        if self.key is not None and message.kind in self._times:
+            self._times[message.kind].use(message, time.monotonic_ns())
+        self._used_any, self._refusing_since, self._refused, self._locked_out = True, None, 0, False
+
+    def discard(self, reason: str) -> None:
+        """A valid datagram the receiver does not use (:data:`DISCARDS`)."""
+        self.discarded[reason] += 1
+        if reason == "out_of_order":
+            self._refusal()
+
+    def _reject(self, reason: str, detail: str, source: Address | None, size: int) -> None:
+        self.rejected[reason] += 1
+        if reason != "control_sender":
+            self._refusal()
+        if source is not None:
+            self._first_rejection(source, reason, detail, size)
+        return None
+
+    def _refusal(self) -> None:
+        """A datagram refused (rejected, or discarded as out of order): a peer that has been used
+        and is refused for longer than ``lockout_ns`` is locked out (reported once until used)."""
+        if not self._used_any:
+            return
+        now = time.monotonic_ns()
+        self._refused += 1
+        if self._refusing_since is None:
+            self._refusing_since = now
+        elif not self._locked_out and now - self._refusing_since > self.lockout_ns:
+            self._locked_out = True
+            if self.on_peer is not None:
+                info = {
+                    "link": self.name,
+                    "refused_for_ms": (now - self._refusing_since) / 1e6,
+                    "refused": self._refused,
+                    "rejected_by_reason": {r: n for r, n in self.rejected.items() if n},
+                    "discarded_by_reason": {r: n for r, n in self.discarded.items() if n},
+                }
+                self.on_peer("peer_locked_out", {**info, "sim_time_s": self._sim_time_s})
+
+    def _resynchronised(self, source: Address | None, window: str, message: Message) -> None:
+        if self.on_peer is not None:
+            where = f"{source[0]}:{source[1]}" if source is not None else None
+            info = {
+                "link": self.name,
+                "window": window,
+                "from": where,
+                "seq": message.seq,
+                "step": message.step,
+            }
+            self.on_peer("peer_resynchronised", {**info, "sim_time_s": self._sim_time_s})
 
     def _first_contact(self, source: Address, message: Message, size: int) -> None:
         if source in self.peers or len(self.peers) >= MAX_PEERS:  # the hot path: one dict lookup
@@ -539,9 +834,6 @@ class LinkStats:
             info = {"link": self.name, "from": where, "reason": reason, "detail": detail, "bytes": size}
             self.on_peer("peer_rejected", {**info, "sim_time_s": self._sim_time_s})
 
-    def drop(self, reason: str) -> None:
-        self.dropped[reason] += 1
-
     def transit_us(self) -> np.ndarray:
         return self._transit[: min(self._transit_count, self.transit_capacity)] / 1e3
 
@@ -558,9 +850,10 @@ class LinkStats:
             "control": self.control,
             "rejected": sum(self.rejected.values()),
             "rejected_by_reason": dict(self.rejected),
-            "dropped": sum(self.dropped.values()),
-            "dropped_by_reason": dict(self.dropped),
+            "discarded": sum(self.discarded.values()),
+            "discarded_by_reason": dict(self.discarded),
             "lost": self.lost,
-            "last_seq": self._last_seq,
+            "resynchronised": self.resynchronised,
+            "last_seq": self.last_seq,
             "peers": list(self.peers.values()),
         }

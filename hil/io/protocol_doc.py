@@ -20,7 +20,7 @@ from pathlib import Path
 from hil.io.protocol import (
     CONTROL_FIELDS,
     CONTROL_ROUTES,
-    DROPS,
+    DISCARDS,
     FIELDS,
     HEADER,
     HEADER_FIELDS,
@@ -29,6 +29,7 @@ from hil.io.protocol import (
     LINK_COUNTERS,
     LINK_TRANSIT,
     RECEIVER_COUNTERS,
+    REJECTS,
     MessageType,
     Slot,
     payload_size,
@@ -91,9 +92,18 @@ def payloads() -> str:
     return "\n".join(lines + _slots(CONTROL_FIELDS, HEADER_SIZE))
 
 
-def drops() -> str:
-    lines = ["Valid datagrams that are not used are counted as `dropped` by reason:"]
-    lines += [f"- `{reason}`: {meaning};" for reason, meaning in DROPS.items()]
+def checks() -> str:
+    lines = ["A datagram that fails a check is rejected and counted by reason (`LinkStats.rejected`). It "
+             "never reaches a control law, a servo or the dynamics, and never moves a window. The checks, "
+             "in order:", ""]  # fmt: skip
+    lines += [f"{i}. `{reason}`: {meaning};" for i, (reason, meaning) in enumerate(REJECTS.items(), 1)]
+    lines[-1] = lines[-1][:-1] + "."
+    return "\n".join(lines)
+
+
+def discards() -> str:
+    lines = ["Valid datagrams that are not used are counted as `discarded` by reason:"]
+    lines += [f"- `{reason}`: {meaning};" for reason, meaning in DISCARDS.items()]
     lines[-1] = lines[-1][:-1] + "."
     return "\n".join(lines)
 
@@ -121,11 +131,15 @@ def topics() -> str:
 SECTIONS: dict[str, Callable[[], str]] = {
     "header": header,
     "payloads": payloads,
-    "drops": drops,
+    "checks": checks,
+    "discards": discards,
     "counters": counters,
     "topics": topics,
 }
-DOCS = {"docs/protocol.md": ("header", "payloads", "drops", "counters"), "docs/recording.md": ("topics",)}
+DOCS = {
+    "docs/protocol.md": ("header", "payloads", "checks", "discards", "counters"),
+    "docs/recording.md": ("topics",),
+}
 
 
 def blocks(text: str) -> list[str]:

@@ -160,8 +160,21 @@ def node_endpoint(args, name: str, node: Node, **kw) -> Endpoint:
     )
     if getattr(args, "recorder", None):
         endpoint.copy_to = parse_address(args.recorder)
+    configure_receiver(endpoint, args)
     endpoint.on_peer = lambda kind, info: node.event(kind, info.pop("sim_time_s"), **info)
     return endpoint
+
+
+def configure_receiver(endpoint: Endpoint, args) -> None:
+    """Who may send the process CONTROL (``--control-from``), and how long refusing a peer may last
+    before it is a lock-out (the process's peer timeout: ``--peer-timeout-ms``, the plant's
+    ``--watchdog-ms``)."""
+    senders = getattr(args, "control_from", None)
+    if senders:
+        endpoint.control_from = frozenset(parse_address(a) for a in senders)
+    timeout_ms = getattr(args, "peer_timeout_ms", None) or getattr(args, "watchdog_ms", None)
+    if timeout_ms:
+        endpoint.lockout_ns = int(timeout_ms * 1e6)
 
 
 def node_scenario(args):

@@ -152,6 +152,16 @@ VEHICLE = option(
 SIGNING_KEY = option("--signing-key", help="MAVLink 2 signing key file; unsigned messages are then refused")
 
 
+CONTROL_FROM = option(
+    "--control-from",
+    nargs="+",
+    metavar="HOST:PORT",
+    help="accept CONTROL (pause, reset, stop...) only from these addresses, unless authenticated with "
+    "--key-file; others are rejected (control_sender). Default: from anyone. hil run sets it: the "
+    "launcher's address for the plant and the recorder, the plant's for the controller and the bridge",
+)
+
+
 def bind(process: str) -> Option:
     return option("--bind", default=address(process), metavar="HOST:PORT", help="where this process receives")
 
@@ -172,6 +182,7 @@ def node_options(poll: tuple[str, ...], recorder: bool = True) -> tuple[Option, 
         wait,
         *((EXPECT_MARGIN,) if "expect" in poll else ()),
         *((RECORDER_ADDRESS,) if recorder else ()),
+        CONTROL_FROM,
         KEY_FILE,
         OUT,
     )

@@ -11,6 +11,14 @@ Three wait strategies (ANCHORS "Real-time plant and controller over UDP"; measur
 
 While waiting, the socket is watched: datagrams are handled the moment they arrive. That lets
 the plant timestamp a delivered torque precisely (loop latency) without a second thread.
+
+**Bounded cost under any traffic.** Every read is bounded: ``receive_all`` reads at most
+:data:`RECEIVE_BUDGET` datagrams, and never past the step's deadline (``until_ns``), so a flood
+costs a bounded time per step and never takes a deadline; what it leaves waits in the kernel's
+socket buffer (2 MB; beyond that the kernel drops, and counts, the excess). Before anything is
+decoded, a per-source token bucket drops a flood from one address cheaply (``rate_limited``); its
+table holds at most :data:`RATE_TABLE_SIZE` sources (the least recently seen is forgotten; a
+forgotten source is one whose bucket has refilled), so a million source ports cost no memory.
 """
 
 from __future__ import annotations
@@ -19,17 +27,22 @@ import os
 import select
 import socket
 import time
+from collections import OrderedDict
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from hil.io.protocol import LinkStats, MessageType, encode
+from hil.io.protocol import LOCKOUT_NS, Address, LinkStats, MessageType, encode
 
 if TYPE_CHECKING:
     import argparse
 
 STRATEGIES = ("hybrid", "sleep", "spin")
+RECEIVE_BUDGET = 64  # datagrams one receive_all reads at most (about 0.1-0.5 ms of decoding)
+FINAL_BUDGET = 4  # ... the last look at the socket once a deadline has come
+RATE_TABLE_SIZE = 1024  # sources whose token buckets are kept
+BURST = 2000.0  # tokens of a source's bucket
 
 
 def parse_address(text: str) -> tuple[str, int]:
@@ -82,8 +95,12 @@ class Endpoint:
         # Per-source token bucket: a flood from one address is dropped before it is decoded, so it
         # cannot starve the loop. 20,000/s with a burst of 2,000 is 20 times a 1 kHz peer's rate.
         self.rate_limit_pps = rate_limit_pps
-        self._buckets: dict[tuple[str, int], tuple[float, float]] = {}  # source: (tokens, time)
+        # source: (tokens, time), least recently seen first; at most RATE_TABLE_SIZE
+        self._buckets: OrderedDict[tuple[str, int], tuple[float, float]] = OrderedDict()
         self.rate_limited = 0
+        self.over_budget = 0  # receive_all calls that stopped with datagrams possibly left waiting
+        self.control_from: frozenset[Address] | None = None  # who may send CONTROL (LinkStats)
+        self.lockout_ns = LOCKOUT_NS  # the peer timeout: refused this long is a lock-out (LinkStats)
         # busy_poll: wait for datagrams by polling with sched_yield instead of sleeping in select.
         # Costs a core while waiting, saves the wake-up of a halted vCPU (lockstep speed).
         self.busy_poll = busy_poll
@@ -103,18 +120,30 @@ class Endpoint:
 
     def link(self, name: str) -> LinkStats:
         if name not in self.stats:
-            self.stats[name] = LinkStats(name, key=self.key, on_peer=self.on_peer)
+            self.stats[name] = LinkStats(
+                name,
+                key=self.key,
+                on_peer=self.on_peer,
+                control_from=self.control_from,
+                lockout_ns=self.lockout_ns,
+            )
         return self.stats[name]
 
     def _allowed(self, source: tuple[str, int]) -> bool:
         now = time.monotonic()
-        tokens, last = self._buckets.get(source, (2000.0, now))
-        tokens = min(2000.0, tokens + (now - last) * self.rate_limit_pps)
+        buckets = self._buckets
+        entry = buckets.pop(source, None)
+        if entry is None:
+            tokens = BURST
+            if len(buckets) >= RATE_TABLE_SIZE:
+                buckets.popitem(last=False)  # the least recently seen source
+        else:
+            tokens = min(BURST, entry[0] + (now - entry[1]) * self.rate_limit_pps)
         if tokens < 1.0:
-            self._buckets[source] = (tokens, now)
+            buckets[source] = (tokens, now)
             self.rate_limited += 1
             return False
-        self._buckets[source] = (tokens - 1.0, now)
+        buckets[source] = (tokens - 1.0, now)
         return True
 
     def send(
@@ -153,10 +182,20 @@ class Endpoint:
             self._seq["telemetry"] = seq + 1
             self.copy(encode(kind, seq, step, sim_time_ns, values=values, key=self.key))
 
-    def receive_all(self, handle: Callable[[bytes, tuple], None]) -> int:
-        """Hand every pending datagram to ``handle``; return how many there were."""
+    def receive_all(
+        self,
+        handle: Callable[[bytes, tuple], None],
+        until_ns: int | None = None,
+        budget: int = RECEIVE_BUDGET,
+    ) -> int:
+        """Hand pending datagrams to ``handle``: at most ``budget`` of them, and none once the
+        monotonic clock has passed ``until_ns``; return how many were read. The rest wait in the
+        socket for the next call."""
         count = 0
-        while True:
+        clock = time.monotonic_ns
+        while count < budget:
+            if until_ns is not None and count and clock() >= until_ns:
+                break
             try:
                 data, source = self.sock.recvfrom(4096)
             except (BlockingIOError, InterruptedError):
@@ -166,6 +205,8 @@ class Endpoint:
             count += 1
             if self._allowed(source):
                 handle(data, source)
+        self.over_budget += 1
+        return count
 
     def wait_readable(self, timeout_s: float) -> bool:
         if timeout_s <= 0:
@@ -210,7 +251,8 @@ class Endpoint:
     def wait_until(
         self, deadline_ns: int, handle: Callable[[bytes, tuple], None], strategy: str, spin_margin_ns: int
     ) -> None:
-        """Wait for ``deadline_ns`` (monotonic) while handling datagrams as they arrive."""
+        """Wait for ``deadline_ns`` (monotonic) while handling datagrams as they arrive; a flood
+        delays the deadline by at most one datagram's handling and :data:`FINAL_BUDGET` more."""
         clock = time.monotonic_ns
         if strategy != "spin":
             margin = 0 if strategy == "sleep" else spin_margin_ns
@@ -219,10 +261,10 @@ class Endpoint:
                 if remaining <= 0:
                     break
                 if self.wait_readable(remaining / 1e9):
-                    self.receive_all(handle)
+                    self.receive_all(handle, deadline_ns - margin)
         while clock() < deadline_ns:
-            self.receive_all(handle)
-        self.receive_all(handle)
+            self.receive_all(handle, deadline_ns)
+        self.receive_all(handle, budget=FINAL_BUDGET)
 
     def close(self) -> None:
         self.sock.close()
