@@ -231,6 +231,7 @@ class Message:
     values: np.ndarray | None = None  # (n_fields, 3) for float layouts, rows in FIELDS order
     code: ControlCode | None = None
     argument: float = 0.0
+    source: Address | None = None  # the sender's address, when LinkStats.accept was given it
 
     def field(self, name: str) -> np.ndarray:
         """One field of a float layout by name (its row of ``values``, a view)."""
@@ -429,6 +430,9 @@ REJECTS = {
     "sequence": f"a `seq` more than {SEQ_WINDOW} from the newest taken; held until its sender confirms it",
 }
 REJECT_REASONS = tuple(REJECTS)
+# The windows' reasons: a valid datagram refused because of where its sender's window is. A source
+# refused for these longer than the peer timeout, with none of its datagrams used, is locked out.
+WINDOW_REASONS = ("replay", "future", "sequence")
 # Why a valid datagram is not used (LinkStats.discarded).
 DISCARDS = {
     "stale": "a newer state was already waiting, and the controller always uses the freshest",
@@ -631,9 +635,9 @@ class LinkStats:
     The receiver's checks, after :func:`decode`'s: a CONTROL datagram's sender (``control_from``,
     without a key), a reply's step (``max_step``: the plant raises it as it sends each STATE), the
     replay window (:class:`TimeWindow`, with a key) and the sequence window
-    (:class:`SequenceWindow`). Nothing rejected moves a window. A receiver that refuses its peer's
-    datagrams for longer than ``lockout_ns`` while they keep arriving (no datagram used meanwhile)
-    reports ``peer_locked_out`` once, through ``on_peer``.
+    (:class:`SequenceWindow`). Nothing rejected moves a window. A source whose valid datagrams the
+    windows refuse (:data:`WINDOW_REASONS`) for longer than ``lockout_ns`` while they keep
+    arriving, none of them used meanwhile, is reported once as ``peer_locked_out`` (``on_peer``).
     """
 
     name: str
@@ -664,10 +668,9 @@ class LinkStats:
     _sequence: SequenceWindow = field(default_factory=SequenceWindow)
     _times: dict = field(default_factory=dict)  # MessageType -> TimeWindow (with a key)
     _time_resyncs: int = 0
-    _used_any: bool = False
-    _refusing_since: int | None = None  # monotonic ns of the first refusal since the last use
-    _refused: int = 0
-    _locked_out: bool = False
+    # per source whose valid datagrams a window refuses: [first refusal (monotonic ns), refusals,
+    # reported]; cleared when one of its datagrams is used; at most MAX_CANDIDATES sources
+    _refusals: OrderedDict = field(default_factory=OrderedDict)
 
     @property
     def lost(self) -> int:
@@ -706,6 +709,7 @@ class LinkStats:
                 self._sequence.note(message.seq)
             return self._reject(reason, REJECTS[reason], source, len(data))
         self._sim_time_s = message.sim_time_ns / 1e9
+        message.source = source
         if self.key is not None:
             window = self._times[message.kind]
             window.record(message)
@@ -754,45 +758,47 @@ class LinkStats:
 
     def use(self, message: Message) -> None:
         """The receiver used ``message`` (applied, controlled, recorded): its replay window may move,
-        and the receiver is not refusing its peer."""
+        and its sender is not locked out."""
         if self.key is not None and message.kind in self._times:
             self._times[message.kind].use(message, time.monotonic_ns())
-        self._used_any, self._refusing_since, self._refused, self._locked_out = True, None, 0, False
+        if self._refusals:
+            self._refusals.pop(message.source, None)
 
     def discard(self, reason: str) -> None:
         """A valid datagram the receiver does not use (:data:`DISCARDS`)."""
         self.discarded[reason] += 1
-        if reason == "out_of_order":
-            self._refusal()
 
     def _reject(self, reason: str, detail: str, source: Address | None, size: int) -> None:
         self.rejected[reason] += 1
-        if reason != "control_sender":
-            self._refusal()
+        if reason in WINDOW_REASONS:
+            self._refused(source)
         if source is not None:
             self._first_rejection(source, reason, detail, size)
         return None
 
-    def _refusal(self) -> None:
-        """A datagram refused (rejected, or discarded as out of order): a peer that has been used
-        and is refused for longer than ``lockout_ns`` is locked out (reported once until used)."""
-        if not self._used_any:
-            return
+    def _refused(self, source: Address | None) -> None:
+        """A window refused a valid datagram of ``source``: refused for longer than ``lockout_ns``
+        with none of its datagrams used meanwhile, the source is locked out (reported once)."""
         now = time.monotonic_ns()
-        self._refused += 1
-        if self._refusing_since is None:
-            self._refusing_since = now
-        elif not self._locked_out and now - self._refusing_since > self.lockout_ns:
-            self._locked_out = True
-            if self.on_peer is not None:
-                info = {
-                    "link": self.name,
-                    "refused_for_ms": (now - self._refusing_since) / 1e6,
-                    "refused": self._refused,
-                    "rejected_by_reason": {r: n for r, n in self.rejected.items() if n},
-                    "discarded_by_reason": {r: n for r, n in self.discarded.items() if n},
-                }
-                self.on_peer("peer_locked_out", {**info, "sim_time_s": self._sim_time_s})
+        entry = self._refusals.get(source)
+        if entry is None:
+            self._refusals[source] = [now, 1, False]
+            while len(self._refusals) > MAX_CANDIDATES:
+                self._refusals.popitem(last=False)
+            return
+        entry[1] += 1
+        if entry[2] or now - entry[0] <= self.lockout_ns:
+            return
+        entry[2] = True
+        if self.on_peer is not None:
+            info = {
+                "link": self.name,
+                "from": f"{source[0]}:{source[1]}" if source is not None else None,
+                "refused_for_ms": (now - entry[0]) / 1e6,
+                "refused": entry[1],
+                "rejected_by_reason": {r: self.rejected[r] for r in WINDOW_REASONS if self.rejected[r]},
+            }
+            self.on_peer("peer_locked_out", {**info, "sim_time_s": self._sim_time_s})
 
     def _resynchronised(self, source: Address | None, window: str, message: Message) -> None:
         if self.on_peer is not None:
