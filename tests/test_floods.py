@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from hil.io.protocol import FIELDS, ControlCode, MessageType, decode, encode
-from hil.realtime.transport import BURST, RATE_TABLE_SIZE, Endpoint
+from hil.realtime.transport import BURST, RATE_TABLE_SIZE, STRANGER_BURST, Endpoint
 
 
 def rss_mb(pid: int) -> float:
@@ -89,16 +89,27 @@ def flood(target: tuple[str, int], datagrams: list[bytes], total: int, sources: 
 
 
 def test_the_rate_limit_table_stays_bounded_and_still_limits():
-    """White box: 5,000 sources leave at most RATE_TABLE_SIZE buckets, and one source over its burst
-    is still rate-limited."""
+    """White box: sources that are not peers share one bucket (STRANGER_BURST at once), the table of
+    per-source buckets never holds more than RATE_TABLE_SIZE, one source over its burst is limited,
+    and a peer (a source whose datagram was used) never is."""
     endpoint = Endpoint(("127.0.0.1", 0), "t")
     try:
-        for port in range(5000):
-            assert endpoint._allowed(("127.0.0.1", port))
+        allowed = [endpoint._allowed(("127.0.0.1", port)) for port in range(5000)]
+        assert allowed.count(True) == int(STRANGER_BURST) and endpoint.rate_limited == 5000 - allowed.count(
+            True
+        )
         assert len(endpoint._buckets) == RATE_TABLE_SIZE
+        endpoint.rate_limited = 0
+        endpoint._strangers = (1e12, time.monotonic())  # only the source's own bucket now
         source = ("127.0.0.1", 1)
         results = [endpoint._allowed(source) for _ in range(int(BURST) + 500)]
         assert results.count(False) >= 400 and endpoint.rate_limited == results.count(False)
+        link = endpoint.link("delivered")
+        data = encode(
+            MessageType.DELIVERED, 0, 0, 0, values=np.zeros((len(FIELDS[MessageType.DELIVERED]), 3))
+        )
+        link.use(link.accept(data, {MessageType.DELIVERED}, source))
+        assert all(endpoint._allowed(source) for _ in range(10_000))
     finally:
         endpoint.close()
 

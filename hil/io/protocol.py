@@ -671,6 +671,9 @@ class LinkStats:
     # per source whose valid datagrams a window refuses: [first refusal (monotonic ns), refusals,
     # reported]; cleared when one of its datagrams is used; at most MAX_CANDIDATES sources
     _refusals: OrderedDict = field(default_factory=OrderedDict)
+    # the receiving endpoint's set of peers (sources whose datagrams were used), shared by its links;
+    # the endpoint never rate-limits them. At most MAX_CANDIDATES are added.
+    trusted: set | None = None
 
     @property
     def lost(self) -> int:
@@ -713,8 +716,8 @@ class LinkStats:
         if self.key is not None:
             window = self._times[message.kind]
             window.record(message)
-            if resync_time or control:  # a CONTROL datagram is used as it is accepted
-                window.use(message, now, move=resync_time)
+            if resync_time:
+                window.use(message, now, move=True)
         if resync_time:
             self._time_resyncs += 1
             self._resynchronised(source, "time", message)
@@ -722,6 +725,7 @@ class LinkStats:
             self._first_contact(source, message, len(data))
         if control:
             self.control += 1
+            self.use(message)  # obeyed as it is accepted: its sender is a peer
             return message
         self.received += 1
         if self._transit.size == 0:
@@ -763,6 +767,10 @@ class LinkStats:
             self._times[message.kind].use(message, time.monotonic_ns())
         if self._refusals:
             self._refusals.pop(message.source, None)
+        trusted = self.trusted
+        if trusted is not None and message.source is not None and message.source not in trusted:
+            if len(trusted) < MAX_CANDIDATES:
+                trusted.add(message.source)
 
     def discard(self, reason: str) -> None:
         """A valid datagram the receiver does not use (:data:`DISCARDS`)."""

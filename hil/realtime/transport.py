@@ -15,10 +15,13 @@ the plant timestamp a delivered torque precisely (loop latency) without a second
 **Bounded cost under any traffic.** Every read is bounded: ``receive_all`` reads at most
 :data:`RECEIVE_BUDGET` datagrams, and never past the step's deadline (``until_ns``), so a flood
 costs a bounded time per step and never takes a deadline; what it leaves waits in the kernel's
-socket buffer (2 MB; beyond that the kernel drops, and counts, the excess). Before anything is
-decoded, a per-source token bucket drops a flood from one address cheaply (``rate_limited``); its
-table holds at most :data:`RATE_TABLE_SIZE` sources (the least recently seen is forgotten; a
-forgotten source is one whose bucket has refilled), so a million source ports cost no memory.
+socket buffer (2 MB; beyond that the kernel drops the excess). Before anything is decoded, a
+source that is not one of the receiver's peers (a source whose datagrams it used) spends a token
+of its own bucket (20,000/s) and one of the bucket all non-peers share (:data:`STRANGER_PPS`);
+without one, the datagram is counted (``rate_limited``) and dropped at the cost of a read. So a
+flood from one port or from many costs bounded decoding time, and the peers' datagrams are never
+rate-limited. The table of buckets holds at most :data:`RATE_TABLE_SIZE` sources (the least
+recently seen is forgotten), so a million source ports cost no memory.
 """
 
 from __future__ import annotations
@@ -43,6 +46,10 @@ RECEIVE_BUDGET = 64  # datagrams one receive_all reads at most (about 0.1-0.5 ms
 FINAL_BUDGET = 4  # ... the last look at the socket once a deadline has come
 RATE_TABLE_SIZE = 1024  # sources whose token buckets are kept
 BURST = 2000.0  # tokens of a source's bucket
+# All sources that are not peers together: 20,000 datagrams/s decoded at most (with a burst of
+# 2,000), so a flood from many ports costs about 0.1-0.4 s of decoding per second at worst, and the
+# rest is read and counted (rate_limited) at the cost of a read
+STRANGER_PPS, STRANGER_BURST = 20000.0, 2000.0
 
 
 def parse_address(text: str) -> tuple[str, int]:
@@ -101,6 +108,9 @@ class Endpoint:
         self.over_budget = 0  # receive_all calls that stopped with datagrams possibly left waiting
         self.control_from: frozenset[Address] | None = None  # who may send CONTROL (LinkStats)
         self.lockout_ns = LOCKOUT_NS  # the peer timeout: refused this long is a lock-out (LinkStats)
+        # sources whose datagrams were used (LinkStats.use): never rate-limited; at most 8 (MAX_CANDIDATES)
+        self.peers: set[Address] = set()
+        self._strangers = (STRANGER_BURST, time.monotonic())  # the shared bucket of the others
         # busy_poll: wait for datagrams by polling with sched_yield instead of sleeping in select.
         # Costs a core while waiting, saves the wake-up of a halted vCPU (lockstep speed).
         self.busy_poll = busy_poll
@@ -126,11 +136,24 @@ class Endpoint:
                 on_peer=self.on_peer,
                 control_from=self.control_from,
                 lockout_ns=self.lockout_ns,
+                trusted=self.peers,
             )
         return self.stats[name]
 
     def _allowed(self, source: tuple[str, int]) -> bool:
+        """The cheap gate before decoding: a peer (a source whose datagrams were used) always
+        passes; any other source spends a token of its own bucket and one of the bucket all such
+        sources share, so a flood from many ports is also read and counted cheaply."""
+        if source in self.peers:
+            return True
         now = time.monotonic()
+        tokens, last = self._strangers
+        tokens = min(STRANGER_BURST, tokens + (now - last) * STRANGER_PPS)
+        if tokens < 1.0:
+            self._strangers = (tokens, now)
+            self.rate_limited += 1
+            return False
+        self._strangers = (tokens - 1.0, now)
         buckets = self._buckets
         entry = buckets.pop(source, None)
         if entry is None:
@@ -188,25 +211,26 @@ class Endpoint:
         until_ns: int | None = None,
         budget: int = RECEIVE_BUDGET,
     ) -> int:
-        """Hand pending datagrams to ``handle``: at most ``budget`` of them, and none once the
-        monotonic clock has passed ``until_ns``; return how many were read. The rest wait in the
-        socket for the next call."""
-        count = 0
+        """Hand pending datagrams to ``handle``: at most ``budget`` of them (and 8 times that read),
+        none once the monotonic clock has passed ``until_ns``; return how many were read. The rest
+        wait in the socket for the next call."""
+        count = reads = 0
         clock = time.monotonic_ns
-        while count < budget:
-            if until_ns is not None and count and clock() >= until_ns:
+        while count < budget and reads < 8 * budget:  # a rate-limited read costs about a tenth
+            if until_ns is not None and reads and clock() >= until_ns:
                 break
             try:
                 data, source = self.sock.recvfrom(4096)
             except (BlockingIOError, InterruptedError):
-                return count
+                return reads
             except OSError:
-                return count  # e.g. ICMP port unreachable surfaced on Linux
-            count += 1
+                return reads  # e.g. ICMP port unreachable surfaced on Linux
+            reads += 1
             if self._allowed(source):
+                count += 1
                 handle(data, source)
         self.over_budget += 1
-        return count
+        return reads
 
     def wait_readable(self, timeout_s: float) -> bool:
         if timeout_s <= 0:
