@@ -95,15 +95,15 @@ def test_the_rate_limit_table_stays_bounded_and_still_limits():
     endpoint = Endpoint(("127.0.0.1", 0), "t")
     try:
         allowed = [endpoint._allowed(("127.0.0.1", port)) for port in range(5000)]
-        assert allowed.count(True) == int(STRANGER_BURST) and endpoint.rate_limited == 5000 - allowed.count(
-            True
-        )
+        passed = allowed.count(True)  # the burst, and what the bucket refilled meanwhile
+        assert STRANGER_BURST <= passed < STRANGER_BURST + 1000 and endpoint.rate_limited == 5000 - passed
         assert len(endpoint._buckets) == RATE_TABLE_SIZE
         endpoint.rate_limited = 0
         endpoint._strangers = (1e12, time.monotonic())  # only the source's own bucket now
-        source = ("127.0.0.1", 1)
+        endpoint.rate_limit_pps = 1.0  # so that it does not refill while the test runs
+        source = ("127.0.0.1", 60001)
         results = [endpoint._allowed(source) for _ in range(int(BURST) + 500)]
-        assert results.count(False) >= 400 and endpoint.rate_limited == results.count(False)
+        assert results.count(False) >= 490 and endpoint.rate_limited == results.count(False)
         link = endpoint.link("delivered")
         data = encode(
             MessageType.DELIVERED, 0, 0, 0, values=np.zeros((len(FIELDS[MessageType.DELIVERED]), 3))
