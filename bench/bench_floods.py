@@ -63,12 +63,15 @@ def _report(out: Path) -> dict:
     return json.loads((out / "plant.json").read_text())
 
 
-def ports(total: int, tmp: Path) -> dict:
+def ports(total: int, tmp: Path, idle_s: float) -> dict:
     out = tmp / "ports"
     bench = _start(3600.0, out)
     pid = bench.procs["plant"].pid
     time.sleep(1.5)
+    at_start = rss_mb(pid)
+    time.sleep(idle_s)  # the control: how much the running plant grows with no flood at all
     before = rss_mb(pid)
+    samples = {}
     junk = np.random.default_rng(1).bytes(156)
     target = bench.address("plant")
     sent, distinct, port = 0, set(), 1024
@@ -92,6 +95,8 @@ def ports(total: int, tmp: Path) -> dict:
                 except OSError:
                     pass
             s.close()
+        if sent >= 100_000 and "100000" not in samples:
+            samples["100000"] = rss_mb(pid)
     took = time.monotonic() - start
     time.sleep(1.0)
     after = rss_mb(pid)
@@ -102,7 +107,16 @@ def ports(total: int, tmp: Path) -> dict:
         "datagrams": sent,
         "distinct_ports": len(distinct),
         "seconds": took,
-        "plant_rss_mb": {"before": before, "after": after, "growth": after - before},
+        "plant_rss_mb": {
+            "at_start": at_start,
+            "before": before,
+            "idle_growth": before - at_start,
+            "idle_s": idle_s,
+            "after_100000": samples.get("100000"),
+            "after": after,
+            "growth": after - before,
+            "growth_after_the_first_100000": after - samples.get("100000", before),
+        },
         "plant_rejected": link["rejected"],
         "plant_rate_limited": report.get("rate_limited", 0),
         "counted_fraction": (link["rejected"] + report.get("rate_limited", 0)) / sent,
@@ -168,6 +182,7 @@ def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--case", choices=("ports", "rate", "all"), default="all")
     p.add_argument("--ports-total", type=int, default=1_000_000)
+    p.add_argument("--idle-s", type=float, default=25.0, help="ports: the no-flood control interval (s)")
     p.add_argument("--datagrams", type=int, default=100_000)
     p.add_argument("--seconds", type=float, default=4.0, help="length of each run of the rate case")
     args = p.parse_args(argv)
@@ -176,7 +191,7 @@ def main(argv: list[str] | None = None) -> None:
     targets = {}
     with tempfile.TemporaryDirectory(prefix="bench-floods-") as tmp:
         if args.case in ("ports", "all"):
-            r = result["ports"] = ports(args.ports_total, Path(tmp))
+            r = result["ports"] = ports(args.ports_total, Path(tmp), args.idle_s)
             growth = r["plant_rss_mb"]["growth"]
             targets["ports_plant_growth_lt_2MB"] = {"value": growth, "met": growth < 2.0}
         if args.case in ("rate", "all"):
