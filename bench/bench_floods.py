@@ -118,7 +118,13 @@ def ports(total: int, tmp: Path, idle_s: float) -> dict:
             "growth_after_the_first_100000": after - samples.get("100000", before),
         },
         "plant_rejected": link["rejected"],
+        "plant_rejected_by_reason": {r: n for r, n in link["rejected_by_reason"].items() if n},
         "plant_rate_limited": report.get("rate_limited", 0),
+        "delivered": {k: link[k] for k in ("sent", "received", "lost", "discarded", "resynchronised")},
+        "events": {
+            kind: sum(1 for e in summary["events"] if e["kind"] == kind)
+            for kind in {e["kind"] for e in summary["events"]}
+        },
         "counted_fraction": (link["rejected"] + report.get("rate_limited", 0)) / sent,
         "steps": summary["steps"],
     }

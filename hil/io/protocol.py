@@ -703,14 +703,16 @@ class LinkStats:
         except ProtocolError as exc:
             if exc.seq is not None:  # header and trailer intact: its number arrived, not a gap
                 self._sequence.note(exc.seq)
-            return self._reject(exc.reason, str(exc), source, len(data))
+            self._reject(exc.reason, str(exc), source, len(data))
+            return None
         now = time.monotonic_ns()
         control = message.kind == MessageType.CONTROL
         reason, resync_time, resync_seq = self._check(message, source, control, now)
         if reason is not None:
             if reason in ("unsent_step", "future"):
                 self._sequence.note(message.seq)
-            return self._reject(reason, REJECTS[reason], source, len(data))
+            self._reject(reason, REJECTS[reason], source, len(data))
+            return None
         self._sim_time_s = message.sim_time_ns / 1e9
         message.source = source
         if self.key is not None:
@@ -782,7 +784,6 @@ class LinkStats:
             self._refused(source)
         if source is not None:
             self._first_rejection(source, reason, detail, size)
-        return None
 
     def _refused(self, source: Address | None) -> None:
         """A window refused a valid datagram of ``source``: refused for longer than ``lockout_ns``
