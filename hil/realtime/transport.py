@@ -105,7 +105,6 @@ class Endpoint:
         # source: (tokens, time), least recently seen first; at most RATE_TABLE_SIZE
         self._buckets: OrderedDict[tuple[str, int], tuple[float, float]] = OrderedDict()
         self.rate_limited = 0
-        self.over_budget = 0  # receive_all calls that stopped with datagrams possibly left waiting
         self.control_from: frozenset[Address] | None = None  # who may send CONTROL (LinkStats)
         self.lockout_ns = LOCKOUT_NS  # the peer timeout: refused this long is a lock-out (LinkStats)
         # sources whose datagrams were used (LinkStats.use): never rate-limited; at most 8 (MAX_CANDIDATES)
@@ -229,7 +228,6 @@ class Endpoint:
             if self._allowed(source):
                 count += 1
                 handle(data, source)
-        self.over_budget += 1
         return reads
 
     def wait_readable(self, timeout_s: float) -> bool:
