@@ -387,7 +387,8 @@ PROCESS_MODULES = {
     "recorder": "recorder.recorder",
     "vehicle": "servo_bridge.fake_vehicle",
 }
-PORTS_OF_A_RUN = {"plant": 41001, "controller": 41002, "bridge": 41003, "recorder": 41004, "vehicle": 41005}
+PORTS_OF_A_RUN = {"plant": 41001, "controller": 41002, "bridge": 41003, "recorder": 41004, "vehicle": 41005,
+                  "launcher": 41006}  # fmt: skip
 
 
 def _process_parser(name: str):
@@ -461,3 +462,7 @@ def test_each_process_receives_the_values_of_the_run_options_it_has(tmp_path, ch
                 assert getattr(parsed, opt.dest) == values[opt.dest], (name, opt.flag)
         if name in ("bridge", "vehicle") and changed:
             assert parsed.device.endswith(":41005")
+        if name != "vehicle":  # CONTROL only from the launcher (the plant, the recorder) or the plant
+            assert parsed.control_from == [
+                "127.0.0.1:41006" if name in ("plant", "recorder") else "127.0.0.1:41001"
+            ]
