@@ -709,7 +709,7 @@ class LinkStats:
         control = message.kind == MessageType.CONTROL
         reason, resync_time, resync_seq = self._check(message, source, control, now)
         if reason is not None:
-            if reason in ("unsent_step", "future"):
+            if reason in ("unsent_step", "future") and not control:
                 self._sequence.note(message.seq)
             self._reject(reason, REJECTS[reason], source, len(data))
             return None
