@@ -40,16 +40,18 @@ def rss_mb(pid: int) -> float:
     return float("nan")
 
 
-def _off_the_plant() -> None:
-    cpus = sorted(os.sched_getaffinity(0))
-    if len(cpus) > 1:
-        os.sched_setaffinity(0, set(cpus[1:]))
+CPUS = sorted(os.sched_getaffinity(0))
 
 
 def _start(seconds: float, out: Path) -> Bench:
+    """A real-time run of the demo, started; this process then moves off the plant's CPU (the
+    bench pins the plant to the first CPU, from this process's CPUs, so only after it started)."""
+    os.sched_setaffinity(0, set(CPUS))
     bench = Bench(BenchOptions(duration=seconds, out=str(out), rerun="off", record=False))
     bench.start()
     bench.control(ControlCode.START)
+    if len(CPUS) > 1:
+        os.sched_setaffinity(0, set(CPUS[1:]))
     return bench
 
 
@@ -192,7 +194,6 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--datagrams", type=int, default=100_000)
     p.add_argument("--seconds", type=float, default=4.0, help="length of each run of the rate case")
     args = p.parse_args(argv)
-    _off_the_plant()
     result: dict = {"benchmark": "floods"}
     targets = {}
     with tempfile.TemporaryDirectory(prefix="bench-floods-") as tmp:
