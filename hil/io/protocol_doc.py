@@ -22,7 +22,7 @@ from hil.io.protocol import (
     CONTROL_FIELDS,
     CONTROL_ROUTES,
     CRC,
-    DROPS,
+    DISCARDS,
     FIELDS,
     HEADER,
     HEADER_FIELDS,
@@ -139,9 +139,9 @@ def checks() -> str:
     return "\n".join(lines)
 
 
-def drops() -> str:
-    lines = ["Valid datagrams that are not used are counted as `dropped` by reason:"]
-    lines += [f"- `{reason}`: {meaning};" for reason, meaning in DROPS.items()]
+def discards() -> str:
+    lines = ["Valid datagrams that are not used are counted as `discarded` by reason:"]
+    lines += [f"- `{reason}`: {meaning};" for reason, meaning in DISCARDS.items()]
     lines[-1] = lines[-1][:-1] + "."
     return "\n".join(lines)
 
@@ -171,12 +171,12 @@ SECTIONS: dict[str, Callable[[], str]] = {
     "payloads": payloads,
     "datagrams": datagrams,
     "checks": checks,
-    "drops": drops,
+    "discards": discards,
     "counters": counters,
     "topics": topics,
 }
 DOCS = {
-    "docs/protocol.md": ("header", "payloads", "datagrams", "checks", "drops", "counters"),
+    "docs/protocol.md": ("header", "payloads", "datagrams", "checks", "discards", "counters"),
     "docs/recording.md": ("topics",),
 }
 
