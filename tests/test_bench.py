@@ -478,7 +478,10 @@ def test_each_process_receives_the_values_of_the_run_options_it_has(tmp_path, ch
                 assert getattr(parsed, opt.dest) == values[opt.dest], (name, opt.flag)
         if name in ("bridge", "vehicle") and changed:
             assert parsed.device.endswith(":41005")
-        if name != "vehicle":  # CONTROL only from the launcher (the plant, the recorder) or the plant
-            assert parsed.control_from == [
-                "127.0.0.1:41006" if name in ("plant", "recorder") else "127.0.0.1:41001"
-            ]
+        if name != "vehicle":  # CONTROL only from the launcher (the plant, the recorder), or from the
+            # plant and the launcher (the controller, the bridge)
+            assert parsed.control_from == (
+                ["127.0.0.1:41006"]
+                if name in ("plant", "recorder")
+                else ["127.0.0.1:41001", "127.0.0.1:41006"]
+            )

@@ -134,7 +134,9 @@ def test_junk_from_20000_source_ports_costs_the_plant_no_memory(tmp_path):
     every datagram is counted (rejected, nothing rate-limited: one each)."""
     sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sink.bind(("127.0.0.1", 0))
-    proc, plant = _plant(tmp_path, sink, "--rate", "200", "--timer", "sleep", "--duration", "600")
+    proc, plant = _plant(  # no bridge answers: a long watchdog, so no failsafe fails the run
+        tmp_path, sink, "--rate", "200", "--timer", "sleep", "--duration", "600", "--watchdog-ms", "60000"
+    )
     try:
         time.sleep(1.0)
         before = rss_mb(proc.pid)

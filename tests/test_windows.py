@@ -147,10 +147,13 @@ def _start(module: str, *args: str) -> tuple[subprocess.Popen, tuple[str, int]]:
     return proc, (host, int(port))
 
 
-def _stop(proc: subprocess.Popen, address, sock: socket.socket, key: bytes | None = None) -> None:
+def _stop(
+    proc: subprocess.Popen, address, sock: socket.socket, key: bytes | None = None, code: int = 0
+) -> None:
+    """Stop a process; ``code``: the exit it must give (3 when it recorded a failing event)."""
     sock.sendto(encode(MessageType.CONTROL, 0, 0, 0, code=ControlCode.STOP, key=key), address)
     try:
-        assert proc.wait(timeout=15) == 0
+        assert proc.wait(timeout=15) == code
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -239,7 +242,7 @@ def test_the_bridge_is_locked_out_while_a_forger_holds_its_window_then_follows_t
             real.sendto(encode(MessageType.COMMAND, j, 10_000 + j, 0, values=COMMAND), bridge)
             time.sleep(0.002)
         drain()
-        _stop(proc, bridge, real)
+        _stop(proc, bridge, real, code=3)  # it recorded peer_locked_out: a failed loop
     finally:
         if proc.poll() is None:
             proc.kill()

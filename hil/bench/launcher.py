@@ -87,7 +87,10 @@ def _node(name: str, options: BenchOptions, ports: dict[str, int], out: Path) ->
         "busy" if options.mode == "lockstep" else ("block" if name == "plant" else "expect")
     )
     words = ["--out", str(out), "--poll", poll, "--bind", _at(ports, name)]
-    words += ["--control-from", _at(ports, "launcher" if name == "plant" else "plant")]  # stop, pause...
+    # CONTROL (stop, pause...): the plant's from the launcher; its peers' from the plant (which passes
+    # on what it is told) and from the launcher (which stops them itself when the plant died)
+    senders = ["launcher"] if name == "plant" else ["plant", "launcher"]
+    words += ["--control-from", *(_at(ports, sender) for sender in senders)]
     return words + (["--recorder", _at(ports, "recorder")] if options.record else [])
 
 

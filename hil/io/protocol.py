@@ -454,7 +454,7 @@ REJECTS = {
     "code": "CONTROL: an unknown control code",
     "nonfinite": "a value is NaN or infinite",
     "control_sender": "CONTROL without a key, from an address other than the one given by `--control-from` "
-    "(`hil run`: the launcher's, or the plant's for its peers)",
+    "(`hil run`: the launcher's, and the plant's for its peers)",
     "unsent_step": "a reply for a step whose STATE the plant has not sent yet",
     "replay": "with a key: the same (seq, send time) again, or a send time more than 1 s behind the newest "
     "datagram the receiver used",

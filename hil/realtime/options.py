@@ -396,7 +396,8 @@ CONTROL_FROM = option(
     metavar="HOST:PORT",
     help="accept CONTROL (pause, reset, stop...) only from these addresses, unless authenticated with "
     "--key-file; others are rejected (control_sender). Default: from anyone. hil run sets it: the "
-    "launcher's address for the plant and the recorder, the plant's for the controller and the bridge",
+    "launcher's address for the plant and the recorder, the plant's and the launcher's for the controller "
+    "and the bridge",
 )
 
 
