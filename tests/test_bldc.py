@@ -119,8 +119,10 @@ def _assert_sound(servos: ServoBank, out: np.ndarray) -> None:
         assert np.isfinite(s[name]).all(), (name, s)
     assert np.abs(servos.angles).max() <= DEFAULT.travel_rad
     assert np.abs(out).max() <= LIMIT
-    # the supply bounds the current: |i| <= V / R (the back-EMF can only oppose the driver)
-    assert np.abs(s["current"]).max() <= DEFAULT.supply_V / DEFAULT.resistance_ohm * 1.01
+    # the supply bounds the current: |i| <= (V + k_e |Omega|) / R, and the motor never spins past its
+    # no-load speed V / k_e, so |i| <= 2 V / R (reached when the driver reverses a motor at full speed;
+    # hypothesis found 1.0100005 V / R after a gap, with the motor still turning against the supply)
+    assert np.abs(s["current"]).max() <= 2 * DEFAULT.supply_V / DEFAULT.resistance_ohm
 
 
 @settings(max_examples=40, deadline=None)
