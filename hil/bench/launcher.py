@@ -67,9 +67,11 @@ def _controller(options: BenchOptions, ports: dict[str, int], out: Path) -> list
 def _bridge(options: BenchOptions, ports: dict[str, int], out: Path) -> list[str]:
     words = [*_node("bridge", options, ports, out), "--plant", _destination("delivered", ports)]
     if options.backend == "mavlink":
-        words += ["--device", f"udpout:{_at(ports, 'vehicle')}"]
+        stand_in = _stand_in(options)
+        if stand_in:  # else --device (forwarded) is the vehicle's link
+            words += ["--device", f"udpout:{_at(ports, 'vehicle')}"]
         if options.mode == "lockstep":
-            words += ["--lockstep"] + (["--sim-clock"] if options.fake_vehicle else [])
+            words += ["--lockstep"] + (["--sim-clock"] if stand_in else [])
     steps = options.netem_specs().get("command")
     if steps is not None and steps.steps is not None:
         words += ["--delay-steps", str(steps.steps)]
@@ -81,10 +83,21 @@ def _recorder(options: BenchOptions, ports: dict[str, int], out: Path) -> list[s
     return ["--out", str(out), "--bind", _at(ports, "recorder"), "--mcap", mcap, "--run-dir", str(out)]
 
 
+def _stand_in(options: BenchOptions) -> bool:
+    """Whether ``hil run`` starts the stand-in vehicle: the mavlink backend with no ``--device``."""
+    return options.backend == "mavlink" and options.fake_vehicle and not options.device
+
+
 def _vehicle(options: BenchOptions, ports: dict[str, int], out: Path) -> list[str]:
+    """The stand-in: stock ArduPlane parameters plus the vehicle file's (``hil vehicle params``)."""
+    from hil.config.vehicle import load_vehicle, parameter_file
+
+    params = out / "vehicle.param"
+    params.write_text(parameter_file(load_vehicle(options.vehicle)))
     clock = ["--clock", "sim"] if options.mode == "lockstep" else []
     device = f"udpin:{_at(ports, 'vehicle')}"
-    return ["--device", device, "--report", str(out / "vehicle.json"), *clock, *options.vehicle_args]
+    words = ["--device", device, "--vehicle", str(options.vehicle), "--params", str(params)]
+    return [*words, "--report", str(out / "vehicle.json"), *clock, *options.vehicle_args]
 
 
 _WIRING = {
@@ -152,6 +165,8 @@ class Bench:
             from hil.config.vehicle import load_vehicle
 
             load_vehicle(options.vehicle)  # a bad vehicle file is a clear error before anything starts
+            if not options.fake_vehicle and not options.device:
+                raise BenchError("--no-fake-vehicle needs --device URL: the vehicle's MAVLink link")
         self.proxied = [link for link, spec in self.specs.items() if spec.steps is None]
         names = (*PROCESSES, "recorder", "vehicle", *(f"netem-{link}" for link in self.proxied))
         self.ports = dict(zip(names, free_ports(len(names)), strict=True))
@@ -178,7 +193,7 @@ class Bench:
             else ("bridge", "controller", "plant")
         )
         plan = cpu_plan(self.options.pin)
-        if self.options.backend == "mavlink" and self.options.fake_vehicle:
+        if _stand_in(self.options):
             command = _command("vehicle", self.options, self.ports, self.out)
             self._spawn("vehicle", command, plan.get("bridge"), env)
         for i, link in enumerate(self.proxied):
@@ -299,6 +314,8 @@ class Bench:
         summary["wall_time_s"] = time.monotonic() - self.started
         if (self.out / "vehicle.json").exists():
             summary["vehicle"] = json.loads((self.out / "vehicle.json").read_text())
+        if "mavlink" in reports["bridge"]:  # rates, feedback source, echo delay, link losses
+            summary["mavlink"] = reports["bridge"]["mavlink"]
         if self.specs:
             summary["netem"] = {
                 link: {

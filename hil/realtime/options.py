@@ -149,7 +149,9 @@ VEHICLE = option(
     default="standin",
     help="MAVLink vehicle file (name in hil/vehicles or a path: channel map, limits, trims)",
 )
-SIGNING_KEY = option("--signing-key", help="MAVLink 2 signing key file; unsigned messages are then refused")
+SIGNING_KEY = option(
+    "--signing-key", run=True, help="MAVLink 2 signing key file; unsigned messages are then refused"
+)
 
 
 def bind(process: str) -> Option:
@@ -255,8 +257,10 @@ BRIDGE = (
     ),
     option(
         "--device",
-        default=f"udpout:{HOST}:{MAVLINK_PORT}",
-        help="MAVLink: udpout:/udpin:/tcp:HOST:PORT or /dev/tty*",
+        run=True,
+        metavar="URL",
+        help=f"MAVLink: udpout:/udpin:/tcp:HOST:PORT or /dev/tty* (default udpout:{HOST}:{MAVLINK_PORT}); "
+        "hil run: the vehicle's link (the stand-in is then not started)",
     ),
     option("--baud", type=int, default=115200, help="MAVLink serial baud rate"),
     VEHICLE,
@@ -312,16 +316,37 @@ RECORDER = (
 )
 FAKE_VEHICLE = (
     option("--device", default=f"udpin:{HOST}:{MAVLINK_PORT}", help="where the bridge's MAVLink arrives"),
-    VEHICLE,
+    option("--vehicle", default="standin", help="vehicle file whose [servo] table is the servo model"),
     SIGNING_KEY,
-    option("--fault", action="append", default=[], help="SERVO:stuck[@T] | SERVO:scale=X[@T] | ..."),
-    option("--rc", action="append", default=[], help="scripted RC input CH=PWM[@T]"),
-    option("--ack-every", action="store_true", help="ACK every DO_SET_SERVO, not only confirmed ones"),
+    option(
+        "--channel0",
+        action="store_true",
+        help="this link is channel 0 (USB): unsigned messages are accepted, SETUP_SIGNING is obeyed",
+    ),
+    option("--params", help="a parameter file (NAME,VALUE lines) over the stock ArduPlane values"),
+    option("--param", action="append", default=[], metavar="NAME=VALUE", help="one parameter"),
+    option(
+        "--fault",
+        action="append",
+        default=[],
+        help="--servo-model lag: SERVO:stuck[@T] | SERVO:scale=X[@T] | SERVO:offset=US[@T]",
+    ),
+    option("--rc", action="append", default=[], help="scripted pilot RC input CH=PWM[@T]"),
+    option(
+        "--servo-model",
+        choices=("none", "lag"),
+        default="none",
+        help="lag: a modelled servo (lag, slew, --fault) reported as NAMED_VALUE_FLOAT SPOSn; "
+        "a stand-in option: ArduPilot reports only its output (SERVO_OUTPUT_RAW)",
+    ),
+    option(
+        "--max-stream-hz", type=float, default=385.0, help="the fastest a stream goes out (SITL at loop 800)"
+    ),
     option(
         "--clock",
         choices=("wall", "sim"),
         default="wall",
-        help="the servos' clock: wall, or the simulated time of the bridge's SYSTEM_TIME (lockstep)",
+        help="the main loop's clock: wall, or the simulated time of the bridge's SYSTEM_TIME (lockstep)",
     ),
     option("--duration", type=float, help="stop after this many wall-clock seconds"),
     option("--report", help="write message counts and signing counters here at the end"),
