@@ -367,6 +367,8 @@ class FakeVehicle:
                 dt, self.sim_now = t - self.sim_now, t
                 self.tick(dt)
                 self.emit_streams(t)
+            # the tick is done (after its streams): the lockstep handshake of the simulated clock
+            self.conn.mav.system_time_send(msg.time_unix_usec, msg.time_boot_ms)
 
     # --- streams ----------------------------------------------------------------------------
     def due(self, msg_id: int, now: float) -> bool:

@@ -52,7 +52,7 @@ from hil import AXES
 from hil.config.vehicle import Vehicle, expected_parameters
 from hil.io.keys import read_key
 from hil.realtime.options import HOST, MAVLINK_PORT
-from servo_bridge.mavlink_link import PYMAVLINK_SAID, VehicleLink, mavlink
+from servo_bridge.mavlink_link import PYMAVLINK_SAID, VehicleLink, is_signed, mavlink
 
 # sim clock: how long a step waits for its feedback before the link counts as lost
 SIM_CLOCK_FEEDBACK_WAIT_S = 0.5
@@ -162,6 +162,9 @@ class MavlinkServos:
         self.every = 1
         self.next_command_t = -1.0
         self.step = 0
+        self.t = 0.0  # the simulated time of the step being delivered
+        self.last_feedback_t: float | None = None
+        self.vehicle_time_us = -1
         self.echo = EchoDelay()
         self.closed = False
         self.servo_angles = np.zeros(3)
@@ -188,7 +191,7 @@ class MavlinkServos:
     def _absorb(self, msg) -> None:
         kind = msg.get_type()
         now = time.monotonic()
-        self.signed_seen = self.signed_seen or bool(getattr(msg, "_signed", False))
+        self.signed_seen = self.signed_seen or is_signed(msg)
         if kind == "HEARTBEAT":
             self.last_heartbeat = now
             if self.in_failsafe and self.heartbeat_after_loss is None:
@@ -211,6 +214,8 @@ class MavlinkServos:
                 self.refused.append(msg.result)
         elif kind == "STATUSTEXT":
             self._statustext(msg)
+        elif kind == "SYSTEM_TIME":  # the stand-in's answer to a simulated-clock tick
+            self.vehicle_time_us = msg.time_unix_usec
         elif kind == "PARAM_VALUE":
             name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(errors="replace")
             self.params[name] = float(msg.param_value)
@@ -243,6 +248,7 @@ class MavlinkServos:
 
     def _fed(self, now: float) -> None:
         self.last_feedback = now
+        self.last_feedback_t = self.t
         self.feedback_count += 1
 
     def _pump(self, timeout_s: float = 0.0) -> None:
@@ -485,8 +491,14 @@ class MavlinkServos:
             return True, f"link closed ({self.link.down_reason})"
         if self.last_heartbeat is None or now - self.last_heartbeat > self.info.heartbeat_timeout_s:
             return True, "no HEARTBEAT"
-        if self.sim_clock:  # no step, no feedback: lost only when a step's feedback did not come
-            return self.feedback_missed, "no feedback"
+        if self.sim_clock:  # simulated time: a host stall is not a lost vehicle
+            if self.feedback_missed:
+                return True, "no answer to SYSTEM_TIME"
+            late = (
+                self.last_feedback_t is not None
+                and t - self.last_feedback_t > self.info.feedback_timeout_ms / 1e3
+            )
+            return late, "no feedback"
         late = (
             self.last_feedback is not None and now - self.last_feedback > self.info.feedback_timeout_ms / 1e3
         )
@@ -512,7 +524,7 @@ class MavlinkServos:
                 self.node.log.warning("vehicle: set-up after reconnection failed: %s", exc)
                 return
             self.feedback_missed = False
-            self.last_feedback = None
+            self.last_feedback = self.last_feedback_t = None
         fed = self.last_feedback is not None and self.last_feedback > self.last_setup > 0
         if fresh and fed and not self._lost(t, now)[0]:
             self.in_failsafe = False
@@ -546,7 +558,7 @@ class MavlinkServos:
         self.echo.command(time.monotonic(), self.step, tuple(pwm[c] for c in self.controlled))
 
     def deliver(self, t: float, commanded: np.ndarray) -> np.ndarray:
-        self.step = int(round(t / self.h))
+        self.step, self.t = int(round(t / self.h)), t
         if time.monotonic() - self.last_heartbeat_sent >= 1.0:
             self._send_heartbeat()
         self._pump()
@@ -580,15 +592,15 @@ class MavlinkServos:
     def _vehicle_step(self, t: float, torque: np.ndarray) -> None:
         before = self.feedback_count
         self._send(torque)
-        if self.sim_clock:  # after the commands (one socket: they arrive first): run to the end
-            end_us = int(round((t + self.every * self.h) * 1e6))  # of this vehicle step
+        if self.sim_clock:  # after the commands (one socket: they arrive first): run the vehicle
+            end_us = int(round((t + self.every * self.h) * 1e6))  # to the end of this vehicle step
             self.link.mav.system_time_send(end_us, (end_us // 1000) & 0xFFFFFFFF)
-        if self.lockstep and (self.sim_clock or not self.in_failsafe):
-            wait_s = self.info.feedback_timeout_ms / 1e3
-            if self.sim_clock and not self.in_failsafe:  # a host stall is not a lost vehicle
-                wait_s = max(wait_s, SIM_CLOCK_FEEDBACK_WAIT_S)
+            wait_s = self.info.feedback_timeout_ms / 1e3 if self.in_failsafe else SIM_CLOCK_FEEDBACK_WAIT_S
+            self._wait_for(lambda: self.vehicle_time_us >= end_us or not self.link.up, wait_s)
+            self.feedback_missed = self.vehicle_time_us < end_us
+        elif self.lockstep and not self.in_failsafe:  # the feedback of this command, if it comes soon
+            wait_s = min(1.5 * self.interval_s, self.info.feedback_timeout_ms / 1e3)
             self._wait_for(lambda: self.feedback_count > before or not self.link.up, wait_s)
-            self.feedback_missed = self.feedback_count == before
 
     def neutral(self, t: float) -> None:
         """The controller went silent: command every servo to trim, and say so."""

@@ -82,6 +82,13 @@ def signing_counts(conn) -> dict[str, int]:
     return {"good": s.goodsig_count, "bad": s.badsig_count, "rejected": s.reject_count}
 
 
+def is_signed(msg) -> bool:
+    """Whether a message carried a signature (verified or not: pymavlink's ``_signed`` is only set
+    when it checked the signature with its own key)."""
+    header = getattr(msg, "_header", None)
+    return bool(header is not None and header.incompat_flags & mavlink.MAVLINK_IFLAG_SIGNED)
+
+
 def drain(conn, limit: int = 1000):
     """Every message waiting on the connection (non-blocking). A closed TCP socket raises
     :class:`ConnectionError` (pymavlink would print and return nothing, for ever)."""

@@ -1,19 +1,31 @@
-"""The MAVLink servo backend through the vehicle stand-in: real MAVLink 2 bytes on loopback."""
+"""The MAVLink servo bridge against the stand-in of a stock ArduPilot, over real MAVLink 2 bytes on
+loopback: start-up as the vehicle allows, feedback that says what it is, the vehicle-side
+failsafe, links that survive, `hil run --device`, the vehicle file checked against the vehicle,
+signing, RC override by function."""
 
 from __future__ import annotations
 
 import json
+import signal
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
+from test_mavlink_support import Client, StandIn, drive, make_servos, parameter_file_for, vehicle_file
 
 from hil.bench.launcher import Bench, run_bench
 from hil.bench.options import BenchError, BenchOptions
 from hil.config.loading import ConfigError
+from hil.config.vehicle import load_vehicle
 from hil.io.protocol import ControlCode
+from servo_bridge.fake_vehicle import parse_parameters, stock_parameters
+from servo_bridge.mavlink_backend import VehicleError
 
 QUIET = {"log": lambda *_: None}
+SUPPORT = Path(__file__).with_name("test_mavlink_support.py")
 
 
 def options(tmp_path, **kw) -> BenchOptions:
@@ -26,133 +38,341 @@ def options(tmp_path, **kw) -> BenchOptions:
     return BenchOptions(**{**base, **kw})
 
 
+def bridge_events(run: Path) -> list[dict]:
+    return json.loads((run / "bridge.json").read_text())["events"]
+
+
+# --- end to end on a stock vehicle ---------------------------------------------------------------
 @pytest.mark.bench
-def test_lockstep_through_the_stand_in_keeps_the_bound(tmp_path):
+def test_lockstep_end_to_end_on_a_stock_vehicle_at_the_rate_it_grants(tmp_path):
+    """Stock ArduPlane parameters plus SERVO9..11_FUNCTION = 1, nothing else: the 1 ms request is
+    DENIED (the default 50 Hz loop), the bridge falls back to 25 ms, says why, and commands every
+    25 control steps. At the end it leaves the servos at trim."""
     summary = run_bench(options(tmp_path, mode="lockstep", duration=2.0), **QUIET)
+    run = tmp_path / "run"
+    changed = {
+        k: v
+        for k, v in parse_parameters((run / "vehicle.param").read_text(), "").items()
+        if stock_parameters()[k] != v
+    }
+    assert set(changed) == {"SERVO9_FUNCTION", "SERVO10_FUNCTION", "SERVO11_FUNCTION"}
     assert summary["steps"] == 2000 and summary["missed_frames"] == 0
-    assert summary["tracking"]["time_outside_bound_s"] == 0.0
-    assert summary["vehicle"]["do_set_servo"] >= 3 * 2000 and summary["vehicle"]["refused"] == 0
+    m = summary["mavlink"]
+    assert m["control_rate_hz"] == 1000 and m["vehicle_rate_hz"] == 40 and m["command_every_steps"] == 25
+    stream = m["streams"]["SERVO_OUTPUT_RAW"]
+    assert stream["asked_ms"] == 1 and stream["granted_ms"] == 25 and stream["denied_ms"] == [1, 24]
+    assert stream["statustext"] == "Requested rate for message ID 36 too fast. Increase SCHED_LOOP_RATE"
+    assert m["feedback"] == "output_echo" and "not a measurement" in m["feedback_meaning"]
+    assert m["echo_delay"]["changes_seen"] >= 70 and m["echo_delay"]["control_steps"]["max"] == 0
+    assert m["link_losses"] == 0 and summary["vehicle"]["rc_override"] >= 80
+    kinds = {e["kind"]: e for e in bridge_events(run)}
+    assert "SCHED_LOOP_RATE = 50" in kinds["vehicle_rate_limited"]["limited_by"]
+    assert kinds["vehicle_ready"]["vehicle_rate_hz"] == 40
+    assert summary["tracking"]["finite"]
+    assert {summary["vehicle"]["outputs"][s] for s in ("9", "10", "11")} == {1500.0}  # trim at exit
 
 
-def _gain(run_dir) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+@pytest.mark.bench
+def test_realtime_end_to_end_with_the_echo_delay_measured(tmp_path):
+    summary = run_bench(options(tmp_path, duration=2.0), **QUIET)
+    m = summary["mavlink"]
+    assert m["vehicle_rate_hz"] == 40 and m["link_losses"] == 0
+    assert m["echo_delay"]["changes_seen"] >= 40
+    # the echo comes at the stand-in's next 20 ms loop tick and 25 ms stream slot
+    assert 0 < m["echo_delay"]["ms"]["p50"] < 100, m["echo_delay"]
+
+
+def _gain(run_dir) -> float:
     """Least-squares gain of the yaw servo torque against the command after 1 s, both averaged
-    over 50 ms: the SMDO's chatter is faster than the servo, and would otherwise read as gain loss."""
+    over 50 ms (the SMDO's chatter is faster than the servo)."""
     bridge = np.load(run_dir / "bridge.npz")
     t = bridge["step"] * 0.001
-    cmd, servo = bridge["commanded"][:, 2], bridge["servo"][:, 2]
     kernel = np.ones(50) / 50
-    c, s = np.convolve(cmd, kernel, "same"), np.convolve(servo, kernel, "same")
+    c = np.convolve(bridge["commanded"][:, 2], kernel, "same")
+    s = np.convolve(bridge["servo"][:, 2], kernel, "same")
     window = (t > 1.0) & (t < t[-1] - 0.05)
-    return float(s[window] @ c[window] / (c[window] @ c[window])), t, cmd, servo
+    return float(s[window] @ c[window] / (c[window] @ c[window]))
 
 
 @pytest.mark.bench
-def test_delivered_torque_comes_from_the_servos_not_the_command(tmp_path):
-    """The stand-in's yaw servo moves only half way from 0.5 s (an injected fault, simulated time)
-    and lags the command: the bridge reports what the servo did, not the command echoed back."""
-    run_bench(options(tmp_path / "healthy", mode="lockstep", duration=2.0), **QUIET)
-    faulty = options(
-        tmp_path / "faulty", mode="lockstep", duration=2.0, vehicle_args=["--fault", "3:scale=0.5@0.5"]
+def test_a_measured_servo_position_is_a_feedback_source_of_its_own(tmp_path):
+    """feedback = "servo_position" with the stand-in's labelled servo model (SPOSn): an injected
+    half-gain fault on the yaw servo shows in the delivered torque (gain 0.5), where the output
+    echo of the same run would read 1.0. Loop 800 (1 ms granted, about 385 Hz sent)."""
+    vehicle = vehicle_file(tmp_path, feedback='"servo_position"')
+    args = ["--param", "SCHED_LOOP_RATE=800", "--servo-model", "lag", "--fault", "11:scale=0.5@0.5"]
+    summary = run_bench(
+        options(tmp_path, mode="lockstep", duration=2.0, vehicle=vehicle, vehicle_args=args), **QUIET
     )
-    run_bench(faulty, **QUIET)
-    healthy_gain, t, cmd, servo = _gain(tmp_path / "healthy" / "run")
-    faulty_gain, *_ = _gain(tmp_path / "faulty" / "run")
-    # In lockstep the stand-in runs its servos on the simulated clock (SYSTEM_TIME from the bridge),
-    # so both gains repeat run after run: 0.990 and 0.501 measured. On the wall clock they moved
-    # with the lockstep's speed (0.41-0.50 faulty, 0.74 healthy in a host stall). An echoed command,
-    # or a fault that did not act, would read about 1.0.
-    assert 0.97 < healthy_gain < 1.01, healthy_gain
-    assert 0.48 < faulty_gain < 0.52, faulty_gain
-    early = (t > 0.1) & (np.abs(cmd) > 2e4)
-    assert np.abs(servo[early] - cmd[early]).max() > 500.0  # quantised to 1 us and lagging: no echo
+    assert (
+        summary["mavlink"]["feedback"] == "servo_position" and summary["mavlink"]["vehicle_rate_hz"] == 1000
+    )
+    gain = _gain(tmp_path / "run")
+    assert 0.45 < gain < 0.55, gain
 
 
+# --- the vehicle checked, refused with a reason ----------------------------------------------------
 @pytest.mark.bench
-def test_a_refused_do_set_servo_is_a_clear_error_and_an_event(tmp_path):
-    vehicle = tmp_path / "motor.toml"
-    from hil.config.scenario import SCENARIO_DIR
-
-    text = (SCENARIO_DIR.parent / "vehicles" / "standin.toml").read_text()
-    vehicle.write_text(text.replace("servo = 3\nfunction = 1", "servo = 3\nfunction = 33"))  # a motor output
+def test_a_vehicle_that_does_not_match_the_file_is_refused_naming_the_parameter(tmp_path):
     with pytest.raises(BenchError) as info:
-        run_bench(options(tmp_path, duration=1.0, vehicle=str(vehicle)), **QUIET)
+        run_bench(options(tmp_path, duration=1.0, vehicle_args=["--param", "SERVO9_FUNCTION=0"]), **QUIET)
+    assert "SERVO9_FUNCTION is 0 on the vehicle, 1 in the file" in str(info.value)
+    assert any(e["kind"] == "vehicle_mismatch" for e in bridge_events(tmp_path / "run"))
+
+
+@pytest.mark.bench
+def test_a_manual_switch_on_at_start_is_an_error_not_a_takeover(tmp_path):
+    """SITL holds RC channel 5 at 1800: a file that uses it as the manual switch is refused at start."""
+    with pytest.raises(BenchError) as info:
+        run_bench(options(tmp_path, duration=1.0, vehicle=vehicle_file(tmp_path, mode_channel=5)), **QUIET)
+    assert "manual-mode switch (RC channel 5) is on at start: 1800 us" in str(info.value)
+
+
+@pytest.mark.bench
+def test_do_set_servo_refused_by_the_vehicle_is_a_clear_error_with_its_statustext(tmp_path):
+    vehicle = vehicle_file(tmp_path, command='"do_set_servo"', check_parameters="false")
+    with pytest.raises(BenchError) as info:
+        run_bench(
+            options(tmp_path, duration=1.0, vehicle=vehicle, vehicle_args=["--param", "SERVO9_FUNCTION=4"]),
+            **QUIET,
+        )
     message = str(info.value)
-    assert "refused MAV_CMD_DO_SET_SERVO for servo 3" in message and "SERVO3_FUNCTION" in message
-    events = json.loads((tmp_path / "run" / "bridge.json").read_text())["events"]
-    assert any(e["kind"] == "servo_refused" and e["servo"] == 3 for e in events)
+    assert "result 4" in message and "ServoRelayEvent: Channel 9 is already in use" in message
+    assert "SERVO9_FUNCTION" in message
 
 
-def test_a_bad_vehicle_file_names_file_field_and_reason(tmp_path):
-    from hil.config.scenario import SCENARIO_DIR
+def test_a_vehicle_file_that_cannot_work_is_refused_before_anything_starts(tmp_path):
+    from hil.config.loading import PACKAGE_DIR
 
+    text = (PACKAGE_DIR / "vehicles" / "standin.toml").read_text()
     bad = tmp_path / "bad.toml"
-    bad.write_text(
-        (SCENARIO_DIR.parent / "vehicles" / "standin.toml").read_text().replace("servo = 2", "servo = 40")
-    )
+    bad.write_text(text.replace("servo = 10\n", "servo = 40\n"))
     with pytest.raises(ConfigError) as info:
         Bench(options(tmp_path, vehicle=str(bad)))
     assert "bad.toml" in str(info.value) and "channels.1.servo" in str(info.value)
+    motor = tmp_path / "motor.toml"  # a throttle output cannot be driven by an RC override
+    motor.write_text(text.replace("servo = 11\nfunction = 1", "servo = 11\nfunction = 70"))
+    with pytest.raises(ConfigError) as info:
+        load_vehicle(motor)
+    assert "motor.toml" in str(info.value) and "servo 11 has function 70" in str(info.value)
 
 
-@pytest.mark.parametrize(
-    ("bridge_key", "vehicle_key", "works"),
-    [("same", "same", True), (None, "same", False), ("same", None, False), ("same", "other", False)],
-)
 @pytest.mark.bench
-def test_signing_refuses_unsigned_and_wrongly_signed_on_both_sides(tmp_path, bridge_key, vehicle_key, works):
-    keys = {"same": tmp_path / "key", "other": tmp_path / "other"}
-    keys["same"].write_text("parafoil bench key")
-    keys["other"].write_text("somebody else's key")
-    extra = {"bridge": ["--signing-key", str(keys[bridge_key])]} if bridge_key else {}
-    vehicle_args = ["--signing-key", str(keys[vehicle_key])] if vehicle_key else []
-    opts = options(tmp_path, mode="lockstep", duration=0.5, vehicle_args=vehicle_args)
-    opts.extra = extra
-    if works:
+def test_rc_override_never_takes_a_flight_input_unasked(tmp_path):
+    """Roll on output 1 as RCPassThru would mean overriding RC input 1, ArduPlane's RCMAP_ROLL."""
+    from hil.config.loading import PACKAGE_DIR
+
+    text = (PACKAGE_DIR / "vehicles" / "standin.toml").read_text()
+    path = tmp_path / "roll_on_1.toml"
+    path.write_text(text.replace("servo = 9\n", "servo = 1\n"))
+    vehicle = StandIn("--params", parameter_file_for(tmp_path, str(path)))
+    try:
+        with pytest.raises(VehicleError) as info:
+            make_servos(vehicle.device, tmp_path / "b", vehicle=str(path))
+        assert "RC input 1, which is the vehicle's RCMAP_ROLL" in str(info.value)
+    finally:
+        vehicle.stop()
+
+
+@pytest.mark.bench
+def test_only_the_configured_system_counts_as_the_vehicle(tmp_path):
+    vehicle = StandIn("--params", parameter_file_for(tmp_path), "--param", "SYSID_THISMAV=7")
+    try:
+        with pytest.raises(VehicleError) as info:
+            make_servos(vehicle.device, tmp_path / "b", wait_s=2.0)
+        assert "no HEARTBEAT" in str(info.value) and "another system or component than 1/1" in str(info.value)
+    finally:
+        vehicle.stop()
+
+
+@pytest.mark.bench
+def test_servo_output_raw_port_1_carries_outputs_17_to_32(tmp_path):
+    from hil.config.loading import PACKAGE_DIR
+
+    text = (PACKAGE_DIR / "vehicles" / "standin.toml").read_text().replace("servo = 11\n", "servo = 17\n")
+    path = tmp_path / "wide.toml"
+    path.write_text(text.replace('command = "rc_override"', 'command = "do_set_servo"'))
+    vehicle = StandIn("--params", parameter_file_for(tmp_path, str(path)))
+    try:
+        servos, _ = make_servos(vehicle.device, tmp_path / "b", vehicle=str(path))
+        drive(servos, 0.5)
+        commanded = servos.echo.sent[-1][2] if servos.echo.sent else None
+        time.sleep(0.1)
+        servos._pump()
+        assert servos.feedback[17] not in (0.0, 1500.0)  # yaw moved: read from port 1
+        assert commanded is None or servos.feedback[17] == commanded[2] or servos.echo.delays_s
+        servos.close()
+    finally:
+        vehicle.stop()
+
+
+# --- links that survive ----------------------------------------------------------------------------
+@pytest.mark.bench
+@pytest.mark.parametrize("kind", ["udp", "tcp"])
+def test_a_vehicle_killed_and_restarted_fails_safe_then_resumes(tmp_path, kind, capfd):
+    """Targets: failsafe within 150 ms of kill -9 of the vehicle, resume within 2 s of its first
+    heartbeat after the restart. The 150 ms are judged with the loop's own worst step gap added
+    (a host stall delays the bridge's check, not the vehicle's)."""
+    params = parameter_file_for(tmp_path)
+    vehicle = StandIn("--params", params, kind=kind)
+    servos, node = make_servos(vehicle.device, tmp_path / "b")
+    try:
+        drive(servos, 0.5)
+        assert not servos.in_failsafe
+        killed = time.monotonic()
+        vehicle.kill()
+        rows = drive(servos, 2.0, t0=0.5, until=lambda: servos.in_failsafe)
+        detected = next(r[0] for r in rows if r[2]) - killed
+        worst_gap = max(r[1] for r in rows)
+        assert detected < 0.150 + worst_gap, (detected, worst_gap)
+        vehicle.start()  # the same port
+        drive(servos, 6.0, t0=2.5, until=lambda: not servos.in_failsafe)
+        assert not servos.in_failsafe
+        recovered = [e for e in node.events if e["kind"] == "vehicle_link_recovered"]
+        assert len(recovered) == 1 and recovered[0]["after_heartbeat_ms"] < 2000
+        lost = [e for e in node.events if e["kind"] == "vehicle_link_lost"]
+        assert len(lost) == 1 and lost[0]["failsafe"] == "servos to trim"
+        drive(servos, 0.3, t0=9.0)
+        assert (
+            not servos.in_failsafe and servos.report()["streams"]["SERVO_OUTPUT_RAW"]["requested_again"] >= 1
+        )
+        print(
+            f"{kind}: failsafe {detected * 1e3:.0f} ms, resumed {recovered[0]['after_heartbeat_ms']:.0f} ms"
+        )
+    finally:
+        servos.close()
+        vehicle.stop()
+    out = capfd.readouterr().out
+    assert "EOF" not in out and "Connection reset" not in out  # pymavlink's prints never reach stdout
+
+
+def _bridge_process(device: str, vehicle: str, out: Path) -> subprocess.Popen:
+    proc = subprocess.Popen(
+        [sys.executable, str(SUPPORT), device, "30", vehicle, str(out)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    line = proc.stdout.readline()
+    assert line.startswith("DRIVING"), line + proc.stderr.read()
+    return proc
+
+
+def _outputs(client: Client) -> tuple:
+    return tuple(client.output(s) for s in (9, 10, 11))
+
+
+@pytest.mark.bench
+def test_kill_9_of_the_bridge_returns_the_servos_to_the_pilot_by_the_vehicle_itself(tmp_path):
+    """Target: with rc_override (the default) the vehicle drops the overrides RC_OVERRIDE_TIME (3 s,
+    stock) after the last one and the outputs follow the pilot's RC input (here 1600 us, to tell it
+    from trim): within 3.5 s of kill -9, and not before the override time."""
+    pilot = ["--rc", "9=1600", "--rc", "10=1600", "--rc", "11=1600"]
+    vehicle = StandIn("--params", parameter_file_for(tmp_path), *pilot)
+    try:
+        bridge = _bridge_process(vehicle.device, "standin", tmp_path / "b")
+        client = Client(vehicle.device)
+        time.sleep(1.0)
+        assert _outputs(client) != (1600, 1600, 1600)  # the bridge drives them
+        bridge.kill()
+        killed = time.monotonic()
+        bridge.wait(10)
+        while _outputs(client) != (1600, 1600, 1600) and time.monotonic() - killed < 6.0:
+            time.sleep(0.01)
+        back_s = time.monotonic() - killed
+        assert 2.9 < back_s < 3.5, back_s
+        client.close()
+    finally:
+        vehicle.stop()
+
+
+@pytest.mark.bench
+def test_do_set_servo_outputs_hold_after_kill_9_and_trim_on_sigterm(tmp_path):
+    """The other row of the table: DO_SET_SERVO pulses hold for ever after kill -9 (why it is not
+    the default); and an orderly exit (SIGTERM) commands trim before the process ends."""
+    vehicle_path = vehicle_file(tmp_path, command='"do_set_servo"')
+    vehicle = StandIn("--params", parameter_file_for(tmp_path))
+    try:
+        client = Client(vehicle.device)
+        bridge = _bridge_process(vehicle.device, vehicle_path, tmp_path / "b")
+        time.sleep(0.8)
+        bridge.kill()
+        bridge.wait(10)
+        time.sleep(0.2)
+        held = _outputs(client)
+        assert held != (1500, 1500, 1500)
+        time.sleep(4.0)  # past any override time
+        assert _outputs(client) == held
+        bridge = _bridge_process(vehicle.device, vehicle_path, tmp_path / "c")
+        time.sleep(0.8)
+        assert _outputs(client) != (1500, 1500, 1500)
+        bridge.send_signal(signal.SIGTERM)
+        bridge.wait(10)
+        assert _outputs(client) == (1500, 1500, 1500)
+        client.close()
+    finally:
+        vehicle.stop()
+
+
+# --- hil run --device, signing -------------------------------------------------------------------
+@pytest.mark.bench
+def test_hil_run_reaches_a_vehicle_given_by_device_and_signing_key(tmp_path):
+    key = tmp_path / "key"
+    key.write_text("parafoil bench key")
+    vehicle = StandIn("--params", parameter_file_for(tmp_path), "--signing-key", str(key), kind="tcp")
+    try:
+        opts = options(tmp_path, duration=1.0, device=vehicle.device, signing_key=str(key))
         summary = run_bench(opts, **QUIET)
-        assert summary["tracking"]["finite"] and summary["vehicle"]["signing"]["good"] > 1000
-        return
+        assert "vehicle" not in summary  # no stand-in of the launcher's: the given device
+        assert summary["mavlink"]["device"] == vehicle.device
+        assert summary["mavlink"]["signing"]["good"] > 50 and summary["mavlink"]["signing"]["rejected"] == 0
+    finally:
+        vehicle.stop()
+
+
+def test_no_fake_vehicle_needs_a_device(tmp_path):
     with pytest.raises(BenchError) as info:
-        run_bench(opts, **QUIET)
-    time.sleep(0.5)
-    vehicle = json.loads((tmp_path / "run" / "vehicle.json").read_text())
-    if bridge_key is None:  # the vehicle refuses the bridge's unsigned commands
-        assert vehicle["signing"]["rejected"] > 0 and vehicle["signing"]["bad"] == 0
-        assert vehicle["do_set_servo"] == 0
-        assert "SET_MESSAGE_INTERVAL" in str(info.value)
-    elif vehicle_key is None:  # the bridge refuses the vehicle's unsigned heartbeats
-        assert "refused by signing" in str(info.value) and "HEARTBEAT" in str(info.value)
-    else:  # wrong key: both refuse
-        assert vehicle["signing"]["bad"] > 0 and vehicle["signing"]["rejected"] > 0
-        assert vehicle["do_set_servo"] == 0
+        Bench(options(tmp_path, fake_vehicle=False))
+    assert "--no-fake-vehicle needs --device URL" in str(info.value)
 
 
 @pytest.mark.bench
-def test_heartbeat_loss_makes_the_bridge_fail_safe(tmp_path):
-    bench = Bench(options(tmp_path, duration=2.0))
-    bench.start()
-    bench.control(ControlCode.START)
-    time.sleep(0.8)
-    killed = time.time_ns()
-    bench.procs["vehicle"].kill()
-    bench.wait()
-    summary = bench.collect()
-    lost = [e for e in summary["events"] if e["kind"] == "vehicle_link_lost" and e["wall_time_ns"] > killed]
-    assert len(lost) == 1 and lost[0]["process"] == "bridge" and lost[0]["failsafe"] == "servos to trim"
-    detection_s = (lost[0]["wall_time_ns"] - killed) / 1e9
-    assert detection_s < 0.1 + 0.4  # the feedback timeout (100 ms) plus slack for a host stall
-    bridge = np.load(tmp_path / "run" / "bridge.npz")
-    after = bridge["step"] * 0.001 > lost[0]["sim_time_s"] + 0.01
-    assert np.all(bridge["servo"][after] == 0.0)  # failsafe: no torque is taken from a dead link
+def test_an_unsigned_bridge_on_a_signed_vehicle_is_told_why_nothing_answers(tmp_path):
+    key = tmp_path / "key"
+    key.write_text("parafoil bench key")
+    vehicle = StandIn("--params", parameter_file_for(tmp_path), "--signing-key", str(key))
+    try:
+        with pytest.raises(VehicleError) as info:
+            make_servos(vehicle.device, tmp_path / "b")
+        message = str(info.value)
+        assert "did not answer PARAM_REQUEST_READ" in message
+        assert "signs its messages" in message and "--signing-key FILE" in message
+    finally:
+        vehicle.stop()
 
 
+@pytest.mark.bench
+def test_signing_with_a_wrong_key_is_refused_and_counted(tmp_path):
+    keys = {"ours": tmp_path / "ours", "theirs": tmp_path / "theirs"}
+    keys["ours"].write_text("parafoil bench key")
+    keys["theirs"].write_text("somebody else's key")
+    vehicle = StandIn("--params", parameter_file_for(tmp_path), "--signing-key", str(keys["theirs"]))
+    try:
+        with pytest.raises(VehicleError) as info:
+            make_servos(vehicle.device, tmp_path / "b", signing_key=str(keys["ours"]), wait_s=2.0)
+        assert "refused by signing" in str(info.value) and "badly signed" in str(info.value)
+    finally:
+        vehicle.stop()
+
+
+# --- running -------------------------------------------------------------------------------------
 @pytest.mark.bench
 def test_manual_mode_from_the_vehicle_rc_input(tmp_path):
-    """RC channel 5 high switches to manual at 0.6 s; the yaw stick (channel 4) at 1800 us is 60 %
+    """RC channel 6 high at 0.6 s switches to manual; the yaw stick (channel 4) at 1800 us is 60 %
     of the 2e5 N m full torque: the servos move to it, whatever the controller says."""
-    args = ["--rc", "5=1900@0.6", "--rc", "4=1800@0.6"]
+    args = ["--rc", "6=1900@0.6", "--rc", "4=1800@0.6"]
     summary = run_bench(options(tmp_path, mode="lockstep", duration=1.5, vehicle_args=args), **QUIET)
-    kinds = [e["kind"] for e in summary["events"] if e["process"] == "bridge"]
-    assert "manual_mode" in kinds
+    assert "manual_mode" in [e["kind"] for e in summary["events"] if e["process"] == "bridge"]
     bridge = np.load(tmp_path / "run" / "bridge.npz")
     late = bridge["step"] * 0.001 > 1.2
     assert np.allclose(bridge["servo"][late, 2], 0.6 * 2e5, rtol=0.01)
@@ -172,47 +392,33 @@ def test_a_silent_controller_sends_the_vehicle_servos_to_neutral(tmp_path):
 
 
 @pytest.mark.bench
-def test_the_stand_in_on_the_simulated_clock_moves_only_when_told_the_time(tmp_path):
-    """`hil fake-vehicle --clock sim` over real MAVLink bytes: the servo follows its first-order
-    lag (time constant 4 ms) step by step of the SYSTEM_TIME it is sent, reports once per step,
-    and does not move while no time is sent, however long the wall clock runs."""
-    import subprocess
-    import sys
+def test_the_servo_model_on_the_simulated_clock_moves_only_when_told_the_time(tmp_path):
+    """`hil fake-vehicle --servo-model lag --clock sim`: the measured position (SPOS9) follows the
+    first-order lag (4 ms) step by step of the SYSTEM_TIME it is sent, while SERVO_OUTPUT_RAW is the
+    command at once; nothing moves while no time is sent."""
+    from servo_bridge.mavlink_link import mavlink
 
-    from hil.bench.options import free_ports
-    from servo_bridge.mavlink_link import connect, mavlink
-
-    port = free_ports(1)[0]
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "servo_bridge.fake_vehicle", "--device", f"udpin:127.0.0.1:{port}",
-         "--clock", "sim", "--duration", "30"],
-        stdout=subprocess.PIPE, text=True,
+    vehicle = StandIn(
+        "--param", "SERVO9_FUNCTION=1", "--param", "SCHED_LOOP_RATE=800", "--max-stream-hz", "1000",
+        "--servo-model", "lag", "--clock", "sim",
     )  # fmt: skip
     try:
-        assert proc.stdout.readline().startswith("READY fake-vehicle")
-        conn = connect(f"udpout:127.0.0.1:{port}", 255, 190)
-
-        def command(cmd, *params):
-            conn.mav.command_long_send(1, 1, cmd, 0, *[*params, 0, 0, 0, 0, 0, 0, 0][:7])
-
-        conn.mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
-        assert conn.recv_match(type="HEARTBEAT", blocking=True, timeout=5) is not None
-        command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, 1000)
-        assert conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=5).result == 0
-        command(mavlink.MAV_CMD_DO_SET_SERVO, 3, 1600)  # 100 us from trim (slew allows 200 us/ms)
-        outputs = []
+        client = Client(vehicle.device)
+        assert client.interval(mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, 1000) == 0
+        client.conn.mav.system_time_send(0, 0)
+        assert client.ack(mavlink.MAV_CMD_DO_SET_SERVO, 9, 1600) == 0
+        positions, echoes = [], []
         for k in range(1, 11):
-            conn.mav.system_time_send(k * 1000, k)  # the end of step k, 1 ms steps
-            msg = conn.recv_match(type="SERVO_OUTPUT_RAW", blocking=True, timeout=5)
-            outputs.append(msg.servo3_raw)
-        expected = [round(1500 + 100 * (1 - 0.75**k)) for k in range(1, 11)]  # 1 - h/tau = 0.75
-        assert outputs == expected
-        time.sleep(0.3)  # no time sent: nothing moves, nothing is reported
-        assert conn.recv_match(type="SERVO_OUTPUT_RAW", blocking=False) is None
-        conn.mav.system_time_send(11_000, 11)
-        assert conn.recv_match(type="SERVO_OUTPUT_RAW", blocking=True, timeout=5).servo3_raw == round(
-            1500 + 100 * (1 - 0.75**11)
-        )
+            client.conn.mav.system_time_send(k * 1000, k)
+            echoes.append(
+                client.wait("SERVO_OUTPUT_RAW", 5, lambda m, k=k: m.time_usec == k * 1000).servo9_raw
+            )
+            positions.append(client.wait("NAMED_VALUE_FLOAT", 5, lambda m: m.name == "SPOS9").value)
+        assert echoes == [1600] * 10
+        assert np.allclose(positions, [1500 + 100 * (1 - 0.75**k) for k in range(1, 11)], atol=1e-3)
+        time.sleep(0.3)
+        client.pump()
+        assert client.wait("SERVO_OUTPUT_RAW", 0.3) is None  # no time sent: nothing is reported
+        client.close()
     finally:
-        proc.terminate()
-        proc.wait(timeout=10)
+        vehicle.stop()
