@@ -616,6 +616,9 @@ class MavlinkServos:
         try:
             for _ in range(3):  # three times: a datagram may be lost
                 self._send(np.zeros(3), trim=True)
+            if self.sim_clock:  # the stand-in applies commands at its next tick
+                end_us = int(round((self.t + (self.every + 1) * self.h) * 1e6))
+                self.link.mav.system_time_send(end_us, (end_us // 1000) & 0xFFFFFFFF)
             self.trimmed_at_exit = True
         except Exception:
             self.trimmed_at_exit = False

@@ -75,8 +75,7 @@ def test_do_set_servo_on_an_assigned_output_fails_with_already_in_use(stock):
 def test_every_do_set_servo_is_acknowledged_and_not_clamped(stock):
     acks = 0
     for batch in range(15):  # 300 unconfirmed commands, in bursts of 20 (a loopback socket's buffer
-        stock.pump()  # holds about 270 datagrams: a busy host must not lose them before the stand-in reads)
-        stock.seen.clear()
+        stock.fresh()  # holds about 270 datagrams: a busy host must not lose them before the stand-in reads)
         for k in range(20):
             stock.command(DO_SET_SERVO, 9, 1400 + batch * 20 + k)
         end = time.monotonic() + 2.0
@@ -160,8 +159,7 @@ def test_the_loop_rate_sets_the_shortest_interval_and_the_rates_are_as_measured(
         client = Client(vehicle.device)
         assert client.interval(SERVO_OUTPUT_RAW, denied_us) == mavlink.MAV_RESULT_DENIED
         assert client.interval(SERVO_OUTPUT_RAW, accepted_us) == mavlink.MAV_RESULT_ACCEPTED
-        client.pump()
-        client.seen.clear()
+        client.fresh()
         for ms in range(1, 1001):  # one simulated second
             client.conn.mav.system_time_send(ms * 1000, ms)
             if ms % 20 == 0:  # a round trip: the stand-in has read all before (no socket overflow)
@@ -212,8 +210,7 @@ def test_setup_signing_installs_a_key_on_channel_0_only(tmp_path):
             client = Client(vehicle.device)
             client.conn.mav.setup_signing_send(1, 1, key, 0)
             time.sleep(0.3)
-            client.pump()
-            client.seen.clear()
+            client.fresh()
             heartbeat = client.wait("HEARTBEAT", 2.5)
             assert is_signed(heartbeat) == channel0
             client.close()

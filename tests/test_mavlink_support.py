@@ -61,6 +61,7 @@ class Client:
     def __init__(self, device: str, key: bytes | None = None, system: int = 255) -> None:
         self.conn = connect(device, system, 190, key=key)
         self.seen: list = []
+        self.pending: list = []
         self.heartbeat()
         assert self.wait("HEARTBEAT", 5.0) is not None
 
@@ -70,16 +71,31 @@ class Client:
     def pump(self) -> list:
         msgs = drain(self.conn)
         self.seen.extend(msgs)
+        self.pending.extend(msgs)
+        del self.pending[:-5000]
         return msgs
 
     def wait(self, kind: str, timeout_s: float, where=lambda m: True):
+        """The first message of ``kind`` received and not yet waited for (older ones of that kind
+        are dropped), within ``timeout_s``."""
         end = time.monotonic() + timeout_s
-        while time.monotonic() < end:
-            for msg in self.pump():
+        while True:
+            self.pump()
+            for i, msg in enumerate(self.pending):
                 if msg.get_type() == kind and where(msg):
+                    self.pending = [m for m in self.pending[i + 1 :]] + [
+                        m for m in self.pending[:i] if m.get_type() != kind
+                    ]
                     return msg
+            if time.monotonic() > end:
+                return None
             time.sleep(0.002)
-        return None
+
+    def fresh(self) -> None:
+        """Forget everything received so far."""
+        self.pump()
+        self.seen.clear()
+        self.pending.clear()
 
     def collect(self, kind: str, seconds: float) -> list:
         end = time.monotonic() + seconds
@@ -126,8 +142,7 @@ class Client:
 
     def output(self, servo: int, timeout_s: float = 2.0) -> int | None:
         port, field = divmod(servo - 1, 16)
-        self.pump()
-        self.seen.clear()
+        self.fresh()
         msg = self.wait("SERVO_OUTPUT_RAW", timeout_s, lambda m: m.port == port)
         return None if msg is None else getattr(msg, f"servo{field + 1}_raw")
 
@@ -149,8 +164,11 @@ def vehicle_file(tmp_path, **changes) -> str:
     text = (PACKAGE_DIR / "vehicles" / "standin.toml").read_text()
     for key, value in changes.items():
         lines = text.splitlines()
-        at = next(i for i, line in enumerate(lines) if line.startswith(f"{key} ="))
-        lines[at] = f"{key} = {value}"
+        at = next((i for i, line in enumerate(lines) if line.startswith(f"{key} =")), None)
+        if at is None:  # a field the file leaves at its default: add it to [vehicle]
+            lines.insert(lines.index("[vehicle]") + 1, f"{key} = {value}")
+        else:
+            lines[at] = f"{key} = {value}"
         text = "\n".join(lines) + "\n"
     path = tmp_path / f"vehicle-{len(list(tmp_path.glob('vehicle-*.toml')))}.toml"
     path.write_text(text)
