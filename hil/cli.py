@@ -326,6 +326,10 @@ PASS_THROUGH = {
         "servo_bridge.fake_vehicle",
         "a MAVLink vehicle stand-in (see `hil fake-vehicle --help`)",
     ),
+    "vehicle": (
+        "servo_bridge.mavlink_tool",
+        "a flight controller against its vehicle file: check, params, setup-signing (see `hil vehicle --help`)",
+    ),
     "plant": ("plant_server.server", "the plant server alone (see `hil plant --help`)"),
     "controller": ("controller_client.client", "the controller client alone (see `hil controller --help`)"),
     "bridge": ("servo_bridge.bridge", "the servo bridge alone (see `hil bridge --help`)"),

@@ -124,7 +124,9 @@ class MavlinkServos:
         signing_key: str | None = None,
         wait_s: float = 10.0,
         sim_clock: bool = False,
+        probe: bool = False,
     ) -> None:
+        """``probe``: only connect (``hil vehicle check``): no set-up, no command, no trim at exit."""
         self.vehicle, self.node, self.faulty, self.h, self.lockstep = vehicle, node, faulty, step_s, lockstep
         self.sim_clock = sim_clock and lockstep
         self.schedule = faulty.schedule
@@ -170,6 +172,10 @@ class MavlinkServos:
         self.servo_angles = np.zeros(3)
         self.last_servo_torque = np.zeros(3)
         self.physical = False
+        if probe:
+            self.closed = True
+            self._wait_heartbeat(wait_s)
+            return
         atexit.register(self.close)
         if signal.getsignal(signal.SIGTERM) == signal.SIG_DFL:  # SIGTERM: exit through atexit (trim)
             signal.signal(signal.SIGTERM, _exit_on_signal)

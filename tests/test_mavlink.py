@@ -6,6 +6,7 @@ signing, RC override by function."""
 from __future__ import annotations
 
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -419,6 +420,66 @@ def test_the_servo_model_on_the_simulated_clock_moves_only_when_told_the_time(tm
         time.sleep(0.3)
         client.pump()
         assert client.wait("SERVO_OUTPUT_RAW", 0.3) is None  # no time sent: nothing is reported
+        client.close()
+    finally:
+        vehicle.stop()
+
+
+# --- hil vehicle -----------------------------------------------------------------------------------
+def test_hil_vehicle_params_is_the_file_a_ground_station_loads(tmp_path, capsys):
+    from servo_bridge.mavlink_tool import main
+
+    assert main(["params", "--vehicle", "standin"]) == 0
+    lines = [line for line in capsys.readouterr().out.splitlines() if not line.startswith("#")]
+    assert lines[:5] == [
+        "SERVO9_FUNCTION,1",
+        "SERVO9_MIN,1100",
+        "SERVO9_MAX,1900",
+        "SERVO9_TRIM,1500",
+        "SERVO9_REVERSED,0",
+    ]
+    assert len(lines) == 15
+
+
+@pytest.mark.bench
+def test_hil_vehicle_check_reports_each_parameter_and_the_granted_rates(tmp_path, capsys):
+    from servo_bridge.mavlink_tool import main
+
+    vehicle = StandIn("--params", parameter_file_for(tmp_path), "--param", "SERVO10_MAX=2000")
+    try:
+        assert main(["check", "--device", vehicle.device]) == 2
+        out = capsys.readouterr().out
+        assert re.search(r"SERVO10_MAX\s+file\s+1900\s+vehicle\s+2000\s+MISMATCH", out)
+        assert re.search(r"SERVO9_FUNCTION\s+file\s+1\s+vehicle\s+1\s+ok", out)
+        assert "stream SERVO_OUTPUT_RAW: asked 1 ms, granted 25 ms; DENIED from 1 ms" in out
+        assert "-> 1 mismatch(es), 0 problem(s)" in out
+    finally:
+        vehicle.stop()
+
+
+@pytest.mark.bench
+def test_hil_vehicle_setup_signing_installs_the_key_over_channel_0(tmp_path):
+    from servo_bridge.mavlink_link import mavlink
+    from servo_bridge.mavlink_tool import main
+
+    key = tmp_path / "key"
+    key.write_text("parafoil bench key")
+    vehicle = StandIn("--channel0")
+    try:
+        assert main(["setup-signing", "--device", vehicle.device, "--signing-key", str(key)]) == 0
+        servos, _ = make_servos(vehicle.device, tmp_path / "b", signing_key=str(key), wait_s=3.0, probe=True)
+        assert servos.link.signing()["good"] > 0 and servos.link.signing()["bad"] == 0
+        servos.link.close()
+    finally:
+        vehicle.stop()
+    vehicle = StandIn()  # not channel 0: the key is not taken
+    try:
+        assert (
+            main(["setup-signing", "--device", vehicle.device, "--signing-key", str(key), "--wait-s", "1.5"])
+            == 1
+        )
+        client = Client(vehicle.device)
+        assert client.interval(mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, 25_000) == 0  # still unsigned
         client.close()
     finally:
         vehicle.stop()
