@@ -56,6 +56,7 @@ from servo_bridge.mavlink_link import PYMAVLINK_SAID, VehicleLink, is_signed, ma
 
 # sim clock: how long a step waits for its feedback before the link counts as lost
 SIM_CLOCK_FEEDBACK_WAIT_S = 0.5
+HEARTBEAT_PERIOD_S = 0.2  # 5 Hz: the vehicle-side watchdog (hil_watchdog.lua) times out after 1 s
 LONGEST_INTERVAL_MS = 200  # the slowest stream interval tried before giving up
 FLIGHT_INPUTS = ("RCMAP_ROLL", "RCMAP_PITCH", "RCMAP_THROTTLE", "RCMAP_YAW")
 UINT16_MAX = 65535
@@ -565,7 +566,7 @@ class MavlinkServos:
 
     def deliver(self, t: float, commanded: np.ndarray) -> np.ndarray:
         self.step, self.t = int(round(t / self.h)), t
-        if time.monotonic() - self.last_heartbeat_sent >= 1.0:
+        if time.monotonic() - self.last_heartbeat_sent >= HEARTBEAT_PERIOD_S:
             self._send_heartbeat()
         self._pump()
         if self.refused and not self.in_failsafe:

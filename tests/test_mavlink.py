@@ -483,3 +483,62 @@ def test_hil_vehicle_setup_signing_installs_the_key_over_channel_0(tmp_path):
         client.close()
     finally:
         vehicle.stop()
+
+
+# --- the vehicle-side watchdog (ArduPilot Lua) ---------------------------------------------------
+LUA_STUBS = """
+clock = 0
+last_seen = 0
+outputs = {}
+texts = {}
+millis = function() return clock end
+gcs = {
+  last_seen = function(self) return last_seen end,
+  send_text = function(self, severity, text) table.insert(texts, text) end,
+}
+param = { get = function(self, name) if name == "SERVO10_TRIM" then return 1520 end return 1500 end }
+SRV_Channels = {
+  set_output_pwm_chan_timeout = function(self, chan, pwm, timeout_ms)
+    outputs[chan] = {pwm = pwm, until_ms = clock + timeout_ms}
+  end,
+}
+"""
+
+
+def test_the_lua_watchdog_holds_trim_while_the_bridge_is_silent():
+    """hil/vehicles/lua/hil_watchdog.lua under Lua 5.4 (lupa), with stand-ins of the four ArduPilot
+    bindings it calls. Skipped without lupa: the script has not run on ArduPilot itself."""
+    lupa = pytest.importorskip("lupa")
+    from hil.config.loading import PACKAGE_DIR
+
+    lua = lupa.LuaRuntime()
+    lua.execute(LUA_STUBS)
+    script = (PACKAGE_DIR / "vehicles" / "lua" / "hil_watchdog.lua").read_text()
+    update, period = lua.execute(script)  # the script returns its first call and its period
+    assert period == 50
+    g = lua.globals()
+
+    def step(ms: int, bridge_heard: bool) -> None:
+        for _ in range(ms // 50):
+            g.clock += 50
+            if bridge_heard:
+                g.last_seen = g.clock
+            result = update()
+            assert result[1] == 50  # it reschedules itself every 50 ms
+
+    step(2000, False)  # never heard since boot: it does nothing
+    assert len(list(g.outputs.keys())) == 0
+    step(1000, True)
+    step(950, False)  # silent for less than 1 s
+    assert len(list(g.outputs.keys())) == 0
+    step(100, False)  # silent past 1 s: outputs 9-11 (channels 8-10) held at their trims
+    assert {k: g.outputs[k].pwm for k in g.outputs.keys()} == {8: 1500, 9: 1520, 10: 1500}
+    assert g.outputs[8].until_ms == g.clock + 150  # refreshed while silent, lapses when it stops
+    step(3000, False)
+    assert g.outputs[8].until_ms == g.clock + 150
+    assert list(g.texts.values()) == ["hil watchdog: bridge silent, servos to trim"]
+    step(100, True)
+    held_until = g.outputs[8].until_ms
+    step(500, True)
+    assert g.outputs[8].until_ms == held_until  # released: the bridge's commands rule again
+    assert list(g.texts.values())[-1] == "hil watchdog: bridge back, servos released"
