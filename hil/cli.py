@@ -328,7 +328,7 @@ PASS_THROUGH = {
     ),
     "vehicle": (
         "servo_bridge.mavlink_tool",
-        "a flight controller against its vehicle file: check, params, setup-signing (see `hil vehicle --help`)",
+        "a flight controller against its vehicle file: check, params, setup-signing (`hil vehicle -h`)",
     ),
     "plant": ("plant_server.server", "the plant server alone (see `hil plant --help`)"),
     "controller": ("controller_client.client", "the controller client alone (see `hil controller --help`)"),

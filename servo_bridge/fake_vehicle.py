@@ -3,8 +3,9 @@ the facts measured against ArduPlane 4.7-dev SITL (docs/mavlink.md, "The stand-i
 
 - **Parameters.** Stock ArduPlane values (``SERVO1..4_FUNCTION`` = 4, 19, 70, 21, the rest 0;
   ``SERVOn_MIN/MAX/TRIM`` = 1100/1900/1500; ``SCHED_LOOP_RATE`` = 50; ``RC_OVERRIDE_TIME`` = 3 s;
-  ``RCMAP_*`` = 1-4), changed by ``--params FILE`` (a ground-station file, ``NAME,VALUE``) and
-  ``--param NAME=VALUE``; read with PARAM_REQUEST_READ, set with PARAM_SET.
+  ``RCMAP_*`` = 1-4), changed by ``--vehicle-params`` (the vehicle file's), ``--params FILE``
+  (a ground-station file, ``NAME,VALUE``) and ``--param NAME=VALUE``; read with
+  PARAM_REQUEST_READ, set with PARAM_SET.
 - **Every COMMAND_LONG is acknowledged.** MAV_CMD_DO_SET_SERVO on an output whose function is not
   0, 1, 22, 23, 28 or 51-66 is MAV_RESULT_FAILED with STATUSTEXT "ServoRelayEvent: Channel N is
   already in use". The pulse is not clamped to ``SERVOn_MIN/MAX``, and it holds for ever (until the
@@ -46,7 +47,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from hil.config.vehicle import RCIN_FIRST, SET_SERVO_FUNCTIONS, load_vehicle
+from hil.config.vehicle import RCIN_FIRST, SET_SERVO_FUNCTIONS, expected_parameters, load_vehicle
 from hil.io.keys import read_key
 from hil.realtime.options import FAKE_VEHICLE, add_options
 from servo_bridge.mavlink_link import connect, drain, mavlink, readable, signing_counts
@@ -138,6 +139,8 @@ class FakeVehicle:
         self.args = args
         self.vehicle = load_vehicle(args.vehicle)  # only its [servo] table: the servo model
         self.params = stock_parameters()
+        if args.vehicle_params:  # what a user loads in a ground station (hil vehicle params)
+            self.params.update(expected_parameters(self.vehicle))
         if args.params:
             self.params.update(parse_parameters(Path(args.params).read_text(), args.params))
         for text in args.param:
@@ -434,6 +437,9 @@ class FakeVehicle:
                 **self.counts,
                 "signing": signing_counts(self.conn),
                 "outputs": {str(n): v for n, v in self.outputs.items() if v},
+                "changed_from_stock": {
+                    k: v for k, v in self.params.items() if stock_parameters().get(k) != v
+                },
             }
             Path(self.args.report).write_text(json.dumps(report))
         return 0

@@ -459,5 +459,5 @@ def test_each_process_receives_the_values_of_the_run_options_it_has(tmp_path, ch
         for opt in PROCESS_OPTIONS[name]:
             if opt.run:
                 assert getattr(parsed, opt.dest) == values[opt.dest], (name, opt.flag)
-        if name in ("bridge", "vehicle") and changed:
+        if name == "vehicle" and changed:  # the bridge has --device: the vehicle it names
             assert parsed.device.endswith(":41005")

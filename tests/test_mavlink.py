@@ -22,7 +22,6 @@ from hil.bench.options import BenchError, BenchOptions
 from hil.config.loading import ConfigError
 from hil.config.vehicle import load_vehicle
 from hil.io.protocol import ControlCode
-from servo_bridge.fake_vehicle import parse_parameters, stock_parameters
 from servo_bridge.mavlink_backend import VehicleError
 
 QUIET = {"log": lambda *_: None}
@@ -51,12 +50,8 @@ def test_lockstep_end_to_end_on_a_stock_vehicle_at_the_rate_it_grants(tmp_path):
     25 control steps. At the end it leaves the servos at trim."""
     summary = run_bench(options(tmp_path, mode="lockstep", duration=2.0), **QUIET)
     run = tmp_path / "run"
-    changed = {
-        k: v
-        for k, v in parse_parameters((run / "vehicle.param").read_text(), "").items()
-        if stock_parameters()[k] != v
-    }
-    assert set(changed) == {"SERVO9_FUNCTION", "SERVO10_FUNCTION", "SERVO11_FUNCTION"}
+    changed = summary["vehicle"]["changed_from_stock"]
+    assert changed == {"SERVO9_FUNCTION": 1, "SERVO10_FUNCTION": 1, "SERVO11_FUNCTION": 1}
     assert summary["steps"] == 2000 and summary["missed_frames"] == 0
     m = summary["mavlink"]
     assert m["control_rate_hz"] == 1000 and m["vehicle_rate_hz"] == 40 and m["command_every_steps"] == 25

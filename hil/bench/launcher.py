@@ -90,13 +90,9 @@ def _stand_in(options: BenchOptions) -> bool:
 
 def _vehicle(options: BenchOptions, ports: dict[str, int], out: Path) -> list[str]:
     """The stand-in: stock ArduPlane parameters plus the vehicle file's (``hil vehicle params``)."""
-    from hil.config.vehicle import load_vehicle, parameter_file
-
-    params = out / "vehicle.param"
-    params.write_text(parameter_file(load_vehicle(options.vehicle)))
     clock = ["--clock", "sim"] if options.mode == "lockstep" else []
     device = f"udpin:{_at(ports, 'vehicle')}"
-    words = ["--device", device, "--vehicle", str(options.vehicle), "--params", str(params)]
+    words = ["--device", device, "--vehicle", str(options.vehicle), "--vehicle-params"]
     return [*words, "--report", str(out / "vehicle.json"), *clock, *options.vehicle_args]
 
 

@@ -323,6 +323,11 @@ FAKE_VEHICLE = (
         action="store_true",
         help="this link is channel 0 (USB): unsigned messages are accepted, SETUP_SIGNING is obeyed",
     ),
+    option(
+        "--vehicle-params",
+        action="store_true",
+        help="load the vehicle file's SERVOn_* parameters (hil vehicle params) over the stock ones",
+    ),
     option("--params", help="a parameter file (NAME,VALUE lines) over the stock ArduPlane values"),
     option("--param", action="append", default=[], metavar="NAME=VALUE", help="one parameter"),
     option(
