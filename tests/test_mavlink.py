@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_mavlink_support import Client, StandIn, drive, make_servos, parameter_file_for, vehicle_file
+from servo_bridge.mavlink_testing import Client, StandIn, drive, make_servos, parameter_file_for, vehicle_file
 
 from hil.bench.launcher import Bench, run_bench
 from hil.bench.options import BenchError, BenchOptions
@@ -25,7 +25,6 @@ from hil.io.protocol import ControlCode
 from servo_bridge.mavlink_backend import VehicleError
 
 QUIET = {"log": lambda *_: None}
-SUPPORT = Path(__file__).with_name("test_mavlink_support.py")
 
 
 def options(tmp_path, **kw) -> BenchOptions:
@@ -244,7 +243,7 @@ def test_a_vehicle_killed_and_restarted_fails_safe_then_resumes(tmp_path, kind, 
 
 def _bridge_process(device: str, vehicle: str, out: Path) -> subprocess.Popen:
     proc = subprocess.Popen(
-        [sys.executable, str(SUPPORT), device, "30", vehicle, str(out)],
+        [sys.executable, "-m", "servo_bridge.mavlink_testing", device, "30", vehicle, str(out)],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -405,6 +404,7 @@ def test_the_servo_model_on_the_simulated_clock_moves_only_when_told_the_time(tm
         assert client.ack(mavlink.MAV_CMD_DO_SET_SERVO, 9, 1600) == 0
         positions, echoes = [], []
         for k in range(1, 11):
+            client.fresh()
             client.conn.mav.system_time_send(k * 1000, k)
             echoes.append(
                 client.wait("SERVO_OUTPUT_RAW", 5, lambda m, k=k: m.time_usec == k * 1000).servo9_raw

@@ -7,7 +7,7 @@ from __future__ import annotations
 import time
 
 import pytest
-from test_mavlink_support import Client, StandIn
+from servo_bridge.mavlink_testing import Client, StandIn
 
 from hil.io.keys import read_key
 from servo_bridge.mavlink_link import is_signed, mavlink

@@ -1,5 +1,7 @@
-"""Shared by the MAVLink tests (no test of its own): the stand-in as a subprocess, and a
-ground-station-like client that speaks real MAVLink 2 to it on loopback."""
+"""For the MAVLink tests and bench/bench_mavlink.py: the stand-in as a subprocess (:class:`StandIn`),
+a ground-station-like client that speaks real MAVLink 2 to it on loopback (:class:`Client`), and
+the bridge's backend driven in real time (:func:`make_servos`, :func:`drive`; run as a module it is
+a bridge process to kill: ``python -m servo_bridge.mavlink_testing DEVICE SECONDS VEHICLE OUT``)."""
 
 from __future__ import annotations
 
@@ -83,9 +85,8 @@ class Client:
             self.pump()
             for i, msg in enumerate(self.pending):
                 if msg.get_type() == kind and where(msg):
-                    self.pending = [m for m in self.pending[i + 1 :]] + [
-                        m for m in self.pending[:i] if m.get_type() != kind
-                    ]
+                    older = [m for m in self.pending[:i] if m.get_type() != kind]
+                    self.pending = older + self.pending[i + 1 :]
                     return msg
             if time.monotonic() > end:
                 return None
@@ -194,6 +195,8 @@ def make_servos(device: str, out, vehicle: str = "standin", lockstep: bool = Fal
 
     node = Node("bridge", out)
     faulty = FaultyActuator(build_fault_schedule(load_scenario("mavlink_no_fault")))
+    faulty.deliver(0.0, [0.0, 0.0, 0.0])  # compile its kernel first, as the bridge does before READY
+    faulty.reset()
     return MavlinkServos(load_vehicle(vehicle), device, faulty, node, 0.001, lockstep, **kw), node
 
 
