@@ -15,7 +15,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from servo_bridge.mavlink_testing import Client, StandIn, drive, make_servos, parameter_file_for, vehicle_file
 
 from hil.bench.launcher import Bench, run_bench
 from hil.bench.options import BenchError, BenchOptions
@@ -23,6 +22,7 @@ from hil.config.loading import ConfigError
 from hil.config.vehicle import load_vehicle
 from hil.io.protocol import ControlCode
 from servo_bridge.mavlink_backend import VehicleError
+from servo_bridge.mavlink_testing import Client, StandIn, drive, make_servos, parameter_file_for, vehicle_file
 
 QUIET = {"log": lambda *_: None}
 

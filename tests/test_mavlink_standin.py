@@ -7,10 +7,10 @@ from __future__ import annotations
 import time
 
 import pytest
-from servo_bridge.mavlink_testing import Client, StandIn
 
 from hil.io.keys import read_key
 from servo_bridge.mavlink_link import is_signed, mavlink
+from servo_bridge.mavlink_testing import Client, StandIn
 
 pytestmark = pytest.mark.bench
 SERVO_OUTPUT_RAW, RC_CHANNELS = mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, mavlink.MAVLINK_MSG_ID_RC_CHANNELS
