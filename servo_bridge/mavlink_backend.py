@@ -26,10 +26,11 @@
   ``SPOSn``, us). SERVO_OUTPUT_RAW's ``port`` is honoured (port 1: outputs 17-32). The feedback,
   mapped back to torque, then the scenario's scheduled fault (6), is the delivered torque.
 - **Failsafe and reconnection.** A lost socket (TCP EOF or reset, a serial device gone), no
-  HEARTBEAT for ``heartbeat_timeout_s`` or no feedback for ``feedback_timeout_ms``: servos to trim,
+  HEARTBEAT for ``heartbeat_timeout_s`` or no feedback for ``feedback_timeout_ms`` (at least three
+  granted intervals): servos to trim,
   delivered torque zero, ``vehicle_link_lost``. The link reopens by itself; at the vehicle's next
-  HEARTBEAT the streams and trims are requested again, and the first feedback ends the failsafe
-  (``vehicle_link_recovered``, with the time since that heartbeat).
+  HEARTBEAT, if no feedback came back by itself, the streams and trims are requested again; the
+  first feedback ends the failsafe (``vehicle_link_recovered``, with the time since that heartbeat).
 - **Exit.** Trim is commanded on every exit path the process lives through (end of run, an
   error, SIGTERM, SIGINT). After kill -9 only the vehicle can act: hence ``rc_override`` by
   default, or the Lua watchdog (hil/vehicles/lua/hil_watchdog.lua).
@@ -56,6 +57,7 @@ from servo_bridge.mavlink_link import PYMAVLINK_SAID, VehicleLink, is_signed, ma
 
 # sim clock: how long a step waits for its feedback before the link counts as lost
 SIM_CLOCK_FEEDBACK_WAIT_S = 0.5
+FEEDBACK_INTERVALS = 3  # the feedback timeout spans at least this many granted intervals
 HEARTBEAT_PERIOD_S = 0.2  # 5 Hz: the vehicle-side watchdog (hil_watchdog.lua) times out after 1 s
 LONGEST_INTERVAL_MS = 200  # the slowest stream interval tried before giving up
 FLIGHT_INPUTS = ("RCMAP_ROLL", "RCMAP_PITCH", "RCMAP_THROTTLE", "RCMAP_YAW")
@@ -158,10 +160,12 @@ class MavlinkServos:
         self.last_heartbeat: float | None = None
         self.last_feedback: float | None = None
         self.heartbeat_after_loss: float | None = None
+        self.lost_at = 0.0
         self.last_setup = 0.0
         self.recoveries: list[float] = []
         self.streams: dict[str, dict] = {}
         self.interval_s = step_s
+        self.feedback_timeout_s = vehicle.vehicle.feedback_timeout_ms / 1e3
         self.every = 1
         self.next_command_t = -1.0
         self.step = 0
@@ -170,6 +174,7 @@ class MavlinkServos:
         self.vehicle_time_us = -1
         self.echo = EchoDelay()
         self.closed = False
+        self.running = False
         self.servo_angles = np.zeros(3)
         self.last_servo_torque = np.zeros(3)
         self.physical = False
@@ -448,6 +453,8 @@ class MavlinkServos:
         )
         self.interval_s = granted
         self.every = max(1, math.ceil(granted / self.h - 1e-9))
+        # no feedback for this long: lost (at least FEEDBACK_INTERVALS of the granted interval)
+        self.feedback_timeout_s = max(self.info.feedback_timeout_ms / 1e3, FEEDBACK_INTERVALS * granted)
 
     def _check_manual_switch(self) -> None:
         m = self.vehicle.manual
@@ -501,45 +508,45 @@ class MavlinkServos:
         if self.sim_clock:  # simulated time: a host stall is not a lost vehicle
             if self.feedback_missed:
                 return True, "no answer to SYSTEM_TIME"
-            late = (
-                self.last_feedback_t is not None
-                and t - self.last_feedback_t > self.info.feedback_timeout_ms / 1e3
-            )
+            late = self.last_feedback_t is not None and t - self.last_feedback_t > self.feedback_timeout_s
             return late, "no feedback"
-        late = (
-            self.last_feedback is not None and now - self.last_feedback > self.info.feedback_timeout_ms / 1e3
-        )
+        late = self.last_feedback is not None and now - self.last_feedback > self.feedback_timeout_s
         return late, "no feedback"
 
     def _check_link(self, t: float) -> None:
         now = time.monotonic()
         lost, reason = self._lost(t, now)
         if lost and not self.in_failsafe:
-            self.in_failsafe, self.losses = True, self.losses + 1
+            self.in_failsafe, self.losses, self.lost_at = True, self.losses + 1, now
             self.heartbeat_after_loss = None
             self.node.event("vehicle_link_lost", t, reason=reason, failsafe="servos to trim")
             return
         if not self.in_failsafe:
             return
-        fresh = self.heartbeat_after_loss is not None and self.link.up
-        if fresh and self.last_setup < self.heartbeat_after_loss and now - self.last_setup > 0.5:
+        fed = self.last_feedback is not None and self.last_feedback > self.lost_at
+        heard = self.heartbeat_after_loss is not None and self.link.up
+        if heard and not fed and self.last_setup < self.heartbeat_after_loss and now - self.last_setup > 0.5:
             self.last_setup = now
-            try:  # the vehicle came back (restarted): its streams and our trims again
+            try:  # the vehicle came back (restarted, reconnected): its streams and our trims again
                 self._request_streams(again=True)
                 self._trims()
             except VehicleError as exc:
                 self.node.log.warning("vehicle: set-up after reconnection failed: %s", exc)
                 return
             self.feedback_missed = False
-            self.last_feedback = self.last_feedback_t = None
-        fed = self.last_feedback is not None and self.last_feedback > self.last_setup > 0
-        if fresh and fed and not self._lost(t, now)[0]:
+        if fed and not self._lost(t, now)[0]:  # feedback again: the failsafe ends
             self.in_failsafe = False
-            assert self.heartbeat_after_loss is not None
-            after_ms = (self.last_feedback - self.heartbeat_after_loss) * 1e3
-            self.recoveries.append(after_ms)
+            assert self.last_feedback is not None
+            after_ms = None
+            if self.heartbeat_after_loss is not None:
+                after_ms = (self.last_feedback - self.heartbeat_after_loss) * 1e3
+                self.recoveries.append(after_ms)
             self.node.event(
-                "vehicle_link_recovered", t, after_heartbeat_ms=after_ms, reconnects=self.link.reconnects
+                "vehicle_link_recovered",
+                t,
+                after_heartbeat_ms=after_ms,
+                lost_for_ms=(now - self.lost_at) * 1e3,
+                reconnects=self.link.reconnects,
             )
 
     def _send(self, torque: np.ndarray, trim: bool = False) -> None:
@@ -565,6 +572,9 @@ class MavlinkServos:
         self.echo.command(time.monotonic(), self.step, tuple(pwm[c] for c in self.controlled))
 
     def deliver(self, t: float, commanded: np.ndarray) -> np.ndarray:
+        if not self.running:  # the start-up trims are not part of the run's echo delay
+            self.running = True
+            self.echo = EchoDelay()
         self.step, self.t = int(round(t / self.h)), t
         if time.monotonic() - self.last_heartbeat_sent >= HEARTBEAT_PERIOD_S:
             self._send_heartbeat()
@@ -602,11 +612,11 @@ class MavlinkServos:
         if self.sim_clock:  # after the commands (one socket: they arrive first): run the vehicle
             end_us = int(round((t + self.every * self.h) * 1e6))  # to the end of this vehicle step
             self.link.mav.system_time_send(end_us, (end_us // 1000) & 0xFFFFFFFF)
-            wait_s = self.info.feedback_timeout_ms / 1e3 if self.in_failsafe else SIM_CLOCK_FEEDBACK_WAIT_S
+            wait_s = self.feedback_timeout_s if self.in_failsafe else SIM_CLOCK_FEEDBACK_WAIT_S
             self._wait_for(lambda: self.vehicle_time_us >= end_us or not self.link.up, wait_s)
             self.feedback_missed = self.vehicle_time_us < end_us
         elif self.lockstep and not self.in_failsafe:  # the feedback of this command, if it comes soon
-            wait_s = min(1.5 * self.interval_s, self.info.feedback_timeout_ms / 1e3)
+            wait_s = min(1.5 * self.interval_s, self.feedback_timeout_s)
             self._wait_for(lambda: self.feedback_count > before or not self.link.up, wait_s)
 
     def neutral(self, t: float) -> None:
@@ -640,6 +650,7 @@ class MavlinkServos:
             "control_rate_hz": 1.0 / self.h,
             "vehicle_rate_hz": 1.0 / self.interval_s,
             "command_every_steps": self.every,
+            "feedback_timeout_ms": self.feedback_timeout_s * 1e3,
             "streams": self.streams,
             "echo_delay": self.echo.report(),
             "parameters": {k: v for k, v in self.params.items()},

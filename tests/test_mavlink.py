@@ -241,6 +241,28 @@ def test_a_vehicle_killed_and_restarted_fails_safe_then_resumes(tmp_path, kind, 
     assert "EOF" not in out and "Connection reset" not in out  # pymavlink's prints never reach stdout
 
 
+@pytest.mark.bench
+def test_a_vehicle_that_stalls_fails_safe_and_resumes_when_its_feedback_returns(tmp_path):
+    """SIGSTOP of the vehicle for 0.4 s: failsafe, then the feedback comes back by itself and ends
+    it, with no new set-up (the streams were never lost)."""
+    vehicle = StandIn("--params", parameter_file_for(tmp_path))
+    servos, node = make_servos(vehicle.device, tmp_path / "b")
+    try:
+        drive(servos, 0.3)
+        vehicle.proc.send_signal(signal.SIGSTOP)
+        drive(servos, 0.4, t0=0.3)
+        assert servos.in_failsafe
+        vehicle.proc.send_signal(signal.SIGCONT)
+        drive(servos, 2.0, t0=0.7, until=lambda: not servos.in_failsafe)
+        assert not servos.in_failsafe
+        recovered = [e for e in node.events if e["kind"] == "vehicle_link_recovered"]
+        assert len(recovered) == 1 and 300 < recovered[0]["lost_for_ms"] < 1500
+        assert "requested_again" not in servos.report()["streams"]["SERVO_OUTPUT_RAW"]
+    finally:
+        servos.close()
+        vehicle.stop()
+
+
 def _bridge_process(device: str, vehicle: str, out: Path) -> subprocess.Popen:
     proc = subprocess.Popen(
         [sys.executable, "-m", "servo_bridge.mavlink_testing", device, "30", vehicle, str(out)],

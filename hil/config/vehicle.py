@@ -76,7 +76,7 @@ class VehicleInfo:
     # servo_position: a measured position reported by the vehicle (NAMED_VALUE_FLOAT "SPOSn", us)
     feedback: Literal["output_echo", "servo_position"] = "output_echo"
     heartbeat_timeout_s: Annotated[float, Gt(0)] = 1.5
-    feedback_timeout_ms: Annotated[float, Gt(0)] = 100.0
+    feedback_timeout_ms: Annotated[float, Gt(0)] = 75.0  # and at least 3 granted stream intervals
     rc_channels_interval_ms: Annotated[float, Gt(0)] = 50.0
     check_parameters: bool = True  # refuse a vehicle whose SERVOn_* differ from this file
     allow_flight_inputs: bool = False  # rc_override may override RCMAP_ROLL/PITCH/THROTTLE/YAW
