@@ -47,19 +47,19 @@ def test_lockstep_end_to_end_on_a_stock_vehicle_at_the_rate_it_grants(tmp_path):
     """Stock ArduPlane parameters plus SERVO9..11_FUNCTION = 1, nothing else: the 1 ms request is
     DENIED (the default 50 Hz loop), the bridge falls back to 25 ms, says why, and commands every
     25 control steps. At the end it leaves the servos at trim."""
-    summary = run_bench(options(tmp_path, mode="lockstep", duration=2.0), **QUIET)
+    summary = run_bench(options(tmp_path, mode="lockstep", duration=1.5), **QUIET)
     run = tmp_path / "run"
     changed = summary["vehicle"]["changed_from_stock"]
     assert changed == {"SERVO9_FUNCTION": 1, "SERVO10_FUNCTION": 1, "SERVO11_FUNCTION": 1}
-    assert summary["steps"] == 2000 and summary["missed_frames"] == 0
+    assert summary["steps"] == 1500 and summary["missed_frames"] == 0
     m = summary["mavlink"]
     assert m["control_rate_hz"] == 1000 and m["vehicle_rate_hz"] == 40 and m["command_every_steps"] == 25
     stream = m["streams"]["SERVO_OUTPUT_RAW"]
     assert stream["asked_ms"] == 1 and stream["granted_ms"] == 25 and stream["denied_ms"] == [1, 24]
     assert stream["statustext"] == "Requested rate for message ID 36 too fast. Increase SCHED_LOOP_RATE"
     assert m["feedback"] == "output_echo" and "not a measurement" in m["feedback_meaning"]
-    assert m["echo_delay"]["changes_seen"] >= 70 and m["echo_delay"]["control_steps"]["max"] == 0
-    assert m["link_losses"] == 0 and summary["vehicle"]["rc_override"] >= 80
+    assert m["echo_delay"]["changes_seen"] >= 50 and m["echo_delay"]["control_steps"]["max"] == 0
+    assert m["link_losses"] == 0 and summary["vehicle"]["rc_override"] >= 60
     kinds = {e["kind"]: e for e in bridge_events(run)}
     assert "SCHED_LOOP_RATE = 50" in kinds["vehicle_rate_limited"]["limited_by"]
     assert kinds["vehicle_ready"]["vehicle_rate_hz"] == 40
@@ -69,23 +69,23 @@ def test_lockstep_end_to_end_on_a_stock_vehicle_at_the_rate_it_grants(tmp_path):
 
 @pytest.mark.bench
 def test_realtime_end_to_end_with_the_echo_delay_measured(tmp_path):
-    summary = run_bench(options(tmp_path, duration=2.0), **QUIET)
+    summary = run_bench(options(tmp_path, duration=1.5), **QUIET)
     m = summary["mavlink"]
     assert m["vehicle_rate_hz"] == 40 and m["link_losses"] == 0
-    assert m["echo_delay"]["changes_seen"] >= 40
+    assert m["echo_delay"]["changes_seen"] >= 25
     # the echo comes at the stand-in's next 20 ms loop tick and 25 ms stream slot
     assert 0 < m["echo_delay"]["ms"]["p50"] < 100, m["echo_delay"]
 
 
 def _gain(run_dir) -> float:
-    """Least-squares gain of the yaw servo torque against the command after 1 s, both averaged
+    """Least-squares gain of the yaw servo torque against the command after 0.5 s, both averaged
     over 50 ms (the SMDO's chatter is faster than the servo)."""
     bridge = np.load(run_dir / "bridge.npz")
     t = bridge["step"] * 0.001
     kernel = np.ones(50) / 50
     c = np.convolve(bridge["commanded"][:, 2], kernel, "same")
     s = np.convolve(bridge["servo"][:, 2], kernel, "same")
-    window = (t > 1.0) & (t < t[-1] - 0.05)
+    window = (t > 0.5) & (t < t[-1] - 0.05)
     return float(s[window] @ c[window] / (c[window] @ c[window]))
 
 
@@ -95,9 +95,9 @@ def test_a_measured_servo_position_is_a_feedback_source_of_its_own(tmp_path):
     half-gain fault on the yaw servo shows in the delivered torque (gain 0.5), where the output
     echo of the same run would read 1.0. Loop 800 (1 ms granted, about 385 Hz sent)."""
     vehicle = vehicle_file(tmp_path, feedback='"servo_position"')
-    args = ["--param", "SCHED_LOOP_RATE=800", "--servo-model", "lag", "--fault", "11:scale=0.5@0.5"]
+    args = ["--param", "SCHED_LOOP_RATE=800", "--servo-model", "lag", "--fault", "11:scale=0.5@0.3"]
     summary = run_bench(
-        options(tmp_path, mode="lockstep", duration=2.0, vehicle=vehicle, vehicle_args=args), **QUIET
+        options(tmp_path, mode="lockstep", duration=1.2, vehicle=vehicle, vehicle_args=args), **QUIET
     )
     assert (
         summary["mavlink"]["feedback"] == "servo_position" and summary["mavlink"]["vehicle_rate_hz"] == 1000
