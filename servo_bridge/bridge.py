@@ -77,6 +77,8 @@ class ServoBridge(PeriodicReceiver):
                 signing_key=args.signing_key,
                 sim_clock=args.sim_clock,
             )
+            if args.ground_station:  # a pilot's ground station sees the vehicle during the run
+                self.actuator.forward_to(args.ground_station)
             self.local_actuator = faulty  # the part of the actuation that runs in this process
         else:
             self.actuator = build_actuator(self.scenario, servo)

@@ -619,6 +619,11 @@ class MavlinkServos:
             wait_s = min(1.5 * self.interval_s, self.feedback_timeout_s)
             self._wait_for(lambda: self.feedback_count > before or not self.link.up, wait_s)
 
+    def forward_to(self, url: str) -> None:
+        """A ground station beside the bench: the vehicle link forwarded to ``url`` and back."""
+        self.link.forward_to(url)
+        self.node.log.info("vehicle link forwarded to a ground station at %s", url)
+
     def neutral(self, t: float) -> None:
         """The controller went silent: command every servo to trim, and say so."""
         self._pump()
@@ -660,6 +665,7 @@ class MavlinkServos:
             "recovered_after_heartbeat_ms": self.recoveries,
             "reconnects": self.link.reconnects,
             "foreign_messages": self.link.foreign,
+            "ground_station": self.link.forwarded or None,
             "pymavlink_lines_muted": PYMAVLINK_SAID["lines"],
             "manual_at_end": self.manual,
             "failsafe_at_end": self.in_failsafe,

@@ -12,7 +12,8 @@ MAVLink 2 with the ardupilotmega dialect (``MAVLINK20=1`` is set before pymavlin
   ``print`` of ``pymavlink.mavutil`` goes to :func:`_pymavlink_said` instead: counted, the first few
   logged, never written to stdout.
 - **A link that survives** (:class:`VehicleLink`): TCP, UDP and serial. A lost socket (EOF, reset,
-  a serial device gone) is reported, never raised; the link reopens by itself.
+  a serial device gone) is reported, never raised; the link reopens by itself. It can forward the
+  vehicle's traffic to a ground station and back (``forward_to``).
 """
 
 from __future__ import annotations
@@ -159,6 +160,8 @@ class VehicleLink:
         self.retry_s = retry_s
         self.foreign = 0
         self.reconnects = 0
+        self.ground_station = None
+        self.forwarded: dict[str, int] = {}
         self.down_reason: str | None = None
         self.last_try = 0.0
         self.conn = connect(device, 255, 190, baud=baud, key=key)
@@ -209,11 +212,34 @@ class VehicleLink:
         except OSError as exc:  # ConnectionError (EOF, reset), a serial device unplugged
             self._lost(f"{type(exc).__name__}: {exc}")
             return []
+        if self.ground_station is not None:
+            self._forward(msgs)
         mine = [
             m for m in msgs if m.get_srcSystem() == self.system and m.get_srcComponent() == self.component
         ]
         self.foreign += len(msgs) - len(mine)
         return mine
+
+    def forward_to(self, url: str) -> None:
+        """Forward every message of the vehicle link to a ground station at ``url`` (its bytes as they
+        came, signature included), and every message of the ground station to the vehicle: a
+        pilot's ground station sees the vehicle during a run. A ground station that goes away is
+        counted, never an error."""
+        self.ground_station = connect(url, 255, 191)
+        self.forwarded = {"to_ground_station": 0, "to_vehicle": 0, "errors": 0}
+
+    def _forward(self, msgs: list) -> None:
+        gcs = self.ground_station
+        try:
+            for m in msgs:
+                gcs.write(m.get_msgbuf())
+            self.forwarded["to_ground_station"] += len(msgs)
+            back = drain(gcs, limit=100)
+            for m in back:
+                self.conn.write(m.get_msgbuf())
+            self.forwarded["to_vehicle"] += len(back)
+        except OSError:
+            self.forwarded["errors"] += 1
 
     def wait(self, timeout_s: float) -> None:
         """Sleep until the link is readable or ``timeout_s`` passed."""

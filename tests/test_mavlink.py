@@ -347,6 +347,40 @@ def test_hil_run_reaches_a_vehicle_given_by_device_and_signing_key(tmp_path):
         vehicle.stop()
 
 
+@pytest.mark.bench
+def test_a_ground_station_beside_the_bench_sees_the_vehicle_and_reaches_it(tmp_path):
+    """--ground-station: the vehicle's messages go on to a ground station (here a pymavlink link
+    listening on loopback), and its PARAM_REQUEST_READ reaches the vehicle through the bridge."""
+    from hil.bench.options import free_ports
+    from servo_bridge.mavlink_link import connect, drain
+
+    port = free_ports(1)[0]
+    ground = connect(f"udpin:127.0.0.1:{port}", 255, 200)
+    vehicle = StandIn("--params", parameter_file_for(tmp_path))
+    servos, _ = make_servos(vehicle.device, tmp_path / "b")
+    try:
+        servos.forward_to(f"udpout:127.0.0.1:{port}")
+        seen: list = []
+        end = time.monotonic() + 5.0
+        asked = False
+        while time.monotonic() < end and not any(m.get_type() == "PARAM_VALUE" for m in seen):
+            drive(servos, 0.05)
+            seen += drain(ground)
+            if not asked and any(m.get_type() == "HEARTBEAT" and m.get_srcSystem() == 1 for m in seen):
+                ground.mav.param_request_read_send(1, 1, b"SCHED_LOOP_RATE", -1)
+                asked = True
+        kinds = {m.get_type() for m in seen if m.get_srcSystem() == 1}
+        assert {"HEARTBEAT", "SERVO_OUTPUT_RAW", "PARAM_VALUE"} <= kinds
+        value = next(m for m in seen if m.get_type() == "PARAM_VALUE")
+        assert value.param_id == "SCHED_LOOP_RATE" and value.param_value == 50
+        forwarded = servos.report()["ground_station"]
+        assert forwarded["to_ground_station"] > 10 and forwarded["to_vehicle"] >= 1
+    finally:
+        servos.close()
+        vehicle.stop()
+        ground.close()
+
+
 def test_no_fake_vehicle_needs_a_device(tmp_path):
     with pytest.raises(BenchError) as info:
         Bench(options(tmp_path, fake_vehicle=False))

@@ -263,6 +263,13 @@ BRIDGE = (
         "hil run: the vehicle's link (the stand-in is then not started)",
     ),
     option("--baud", type=int, default=115200, help="MAVLink serial baud rate"),
+    option(
+        "--ground-station",
+        run=True,
+        metavar="URL",
+        help="MAVLink: forward the vehicle link to a ground station at URL (e.g. udpout:127.0.0.1:14551) "
+        "and its messages to the vehicle",
+    ),
     VEHICLE,
     SIGNING_KEY,
     option(
