@@ -215,7 +215,7 @@ class MavlinkServos:
             servo = int(name[4:]) if name.startswith("SPOS") and name[4:].isdigit() else 0
             if servo in self.feedback:
                 self.feedback[servo] = float(msg.value)
-                if servo == self.controlled[-1].servo:  # the last of a report
+                if servo == max(c.servo for c in self.controlled):  # the last of a report (ascending)
                     self._fed(now)
         elif kind == "RC_CHANNELS":
             self.rc = {i: getattr(msg, f"chan{i}_raw") for i in range(1, 19)}
