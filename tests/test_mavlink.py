@@ -67,7 +67,7 @@ def test_lockstep_end_to_end_on_a_stock_vehicle_at_the_rate_it_grants(tmp_path):
     assert {summary["vehicle"]["outputs"][s] for s in ("9", "10", "11")} == {1500.0}  # trim at exit
     from mcap.reader import make_reader  # the MCAP says what the feedback is, in its events
 
-    with open(tmp_path / "run.mcap", "rb") as f:
+    with open(run / "run.mcap", "rb") as f:
         events = [m.data for _, c, m in make_reader(f).iter_messages() if c.topic == "/events"]
     ready = [e for e in events if b"vehicle_ready" in e]
     assert ready and b"output_echo" in ready[0] and b"not a measurement" in ready[0]
