@@ -223,6 +223,8 @@ class ControllerClient(PeriodicReceiver):
             if message.code == ControlCode.STOP:
                 self.stop = True
             return
+        if not self.within_envelope(message):
+            return
         self.last_arrival_ns = time.monotonic_ns()
         self.arrivals.observe(message.step, self.last_arrival_ns)
         if self.pending is not None:
@@ -310,9 +312,33 @@ class ControllerClient(PeriodicReceiver):
         self.keep_diagnostics(step, out)
         self.order.use(message)
 
+    def within_envelope(self, message: Message) -> bool:
+        """The gate's first half, on arrival: a STATE outside the physical envelope (non-finite, an
+        attitude or rate no body reaches) is rejected as ``implausible`` before it can supersede a
+        real state waiting to be used; it is never answered and moves no window."""
+        if message.kind != MessageType.STATE:
+            return True
+        reason = self.gates.measurement.envelope_problem(
+            message.field("attitude"), message.field("attitude_rate")
+        )
+        if reason is None:
+            return True
+        self.link.refuse(message, "implausible", reason)
+        t = message.step * self.h
+        if self.gates.rejected.record(t):  # every one counted, events rate-limited
+            self.node.event(
+                "measurement_rejected",
+                t,
+                step=int(message.step),
+                reason=reason,
+                count=self.gates.rejected.count,
+            )
+        return False
+
     def plausible(self, message: Message, t: float, measurement: Measurement) -> bool:
-        """The measurement gate, before the SMDO sees anything: a rejected measurement is not used
-        (the next step's dt spans it) and the last command goes out again for its step."""
+        """The measurement gate, before the SMDO sees anything: a measurement that jumps further than
+        any body can since the last accepted one is not used (the next step's dt spans it), and not
+        answered: a reply would carry a step the plant may never have sent (a forger's)."""
         reason = self.gates.measurement.check(t, measurement.attitude, measurement.attitude_rate)
         if reason is None:
             return True
@@ -320,15 +346,6 @@ class ControllerClient(PeriodicReceiver):
         if rejected.record(t):
             self.node.event(
                 "measurement_rejected", t, step=int(message.step), reason=reason, count=rejected.count
-            )
-        if self.last_values is not None:
-            self.endpoint.send(
-                "command",
-                self.bridge,
-                MessageType.COMMAND,
-                message.step,
-                message.sim_time_ns,
-                values=self.last_values,
             )
         return False
 

@@ -259,6 +259,10 @@ def test_lockstep_bench_flies_the_nine_dof_by_its_brakes(tmp_path):
     assert 0 < yaw.max() <= 9.3e3 * 1.05  # the heavy canopy's full brake, ~9.2e3 N m at trim
     assert np.isfinite(plant["truth"]).all()
     assert summary["tracking"]["peak_error_rad"] > 0
+    # the summary's applied torque is what the plant applied, not the law's command
+    tracking = summary["tracking"]
+    assert tracking["peak_applied_torque_Nm"] == pytest.approx(np.abs(plant["applied"]).max())
+    assert tracking["peak_torque_Nm"] > 10 * tracking["peak_applied_torque_Nm"]
 
 
 def test_scaled_vehicle_flies_by_its_servos():

@@ -198,7 +198,17 @@ CASES = [
     (
         "run --time-scale nan",
         ["run", "--time-scale", "nan", "--out", "{tmp}/run"],
-        ["--time-scale", "positive"],
+        ["--time-scale", "> 0"],
+    ),
+    (
+        "run --time-scale 1e300",
+        ["run", "--time-scale", "1e300", "--out", "{tmp}/run"],
+        ["--time-scale", "<= 20", "lockstep"],
+    ),
+    (
+        "run --law-budget-us -1",
+        ["run", "--law-budget-us", "-1", "--out", "{tmp}/run"],
+        ["--law-budget-us", "> 0"],
     ),
     (
         "run --netem without link",

@@ -327,15 +327,17 @@ def _state_values(attitude, rate) -> np.ndarray:
 @pytest.mark.bench
 def test_a_state_of_1e300_is_rejected_by_the_running_controller(tmp_path):
     """Finding: a STATE with 1e300 values poisoned the SMDO (D_hat NaN) and the bridge then refused
-    every COMMAND. Now the controller rejects it before the SMDO, answers its step with the last
-    command, and every COMMAND stays finite; the loop goes on."""
+    every COMMAND. Now the controller rejects it before the SMDO and does not answer it (a reply
+    would carry a step a forger chose); every COMMAND stays finite and the loop goes on. A STATE
+    outside the envelope is rejected on arrival (``implausible``, on the link), a jump no body can
+    make when it is processed (``measurement_rejected``)."""
     peer = _socket()
     me = f"127.0.0.1:{peer.getsockname()[1]}"
     proc, controller = _spawn(
         "controller_client.client",
         ["--scenario", "demo_realtime", "--bridge", me, "--out", str(tmp_path), "--poll", "block"],
     )
-    commands = []
+    commands, bad = {}, (100, 101, 250, 300)
     try:
         attitude, rate = np.zeros(3), np.zeros(3)
         for k in range(400):
@@ -347,26 +349,30 @@ def test_a_state_of_1e300_is_rejected_by_the_running_controller(tmp_path):
                 values = _state_values(attitude, rate)
             sent = encode(MessageType.STATE, k + 1, k, int(k * 1e6), values=values)
             controller_reply = None
-            for _ in range(3):  # the loss of a datagram on a loaded machine: resend, as the plant does
+            for _ in range(1 if k in bad else 3):  # a datagram lost on a loaded machine: resend
                 peer.sendto(sent, controller)
                 try:
                     controller_reply = decode(peer.recv(4096), {MessageType.COMMAND})
                     break
                 except TimeoutError:
                     continue
-            assert controller_reply is not None and controller_reply.step == k
-            commands.append(controller_reply)
+            if k in bad:
+                assert controller_reply is None, k  # never answered
+            else:
+                assert controller_reply is not None and controller_reply.step == k
+                commands[k] = controller_reply
         peer.sendto(encode(MessageType.CONTROL, 401, 0, 0, code=ControlCode.STOP), controller)
     finally:
         peer.close()
     assert _finish(proc) == EXIT_OK
-    torque = np.array([c.field("torque") for c in commands])
-    estimate = np.array([c.field("disturbance_estimate") for c in commands])
+    torque = np.array([c.field("torque") for c in commands.values()])
+    estimate = np.array([c.field("disturbance_estimate") for c in commands.values()])
+    assert len(commands) == 400 - len(bad)
     assert np.isfinite(torque).all() and np.isfinite(estimate).all()
-    for k in (100, 101, 250, 300):
-        assert np.array_equal(torque[k], torque[k - 1] if k != 101 else torque[99])  # the last command held
     report = json.loads((tmp_path / "controller.json").read_text())
     assert report["rejected_measurements"] == 4 and report["observer_resets"] == 0
+    reasons = {r: n for r, n in report["links"]["state"]["rejected_by_reason"].items() if n}
+    assert reasons == {"implausible": 3}
     kinds = [(e["kind"], e.get("reason")) for e in report["events"] if e["kind"] == "measurement_rejected"]
     assert kinds == [("measurement_rejected", "attitude_bound")]  # 4 in 0.3 s: one event
 

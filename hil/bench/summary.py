@@ -96,6 +96,7 @@ def tracking_result(
         breached=breached,
         efficiency=np.array([e for e, _ in eta_bias]),
         bias=np.array([b for _, b in eta_bias]),
+        applied_torque=applied,  # what the plant applied (after the servos, the faults and its brakes)
     )
 
 

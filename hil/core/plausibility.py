@@ -250,6 +250,16 @@ class MeasurementGate:
             self.last_time, self.started = t, True
         return MEASUREMENT_VIOLATIONS[code]
 
+    def envelope_problem(self, attitude: ArrayLike, rate: ArrayLike) -> str | None:
+        """The bounds alone (no jump, no change of the reference): ``None`` or ``nonfinite``,
+        ``attitude_bound``, ``rate_bound``."""
+        att, w = np.asarray(attitude, np.float64), np.asarray(rate, np.float64)
+        envelope = self.limits.envelope
+        code = measurement_code(
+            att, w, att, w, 0.0, envelope.attitude_rad, envelope.rate_rad_s, self.limits.acceleration_rad_s2
+        )
+        return MEASUREMENT_VIOLATIONS[code]
+
 
 class EventThrottle:
     """Counts every occurrence; :meth:`record` says whether this one is recorded as an event: the

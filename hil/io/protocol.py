@@ -433,6 +433,7 @@ CHECKS: tuple[tuple[str, str], ...] = (
     # the receiver's checks (LinkStats.accept), after decode's
     ("control_sender", "CONTROL without a key: from the address given by `--control-from`"),
     ("unsent_step", "a reply: for a step whose STATE the plant has sent"),
+    ("implausible", "a STATE at the controller: a measurement inside the physical envelope"),
     (
         "replay",
         "with a key: not the same (seq, send time) again, and a send time at most "
@@ -456,6 +457,8 @@ REJECTS = {
     "control_sender": "CONTROL without a key, from an address other than the one given by `--control-from` "
     "(`hil run`: the launcher's, and the plant's for its peers)",
     "unsent_step": "a reply for a step whose STATE the plant has not sent yet",
+    "implausible": "STATE at the controller: a measurement outside the physical envelope (non-finite, an "
+    "attitude or rate no body reaches; docs/integrity.md)",
     "replay": "with a key: the same (seq, send time) again, or a send time more than 1 s behind the newest "
     "datagram the receiver used",
     "future": "with a key: a send time more than 1 s ahead of the newest used one plus the time since; "
@@ -806,6 +809,13 @@ class LinkStats:
         if trusted is not None and message.source is not None and message.source not in trusted:
             if len(trusted) < MAX_CANDIDATES:
                 trusted.add(message.source)
+
+    def refuse(self, message: Message, reason: str, detail: str) -> None:
+        """The receiver refuses what a valid datagram says (``implausible``: a measurement no body
+        can give): rejected, never used, never answered; its number arrived (not a gap), and it
+        moves no window."""
+        self._sequence.note(message.seq)
+        self._reject(reason, detail, message.source, 0)
 
     def discard(self, reason: str) -> None:
         """A valid datagram the receiver does not use (:data:`DISCARDS`)."""

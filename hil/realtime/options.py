@@ -511,7 +511,7 @@ PLANT = (
 LAW_BUDGET = option(
     "--law-budget-us",
     run=True,
-    type=float,
+    type=POSITIVE,
     help="the control law's budget per step, in CPU time (us): a step over it is a law_overrun "
     "(default: half the wall period of a step)",
 )

@@ -32,6 +32,12 @@ PEER_TIMEOUT_MS = 100.0
 MIN_TIMEOUT_STEPS = 5  # a silence timeout must span this many wall periods, or every stall fires it
 
 
+MAX_TIME_SCALE = 20.0
+"""The fastest time scale: at 1 kHz a step then lasts 50 us of wall time, about a UDP round trip
+here. Faster, the loop cannot answer and only stale states arrive; lockstep runs as fast as the
+loop can answer instead."""
+
+
 def time_scale(text: str) -> float:
     """``--time-scale``: simulated seconds per wall-clock second in real time (argparse type;
     the option is :data:`hil.realtime.options.TIME_SCALE`)."""
@@ -41,9 +47,10 @@ def time_scale(text: str) -> float:
         value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not np.isfinite(value) or value <= 0:
+    if not np.isfinite(value) or value <= 0 or value > MAX_TIME_SCALE:
         raise argparse.ArgumentTypeError(
-            f"{text!r}: the time scale must be a positive number (1 = real time)"
+            f"{text!r}: the time scale must be a number > 0 and <= {MAX_TIME_SCALE:g} (1 = real time; "
+            "faster than that, use --mode lockstep)"
         )
     return value
 

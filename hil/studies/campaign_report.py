@@ -241,6 +241,7 @@ def _points_figure(
     fig, ax = plt.subplots(figsize=(max(8, 0.45 * len(scen_keys) * len(labels)), 4.8))
     width = 0.8 / len(labels)
     rng = np.random.default_rng(0)  # horizontal spread of the points only
+    plotted = False
     for k, name in enumerate(labels):
         color = plt.cm.tab10(k % 10)
         for i, (scenario, fault) in enumerate(scen_keys):
@@ -252,13 +253,17 @@ def _points_figure(
             values = np.array([max(v, 1e-9) for v in errors if math.isfinite(v)])
             if values.size == 0:
                 continue
+            plotted = True
             x = i + (k - (len(labels) - 1) / 2) * width
             ax.scatter(x + rng.uniform(-0.3, 0.3, values.size) * width, values, s=9, color=color, alpha=0.6)
             ax.plot([x - 0.4 * width, x + 0.4 * width], [np.median(values)] * 2, color=color, lw=2.5)
         ax.plot([], [], "o", color=color, label=name)
     ax.set_xticks(range(len(scen_keys)))
     ax.set_xticklabels([s if f == "scenario" else f"{s}\n{f}" for s, f in scen_keys], fontsize=8)
-    ax.set_yscale("log")
+    if plotted:
+        ax.set_yscale("log")
+    else:  # e.g. an RMS after Tf of runs shorter than Tf: nothing to draw on a log axis
+        ax.text(0.5, 0.5, f"no finite {metric} in any run", ha="center", transform=ax.transAxes)
     ax.set_ylabel(f"{metric} (every run; bar: median)")
     ax.grid(alpha=0.3, which="both", axis="y")
     ax.legend(fontsize=7, ncol=4, loc="upper left")

@@ -85,6 +85,12 @@ class UserController(Protocol):
     ) -> ControlOutput | np.ndarray: ...
 
 
+def _read_only(values: np.ndarray) -> np.ndarray:
+    out = np.array(values, dtype=float)
+    out.setflags(write=False)
+    return out
+
+
 class LawFailure(RuntimeError):
     """A control law raised, or returned something other than a finite torque (3,).
 
@@ -94,6 +100,9 @@ class LawFailure(RuntimeError):
     def __init__(self, kind: str, message: str) -> None:
         self.kind = kind
         super().__init__(message)
+
+    def __reduce__(self) -> tuple[type[LawFailure], tuple[str, str]]:  # it crosses process pools
+        return (LawFailure, (self.kind, str(self)))
 
 
 class PluginLaw:
@@ -118,8 +127,12 @@ class PluginLaw:
     def compute(self, t: float, measurement: Measurement, reference: ReferenceSample) -> ControlOutput:
         dt = self.setup.step_s if self._last_t is None else t - self._last_t
         self._last_t = t
-        try:
-            out = self.user_law.step(t, measurement, reference, dt)
+        seen = Measurement(_read_only(measurement.attitude), _read_only(measurement.attitude_rate))
+        wanted = ReferenceSample(
+            _read_only(reference.attitude), _read_only(reference.rate), _read_only(reference.acceleration)
+        )
+        try:  # the law reads copies it cannot write: the logs and the loop keep what was measured
+            out = self.user_law.step(t, seen, wanted, dt)
         except Exception as exc:  # the user's code: any exception is the law's failure
             raise LawFailure("law_error", f"{self.name} raised {type(exc).__name__}: {exc}") from exc
         output = out if isinstance(out, ControlOutput) else ControlOutput(np.asarray(out, dtype=float))
