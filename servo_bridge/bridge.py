@@ -82,22 +82,28 @@ class ServoBridge(PeriodicReceiver):
             from hil.config.scenario import build_fault_schedule
             from hil.config.vehicle import load_vehicle
             from hil.core.faults import FaultyActuator
-            from servo_bridge.mavlink_backend import MavlinkServos
+            from hil.realtime.node import UsageError
+            from servo_bridge.mavlink_backend import MavlinkServos, VehicleError
 
             faulty = FaultyActuator(
                 build_fault_schedule(self.scenario), self.scenario.scenario.actuation_delay_steps
             )
-            self.actuator = MavlinkServos(
-                load_vehicle(args.vehicle),
-                args.device,
-                faulty,
-                node,
-                self.h,
-                lockstep=args.lockstep,
-                baud=args.baud,
-                signing_key=args.signing_key,
-                sim_clock=args.sim_clock,
-            )
+            try:
+                self.actuator = MavlinkServos(
+                    load_vehicle(args.vehicle),
+                    args.device,
+                    faulty,
+                    node,
+                    self.h,
+                    lockstep=args.lockstep,
+                    baud=args.baud,
+                    signing_key=args.signing_key,
+                    sim_clock=args.sim_clock,
+                )
+            except (VehicleError, OSError, ValueError, OverflowError, ImportError) as exc:
+                # the vehicle refused, never answered, or its URL cannot be opened: before the run
+                # started, so one line and exit 2, as a bad option is
+                raise UsageError(f"--device {args.device}: {exc}") from None
             if args.ground_station:  # a pilot's ground station sees the vehicle during the run
                 self.actuator.forward_to(args.ground_station)
             self.local_actuator = faulty  # the part of the actuation that runs in this process

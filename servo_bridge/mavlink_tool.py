@@ -22,6 +22,7 @@ import time
 
 from hil.config.loading import ConfigError
 from hil.config.vehicle import expected_parameters, load_vehicle, parameter_file
+from hil.realtime import options as checks  # the argparse types, defined once
 
 
 def _servos(args, probe: bool = True, key: str | None = None):
@@ -132,7 +133,7 @@ def setup_signing(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="hil vehicle", description=__doc__.splitlines()[0])
+    parser = checks.Parser(prog="hil vehicle", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("params", help="the parameter file that makes the flight controller match the file")
     p.add_argument("--vehicle", default="standin", help="vehicle file (name in hil/vehicles or a path)")
@@ -143,15 +144,21 @@ def build_parser() -> argparse.ArgumentParser:
     ):
         p = sub.add_parser(name, help=text)
         p.add_argument(
-            "--device", required=True, metavar="URL", help="udpout:/udpin:/tcp:HOST:PORT or /dev/tty*"
+            "--device",
+            required=True,
+            type=checks.mavlink_device,
+            metavar="URL",
+            help="udpout:/udpin:/tcp:HOST:PORT or /dev/tty*",
         )
         p.add_argument("--vehicle", default="standin", help="vehicle file (name in hil/vehicles or a path)")
-        p.add_argument("--baud", type=int, default=115200, help="serial baud rate")
-        p.add_argument("--wait-s", type=float, default=5.0, help="how long to wait for the vehicle (s)")
+        p.add_argument("--baud", type=checks.COUNT, default=115200, help="serial baud rate")
+        p.add_argument(
+            "--wait-s", type=checks.POSITIVE, default=5.0, help="how long to wait for the vehicle (s)"
+        )
         p.add_argument("--signing-key", required=name == "setup-signing", help="MAVLink 2 signing key file")
         if name == "check":
             p.add_argument(
-                "--rate", type=float, default=1000.0, help="the control rate to ask streams at (Hz)"
+                "--rate", type=checks.POSITIVE, default=1000.0, help="the control rate to ask streams at (Hz)"
             )
         else:
             p.set_defaults(rate=1000.0)

@@ -206,6 +206,26 @@ CASES = [
         ["--time-scale", "<= 20", "lockstep"],
     ),
     (
+        "run --device with a bad port",
+        ["run", "--backend", "mavlink", "--device", "udpout:127.0.0.1:99999", "--out", "{tmp}/run"],
+        ["--device", "port 1-65535"],
+    ),
+    (
+        "run --device that is no link",
+        ["run", "--backend", "mavlink", "--device", "bogus://x", "--out", "{tmp}/run"],
+        ["--device", "not a MAVLink link"],
+    ),
+    (
+        "vehicle check --rate 0",
+        ["vehicle", "check", "--device", "udpout:127.0.0.1:14550", "--rate", "0"],
+        ["--rate", "> 0"],
+    ),
+    (
+        "run --foxglove with no port",
+        ["run", "--foxglove", "nonsense", "--out", "{tmp}/run"],
+        ["--foxglove", "nonsense"],
+    ),
+    (
         "run --law-budget-us -1",
         ["run", "--law-budget-us", "-1", "--out", "{tmp}/run"],
         ["--law-budget-us", "> 0"],

@@ -3,6 +3,7 @@ Rerun's own MCAP import, crash recovery after kill -9, and a clean finish on SIG
 
 from __future__ import annotations
 
+import os
 import signal
 import subprocess
 import sys
@@ -408,3 +409,46 @@ def test_an_unwritable_run_directory_is_a_clear_error(tmp_path):
     blocker.write_text("not a directory")
     with pytest.raises(BenchError, match="cannot write the run directory"):
         run_bench(BenchOptions(duration=1.0, out=str(blocker / "run")), log=lambda *_: None)
+
+
+@pytest.mark.bench
+@pytest.mark.timeout(120)
+def test_a_served_web_viewer_dies_with_the_command_that_started_it(tmp_path):
+    """`hil replay --serve-web` or `hil run --rerun serve-web` killed by a signal (SIGTERM, or
+    SIGKILL, which runs no handler): its `rerun --serve-web` server must not stay behind, holding
+    127.0.0.1:9876, where the next run's `--rerun auto` would stream into it."""
+    script = tmp_path / "serve.py"
+    script.write_text(
+        "import sys, time\n"
+        "from hil.bench.options import free_ports\n"
+        "from hil.io.viewer import WebViewer\n"
+        "grpc, web = free_ports(2)\n"
+        "viewer = WebViewer.start(host='127.0.0.1', grpc_port=grpc, web_port=web)\n"
+        "print(viewer.proc.pid, flush=True)\n"
+        "time.sleep(60)\n"
+    )
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    owner = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True, env=env)
+    try:
+        line = owner.stdout.readline() if owner.stdout else ""
+        assert line.strip().isdigit(), line
+        served = int(line)
+        os.kill(served, 0)  # it runs
+        owner.send_signal(signal.SIGKILL)
+        owner.wait(10)
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:
+            try:
+                os.kill(served, 0)
+            except ProcessLookupError:
+                break
+            if open(f"/proc/{served}/stat").read().split()[2] == "Z":  # exited, not yet reaped
+                break
+            time.sleep(0.1)
+        else:
+            os.kill(served, signal.SIGKILL)
+            pytest.fail("the served viewer outlived the command that started it")
+    finally:
+        if owner.poll() is None:
+            owner.kill()
+            owner.wait()

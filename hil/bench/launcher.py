@@ -501,6 +501,9 @@ def _wait_ready(procs: dict[str, subprocess.Popen], out: Path, timeout_s: float)
     while pending:
         for name, proc in list(pending.items()):
             if proc.poll() is not None:
+                report = read_report(out / f"{name}.json") or {}
+                if proc.returncode == health.EXIT_USAGE and report.get("error"):  # it refused, in one line
+                    raise RunRefused(f"{name}: {report['error']}")
                 raise BenchError(
                     f"{name} exited before it was ready (code {proc.returncode}):\n{_log_tail(out, name)}"
                 )

@@ -203,9 +203,31 @@ def _a_free_port(host: str) -> int:
 
 
 def _rerun_command() -> list[str]:
+    """The rerun binary itself where rerun-sdk bundles it (its ``rerun`` script would run it as a
+    child of its own, which outlives a signal to the script), else the script."""
+    try:
+        import rerun_cli
+
+        binary = Path(rerun_cli.__file__).parent / "rerun"
+        if binary.exists():
+            return [str(binary)]
+    except ImportError:
+        pass
     beside = Path(sys.executable).parent / "rerun"
     found = str(beside) if beside.exists() else shutil.which("rerun")
     return [found] if found else [sys.executable, "-m", "rerun"]
+
+
+def _die_with_parent() -> None:
+    """In the child, before it runs: the kernel sends it SIGTERM when its parent dies (Linux
+    PR_SET_PDEATHSIG), so a served viewer never outlives the command that started it."""
+    import ctypes
+    import signal
+
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG = 1
+    except (OSError, AttributeError):
+        pass
 
 
 @dataclass
@@ -244,6 +266,7 @@ class WebViewer:
         proc = subprocess.Popen(
             command, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
             start_new_session=True,  # Ctrl-C reaches the command that owns it, which stops it
+            preexec_fn=_die_with_parent,  # and whatever ends that command (SIGTERM, SIGKILL) ends it
         )  # fmt: skip
         viewer = cls(proc, host, grpc_port, web_port)
         deadline = time.monotonic() + timeout_s

@@ -207,6 +207,20 @@ def bind_address(text: str) -> str:
     return text
 
 
+def tcp_bind_address(text: str) -> str:
+    """An argparse ``type``: ``HOST:PORT`` (port 1 to 65535) a TCP server of this process can listen
+    on, bound and released here (the Foxglove live view's WebSocket server)."""
+    host, port = _host_port(text, 1)
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            probe.bind((host, port))
+        except OSError as exc:
+            reason = "in use by another process" if exc.errno == errno.EADDRINUSE else exc.strerror or exc
+            raise argparse.ArgumentTypeError(f"{text}: cannot listen on TCP port {port}: {reason}") from None
+    return text
+
+
 def key_file(text: str) -> str:
     """An argparse ``type``: a readable, non-empty key file (:func:`hil.io.keys.read_key`)."""
     from hil.io.keys import read_key
@@ -385,6 +399,32 @@ VEHICLE = option(
     default="standin",
     help="MAVLink vehicle file (name in hil/vehicles or a path: channel map, limits, trims)",
 )
+
+
+def mavlink_device(text: str) -> str:
+    """``--device``: a MAVLink link pymavlink opens: ``udpin:``/``udpout:``/``udp:``/``tcp:``/``tcpin:``
+    ``HOST:PORT`` (port 1-65535), or a serial device path (argparse type)."""
+    import argparse
+    import os
+
+    kind, _, rest = text.partition(":")
+    if kind in ("udpin", "udpout", "udp", "udpbcast", "tcp", "tcpin"):
+        host, _, port = rest.rpartition(":")
+        if not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+            raise argparse.ArgumentTypeError(
+                f"{text!r}: a {kind}: link is {kind}:HOST:PORT with a port 1-65535"
+            )
+        return text
+    if text.startswith("/") or text.upper().startswith("COM"):
+        if text.startswith("/") and not os.path.exists(text):
+            raise argparse.ArgumentTypeError(f"{text!r}: no such serial device")
+        return text
+    raise argparse.ArgumentTypeError(
+        f"{text!r}: not a MAVLink link (udpin:/udpout:/tcp:HOST:PORT, or a serial device such as "
+        "/dev/ttyACM0)"
+    )
+
+
 SIGNING_KEY = option(
     "--signing-key",
     run=True,
@@ -545,6 +585,7 @@ BRIDGE = (
     option(
         "--device",
         run=True,
+        type=mavlink_device,
         metavar="URL",
         help=f"MAVLink: udpout:/udpin:/tcp:HOST:PORT or /dev/tty* (default udpout:{HOST}:{MAVLINK_PORT}); "
         "hil run: the vehicle's link (the stand-in is then not started)",
@@ -600,6 +641,7 @@ RECORDER = (
         "--foxglove",
         run=True,
         nargs="?",
+        type=tcp_bind_address,
         const="127.0.0.1:8765",
         metavar="HOST:PORT",
         help="a live Foxglove view: a foxglove-sdk WebSocket server (127.0.0.1:8765 if no address is "
@@ -626,7 +668,12 @@ RECORDER = (
     *node_options(("block",), recorder=False),
 )
 FAKE_VEHICLE = (
-    option("--device", default=f"udpin:{HOST}:{MAVLINK_PORT}", help="where the bridge's MAVLink arrives"),
+    option(
+        "--device",
+        type=mavlink_device,
+        default=f"udpin:{HOST}:{MAVLINK_PORT}",
+        help="where the bridge's MAVLink arrives",
+    ),
     option("--vehicle", default="standin", help="vehicle file whose [servo] table is the servo model"),
     SIGNING_KEY,
     option(
