@@ -392,8 +392,12 @@ class ControllerClient(PeriodicReceiver):
                 self.node.event(
                     "plant_silent", max(self.order.last_step, 0) * self.h, silent_ms=silent_for * 1e3
                 )
-            if silent_for > self.args.exit_after_s:
-                raise RuntimeError(f"no state from the plant for {silent_for:.1f} s")
+            if silent_for > self.args.exit_after_s:  # give up: a clean stop, a failed loop
+                self.node.event(
+                    "peer_lost", max(self.order.last_step, 0) * self.h, silent_s=silent_for,
+                    reason="no state from the plant",
+                )  # fmt: skip
+                break
         self.endpoint.receive_all(self.handle)
         self.finish()
         return EXIT_LOOP_FAILED if self.gates.nonfinite_commands else EXIT_OK

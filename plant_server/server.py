@@ -471,11 +471,13 @@ class PlantServer:
             else:
                 self.missed_frames += 1
                 self.node.event("missed_frame", k * self.h, step=k, failsafe=self.args.failsafe)
-                if clock() - self.last_arrival_ns > dead_ns:
-                    raise RuntimeError(
-                        f"no delivered torque for {self.args.peer_dead_s} s at step {k}: "
-                        "bridge or controller dead"
-                    )
+                if clock() - self.last_arrival_ns > dead_ns:  # give up: a clean stop, a failed loop
+                    self.node.event(
+                        "peer_lost", k * self.h, step=k, silent_s=self.args.peer_dead_s,
+                        reason="no delivered torque: bridge or controller dead",
+                    )  # fmt: skip
+                    self.stop_requested = True
+                    break
                 self.advance(k, self.failsafe_torque(), -1, True)
             self.execution_ns[k % self.R] = clock() - start
             self.send_timing(k)

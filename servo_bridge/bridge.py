@@ -245,8 +245,12 @@ class ServoBridge(PeriodicReceiver):
                 )
                 if hasattr(self.actuator, "neutral"):  # a real vehicle's servos go to neutral
                     self.actuator.neutral(max(self.order.last_step, 0) * self.h)
-            if quiet > self.args.exit_after_s:
-                raise RuntimeError(f"no command from the controller for {quiet:.1f} s")
+            if quiet > self.args.exit_after_s:  # give up: a clean stop, a failed loop
+                self.node.event(
+                    "peer_lost", max(self.order.last_step, 0) * self.h, silent_s=quiet,
+                    reason="no command from the controller",
+                )  # fmt: skip
+                break
         self.endpoint.receive_all(self.handle)
         for message in self.queue:
             self.process(message)

@@ -361,3 +361,32 @@ def test_a_plant_gone_non_finite_fails_the_run_with_exit_3(tmp_path):
     assert not stopped or 590 <= stopped[0]["step"] <= 600, stopped
     assert any("non-finite truth" in r or r.startswith("state_nonfinite") for r in summary["verdict_reasons"])
     assert result.stdout.splitlines()[1].startswith("verdict: failed")
+
+
+@pytest.mark.bench
+@pytest.mark.parametrize(
+    ("module", "peer_option", "reason"),
+    [
+        ("servo_bridge.bridge", "--plant", "no command from the controller"),
+        ("controller_client.client", "--bridge", "no state from the plant"),
+    ],
+)
+def test_a_process_that_gives_up_on_a_silent_peer_stops_cleanly_with_a_failed_loop(
+    tmp_path, module, peer_option, reason
+):
+    """A bridge (or a controller) whose peer never speaks gives up after --exit-after-s: it used to
+    raise (a traceback, exit 1, the launcher then called it dead, and its link counters were lost).
+    Now it records ``peer_lost``, writes its whole report and exits 3."""
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    done = subprocess.run(
+        [sys.executable, "-m", module, "--scenario", "demo_realtime", "--bind", "127.0.0.1:0",
+         peer_option, "127.0.0.1:9", "--exit-after-s", "1", "--out", str(tmp_path)],
+        capture_output=True, text=True, timeout=60, env=env,
+    )  # fmt: skip
+    assert done.returncode == health.EXIT_LOOP_FAILED, done.stderr[-2000:]
+    assert "Traceback" not in done.stderr
+    name = "bridge" if module.startswith("servo") else "controller"
+    report = json.loads((tmp_path / f"{name}.json").read_text())
+    lost = [e for e in report["events"] if e["kind"] == "peer_lost"]
+    assert len(lost) == 1 and lost[0]["reason"] == reason
+    assert report["links"] and report["error"] == "the loop failed: peer_lost"

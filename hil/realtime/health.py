@@ -54,6 +54,7 @@ FAILED: dict[str, str] = {
     "peer_locked_out": "a peer's datagrams were refused for longer than the peer timeout",
     "failsafe_limit": "the loop was held in failsafe for longer than the failsafe limit",
     "process_died": "a bench process died",
+    "peer_lost": "a peer stayed silent until the process gave up on it (--peer-dead-s, --exit-after-s)",
 }
 """Event kinds that make a run ``failed``, with the reason the verdict gives."""
 
