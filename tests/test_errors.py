@@ -72,6 +72,8 @@ def _files(d: Path) -> dict[str, Path]:
     put("tiny_step.toml", GOOD.replace("duration_s = 1.0", "duration_s = 100.0\nstep_s = 1e-9"))
     put("noise_inf.toml", GOOD + '[disturbance]\nkind = "white_noise"\nstd_Nm = inf\n')
     put("noise_negative.toml", GOOD + '[disturbance]\nkind = "white_noise"\nstd_Nm = -5.0\n')
+    put("noise_huge.toml", GOOD + '[disturbance]\nkind = "white_noise"\nstd_Nm = 1e300\n')
+    put("attitude_huge.toml", GOOD + "[plant]\ninitial_attitude_rad = [1e300, 0.0, 0.0]\n")
     put("gain_nan.toml", GOOD + "[gains.smdo]\nalpha1 = nan\n")
     put("campaign_1e9_seeds.toml", CAMPAIGN + "seed = { first = 0, count = 1_000_000_000 }\n")
     put("campaign_grid.toml", CAMPAIGN + "fault_scale = [" + ", ".join(["1.0"] * 1000) + "]\nseed = "
@@ -124,6 +126,16 @@ CASES = [
         "listed: noise std negative",
         ["sim", "{noise_negative.toml}"],
         ["noise_negative.toml", "disturbance.std_Nm", "greater than or equal to 0"],
+    ),
+    (
+        "noise std 1e300",
+        ["sim", "{noise_huge.toml}"],
+        ["noise_huge.toml", "disturbance.std_Nm", "less than or equal to 100000000"],
+    ),
+    (
+        "initial attitude 1e300",
+        ["sim", "{attitude_huge.toml}"],
+        ["attitude_huge.toml", "plant.initial_attitude_rad", "outside the plant's envelope"],
     ),
     ("a gain NaN", ["sim", "{gain_nan.toml}"], ["gain_nan.toml", "gains.smdo.alpha1", "finite"]),
     ("scenario not found", ["sim", "no_such_scenario"], ["no_such_scenario.toml", "file not found"]),

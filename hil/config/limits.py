@@ -25,3 +25,8 @@ MAX_EXTENDS_DEPTH = 16
 
 MAX_FILE_BYTES = 4_000_000
 """The largest data file (bytes); the shipped ones are a few kB."""
+
+MAX_TORQUE_NM = 1e8
+"""The largest torque a scenario may name (a disturbance's standard deviation, a bias): the bridge's
+cap on any command (``--torque-limit-Nm``), 120 times the heavy canopy's q S b. A larger one is no
+disturbance the bench could meet, and its square overflows the noise model's arithmetic."""

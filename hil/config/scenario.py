@@ -18,7 +18,7 @@ from pydantic import ConfigDict, Field
 
 from hil import AXES
 from hil.config.controllers import ControllerTable, resolve_controller
-from hil.config.limits import MAX_DURATION_S, MAX_STEPS
+from hil.config.limits import MAX_DURATION_S, MAX_STEPS, MAX_TORQUE_NM
 from hil.config.loading import PACKAGE_DIR, ConfigError, FieldError, data_file, load
 from hil.config.parameters import load_parameter_set, trim_state
 from hil.core.actuation import (
@@ -128,6 +128,16 @@ class PlantConfig:
     # The controller's Ip = controller_inertia_scale * plant Ip (1 = exact model).
     controller_inertia_scale: Annotated[float, Gt(0)] = 1.0
 
+    def __post_init__(self) -> None:  # the start must lie inside the plant's envelope (docs/integrity.md)
+        from hil.core.plausibility import ENVELOPE
+
+        for name, values, bound in (
+            ("initial_attitude_rad", self.initial_attitude_rad, ENVELOPE.attitude_rad),
+            ("initial_rate_rad_s", self.initial_rate_rad_s, ENVELOPE.rate_rad_s),
+        ):
+            if max(abs(v) for v in values) > bound:
+                raise FieldError(name, f"{list(values)} is outside the plant's envelope (|x| <= {bound:g})")
+
 
 @dataclass(frozen=True)
 class StepReference:
@@ -164,7 +174,7 @@ class ChirpConfig:
 class DisturbanceConfig:
     __pydantic_config__ = _STRICT
     kind: Literal["none", "white_noise"] = "none"
-    std_Nm: Annotated[float, Ge(0)] = 0.0
+    std_Nm: Annotated[float, Interval(ge=0, le=MAX_TORQUE_NM)] = 0.0  # hil/config/limits.py
     sample_time_s: Annotated[float, Gt(0)] = 0.001
 
 
