@@ -80,6 +80,34 @@ def test_a_rejected_datagram_does_not_count_as_lost_and_moves_nothing():
     assert stats.lost == 0 and stats.received == 4 and stats.last_seq == 5
 
 
+def test_a_real_peer_whose_replies_are_refused_never_falls_behind_its_own_window():
+    """A bridge tricked by forged commands into answering steps the plant has not sent: its replies
+    are refused (``unsent_step``), many more than the window is wide. They still move the window,
+    because their sender is the window's own: its next real reply is taken, nothing counts as lost,
+    and it is not locked out. The same numbers from another source move nothing."""
+    stats = LinkStats("delivered", max_step=10)
+    expect = {MessageType.DELIVERED}
+    values = _values(MessageType.DELIVERED)
+    bridge, forger = ("127.0.0.1", 1), ("127.0.0.1", 2)
+    for seq in range(5):
+        assert stats.accept(encode(MessageType.DELIVERED, seq, seq, 0, values=values), expect, bridge)
+    for seq in range(5, 5 + 3 * SEQ_WINDOW):  # refused: steps far beyond the last sent
+        assert (
+            stats.accept(encode(MessageType.DELIVERED, seq, 10**6 + seq, 0, values=values), expect, bridge)
+            is None
+        )
+    seq = 5 + 3 * SEQ_WINDOW
+    assert stats.accept(encode(MessageType.DELIVERED, seq, 7, 0, values=values), expect, bridge) is not None
+    assert stats.rejected["unsent_step"] == 3 * SEQ_WINDOW and stats.rejected["sequence"] == 0
+    assert stats.lost == 0
+    # a forger's refused datagrams, ahead of the window, move nothing: the bridge's next one is taken
+    for k in range(1, 3 * SEQ_WINDOW):
+        stats.accept(encode(MessageType.DELIVERED, seq + k, 10**6, 0, values=values), expect, forger)
+    assert (
+        stats.accept(encode(MessageType.DELIVERED, seq + 1, 8, 0, values=values), expect, bridge) is not None
+    )
+
+
 def test_a_window_moves_only_to_a_sender_that_confirms_it_while_the_window_is_quiet():
     """A forger far ahead, interleaved with a live peer, never captures the window however many it
     sends; a peer that restarted (the window quiet) is followed after RESYNC_AFTER datagrams, with

@@ -598,13 +598,17 @@ class SequenceWindow:
         self.noted = {n for n in self.noted if seq_distance(n, seq) > 0}
         self.newest, self.source = seq, source
 
-    def note(self, seq: int) -> None:
+    def note(self, seq: int, source: Address | None = None) -> None:
         """A datagram with this number arrived and was rejected after its integrity checks: it is not
-        a gap (it does not move the window)."""
+        a gap. From the sender of the newest one it moves the window too: that sender used the
+        number (a real peer whose replies are refused must not fall behind its own window); from
+        any other source it moves nothing."""
         if self.newest is None:
             return
         d = seq_distance(seq, self.newest)
-        if 0 < d <= SEQ_WINDOW and len(self.noted) < SEQ_WINDOW:
+        if 0 < d <= SEQ_WINDOW and source is not None and source == self.source:
+            self.take(seq, source)
+        elif 0 < d <= SEQ_WINDOW and len(self.noted) < SEQ_WINDOW:
             self.noted.add(seq)
         elif -SEQ_WINDOW < d <= 0:
             self._arrived(-d)
@@ -738,7 +742,7 @@ class LinkStats:
             message = decode(data, expect, self.key)
         except ProtocolError as exc:
             if exc.seq is not None:  # header and trailer intact: its number arrived, not a gap
-                self._sequence.note(exc.seq)
+                self._sequence.note(exc.seq)  # a damaged datagram moves nothing
             self._reject(exc.reason, str(exc), source, len(data))
             return None
         now = time.monotonic_ns()
@@ -746,7 +750,7 @@ class LinkStats:
         reason, resync_time, resync_seq = self._check(message, source, control, now)
         if reason is not None:
             if reason in ("unsent_step", "future") and not control:
-                self._sequence.note(message.seq)
+                self._sequence.note(message.seq, source)
             self._reject(reason, REJECTS[reason], source, len(data))
             return None
         self._sim_time_s = message.sim_time_ns / 1e9
@@ -814,7 +818,7 @@ class LinkStats:
         """The receiver refuses what a valid datagram says (``implausible``: a measurement no body
         can give): rejected, never used, never answered; its number arrived (not a gap), and it
         moves no window."""
-        self._sequence.note(message.seq)
+        self._sequence.note(message.seq, message.source)
         self._reject(reason, detail, message.source, 0)
 
     def discard(self, reason: str) -> None:
