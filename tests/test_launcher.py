@@ -74,6 +74,8 @@ def test_a_killed_plant_is_named_and_the_others_reports_are_kept(tmp_path):
     assert summary["verdict"] == "failed" and list(summary)[:2] == ["verdict", "verdict_reasons"]
     died = [e for e in summary["events"] if e["kind"] == "process_died"]
     assert [(e["process"], e["exit_code"], e["first"]) for e in died] == [("plant", -9, True)]
+    if not summary["steps"]:  # its log died with it: said so, not "it ran no step"
+        assert any("the plant died before it wrote its log" in r for r in summary["verdict_reasons"])
     for name in ("controller", "bridge"):  # their reports are there, and they saw the plant go
         process = summary["processes"][name]
         assert process["exit_code"] == 0 and process["ok"], (name, process)

@@ -309,7 +309,10 @@ def judge(summary: dict[str, Any]) -> tuple[str, list[str]]:
     extra = _process_findings(summary, died)
     F, D = health.FAILED_VERDICT, health.DEGRADED_VERDICT
     if not summary.get("steps"):
-        extra.append((F, "no steps: the plant ran no step"))
+        if "plant" in died:  # its report and logs died with it: how far it got is unknown
+            extra.append((F, "no steps: the plant died before it wrote its log (how far it ran is unknown)"))
+        else:
+            extra.append((F, "no steps: the plant ran no step"))
     loop = summary.get("loop") or {}
     for what, step in (loop.get("first_nonfinite_step") or {}).items():
         if step is not None:
