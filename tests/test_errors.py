@@ -10,6 +10,7 @@ every subcommand's options with absurd values.
 
 from __future__ import annotations
 
+import os
 import socket
 import subprocess
 import sys
@@ -72,6 +73,8 @@ def _files(d: Path) -> dict[str, Path]:
     put("tiny_step.toml", GOOD.replace("duration_s = 1.0", "duration_s = 100.0\nstep_s = 1e-9"))
     put("noise_inf.toml", GOOD + '[disturbance]\nkind = "white_noise"\nstd_Nm = inf\n')
     put("noise_negative.toml", GOOD + '[disturbance]\nkind = "white_noise"\nstd_Nm = -5.0\n')
+    os.mkfifo(d / "fifo.toml")  # reading it would block for ever
+    files["fifo.toml"] = d / "fifo.toml"
     put("noise_huge.toml", GOOD + '[disturbance]\nkind = "white_noise"\nstd_Nm = 1e300\n')
     put("attitude_huge.toml", GOOD + "[plant]\ninitial_attitude_rad = [1e300, 0.0, 0.0]\n")
     put("gain_nan.toml", GOOD + "[gains.smdo]\nalpha1 = nan\n")
@@ -127,6 +130,7 @@ CASES = [
         ["sim", "{noise_negative.toml}"],
         ["noise_negative.toml", "disturbance.std_Nm", "greater than or equal to 0"],
     ),
+    ("a FIFO as the scenario", ["sim", "{fifo.toml}"], ["fifo.toml", "not a regular file"]),
     (
         "noise std 1e300",
         ["sim", "{noise_huge.toml}"],

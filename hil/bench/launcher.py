@@ -210,6 +210,18 @@ def _write_json(path: Path, data: dict, reserved: Path | None = None) -> str | N
         return f"cannot write {path}: {exc.strerror or exc}"
 
 
+def _no_log_reason(out: Path) -> str:
+    """Why a process that died at start left an empty log: most often, a full disk."""
+    try:
+        stat = os.statvfs(out)
+    except OSError as exc:
+        return f"(its log is empty; the run directory {out} cannot be read: {exc.strerror or exc})"
+    free = stat.f_bavail * stat.f_frsize
+    if free < 1 << 20:
+        return f"(its log is empty: the disk of the run directory {out} is full, {free:,} bytes free)"
+    return "(its log is empty)"
+
+
 def _log_tail(out: Path, name: str, lines: int = 8) -> str:
     for suffix in (".log", ".stderr"):
         path = out / f"{name}{suffix}"
@@ -504,9 +516,8 @@ def _wait_ready(procs: dict[str, subprocess.Popen], out: Path, timeout_s: float)
                 report = read_report(out / f"{name}.json") or {}
                 if proc.returncode == health.EXIT_USAGE and report.get("error"):  # it refused, in one line
                     raise RunRefused(f"{name}: {report['error']}")
-                raise BenchError(
-                    f"{name} exited before it was ready (code {proc.returncode}):\n{_log_tail(out, name)}"
-                )
+                tail = _log_tail(out, name) or _no_log_reason(out)
+                raise BenchError(f"{name} exited before it was ready (code {proc.returncode}):\n{tail}")
         streams = {proc.stdout: name for name, proc in pending.items() if proc.stdout is not None}
         remaining = deadline - time.monotonic()
         if remaining <= 0:

@@ -58,6 +58,8 @@ def _parse(path: Path) -> dict[str, Any]:
     try:
         if path.is_dir():
             raise ConfigError(path, "<file>", "is a directory, not a TOML file")
+        if path.exists() and not path.is_file():  # a FIFO or a device: reading it could block for ever
+            raise ConfigError(path, "<file>", "is not a regular file (a pipe or a device?), not a TOML file")
         size = path.stat().st_size
         if size > MAX_FILE_BYTES:
             raise ConfigError(path, "<file>", f"{size:,} bytes; a data file has at most {MAX_FILE_BYTES:,}")
