@@ -59,9 +59,16 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     except LawFailure as exc:
         print(f"hil sim: the control law failed ({exc.kind}): {exc}", file=sys.stderr)
         return EXIT_LOOP_FAILED
+    lost = [m for m in metrics if not m["finite"]]
+    for m in lost:  # a diverged run is the loop's failure, whatever its numbers
+        at = m["diverged_at_s"]
+        when = f"at {at:.4g} s" if at is not None else "(a non-finite value)"
+        label = m["controller"] + (" + SMDO" if m["smdo"] else "")
+        print(f"hil sim: {label} diverged {when}: its error metrics are inf", file=sys.stderr)
+    code = EXIT_LOOP_FAILED if lost else 0
     if args.json:
         print(json.dumps(metrics, indent=2))
-        return 0
+        return code
     keys = (
         "peak_error_rad",
         "peak_error_after_onset_rad",
@@ -81,7 +88,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         for k in keys:
             v = m[k]
             print(f"    {k:32s} {v:.4g}" if isinstance(v, float) else f"    {k:32s} {v}")
-    return 0
+    return code
 
 
 ACTUATION_ORDER = ("ideal", "limited", "brakes")

@@ -70,3 +70,41 @@ class PaperFpbsmc:
 
     def step(self, t, measurement, reference, dt) -> ControlOutput:
         return self.law.compute(t, measurement, reference)
+
+
+class HugeTorque(RaisingLaw):
+    """A finite torque the plant cannot survive: it diverges on the first step."""
+
+    def step(self, t, measurement, reference, dt):
+        return np.full(3, 1e300)
+
+
+class RaisesInInit:
+    def __init__(self, setup: ControllerSetup) -> None:
+        raise RuntimeError("no calibration file")
+
+    def reset(self) -> None:
+        pass
+
+    def step(self, t, measurement, reference, dt):
+        return np.zeros(3)
+
+
+class RaisesInReset(RaisingLaw):
+    def reset(self) -> None:
+        raise KeyError("state")
+
+
+class StringTorque(RaisingLaw):
+    def step(self, t, measurement, reference, dt):
+        return ["1.0", "0.0", "0.0"]
+
+
+class BoolTorque(RaisingLaw):
+    def step(self, t, measurement, reference, dt):
+        return [True, False, 0.0]
+
+
+class ComplexTorque(RaisingLaw):
+    def step(self, t, measurement, reference, dt):
+        return np.array([1.0 + 2.0j, 0.0, 0.0])

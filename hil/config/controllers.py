@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from pydantic import ConfigDict
 
 from hil.config.loading import ConfigError, validate
@@ -181,6 +182,37 @@ class ControllerChoice:
         return PluginLaw(self.name, instance, setup)
 
 
+# The setup a law is tried with when it is named: a nominal substage (diagonal Ip, 1 kHz, roll,
+# pitch and yaw tracked). A law that cannot be built or reset with it is refused before any run.
+TRIAL_SETUP = ControllerSetup(np.diag([30.0, 40.0, 20.0]), 0.001, np.ones(3))
+
+
+def _tried(choice: ControllerChoice, origin: str, where: str) -> ControllerChoice:
+    """``choice`` once its law has been built and reset: an exception there is a ConfigError."""
+    try:
+        law = choice.build(TRIAL_SETUP)
+        law.reset()
+    except Exception as exc:  # the user's code: any exception means the law cannot run
+        raise ConfigError(
+            origin, where, f"{choice.name}: building and resetting the law raised {type(exc).__name__}: {exc}"
+        ) from None
+    return choice
+
+
+def anchored_table(table: ControllerTable | None, base: str | Path) -> ControllerTable | None:
+    """``table`` with its law :func:`anchored` at ``base``."""
+    return None if table is None else dataclasses.replace(table, law=anchored(table.law, base))
+
+
+def anchored(name: str, base: str | Path) -> str:
+    """``name`` with a relative ``file.py:Class`` made absolute from the directory ``base`` (the
+    directory of the file that names it); any other name as it is."""
+    module, sep, attribute = name.partition(":")
+    if not (sep and module.endswith(".py")) or Path(module).is_absolute():
+        return name
+    return f"{(Path(base) / module).resolve()}:{attribute}"
+
+
 def resolve_controller(
     name: str, table: ControllerTable | None = None, origin: str = "--controller", where: str = ""
 ) -> ControllerChoice:
@@ -188,12 +220,15 @@ def resolve_controller(
     ``origin`` is the file or the option it came from, ``where`` its field in a file ("" for an option)."""
     if not isinstance(name, str) or not name:
         raise ConfigError(origin, where, f"a controller name must be a non-empty string (got {name!r})")
+    if table is not None and table.name is not None and is_builtin(table.name):
+        raise ConfigError(
+            origin, "controller.name", f"{table.name!r} is a paper's law: a user's law needs a name of its own"
+        )
     if is_builtin(name):
         return ControllerChoice(name)
     if table is not None and name in (table.name, table.law):
         cls = law_class(table.law, origin, "controller.law")
-        return ControllerChoice(
-            name, cls, law_parameters(cls, table.parameters, origin, "controller.parameters")
-        )
+        parameters = law_parameters(cls, table.parameters, origin, "controller.parameters")
+        return _tried(ControllerChoice(name, cls, parameters), origin, "controller.law")
     cls = law_class(name, origin, where)
-    return ControllerChoice(name, cls, law_parameters(cls, {}, origin, where))
+    return _tried(ControllerChoice(name, cls, law_parameters(cls, {}, origin, where)), origin, where)

@@ -17,7 +17,7 @@ from annotated_types import Ge, Gt, Interval, Len
 from pydantic import ConfigDict, Field
 
 from hil import AXES
-from hil.config.controllers import ControllerTable, resolve_controller
+from hil.config.controllers import ControllerTable, anchored, anchored_table, resolve_controller
 from hil.config.limits import MAX_DURATION_S, MAX_STEPS
 from hil.config.loading import PACKAGE_DIR, ConfigError, FieldError, data_file, load
 from hil.config.parameters import load_parameter_set, trim_state
@@ -273,7 +273,13 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     """Load ``hil/scenarios/NAME.toml`` or a path; every error names the file and field."""
     path = data_file(name_or_path, SCENARIO_DIR)
     scenario = load(path, Scenario)
-    scenario = replace(scenario, source_path=str(path))
+    here = path.parent  # a law named as file.py:Class is found from the scenario's directory
+    scenario = replace(
+        scenario,
+        source_path=str(path),
+        scenario=replace(scenario.scenario, controllers=[anchored(c, here) for c in scenario.scenario.controllers]),
+        controller=anchored_table(scenario.controller, here),
+    )
     if scenario.plant.inertia_kg_m2 is None or scenario.actuator.kind != "ideal":
         try:
             params = load_parameter_set(scenario.plant.parameter_set)

@@ -62,6 +62,7 @@ from hil.core.actuation import (
     initial_actuation_state,
 )
 from hil.core.bldc import SERVO_CHANNEL, SERVO_STATE, initial_servo_state, servo_channel, servo_delivery
+from hil.core.controllers.base import LawFailure
 from hil.core.controllers.compiled import (
     CONTROL_OUTPUT,
     CONTROL_PARAMETERS,
@@ -94,6 +95,7 @@ from hil.sim.metrics import (
     accumulate_estimate,
     accumulate_tracking,
     compute_metrics,
+    failed_run_metrics,
     initial_sums,
     metric_config,
     metrics_from_sums,
@@ -716,7 +718,7 @@ class BatchSimulator:
         compiled_result = self._run_compiled(chunk_steps, progress) if self.cases else None
         scalar = [c for c in self.all_cases if not compiled(c)]
         started = time.perf_counter()
-        results = [simulate_case(c) for c in scalar]
+        results = [_simulate_or_fail(c) for c in scalar]
         wall = time.perf_counter() - started
         laws = sorted({c.controller for c in scalar})
         steps = len(scalar) * self.steps
@@ -724,9 +726,13 @@ class BatchSimulator:
             f"batch: {', '.join(laws)} cannot be compiled: {len(scalar)} run(s) in the scalar simulator, "
             f"{steps} steps in {wall:.2f} s ({steps / max(wall, 1e-9):,.0f} steps/s)"
         )
+        failures = [str(r) for r in results if isinstance(r, LawFailure)]
+        if failures:
+            line += f"; {len(failures)} of them failed (finite false, law_failure), first: {failures[0]}"
         fallback: dict[str, object] = {
             "line": line,
             "runs": len(scalar),
+            "failed_runs": len(failures),
             "controllers": laws,
             "wall_s": wall,
             "steps_per_s": steps / wall if wall > 0 else None,
@@ -745,6 +751,13 @@ class BatchSimulator:
                     traces.append(next(compiled_traces))
             else:
                 result = next(scalar_results)
+                if isinstance(result, LawFailure):  # that run's failure: the others go on
+                    metrics.append(
+                        failed_run_metrics(case.scenario, case.controller, case.observer, result.kind, str(result))
+                    )
+                    if self.record:
+                        traces.append(_lost_trace(self.steps))
+                    continue
                 metrics.append(compute_metrics(case.scenario, result))
                 if self.record:
                     traces.append(_trace_of(result))
@@ -752,6 +765,23 @@ class BatchSimulator:
             progress(self.steps, self.steps)
         stacked = np.stack(traces) if self.record else None
         return BatchResult(self.all_cases, metrics, stacked, self.dt, fallback)
+
+
+def _simulate_or_fail(case: BatchCase) -> SimulationResult | LawFailure:
+    """The scalar run of a user's law, or its law's failure (raising, a non-finite torque)."""
+    try:
+        return simulate_case(case)
+    except LawFailure as exc:
+        return exc
+
+
+def _lost_trace(steps: int) -> np.ndarray:
+    """The series of a run whose law failed: NaN throughout (nothing of it is kept)."""
+    trace = np.zeros(steps, TRACE)
+    for name in TRACE_SERIES:
+        trace[name] = np.nan
+    trace["law_bound"] = np.nan
+    return trace
 
 
 def _trace_of(result: SimulationResult) -> np.ndarray:

@@ -54,6 +54,23 @@ MetricName = Literal[
     "fault_estimate_relative_error",
 ]
 METRIC_NAMES: tuple[MetricName, ...] = get_args(MetricName)
+# the error metrics a diverged or non-finite run gets as inf, whatever its sums say: its attitude
+# is lost from ``diverged_at_s`` on, and a NaN compares as neither large nor small
+LOST_RUN_METRICS: tuple[MetricName, ...] = (
+    "peak_error_rad",
+    "peak_error_after_onset_rad",
+    "peak_error_after_tf_rad",
+    "rms_error_after_tf_rad",
+    "rms_error_after_onset_rad",
+    "final_error_rad",
+    "settling_time_s",
+    "settling_after_onset_s",
+    "time_outside_bound_s",
+    "time_outside_bound_after_tf_s",
+    "disturbance_estimate_rms_error",
+    "disturbance_estimate_relative_error",
+    "fault_estimate_relative_error",
+)
 
 # what the accumulator needs to know of a run
 METRIC_CONFIG = np.dtype(
@@ -291,6 +308,10 @@ def metrics_from_sums(
     diverged = float(sums["diverged_at"])
     metrics["diverged_at_s"] = diverged if math.isfinite(diverged) else None
     metrics["finite"] = metrics["finite"] and not math.isfinite(diverged)
+    if not metrics["finite"]:  # a lost run scores as badly as a run can: no rule may hold on it
+        for key in LOST_RUN_METRICS:
+            if observer or "estimate" not in key:  # no SMDO: no estimate, None
+                metrics[key] = math.inf
     metrics["peak_applied_torque_Nm"] = float(sums["peak_applied_torque"])
     metrics["actuation"] = scenario.actuator.kind
     return metrics
@@ -415,6 +436,18 @@ def compute_metrics(scenario: Scenario, result: SimulationResult) -> dict:
         series(result.disturbance_torque) if result.observer else no_rows,
     )
     return metrics_from_sums(scenario, result.controller, result.observer, sums[0], scenario.scenario.step_s)
+
+
+def failed_run_metrics(scenario: Scenario, controller: str, observer: bool, kind: str, message: str) -> dict:
+    """The metrics of a run whose law failed (a :class:`~hil.core.controllers.base.LawFailure`):
+    ``finite`` false, every error metric inf, and ``law_failure``: the failure's event kind
+    (:mod:`hil.realtime.health`) and message. The run is that run's failure, not the study's."""
+    sums = initial_sums()[0]
+    sums["nonfinite"] = True
+    metrics = metrics_from_sums(scenario, controller, observer, sums, scenario.scenario.step_s)
+    metrics["duration_s"] = scenario.scenario.duration_s
+    metrics["law_failure"] = {"kind": kind, "message": message}
+    return metrics
 
 
 def keeps_bound(metrics: dict) -> bool:

@@ -36,7 +36,7 @@ from typing import TYPE_CHECKING, Annotated
 from annotated_types import Ge, Gt, Interval, Len
 from pydantic import ConfigDict
 
-from hil.config.controllers import resolve_controller
+from hil.config.controllers import anchored, resolve_controller
 from hil.config.limits import MAX_DURATION_S, MAX_RUNS
 from hil.config.loading import PACKAGE_DIR, ConfigError, data_file, load, validate
 from hil.config.scenario import ControllerName, Scenario, load_scenario, step_count_problem
@@ -195,6 +195,10 @@ def load_spec(name_or_path: str | Path) -> CampaignSpec:
     """Load and check a campaign spec; every error names the file, the field and the reason."""
     path = data_file(name_or_path, CAMPAIGN_DIR)
     spec = replace(load(path, CampaignSpec), source_path=str(path))
+    spec = replace(  # a law named as file.py:Class is found from the campaign's directory
+        spec,
+        sweep=[replace(s, controller=[anchored(c, path.parent) for c in s.controller]) for s in spec.sweep],
+    )
     runs = [sweep.run_count for sweep in spec.sweep]  # refused before a single run is built
     if sum(runs) > MAX_RUNS:
         i = max(range(len(runs)), key=runs.__getitem__)

@@ -39,13 +39,34 @@ def _settle(run: dict, key: str = "settling_time_s") -> float:
 class _Runs:
     def __init__(self, runs: list[dict]) -> None:
         self.index = {(r["scenario"], r["controller"], r["smdo"]): r for r in runs}
+        self.touched: list[dict] = []  # the runs read since the last claim was decided
 
     def get(self, scenario: str, controller: str, smdo: bool) -> dict | None:
-        return self.index.get((scenario, controller, smdo))
+        run = self.index.get((scenario, controller, smdo))
+        if run is not None:
+            self.touched.append(run)
+        return run
 
     def require(self, scenario: str, controller: str, smdo: bool) -> dict:
         """A run the caller knows is there (it has checked with :meth:`get`)."""
-        return self.index[(scenario, controller, smdo)]
+        run = self.index[(scenario, controller, smdo)]
+        self.touched.append(run)
+        return run
+
+    def judged(self, claim: dict) -> dict:
+        """``claim``, failed if any run it read diverged or went non-finite (``finite`` false):
+        such a run's numbers say nothing about the law, so no rule may hold on them."""
+        lost = sorted(
+            {f"{r['scenario']} {r['controller']} smdo={'on' if r['smdo'] else 'off'}" for r in self.touched
+             if not r.get("finite", True)}
+        )  # fmt: skip
+        self.touched.clear()
+        if lost:
+            claim["reproduced"] = False
+            claim["diverged_runs"] = lost
+            if "old" in claim:
+                claim["old"]["reproduced"] = False
+        return claim
 
 
 def _claim(
@@ -123,7 +144,10 @@ def evaluate_claims(run_list: list[dict], windows: dict[str, dict] | None = None
     """
     runs = _Runs(run_list)
     b2 = [f"iv_b2_fault_{f}" for f in FAULTS]
-    claims = []
+    claims: list[dict] = []
+
+    def decide(claim: dict) -> None:
+        claims.append(runs.judged(claim))
 
     def compare(key: str, settle: bool = False) -> Check:
         def fn(sc: str, o: bool, f: dict, b: dict, p: dict) -> tuple[bool, dict]:
@@ -145,7 +169,7 @@ def evaluate_claims(run_list: list[dict], windows: dict[str, dict] | None = None
         ),
     ):
         checks = None if model_check is None else [(model_check[kind]["consistent"], dict(model_check[kind]))]
-        claims.append(
+        decide(
             _claim(
                 f"IV-A1-{kind.replace('_', '-')}",
                 "The yaw outputs of the 9-DOF model and the second-order model remain consistent (Fig. 5).",
@@ -164,7 +188,7 @@ def evaluate_claims(run_list: list[dict], windows: dict[str, dict] | None = None
 
     a2 = runs.get("iv_a2_fault_model", "smc", False)
     w = (windows or {}).get("iv_a2_fault_model")
-    claims.append(
+    decide(
         _claim(
             "IV-A2-jump",
             "SMC: the tracking error changes abruptly when the actuator fault occurs (Fig. 6).",
@@ -179,7 +203,7 @@ def evaluate_claims(run_list: list[dict], windows: dict[str, dict] | None = None
             ],
         )
     )
-    claims.append(
+    decide(
         _claim(
             "IV-A2-fails",
             "SMC fails to track the desired attitude precisely under the fault (Fig. 6).",
@@ -200,7 +224,7 @@ def evaluate_claims(run_list: list[dict], windows: dict[str, dict] | None = None
 
     b1 = "iv_b1_no_faults"
     trio = ("fpbsmc", "bsmc", "pbc")
-    claims.append(
+    decide(
         _claim(
             "IV-B1-all-track",
             "Without faults, FPBSMC, BSMC and PBC all track the sinusoid (Fig. 7).",
@@ -226,7 +250,7 @@ def evaluate_claims(run_list: list[dict], windows: dict[str, dict] | None = None
             ),
         )
     )
-    claims.append(
+    decide(
         _claim(
             "IV-B1-faster",
             "FPBSMC converges faster than BSMC and PBC (Fig. 7b).",
@@ -234,7 +258,7 @@ def evaluate_claims(run_list: list[dict], windows: dict[str, dict] | None = None
             _each(runs, [b1], trio, [False], compare("settling_time_s", settle=True)),
         )
     )
-    claims.append(
+    decide(
         _claim(
             "IV-B1-inside",
             "FPBSMC's tracking error stays inside the prescribed boundary (Fig. 7b).",
@@ -251,7 +275,7 @@ def evaluate_claims(run_list: list[dict], windows: dict[str, dict] | None = None
             ),
         )
     )
-    claims.append(
+    decide(
         _claim(
             "IV-B1-final",
             "FPBSMC's final error is smaller than BSMC's and PBC's (Fig. 7b).",
@@ -260,7 +284,7 @@ def evaluate_claims(run_list: list[dict], windows: dict[str, dict] | None = None
         )
     )
 
-    claims.append(
+    decide(
         _claim(
             "IV-B2-peak",
             "Under faults (a)-(d), FPBSMC's error peak is smaller than BSMC's and PBC's (Figs. 8-11).",
@@ -268,7 +292,7 @@ def evaluate_claims(run_list: list[dict], windows: dict[str, dict] | None = None
             _each(runs, b2, trio, [True, False], compare("peak_error_after_onset_rad")),
         )
     )
-    claims.append(
+    decide(
         _claim(
             "IV-B2-faster",
             "Under faults, FPBSMC converges faster than BSMC and PBC.",
@@ -283,7 +307,7 @@ def evaluate_claims(run_list: list[dict], windows: dict[str, dict] | None = None
             ),
         )
     )
-    claims.append(
+    decide(
         _claim(
             "IV-B2-final",
             "Under faults, FPBSMC's final error is smaller than BSMC's and PBC's.",
@@ -298,7 +322,7 @@ def evaluate_claims(run_list: list[dict], windows: dict[str, dict] | None = None
             ),
         )
     )
-    claims.append(
+    decide(
         _claim(
             "IV-B2-bsmc-leaves",
             "Under fault (a), BSMC's error seriously exceeds the boundary (Fig. 8b).",
@@ -315,7 +339,7 @@ def evaluate_claims(run_list: list[dict], windows: dict[str, dict] | None = None
             ),
         )
     )
-    claims.append(
+    decide(
         _claim(
             "IV-B2-degrade",
             "BSMC and PBC degrade as the faults grow, with or without SMDO (Figs. 9-11).",
@@ -323,7 +347,7 @@ def evaluate_claims(run_list: list[dict], windows: dict[str, dict] | None = None
             _degradation(runs, b2),
         )
     )
-    claims.append(
+    decide(
         _claim(
             "IV-B2-fail-d",
             "Under fault (d), BSMC and PBC fail: the error drastically exceeds the boundary (Fig. 11).",
@@ -344,7 +368,7 @@ def evaluate_claims(run_list: list[dict], windows: dict[str, dict] | None = None
             ),
         )
     )
-    claims.append(
+    decide(
         _claim(
             "IV-B2-fpbsmc-no-smdo-d",
             "Without SMDO, FPBSMC's error exceeds the boundary under fault (d) (Fig. 11).",
@@ -361,7 +385,7 @@ def evaluate_claims(run_list: list[dict], windows: dict[str, dict] | None = None
             ),
         )
     )
-    claims.append(
+    decide(
         _claim(
             "IV-B2-fpbsmc-smdo-inside",
             "With SMDO, FPBSMC keeps the error inside the boundary under every fault.",
@@ -378,7 +402,7 @@ def evaluate_claims(run_list: list[dict], windows: dict[str, dict] | None = None
             ),
         )
     )
-    claims.append(
+    decide(
         _claim(
             "IV-B2-smdo-accurate",
             "SMDO accurately estimates the lumped disturbance torque (Fig. 12).",
@@ -401,7 +425,7 @@ def evaluate_claims(run_list: list[dict], windows: dict[str, dict] | None = None
             ),
         )
     )
-    claims.append(
+    decide(
         _claim(
             "IV-B2-smdo-lowers",
             "SMDO lowers FPBSMC's steady-state error.",
@@ -424,7 +448,7 @@ def evaluate_claims(run_list: list[dict], windows: dict[str, dict] | None = None
             else None,
         )
     )
-    claims.append(
+    decide(
         _claim(
             "IV-B3-inside",
             "Chirp under fault (c): FPBSMC + SMDO keeps the error inside the boundary (Fig. 13).",
@@ -444,7 +468,7 @@ def evaluate_claims(run_list: list[dict], windows: dict[str, dict] | None = None
             ),
         )
     )
-    claims.append(
+    decide(
         _claim(
             "IV-B3-estimate",
             "Chirp under fault (c): SMDO estimates the lumped disturbance accurately (Fig. 13c).",

@@ -70,6 +70,7 @@ def _row(controller: str, delay_ms: float, jitter_ms: float, text: str, m: dict)
         "time_outside_bound_s": m["time_outside_bound_s"],
         "breach_steps": m["breach_steps"],
         "finite": m["finite"],
+        "law_failure": "{kind}: {message}".format(**m["law_failure"]) if "law_failure" in m else "",
     }
 
 

@@ -135,14 +135,25 @@ class PluginLaw:
             out = self.user_law.step(t, seen, wanted, dt)
         except Exception as exc:  # the user's code: any exception is the law's failure
             raise LawFailure("law_error", f"{self.name} raised {type(exc).__name__}: {exc}") from exc
-        output = out if isinstance(out, ControlOutput) else ControlOutput(np.asarray(out, dtype=float))
-        torque = np.asarray(output.torque, dtype=float)
+        output = out if isinstance(out, ControlOutput) else ControlOutput(out)
+        try:
+            given = np.asarray(output.torque)
+        except (ValueError, TypeError) as exc:  # a ragged sequence is no array
+            raise LawFailure("law_error", f"{self.name} returned a torque that is no array: {exc}") from None
+        if given.dtype.kind not in "iuf" or _has_bool(output.torque):
+            raise LawFailure("law_error", f"{self.name} returned a torque of {given.dtype}, not real numbers")
+        torque = given.astype(float)
         if torque.shape != (3,):
             raise LawFailure("law_error", f"{self.name} returned a torque of shape {torque.shape}, not (3,)")
         if not np.isfinite(torque).all():
             raise LawFailure("command_nonfinite", f"{self.name} returned a non-finite torque {torque}")
         output.torque = torque.copy()
         return output
+
+
+def _has_bool(values: object) -> bool:
+    """A sequence holding a boolean (which NumPy would read as 0 or 1 in an array of numbers)."""
+    return isinstance(values, list | tuple) and any(isinstance(v, bool | np.bool_) for v in values)
 
 
 class PerformanceGains(Protocol):
