@@ -468,7 +468,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--out", default="logs/compare", help="output directory (default logs/compare)")
     p.add_argument("--quick", action="store_true", help="shorter runs (each scenario's quick_duration_s)")
-    p.add_argument("--jobs", type=int, help="worker processes (default: one per core)")
+    p.add_argument("--jobs", type=checks.COUNT, help="worker processes (default: one per core)")
     p.set_defaults(func=_cmd_compare)
     p = sub.add_parser("claim-map", help="every claim of the paper decided over a grid of settings")
     p.add_argument("spec", help="claim map name (hil/campaigns/NAME.toml) or path to a .toml file")

@@ -427,3 +427,165 @@ def test_compare_takes_the_laws_parameters_from_a_controller_table(example):
     with pytest.raises(ConfigError) as info:
         compare("pid_ff", "fpbsmc", example / "x", parameters=path)  # the table is for "pid"
     assert info.value.field == "controller" and "not for --controller 'pid_ff'" in info.value.reason
+
+
+# --- a law that diverges, fails in a batch, or cannot be built ------------------------------------
+
+
+def test_a_diverging_law_scores_inf_and_hil_sim_says_so_and_exits_3(capsys):
+    """A finite torque of 1e300 N m (no limit in the paper's scenarios, E4): the plant goes
+    non-finite on the first step; no error metric may read 0 and `hil sim` exits 3."""
+    from hil.sim.metrics import LOST_RUN_METRICS
+
+    code, out, err = _sim(
+        capsys, "iv_b2_fault_c", "--controller", user_law("HugeTorque"), "--duration", "0.1", "--json"
+    )
+    assert code == EXIT_LOOP_FAILED, err
+    assert err.count("diverged at 0.001 s") == 2 and "HugeTorque + SMDO diverged" in err, err
+    for m in json.loads(out):  # Python's json reads the Infinity it writes
+        assert m["finite"] is False and m["diverged_at_s"] == pytest.approx(0.001)
+        lost = [k for k in LOST_RUN_METRICS if m["smdo"] or "estimate" not in k]
+        assert all(m[k] == float("inf") for k in lost), {k: m[k] for k in lost}
+        assert m["smdo"] or m["fault_estimate_relative_error"] is None
+
+
+def test_a_diverged_run_fails_every_claim_that_reads_it(tmp_path):
+    from hil.studies.compare import compare
+
+    law = user_law("HugeTorque")
+    summary = compare(
+        law, "fpbsmc", tmp_path, jobs=1, log=lambda *_: None, scenarios=("iv_b1_no_faults",), duration=2.5
+    )
+    mine, theirs = summary["claims"][law], summary["claims"]["fpbsmc"]
+    decided = [c for c in mine if c["reproduced"] is not None]
+    assert {c["id"] for c in decided} == {"IV-B1-all-track", "IV-B1-faster", "IV-B1-inside", "IV-B1-final"}
+    assert all(c["reproduced"] is False and c["diverged_runs"] for c in decided), decided
+    assert all(c["reproduced"] for c in theirs if c["id"] in {x["id"] for x in decided})  # FPBSMC's hold
+    assert "0 of" in (tmp_path / "compare.md").read_text()
+
+
+def test_a_failing_law_in_a_batch_is_that_runs_failure_and_the_others_go_on():
+    sc = load_scenario("iv_b2_fault_c").with_duration(0.2)
+    cases = [
+        BatchCase(sc, "fpbsmc", True),
+        BatchCase(sc, user_law("RaisingLaw"), True),
+        BatchCase(sc, user_law("NanLaw"), False),
+        BatchCase(sc, user_law("PaperFpbsmc"), True),
+    ]
+    lines: list[str] = []
+    result = BatchSimulator(cases, record=True, log=lines.append).run()
+    assert result.fallback["runs"] == 3 and result.fallback["failed_runs"] == 2
+    assert "2 of them failed" in lines[0] and "ZeroDivisionError" in lines[0], lines
+    good, raised, nan, plugged = result.metrics
+    assert good["finite"] and plugged["finite"] and "law_failure" not in good
+    assert plugged == compute_metrics(sc, simulate_case(cases[3]))
+    for m, kind in ((raised, "law_error"), (nan, "command_nonfinite")):
+        assert (
+            m["finite"] is False
+            and m["law_failure"]["kind"] == kind
+            and "t = 0.05 s" in m["law_failure"]["message"]
+        )
+        assert m["rms_error_after_tf_rad"] == m["time_outside_bound_s"] == float("inf")
+    assert np.isnan(result.member(1).attitude).all() and np.isfinite(result.member(0).attitude).all()
+
+
+def test_the_latency_study_writes_its_report_with_a_failing_law(tmp_path):
+    from hil.studies.latency import study
+
+    law = user_law("RaisingLaw")
+    summary = study("iv_b2_fault_c", tmp_path, (0.0, 5.0), 0.0, ("fpbsmc", law), 0.2, log=lambda *_: None)
+    rows = {(r["controller"], r["delay_ms"]): r for r in summary["rows"]}
+    assert rows[("fpbsmc", 5.0)]["finite"] and rows[("fpbsmc", 5.0)]["law_failure"] == ""
+    assert not rows[(law, 5.0)]["finite"] and rows[(law, 5.0)]["law_failure"].startswith("law_error: ")
+    assert summary["first_delay_outside_bound_ms"][law] == 0.0  # it keeps no bound at any delay
+    assert (tmp_path / "report.md").exists() and "law_error" in (tmp_path / "latency.csv").read_text()
+
+
+@pytest.mark.dask
+def test_a_campaign_with_a_failing_law_completes_with_that_runs_failure(tmp_path):
+    from hil.studies.campaign import load_spec, read_table, run_campaign
+
+    law = user_law("NanLaw")
+    spec_file = tmp_path / "failing.toml"
+    spec_file.write_text(
+        '[campaign]\nname = "failing"\n\n[[sweep]]\nname = "laws"\nscenario = ["iv_b2_fault_c"]\n'
+        f'controller = ["fpbsmc", "{law}", "{user_law("PaperFpbsmc")}"]\nobserver = [true]\nseed = [2]\n'
+        "duration_s = 0.2\n"
+    )
+    manifest = run_campaign(
+        load_spec(spec_file), tmp_path / "out", workers=1, progress=False, log=lambda *_: None
+    )
+    assert manifest["complete"]
+    rows = read_table(tmp_path / "out" / "results.csv")
+    assert [r["finite"] for r in rows] == [True, False, True]
+    assert rows[1]["law_failure"].startswith("command_nonfinite: ") and not rows[0]["law_failure"]
+    assert (tmp_path / "out" / "report.md").exists()
+
+
+BUILD_FAILURES = [
+    (user_law("RaisesInInit"), "RuntimeError: no calibration file"),
+    (user_law("RaisesInReset"), "KeyError: 'state'"),
+    ("hil.core.controllers.base:UserController", "TypeError: Protocols cannot be instantiated"),
+]
+
+
+@pytest.mark.parametrize(("law", "reason"), BUILD_FAILURES)
+def test_a_law_that_cannot_be_built_or_reset_is_one_line_and_exit_2(tmp_path, capsys, law, reason):
+    commands = [
+        ["sim", "iv_b2_fault_c", "--controller", law],
+        ["run", "--controller", law, "--duration", "0.1", "--no-record"],
+        ["compare", "--controller", law, "--out", str(tmp_path / "cmp")],
+        ["latency-study", "--controllers", "fpbsmc", law, "--out", str(tmp_path / "lat")],
+    ]
+    for argv in commands:
+        code = cli.main(argv)
+        err = capsys.readouterr().err
+        assert code == EXIT_USAGE and len(err.strip().splitlines()) == 1, (argv, err)
+        assert law in err and reason in err and "building and resetting the law raised" in err, (argv, err)
+    assert not (tmp_path / "cmp").exists() and not (tmp_path / "lat").exists()  # before anything ran
+    from hil.studies.campaign import load_spec
+
+    spec = tmp_path / "c.toml"
+    spec.write_text(
+        '[campaign]\nname = "c"\n[[sweep]]\nname = "a"\nscenario = ["iv_b2_fault_c"]\n'
+        f'controller = ["{law}"]\n'
+    )
+    with pytest.raises(ConfigError) as info:
+        load_spec(spec)
+    assert info.value.field == "sweep.0.controller.0" and reason in info.value.reason
+
+
+def test_the_example_runs_from_a_fresh_clone_from_any_directory(tmp_path, monkeypatch, capsys):
+    """Without the example installed or on the path: its files name the law by its file, from
+    their own directory."""
+    from hil.studies.campaign import expand, load_spec
+
+    assert "pid_feedforward" not in sys.modules and not any(p.endswith("pid_feedforward") for p in sys.path)
+    monkeypatch.chdir(tmp_path)
+    scenario = load_scenario(EXAMPLE / "scenario.toml")
+    assert scenario.controller.law == f"{EXAMPLE / 'pid_feedforward' / 'law.py'}:PidFeedForward"
+    assert type(build_control(scenario, "pid", True).law.user_law).__name__ == "PidFeedForward"
+    runs = expand(load_spec(EXAMPLE / "campaign.toml"))
+    assert any(r.case.controller.endswith("law.py:PidFeedForward") for r in runs)
+    monkeypatch.chdir(ROOT)
+    code, out, err = _sim(
+        capsys, "examples/pid_feedforward/scenario.toml", "--controller", "pid", "--duration", "0.3"
+    )
+    assert code == 0 and "pid + SMDO" in out, err
+
+
+def test_small_refusals(tmp_path, capsys):
+    """--jobs 0 for compare; a [controller] table named as a paper's law; a torque not of real numbers."""
+    code = cli.main(
+        ["compare", "--controller", user_law("PaperFpbsmc"), "--jobs", "0", "--out", str(tmp_path / "c")]
+    )
+    assert code == EXIT_USAGE and "--jobs: '0': must be an integer >= 1" in capsys.readouterr().err
+    assert not (tmp_path / "c").exists()
+    path = _scenario_file(tmp_path, f'[controller]\nname = "fpbsmc"\nlaw = "{LAWS}:PaperFpbsmc"\n')
+    code, out, err = _sim(capsys, str(path), "--duration", "0.1")
+    assert code == EXIT_USAGE and "field 'controller.name'" in err and "a paper's law" in err, err
+    sc = load_scenario("iv_b2_fault_c").with_duration(0.01)
+    for name in ("StringTorque", "BoolTorque", "ComplexTorque"):
+        with pytest.raises(LawFailure) as failure:
+            simulate(sc, user_law(name), False)
+        assert failure.value.kind == "law_error" and "not a torque of real numbers" in str(failure.value)

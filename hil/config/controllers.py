@@ -222,7 +222,9 @@ def resolve_controller(
         raise ConfigError(origin, where, f"a controller name must be a non-empty string (got {name!r})")
     if table is not None and table.name is not None and is_builtin(table.name):
         raise ConfigError(
-            origin, "controller.name", f"{table.name!r} is a paper's law: a user's law needs a name of its own"
+            origin,
+            "controller.name",
+            f"{table.name!r} is a paper's law: a user's law needs a name of its own",
         )
     if is_builtin(name):
         return ControllerChoice(name)

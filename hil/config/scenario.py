@@ -277,7 +277,9 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     scenario = replace(
         scenario,
         source_path=str(path),
-        scenario=replace(scenario.scenario, controllers=[anchored(c, here) for c in scenario.scenario.controllers]),
+        scenario=replace(
+            scenario.scenario, controllers=[anchored(c, here) for c in scenario.scenario.controllers]
+        ),
         controller=anchored_table(scenario.controller, here),
     )
     if scenario.plant.inertia_kg_m2 is None or scenario.actuator.kind != "ideal":

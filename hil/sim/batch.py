@@ -753,7 +753,9 @@ class BatchSimulator:
                 result = next(scalar_results)
                 if isinstance(result, LawFailure):  # that run's failure: the others go on
                     metrics.append(
-                        failed_run_metrics(case.scenario, case.controller, case.observer, result.kind, str(result))
+                        failed_run_metrics(
+                            case.scenario, case.controller, case.observer, result.kind, str(result)
+                        )
                     )
                     if self.record:
                         traces.append(_lost_trace(self.steps))

@@ -457,6 +457,8 @@ def rows_of(batch: Batch, outcome: dict, metric_names: Sequence[str]) -> list[di
         for name in metric_names:
             row[name] = metrics[name]
         row["keeps_bound"] = keeps_bound(metrics)
+        if "law_failure" in metrics:  # a user's law failed in this run (hil.sim.metrics.failed_run_metrics)
+            row["law_failure"] = "{kind}: {message}".format(**metrics["law_failure"])
         rows.append(row)
     return rows
 

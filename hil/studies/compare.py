@@ -25,7 +25,7 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 
-from hil.config.controllers import ControllerTable, anchored_table, resolve_controller
+from hil.config.controllers import ControllerTable, anchored, resolve_controller
 from hil.config.loading import ConfigError, read_toml, validate
 from hil.config.scenario import Scenario, load_scenario
 from hil.io.provenance import git_revision
@@ -88,8 +88,7 @@ def controller_table(path: str | Path, controller: str) -> ControllerTable:
         raise ConfigError(
             path, "controller", f"the table is for {table.label!r}, not for --controller {controller!r}"
         )
-    table = anchored_table(table, Path(path).parent)  # a file.py:Class from the file's directory
-    assert table is not None
+    table = replace(table, law=anchored(table.law, Path(path).parent))  # file.py:Class from its directory
     resolve_controller(controller, table, str(path))
     return table
 

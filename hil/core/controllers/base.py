@@ -141,7 +141,8 @@ class PluginLaw:
         except (ValueError, TypeError) as exc:  # a ragged sequence is no array
             raise LawFailure("law_error", f"{self.name} returned a torque that is no array: {exc}") from None
         if given.dtype.kind not in "iuf" or _has_bool(output.torque):
-            raise LawFailure("law_error", f"{self.name} returned a torque of {given.dtype}, not real numbers")
+            shown = f"{type(output.torque).__name__} {output.torque!r}"[:80]
+            raise LawFailure("law_error", f"{self.name} returned {shown}, not a torque of real numbers")
         torque = given.astype(float)
         if torque.shape != (3,):
             raise LawFailure("law_error", f"{self.name} returned a torque of shape {torque.shape}, not (3,)")
