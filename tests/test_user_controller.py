@@ -560,7 +560,9 @@ def test_the_example_runs_from_a_fresh_clone_from_any_directory(tmp_path, monkey
     their own directory."""
     from hil.studies.campaign import expand, load_spec
 
-    assert "pid_feedforward" not in sys.modules and not any(p.endswith("pid_feedforward") for p in sys.path)
+    for module in [m for m in sys.modules if m.split(".")[0] == "pid_feedforward"]:
+        monkeypatch.delitem(sys.modules, module)  # imported by an earlier test: not importable here
+    assert not any(p.endswith("pid_feedforward") for p in sys.path)
     monkeypatch.chdir(tmp_path)
     scenario = load_scenario(EXAMPLE / "scenario.toml")
     assert scenario.controller.law == f"{EXAMPLE / 'pid_feedforward' / 'law.py'}:PidFeedForward"
