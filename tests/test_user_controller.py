@@ -459,7 +459,8 @@ def test_a_diverged_run_fails_every_claim_that_reads_it(tmp_path):
     mine, theirs = summary["claims"][law], summary["claims"]["fpbsmc"]
     decided = [c for c in mine if c["reproduced"] is not None]
     assert {c["id"] for c in decided} == {"IV-B1-all-track", "IV-B1-faster", "IV-B1-inside", "IV-B1-final"}
-    assert all(c["reproduced"] is False and c["diverged_runs"] for c in decided), decided
+    assert all(c["reproduced"] is False for c in decided), decided
+    assert all(c["diverged_runs"] == [f"iv_b1_no_faults {law} smdo=off"] for c in decided), decided
     assert all(c["reproduced"] for c in theirs if c["id"] in {x["id"] for x in decided})  # FPBSMC's hold
     assert "0 of" in (tmp_path / "compare.md").read_text()
 

@@ -54,11 +54,13 @@ class _Runs:
         return run
 
     def judged(self, claim: dict) -> dict:
-        """``claim``, failed if any run it read diverged or went non-finite (``finite`` false):
-        such a run's numbers say nothing about the law, so no rule may hold on them."""
+        """``claim``, failed if any run of FPBSMC (or of the law in its place) that it read diverged
+        or went non-finite (``finite`` false): such a run's numbers say nothing good about the law,
+        so no rule may hold on them. A baseline's lost run needs no such rule: its error metrics
+        are inf (:data:`hil.sim.metrics.LOST_RUN_METRICS`), so it ranks last and leaves F(t)."""
         lost = sorted(
             {f"{r['scenario']} {r['controller']} smdo={'on' if r['smdo'] else 'off'}" for r in self.touched
-             if not r.get("finite", True)}
+             if r["controller"] == "fpbsmc" and not r.get("finite", True)}
         )  # fmt: skip
         self.touched.clear()
         if lost:

@@ -133,6 +133,8 @@ def law_claims(runs: list[dict], law: str) -> list[dict]:
     claims = [c for c in evaluate_claims(_in_fpbsmc_place(runs, law)) if c["id"] in LAW_CLAIMS]
     for c in claims:
         c["numbers"] = [{k.replace("fpbsmc", law): v for k, v in n.items()} for n in c["numbers"]]
+        if "diverged_runs" in c:
+            c["diverged_runs"] = [run.replace(" fpbsmc ", f" {law} ") for run in c["diverged_runs"]]
     return claims
 
 
