@@ -25,7 +25,7 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 
-from hil.config.controllers import ControllerTable, resolve_controller
+from hil.config.controllers import ControllerTable, anchored, resolve_controller
 from hil.config.loading import ConfigError, read_toml, validate
 from hil.config.scenario import Scenario, load_scenario
 from hil.io.provenance import git_revision
@@ -88,6 +88,7 @@ def controller_table(path: str | Path, controller: str) -> ControllerTable:
         raise ConfigError(
             path, "controller", f"the table is for {table.label!r}, not for --controller {controller!r}"
         )
+    table = replace(table, law=anchored(table.law, Path(path).parent))  # file.py:Class from its directory
     resolve_controller(controller, table, str(path))
     return table
 
@@ -132,6 +133,8 @@ def law_claims(runs: list[dict], law: str) -> list[dict]:
     claims = [c for c in evaluate_claims(_in_fpbsmc_place(runs, law)) if c["id"] in LAW_CLAIMS]
     for c in claims:
         c["numbers"] = [{k.replace("fpbsmc", law): v for k, v in n.items()} for n in c["numbers"]]
+        if "diverged_runs" in c:
+            c["diverged_runs"] = [run.replace(" fpbsmc ", f" {law} ") for run in c["diverged_runs"]]
     return claims
 
 
