@@ -110,12 +110,22 @@ class ControllerGates:
         }
 
 
+def _voluntary_switches() -> int:
+    """This thread's voluntary context switches so far (it blocked: a sleep, a lock, I/O)."""
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_THREAD).ru_nvcsw
+
+
 class LawWatch:
     """The control law's deadline and failures: time each step, count, record rate-limited events.
 
     The budget is CPU time of this thread (``time.thread_time_ns``): what the law itself spent, not
     the time the host took the CPU away (a host stall is the plant's ``host_stall``). Wall time is
-    timed too and reported beside it.
+    timed too and reported beside it. A law that blocks (a sleep, a lock, I/O) spends little CPU
+    but gives the CPU up by itself: a step whose wall time is over the budget while the thread made
+    a voluntary context switch is the law's overrun too (``blocked``), not the host's stall; the
+    host's preemptions are involuntary switches.
     """
 
     EVENT_SPACING_S = 1.0  # at most one event of a kind per second of simulated time, after the first
@@ -126,6 +136,7 @@ class LawWatch:
         self.last_event_s: dict[str, float] = {}
         self.cpu_ns = array("q")  # per step, 8 bytes each
         self.wall_ns = array("q")
+        self.blocked = 0  # of the overruns: steps in which the law blocked (wall time, not CPU)
 
     def _count(self, kind: str, t: float, **detail) -> None:
         self.counts[kind] += 1
@@ -143,6 +154,7 @@ class LawWatch:
         dt: float,
     ) -> ControlOutput:
         """One step of the control stack, timed; a failing law gets zero torque for this step."""
+        switches = _voluntary_switches()
         wall, cpu = time.perf_counter_ns(), time.thread_time_ns()
         try:
             out = control.step(t, measurement, reference, dt)
@@ -150,10 +162,15 @@ class LawWatch:
             self._count(exc.kind, t, reason=str(exc))
             out = ControlOutput(np.zeros(3))
         cpu = time.thread_time_ns() - cpu
-        self.wall_ns.append(time.perf_counter_ns() - wall)
+        wall = time.perf_counter_ns() - wall
+        self.wall_ns.append(wall)
         self.cpu_ns.append(cpu)
         if cpu > self.budget_ns:
             self._count("law_overrun", t, cpu_us=cpu / 1e3, budget_us=self.budget_ns / 1e3)
+        elif wall > self.budget_ns and _voluntary_switches() > switches:  # the law itself waited
+            self.blocked += 1
+            detail = {"wall_us": wall / 1e3, "cpu_us": cpu / 1e3, "budget_us": self.budget_ns / 1e3}
+            self._count("law_overrun", t, blocked=True, **detail)
         return out
 
     def report(self) -> dict:
@@ -163,6 +180,7 @@ class LawWatch:
             "cpu_us": percentiles(np.asarray(self.cpu_ns) / 1e3, ("p50", "p99", "max")),
             "wall_us": percentiles(np.asarray(self.wall_ns) / 1e3, ("p50", "p99", "max")),
             "overruns": self.counts["law_overrun"],
+            "overruns_blocked": self.blocked,
             "errors": self.counts["law_error"],
             "nonfinite": self.counts["command_nonfinite"],
         }

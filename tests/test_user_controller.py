@@ -592,3 +592,27 @@ def test_small_refusals(tmp_path, capsys):
         with pytest.raises(LawFailure) as failure:
             simulate(sc, user_law(name), False)
         assert failure.value.kind == "law_error" and "not a torque of real numbers" in str(failure.value)
+
+
+def test_a_law_that_blocks_is_its_own_overrun_not_the_hosts_stall():
+    """A law that sleeps 3 ms a step spends almost no CPU time, so a CPU budget alone missed it and
+    the run blamed the host (host_stall). It gives the CPU up by itself (a voluntary context switch):
+    every such step over the budget is a law_overrun, marked blocked. A law that computes within
+    its budget is not, however long the host keeps it off the CPU."""
+    from controller_client.client import LawWatch
+    from hil.config.scenario import build_reference
+
+    scenario = load_scenario("iv_b2_fault_c")
+    reference = build_reference(scenario)
+    zero = Measurement(np.zeros(3), np.zeros(3))
+    for name, expected in (("SleepingLaw", 20), ("PaperFpbsmc", 0)):
+        stack = build_control(scenario, user_law(name), True)
+        node = _Node()
+        watch = LawWatch(node, name, budget_ns=1_000_000)  # 1 ms
+        for k in range(20):
+            watch.step(stack, k * 1e-3, zero, reference.sample(k * 1e-3), 1e-3)
+        report = watch.report()
+        assert report["overruns"] == report["overruns_blocked"] == expected, (name, report)
+        assert report["cpu_us"]["p50"] < 1000  # the CPU budget alone would never have seen it
+    overrun = [e for e in node.events if e["kind"] == "law_overrun"]
+    assert not overrun  # the compiled law, last: none

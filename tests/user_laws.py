@@ -57,6 +57,14 @@ class SlowLaw(RaisingLaw):
         return np.zeros(3)
 
 
+class SleepingLaw(RaisingLaw):
+    """Sleeps 3 ms per step: little CPU time, but 3 ms of wall time the law itself gives up."""
+
+    def step(self, t, measurement, reference, dt):
+        time.sleep(0.003)
+        return np.zeros(3)
+
+
 class PaperFpbsmc:
     """The paper's FPBSMC (53), its Python reference law, as a user's law (default gains: Table I)."""
 
