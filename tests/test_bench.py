@@ -411,7 +411,13 @@ def _other_value(opt, tmp_path):
 
     if opt.settings.get("choices"):
         return next(c for c in opt.settings["choices"] if c != opt.default)
-    special = {"--scenario": "iv_b1_no_faults", "--rerun": "off"}
+    special = {"--scenario": "iv_b1_no_faults", "--rerun": "off", "--device": "udpout:127.0.0.1:41005"}
+    if opt.flag == "--foxglove":  # a TCP port this test can listen on
+        import socket
+
+        with socket.socket() as probe:
+            probe.bind(("127.0.0.1", 0))
+            return f"127.0.0.1:{probe.getsockname()[1]}"
     if opt.flag in special:
         return special[opt.flag]
     kind = opt.settings.get("type")
