@@ -32,6 +32,7 @@ from hil.io.provenance import git_revision
 from hil.sim.metrics import compute_metrics
 from hil.sim.simulator import SimulationResult, simulate
 from hil.studies.claims import evaluate_claims
+from hil.studies.paper import format_value
 
 SCENARIOS = (
     "iv_b1_no_faults",
@@ -198,16 +199,6 @@ def compare(
     return summary
 
 
-def _fmt(value: object) -> str:
-    if value is None:
-        return "—"
-    if isinstance(value, bool):
-        return "yes" if value else "no"
-    if isinstance(value, float):
-        return f"{value:.3g}"
-    return str(value)
-
-
 def _better(mine: object, theirs: object) -> str:
     """Which of two values of a lower-is-better metric wins (``None``: not reached, the worst)."""
     if mine is None and theirs is None:
@@ -273,20 +264,20 @@ def render(summary: dict, figures: dict[str, str]) -> str:
             if a is None or b is None:
                 continue
             lines.append(
-                f"| {scenario} | {_fmt(smdo)} | `{against}` | "
-                + " | ".join(_fmt(a[k]) for k, _ in HEAD_TO_HEAD)
+                f"| {scenario} | {format_value(smdo)} | `{against}` | "
+                + " | ".join(format_value(a[k]) for k, _ in HEAD_TO_HEAD)
                 + " |"
             )
             lines.append(
                 f"| | | `{law}` | "
-                + " | ".join(f"{_fmt(b[k])} {_better(b[k], a[k])}" for k, _ in HEAD_TO_HEAD)
+                + " | ".join(f"{format_value(b[k])} {_better(b[k], a[k])}" for k, _ in HEAD_TO_HEAD)
                 + " |"
             )
     lines += ["", "### Numbers behind each claim", ""]
     for c in mine:
-        lines.append(f"- **{c['id']}** ({_fmt(c['reproduced'])}):")
+        lines.append(f"- **{c['id']}** ({format_value(c['reproduced'])}):")
         for n in c["numbers"]:
-            lines.append("  - " + ", ".join(f"{k}={_fmt(v)}" for k, v in n.items()))
+            lines.append("  - " + ", ".join(f"{k}={format_value(v)}" for k, v in n.items()))
     lines += ["", "## Figures", ""]
     for name, file in figures.items():
         lines += [f"### {name}", "", f"![{name}]({file})", ""]

@@ -253,7 +253,8 @@ def run_paper(
     return summary
 
 
-def _fmt(value: object) -> str:
+def format_value(value: object) -> str:
+    """A metric or a decision in a report's table: 3 significant figures, yes/no, or a dash."""
     if value is None:
         return "—"
     if isinstance(value, bool):
@@ -355,9 +356,9 @@ def _variants_section(summary: dict) -> list[str]:
         for r in stable["runs"]:
             name = r["scenario"]
             lines.append(
-                f"| {name} | {_fmt(stable['pbc_stability_bound_s'][name])} | {_fmt(stable['pbc_step_s'][name])} "
-                f"| {_fmt(r['smdo'])} | {_fmt(r['peak_error_after_onset_rad'])} | {_fmt(r['rms_error_after_tf_rad'])} "
-                f"| {_fmt(r['final_error_rad'])} | {_fmt(r['time_outside_bound_s'])} | {_fmt(r['diverged_at_s'])} |"
+                f"| {name} | {format_value(stable['pbc_stability_bound_s'][name])} | {format_value(stable['pbc_step_s'][name])} "
+                f"| {format_value(r['smdo'])} | {format_value(r['peak_error_after_onset_rad'])} | {format_value(r['rms_error_after_tf_rad'])} "
+                f"| {format_value(r['final_error_rad'])} | {format_value(r['time_outside_bound_s'])} | {format_value(r['diverged_at_s'])} |"
             )
     return lines
 
@@ -383,17 +384,17 @@ def _runs_section(summary: dict) -> list[str]:
         marked = set(r.get("after_first_breach", []))
 
         def cell(key: str, run: dict = r, marked: set = marked) -> str:
-            return _fmt(run[key]) + (" †" if key in marked else "")
+            return format_value(run[key]) + (" †" if key in marked else "")
 
         breach = str(r["breach_steps"])
         if r.get("breached"):
-            breach += f" ({r['funnel_resets']}, {_fmt(r['first_breach_s'])})"
+            breach += f" ({r['funnel_resets']}, {format_value(r['first_breach_s'])})"
         lines.append(
-            f"| {r['scenario']} | {r['controller']} | {_fmt(r['smdo'])} | {cell('peak_error_rad')} "
+            f"| {r['scenario']} | {r['controller']} | {format_value(r['smdo'])} | {cell('peak_error_rad')} "
             f"| {cell('peak_error_after_onset_rad')} | {cell('rms_error_after_tf_rad')} | {cell('final_error_rad')} "
-            f"| {cell('settling_time_s')} | {cell('time_outside_bound_s')} | {breach} | {_fmt(r.get('diverged_at_s'))} "
-            f"| {_fmt(r['peak_torque_Nm'])} / {_fmt(r.get('peak_applied_torque_Nm'))} "
-            f"| {_fmt(r['fault_estimate_relative_error'])} |"
+            f"| {cell('settling_time_s')} | {cell('time_outside_bound_s')} | {breach} | {format_value(r.get('diverged_at_s'))} "
+            f"| {format_value(r['peak_torque_Nm'])} / {format_value(r.get('peak_applied_torque_Nm'))} "
+            f"| {format_value(r['fault_estimate_relative_error'])} |"
         )
     return lines
 
@@ -419,9 +420,9 @@ def render_report(summary: dict, figures: dict[str, str]) -> str:
     lines += _variants_section(summary)
     lines += ["", "### Numbers behind each claim (main runs)", ""]
     for c in claims:
-        lines.append(f"- **{c['id']}** ({_fmt(c['reproduced'])}):")
+        lines.append(f"- **{c['id']}** ({format_value(c['reproduced'])}):")
         for n in c["numbers"]:
-            lines.append("  - " + ", ".join(f"{k}={_fmt(v)}" for k, v in n.items()))
+            lines.append("  - " + ", ".join(f"{k}={format_value(v)}" for k, v in n.items()))
     lines += _runs_section(summary)
     model_check = summary.get("model_check")
     if model_check:
@@ -437,8 +438,8 @@ def render_report(summary: dict, figures: dict[str, str]) -> str:
         ]
         for kind, n in model_check.items():
             lines.append(
-                f"| {kind.replace('_', ' ')} | {_fmt(n['rms_difference_rad'])} | {_fmt(n['max_difference_rad'])} | "
-                f"{_fmt(n['second_order_peak_rad'])} | {_fmt(n['nine_dof_peak_rad'])} | {_fmt(n['consistent'])} |"
+                f"| {kind.replace('_', ' ')} | {format_value(n['rms_difference_rad'])} | {format_value(n['max_difference_rad'])} | "
+                f"{format_value(n['second_order_peak_rad'])} | {format_value(n['nine_dof_peak_rad'])} | {format_value(n['consistent'])} |"
             )
     lines += ["", "## Figures", ""]
     for name, file in figures.items():
