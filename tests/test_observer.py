@@ -79,3 +79,62 @@ def test_observer_surface_equals_s1_minus_scaled_disturbance(heavy_inertia):
         plant.step(torque + d, H)
     expected = s1_before[-1][2] - (np.linalg.inv(heavy_inertia) @ d)[2]
     assert observer.surface[2] == pytest.approx(expected, abs=2e-3)
+
+
+def _closed_loop_peak_estimate(implementation: str, gap: int, substep: bool) -> tuple[float, np.ndarray]:
+    """FPBSMC + SMDO on the demo's plant (second order), the controller silent for ``gap`` steps at
+    t = 1 s (the plant goes on with the held torque), then stepped once with ``dt = gap h``: the
+    largest |D_hat| from then on, and the final D_hat."""
+    from dataclasses import replace
+
+    from hil.config.scenario import build_control, build_plant, build_reference, load_scenario
+
+    s = load_scenario("demo_realtime")
+    s = replace(s, scenario=replace(s.scenario, implementation=implementation))
+    h = s.scenario.step_s
+    control, ref, plant = build_control(s, "fpbsmc", True), build_reference(s), build_plant(s, "second_order")
+    if not substep:  # as before substepping: every dt in one Euler step
+        if implementation == "compiled":
+            control.params["observer_max_step"] = 0.0
+        else:
+            control.observer.max_step_s = None
+    t, torque, last, peak, estimate = 0.0, np.zeros(3), None, 0.0, np.zeros(3)
+    for k in range(2000):
+        sample = ref.sample(t)
+        if k < 1000 or k >= 1000 + gap - 1:
+            dt = h if last is None else (k - last) * h
+            out = control.step(t, plant.measurement(), sample, dt)
+            last, torque, estimate = k, out.torque, out.disturbance_estimate
+            if k >= 1000:
+                peak = max(peak, float(np.abs(estimate).max()))
+        plant.step(torque, h)
+        t += h
+    return peak, estimate
+
+
+@pytest.mark.parametrize("implementation", ["compiled", "python"])
+def test_the_smdo_integrates_a_long_gap_in_steps_of_h(implementation):
+    """A 100-step gap: forward Euler over 100 h made D_hat jump to ~150x its chattering level
+    (3.1e5 N m against 2.2e3 without a gap); in steps of h it stays within 5x of it."""
+    no_gap, _ = _closed_loop_peak_estimate(implementation, 1, True)
+    substepped, _ = _closed_loop_peak_estimate(implementation, 100, True)
+    one_step, _ = _closed_loop_peak_estimate(implementation, 100, False)
+    assert substepped < 5 * no_gap
+    assert one_step > 50 * no_gap  # the failure this mends, reproduced without substeps
+
+
+def test_substeps_leave_a_single_step_bit_for_bit_and_the_twins_agree():
+    from hil.core.observer import substeps
+
+    assert substeps(H, H) == 1 and substeps(2 * H, H) == 2 and substeps(3 * H, H) == 3
+    assert substeps(100 * H, H) == 100 and substeps(0.5 * H, H) == 1 and substeps(5 * H, None) == 1
+    # dt = h: the same numbers with or without a max step (no gap ever substeps)
+    a, b = (SlidingModeDisturbanceObserver(ObserverGains(), np.diag([1e4, 2e4, 3e4]), m) for m in (None, H))
+    rng = np.random.default_rng(3)
+    for _ in range(300):
+        rate, torque = rng.normal(0, 0.1, 3), rng.normal(0, 1e3, 3)
+        assert np.array_equal(a.update(rate, torque, H), b.update(rate, torque, H))
+    # across a gap the compiled stack and the Python stack stay twins
+    _, compiled = _closed_loop_peak_estimate("compiled", 37, True)
+    _, python = _closed_loop_peak_estimate("python", 37, True)
+    np.testing.assert_allclose(compiled, python, rtol=1e-9, atol=1e-6)

@@ -393,9 +393,10 @@ def build_control(scenario: Scenario, controller: str, observer_enabled: bool) -
     choice = resolve_controller(controller, scenario.controller, scenario.source_path or "<scenario>")
     inertia = scenario.plant_inertia() * scenario.plant.controller_inertia_scale
     mask = scenario.axes_mask if scenario.scenario.control_axes == "tracked" else None
+    h = scenario.scenario.step_s  # the SMDO integrates a gap of several steps in steps of h
+    observer = SlidingModeDisturbanceObserver(scenario.gains.smdo, inertia, h) if observer_enabled else None
     if not choice.builtin:
-        setup = ControllerSetup(inertia, scenario.scenario.step_s, scenario.axes_mask)
-        observer = SlidingModeDisturbanceObserver(scenario.gains.smdo, inertia) if observer_enabled else None
+        setup = ControllerSetup(inertia, h, scenario.axes_mask)
         return ControlStack(
             choice.build(setup),
             observer,
@@ -412,9 +413,9 @@ def build_control(scenario: Scenario, controller: str, observer_enabled: bool) -
             scenario.scenario.compensation,
             scenario.scenario.torque_limit_Nm,
             mask,
+            h,
         )
     law: Controller = CONTROLLERS[controller](getattr(scenario.gains, controller), inertia)
-    observer = SlidingModeDisturbanceObserver(scenario.gains.smdo, inertia) if observer_enabled else None
     return ControlStack(
         law, observer, scenario.scenario.compensation, scenario.scenario.torque_limit_Nm, output_mask=mask
     )

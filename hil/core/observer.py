@@ -15,6 +15,13 @@ choice: a backward difference of ``e`` over one step, i.e. the measured rate's c
 as SPEC's check ``s = s1 - Ip^-1 D`` requires, one step late. States are integrated by forward
 Euler at the control step.
 
+**Across a gap** (``dt`` of several control steps: states lost or refused, a stalled host), forward
+Euler over the whole ``dt`` is far outside its stable step: after a 100-step gap ``D_hat`` jumps
+to about 150 times its chattering level. With ``max_step_s`` (the control step; the scenario's
+``step_s``), ``dt`` is split into :func:`substeps` equal steps no longer than it, each with the
+latest measured rate and the torque held over the gap (what the servos did). A ``dt`` of one step
+is one step: the result is bit for bit the same as without substepping.
+
 A step that would leave ``delta``, ``s1``, ``e`` or ``D_hat`` non-finite (an absurd rate or
 torque, or an estimate grown past what a float holds) restarts the observer at that measurement
 instead, as at its first step (``D_hat = 0``; counted in ``resets``): its state is never
@@ -28,6 +35,7 @@ step, so ``D_hat`` chatters by about ``n h Ip`` on every axis, disturbed or not 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Annotated
 
@@ -37,6 +45,14 @@ from pydantic import ConfigDict
 
 from hil.core.switching import sig_power
 from hil.core.vectors import cross
+
+
+def substeps(dt: float, max_step_s: float | None) -> int:
+    """How many equal Euler steps integrate ``dt``: one, unless ``dt`` is more than ``max_step_s``
+    (a relative 1e-9 of rounding allowed, so that ``n h`` is ``n`` steps of ``h``)."""
+    if max_step_s is None or max_step_s <= 0.0 or not dt > max_step_s:
+        return 1
+    return max(1, math.ceil(dt / max_step_s - 1e-9))
 
 
 @dataclass(frozen=True)
@@ -60,8 +76,9 @@ class ObserverGains:
 class SlidingModeDisturbanceObserver:
     """Discrete SMDO; one :meth:`update` per control step, before the control law runs."""
 
-    def __init__(self, gains: ObserverGains, inertia: np.ndarray) -> None:
+    def __init__(self, gains: ObserverGains, inertia: np.ndarray, max_step_s: float | None = None) -> None:
         self.gains = gains
+        self.max_step_s = max_step_s  # a longer dt is integrated in substeps (module docstring)
         self.inertia = np.asarray(inertia, dtype=float)
         self.inverse_inertia = np.linalg.inv(self.inertia)
         self.resets = 0
@@ -80,9 +97,13 @@ class SlidingModeDisturbanceObserver:
         return self.inertia @ self.s1
 
     def update(self, rate: np.ndarray, previous_torque: np.ndarray, dt: float) -> np.ndarray:
-        """Take the rate measured now and the torque commanded over the last step; return ``D_hat``."""
+        """Take the rate measured now and the torque commanded over the last step (held over a gap);
+        return ``D_hat``. A ``dt`` longer than ``max_step_s`` is integrated in :func:`substeps`."""
+        n = substeps(dt, self.max_step_s)
         with np.errstate(over="ignore", invalid="ignore"):  # an overflow restarts the observer
-            return self._update(rate, previous_torque, dt)
+            for _ in range(n):  # dt / 1 is dt, bit for bit
+                estimate = self._update(rate, previous_torque, dt / n)
+            return estimate
 
     def _update(self, rate: np.ndarray, previous_torque: np.ndarray, dt: float) -> np.ndarray:
         g = self.gains

@@ -93,6 +93,7 @@ CONTROL_PARAMETERS = np.dtype(
         ("exponent1", np.float64),  # p1 / q1
         ("reaching_gain", np.float64),  # m
         ("switching_gain", np.float64),  # n
+        ("observer_max_step", np.float64),  # a longer dt is integrated in substeps (0: never)
     ],
     align=True,
 )
@@ -190,6 +191,41 @@ def _observer_restart(st: np.record, rate: FloatArray) -> None:
 
 
 @njit(cache=True, inline="always")
+def _substeps(dt: float, max_step: float) -> int:
+    """:func:`hil.core.observer.substeps`: one Euler step, unless ``dt`` is over ``max_step``."""
+    if max_step <= 0.0 or not dt > max_step:
+        return 1
+    return max(1, math.ceil(dt / max_step - 1e-9))
+
+
+@njit(cache=True, inline="always")
+def _observer_euler(p: np.record, st: np.record, rate: FloatArray, dt: float) -> None:
+    """One forward-Euler step of (16), (17), (19) over ``dt`` with the rate now and the torque held."""
+    inertia = p.inertia
+    a1, b1, e1x = p.alpha1, p.beta1, p.exponent1
+    r0, r1, r2 = st.observer_rate[0], st.observer_rate[1], st.observer_rate[2]
+    ip0, ip1, ip2 = (
+        _row(inertia, 0, r0, r1, r2),
+        _row(inertia, 1, r0, r1, r2),
+        _row(inertia, 2, r0, r1, r2),
+    )
+    d0 = st.previous_torque[0] - (r1 * ip2 - r2 * ip1)
+    d1 = st.previous_torque[1] - (r2 * ip0 - r0 * ip2)
+    d2 = st.previous_torque[2] - (r0 * ip1 - r1 * ip0)
+    for i in range(3):
+        model = _row(p.inverse_inertia, i, d0, d1, d2)
+        e_old = st.observer_error[i]
+        st.delta[i] = st.delta[i] + dt * (model - a1 * e_old - b1 * _sig(e_old, e1x) + st.s1[i])  # (19)
+        err = st.delta[i] - rate[i]
+        err_rate = (err - e_old) / dt
+        surface = a1 * err + err_rate + b1 * _sig(err, e1x)  # (16)
+        st.observer_surface[i] = surface
+        st.s1[i] = st.s1[i] + dt * (-p.reaching_gain * surface - p.switching_gain * _sign(surface))  # (17)
+        st.observer_error[i] = err
+        st.observer_rate[i] = rate[i]
+
+
+@njit(cache=True, inline="always")
 def _observer_update(p: np.record, st: np.record, rate: FloatArray, dt: float, estimate: FloatArray) -> None:
     """The SMDO (9)-(20) with the rate now and the torque of the last step; ``D_hat`` into ``estimate``.
 
@@ -203,31 +239,11 @@ def _observer_update(p: np.record, st: np.record, rate: FloatArray, dt: float, e
             st.observer_rate[i] = rate[i]
         st.observer_started = True
     else:
-        a1, b1, e1x = p.alpha1, p.beta1, p.exponent1
-        r0, r1, r2 = st.observer_rate[0], st.observer_rate[1], st.observer_rate[2]
-        ip0, ip1, ip2 = (
-            _row(inertia, 0, r0, r1, r2),
-            _row(inertia, 1, r0, r1, r2),
-            _row(inertia, 2, r0, r1, r2),
-        )
-        d0 = st.previous_torque[0] - (r1 * ip2 - r2 * ip1)
-        d1 = st.previous_torque[1] - (r2 * ip0 - r0 * ip2)
-        d2 = st.previous_torque[2] - (r0 * ip1 - r1 * ip0)
-        for i in range(3):
-            model = _row(p.inverse_inertia, i, d0, d1, d2)
-            e_old = st.observer_error[i]
-            st.delta[i] = st.delta[i] + dt * (model - a1 * e_old - b1 * _sig(e_old, e1x) + st.s1[i])  # (19)
-            err = st.delta[i] - rate[i]
-            err_rate = (err - e_old) / dt
-            surface = a1 * err + err_rate + b1 * _sig(err, e1x)  # (16)
-            st.observer_surface[i] = surface
-            st.s1[i] = st.s1[i] + dt * (
-                -p.reaching_gain * surface - p.switching_gain * _sign(surface)
-            )  # (17)
-            st.observer_error[i] = err
-            st.observer_rate[i] = rate[i]
-        if not _observer_finite(st):
-            _observer_restart(st, rate)
+        n = _substeps(dt, p.observer_max_step)
+        for _ in range(n):  # dt / 1 is dt, bit for bit
+            _observer_euler(p, st, rate, dt / n)
+            if not _observer_finite(st):
+                _observer_restart(st, rate)
     s0, s1, s2 = st.s1[0], st.s1[1], st.s1[2]
     for i in range(3):
         estimate[i] = _row(inertia, i, s0, s1, s2)  # (20)
@@ -460,8 +476,12 @@ def control_parameters(
     torque_limit_Nm: float | None = None,
     inertia: np.ndarray | None = None,
     output_mask: np.ndarray | None = None,
+    observer_max_step_s: float | None = None,
 ) -> np.ndarray:
-    """The ``CONTROL_PARAMETERS`` record (one-element array) of one law (``gains``: that law's gains)."""
+    """The ``CONTROL_PARAMETERS`` record (one-element array) of one law (``gains``: that law's gains).
+
+    ``observer_max_step_s``: the SMDO integrates a longer ``dt`` (a gap) in substeps no longer than
+    this (:func:`hil.core.observer.substeps`); ``None``: every ``dt`` in one step."""
     if controller not in LAWS:
         raise ValueError(f"unknown controller {controller!r}; choose from {sorted(LAWS)}")
     rec = np.zeros(1, CONTROL_PARAMETERS)
@@ -496,6 +516,7 @@ def control_parameters(
     o = observer_gains or ObserverGains()
     p["alpha1"], p["beta1"], p["exponent1"] = o.alpha1, o.beta1, o.p1 / o.q1
     p["reaching_gain"], p["switching_gain"] = o.m, o.n
+    p["observer_max_step"] = observer_max_step_s or 0.0
     p["observer_on"] = observer_gains is not None
     p["printed_compensation"] = compensation == "printed"
     p["torque_limit"] = torque_limit_Nm or 0.0
@@ -550,6 +571,7 @@ class CompiledStack:
         compensation: str = "corrected",
         torque_limit_Nm: float | None = None,
         output_mask: np.ndarray | None = None,
+        observer_max_step_s: float | None = None,
     ) -> None:
         inertia = np.ascontiguousarray(inertia, dtype=float)
         self.law = _LawView(controller, gains, inertia)
@@ -558,8 +580,9 @@ class CompiledStack:
         self.compensation = compensation
         self.torque_limit = torque_limit_Nm
         self.params = control_parameters(
-            controller, gains, observer_gains, compensation, torque_limit_Nm, inertia, output_mask
-        )
+            controller, gains, observer_gains, compensation, torque_limit_Nm, inertia, output_mask,
+            observer_max_step_s,
+        )  # fmt: skip
         self.inverse = self.params["inverse_inertia"][0]
         self.mask = self.params["output_mask"][0]
         self._out = np.zeros(1, CONTROL_OUTPUT)
