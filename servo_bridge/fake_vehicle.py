@@ -275,8 +275,10 @@ class FakeVehicle:
             self.positions[servo] = out + max(-limit, min(limit, step))
 
     # --- messages ---------------------------------------------------------------------------
-    def ack(self, command: int, result: int) -> None:
-        self.conn.mav.command_ack_send(command, result)
+    def ack(self, msg, result: int) -> None:
+        """COMMAND_ACK addressed to the commander, as ArduPilot's GCS_MAVLINK::handle_command_long
+        sends it: progress 0, result_param2 0, target = the command's sender (system, component)."""
+        self.conn.mav.command_ack_send(msg.command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
 
     def do_set_servo(self, msg) -> int:
         servo, pwm = int(msg.param1), float(msg.param2)
@@ -315,7 +317,7 @@ class FakeVehicle:
             result = self.set_interval(msg)
         else:
             result = mavlink.MAV_RESULT_UNSUPPORTED
-        self.ack(msg.command, result)  # every command is acknowledged, as ArduPilot does
+        self.ack(msg, result)  # every command is acknowledged, as ArduPilot does
 
     def rc_override(self, msg) -> None:
         self.counts["rc_override"] += 1

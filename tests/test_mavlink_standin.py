@@ -221,3 +221,13 @@ def test_setup_signing_installs_a_key_on_channel_0_only(tmp_path):
                 signed.close()
         finally:
             vehicle.stop()
+
+
+def test_the_ack_is_addressed_to_the_commander(stock):
+    """ArduPilot acknowledges with target_system and target_component set to the command's sender
+    (GCS_MAVLINK::handle_command_long); the client here is system 255, component 190."""
+    stock.fresh()
+    assert stock.ack(DO_SET_SERVO, 9, 1500) == mavlink.MAV_RESULT_ACCEPTED
+    ack = _acks(stock)[-1]
+    assert (ack.target_system, ack.target_component) == (255, 190)
+    assert (ack.progress, ack.result_param2) == (0, 0)
