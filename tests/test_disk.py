@@ -205,16 +205,15 @@ def test_a_disk_that_fills_during_the_run_is_a_degraded_verdict_not_a_dead_loop(
 
 @needs_namespaces
 @pytest.mark.bench
-def test_a_read_only_mcap_location_is_one_line_before_the_run_starts(tmp_path):
-    """EROFS, from a tmpfs remounted read-only, with a writable run directory mounted inside it
-    (the MCAP goes next to the run directory, RUN.mcap): hil run says so in one line (exit 2)
-    before any process starts; the recorder alone (hil record) says the same, without a
-    traceback (the old recorder printed its raw traceback)."""
+def test_a_read_only_run_directory_or_mcap_location_is_one_line_before_the_run_starts(tmp_path):
+    """EROFS, from a tmpfs remounted read-only: hil run, whose MCAP goes inside its run directory
+    (RUN/RUN.mcap), says so in one line (exit 2) before any process starts; the recorder alone
+    (hil record --mcap) says the same, without a traceback (the old recorder printed its raw
+    traceback)."""
     ro = tmp_path / "ro"
     ro.mkdir()
     script = (
-        f"mount -t tmpfs -o size=1m tmpfs {ro} && mkdir {ro}/run && mount -t tmpfs -o size=4m tmpfs {ro}/run "
-        f"&& mount -o remount,ro {ro} || exit 99\n"
+        f"mount -t tmpfs -o size=1m tmpfs {ro} && mkdir {ro}/run && mount -o remount,ro {ro} || exit 99\n"
         f"{sys.executable} -m hil.cli run --duration 1 --out {ro}/run --rerun off "
         f"> {tmp_path}/out 2> {tmp_path}/err; echo $? > {tmp_path}/rc\n"
         f"ls -A {ro}/run > {tmp_path}/ls\n"
@@ -224,7 +223,7 @@ def test_a_read_only_mcap_location_is_one_line_before_the_run_starts(tmp_path):
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     subprocess.run(["unshare", "-rm", "sh", "-c", script], env=env, timeout=120, check=True)
     err = (tmp_path / "err").read_text().strip()
-    assert err == f"hil run: --mcap {ro}/run.mcap: cannot write there: Read-only file system"
+    assert err == f"hil run: --out: {ro}/run is not writable (see `hil run --help`)", err
     assert int((tmp_path / "rc").read_text()) == health.EXIT_USAGE
     assert (tmp_path / "ls").read_text() == ""  # nothing started: no log, no report
     recorder_err = (tmp_path / "rerr").read_text()
@@ -235,8 +234,43 @@ def test_a_read_only_mcap_location_is_one_line_before_the_run_starts(tmp_path):
     assert int((tmp_path / "rrc").read_text()) == health.EXIT_USAGE
 
 
+def test_an_mcap_location_that_cannot_be_written_is_refused_before_anything_starts(tmp_path):
+    """The launcher checks where the recorder will write (BenchOptions.mcap, or RUN/RUN.mcap)."""
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory")
+    with pytest.raises(RunRefused, match=f"--mcap {blocker}/x.mcap: cannot write there"):
+        run_bench(
+            BenchOptions(duration=1.0, out=str(tmp_path / "run"), mcap=str(blocker / "x.mcap")),
+            log=lambda *_: None,
+        )
+    assert not (tmp_path / "run" / "plant.log").exists()
+
+
 def test_an_unwritable_run_directory_is_refused_before_anything_starts(tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("not a directory")
     with pytest.raises(RunRefused, match="cannot write the run directory"):
         run_bench(BenchOptions(duration=1.0, out=str(blocker / "run")), log=lambda *_: None)
+
+
+@needs_namespaces
+@pytest.mark.bench
+def test_a_full_disk_before_the_start_is_one_line_and_leaves_nothing_behind(tmp_path):
+    """A tmpfs filled to the last byte before hil run: one line naming the run directory and
+    ENOSPC, exit 2, nothing started, and no probe file left in the run directory."""
+    mount = tmp_path / "disk"
+    mount.mkdir()
+    script = (
+        f"mount -t tmpfs -o size=2m tmpfs {mount} && mkdir {mount}/run || exit 99\n"
+        f"dd if=/dev/zero of={mount}/filler bs=64k 2>/dev/null\n"
+        f"{sys.executable} -m hil.cli run --duration 1 --out {mount}/run --rerun off "
+        f"> {tmp_path}/out 2> {tmp_path}/err; echo $? > {tmp_path}/rc\n"
+        f"ls -A {mount}/run > {tmp_path}/ls\n"
+    )
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    subprocess.run(["unshare", "-rm", "sh", "-c", script], env=env, timeout=120, check=True)
+    err = (tmp_path / "err").read_text().strip()
+    assert "\n" not in err and err.startswith(f"hil run: cannot write the run directory {mount}/run"), err
+    assert "No space left on device" in err
+    assert int((tmp_path / "rc").read_text()) == health.EXIT_USAGE
+    assert (tmp_path / "ls").read_text() == ""  # no .write-test, no log, no report

@@ -174,6 +174,15 @@ def _read_report(out: Path, name: str) -> dict:
     return report
 
 
+def _probe_write(probe: Path) -> None:
+    """Write a few bytes to ``probe`` and remove it, whether or not the write worked (a full disk
+    creates the file and then fails the write: nothing is left behind). ``OSError`` if it failed."""
+    try:
+        probe.write_bytes(b"ok")
+    finally:
+        probe.unlink(missing_ok=True)
+
+
 def _check_writable(path: Path, option: str) -> None:
     """:class:`BenchError` (one line: the option, the path, the reason) when ``path`` cannot be
     written: its directory is missing and cannot be made, is read-only, or is not a directory."""
@@ -183,9 +192,7 @@ def _check_writable(path: Path, option: str) -> None:
             with open(path, "ab"):
                 pass
         else:
-            probe = path.with_name(f".{path.name}.write-test")
-            probe.write_bytes(b"")
-            probe.unlink()
+            _probe_write(path.with_name(f".{path.name}.write-test"))
     except OSError as exc:
         raise BenchError(f"{option} {path}: cannot write there: {exc.strerror or exc}") from None
 
@@ -246,13 +253,11 @@ class Bench:
         self.out = Path(options.out) if options.out else _default_out(scenario.scenario.name)
         try:  # a clear error before anything starts, not a traceback from a child
             self.out.mkdir(parents=True, exist_ok=True)
-            probe = self.out / ".write-test"
-            probe.write_bytes(b"ok")
-            probe.unlink()
+            _probe_write(self.out / ".write-test")
         except OSError as exc:
             raise BenchError(f"cannot write the run directory {self.out}: {exc.strerror or exc}") from None
         if options.record:
-            _check_writable(Path(options.mcap) if options.mcap else self.out.with_suffix(".mcap"), "--mcap")
+            _check_writable(Path(options.mcap) if options.mcap else run_mcap(self.out), "--mcap")
         self.summary_reserve = reserve_file(self.out / ".summary.json.reserve", SUMMARY_RESERVE_BYTES)
         self.specs = options.netem_specs()
         step_s = 1.0 / options.rate if options.rate else scenario.scenario.step_s
