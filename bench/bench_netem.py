@@ -1,15 +1,20 @@
-"""The netem proxy's timing on loopback; prints JSON.
+"""The netem proxy's release error at 1,000 datagrams/s on loopback, per release schedule; prints JSON.
 
-A paced sender offers ``--rate`` packets/s (default 1000) for ``--seconds`` through a proxy
-process to a receiver in this process, three ways in one run:
-- ``direct``: no proxy (the baseline path);
-- ``zero``: the proxy with an empty spec;
-- ``delay``: the proxy asked for ``delay 20ms``.
+**Release error** (per datagram): the monotonic clock read just after the proxy's ``sendto``
+returned, minus the datagram's scheduled release time (its arrival at the proxy plus the delay the
+spec drew). The proxy records it for every datagram (``--records``). The receiver checks it from
+outside: its arrival time minus (the sender's stamp + the delay) is the release error plus the two
+loopback hops, and it must never be negative.
 
-Reported: the one-way latency of each path (receive time minus the send time stamped in the
-packet, same clock), the added delay (delay path minus direct), and the proxy's own
-scheduling error (release time minus due time). Targets: mean added delay within 50 us of
-20 ms; scheduling error p99 <= 200 us; at most 100 us added median with zero delay.
+One run compares the release schedules (``netem_proxy/release.py``) in interleaved rounds, each a
+real proxy process between a real sender and a real receiver, pinned as ``hil run`` would pin
+them on this machine (sender on the first CPU with the plant, proxy and receiver on the others),
+with ``delay 20ms`` (``--spec``). A ``direct`` leg (no proxy) gives the bare path. Then the
+default schedule again while a second process floods the proxy (``flood``). ``hil host-check``
+runs before and after; the load average is printed beside each leg. Target: release error p99
+<= 200 us at 1,000 datagrams/s.
+
+``python bench/bench_netem.py`` takes about 90 s (``--seconds 4 --rounds 2``).
 """
 
 from __future__ import annotations
@@ -17,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing
+import os
 import socket
 import struct
 import subprocess
@@ -28,115 +34,221 @@ from pathlib import Path
 import numpy as np
 
 from hil.bench.options import free_ports
+from hil.core.netem import parse
+from hil.realtime.timing import percentiles
+from host_check.check import host_check
+
+SCHEDULES = (
+    "select,spin=0",  # select with the timeout to the release time (the kernel's 50 us slack)
+    "select,spin=0,slack=1",  # the same with a 1 ns timer slack
+    "select,spin=500",  # select to 500 us before, then spin (the proxy's schedule until now)
+    "timerfd,spin=0",  # a timerfd at the release time, no spin
+    "timerfd,spin=50",  # a timerfd 50 us before, then spin
+    "timerfd,spin=50,fifo=10",  # the same as SCHED_FIFO 10
+    "timerfd,busy",  # busy polling: the floor, and a whole CPU
+)
+KEYS = ("p50", "p90", "p99", "p999", "max")
+HEADER = struct.Struct("<Iq")  # sequence number, send time (monotonic ns)
 
 
-def _receive(port_queue, n: int, path: str) -> None:
-    """Receiver process: stamps each packet on arrival (CLOCK_MONOTONIC is shared by processes)."""
+def _cpus() -> tuple[set[int], set[int]]:
+    """The sender's CPU (the plant's in ``hil run``) and the others (the proxy's, the receiver's)."""
+    cpus = sorted(os.sched_getaffinity(0))
+    return ({cpus[0]}, set(cpus[1:])) if len(cpus) > 1 else (set(cpus), set(cpus))
+
+
+def _receive(port_queue, n: int, path: str, cpus: set[int]) -> None:
+    """Receiver process: for each datagram its arrival minus its send stamp (us), by sequence number."""
+    os.sched_setaffinity(0, cpus)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
     sock.bind(("127.0.0.1", 0))
     port_queue.put(sock.getsockname()[1])
     sock.settimeout(2.0)
-    got = np.full(n, np.nan)
-    for _ in range(n):
+    latency = np.full(n, np.nan)
+    copies = np.zeros(n, dtype=int)
+    while True:
         try:
             data = sock.recv(64)
         except TimeoutError:
             break
-        k, sent = struct.unpack("<Iq", data)
-        got[k] = time.monotonic_ns() - sent
-    np.save(path, got / 1e3)
+        if len(data) != HEADER.size:
+            continue  # a flood's datagram
+        k, sent = HEADER.unpack(data)
+        if 0 <= k < n:
+            latency[k] = (time.monotonic_ns() - sent) / 1e3
+            copies[k] += 1
+    np.savez(path, latency=latency, copies=copies)
 
 
-def path_latency(
-    rate: float, seconds: float, spec: str | None, tmp: Path, name: str
-) -> tuple[np.ndarray, dict | None]:
-    """One-way latency (us) of ``n`` paced packets, direct (spec None) or through a proxy."""
-    n = int(rate * seconds)
-    queue = multiprocessing.Queue()
-    result = tmp / f"{name}.npy"
-    receiver = multiprocessing.Process(target=_receive, args=(queue, n, str(result)))
+def _flood(port: int, seconds: float, cpus: set[int]) -> None:
+    """Flood process: 8-byte datagrams to the proxy as fast as one process can send them."""
+    os.sched_setaffinity(0, cpus)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    end = time.monotonic() + seconds
+    payload = b"flood!!!"
+    while time.monotonic() < end:
+        for _ in range(100):
+            sock.sendto(payload, ("127.0.0.1", port))
+
+
+def _proxy(schedule: str, spec: str, forward_port: int, tmp: Path, name: str, cpus: set[int]):
+    port = free_ports(1)[0]
+    command = [
+        sys.executable,
+        "-m",
+        "netem_proxy.proxy",
+        "--listen",
+        f"127.0.0.1:{port}",
+        "--forward",
+        f"127.0.0.1:{forward_port}",
+        "--release",
+        schedule,
+        "--report",
+        str(tmp / f"{name}.json"),
+        "--records",
+        str(tmp / f"{name}.npy"),
+        *spec.split(),
+    ]
+    proc = subprocess.Popen(
+        command, stdout=subprocess.PIPE, text=True, preexec_fn=lambda: os.sched_setaffinity(0, cpus)
+    )
+    line = proc.stdout.readline()
+    if not line.startswith("READY"):
+        proc.kill()
+        raise RuntimeError(f"proxy {schedule!r} did not start: {line!r}")
+    return proc, port
+
+
+def leg(name: str, schedule: str | None, args, tmp: Path, flood: bool = False) -> dict:
+    """One sender, one receiver, and a proxy with ``schedule`` (``None``: direct) for ``args.seconds``."""
+    sender_cpus, other_cpus = _cpus()
+    n = int(args.rate * args.seconds)
+    queue: multiprocessing.Queue = multiprocessing.Queue()
+    result = tmp / f"{name}.npz"
+    receiver = multiprocessing.Process(target=_receive, args=(queue, n, str(result), other_cpus))
     receiver.start()
     port = queue.get(timeout=30)
-    proc, target, report = (None, ("127.0.0.1", port), None) if spec is None else proxy(spec, port, tmp, name)
+    proc = None
+    if schedule is not None:
+        proc, port = _proxy(schedule, args.spec, port, tmp, name, other_cpus)
+    flooder = None
+    if flood:
+        flooder = multiprocessing.Process(target=_flood, args=(port, args.seconds, sender_cpus))
+        flooder.start()
+    load = os.getloadavg()[0]
+    os.sched_setaffinity(0, sender_cpus)
     sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    start = time.perf_counter()
-    for k in range(n):
-        due = start + k / rate
-        while time.perf_counter() < due:
-            pass
-        sender.sendto(struct.pack("<Iq", k, time.monotonic_ns()), target)
+    start = time.monotonic()
+    for k in range(n):  # paced by sleeping to an absolute schedule: a 1 kHz offer, not a spinning CPU
+        remaining = start + k / args.rate - time.monotonic()
+        if remaining > 0:
+            time.sleep(remaining)
+        sender.sendto(HEADER.pack(k, time.monotonic_ns()), ("127.0.0.1", port))
+    os.sched_setaffinity(0, sender_cpus | other_cpus)
+    if flooder is not None:
+        flooder.join(30)
     receiver.join(60)
-    schedule = None
+    got = np.load(result)
+    out: dict = {"load_average": load}
+    excess = got["latency"]
     if proc is not None:
+        time.sleep(0.1)
         proc.terminate()
         proc.wait(10)
-        schedule = json.loads(report.read_text())["schedule_error_us"]
-    return np.load(result), schedule
-
-
-def proxy(spec: str, forward_port: int, tmp: Path, name: str):
-    port = free_ports(1)[0]
-    report = tmp / f"{name}.json"
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "netem_proxy.proxy",
-            "--listen",
-            f"127.0.0.1:{port}",
-            "--forward",
-            f"127.0.0.1:{forward_port}",
-            "--report",
-            str(report),
-            *spec.split(),
-        ],
-        stdout=subprocess.PIPE,
-        text=True,
-    )
-    proc.stdout.readline()
-    return proc, ("127.0.0.1", port), report
-
-
-def stats(x: np.ndarray) -> dict:
-    x = x[np.isfinite(x)]
-    return {
-        "n": int(x.size),
-        "mean": float(x.mean()),
-        "p50": float(np.median(x)),
-        "p99": float(np.percentile(x, 99)),
+        report = json.loads((tmp / f"{name}.json").read_text())
+        records = np.load(tmp / f"{name}.npy")
+        delay_us = parse(args.spec).delay_s * 1e6
+        excess = excess - delay_us
+        forward = report["forward"]
+        out |= {
+            "release_error_us": percentiles(records[:, 1], KEYS),
+            "late_over_200us": report["release"]["late_over_200us"],
+            "released": report["release"]["released"],
+            "proxy_cpu_fraction": report["release"]["cpu_fraction"],
+            "proxy_cpu_us_per_datagram": report["release"]["cpu_s"] * 1e6 / max(1, forward["packets"]),
+            "limit_drops": forward["limit_drops"],
+            "released_before_time": int(np.count_nonzero(records[:, 1] < 0)),
+            "released_out_of_order": int(np.count_nonzero(np.diff(records[:, 0]) < 0)),
+        }
+    out |= {
+        "received": int(np.count_nonzero(got["copies"])),
+        "duplicates": int(np.count_nonzero(got["copies"] > 1)),
+        "receiver_excess_us" if proc is not None else "one_way_us": percentiles(excess, KEYS),
+        "receiver_before_release_time": int(np.count_nonzero(excess < 0)) if proc is not None else 0,
     }
+    return out
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser()
-    parser.add_argument("--rate", type=float, default=1000.0)
-    parser.add_argument("--seconds", type=float, default=10.0)
-    args = parser.parse_args()
-    out = {}
-    with tempfile.TemporaryDirectory() as tmp:
-        tmp = Path(tmp)
-        for name, spec in (("direct", None), ("zero", ""), ("delay", "delay 20ms")):
-            latency, schedule = path_latency(args.rate, args.seconds, spec, tmp, name)
-            out[name] = stats(latency)
-            if schedule is not None:
-                out[name]["proxy_schedule_error_us"] = schedule
-    added = out["delay"]["mean"] - out["direct"]["mean"]
-    zero_added = out["zero"]["p50"] - out["direct"]["p50"]
-    schedule_p99 = out["delay"]["proxy_schedule_error_us"]["p99"]
+def _median(legs: list[dict], path: tuple[str, str]) -> float | None:
+    values = [leg[path[0]][path[1]] for leg in legs if path[0] in leg and leg[path[0]][path[1]] is not None]
+    return float(np.median(values)) if values else None
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--rate", type=float, default=1000.0, help="datagrams per second (1000)")
+    parser.add_argument("--seconds", type=float, default=4.0, help="length of each leg (4 s)")
+    parser.add_argument("--rounds", type=int, default=2, help="interleaved rounds (2)")
+    parser.add_argument("--spec", default="delay 20ms", help="the proxy's netem spec ('delay 20ms')")
+    parser.add_argument(
+        "--schedules", nargs="*", default=list(SCHEDULES), help="release schedules to compare"
+    )
+    parser.add_argument("--default", default="timerfd,spin=50", help="the schedule for the flood leg")
+    parser.add_argument("--host-seconds", type=float, default=2.0, help="host check before and after (2 s)")
+    args = parser.parse_args(argv)
+    host_before = host_check(args.host_seconds)
+    legs: dict[str, list[dict]] = {name: [] for name in ["direct", *args.schedules, "flood"]}
+    with tempfile.TemporaryDirectory() as tmp_name:
+        tmp = Path(tmp_name)
+        for r in range(args.rounds):
+            legs["direct"].append(leg(f"direct-{r}", None, args, tmp))
+            for i, schedule in enumerate(args.schedules):
+                legs[schedule].append(leg(f"s{i}-{r}", schedule, args, tmp))
+            legs["flood"].append(leg(f"flood-{r}", args.default, args, tmp, flood=True))
+    host_after = host_check(args.host_seconds)
+    table = {
+        name: {
+            "release_error_p99_us_median": _median(runs, ("release_error_us", "p99")),
+            "release_error_p50_us_median": _median(runs, ("release_error_us", "p50")),
+            "cpu_fraction": float(np.median([r.get("proxy_cpu_fraction") or 0.0 for r in runs])),
+        }
+        for name, runs in legs.items()
+        if name != "direct"
+    }
+    best = min(
+        (name for name in args.schedules if table[name]["release_error_p99_us_median"] is not None),
+        key=lambda name: table[name]["release_error_p99_us_median"],
+    )
+    default_p99 = table.get(args.default, {}).get("release_error_p99_us_median")
+
+    def host(h: dict) -> dict:
+        return {
+            "longest_stall_ms": h["longest_stall_ms"],
+            "timer_lateness_us": h["timer"]["lateness_us"],
+            "lost_fraction": {cpu: s["lost_fraction"] for cpu, s in h["spin"].items()},
+            "fit_for_1khz": h["fit_for_1khz"],
+        }
+
     print(
         json.dumps(
             {
-                "benchmark": "netem_proxy",
+                "benchmark": "netem_release",
                 "rate_pps": args.rate,
-                "paths_us": out,
+                "spec": args.spec,
+                "seconds_per_leg": args.seconds,
+                "rounds": args.rounds,
+                "host_before": host(host_before),
+                "host_after": host(host_after),
+                "summary": table,
+                "legs": legs,
+                "best": best,
                 "targets": {
-                    "mean_added_delay_within_50us_of_20ms": {
-                        "value_us": added,
-                        "met": abs(added - 20000) <= 50,
-                    },
-                    "schedule_error_p99_le_200us": {"value_us": schedule_p99, "met": schedule_p99 <= 200},
-                    "zero_delay_adds_le_100us_median": {"value_us": zero_added, "met": zero_added <= 100},
+                    "release_error_p99_le_200us": {
+                        "schedule": args.default,
+                        "value_us": default_p99,
+                        "met": default_p99 is not None and default_p99 <= 200.0,
+                    }
                 },
             },
             indent=2,

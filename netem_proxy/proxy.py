@@ -1,8 +1,16 @@
 """``hil netem``: a UDP proxy on loopback with one :class:`hil.core.netem.Impairment` per direction.
 
-It releases packets from a heap of due times with a timer that sleeps until shortly before the due
-time and then spins, so the timer adds no jitter of its own. The spec's vocabulary and semantics
-are tc-netem(8)'s, as :mod:`hil.core.netem` documents them.
+Each datagram gets a release time (its arrival plus the impairment's delay); a heap holds them in
+order. The proxy waits for the next release time with a :class:`netem_proxy.release.ReleaseSchedule`
+(by default a timerfd armed 50 us before it, then a spin), sends the datagram, and records its
+**release error**: the monotonic clock read just after ``sendto`` returned (on loopback the
+datagram is then in the receiver's socket queue) minus the release time. The spec's vocabulary
+and semantics are tc-netem(8)'s, as :mod:`hil.core.netem` documents them.
+
+A flood cannot starve the releases: the proxy reads at most ``READ_BUDGET`` datagrams from a
+socket before it looks at the heap again, each direction queues at most its spec's ``limit``
+datagrams (the rest are counted as ``limit_drops``), and what the kernel's socket buffer cannot
+hold is dropped by the kernel.
 """
 
 from __future__ import annotations
@@ -10,7 +18,6 @@ from __future__ import annotations
 import heapq
 import json
 import math
-import select
 import signal
 import socket
 import sys
@@ -20,14 +27,23 @@ from pathlib import Path
 import numpy as np
 
 from hil.core.netem import Impairment, NetemSpec, parse
+from hil.realtime.timing import percentiles
+from netem_proxy.release import ReleaseSchedule, Waiter, parse_schedule
+
+READ_BUDGET = 16
+"""Datagrams read from one socket before the proxy looks at its release heap again (about 3 us
+each: a pass costs at most about 50 us of a release's time)."""
+RECORDS = 200_000
+"""Releases recorded one by one (release time and release error); later ones are only counted."""
+LATE_US = 200.0
+"""A release error over this is counted as late in the report (the target at 1 kHz)."""
 
 
 class NetemProxy:
     """UDP proxy on loopback: clients -> ``listen`` -> impaired -> ``forward``, and replies back.
 
     Forward packets go out of a second socket, so the target's replies come back to it; they are
-    impaired with the reverse spec and sent to the last client address. Release: a heap of due
-    times; ``select`` until ``spin_s`` before the next, then spin.
+    impaired with the reverse spec and sent to the last client address.
     """
 
     def __init__(
@@ -37,7 +53,7 @@ class NetemProxy:
         spec: NetemSpec,
         reverse: NetemSpec | None = None,
         seed: int = 1,
-        spin_s: float = 500e-6,
+        schedule: ReleaseSchedule | None = None,
     ) -> None:
         self.front = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.front.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 21)
@@ -53,77 +69,124 @@ class NetemProxy:
         }
         self.heap: list = []
         self.counter = 0
-        self.spin_s = spin_s
-        self.schedule_errors_us: list[float] = []
+        self.schedule = schedule or ReleaseSchedule()
+        self.waiter = Waiter(self.schedule, [self.front, self.back])
+        self.released = 0
+        self.late = 0
+        self.worst_us = 0.0
+        self.release_times: list[float] = []  # the first RECORDS: release time (monotonic s)
+        self.release_errors_us: list[float] = []  # and its release error (us)
+        self.release_order: list[int] = []  # and the datagram's arrival number
+        self.cpu_s = self.wall_s = 0.0
         self.stop = False
 
     @property
     def address(self):
         return self.front.getsockname()
 
-    def _receive(self, sock, direction: str) -> None:
-        while True:
+    def _receive(self, sock) -> None:
+        """Read at most ``READ_BUDGET`` datagrams from ``sock`` and queue their releases."""
+        forward = sock is self.front
+        impairment = self.impair["forward" if forward else "reverse"]
+        for _ in range(READ_BUDGET):
             try:
                 data, source = sock.recvfrom(65536)
             except OSError:  # nothing more to read (BlockingIOError), or the socket is gone
                 return
             now = time.monotonic()
-            if direction == "forward":
+            if forward:
                 self.client = source
                 target, out = self.forward, self.back
+            elif self.client is None:
+                continue
             else:
-                if self.client is None:
-                    continue
                 target, out = self.client, self.front
-            impairment = self.impair[direction]
             for due, packet in impairment.schedule(data, now):
                 self.counter += 1
-                heapq.heappush(self.heap, (due, self.counter, packet, target, out, direction))
+                heapq.heappush(self.heap, (due, self.counter, packet, target, out, impairment))
                 impairment.queued += 1
 
+    def _release(self) -> None:
+        """Send the datagram at the top of the heap and record its release error."""
+        due, number, packet, target, out, impairment = heapq.heappop(self.heap)
+        impairment.queued -= 1
+        try:
+            out.sendto(packet, target)
+        except OSError:
+            pass
+        error_us = (time.monotonic() - due) * 1e6
+        self.released += 1
+        if error_us > LATE_US:
+            self.late += 1
+        if error_us > self.worst_us:
+            self.worst_us = error_us
+        if len(self.release_errors_us) < RECORDS:
+            self.release_times.append(due)
+            self.release_errors_us.append(error_us)
+            self.release_order.append(number)
+
     def _release_due(self) -> None:
+        """When the next release is within the schedule's spin: spin to it, reading (within the
+        budget) what arrives meanwhile, then release every datagram that is due."""
+        if not self.heap or self.heap[0][0] - time.monotonic() > self.schedule.spin_s:
+            return
+        sockets = (self.front, self.back)
+        while time.monotonic() < self.heap[0][0]:
+            for sock in sockets:
+                self._receive(sock)
         while self.heap and self.heap[0][0] <= time.monotonic():
-            due, _, packet, target, out, direction = heapq.heappop(self.heap)
-            self.impair[direction].queued -= 1
-            try:
-                out.sendto(packet, target)
-            except OSError:
-                pass
-            if len(self.schedule_errors_us) < 100_000:
-                self.schedule_errors_us.append((time.monotonic() - due) * 1e6)
+            self._release()
 
     def run(self, duration_s: float | None = None) -> None:
         self.front.setblocking(False)
         self.back.setblocking(False)
-        end = time.monotonic() + duration_s if duration_s else math.inf
-        socks = [self.front, self.back]
-        while not self.stop and time.monotonic() < end:
-            next_due = self.heap[0][0] if self.heap else time.monotonic() + 0.05
-            wait = next_due - time.monotonic() - self.spin_s
-            readable, _, _ = select.select(socks, [], [], max(0.0, min(wait, 0.05)))
-            for sock in readable:
-                self._receive(sock, "forward" if sock is self.front else "reverse")
-            if self.heap and self.heap[0][0] - time.monotonic() <= self.spin_s:
-                while self.heap and time.monotonic() < self.heap[0][0]:
-                    for sock in socks:
-                        self._receive(sock, "forward" if sock is self.front else "reverse")
+        self.waiter.apply()
+        start, cpu = time.monotonic(), time.process_time()
+        end = start + duration_s if duration_s else math.inf
+        try:
+            while not self.stop and time.monotonic() < end:
+                for sock in self.waiter.wait(self.heap[0][0] if self.heap else None):
+                    self._receive(sock)
                 self._release_due()
+        finally:
+            self.wall_s += time.monotonic() - start
+            self.cpu_s += time.process_time() - cpu
+
+    def release_report(self) -> dict:
+        """The release schedule and its errors: every release counted, the first ``RECORDS``
+        recorded one by one (their percentiles)."""
+        errors = np.asarray(self.release_errors_us)
+        return {
+            "schedule": self.schedule.name,
+            "released": self.released,
+            "recorded": int(errors.size),
+            "error_us": percentiles(errors, ("p50", "p90", "p99", "p999", "max"))
+            | {"max": self.worst_us if self.released else None},
+            f"late_over_{LATE_US:g}us": self.late,
+            "cpu_s": self.cpu_s,
+            "cpu_fraction": self.cpu_s / self.wall_s if self.wall_s else None,
+        }
 
     def report(self) -> dict:
-        errors = np.asarray(self.schedule_errors_us)
         return {
             "forward": {"spec": self.impair["forward"].spec.text, **self.impair["forward"].stats.as_dict()},
             "reverse": {"spec": self.impair["reverse"].spec.text, **self.impair["reverse"].stats.as_dict()},
-            "schedule_error_us": {
-                "p50": float(np.percentile(errors, 50)) if errors.size else None,
-                "p99": float(np.percentile(errors, 99)) if errors.size else None,
-                "max": float(errors.max()) if errors.size else None,
-            },
+            "release": self.release_report(),
         }
+
+    def save_records(self, path: Path) -> None:
+        """The recorded releases as ``.npy``: rows of (release time s, release error us, arrival number)."""
+        np.save(
+            path,
+            np.column_stack(
+                [self.release_times, self.release_errors_us, np.asarray(self.release_order, dtype=float)]
+            ),
+        )
 
     def close(self) -> None:
         self.front.close()
         self.back.close()
+        self.waiter.close()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -146,12 +209,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--duration", type=checks.POSITIVE, help="stop after this long (s)")
     parser.add_argument("--report", type=checks.output_file, help="write the statistics JSON here at the end")
     parser.add_argument(
+        "--release",
+        default="timerfd,spin=50",
+        help="release schedule: select|timerfd[,spin=US|busy][,slack=NS][,fifo=1-99] "
+        "(default timerfd,spin=50; docs/latency.md)",
+    )
+    parser.add_argument(
+        "--records", type=checks.output_file, help="write each release (.npy: time, error us, number) here"
+    )
+    parser.add_argument(
         "spec", nargs="*", help="netem spec, e.g. delay 20ms 5ms 25%% distribution normal loss 1%%"
     )
     args = parser.parse_args(argv)
     try:
         spec, reverse = parse(" ".join(args.spec)), parse(args.reverse)
         listen, forward = parse_address(args.listen), parse_address(args.forward)
+        schedule = parse_schedule(args.release)
     except ValueError as exc:
         print(f"hil netem: {exc}", file=sys.stderr)
         return 2
@@ -160,7 +233,13 @@ def main(argv: list[str] | None = None) -> int:
             "hil netem: 'steps N' is a lockstep delay applied by `hil run`, not by the proxy", file=sys.stderr
         )
         return 2
-    proxy = NetemProxy(listen, forward, spec, reverse, seed=args.seed)
+    proxy = NetemProxy(listen, forward, spec, reverse, seed=args.seed, schedule=schedule)
+    try:
+        proxy.waiter.apply()
+    except OSError as exc:
+        print(f"hil netem: --release {args.release}: {exc}", file=sys.stderr)
+        proxy.close()
+        return 2
 
     def on_signal(signum, frame):
         proxy.stop = True
@@ -173,6 +252,8 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if args.report:
             Path(args.report).write_text(json.dumps(proxy.report(), indent=2))
+        if args.records:
+            proxy.save_records(Path(args.records))
         proxy.close()
     return 0
 
