@@ -14,7 +14,7 @@ default schedule again while a second process floods the proxy (``flood``). ``hi
 runs before and after; the load average is printed beside each leg. Target: release error p99
 <= 200 us at 1,000 datagrams/s.
 
-``python bench/bench_netem.py`` takes about 90 s (``--seconds 4 --rounds 2``).
+``python bench/bench_netem.py`` takes about 2 min (``--seconds 3 --rounds 2``).
 """
 
 from __future__ import annotations
@@ -37,6 +37,7 @@ from hil.bench.options import free_ports
 from hil.core.netem import parse
 from hil.realtime.timing import percentiles
 from host_check.check import host_check
+from netem_proxy.proxy import DEFAULT_RELEASE, NetemProxy
 
 SCHEDULES = (
     "select,spin=0",  # select with the timeout to the release time (the kernel's 50 us slack)
@@ -44,8 +45,10 @@ SCHEDULES = (
     "select,spin=500",  # select to 500 us before, then spin (the proxy's schedule until now)
     "timerfd,spin=0",  # a timerfd at the release time, no spin
     "timerfd,spin=50",  # a timerfd 50 us before, then spin
-    "timerfd,spin=50,fifo=10",  # the same as SCHED_FIFO 10
-    "timerfd,busy",  # busy polling: the floor, and a whole CPU
+    "timerfd,busy",  # busy polling: a whole CPU
+    "select,spin=0,fifo=10",  # SCHED_FIFO 10 (a real-time task has no timer slack)
+    "timerfd,spin=0,fifo=10",
+    "timerfd,spin=50,fifo=10",  # the proxy's default
 )
 KEYS = ("p50", "p90", "p99", "p999", "max")
 HEADER = struct.Struct("<Iq")  # sequence number, send time (monotonic ns)
@@ -64,7 +67,7 @@ def _receive(port_queue, n: int, path: str, cpus: set[int]) -> None:
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
     sock.bind(("127.0.0.1", 0))
     port_queue.put(sock.getsockname()[1])
-    sock.settimeout(2.0)
+    sock.settimeout(30.0)  # the proxy's start-up (its imports) on a loaded host
     latency = np.full(n, np.nan)
     copies = np.zeros(n, dtype=int)
     while True:
@@ -78,6 +81,7 @@ def _receive(port_queue, n: int, path: str, cpus: set[int]) -> None:
         if 0 <= k < n:
             latency[k] = (time.monotonic_ns() - sent) / 1e3
             copies[k] += 1
+            sock.settimeout(2.0)
     np.savez(path, latency=latency, copies=copies)
 
 
@@ -162,14 +166,14 @@ def leg(name: str, schedule: str | None, args, tmp: Path, flood: bool = False) -
         excess = excess - delay_us
         forward = report["forward"]
         out |= {
-            "release_error_us": percentiles(records[:, 1], KEYS),
+            "release_error_us": percentiles(records[:, 2], KEYS),
             "late_over_200us": report["release"]["late_over_200us"],
             "released": report["release"]["released"],
             "proxy_cpu_fraction": report["release"]["cpu_fraction"],
             "proxy_cpu_us_per_datagram": report["release"]["cpu_s"] * 1e6 / max(1, forward["packets"]),
             "limit_drops": forward["limit_drops"],
-            "released_before_time": int(np.count_nonzero(records[:, 1] < 0)),
-            "released_out_of_order": int(np.count_nonzero(np.diff(records[:, 0]) < 0)),
+            "released_before_time": int(np.count_nonzero(records[:, 2] < 0)),
+            "released_out_of_order": int(np.count_nonzero(np.diff(records[:, 1]) < 0)),
         }
     out |= {
         "received": int(np.count_nonzero(got["copies"])),
@@ -180,6 +184,37 @@ def leg(name: str, schedule: str | None, args, tmp: Path, flood: bool = False) -
     return out
 
 
+def per_datagram_work(n: int = 20_000) -> dict:
+    """The proxy's own Python work per datagram (us of CPU), with no waiting: batches of 16
+    datagrams are sent to an in-process proxy (``delay 0``), read, queued and released."""
+    sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sink.bind(("127.0.0.1", 0))
+    sink.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
+    proxy = NetemProxy(("127.0.0.1", 0), sink.getsockname(), parse(""))
+    proxy.front.setblocking(False)
+    sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    payload = bytes(120)  # about a STATE datagram
+    cpu = send_cpu = 0.0
+    for _ in range(n // 16):
+        t0 = time.process_time()
+        for _ in range(16):
+            sender.sendto(payload, proxy.address)
+        t1 = time.process_time()
+        proxy._receive(proxy.front)
+        while proxy.heap:
+            proxy._release()
+        cpu += time.process_time() - t1
+        send_cpu += t1 - t0
+        sink.setblocking(False)
+        try:
+            while True:
+                sink.recv(256)
+        except BlockingIOError:
+            pass
+    proxy.close()
+    return {"cpu_us_per_datagram": cpu * 1e6 / n, "sender_sendto_us": send_cpu * 1e6 / n}
+
+
 def _median(legs: list[dict], path: tuple[str, str]) -> float | None:
     values = [leg[path[0]][path[1]] for leg in legs if path[0] in leg and leg[path[0]][path[1]] is not None]
     return float(np.median(values)) if values else None
@@ -188,13 +223,13 @@ def _median(legs: list[dict], path: tuple[str, str]) -> float | None:
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rate", type=float, default=1000.0, help="datagrams per second (1000)")
-    parser.add_argument("--seconds", type=float, default=4.0, help="length of each leg (4 s)")
+    parser.add_argument("--seconds", type=float, default=3.0, help="length of each leg (3 s)")
     parser.add_argument("--rounds", type=int, default=2, help="interleaved rounds (2)")
     parser.add_argument("--spec", default="delay 20ms", help="the proxy's netem spec ('delay 20ms')")
     parser.add_argument(
         "--schedules", nargs="*", default=list(SCHEDULES), help="release schedules to compare"
     )
-    parser.add_argument("--default", default="timerfd,spin=50", help="the schedule for the flood leg")
+    parser.add_argument("--default", default=DEFAULT_RELEASE, help="the schedule for the flood leg")
     parser.add_argument("--host-seconds", type=float, default=2.0, help="host check before and after (2 s)")
     args = parser.parse_args(argv)
     host_before = host_check(args.host_seconds)
@@ -206,6 +241,7 @@ def main(argv: list[str] | None = None) -> None:
             for i, schedule in enumerate(args.schedules):
                 legs[schedule].append(leg(f"s{i}-{r}", schedule, args, tmp))
             legs["flood"].append(leg(f"flood-{r}", args.default, args, tmp, flood=True))
+    work = per_datagram_work()
     host_after = host_check(args.host_seconds)
     table = {
         name: {
@@ -240,6 +276,7 @@ def main(argv: list[str] | None = None) -> None:
                 "rounds": args.rounds,
                 "host_before": host(host_before),
                 "host_after": host(host_after),
+                "proxy_work_per_datagram": work,
                 "summary": table,
                 "legs": legs,
                 "best": best,

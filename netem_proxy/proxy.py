@@ -7,10 +7,11 @@ order. The proxy waits for the next release time with a :class:`netem_proxy.rele
 datagram is then in the receiver's socket queue) minus the release time. The spec's vocabulary
 and semantics are tc-netem(8)'s, as :mod:`hil.core.netem` documents them.
 
-A flood cannot starve the releases: the proxy reads at most ``READ_BUDGET`` datagrams from a
-socket before it looks at the heap again, each direction queues at most its spec's ``limit``
-datagrams (the rest are counted as ``limit_drops``), and what the kernel's socket buffer cannot
-hold is dropped by the kernel.
+A flood cannot starve the releases, nor take a CPU: the proxy reads at most ``READ_BUDGET``
+datagrams from a socket before it looks at its heap again, and at most ``READ_RATE`` datagrams a
+second (a bucket of ``READ_BURST``); what it does not read waits in the kernel's socket buffer,
+which drops the excess (``kernel_drops`` in the report). Each direction queues at most its
+spec's ``limit`` datagrams (the rest are its ``limit_drops``).
 """
 
 from __future__ import annotations
@@ -33,8 +34,15 @@ from netem_proxy.release import ReleaseSchedule, Waiter, parse_schedule
 READ_BUDGET = 16
 """Datagrams read from one socket before the proxy looks at its release heap again (about 3 us
 each: a pass costs at most about 50 us of a release's time)."""
+READ_RATE = 20_000.0
+"""Datagrams a second the proxy reads at most, both sockets together: 20 times a 1 kHz link's two
+directions' worth, and at a few us each, a small part of a CPU even at SCHED_FIFO."""
+READ_BURST = 2_000.0
+"""The bucket of :data:`READ_RATE`: a burst the proxy reads at once."""
 RECORDS = 200_000
 """Releases recorded one by one (release time and release error); later ones are only counted."""
+DEFAULT_RELEASE = "timerfd,spin=50,fifo=10"
+"""The release schedule by default: the best p99 of bench/bench_netem.py here (docs/latency.md)."""
 LATE_US = 200.0
 """A release error over this is counted as late in the report (the target at 1 kHz)."""
 
@@ -69,14 +77,18 @@ class NetemProxy:
         }
         self.heap: list = []
         self.counter = 0
-        self.schedule = schedule or ReleaseSchedule()
+        self.schedule = schedule or parse_schedule(DEFAULT_RELEASE)
         self.waiter = Waiter(self.schedule, [self.front, self.back])
         self.released = 0
         self.late = 0
         self.worst_us = 0.0
-        self.release_times: list[float] = []  # the first RECORDS: release time (monotonic s)
-        self.release_errors_us: list[float] = []  # and its release error (us)
-        self.release_order: list[int] = []  # and the datagram's arrival number
+        # the first RECORDS releases: arrival at the proxy and release time (monotonic s), the
+        # release error (us), the datagram's arrival number (from 1)
+        self.records: list[tuple[float, float, float, int]] = []
+        self.tokens, self.filled_at = READ_BURST, time.monotonic()
+        self.reads = self.most_reads_between_releases = 0  # reads since the heap was last looked at
+        self.intake_pauses = 0  # times the proxy stopped reading because of READ_RATE
+        self.priority_refused: str | None = None
         self.cpu_s = self.wall_s = 0.0
         self.stop = False
 
@@ -84,16 +96,30 @@ class NetemProxy:
     def address(self):
         return self.front.getsockname()
 
+    def _refill(self) -> float:
+        """The intake bucket topped up to now (:data:`READ_RATE`); the datagrams it allows."""
+        now = time.monotonic()
+        self.tokens = min(READ_BURST, self.tokens + (now - self.filled_at) * READ_RATE)
+        self.filled_at = now
+        return self.tokens
+
     def _receive(self, sock) -> None:
-        """Read at most ``READ_BUDGET`` datagrams from ``sock`` and queue their releases."""
+        """Read at most ``READ_BUDGET`` datagrams from ``sock`` (and no more than the intake bucket
+        holds) and queue their releases."""
         forward = sock is self.front
         impairment = self.impair["forward" if forward else "reverse"]
-        for _ in range(READ_BUDGET):
+        allowed = min(READ_BUDGET, int(self._refill()))
+        if allowed == 0:
+            self.intake_pauses += 1
+            return
+        for _ in range(allowed):
             try:
                 data, source = sock.recvfrom(65536)
             except OSError:  # nothing more to read (BlockingIOError), or the socket is gone
                 return
             now = time.monotonic()
+            self.tokens -= 1.0
+            self.reads += 1
             if forward:
                 self.client = source
                 target, out = self.forward, self.back
@@ -103,12 +129,12 @@ class NetemProxy:
                 target, out = self.client, self.front
             for due, packet in impairment.schedule(data, now):
                 self.counter += 1
-                heapq.heappush(self.heap, (due, self.counter, packet, target, out, impairment))
+                heapq.heappush(self.heap, (due, self.counter, packet, target, out, impairment, now))
                 impairment.queued += 1
 
     def _release(self) -> None:
         """Send the datagram at the top of the heap and record its release error."""
-        due, number, packet, target, out, impairment = heapq.heappop(self.heap)
+        due, number, packet, target, out, impairment, arrived = heapq.heappop(self.heap)
         impairment.queued -= 1
         try:
             out.sendto(packet, target)
@@ -120,50 +146,82 @@ class NetemProxy:
             self.late += 1
         if error_us > self.worst_us:
             self.worst_us = error_us
-        if len(self.release_errors_us) < RECORDS:
-            self.release_times.append(due)
-            self.release_errors_us.append(error_us)
-            self.release_order.append(number)
+        if len(self.records) < RECORDS:
+            self.records.append((arrived, due, error_us, number))
 
     def _release_due(self) -> None:
         """When the next release is within the schedule's spin: spin to it, reading (within the
         budget) what arrives meanwhile, then release every datagram that is due."""
+        if self.reads > self.most_reads_between_releases:
+            self.most_reads_between_releases = self.reads
+        self.reads = 0
         if not self.heap or self.heap[0][0] - time.monotonic() > self.schedule.spin_s:
             return
         sockets = (self.front, self.back)
         while time.monotonic() < self.heap[0][0]:
             for sock in sockets:
                 self._receive(sock)
+            if self.reads > self.most_reads_between_releases:
+                self.most_reads_between_releases = self.reads
+            self.reads = 0
         while self.heap and self.heap[0][0] <= time.monotonic():
             self._release()
+
+    def _wake(self) -> tuple[float | None, bool]:
+        """When to wake up (the next release time less the spin; sooner when the intake bucket is
+        empty and a token is due), and whether to listen to the sockets meanwhile."""
+        wake = self.heap[0][0] - self.schedule.spin_s if self.heap else None
+        if self._refill() >= 1.0:
+            return wake, True
+        refilled = self.filled_at + (1.0 - self.tokens) / READ_RATE
+        return (refilled if wake is None else min(wake, refilled)), False
 
     def run(self, duration_s: float | None = None) -> None:
         self.front.setblocking(False)
         self.back.setblocking(False)
-        self.waiter.apply()
+        self.priority_refused = self.waiter.apply()
         start, cpu = time.monotonic(), time.process_time()
         end = start + duration_s if duration_s else math.inf
         try:
             while not self.stop and time.monotonic() < end:
-                for sock in self.waiter.wait(self.heap[0][0] if self.heap else None):
+                for sock in self.waiter.wait(*self._wake()):
                     self._receive(sock)
                 self._release_due()
         finally:
             self.wall_s += time.monotonic() - start
             self.cpu_s += time.process_time() - cpu
 
+    def kernel_drops(self) -> int | None:
+        """Datagrams the kernel dropped at the proxy's sockets (their buffers were full), from
+        ``/proc/net/udp``; ``None`` where it cannot be read."""
+        ports = {f"{sock.getsockname()[1]:04X}" for sock in (self.front, self.back)}
+        try:
+            lines = Path("/proc/net/udp").read_text().splitlines()[1:]
+        except OSError:
+            return None
+        drops = 0
+        for line in lines:
+            fields = line.split()
+            if len(fields) > 12 and fields[1].split(":")[1] in ports:
+                drops += int(fields[-1])
+        return drops
+
     def release_report(self) -> dict:
         """The release schedule and its errors: every release counted, the first ``RECORDS``
         recorded one by one (their percentiles)."""
-        errors = np.asarray(self.release_errors_us)
+        errors = np.asarray([r[2] for r in self.records])
         return {
             "schedule": self.schedule.name,
+            "priority_refused": self.priority_refused,
             "released": self.released,
             "recorded": int(errors.size),
             "error_us": percentiles(errors, ("p50", "p90", "p99", "p999", "max"))
             | {"max": self.worst_us if self.released else None},
             f"late_over_{LATE_US:g}us": self.late,
             "cpu_s": self.cpu_s,
+            "intake_pauses": self.intake_pauses,
+            "most_reads_between_releases": self.most_reads_between_releases,
+            "kernel_drops": self.kernel_drops(),
             "cpu_fraction": self.cpu_s / self.wall_s if self.wall_s else None,
         }
 
@@ -175,13 +233,9 @@ class NetemProxy:
         }
 
     def save_records(self, path: Path) -> None:
-        """The recorded releases as ``.npy``: rows of (release time s, release error us, arrival number)."""
-        np.save(
-            path,
-            np.column_stack(
-                [self.release_times, self.release_errors_us, np.asarray(self.release_order, dtype=float)]
-            ),
-        )
+        """The recorded releases as ``.npy``, one row each in release order: arrival at the proxy
+        and release time (monotonic s), release error (us), arrival number (from 1)."""
+        np.save(path, np.asarray(self.records, dtype=float).reshape(-1, 4))
 
     def close(self) -> None:
         self.front.close()
@@ -210,12 +264,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--report", type=checks.output_file, help="write the statistics JSON here at the end")
     parser.add_argument(
         "--release",
-        default="timerfd,spin=50",
+        default=DEFAULT_RELEASE,
         help="release schedule: select|timerfd[,spin=US|busy][,slack=NS][,fifo=1-99] "
-        "(default timerfd,spin=50; docs/latency.md)",
+        f"(default {DEFAULT_RELEASE}; docs/latency.md)",
     )
     parser.add_argument(
-        "--records", type=checks.output_file, help="write each release (.npy: time, error us, number) here"
+        "--records",
+        type=checks.output_file,
+        help="write each release here (.npy rows: arrival s, release time s, error us, number)",
     )
     parser.add_argument(
         "spec", nargs="*", help="netem spec, e.g. delay 20ms 5ms 25%% distribution normal loss 1%%"
@@ -224,9 +280,13 @@ def main(argv: list[str] | None = None) -> int:
     try:
         spec, reverse = parse(" ".join(args.spec)), parse(args.reverse)
         listen, forward = parse_address(args.listen), parse_address(args.forward)
-        schedule = parse_schedule(args.release)
     except ValueError as exc:
         print(f"hil netem: {exc}", file=sys.stderr)
+        return 2
+    try:
+        schedule = parse_schedule(args.release)
+    except ValueError as exc:
+        print(f"hil netem: --release: {exc}", file=sys.stderr)
         return 2
     if spec.steps is not None:
         print(
@@ -235,11 +295,13 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     proxy = NetemProxy(listen, forward, spec, reverse, seed=args.seed, schedule=schedule)
     try:
-        proxy.waiter.apply()
+        refused = proxy.waiter.apply()
     except OSError as exc:
         print(f"hil netem: --release {args.release}: {exc}", file=sys.stderr)
         proxy.close()
         return 2
+    if refused:
+        print(f"hil netem: {refused}: running as a normal task", file=sys.stderr)
 
     def on_signal(signum, frame):
         proxy.stop = True

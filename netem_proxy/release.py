@@ -57,7 +57,7 @@ class ReleaseSchedule:
     wait: str = "timerfd"
     spin_s: float = 50e-6
     slack_ns: int | None = None
-    priority: int | None = None
+    priority: int | None = 10
 
     @property
     def name(self) -> str:
@@ -71,11 +71,12 @@ class ReleaseSchedule:
 
 
 def parse_schedule(text: str) -> ReleaseSchedule:
-    """``WAIT[,spin=US|busy][,slack=NS][,fifo=PRIORITY]``, e.g. ``timerfd,spin=50``; one-line errors."""
+    """``WAIT[,spin=US|busy][,slack=NS][,fifo=PRIORITY]``, e.g. ``timerfd,spin=50,fifo=10``: what is
+    not given is off (no spin, the kernel's slack, a normal task). Errors are one line."""
     words = [w.strip() for w in text.split(",") if w.strip()]
     if not words or words[0] not in ("select", "timerfd"):
         raise ValueError(f"release schedule {text!r}: the first word must be select or timerfd")
-    values: dict = {"wait": words[0]}
+    values: dict = {"wait": words[0], "spin_s": 0.0, "priority": None}
     for word in words[1:]:
         key, _, value = word.partition("=")
         try:
@@ -85,7 +86,7 @@ def parse_schedule(text: str) -> ReleaseSchedule:
                 spin = float(value)
                 if not 0 <= spin <= 10_000:
                     raise ValueError
-                values["spin_s"] = spin * 1e-6
+                values["spin_s"] = spin / 1e6
             elif key == "slack":
                 values["slack_ns"] = int(value)
                 if values["slack_ns"] < 1:
@@ -124,15 +125,18 @@ class Waiter:
                 raise OSError(ctypes.get_errno(), "timerfd_create failed")
             self.timer_fd = fd
 
-    def apply(self) -> None:
+    def apply(self) -> str | None:
+        """Set the thread's timer slack and priority. ``None``, or why the kernel refused the
+        priority (the proxy then runs as a normal task and its report says so)."""
         s = self.schedule
         if s.slack_ns is not None and _libc().prctl(PR_SET_TIMERSLACK, s.slack_ns, 0, 0, 0) != 0:
             raise OSError(ctypes.get_errno(), "prctl(PR_SET_TIMERSLACK) refused")
         if s.priority is not None:
             try:
                 os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(s.priority))
-            except PermissionError:
-                raise OSError(f"SCHED_FIFO {s.priority} refused: it needs CAP_SYS_NICE") from None
+            except OSError as exc:
+                return f"SCHED_FIFO {s.priority} refused ({exc.strerror}; it needs CAP_SYS_NICE)"
+        return None
 
     def _arm(self, at: float | None) -> None:
         """The timer set to fire at ``at`` (monotonic s), or disarmed; only when that changes."""
@@ -146,20 +150,21 @@ class Waiter:
             raise OSError(ctypes.get_errno(), "timerfd_settime failed")
         self.armed_at = at
 
-    def wait(self, due: float | None) -> list[socket.socket]:
-        """Block until a socket is readable or ``due - spin_s`` (``due`` None: nothing queued); the
-        readable sockets (possibly none)."""
+    def wait(self, wake: float | None, listen: bool = True) -> list[socket.socket]:
+        """Block until ``wake`` (monotonic s; None: nothing to wake for) or, if ``listen``, until a
+        socket is readable; the readable sockets (possibly none). The proxy's ``wake`` is the next
+        release time less the schedule's spin."""
+        sockets = self.sockets if listen else []
         now = time.monotonic()
-        wake = None if due is None else due - self.schedule.spin_s
         if wake is not None and wake <= now:
-            readable, _, _ = select.select(self.sockets, [], [], 0.0)
+            readable, _, _ = select.select(sockets, [], [], 0.0)
             return readable
         if self.timer_fd is None:
             timeout = IDLE_WAIT_S if wake is None else min(IDLE_WAIT_S, wake - now)
-            readable, _, _ = select.select(self.sockets, [], [], timeout)
+            readable, _, _ = select.select(sockets, [], [], timeout)
             return readable
         self._arm(wake)
-        readable, _, _ = select.select([*self.sockets, self.timer_fd], [], [], IDLE_WAIT_S)
+        readable, _, _ = select.select([*sockets, self.timer_fd], [], [], IDLE_WAIT_S)
         if self.timer_fd in readable:
             self.armed_at = None  # it fired; re-arming for the same time must not be skipped
             try:
