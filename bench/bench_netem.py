@@ -10,11 +10,13 @@ One run compares the release schedules (``netem_proxy/release.py``) in interleav
 real proxy process between a real sender and a real receiver, pinned as ``hil run`` would pin
 them on this machine (sender on the first CPU with the plant, proxy and receiver on the others),
 with ``delay 20ms`` (``--spec``). A ``direct`` leg (no proxy) gives the bare path. Then the
-default schedule again while a second process floods the proxy (``flood``). ``hil host-check``
+default schedule again with the proxy free to run on any CPU (``unpinned``), with Python's
+garbage collector left on (``gc``; the proxy turns it off), and while a second process floods
+the proxy (``flood``). ``hil host-check``
 runs before and after; the load average is printed beside each leg. Target: release error p99
 <= 200 us at 1,000 datagrams/s.
 
-``python bench/bench_netem.py`` takes about 2 min (``--seconds 3 --rounds 2``).
+``python bench/bench_netem.py`` takes about 2 min (``--seconds 2 --rounds 2``).
 """
 
 from __future__ import annotations
@@ -47,8 +49,8 @@ SCHEDULES = (
     "timerfd,spin=50",  # a timerfd 50 us before, then spin
     "timerfd,busy",  # busy polling: a whole CPU
     "select,spin=0,fifo=10",  # SCHED_FIFO 10 (a real-time task has no timer slack)
-    "timerfd,spin=0,fifo=10",
-    "timerfd,spin=50,fifo=10",  # the proxy's default
+    "timerfd,spin=0,fifo=10",  # the proxy's default
+    "timerfd,spin=50,fifo=10",
 )
 KEYS = ("p50", "p90", "p99", "p999", "max")
 HEADER = struct.Struct("<Iq")  # sequence number, send time (monotonic ns)
@@ -96,7 +98,7 @@ def _flood(port: int, seconds: float, cpus: set[int]) -> None:
             sock.sendto(payload, ("127.0.0.1", port))
 
 
-def _proxy(schedule: str, spec: str, forward_port: int, tmp: Path, name: str, cpus: set[int]):
+def _proxy(schedule: str, spec: str, forward_port: int, tmp: Path, name: str, cpus: set[int], gc: bool):
     port = free_ports(1)[0]
     command = [
         sys.executable,
@@ -112,6 +114,7 @@ def _proxy(schedule: str, spec: str, forward_port: int, tmp: Path, name: str, cp
         str(tmp / f"{name}.json"),
         "--records",
         str(tmp / f"{name}.npy"),
+        *(["--gc"] if gc else []),
         *spec.split(),
     ]
     proc = subprocess.Popen(
@@ -124,8 +127,11 @@ def _proxy(schedule: str, spec: str, forward_port: int, tmp: Path, name: str, cp
     return proc, port
 
 
-def leg(name: str, schedule: str | None, args, tmp: Path, flood: bool = False) -> dict:
-    """One sender, one receiver, and a proxy with ``schedule`` (``None``: direct) for ``args.seconds``."""
+def leg(name: str, schedule: str | None, args, tmp: Path, variant: str = "") -> dict:
+    """One sender, one receiver, and a proxy with ``schedule`` (``None``: direct) for ``args.seconds``,
+    on the receiver's CPUs. ``variant``: ``unpinned`` (the proxy on any CPU), ``gc`` (its garbage
+    collector on), ``flood`` (a second process floods it)."""
+    flood, unpinned = variant == "flood", variant == "unpinned"
     sender_cpus, other_cpus = _cpus()
     n = int(args.rate * args.seconds)
     queue: multiprocessing.Queue = multiprocessing.Queue()
@@ -135,7 +141,8 @@ def leg(name: str, schedule: str | None, args, tmp: Path, flood: bool = False) -
     port = queue.get(timeout=30)
     proc = None
     if schedule is not None:
-        proc, port = _proxy(schedule, args.spec, port, tmp, name, other_cpus)
+        proxy_cpus = sender_cpus | other_cpus if unpinned else other_cpus
+        proc, port = _proxy(schedule, args.spec, port, tmp, name, proxy_cpus, variant == "gc")
     flooder = None
     if flood:
         flooder = multiprocessing.Process(target=_flood, args=(port, args.seconds, sender_cpus))
@@ -223,7 +230,7 @@ def _median(legs: list[dict], path: tuple[str, str]) -> float | None:
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rate", type=float, default=1000.0, help="datagrams per second (1000)")
-    parser.add_argument("--seconds", type=float, default=3.0, help="length of each leg (3 s)")
+    parser.add_argument("--seconds", type=float, default=2.0, help="length of each leg (2 s)")
     parser.add_argument("--rounds", type=int, default=2, help="interleaved rounds (2)")
     parser.add_argument("--spec", default="delay 20ms", help="the proxy's netem spec ('delay 20ms')")
     parser.add_argument(
@@ -233,14 +240,17 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--host-seconds", type=float, default=2.0, help="host check before and after (2 s)")
     args = parser.parse_args(argv)
     host_before = host_check(args.host_seconds)
-    legs: dict[str, list[dict]] = {name: [] for name in ["direct", *args.schedules, "flood"]}
+    variants = {f"{args.default} ({v})": v for v in ("unpinned", "gc")}
+    legs: dict[str, list[dict]] = {name: [] for name in ["direct", *args.schedules, *variants, "flood"]}
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
         for r in range(args.rounds):
             legs["direct"].append(leg(f"direct-{r}", None, args, tmp))
             for i, schedule in enumerate(args.schedules):
                 legs[schedule].append(leg(f"s{i}-{r}", schedule, args, tmp))
-            legs["flood"].append(leg(f"flood-{r}", args.default, args, tmp, flood=True))
+            for label, variant in variants.items():
+                legs[label].append(leg(f"{variant}-{r}", args.default, args, tmp, variant))
+            legs["flood"].append(leg(f"flood-{r}", args.default, args, tmp, "flood"))
     work = per_datagram_work()
     host_after = host_check(args.host_seconds)
     table = {

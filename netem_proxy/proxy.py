@@ -2,7 +2,7 @@
 
 Each datagram gets a release time (its arrival plus the impairment's delay); a heap holds them in
 order. The proxy waits for the next release time with a :class:`netem_proxy.release.ReleaseSchedule`
-(by default a timerfd armed 50 us before it, then a spin), sends the datagram, and records its
+(by default a timerfd armed at it, as a SCHED_FIFO task), sends the datagram, and records its
 **release error**: the monotonic clock read just after ``sendto`` returned (on loopback the
 datagram is then in the receiver's socket queue) minus the release time. The spec's vocabulary
 and semantics are tc-netem(8)'s, as :mod:`hil.core.netem` documents them.
@@ -16,6 +16,7 @@ spec's ``limit`` datagrams (the rest are its ``limit_drops``).
 
 from __future__ import annotations
 
+import gc
 import heapq
 import json
 import math
@@ -23,6 +24,7 @@ import signal
 import socket
 import sys
 import time
+from array import array
 from pathlib import Path
 
 import numpy as np
@@ -41,7 +43,7 @@ READ_BURST = 2_000.0
 """The bucket of :data:`READ_RATE`: a burst the proxy reads at once."""
 RECORDS = 200_000
 """Releases recorded one by one (release time and release error); later ones are only counted."""
-DEFAULT_RELEASE = "timerfd,spin=50,fifo=10"
+DEFAULT_RELEASE = "timerfd,spin=0,fifo=10"
 """The release schedule by default: the best p99 of bench/bench_netem.py here (docs/latency.md)."""
 LATE_US = 200.0
 """A release error over this is counted as late in the report (the target at 1 kHz)."""
@@ -84,7 +86,7 @@ class NetemProxy:
         self.worst_us = 0.0
         # the first RECORDS releases: arrival at the proxy and release time (monotonic s), the
         # release error (us), the datagram's arrival number (from 1)
-        self.records: list[tuple[float, float, float, int]] = []
+        self.records = array("d")  # four values a release, flat: no object for the collector
         self.tokens, self.filled_at = READ_BURST, time.monotonic()
         self.reads = self.most_reads_between_releases = 0  # reads since the heap was last looked at
         self.intake_pauses = 0  # times the proxy stopped reading because of READ_RATE
@@ -146,8 +148,8 @@ class NetemProxy:
             self.late += 1
         if error_us > self.worst_us:
             self.worst_us = error_us
-        if len(self.records) < RECORDS:
-            self.records.append((arrived, due, error_us, number))
+        if len(self.records) < 4 * RECORDS:
+            self.records.extend((arrived, due, error_us, number))
 
     def _release_due(self) -> None:
         """When the next release is within the schedule's spin: spin to it, reading (within the
@@ -168,12 +170,13 @@ class NetemProxy:
             self._release()
 
     def _wake(self) -> tuple[float | None, bool]:
-        """When to wake up (the next release time less the spin; sooner when the intake bucket is
-        empty and a token is due), and whether to listen to the sockets meanwhile."""
+        """When to wake up (the next release time less the spin), and whether to listen to the
+        sockets meanwhile: only when the intake bucket holds a whole ``READ_BUDGET``, else not
+        before it does (under a flood, one wake-up per budget of datagrams, not one per datagram)."""
         wake = self.heap[0][0] - self.schedule.spin_s if self.heap else None
-        if self._refill() >= 1.0:
+        if self._refill() >= READ_BUDGET:
             return wake, True
-        refilled = self.filled_at + (1.0 - self.tokens) / READ_RATE
+        refilled = self.filled_at + (READ_BUDGET - self.tokens) / READ_RATE
         return (refilled if wake is None else min(wake, refilled)), False
 
     def run(self, duration_s: float | None = None) -> None:
@@ -209,7 +212,7 @@ class NetemProxy:
     def release_report(self) -> dict:
         """The release schedule and its errors: every release counted, the first ``RECORDS``
         recorded one by one (their percentiles)."""
-        errors = np.asarray([r[2] for r in self.records])
+        errors = np.frombuffer(self.records, dtype=float)[2::4]
         return {
             "schedule": self.schedule.name,
             "priority_refused": self.priority_refused,
@@ -235,7 +238,7 @@ class NetemProxy:
     def save_records(self, path: Path) -> None:
         """The recorded releases as ``.npy``, one row each in release order: arrival at the proxy
         and release time (monotonic s), release error (us), arrival number (from 1)."""
-        np.save(path, np.asarray(self.records, dtype=float).reshape(-1, 4))
+        np.save(path, np.frombuffer(self.records, dtype=float).reshape(-1, 4))
 
     def close(self) -> None:
         self.front.close()
@@ -274,6 +277,12 @@ def main(argv: list[str] | None = None) -> int:
         help="write each release here (.npy rows: arrival s, release time s, error us, number)",
     )
     parser.add_argument(
+        "--gc",
+        action="store_true",
+        help="keep Python's cyclic garbage collector on (by default it is off after start-up: "
+        "its passes would delay releases; the proxy makes no reference cycles)",
+    )
+    parser.add_argument(
         "spec", nargs="*", help="netem spec, e.g. delay 20ms 5ms 25%% distribution normal loss 1%%"
     )
     args = parser.parse_args(argv)
@@ -308,6 +317,9 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
+    if not args.gc:
+        gc.freeze()  # what start-up made is never scanned again
+        gc.disable()
     print(f"READY netem {proxy.address[0]}:{proxy.address[1]}", flush=True)
     try:
         proxy.run(args.duration)

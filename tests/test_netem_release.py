@@ -142,7 +142,7 @@ def _check_releases(
     assert release[f"late_over_{LATE_US:g}us"] == int(np.count_nonzero(error_us > LATE_US))
 
 
-@pytest.mark.parametrize("release", [DEFAULT_RELEASE, "select,spin=0", "timerfd,spin=0", "select,spin=500"])
+@pytest.mark.parametrize("release", [DEFAULT_RELEASE, "select,spin=0", "timerfd,spin=50", "select,spin=500"])
 def test_every_datagram_is_released_once_in_order_of_release_time_and_never_early(tmp_path, release):
     """A delay with a jitter wider than the spacing, so the release order differs from the arrival
     order: the heap must reorder them by release time."""
