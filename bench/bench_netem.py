@@ -10,9 +10,8 @@ One run compares the release schedules (``netem_proxy/release.py``) in interleav
 real proxy process between a real sender and a real receiver, pinned as ``hil run`` would pin
 them on this machine (sender on the first CPU with the plant, proxy and receiver on the others),
 with ``delay 20ms`` (``--spec``). A ``direct`` leg (no proxy) gives the bare path. Then the
-default schedule again with the proxy free to run on any CPU (``unpinned``), with Python's
-garbage collector left on (``gc``; the proxy turns it off), and while a second process floods
-the proxy (``flood``). ``hil host-check``
+default schedule again with the proxy free to run on any CPU (``unpinned``), and while a second
+process floods the proxy (``flood``). ``hil host-check``
 runs before and after; the load average is printed beside each leg. Target: release error p99
 <= 200 us at 1,000 datagrams/s.
 
@@ -49,8 +48,8 @@ SCHEDULES = (
     "timerfd,spin=50",  # a timerfd 50 us before, then spin
     "timerfd,busy",  # busy polling: a whole CPU
     "select,spin=0,fifo=10",  # SCHED_FIFO 10 (a real-time task has no timer slack)
-    "timerfd,spin=0,fifo=10",  # the proxy's default
-    "timerfd,spin=50,fifo=10",
+    "timerfd,spin=0,fifo=10",
+    "timerfd,spin=50,fifo=10",  # the proxy's default
 )
 KEYS = ("p50", "p90", "p99", "p999", "max")
 HEADER = struct.Struct("<Iq")  # sequence number, send time (monotonic ns)
@@ -98,7 +97,7 @@ def _flood(port: int, seconds: float, cpus: set[int]) -> None:
             sock.sendto(payload, ("127.0.0.1", port))
 
 
-def _proxy(schedule: str, spec: str, forward_port: int, tmp: Path, name: str, cpus: set[int], gc: bool):
+def _proxy(schedule: str, spec: str, forward_port: int, tmp: Path, name: str, cpus: set[int]):
     port = free_ports(1)[0]
     command = [
         sys.executable,
@@ -114,7 +113,6 @@ def _proxy(schedule: str, spec: str, forward_port: int, tmp: Path, name: str, cp
         str(tmp / f"{name}.json"),
         "--records",
         str(tmp / f"{name}.npy"),
-        *(["--gc"] if gc else []),
         *spec.split(),
     ]
     proc = subprocess.Popen(
@@ -129,8 +127,8 @@ def _proxy(schedule: str, spec: str, forward_port: int, tmp: Path, name: str, cp
 
 def leg(name: str, schedule: str | None, args, tmp: Path, variant: str = "") -> dict:
     """One sender, one receiver, and a proxy with ``schedule`` (``None``: direct) for ``args.seconds``,
-    on the receiver's CPUs. ``variant``: ``unpinned`` (the proxy on any CPU), ``gc`` (its garbage
-    collector on), ``flood`` (a second process floods it)."""
+    on the receiver's CPUs. ``variant``: ``unpinned`` (the proxy on any CPU), ``flood`` (a second
+    process floods it)."""
     flood, unpinned = variant == "flood", variant == "unpinned"
     sender_cpus, other_cpus = _cpus()
     n = int(args.rate * args.seconds)
@@ -142,7 +140,7 @@ def leg(name: str, schedule: str | None, args, tmp: Path, variant: str = "") -> 
     proc = None
     if schedule is not None:
         proxy_cpus = sender_cpus | other_cpus if unpinned else other_cpus
-        proc, port = _proxy(schedule, args.spec, port, tmp, name, proxy_cpus, variant == "gc")
+        proc, port = _proxy(schedule, args.spec, port, tmp, name, proxy_cpus)
     flooder = None
     if flood:
         flooder = multiprocessing.Process(target=_flood, args=(port, args.seconds, sender_cpus))
@@ -240,7 +238,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--host-seconds", type=float, default=2.0, help="host check before and after (2 s)")
     args = parser.parse_args(argv)
     host_before = host_check(args.host_seconds)
-    variants = {f"{args.default} ({v})": v for v in ("unpinned", "gc")}
+    variants = {f"{args.default} ({v})": v for v in ("unpinned",)}
     legs: dict[str, list[dict]] = {name: [] for name in ["direct", *args.schedules, *variants, "flood"]}
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)

@@ -2,7 +2,8 @@
 
 Each datagram gets a release time (its arrival plus the impairment's delay); a heap holds them in
 order. The proxy waits for the next release time with a :class:`netem_proxy.release.ReleaseSchedule`
-(by default a timerfd armed at it, as a SCHED_FIFO task), sends the datagram, and records its
+(by default a timerfd armed 50 us before it, then a spin, as a SCHED_FIFO task), sends the
+datagram, and records its
 **release error**: the monotonic clock read just after ``sendto`` returned (on loopback the
 datagram is then in the receiver's socket queue) minus the release time. The spec's vocabulary
 and semantics are tc-netem(8)'s, as :mod:`hil.core.netem` documents them.
@@ -16,7 +17,6 @@ spec's ``limit`` datagrams (the rest are its ``limit_drops``).
 
 from __future__ import annotations
 
-import gc
 import heapq
 import json
 import math
@@ -43,7 +43,7 @@ READ_BURST = 2_000.0
 """The bucket of :data:`READ_RATE`: a burst the proxy reads at once."""
 RECORDS = 200_000
 """Releases recorded one by one (release time and release error); later ones are only counted."""
-DEFAULT_RELEASE = "timerfd,spin=0,fifo=10"
+DEFAULT_RELEASE = "timerfd,spin=50,fifo=10"
 """The release schedule by default: the best p99 of bench/bench_netem.py here (docs/latency.md)."""
 LATE_US = 200.0
 """A release error over this is counted as late in the report (the target at 1 kHz)."""
@@ -86,7 +86,7 @@ class NetemProxy:
         self.worst_us = 0.0
         # the first RECORDS releases: arrival at the proxy and release time (monotonic s), the
         # release error (us), the datagram's arrival number (from 1)
-        self.records = array("d")  # four values a release, flat: no object for the collector
+        self.records = array("d")  # four values a release, flat: no Python object each
         self.tokens, self.filled_at = READ_BURST, time.monotonic()
         self.reads = self.most_reads_between_releases = 0  # reads since the heap was last looked at
         self.intake_pauses = 0  # times the proxy stopped reading because of READ_RATE
@@ -277,12 +277,6 @@ def main(argv: list[str] | None = None) -> int:
         help="write each release here (.npy rows: arrival s, release time s, error us, number)",
     )
     parser.add_argument(
-        "--gc",
-        action="store_true",
-        help="keep Python's cyclic garbage collector on (by default it is off after start-up: "
-        "its passes would delay releases; the proxy makes no reference cycles)",
-    )
-    parser.add_argument(
         "spec", nargs="*", help="netem spec, e.g. delay 20ms 5ms 25%% distribution normal loss 1%%"
     )
     args = parser.parse_args(argv)
@@ -317,9 +311,6 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    if not args.gc:
-        gc.freeze()  # what start-up made is never scanned again
-        gc.disable()
     print(f"READY netem {proxy.address[0]}:{proxy.address[1]}", flush=True)
     try:
         proxy.run(args.duration)

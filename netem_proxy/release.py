@@ -55,7 +55,7 @@ class ReleaseSchedule:
     real-time priority (``None``: a normal task)."""
 
     wait: str = "timerfd"
-    spin_s: float = 0.0
+    spin_s: float = 50e-6
     slack_ns: int | None = None
     priority: int | None = 10
 
