@@ -3,10 +3,10 @@
 Each datagram gets a release time (its arrival plus the impairment's delay); a heap holds them in
 order. The proxy waits for the next release time with a :class:`netem_proxy.release.ReleaseSchedule`
 (by default a timerfd armed 50 us before it, then a spin, as a SCHED_FIFO task), sends the
-datagram, and records its
-**release error**: the monotonic clock read just after ``sendto`` returned (on loopback the
-datagram is then in the receiver's socket queue) minus the release time. The spec's vocabulary
-and semantics are tc-netem(8)'s, as :mod:`hil.core.netem` documents them.
+datagram, and records its **release error**: the monotonic clock read just after ``sendto``
+returned (on loopback the datagram is then in the receiver's socket queue) minus the release
+time. The spec's vocabulary and semantics are tc-netem(8)'s, as :mod:`hil.core.netem` documents
+them.
 
 A flood cannot starve the releases, nor take a CPU: the proxy reads at most ``READ_BUDGET``
 datagrams from a socket before it looks at its heap again, and at most ``READ_RATE`` datagrams a
@@ -42,9 +42,11 @@ directions' worth, and at a few us each, a small part of a CPU even at SCHED_FIF
 READ_BURST = 2_000.0
 """The bucket of :data:`READ_RATE`: a burst the proxy reads at once."""
 RECORDS = 200_000
-"""Releases recorded one by one (release time and release error); later ones are only counted."""
+"""Releases recorded one by one (arrival, release time, release error, arrival number); later ones
+are only counted (and the worst error kept)."""
 DEFAULT_RELEASE = "timerfd,spin=50,fifo=10"
-"""The release schedule by default: the best p99 of bench/bench_netem.py here (docs/latency.md)."""
+"""The release schedule by default: of the schedules bench/bench_netem.py compares, the lowest
+median and, within the noise, the lowest p99 (docs/latency.md)."""
 LATE_US = 200.0
 """A release error over this is counted as late in the report (the target at 1 kHz)."""
 

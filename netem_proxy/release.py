@@ -14,8 +14,8 @@ kinds of wait:
 ``priority``: ``SCHED_FIFO`` at that priority (needs CAP_SYS_NICE), so that the proxy's wake-up
 preempts the normal tasks on its CPU at once instead of waiting for the scheduler's turn.
 ``SO_TXTIME`` with the ETF qdisc (the kernel releases the datagram at its time) would need a
-root-installed qdisc on the loopback device, which changes every process's traffic on the host:
-out of scope.
+qdisc on the loopback device, which changes every process's traffic on the host, and a kernel
+with ETF (this one has none, nor netem): out of reach (docs/latency.md).
 """
 
 from __future__ import annotations
