@@ -223,6 +223,7 @@ class NetemProxy:
             "error_us": percentiles(errors, ("p50", "p90", "p99", "p999", "max"))
             | {"max": self.worst_us if self.released else None},
             f"late_over_{LATE_US:g}us": self.late,
+            "wall_s": self.wall_s,
             "cpu_s": self.cpu_s,
             "intake_pauses": self.intake_pauses,
             "most_reads_between_releases": self.most_reads_between_releases,
