@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
 from hil.config.scenario import load_scenario
@@ -124,19 +125,60 @@ def test_a_diverged_run_is_never_finite():
     assert metrics["peak_error_rad"] > 2 * math.pi
 
 
-def test_pbc_stable_step_follows_the_derived_bound():
-    """``h < (k4 + k5) rho_inf^2 / 4``: Table I (8, 12, 0.002) gives 2e-5 s, Table II (10, 10, 0.005)
-    1.25e-4 s; PBC at the chosen step tracks IV-B1, where at 1 ms it does not."""
-    b1, b2 = load_scenario("iv_b1_no_faults"), load_scenario("iv_b2_fault_c")
-    assert pbc_stability_bound(b1) == pytest.approx(2e-5)
-    assert pbc_stability_bound(b2) == pytest.approx(1.25e-4)
-    assert pbc_stable_step(b1) == 1e-5 and pbc_stable_step(b2) == 1e-4
+def _pbc_at(name: str, ratio: float, duration_s: float = 5.0, offset_rad: float = 1e-4):
+    """PBC alone on ``name`` at ``ratio`` times its stability bound, its funnel at ``rho_inf`` from
+    the start (the bound's premise), ``clamp`` policy, starting ``offset_rad`` off the reference."""
     from dataclasses import replace
 
-    short = b1.with_duration(4.0)
-    fine = replace(short, scenario=replace(short.scenario, step_s=pbc_stable_step(b1)))
-    coarse, stable = (BatchSimulator([BatchCase(s, "pbc", False)]).run().metrics[0] for s in (short, fine))
-    assert stable["final_error_rad"] < stable["settle_band_rad"] < coarse["final_error_rad"]
+    base = load_scenario(name)
+    g = replace(base.gains.pbc, rho0=base.gains.pbc.rho_inf, breach_policy="clamp")
+    # the IV-B1 sinusoid's start (0.2 sin(t - 0.15)), the attitude off by offset, the rate matched
+    attitude, rate = [0.0, 0.0, 0.2 * math.sin(-0.15) + offset_rad], [0.0, 0.0, 0.2 * math.cos(-0.15)]
+    scenario = replace(
+        base,
+        gains=replace(base.gains, pbc=g),
+        plant=replace(base.plant, initial_attitude_rad=attitude, initial_rate_rad_s=rate),
+        reference=replace(load_scenario("iv_b1_no_faults").reference),
+        faults=[],
+        disturbance=load_scenario("iv_b1_no_faults").disturbance,
+    )
+    step = ratio * pbc_stability_bound(scenario)
+    scenario = replace(scenario, scenario=replace(scenario.scenario, step_s=step, duration_s=duration_s))
+    return scenario, BatchSimulator([BatchCase(scenario, "pbc", False)], record=True).run()
+
+
+@pytest.mark.parametrize("name", ["iv_b1_no_faults", "iv_b2_fault_c"])
+def test_pbc_stability_bound_is_where_the_sampled_loop_turns_unstable(name):
+    """``h < 2 (k4 + k5) / (kappa'^2 + k4 k5)``: 4.0e-5 s with Table I, 2.5e-4 s with Table II. At 0.9
+    of it the error decays, at 1.1 it grows until it breaches the funnel, both at the rate
+    ``(k4 + k5)(h/h_max - 1)/2`` per second of the linearised map; the old reading
+    ``(k4 + k5) rho_inf^2 / 4`` lies a factor 2 below."""
+    scenario = load_scenario(name)
+    g = scenario.gains.pbc
+    bound = pbc_stability_bound(scenario)
+    assert bound == pytest.approx(2 * (g.k4 + g.k5) / ((2 / g.rho_inf) ** 2 + g.k4 * g.k5))
+    assert bound == pytest.approx({"iv_b1_no_faults": 4.0e-5, "iv_b2_fault_c": 2.5e-4}[name], rel=1e-3)
+    assert bound == pytest.approx(2 * (g.k4 + g.k5) * g.rho_inf**2 / 4, rel=0.01)  # twice the old figure
+    assert pbc_stable_step(scenario) < bound
+    rate = (g.k4 + g.k5) * 0.1 / 2  # per second, at 0.9 and 1.1 of the bound
+    for ratio, sign in ((0.9, -1), (1.1, 1)):
+        sc, result = _pbc_at(name, ratio)
+        error = np.abs(result.member(0).error[:, 2])
+        t = np.arange(len(error)) * sc.scenario.step_s
+        metrics = result.metrics[0]
+        if sign < 0:
+            assert metrics["breach_steps"] == 0 and metrics["finite"]
+            window = t < 4.5
+        else:
+            assert metrics["breach_steps"] > 0, f"{ratio} of the bound: never breached"
+            near = t[error > 0.15 * g.rho_inf][0]  # the error nears the funnel: the linearisation ends
+            window = t < near
+        # the envelope's log-slope (the peaks of |e| over 0.25 s windows) against the predicted rate
+        edges = np.arange(t[window][0], t[window][-1], 0.25)
+        peaks = [error[window & (t >= e0) & (t < e0 + 0.25)].max() for e0 in edges[:-1]]
+        slope = np.polyfit(edges[:-1], np.log(peaks), 1)[0]
+        # decay as predicted; growth a little faster (kappa' grows with |e'|: the loop's nonlinearity)
+        assert slope == pytest.approx(sign * rate, rel=0.05 if sign < 0 else 0.3), (ratio, slope)
 
 
 def test_claim_map_decides_every_claim_at_every_point(tmp_path):

@@ -9,15 +9,37 @@ simulator (:mod:`hil.sim.batch`, equal to the scalar runs to 1e-9) under every a
 (``ideal``, ``limited``, ``brakes``: :mod:`hil.core.actuation`) and under both funnel breach
 policies (``reset``, ``clamp``), and once more with PBC at a step where it is stable.
 
-**PBC's stable step.** Near ``e4 = 0`` the PBC's error dynamics under (57) are
-``deps'/dt = kappa' e4' - k4 eps'`` and ``de4'/dt = -kappa' eps' - k5 e4'``: a pair of eigenvalues
-``-(k4 + k5)/2 +- j kappa'`` with ``kappa' = (dT/de')/rho >= 2/rho``. A zero-order hold over a step
-``h`` delays the torque by ``h/2`` on average, and a delay ``tau`` on a loop of frequency
-``kappa'`` removes about ``kappa'^2 tau`` of its damping coefficient ``k4 + k5``; the half of it
-that belongs to each eigenvalue, ``kappa'^2 h / 2`` against ``(k4 + k5) / 2``, gives the bound
-``h < (k4 + k5) / kappa'^2 = (k4 + k5) rho_inf^2 / 4`` (:func:`pbc_stable_step`). Table I
-(``k4 8, k5 12, rho_inf 0.002``): ``h < 2e-5 s``; Table II (``10, 10, 0.005``): ``h < 1.25e-4 s``.
-At h = 1 ms both are far past it.
+**PBC's stable step.** Near ``e4 = 0``, once ``rho`` has settled to ``rho_inf`` (``gamma' = 0``),
+``eps' = T(e4/rho)`` is ``kappa' e4`` to first order, with ``kappa' = (1 + 1/sigma)/rho_inf`` (``dT/de'``
+at ``e' = 0`` over ``rho``), and (57) on the nominal plant ``Ip de2/dt = tau`` (its gyroscopic term
+cancelled) is the linear loop ``d2e4/dt2 = -b de4/dt - a e4`` with
+
+    b = k4 + k5,   a = kappa'^2 + k4 k5.
+
+The law samples ``(e4, de4)`` every step ``h`` and holds its torque over the step (a zero-order
+hold, the double integrator integrated exactly), and the fault model (6) delays it by ``d`` steps.
+The one-step map of ``(e4, de4)`` and the ``d`` torques in the delay line
+(:func:`pbc_linear_map`) is stable if and only if its spectral radius is below 1. Without delay it
+is ``[[1 - a h^2/2, h - b h^2/2], [-a h, 1 - b h]]``, with determinant ``1 - b h + a h^2/2`` and trace
+``2 - b h - a h^2/2``; Jury's conditions (``|det| < 1``, ``1 + det > |trace|``) reduce to ``h < 2/b``
+and
+
+    h < 2 b / a = 2 (k4 + k5) / (kappa'^2 + k4 k5)                      (necessary and sufficient)
+
+for the linearisation. (Per eigenvalue, ``ln|z| / h = -b/2 + a h/4 + O(h^2)``: the hold removes
+``a h / 4``, about ``kappa'^2 h / 4``, of each eigenvalue's damping ``(k4 + k5)/2``.) Table I (``k4 8,
+k5 12, rho_inf 0.002, sigma 1``): ``h < 4.0e-5 s``; Table II (``10, 10, 0.005``): ``h < 2.5e-4 s``; at
+h = 1 ms both are far past it. With a delay the bound is found from the spectral radius
+(:func:`pbc_stability_bound`). An earlier reading, ``h < (k4 + k5) rho_inf^2 / 4``, counted
+``kappa'^2 h / 2`` per eigenvalue and was sufficient only, a factor 2 below the bound.
+
+The bound is asymptotic: it holds once ``rho`` is near ``rho_inf`` (early on, a wide funnel has a
+small ``kappa'`` and is stable at longer steps), which is why a 10 s IV-B1 run (``rho`` decays at
+``l2 = 1``/s) can stay bounded at steps somewhat past it: the growth rate past the bound,
+``(k4 + k5)(h/h_max - 1)/2`` per second, starts only once ``rho`` is small enough. The SMDO (when on)
+adds its own loop; the bound is that of the law alone. ``tests/test_claims.py`` checks the bound
+against runs of the in-process simulator with the funnel at ``rho_inf`` from the start: the error
+decays at 0.9 of the bound and grows until it breaches at 1.1 of it, both at the predicted rates.
 """
 
 from __future__ import annotations
@@ -60,17 +82,60 @@ POLICIES: tuple[BreachPolicy, ...] = ("reset", "clamp")
 PBC_STEPS = (1e-3, 5e-4, 2e-4, 1e-4, 5e-5, 2e-5, 1e-5, 5e-6, 2e-6, 1e-6)
 
 
-def pbc_stability_bound(scenario: Scenario) -> float:
-    """The largest step (s) at which the sampled PBC keeps its damping: ``(k4 + k5) rho_inf^2 / 4``
-    (module docstring)."""
+def pbc_linear_map(k4: float, k5: float, kappa: float, step_s: float, delay_steps: int = 0) -> np.ndarray:
+    """The one-step map of PBC's linearised error loop (module docstring): the state ``(e4, de4)``
+    and, with a delay of ``d`` steps, the ``d`` torques (per unit ``Ip``) still in the delay line,
+    newest first. The torque computed on a step is ``-a e4 - b de4``; the one applied is that of
+    ``d`` steps before, held over the step."""
+    a, b, h, d = kappa**2 + k4 * k5, k4 + k5, step_s, delay_steps
+    n = 2 + d
+    law = np.zeros(n)
+    law[:2] = -a, -b
+    applied = law if d == 0 else np.eye(n)[n - 1]
+    m = np.zeros((n, n))
+    m[0] = np.eye(n)[0] + h * np.eye(n)[1] + h * h / 2 * applied
+    m[1] = np.eye(n)[1] + h * applied
+    if d:
+        m[2] = law
+        for i in range(3, n):
+            m[i, i - 1] = 1.0
+    return m
+
+
+def pbc_kappa(scenario: Scenario) -> float:
+    """``kappa' = (dT/de')/rho`` at ``e' = 0``, ``rho = rho_inf``: ``(1 + 1/sigma) / rho_inf``."""
     g = scenario.gains.pbc
-    return (g.k4 + g.k5) * g.rho_inf**2 / 4.0
+    return (1.0 + 1.0 / g.sigma) / g.rho_inf
+
+
+def _spectral_radius(matrix: np.ndarray) -> float:
+    return float(np.abs(np.linalg.eigvals(matrix)).max())
+
+
+def pbc_stability_bound(scenario: Scenario) -> float:
+    """The largest step (s) at which the sampled PBC's linearised loop is stable (module docstring):
+    ``2 (k4 + k5) / (kappa'^2 + k4 k5)`` without delay, else where the spectral radius of
+    :func:`pbc_linear_map` at the scenario's actuation delay first reaches 1 (bisection, 1e-9
+    relative)."""
+    g, kappa, d = scenario.gains.pbc, pbc_kappa(scenario), scenario.scenario.actuation_delay_steps
+    b = g.k4 + g.k5
+    undelayed = min(2 * b / (kappa**2 + g.k4 * g.k5), 2 / b)
+    if d == 0:
+        return undelayed
+    low, high = 0.0, undelayed  # stable at low; a delay only lowers the bound
+    while high - low > 1e-9 * undelayed:
+        middle = (low + high) / 2
+        if _spectral_radius(pbc_linear_map(g.k4, g.k5, kappa, middle, d)) < 1.0:
+            low = middle
+        else:
+            high = middle
+    return low
 
 
 def pbc_stable_step(scenario: Scenario) -> float:
-    """The largest of :data:`PBC_STEPS` within the stability bound."""
+    """The largest of :data:`PBC_STEPS` below the stability bound."""
     bound = pbc_stability_bound(scenario)
-    return next((h for h in PBC_STEPS if h <= bound), PBC_STEPS[-1])
+    return next((h for h in PBC_STEPS if h < bound), PBC_STEPS[-1])
 
 
 def _prepare(name: str, quick: bool, actuation: str = "ideal") -> Scenario:
