@@ -96,6 +96,30 @@ def test_a1_closed_loop_is_labelled_a_controller_test_and_can_fail():
     assert _claim([], "IV-A1-closed-loop", windows)["reproduced"] is True
 
 
+def test_b1_all_track_keeps_its_old_decision_and_can_fail():
+    """A PBC that swings far past P0 after Tf and comes back: the old rule (the final error alone)
+    holds, the new one fails; every rule set after its numbers keeps its old decision, in the
+    claims (hence summary.json) and in the report's table of mended rules."""
+    b1 = "iv_b1_no_faults"
+    common = {"settle_band_rad": 2e-3, "P0_rad": 0.1, "final_error_rad": 1e-4, "peak_error_after_tf_rad": 1e-3}
+    runs = [_run(b1, c, False, **common) for c in ("fpbsmc", "bsmc")]
+    runs.append(_run(b1, "pbc", False, **(common | {"peak_error_after_tf_rad": 4.8})))
+    claim = _claim(runs, "IV-B1-all-track")
+    assert claim["reproduced"] is False and claim["old"]["reproduced"] is True
+    assert "F_Tf" in claim["old"]["rule"] and "P0" not in claim["old"]["rule"]
+    runs[-1]["peak_error_after_tf_rad"] = 1e-3
+    claim = _claim(runs, "IV-B1-all-track")
+    assert claim["reproduced"] is True and claim["old"]["reproduced"] is True
+    from hil.studies.claims import RULES_SET_AFTER_NUMBERS
+    from hil.studies.paper import _claims_section
+
+    claims = evaluate_claims(runs)
+    assert {c["id"] for c in claims if c.get("old")} == set(RULES_SET_AFTER_NUMBERS)
+    table = "\n".join(_claims_section({"claims": claims, "actuation": "ideal"}))
+    for cid in RULES_SET_AFTER_NUMBERS:
+        assert f"| {cid} | " in table.split("### Rules mended")[1], cid
+
+
 def test_a_reset_run_is_reported_as_breached():
     """FPBSMC without the SMDO under fault (d): its funnel breaches and resets; the run counts as
     breached, with its resets and the time of the first, and its post-breach metrics are marked.

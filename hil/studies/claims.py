@@ -14,8 +14,12 @@ one (``old``: rule, decision, the reason for the change), so that no change of r
   onset (``rms_error_after_onset_rad``).
 - IV-A1-closed-loop holds whenever the controller tracks on both plants, so it tests the controller,
   not whether the models agree: it is labelled a controller test (``kind``), its rule unchanged.
-- IV-B1-all-track's final-error part (max |e| over the last second below F_Tf) was set after the
-  IV-B1 numbers were seen; it is kept and marked so (:data:`RULES_SET_AFTER_NUMBERS`).
+- IV-B1-all-track first asked only that each controller's final error (max |e| over the last
+  second) be below F_Tf, which passed a PBC that swung to 4.8 rad mid-run; its second part (the
+  error after Tf never exceeds P0) was added after the IV-B1 numbers were seen. The old rule's
+  decision is kept beside the new, like the others.
+
+Every claim in :data:`RULES_SET_AFTER_NUMBERS` has an ``old`` entry.
 """
 
 from __future__ import annotations
@@ -226,29 +230,34 @@ def evaluate_claims(run_list: list[dict], windows: dict[str, dict] | None = None
 
     b1 = "iv_b1_no_faults"
     trio = ("fpbsmc", "bsmc", "pbc")
+    def all_track(excursion_part: bool) -> Check:
+        def fn(sc: str, o: bool, *rs: dict) -> tuple[bool, dict]:
+            holds = all(
+                r["final_error_rad"] < r["settle_band_rad"]
+                and (not excursion_part or r["peak_error_after_tf_rad"] < r["P0_rad"])
+                for r in rs
+            )
+            numbers = {f"{c}_final_rad": r["final_error_rad"] for c, r in zip(trio, rs, strict=True)}
+            numbers |= {"band_rad": rs[0]["settle_band_rad"]}
+            if excursion_part:
+                numbers |= {
+                    f"{c}_peak_after_tf_rad": r["peak_error_after_tf_rad"] for c, r in zip(trio, rs, strict=True)
+                }
+            return holds, numbers
+
+        return fn
+
     decide(
         _claim(
             "IV-B1-all-track",
             "Without faults, FPBSMC, BSMC and PBC all track the sinusoid (Fig. 7).",
             "each controller's final error (max |e| over the last second) is below F_Tf, and its error after Tf never exceeds P0",
-            _each(
-                runs,
-                [b1],
-                trio,
-                [False],
-                lambda sc, o, *rs: (
-                    all(
-                        r["final_error_rad"] < r["settle_band_rad"]
-                        and r["peak_error_after_tf_rad"] < r["P0_rad"]
-                        for r in rs
-                    ),
-                    {f"{c}_final_rad": r["final_error_rad"] for c, r in zip(trio, rs, strict=True)}
-                    | {
-                        f"{c}_peak_after_tf_rad": r["peak_error_after_tf_rad"]
-                        for c, r in zip(trio, rs, strict=True)
-                    }
-                    | {"band_rad": rs[0]["settle_band_rad"]},
-                ),
+            _each(runs, [b1], trio, [False], all_track(True)),
+            (
+                "each controller's final error (max |e| over the last second) is below F_Tf",
+                _each(runs, [b1], trio, [False], all_track(False)),
+                "the final error alone passed a PBC that swung to 4.8 rad mid-run at 1 kHz; the part "
+                "'its error after Tf never exceeds P0' was added after the IV-B1 numbers were seen",
             ),
         )
     )
