@@ -93,7 +93,22 @@ def _files(d: Path) -> dict[str, Path]:
         writer.finish()
     files["good.mcap"] = d / "good.mcap"
     (d / "a_file").write_text("x")
+    claim_map = '[claim_map]\nname = "m"\ntitle = "m"\n'
+    for name, setting, values in CLAIM_MAP_AXES:
+        put(name, claim_map + f'[[axis]]\nsetting = "{setting}"\nvalues = {values}\n')
     return files
+
+
+# broken claim-map axes (hil claim-map): file, setting, values
+CLAIM_MAP_AXES = [
+    ("map_inertia_zero.toml", "inertia_scale", "[1.0, 0.0]"),
+    ("map_inertia_negative.toml", "inertia_scale", "[-1.0]"),
+    ("map_delay_negative.toml", "delay_steps", "[-1]"),
+    ("map_delay_fraction.toml", "delay_steps", "[2.5]"),
+    ("map_noise_negative.toml", "noise_std_Nm", "[-5.0]"),
+    ("map_torque_zero.toml", "torque_limit_Nm", "[0.0]"),
+    ("map_slew_alone.toml", "slew_time_s", "[1.0]"),
+]
 
 
 # (id, argv with {file} names from _files, {tmp} the test's directory, {closed} a port nothing listens on,
@@ -384,6 +399,42 @@ CASES = [
         "netem --seed -1",
         ["netem", "--listen", "127.0.0.1:0", "--forward", "127.0.0.1:9", "--seed", "-1"],
         ["--seed"],
+    ),
+    # claim-map axes
+    (
+        "claim-map inertia_scale 0",
+        ["claim-map", "{map_inertia_zero.toml}", "--out", "{tmp}/m"],
+        ["map_inertia_zero.toml", "axis.0.values.1", "inertia_scale must be > 0 (got 0)"],
+    ),
+    (
+        "claim-map inertia_scale -1",
+        ["claim-map", "{map_inertia_negative.toml}", "--out", "{tmp}/m"],
+        ["map_inertia_negative.toml", "axis.0.values.0", "inertia_scale must be > 0 (got -1)"],
+    ),
+    (
+        "claim-map delay_steps -1",
+        ["claim-map", "{map_delay_negative.toml}", "--out", "{tmp}/m"],
+        ["map_delay_negative.toml", "axis.0.values.0", "whole number of steps", "got -1"],
+    ),
+    (
+        "claim-map delay_steps 2.5",
+        ["claim-map", "{map_delay_fraction.toml}", "--out", "{tmp}/m"],
+        ["map_delay_fraction.toml", "axis.0.values.0", "whole number of steps", "got 2.5"],
+    ),
+    (
+        "claim-map noise_std_Nm -5",
+        ["claim-map", "{map_noise_negative.toml}", "--out", "{tmp}/m"],
+        ["map_noise_negative.toml", "axis.0.values.0", "noise_std_Nm must be >= 0"],
+    ),
+    (
+        "claim-map torque_limit_Nm 0",
+        ["claim-map", "{map_torque_zero.toml}", "--out", "{tmp}/m"],
+        ["map_torque_zero.toml", "axis.0.values.0", "torque_limit_Nm must be > 0"],
+    ),
+    (
+        "claim-map slew_time_s without a torque axis",
+        ["claim-map", "{map_slew_alone.toml}", "--out", "{tmp}/m"],
+        ["map_slew_alone.toml", "axis.0.setting", "needs a torque_limit_Nm axis before it"],
     ),
 ]
 

@@ -33,7 +33,7 @@ import numpy as np
 from annotated_types import Len
 from pydantic import ConfigDict
 
-from hil.config.loading import PACKAGE_DIR, data_file, load
+from hil.config.loading import PACKAGE_DIR, FieldError, data_file, load
 from hil.config.scenario import ControllerName, DisturbanceConfig, Scenario
 from hil.studies.claims import evaluate_claims
 from hil.studies.paper import PAPER_SCENARIOS, _prepare, batch_runs
@@ -43,11 +43,33 @@ CAMPAIGN_DIR = PACKAGE_DIR / "campaigns"
 Setting = Literal["torque_limit_Nm", "slew_time_s", "inertia_scale", "noise_std_Nm", "delay_steps"]
 
 
+MAX_DELAY_STEPS = 1000  # a delay line longer than a second at 1 kHz is no actuation delay
+
+
+def _value_problem(setting: str, value: float) -> str | None:
+    """Why ``value`` is not a value of the grid ``setting``, or ``None``."""
+    if setting in ("torque_limit_Nm", "slew_time_s", "inertia_scale") and not value > 0:
+        return f"{setting} must be > 0 (got {value:g})"
+    if setting == "noise_std_Nm" and not value >= 0:
+        return f"noise_std_Nm must be >= 0 N m (got {value:g})"
+    if setting == "delay_steps" and not (value == int(value) and 0 <= value <= MAX_DELAY_STEPS):
+        return f"delay_steps must be a whole number of steps in [0, {MAX_DELAY_STEPS}] (got {value:g})"
+    return None
+
+
 @dataclass(frozen=True)
 class Axis:
     __pydantic_config__ = _STRICT
     setting: Setting
     values: Annotated[list[float], Len(1, 100)]
+
+    def __post_init__(self) -> None:
+        for i, value in enumerate(self.values):
+            problem = _value_problem(self.setting, value)
+            if problem:
+                raise FieldError(f"values.{i}", problem)
+        if len(set(self.values)) < len(self.values):
+            raise FieldError("values", f"{self.values} repeats a value")
 
 
 @dataclass(frozen=True)
@@ -66,6 +88,20 @@ class ClaimMapSpec:
     __pydantic_config__ = _STRICT
     claim_map: ClaimMapInfo
     axis: Annotated[list[Axis], Len(1, 4)] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        seen: list[str] = []
+        for i, axis in enumerate(self.axis):
+            if axis.setting in seen:
+                raise FieldError(
+                    f"axis.{i}.setting", f"{axis.setting!r} is already axis {seen.index(axis.setting)}"
+                )
+            if axis.setting == "slew_time_s" and "torque_limit_Nm" not in seen:
+                raise FieldError(
+                    f"axis.{i}.setting",
+                    "slew_time_s needs a torque_limit_Nm axis before it (it slews that limit)",
+                )
+            seen.append(axis.setting)
 
 
 def load_claim_map(name_or_path: str | Path) -> ClaimMapSpec:
