@@ -101,7 +101,12 @@ def test_b1_all_track_keeps_its_old_decision_and_can_fail():
     holds, the new one fails; every rule set after its numbers keeps its old decision, in the
     claims (hence summary.json) and in the report's table of mended rules."""
     b1 = "iv_b1_no_faults"
-    common = {"settle_band_rad": 2e-3, "P0_rad": 0.1, "final_error_rad": 1e-4, "peak_error_after_tf_rad": 1e-3}
+    common = {
+        "settle_band_rad": 2e-3,
+        "P0_rad": 0.1,
+        "final_error_rad": 1e-4,
+        "peak_error_after_tf_rad": 1e-3,
+    }
     runs = [_run(b1, c, False, **common) for c in ("fpbsmc", "bsmc")]
     runs.append(_run(b1, "pbc", False, **(common | {"peak_error_after_tf_rad": 4.8})))
     claim = _claim(runs, "IV-B1-all-track")
@@ -203,6 +208,25 @@ def test_pbc_stability_bound_is_where_the_sampled_loop_turns_unstable(name):
         slope = np.polyfit(edges[:-1], np.log(peaks), 1)[0]
         # decay as predicted; growth a little faster (kappa' grows with |e'|: the loop's nonlinearity)
         assert slope == pytest.approx(sign * rate, rel=0.05 if sign < 0 else 0.3), (ratio, slope)
+
+
+def test_each_variant_decides_iv_a1_under_its_own_actuation():
+    """The claims under each actuation take IV-A1 from a model check under that actuation: the
+    'PBC at its stable step' column (ideal torque) agrees with the ideal model check, not with the
+    brakes' one, whichever actuation the main runs used."""
+    from hil.studies.paper import claim_variants
+
+    variants = claim_variants(["iv_a1_model_check"], True, ["brakes"], jobs=2)
+
+    def closed(label: str) -> dict:
+        claim = next(c for c in variants[label]["claims"] if c["id"] == "IV-A1-closed-loop")
+        return claim["numbers"][0]
+
+    ideal, brakes = closed("ideal/PBC at its stable step"), closed("brakes/reset")
+    # FPBSMC + SMDO tracks on both plants under ideal torque (1.2e-5 rad RMS apart); under the
+    # brakes the two loops part (0.42 rad RMS over the full run)
+    assert ideal["consistent"] is True and ideal["rms_difference_rad"] < 1e-3
+    assert brakes["consistent"] is False and brakes["rms_difference_rad"] > 100 * ideal["rms_difference_rad"]
 
 
 def test_claim_map_decides_every_claim_at_every_point(tmp_path):

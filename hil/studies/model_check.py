@@ -50,9 +50,11 @@ def _open_loop(scenario: Scenario, model: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _closed_loop(scenario: Scenario, model: str) -> SimulationResult:
+    """The first case on ``model``, built for that model (its ``[actuator]`` stage, e.g. the brakes'
+    allocation at the 9-DOF state, acts on the plant that is stepped)."""
     controller, observer = cases(scenario)[0]
-    blocks = build_run(scenario, controller, observer)
-    blocks = replace(blocks, plant=build_plant(scenario, model))
+    on_model = replace(scenario, plant=replace(scenario.plant, model=model))
+    blocks = build_run(on_model, controller, observer)
     return simulate_blocks(blocks, scenario.steps, scenario.scenario.step_s, scenario.scenario.name)
 
 

@@ -196,19 +196,38 @@ def batch_runs(scenarios: Sequence[Scenario], only: str | None = None) -> tuple[
     return metrics, windows
 
 
+def _model_check_numbers(actuation: str, policy: BreachPolicy | None, quick: bool) -> dict:
+    """IV-A1's numbers with its closed loop under ``actuation`` and ``policy`` (``None``: the
+    scenario's own). The open loop is the same torque doublet on both models under every actuation
+    (it compares the models, with no actuator in between)."""
+    scenario = _prepare("iv_a1_model_check", quick, actuation)
+    if policy is not None:
+        scenario = with_policy(scenario, policy)
+    return cast(dict, compare_models(scenario)["numbers"])
+
+
 def claim_variants(
-    names: Sequence[str], quick: bool, actuations: Sequence[str], model_check: dict | None
+    names: Sequence[str], quick: bool, actuations: Sequence[str], jobs: int | None = None
 ) -> dict[str, dict]:
     """The claims decided again under every actuation and breach policy, and with PBC at its stable
-    step (ideal actuation, the scenarios' own policy): ``{label: {"claims", "runs", ...}}``."""
+    step (ideal actuation, the scenarios' own policy): ``{label: {"claims", "runs", ...}}``. Each
+    variant is decided entirely under its own actuation and policy, IV-A1's closed loop included
+    (its model check runs once per variant, in parallel)."""
     variants: dict[str, dict] = {}
+    keys: list[tuple[str, BreachPolicy | None]] = [(a, p) for a in actuations for p in POLICIES]
+    keys.append(("ideal", None))
+    checks: dict[tuple[str, BreachPolicy | None], dict] = {}
+    if "iv_a1_model_check" in names:
+        with ProcessPoolExecutor(max_workers=jobs or os.cpu_count() or 1) as pool:
+            futures = {key: pool.submit(_model_check_numbers, key[0], key[1], quick) for key in keys}
+            checks = {key: future.result() for key, future in futures.items()}
     base = [_prepare(n, quick) for n in names]
     for actuation in actuations:
         for policy in POLICIES:
             scenarios = [with_policy(_prepare(n, quick, actuation), policy) for n in names]
             runs, windows = batch_runs(scenarios)
-            if model_check is not None:
-                windows["iv_a1_model_check"] = model_check
+            if (actuation, policy) in checks:
+                windows["iv_a1_model_check"] = checks[(actuation, policy)]
             variants[f"{actuation}/{policy}"] = {
                 "actuation": actuation,
                 "breach_policy": policy,
@@ -221,8 +240,8 @@ def claim_variants(
         [with_step(sc, steps[sc.scenario.name]) for sc in base if sc.scenario.name in steps], "pbc"
     )
     merged = [r for r in runs if r["controller"] != "pbc"] + fine
-    if model_check is not None:
-        windows["iv_a1_model_check"] = model_check
+    if ("ideal", None) in checks:
+        windows["iv_a1_model_check"] = checks[("ideal", None)]
     variants["ideal/PBC at its stable step"] = {
         "actuation": "ideal",
         "breach_policy": "scenario",
@@ -300,7 +319,7 @@ def run_paper(
             log(f"  {name}: {len(results)} runs in {seconds:.1f} s")
     claims = evaluate_claims(runs, windows)
     log("  deciding the claims again under each actuation and breach policy, and PBC at its stable step")
-    variants = claim_variants(names, quick, actuations, windows.get("iv_a1_model_check"))
+    variants = claim_variants(names, quick, actuations, jobs)
     summary = {
         "quick": quick,
         "actuation": primary,
@@ -495,8 +514,10 @@ def render_report(summary: dict, figures: dict[str, str]) -> str:
             "",
             "## IV-A1: 9-DOF against second-order yaw (Fig. 5)",
             "",
-            "Heavy parameter set, trimmed glide. Yaw relative to its initial value, in rad. The model check "
-            "runs once (ideal torque): its closed-loop reading is a controller test.",
+            "Heavy parameter set, trimmed glide. Yaw relative to its initial value, in rad. Main runs: the "
+            f"closed loop under actuation `{summary.get('actuation', 'ideal')}` (each column of the claims under "
+            "each actuation ran its own); the open loop is the same torque doublet on both models, with no "
+            "actuator between. The closed-loop reading is a controller test.",
             "",
             "| comparison | RMS difference | max difference | second-order peak | 9-DOF peak | consistent |",
             "|---|---|---|---|---|---|",
