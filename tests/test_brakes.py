@@ -151,13 +151,37 @@ def test_limited_actuation_clips_and_slews():
     params = actuation_parameters("limited", chain, b, np.zeros(2), np.array([0.0, 0.0, 1.0]))
     p, st = params[0], initial_actuation_state(params)[0]
     assert p["torque_limit"] == pytest.approx(9.2e3)
-    assert p["torque_rate_limit"] == pytest.approx(9.2e3 * chain.deflection_rate_per_s)
+    assert p["torque_rate_limit"] == pytest.approx(2 * 9.2e3 * chain.deflection_rate_per_s)
     applied, last = np.zeros(3), np.zeros(3)
     for k in range(3000):
         actuation_step(p, st, np.full(3, 1e8 if k < 1500 else -1e8), 0.001, applied)
         assert np.all(np.abs(applied) <= p["torque_limit"] + 1e-9)
         assert np.all(np.abs(applied - last) <= p["torque_rate_limit"] * 0.001 * (1 + 1e-12))
         last = applied.copy()
+
+
+def test_limited_default_is_the_brakes_own_envelope():
+    """The brakes themselves, asked for +inf then -inf torque: their largest yaw moment is the
+    ``limited`` default limit, and their fastest change (the reversal, one brake released while the
+    other is pulled, both at full speed: 9.2e3 N m/s on the heavy set) is its default rate, not the
+    4.6e3 N m/s of one brake moving alone."""
+    chain = load_parameter_set("heavy").brakes
+    b = np.array([[3.9e3, -3.9e3], [0.0, 0.0], [-9.2e3, 9.2e3]])
+    weights = np.array([0.0, 0.0, 1.0])
+    brakes = actuation_parameters("brakes", chain, b, np.zeros(2), weights)
+    p, st = brakes[0], initial_actuation_state(brakes)[0]
+    applied, yaw = np.zeros(3), []
+    for k in range(6000):
+        actuation_step(p, st, np.array([0.0, 0.0, 1e8 if k < 3000 else -1e8]), 0.001, applied)
+        yaw.append(applied[2])
+    fastest = float(np.abs(np.diff(yaw)).max()) / 0.001
+    limited = actuation_parameters("limited", chain, b, np.zeros(2), weights)[0]
+    assert limited["torque_limit"] == pytest.approx(max(np.abs(yaw)), rel=1e-9)
+    assert limited["torque_rate_limit"] == pytest.approx(fastest, rel=1e-6)
+    assert fastest == pytest.approx(2 * 9.2e3 * chain.deflection_rate_per_s, rel=1e-9)
+    # a given limit is reversed in the chain's full-travel time, as the brakes reverse theirs
+    given = actuation_parameters("limited", chain, b, np.zeros(2), weights, torque_limit_Nm=1e5)[0]
+    assert given["torque_rate_limit"] == pytest.approx(2 * 1e5 * chain.deflection_rate_per_s)
 
 
 def test_plant_receives_the_applied_torque_and_the_smdo_sees_it():

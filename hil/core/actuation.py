@@ -10,7 +10,8 @@ scenario):
     the paper's abstraction: the command reaches the plant as a torque, unlimited.
 ``limited``
     the command still reaches the plant as a torque, but clipped to a torque limit and slewed at
-    a torque rate limit (by default the brake chain's own envelope at trim, :func:`brake_envelope`).
+    a torque rate limit (by default the brake chain's own envelope at trim, :func:`brake_envelope`:
+    one brake's full moment, reversed at the rate of both brakes moving in opposite senses).
 ``brakes``
     the command is allocated to brake deflections (:func:`allocate_brakes`), the brake chain moves
     within its travel and speed (:func:`winch_step`), and the plant feels the moment the canopy's
@@ -293,12 +294,19 @@ def actuation_step(
 
 def brake_envelope(effectiveness: np.ndarray, chain: BrakeChain, weights: np.ndarray) -> tuple[float, float]:
     """The largest torque (N m) and torque rate (N m/s) the brakes make on the served axes at trim:
-    one brake pulled fully (or at full speed) from a slack trim. The ``limited`` actuation's
-    defaults."""
+    the ``limited`` actuation's defaults.
+
+    With ``|B_ij| = b`` per brake (the two brakes' columns are equal and opposite at a symmetric
+    trim) and the brakes slack at trim, one brake pulled fully makes ``b max_deflection``: the
+    torque limit. The fastest change is a reversal, one brake released while the other is pulled,
+    both at the chain's full deflection rate ``r``: ``2 b r``. A ``limited`` torque slewed at only
+    ``b r`` (one brake moving) is slower than the brakes it stands for: it cannot reverse as they
+    do (under fault (d) it diverges where the brakes hold). The heavy set: ``b = 9.2e3 N m``,
+    ``r = 0.5 /s``, so 9.2e3 N m and 9.2e3 N m/s."""
     served = np.asarray(weights, float) > 0
     rows = np.abs(np.asarray(effectiveness))[served] if served.any() else np.abs(np.asarray(effectiveness))
     per_brake = float(rows.max()) if rows.size else 0.0
-    return per_brake * chain.max_deflection, per_brake * chain.deflection_rate_per_s
+    return per_brake * chain.max_deflection, 2.0 * per_brake * chain.deflection_rate_per_s
 
 
 def actuation_parameters(
@@ -330,10 +338,12 @@ def actuation_parameters(
     if kind == "limited":
         assert chain is not None and trim_effectiveness is not None
         limit, rate = brake_envelope(trim_effectiveness, chain, p["weights"])
-        if torque_limit_Nm is not None:  # a given limit, reached in the chain's full-travel time
+        if (
+            torque_limit_Nm is not None
+        ):  # a given limit, reversed (-limit to +limit) in the chain's full-travel time
             limit, rate = (
                 torque_limit_Nm,
-                torque_limit_Nm * chain.deflection_rate_per_s / chain.max_deflection,
+                2.0 * torque_limit_Nm * chain.deflection_rate_per_s / chain.max_deflection,
             )
         p["torque_limit"] = limit
         p["torque_rate_limit"] = rate if torque_rate_Nm_s is None else torque_rate_Nm_s

@@ -6,8 +6,9 @@ grid of settings, runs every grid point's cases through the batch simulator (:mo
 and decides every claim (:func:`hil.studies.claims.evaluate_claims`, the same rules as `hil
 paper`) at each point. The settings (``[[axis]]`` of the file):
 
-- ``torque_limit_Nm``: the ``limited`` actuation at that torque limit, reached in the brake chain's
-  full-travel time (:mod:`hil.core.actuation`);
+- ``torque_limit_Nm``: the ``limited`` actuation at that torque limit, reversed (``-limit`` to
+  ``+limit``) in the brake chain's full-travel time, as the brakes reverse theirs
+  (:func:`hil.core.actuation.brake_envelope`);
 - ``slew_time_s``: (after ``torque_limit_Nm``) the time the limited torque takes from 0 to its
   limit: its rate limit is the limit over this time;
 - ``inertia_scale``: the plant's ``Ip`` (and the controller's, an exact model) times the heavy set's;
