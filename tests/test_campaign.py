@@ -484,3 +484,34 @@ def test_dry_run_prints_the_plan_and_runs_nothing(tmp_path):
     assert f"{SMALL_RUNS} runs, 8 batches, 0 already done" in out.stdout
     assert "sweep grid: 16 runs, 25.6 simulated s, plant second_order" in out.stdout
     assert not (tmp_path / "o" / "batches").exists()
+
+
+def test_every_scenario_campaign_and_claim_map_in_the_tree_loads():
+    """Every shipped and example scenario, campaign and claim map loads (the checks on ``[actuator]``
+    and on claim-map axes refuse none of them), and a scenario moves between every actuation."""
+    from hil.config.loading import PACKAGE_DIR
+    from hil.config.scenario import load_scenario
+    from hil.studies.campaign import load_spec
+    from hil.studies.claim_map import load_claim_map
+
+    root = PACKAGE_DIR.parent
+    scenarios = [p for p in (PACKAGE_DIR / "scenarios").glob("*.toml") if not p.stem.startswith("_")]
+    scenarios += list((root / "examples").glob("*/scenario.toml"))
+    assert len(scenarios) >= 12
+    for path in scenarios:
+        scenario = load_scenario(path)
+        for kind in ("limited", "brakes", "ideal", "limited"):
+            scenario = scenario.with_actuation(kind)
+            assert scenario.actuator.kind == kind
+            assert kind == "limited" or scenario.actuator.torque_limit_Nm is None
+    campaigns = list((PACKAGE_DIR / "campaigns").glob("*.toml")) + list(
+        (root / "examples").glob("*/campaign.toml")
+    )
+    maps = 0
+    for path in campaigns:
+        if "[claim_map]" in path.read_text():
+            load_claim_map(path)
+            maps += 1
+        else:
+            load_spec(path)
+    assert maps == 2 and len(campaigns) >= 4

@@ -93,6 +93,8 @@ def _files(d: Path) -> dict[str, Path]:
         writer.finish()
     files["good.mcap"] = d / "good.mcap"
     (d / "a_file").write_text("x")
+    put("actuator_brakes_limit.toml", GOOD + '[actuator]\nkind = "brakes"\ntorque_limit_Nm = 1e4\n')
+    put("actuator_ideal_rate.toml", GOOD + "[actuator]\ntorque_rate_Nm_s = 1e4\n")
     claim_map = '[claim_map]\nname = "m"\ntitle = "m"\n'
     for name, setting, values in CLAIM_MAP_AXES:
         put(name, claim_map + f'[[axis]]\nsetting = "{setting}"\nvalues = {values}\n')
@@ -399,6 +401,27 @@ CASES = [
         "netem --seed -1",
         ["netem", "--listen", "127.0.0.1:0", "--forward", "127.0.0.1:9", "--seed", "-1"],
         ["--seed"],
+    ),
+    # [actuator] fields the kind does not use
+    (
+        "actuator torque_limit_Nm with brakes",
+        ["sim", "{actuator_brakes_limit.toml}"],
+        [
+            "actuator_brakes_limit.toml",
+            "actuator.torque_limit_Nm",
+            "applies only to kind = 'limited'",
+            "'brakes'",
+        ],
+    ),
+    (
+        "actuator torque_rate_Nm_s with ideal",
+        ["sim", "{actuator_ideal_rate.toml}"],
+        [
+            "actuator_ideal_rate.toml",
+            "actuator.torque_rate_Nm_s",
+            "applies only to kind = 'limited'",
+            "'ideal'",
+        ],
     ),
     # claim-map axes
     (

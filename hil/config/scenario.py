@@ -224,6 +224,17 @@ class ActuatorConfig:
     torque_limit_Nm: Annotated[float, Gt(0)] | None = None
     torque_rate_Nm_s: Annotated[float, Gt(0)] | None = None
 
+    def __post_init__(self) -> None:
+        # a field the kind does not use would be ignored silently: refuse it
+        where = (
+            " (the brakes' limits are the parameter set's [brakes] chain)" if self.kind == "brakes" else ""
+        )
+        for name in ("torque_limit_Nm", "torque_rate_Nm_s"):
+            if self.kind != "limited" and getattr(self, name) is not None:
+                raise FieldError(
+                    name, f"applies only to kind = 'limited'; kind = {self.kind!r} does not use it{where}"
+                )
+
 
 @dataclass(frozen=True)
 class Scenario:
@@ -274,7 +285,10 @@ class Scenario:
         return replace(self, scenario=replace(self.scenario, seed=seed))
 
     def with_actuation(self, kind: Actuation, torque_limit_Nm: float | None = None) -> Scenario:
-        """The scenario under another actuation (``ideal``, ``limited``, ``brakes``)."""
+        """The scenario under another actuation (``ideal``, ``limited``, ``brakes``); a torque limit and
+        rate carry over only to ``limited``, the one kind that uses them."""
+        if kind != "limited":
+            return replace(self, actuator=ActuatorConfig(kind))
         limit = self.actuator.torque_limit_Nm if torque_limit_Nm is None else torque_limit_Nm
         return replace(self, actuator=replace(self.actuator, kind=kind, torque_limit_Nm=limit))
 
