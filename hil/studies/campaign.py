@@ -188,17 +188,26 @@ def _check_controllers(path: Path, spec: CampaignSpec) -> None:
                 continue  # named with its field by load_spec's scenario check
         for j, controller in enumerate(sweep.controller):
             for table in tables or [None]:
-                resolve_controller(controller, table, str(path), f"sweep.{i}.controller.{j}")
+                resolve_controller(
+                    anchored(controller, path.parent), table, str(path), f"sweep.{i}.controller.{j}"
+                )
+
+
+def law_label(name: str) -> str:
+    """A controller as rows and reports show it: the name the user gave; a law named by an absolute
+    ``/path/to/law.py:Class`` (a machine's own directories say nothing of the law) as ``law.py:Class``."""
+    module, sep, attribute = name.partition(":")
+    if sep and module.endswith(".py") and Path(module).is_absolute():
+        return f"{Path(module).name}:{attribute}"
+    return name
 
 
 def load_spec(name_or_path: str | Path) -> CampaignSpec:
     """Load and check a campaign spec; every error names the file, the field and the reason."""
     path = data_file(name_or_path, CAMPAIGN_DIR)
+    # a law named as file.py:Class is found from the campaign's directory when it runs (expand); the
+    # spec keeps the name the user gave, which the rows and the report show (law_label)
     spec = replace(load(path, CampaignSpec), source_path=str(path))
-    spec = replace(  # a law named as file.py:Class is found from the campaign's directory
-        spec,
-        sweep=[replace(s, controller=[anchored(c, path.parent) for c in s.controller]) for s in spec.sweep],
-    )
     runs = [sweep.run_count for sweep in spec.sweep]  # refused before a single run is built
     if sum(runs) > MAX_RUNS:
         i = max(range(len(runs)), key=runs.__getitem__)
@@ -360,12 +369,13 @@ def expand(spec: CampaignSpec) -> list[Run]:
             values["scenario"] = sc.scenario.name
             case = BatchCase(
                 sc,
-                values["controller"],
+                anchored(values["controller"], path.parent),
                 values["observer"],
                 values["delay_ms"],
                 values["jitter_ms"],
                 netem=values["netem"],
             )
+            values["controller"] = law_label(values["controller"])
             values["netem"] = values["netem"].strip() or "none"
             values["smdo"] = values.pop("observer")
             values.update(settings)
