@@ -146,7 +146,7 @@ def compare(
     quick: bool = False,
     jobs: int | None = None,
     log: Callable[[str], object] = print,
-    scenarios: tuple[str, ...] = SCENARIOS,
+    scenarios: tuple[str, ...] | None = None,
     duration: float | None = None,
     parameters: str | Path | None = None,
 ) -> dict:
@@ -154,8 +154,9 @@ def compare(
 
     ``parameters``: a TOML file whose ``[controller]`` table gives the law's parameters (default:
     its ``Parameters``' defaults). ``scenarios`` and ``duration`` narrow the comparison (tests);
-    the report is the paper's with the defaults.
+    the report is the paper's with the defaults (:data:`SCENARIOS`).
     """
+    scenarios = SCENARIOS if scenarios is None else scenarios
     from hil.studies.plots import scenario_figure
 
     table = None if parameters is None else controller_table(parameters, controller)
@@ -183,6 +184,7 @@ def compare(
             log(f"  {name}: {len(results)} runs in {seconds:.1f} s")
     claims = {law: law_claims(runs, law) for law in (against, controller)}
     summary = {
+        "lost_runs": lost_runs(runs, (controller, against)),
         "controller": controller,
         "against": against,
         "quick": quick,
@@ -197,6 +199,21 @@ def compare(
     (out / "compare.json").write_text(json.dumps(summary, indent=2))
     (out / "compare.md").write_text(render(summary, figures))
     return summary
+
+
+def lost_runs(runs: list[dict], laws: tuple[str, ...]) -> list[dict]:
+    """The runs of the compared ``laws`` that diverged or went non-finite (``finite`` false): the
+    comparison's loop failed for them (``hil compare`` exits 3, as ``hil sim`` does)."""
+    return [
+        {
+            "scenario": r["scenario"],
+            "controller": r["controller"],
+            "smdo": r["smdo"],
+            "diverged_at_s": r.get("diverged_at_s"),
+        }
+        for r in runs
+        if r["controller"] in laws and not r.get("finite", True)
+    ]
 
 
 def _better(mine: object, theirs: object) -> str:
@@ -236,6 +253,16 @@ def render(summary: dict, figures: dict[str, str]) -> str:
         f"**The paper's claims about FPBSMC, with `{law}` in its place: {held} of {len(mine)} hold.** "
         f"Each rule is the one `hil paper` applies (docs/controllers.md), read with the law in FPBSMC's "
         f"place and BSMC and PBC as the baselines.",
+        "",
+    ]
+    for r in summary.get("lost_runs", []):
+        at = r["diverged_at_s"]
+        lines.append(
+            f"**Lost run:** `{r['controller']}` on {r['scenario']} {'with' if r['smdo'] else 'without'} the SMDO "
+            + (f"diverged at {at:.4g} s" if at is not None else "went non-finite")
+            + " (its error metrics are inf; `hil compare` exits 3)."
+        )
+    lines += [
         "",
         "## Claims",
         "",
