@@ -349,6 +349,13 @@ def format_value(value: object) -> str:
 
 
 _VERDICT = {True: "**yes**", False: "**no**", None: "not run"}
+
+
+def _cell(text: str) -> str:
+    """Text for a Markdown table cell: its pipes (``|e|``) escaped."""
+    return text.replace("|", "\\|")
+
+
 _SHORT = {True: "yes", False: "no", None: "—"}
 
 
@@ -367,7 +374,7 @@ def _claims_section(summary: dict) -> list[str]:
     for c in claims:
         mark = " ‡" if c.get("rule_set_after_numbers") else ""
         lines.append(
-            f"| {c['id']}{mark} | {c['text']} | {c['rule']} | {c.get('kind', 'claim')} | {_VERDICT[c['reproduced']]} |"
+            f"| {c['id']}{mark} | {_cell(c['text'])} | {_cell(c['rule'])} | {c.get('kind', 'claim')} | {_VERDICT[c['reproduced']]} |"
         )
     mended = [c for c in claims if c.get("old")]
     if mended:
@@ -381,7 +388,7 @@ def _claims_section(summary: dict) -> list[str]:
         for c in mended:
             o = c["old"]
             lines.append(
-                f"| {c['id']} | {o['rule']} | {_SHORT[o['reproduced']]} | {_SHORT[c['reproduced']]} | {o['reason']} |"
+                f"| {c['id']} | {_cell(o['rule'])} | {_SHORT[o['reproduced']]} | {_SHORT[c['reproduced']]} | {_cell(o['reason'])} |"
             )
     return lines
 
@@ -431,8 +438,11 @@ def _variants_section(summary: dict) -> list[str]:
             "",
             "### PBC at its stable step",
             "",
-            "The sampled PBC keeps its damping for `h < (k4 + k5) rho_inf^2 / 4` (derived in "
-            "`hil/studies/paper.py`). Its runs at the largest step within that bound:",
+            "The sampled PBC's linearised loop (at `e4 = 0`, `rho = rho_inf`, its torque held over each step "
+            "and delayed by the scenario's actuation delay) is stable if and only if "
+            "`h < 2 (k4 + k5) / (kappa'^2 + k4 k5)`, `kappa' = (1 + 1/sigma) / rho_inf`: necessary and "
+            "sufficient for the linearisation, the law alone (derived in `hil/studies/paper.py`, checked "
+            "against runs in `tests/test_claims.py`). Its runs at the largest step below that bound:",
             "",
             "| scenario | bound (s) | step (s) | SMDO | peak after onset | RMS after Tf | final | outside (s) | diverged at (s) |",
             "|---|---|---|---|---|---|---|---|---|",
