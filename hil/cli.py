@@ -176,6 +176,16 @@ def _cmd_model_check(args: argparse.Namespace) -> int:
     print(f"  {'angle of attack (deg)':24s} {g['alpha_canopy_deg']:10.3f}")
     print(f"  {'relative yaw (deg)':24s} {g['relative_yaw_deg']:10.3f}")
     print(f"  residual |dv/dt|, |dw/dt| at trim: {report['glide_residual']:.2e}")
+    b = report["brakes"]
+    print(
+        f"  brakes at trim: q S b {b['q_S_b_Nm']:.3g} N m; q S b Cnda {b['q_S_b_Cnda_Nm']:.3g} N m (canopy axes); "
+        f"one brake fully down, body axes: yaw {b['effectiveness_Nm'][2][1]:.3g}, roll {b['effectiveness_Nm'][0][1]:.3g} N m"
+    )
+    if "yaw_torque_limit_Nm" in b:
+        print(
+            f"  limited actuation's defaults: {b['yaw_torque_limit_Nm']:.3g} N m, "
+            f"{b['yaw_torque_rate_Nm_s']:.3g} N m/s (both brakes reversing at full speed)"
+        )
     print("  steady right turns: brake  turn rate (deg/s)  g tan(phi)/V (deg/s)  substage roll (deg)")
     for t in report["turns"]:
         print(

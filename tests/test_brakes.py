@@ -303,3 +303,24 @@ def test_scaled_vehicle_flies_by_its_servos():
     assert 50 < yaw.max() <= 192 * 2.5
     assert np.abs(result.commanded_torque[:, 2]).max() > 100 * yaw.max()
     assert 0.1 < blocks.plant.brakes.max() <= 1.0 and blocks.plant.brakes.min() >= 0.0
+
+
+def test_the_brakes_figures_at_trim_are_the_coefficients_turned_by_the_rigging():
+    """`hil model check` prints what the docs quote: ``q S b Cnda`` (9.56e3 N m on the heavy set, canopy
+    axes) and the rigged moment one brake makes about the body's yaw axis (9.2e3 N m), the canopy-axis
+    yaw and roll moments turned by the rigging angle; the ``limited`` defaults are that moment and
+    twice its one-brake rate."""
+    import math
+
+    from hil.studies.model_check import trim_report
+
+    params = load_parameter_set("heavy")
+    figures = trim_report("heavy", brakes=())["brakes"]
+    aero, rig = params.canopy.aerodynamics, math.radians(params.canopy.rigging_angle_deg)
+    yaw_canopy, roll_canopy = figures["q_S_b_Nm"] * aero.Cnda, figures["q_S_b_Nm"] * aero.Clda
+    assert figures["q_S_b_Cnda_Nm"] == pytest.approx(9.56e3, rel=2e-3)
+    yaw_body = -math.sin(rig) * roll_canopy + math.cos(rig) * yaw_canopy
+    assert figures["effectiveness_Nm"][2][1] == pytest.approx(yaw_body, rel=1e-6)
+    assert figures["effectiveness_Nm"][2][1] == pytest.approx(9.2e3, rel=2e-3)
+    assert figures["yaw_torque_limit_Nm"] == pytest.approx(yaw_body, rel=1e-6)
+    assert figures["yaw_torque_rate_Nm_s"] == pytest.approx(2 * yaw_body * params.brakes.deflection_rate_per_s)

@@ -125,6 +125,29 @@ def model_check_figure(scenario: Scenario, comparison: dict, path: Path) -> Path
     return path
 
 
+def brake_figures(params: Any, model: NineDofModel, x: np.ndarray, airspeed_m_s: float) -> dict:
+    """What the brakes make at the trim ``x``: ``q S b`` and ``q S b Cnda`` (the coefficient model's
+    yaw moment of full asymmetric deflection, in canopy axes), ``B`` (3 x 2, N m per unit
+    deflection, in the parafoil's body axes, the rigging angle turning part of the canopy-axis
+    roll and yaw moments into each other: the *rigged* moment the laws' yaw axis feels) and the
+    ``limited`` actuation's defaults (:func:`hil.core.actuation.brake_envelope`)."""
+    from hil.core.actuation import brake_effectiveness, brake_envelope
+
+    b = np.zeros((3, 2))
+    brake_effectiveness(0.0, x, model.brakes, model.record[()], model.panels, b)
+    canopy = params.canopy
+    q_s_b = 0.5 * params.environment.air_density_kg_m3 * airspeed_m_s**2 * canopy.area_m2 * canopy.span_m
+    figures: dict[str, Any] = {
+        "q_S_b_Nm": float(q_s_b),
+        "q_S_b_Cnda_Nm": float(q_s_b * canopy.aerodynamics.Cnda),
+        "effectiveness_Nm": b.tolist(),
+    }
+    if params.brakes is not None:
+        limit, rate = brake_envelope(b, params.brakes, np.array([0.0, 0.0, 1.0]))
+        figures |= {"yaw_torque_limit_Nm": limit, "yaw_torque_rate_Nm_s": rate}
+    return figures
+
+
 def trim_report(
     parameter_set: str, panels: int | None = None, brakes: Sequence[float] = (0.1, 0.25, 0.5)
 ) -> dict:
@@ -143,6 +166,7 @@ def trim_report(
         "glide_residual": residual,
         "turns": [],
     }
+    report["brakes"] = brake_figures(params, model, x, glide["airspeed_m_s"])
     gravity = params.environment.gravity_m_s2
     for brake in brakes:
         turn_model = NineDofModel(params, replace(base, brakes=[0.0, float(brake)]))
