@@ -178,8 +178,9 @@ def _cmd_model_check(args: argparse.Namespace) -> int:
     print(f"  residual |dv/dt|, |dw/dt| at trim: {report['glide_residual']:.2e}")
     b = report["brakes"]
     print(
-        f"  brakes at trim: q S b {b['q_S_b_Nm']:.3g} N m; q S b Cnda {b['q_S_b_Cnda_Nm']:.3g} N m (canopy axes); "
-        f"one brake fully down, body axes: yaw {b['effectiveness_Nm'][2][1]:.3g}, roll {b['effectiveness_Nm'][0][1]:.3g} N m"
+        f"  brakes at trim: q S b {b['q_S_b_Nm']:.3g} N m; q S b Cnda {b['q_S_b_Cnda_Nm']:.3g} N m "
+        f"(canopy axes); one brake fully down, body axes: yaw {b['effectiveness_Nm'][2][1]:.3g}, "
+        f"roll {b['effectiveness_Nm'][0][1]:.3g} N m"
     )
     if "yaw_torque_limit_Nm" in b:
         print(

@@ -306,8 +306,8 @@ def test_scaled_vehicle_flies_by_its_servos():
 
 
 def test_the_brakes_figures_at_trim_are_the_coefficients_turned_by_the_rigging():
-    """`hil model check` prints what the docs quote: ``q S b Cnda`` (9.56e3 N m on the heavy set, canopy
-    axes) and the rigged moment one brake makes about the body's yaw axis (9.2e3 N m), the canopy-axis
+    """`hil model check` prints what the docs quote: ``q S b Cnda`` (9.56e3 N m on the heavy set,
+    canopy axes) and the rigged moment one brake makes about the body's yaw axis (9.2e3 N m), the canopy-axis
     yaw and roll moments turned by the rigging angle; the ``limited`` defaults are that moment and
     twice its one-brake rate."""
     import math
@@ -323,4 +323,6 @@ def test_the_brakes_figures_at_trim_are_the_coefficients_turned_by_the_rigging()
     assert figures["effectiveness_Nm"][2][1] == pytest.approx(yaw_body, rel=1e-6)
     assert figures["effectiveness_Nm"][2][1] == pytest.approx(9.2e3, rel=2e-3)
     assert figures["yaw_torque_limit_Nm"] == pytest.approx(yaw_body, rel=1e-6)
-    assert figures["yaw_torque_rate_Nm_s"] == pytest.approx(2 * yaw_body * params.brakes.deflection_rate_per_s)
+    assert figures["yaw_torque_rate_Nm_s"] == pytest.approx(
+        2 * yaw_body * params.brakes.deflection_rate_per_s
+    )

@@ -230,6 +230,7 @@ def evaluate_claims(run_list: list[dict], windows: dict[str, dict] | None = None
 
     b1 = "iv_b1_no_faults"
     trio = ("fpbsmc", "bsmc", "pbc")
+
     def all_track(excursion_part: bool) -> Check:
         def fn(sc: str, o: bool, *rs: dict) -> tuple[bool, dict]:
             holds = all(
@@ -241,7 +242,8 @@ def evaluate_claims(run_list: list[dict], windows: dict[str, dict] | None = None
             numbers |= {"band_rad": rs[0]["settle_band_rad"]}
             if excursion_part:
                 numbers |= {
-                    f"{c}_peak_after_tf_rad": r["peak_error_after_tf_rad"] for c, r in zip(trio, rs, strict=True)
+                    f"{c}_peak_after_tf_rad": r["peak_error_after_tf_rad"]
+                    for c, r in zip(trio, rs, strict=True)
                 }
             return holds, numbers
 

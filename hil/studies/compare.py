@@ -258,7 +258,8 @@ def render(summary: dict, figures: dict[str, str]) -> str:
     for r in summary.get("lost_runs", []):
         at = r["diverged_at_s"]
         lines.append(
-            f"**Lost run:** `{r['controller']}` on {r['scenario']} {'with' if r['smdo'] else 'without'} the SMDO "
+            f"**Lost run:** `{r['controller']}` on {r['scenario']} "
+            f"{'with' if r['smdo'] else 'without'} the SMDO "
             + (f"diverged at {at:.4g} s" if at is not None else "went non-finite")
             + " (its error metrics are inf; `hil compare` exits 3)."
         )

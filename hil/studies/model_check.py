@@ -14,7 +14,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, cast
 
 import numpy as np
 
@@ -53,7 +53,8 @@ def _closed_loop(scenario: Scenario, model: str) -> SimulationResult:
     """The first case on ``model``, built for that model (its ``[actuator]`` stage, e.g. the brakes'
     allocation at the 9-DOF state, acts on the plant that is stepped)."""
     controller, observer = cases(scenario)[0]
-    on_model = replace(scenario, plant=replace(scenario.plant, model=model))
+    kind = cast(Literal["second_order", "nine_dof"], model)
+    on_model = replace(scenario, plant=replace(scenario.plant, model=kind))
     blocks = build_run(on_model, controller, observer)
     return simulate_blocks(blocks, scenario.steps, scenario.scenario.step_s, scenario.scenario.name)
 
