@@ -15,6 +15,11 @@ paper`) at each point. The settings (``[[axis]]`` of the file):
 - ``noise_std_Nm``: the white-noise ``tau_d`` of every scenario (0: none);
 - ``delay_steps``: the actuation delay of the fault model (6), in steps.
 
+Each axis is checked when the file loads (one line naming the file, the field and the reason, exit
+2, before any run): torque limits, slew times and inertia scales above 0, noise levels at or above 0,
+delays whole numbers of steps in ``[0, 1000]``, no setting twice, ``slew_time_s`` only after a
+``torque_limit_Nm`` axis.
+
 It writes ``DIR/claim_map.json`` (every point's claims and run count), ``DIR/report.md`` (each
 claim's answer over the grid, where it changes, and the region where all mapped claims hold
 together, if there is one) and one figure per claim.
