@@ -206,8 +206,9 @@ def test_pbc_stability_bound_is_where_the_sampled_loop_turns_unstable(name):
         edges = np.arange(t[window][0], t[window][-1], 0.25)
         peaks = [error[window & (t >= e0) & (t < e0 + 0.25)].max() for e0 in edges[:-1]]
         slope = np.polyfit(edges[:-1], np.log(peaks), 1)[0]
-        # decay as predicted; growth a little faster (kappa' grows with |e'|: the loop's nonlinearity)
-        assert slope == pytest.approx(sign * rate, rel=0.05 if sign < 0 else 0.3), (ratio, slope)
+        # decay as predicted (measured -1.00 /s); growth a little faster (1.10 and 1.06 /s: kappa' grows
+        # with |e'|, the loop's nonlinearity)
+        assert slope == pytest.approx(sign * rate, rel=0.05 if sign < 0 else 0.15), (ratio, slope)
 
 
 def test_each_variant_decides_iv_a1_under_its_own_actuation():
