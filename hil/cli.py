@@ -130,7 +130,12 @@ def _cmd_compare(args: argparse.Namespace) -> int:
         held = sum(1 for c in claims if c["reproduced"])
         print(f"  {law}: {held} of {len(claims)} of the paper's claims about FPBSMC hold in its place")
     print(f"{summary['wall_time_s']:.0f} s; report: {out / 'compare.md'}   summary: {out / 'compare.json'}")
-    return 0
+    for r in summary["lost_runs"]:  # a diverged run of a compared law is the loop's failure, as in hil sim
+        at = r["diverged_at_s"]
+        when = f"at {at:.4g} s" if at is not None else "(a non-finite value)"
+        label = f"{r['controller']}{' + SMDO' if r['smdo'] else ''} on {r['scenario']}"
+        print(f"hil compare: {label} diverged {when}: its error metrics are inf", file=sys.stderr)
+    return EXIT_LOOP_FAILED if summary["lost_runs"] else 0
 
 
 def _cmd_claim_map(args: argparse.Namespace) -> int:
@@ -171,6 +176,17 @@ def _cmd_model_check(args: argparse.Namespace) -> int:
     print(f"  {'angle of attack (deg)':24s} {g['alpha_canopy_deg']:10.3f}")
     print(f"  {'relative yaw (deg)':24s} {g['relative_yaw_deg']:10.3f}")
     print(f"  residual |dv/dt|, |dw/dt| at trim: {report['glide_residual']:.2e}")
+    b = report["brakes"]
+    print(
+        f"  brakes at trim: q S b {b['q_S_b_Nm']:.3g} N m; q S b Cnda {b['q_S_b_Cnda_Nm']:.3g} N m "
+        f"(canopy axes); one brake fully down, body axes: yaw {b['effectiveness_Nm'][2][1]:.3g}, "
+        f"roll {b['effectiveness_Nm'][0][1]:.3g} N m"
+    )
+    if "yaw_torque_limit_Nm" in b:
+        print(
+            f"  limited actuation's defaults: {b['yaw_torque_limit_Nm']:.3g} N m, "
+            f"{b['yaw_torque_rate_Nm_s']:.3g} N m/s (both brakes reversing at full speed)"
+        )
     print("  steady right turns: brake  turn rate (deg/s)  g tan(phi)/V (deg/s)  substage roll (deg)")
     for t in report["turns"]:
         print(

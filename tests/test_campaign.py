@@ -484,3 +484,58 @@ def test_dry_run_prints_the_plan_and_runs_nothing(tmp_path):
     assert f"{SMALL_RUNS} runs, 8 batches, 0 already done" in out.stdout
     assert "sweep grid: 16 runs, 25.6 simulated s, plant second_order" in out.stdout
     assert not (tmp_path / "o" / "batches").exists()
+
+
+def test_every_scenario_campaign_and_claim_map_in_the_tree_loads():
+    """Every shipped and example scenario, campaign and claim map loads (the checks on ``[actuator]``
+    and on claim-map axes refuse none of them), and a scenario moves between every actuation."""
+    from hil.config.loading import PACKAGE_DIR
+    from hil.config.scenario import load_scenario
+    from hil.studies.campaign import load_spec
+    from hil.studies.claim_map import load_claim_map
+
+    root = PACKAGE_DIR.parent
+    scenarios = [p for p in (PACKAGE_DIR / "scenarios").glob("*.toml") if not p.stem.startswith("_")]
+    scenarios += list((root / "examples").glob("*/scenario.toml"))
+    assert len(scenarios) >= 12
+    for path in scenarios:
+        scenario = load_scenario(path)
+        for kind in ("limited", "brakes", "ideal", "limited"):
+            scenario = scenario.with_actuation(kind)
+            assert scenario.actuator.kind == kind
+            assert kind == "limited" or scenario.actuator.torque_limit_Nm is None
+    campaigns = list((PACKAGE_DIR / "campaigns").glob("*.toml")) + list(
+        (root / "examples").glob("*/campaign.toml")
+    )
+    maps = 0
+    for path in campaigns:
+        if "[claim_map]" in path.read_text():
+            load_claim_map(path)
+            maps += 1
+        else:
+            load_spec(path)
+    assert maps == 2 and len(campaigns) >= 4
+
+
+def test_a_law_named_by_file_is_labelled_as_the_user_named_it(tmp_path):
+    """``sub/laws.py:Class`` in a campaign: its rows say ``sub/laws.py:Class`` (an absolute path
+    given says ``laws.py:Class``), never the machine's directories; the case still names the law
+    found from the campaign's directory."""
+    import shutil
+
+    from hil.studies.campaign import law_label
+
+    (tmp_path / "sub").mkdir()
+    law = tmp_path / "sub" / "laws.py"
+    shutil.copy(Path(__file__).with_name("user_laws.py"), law)
+    given = ["sub/laws.py:PaperFpbsmc", f"{law}:PaperFpbsmc"]
+    text = (
+        '[campaign]\nname = "labels"\n\n[[sweep]]\nname = "s"\nscenario = ["iv_b1_no_faults"]\n'
+        f"controller = {json.dumps(given)}\nobserver = [false]\nduration_s = 0.05\n"
+    )
+    runs = expand(load_spec(_spec_file(tmp_path, text)))
+    assert [r.values["controller"] for r in runs] == ["sub/laws.py:PaperFpbsmc", "laws.py:PaperFpbsmc"]
+    assert all(str(tmp_path) not in json.dumps(r.values) for r in runs)
+    # the cases name the file itself (load_spec imported the law from it to check it)
+    assert [r.case.controller for r in runs] == [f"{law.resolve()}:PaperFpbsmc", f"{law}:PaperFpbsmc"]
+    assert law_label("fpbsmc") == "fpbsmc" and law_label("pkg.module:Law") == "pkg.module:Law"
