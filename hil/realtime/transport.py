@@ -29,6 +29,7 @@ from __future__ import annotations
 import os
 import select
 import socket
+import struct
 import time
 from collections import OrderedDict
 from collections.abc import Callable
@@ -42,6 +43,11 @@ if TYPE_CHECKING:
     import argparse
 
 STRATEGIES = ("hybrid", "sleep", "spin")
+# SO_TIMESTAMPNS (Linux socket(7)): the kernel stamps each datagram, CLOCK_REALTIME, when it reaches
+# the socket's queue; the stamp comes with recvmsg as an SCM_TIMESTAMPNS control message
+SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
+TIMESPEC = struct.Struct("@qq")  # struct timespec of a 64-bit Linux: seconds, nanoseconds
+CONTROL_SPACE = socket.CMSG_SPACE(TIMESPEC.size)
 RECEIVE_BUDGET = 64  # datagrams one receive_all reads at most (about 0.1-0.5 ms of decoding)
 FINAL_BUDGET = 4  # ... the last look at the socket once a deadline has come
 RATE_TABLE_SIZE = 1024  # sources whose token buckets are kept
@@ -117,6 +123,16 @@ class Endpoint:
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 21)
         self.sock.bind(bind)
         self.sock.setblocking(False)
+        try:
+            self.sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+            self.kernel_stamps = True
+        except OSError:  # not Linux: the read time stands for the arrival
+            self.kernel_stamps = False
+        # the datagram being handled (see receive_all), and the last one sent (see send): ns of
+        # CLOCK_REALTIME, the clock of the header's send_time_ns, so that hops can be subtracted
+        self.arrival_ns = 0  # the kernel's stamp: the datagram reached this socket's queue
+        self.read_ns = 0  # this process read it (recvmsg returned)
+        self.send_ns = 0  # the send_time_ns in the header of the last datagram sent
         self.address = self.sock.getsockname()
         if self.address[0] not in ("127.0.0.1", "localhost") and key is None:
             warn(f"{name}: bound to {self.address[0]}, not loopback, without a key: anyone on that network "
@@ -179,7 +195,8 @@ class Endpoint:
     ) -> int:
         seq = self._seq.get(link, 0)
         self._seq[link] = seq + 1
-        data = encode(kind, seq, step, sim_time_ns, key=self.key, **payload)
+        self.send_ns = sent = time.time_ns()
+        data = encode(kind, seq, step, sim_time_ns, key=self.key, send_time_ns=sent, **payload)
         try:
             self.sock.sendto(data, address)
             self.sent[link] = self.sent.get(link, 0) + 1
@@ -212,21 +229,34 @@ class Endpoint:
     ) -> int:
         """Hand pending datagrams to ``handle``: at most ``budget`` of them (and 8 times that read),
         none once the monotonic clock has passed ``until_ns``; return how many were read. The rest
-        wait in the socket for the next call."""
+        wait in the socket for the next call.
+
+        While ``handle`` runs, :attr:`arrival_ns` is the kernel's stamp of the datagram it is given
+        (``SO_TIMESTAMPNS``: it reached this socket's queue) and :attr:`read_ns` the moment this
+        process read it, both CLOCK_REALTIME as the header's ``send_time_ns``: the sender's send
+        to the arrival is the hop's transit, the arrival to the read this process's wake-up."""
         count = reads = 0
-        clock = time.monotonic_ns
+        clock, wall = time.monotonic_ns, time.time_ns
+        recvmsg, unpack = self.sock.recvmsg, TIMESPEC.unpack
         while count < budget and reads < 8 * budget:  # a rate-limited read costs about a tenth
             if until_ns is not None and reads and clock() >= until_ns:
                 break
             try:
-                data, source = self.sock.recvfrom(4096)
+                data, ancillary, _, source = recvmsg(4096, CONTROL_SPACE)
             except (BlockingIOError, InterruptedError):
                 return reads
             except OSError:
                 return reads  # e.g. ICMP port unreachable surfaced on Linux
+            read = wall()
             reads += 1
             if self._allowed(source):
                 count += 1
+                arrival = read
+                for level, kind, stamp in ancillary:
+                    if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(stamp) >= TIMESPEC.size:
+                        seconds, nanoseconds = unpack(stamp[: TIMESPEC.size])
+                        arrival = seconds * 1_000_000_000 + nanoseconds
+                self.arrival_ns, self.read_ns = arrival, read
                 handle(data, source)
         return reads
 
