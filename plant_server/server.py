@@ -148,6 +148,7 @@ class PlantServer:
         # step goes to a row log on disk, so memory stays flat however long the run
         n = self.R = 8192
         self.sent_ns = np.zeros(n, dtype=np.int64)
+        self.sent_wall_ns = np.zeros(n, dtype=np.int64)  # the state's header send_time_ns (breakdown)
         self.lateness_ns = np.full(n, np.nan)
         self.execution_ns = np.full(n, np.nan)
         self.loop_latency_ns = np.full(n, np.nan)
@@ -170,7 +171,14 @@ class PlantServer:
                 ("failsafe", 1),
             ],
         )
-        self.replies = row_log(out, "plant-replies", [("step", 1), ("loop_latency_ns", 1)])
+        # per delivered torque used: the loop latency, and the breakdown's stamps (CLOCK_REALTIME ns,
+        # Endpoint.receive_all): its transit from the bridge, this process's wake-up, and the state's
+        # send to this read
+        self.replies = row_log(
+            out,
+            "plant-replies",
+            [("step", 1), ("loop_latency_ns", 1), ("transit_ns", 1), ("wake_ns", 1), ("wall_loop_ns", 1)],
+        )
         self.link = self.endpoint.link("delivered")
         self.started = args.autostart
         self.paused = False
@@ -213,7 +221,14 @@ class PlantServer:
         self.last_arrival_ns = now
         latency = now - self.sent_ns[message.step % self.R]
         self.loop_latency_ns[message.step % self.R] = latency
-        self.replies.append(message.step, latency)
+        endpoint = self.endpoint
+        self.replies.append(
+            message.step,
+            latency,
+            endpoint.arrival_ns - message.send_time_ns,
+            endpoint.read_ns - endpoint.arrival_ns,
+            endpoint.read_ns - self.sent_wall_ns[message.step % self.R],
+        )
         if self.in_failsafe:
             self.in_failsafe = False
             self.node.event("watchdog_recovered", self.k * self.h, step=int(message.step))
@@ -244,6 +259,7 @@ class PlantServer:
         self.endpoint.send(
             "state", self.controller, MessageType.STATE, k, int(round(k * self.h * 1e9)), values=values
         )
+        self.sent_wall_ns[k % self.R] = self.endpoint.send_ns
 
     def refuse_torque(self, message: Message) -> bool:
         """The delivered-torque gate: a refused torque still answers its step (the failsafe is
@@ -507,10 +523,14 @@ class PlantServer:
         last = {int(step): i for i, step in enumerate(rows["step"])}
         order = np.array([last[k] for k in range(n) if k in last], dtype=int)
         rows = {name: values[order] for name, values in rows.items()}
-        loop = np.full(n, np.nan)
-        for step, latency in zip(replies["step"].astype(int), replies["loop_latency_ns"], strict=True):
-            if 0 <= step < n:
-                loop[step] = latency
+        hops = {
+            name: np.full(n, np.nan) for name in ("loop_latency_ns", "transit_ns", "wake_ns", "wall_loop_ns")
+        }
+        steps = replies["step"].astype(int)
+        inside = (steps >= 0) & (steps < n)
+        for name, values in hops.items():
+            values[steps[inside]] = replies[name][inside]  # the last reply of a step (after a reset)
+        loop = hops["loop_latency_ns"]
         lateness, execution = rows["lateness_ns"], rows["execution_ns"]
         applied_step = rows["applied_step"].astype(np.int64)
         self.node.report.update(
@@ -559,6 +579,9 @@ class PlantServer:
             lateness_ns=lateness,
             execution_ns=execution,
             loop_latency_ns=loop[: len(applied_step)],
+            delivered_transit_ns=hops["transit_ns"][: len(applied_step)],
+            plant_wake_ns=hops["wake_ns"][: len(applied_step)],
+            wall_loop_ns=hops["wall_loop_ns"][: len(applied_step)],
             failsafe=rows["failsafe"] > 0.5,
         )
 
