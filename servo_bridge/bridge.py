@@ -118,7 +118,9 @@ class ServoBridge(PeriodicReceiver):
         self.link = self.endpoint.link("command")
         self.order = StepOrder(self.link)  # new, duplicate, reordered or a plant reset (hil.io.protocol)
         self.stop = False
-        self.queue: list[Message] = []
+        # each command with its stamps (Endpoint.receive_all): its header's send time, its kernel
+        # arrival and its read, CLOCK_REALTIME ns; the loop's breakdown per hop
+        self.queue: list[tuple[Message, tuple[int, int, int]]] = []
         self.last_values: np.ndarray | None = None
         self.clipped = 0
         self.silences = SilenceLog()
@@ -134,6 +136,9 @@ class ServoBridge(PeriodicReceiver):
                 ("bias", 3),
                 ("angle", 3),
                 ("reply_ns", 1),
+                ("transit_ns", 1),
+                ("wake_ns", 1),
+                ("turnaround_ns", 1),
             ],
         )
 
@@ -147,9 +152,10 @@ class ServoBridge(PeriodicReceiver):
             return
         self.last_arrival_ns = time.monotonic_ns()
         self.arrivals.observe(message.step, self.last_arrival_ns)
-        self.queue.append(message)
+        self.queue.append((message, (message.send_time_ns, self.endpoint.arrival_ns, self.endpoint.read_ns)))
 
-    def process(self, message: Message) -> None:
+    def process(self, message: Message, stamps: tuple[int, int, int] = (0, 0, 0)) -> None:
+        """Drive the servos with one command; ``stamps``: its send time, kernel arrival, read (ns)."""
         start = time.monotonic_ns()
         step = message.step
         order = self.order.classify(message)
@@ -201,9 +207,20 @@ class ServoBridge(PeriodicReceiver):
         self.endpoint.send(
             "delivered", self.plant, MessageType.DELIVERED, step, message.sim_time_ns, values=values
         )
+        sent, (command_sent, arrival, read) = self.endpoint.send_ns, stamps
         self.last_values = values
         self.records.append(
-            step, command, servo_torque, delivered, efficiency, bias, angles, time.monotonic_ns() - start
+            step,
+            command,
+            servo_torque,
+            delivered,
+            efficiency,
+            bias,
+            angles,
+            time.monotonic_ns() - start,
+            arrival - command_sent,  # the command's transit: the controller's send to the arrival
+            read - arrival,  # this process's wake-up
+            sent - read,  # the read to the delivered torque's send (decode, servos, encode)
         )
         self.order.use(message)
 
@@ -229,8 +246,8 @@ class ServoBridge(PeriodicReceiver):
                 self.endpoint.receive_all(self.handle)
             if self.queue:
                 queue, self.queue = self.queue, []
-                for message in queue:
-                    self.process(message)
+                for message, stamps in queue:
+                    self.process(message, stamps)
                 if silent:
                     silent = False
                     self.silences.end(last_silent_step, self.order.last_step, self.h)
@@ -252,8 +269,8 @@ class ServoBridge(PeriodicReceiver):
                 )  # fmt: skip
                 break
         self.endpoint.receive_all(self.handle)
-        for message in self.queue:
-            self.process(message)
+        for message, stamps in self.queue:
+            self.process(message, stamps)
         if silent:  # silent to the end: the stretch so far, at the run's time scale
             self.silences.add((time.monotonic() - last) * float(self.args.time_scale))
         self.finish()

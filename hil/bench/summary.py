@@ -17,7 +17,7 @@ from hil.bench.options import PROCESSES, BenchOptions
 from hil.config.scenario import Scenario, build_fault_schedule, build_reference, cases
 from hil.io.protocol import INDEX, MessageType
 from hil.realtime import health
-from hil.realtime.timing import STALL_MS, torque_age_ms
+from hil.realtime.timing import STALL_MS, percentiles, torque_age_ms
 from hil.sim.metrics import compute_metrics, outside_bound
 from hil.sim.simulator import SimulationResult, model_mismatch_disturbance
 
@@ -98,6 +98,115 @@ def tracking_result(
         bias=np.array([b for _, b in eta_bias]),
         applied_torque=applied,  # what the plant applied (after the servos, the faults and its brakes)
     )
+
+
+BREAKDOWN_PARTS = (
+    ("state_transit", "controller", "transit_ns"),
+    ("controller_wake", "controller", "wake_ns"),
+    ("controller_compute", "controller", "turnaround_ns"),
+    ("command_transit", "bridge", "transit_ns"),
+    ("bridge_wake", "bridge", "wake_ns"),
+    ("bridge_compute", "bridge", "turnaround_ns"),
+    ("delivered_transit", "plant", "delivered_transit_ns"),
+    ("plant_wake", "plant", "plant_wake_ns"),
+)
+"""The parts of the loop latency, in the order of the loop, and the log each is taken from.
+
+Every process stamps, on CLOCK_REALTIME (the clock of the header's ``send_time_ns``), the kernel's
+arrival of the datagram it used (``SO_TIMESTAMPNS``), its read, and the header stamp of what it
+sent (:class:`hil.realtime.transport.Endpoint`). A transit is the sender's stamp to the kernel's
+arrival (the sender's encode and ``sendto``, the kernel's path); a wake-up the arrival to the read
+(the receiver was asleep, busy, or waiting for its CPU); a compute the read to the send (decode,
+checks, the law or the servos, encode). The parts of one step telescope to the state's send to the
+plant's read of the delivered torque (``wall_loop_ns``, the plant's own figure)."""
+
+
+def _rows_by_step(data: Any, names: list[str], n: int) -> dict[str, np.ndarray]:
+    """Per-message rows of a log spread onto steps 0..n-1 (NaN where the log has no row)."""
+    steps = np.asarray(data["step"]).astype(np.int64) if "step" in data else np.zeros(0, np.int64)
+    inside = (steps >= 0) & (steps < n)
+    out = {}
+    for name in names:
+        values = np.full(n, np.nan)
+        if name in data:
+            values[steps[inside]] = np.asarray(data[name], dtype=float)[inside]
+        out[name] = values
+    return out
+
+
+def loop_breakdown(out: Path) -> dict[str, Any] | None:
+    """The loop latency, part by part (:data:`BREAKDOWN_PARTS`), over the complete steps: those
+    whose state the controller used, whose command the bridge used, and whose delivered torque
+    reached the plant. p50 and p99 of each part (us), and the check that they add up: ``residual``
+    is the plant's loop latency (its monotonic clock, from before the state's encode to after the
+    delivered torque's decode) minus the sum of the parts, never negative, and
+    ``sum_differs_from_wall_loop`` counts the steps whose parts do not add up exactly to the
+    plant's own stamps (a lockstep state resent: the controller used a later copy). ``None``
+    without the three logs or their stamps."""
+    try:
+        with np.load(out / "plant.npz") as plant_file:
+            plant = {k: plant_file[k] for k in plant_file.files}
+        with np.load(out / "controller.npz") as ctrl_file:
+            controller = {
+                k: ctrl_file[k] for k in ("step", "transit_ns", "wake_ns", "turnaround_ns") if k in ctrl_file
+            }
+        with np.load(out / "bridge.npz") as bridge_file:
+            bridge = {
+                k: bridge_file[k]
+                for k in ("step", "transit_ns", "wake_ns", "turnaround_ns")
+                if k in bridge_file
+            }
+    except (OSError, ValueError):
+        return None
+    if "wall_loop_ns" not in plant or "transit_ns" not in controller or "transit_ns" not in bridge:
+        return None
+    n = len(plant["step"])
+    logs = {
+        "controller": _rows_by_step(controller, ["transit_ns", "wake_ns", "turnaround_ns"], n),
+        "bridge": _rows_by_step(bridge, ["transit_ns", "wake_ns", "turnaround_ns"], n),
+        "plant": {
+            k: np.asarray(plant[k], dtype=float)[:n] for k in ("delivered_transit_ns", "plant_wake_ns")
+        },
+    }
+    parts = {name: logs[log][column] for name, log, column in BREAKDOWN_PARTS}
+    loop = np.asarray(plant["loop_latency_ns"], dtype=float)[:n]
+    wall = np.asarray(plant["wall_loop_ns"], dtype=float)[:n]
+    total = np.sum(list(parts.values()), axis=0) if n else np.zeros(0)
+    complete = np.isfinite(total) & np.isfinite(loop) & np.isfinite(wall)
+    us = 1e-3
+
+    def pct(values: np.ndarray) -> dict[str, float | None]:
+        return percentiles(values[complete] * us, ("p50", "p99"))
+
+    residual = (loop - total)[complete] * us
+
+    return {
+        "complete_steps": int(np.count_nonzero(complete)),
+        "steps": n,
+        "parts_us": {name: pct(values) for name, values in parts.items()},
+        "sum_us": pct(total),
+        "loop_latency_us": pct(loop),
+        "residual_us": {
+            "min": float(residual.min()) if residual.size else None,
+            **percentiles(residual, ("p50", "p99", "max")),
+        },
+        "sum_differs_from_wall_loop": int(np.count_nonzero(total[complete] != wall[complete])),
+    }
+
+
+def applied_from_previous_state(out: Path) -> float | None:
+    """Real time: the fraction of steps ``k + 1`` (of the steps after the first) whose applied
+    torque was computed from ``STATE(k)``, the state sent one period before (``applied_step``
+    in ``plant.npz``). The rest applied an older torque (the loop took longer than a period,
+    or the state was discarded as stale) or the failsafe."""
+    try:
+        with np.load(out / "plant.npz") as data:
+            applied_step = np.asarray(data["applied_step"], dtype=np.int64)
+    except (OSError, ValueError, KeyError):
+        return None
+    if len(applied_step) < 2:
+        return None
+    return float(np.mean(applied_step[1:] == np.arange(len(applied_step) - 1)))
 
 
 def _link(sent: int, receiver: dict[str, Any] | None) -> dict[str, Any]:
@@ -424,6 +533,10 @@ def summarise(
         "torque_age_ms": plant.get("torque_age_ms"),
         "controller_compute_us": ctrl.get("compute_us"),
         "applied_from_same_step": plant.get("applied_from_same_step"),
+        "applied_from_previous_state": applied_from_previous_state(out)
+        if plant.get("mode") == "realtime"
+        else None,
+        "loop_breakdown": loop_breakdown(out),
         "links": links,
         "tracking": tracking,
         "loop": loop,
@@ -483,6 +596,10 @@ def print_summary(summary: dict[str, Any], log: Callable[[str], object] = print)
     log(f"  execution (us):      {pct(summary['execution_us'])}")
     log(f"  loop latency (us):   {pct(summary['loop_latency_us'])}")
     log(f"  torque age (ms):     {pct(summary.get('torque_age_ms'))}")
+    previous = summary.get("applied_from_previous_state")
+    if previous is not None:
+        log(f"  torque from STATE(k) applied at step k+1: {100 * previous:.1f} % of steps")
+    _print_breakdown(summary.get("loop_breakdown"), log)
     for name, link in summary["links"].items():
         log(
             f"  link {name:10s} sent {link['sent']} received {link['received']} lost {link['lost']} "
@@ -522,7 +639,47 @@ def print_summary(summary: dict[str, Any], log: Callable[[str], object] = print)
         else ""
     )
     log(f"  failsafe events: {len(summary['failsafe_events'])}{failsafe}; run directory {summary['run_dir']}")
+    _print_mavlink(summary.get("mavlink"), log)
     rec = summary.get("recording")
     if rec:
         total = sum((rec.get("messages") or {}).values())
         log(f"  MCAP: {rec['mcap']} ({total} messages); Rerun: {rec['rerun']}")
+
+
+def _print_breakdown(breakdown: dict[str, Any] | None, log: Callable[[str], object]) -> None:
+    """The loop latency part by part (:func:`loop_breakdown`): one line per part, p50 and p99."""
+    if not breakdown or not breakdown.get("complete_steps"):
+        return
+    log(f"  loop latency by part (us, {breakdown['complete_steps']} complete steps):  p50     p99")
+    for name, figures in breakdown["parts_us"].items():
+        log(f"    {name.replace('_', ' '):22s} {figures['p50']:9.1f} {figures['p99']:9.1f}")
+    total, residual = breakdown["sum_us"], breakdown["residual_us"]
+    log(
+        f"    {'sum of the parts':22s} {total['p50']:9.1f} {total['p99']:9.1f}   "
+        f"(loop latency minus the sum: p50 {residual['p50']:.1f}, p99 {residual['p99']:.1f}, "
+        f"min {residual['min']:.1f}; {breakdown['sum_differs_from_wall_loop']} steps whose parts "
+        "differ from the plant's own stamps)"
+    )
+
+
+def _print_mavlink(mavlink: dict[str, Any] | None, log: Callable[[str], object]) -> None:
+    """The MAVLink backend's block of the summary (the bridge's report of the vehicle link)."""
+    if not mavlink:
+        return
+    echo = mavlink.get("echo_delay") or {}
+    delay = echo.get("ms") or {}
+    echo_text = (
+        f"echo delay p50 {delay['p50']:.1f} ms p99 {delay['p99']:.1f} ms ({echo.get('changes_seen')} changes)"
+        if delay
+        else "echo delay n/a"
+    )
+    log(
+        f"  mavlink: {mavlink.get('device')}, command {mavlink.get('command')}, feedback "
+        f"{mavlink.get('feedback')} ({mavlink.get('feedback_meaning')}); control "
+        f"{mavlink.get('control_rate_hz', 0):g} Hz, vehicle {mavlink.get('vehicle_rate_hz', 0):g} Hz"
+    )
+    log(
+        f"    commands sent {mavlink.get('commands_sent')}, feedback received "
+        f"{mavlink.get('feedback_received')}, link losses {mavlink.get('link_losses')}, "
+        f"reconnects {mavlink.get('reconnects')}, {echo_text}; signing {mavlink.get('signing')}"
+    )
