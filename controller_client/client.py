@@ -24,7 +24,9 @@ recorded as events (:mod:`hil.realtime.health`: the overrun degrades the run, th
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+import threading
 import time
 from array import array
 
@@ -45,6 +47,7 @@ from hil.io.protocol import FIELDS, ControlCode, Message, MessageType, StepOrder
 from hil.realtime.health import EXIT_LOOP_FAILED, EXIT_OK
 from hil.realtime.node import (
     Node,
+    Terminated,
     link_summary,
     node_endpoint,
     node_scenario,
@@ -137,6 +140,7 @@ class LawWatch:
         self.cpu_ns = array("q")  # per step, 8 bytes each
         self.wall_ns = array("q")
         self.blocked = 0  # of the overruns: steps in which the law blocked (wall time, not CPU)
+        self.interrupted = False  # SIGINT came to this process (see step)
 
     def _count(self, kind: str, t: float, **detail) -> None:
         self.counts[kind] += 1
@@ -157,9 +161,18 @@ class LawWatch:
         switches = _voluntary_switches()
         wall, cpu = time.perf_counter_ns(), time.thread_time_ns()
         try:
-            out = control.step(t, measurement, reference, dt)
+            out = checked_output(control.step(t, measurement, reference, dt), self.name)
         except LawFailure as exc:
+            if isinstance(exc.__cause__, Terminated):  # SIGTERM came while the law ran: not its fault
+                raise exc.__cause__ from None
             self._count(exc.kind, t, reason=str(exc))
+            out = ControlOutput(np.zeros(3))
+        except (SystemExit, KeyboardInterrupt, GeneratorExit) as exc:
+            # the law's own (a SystemExit, an exit() in it): never an end of the client. A Ctrl-C
+            # of the process itself (interrupted, set by the handler of SIGINT) still ends it.
+            if isinstance(exc, KeyboardInterrupt) and self.interrupted:
+                raise
+            self._count("law_error", t, reason=f"{self.name} raised {type(exc).__name__}: {exc}")
             out = ControlOutput(np.zeros(3))
         cpu = time.thread_time_ns() - cpu
         wall = time.perf_counter_ns() - wall
@@ -184,6 +197,23 @@ class LawWatch:
             "errors": self.counts["law_error"],
             "nonfinite": self.counts["command_nonfinite"],
         }
+
+
+def checked_output(out: ControlOutput, name: str) -> ControlOutput:
+    """The law's bound and breached flags checked as :class:`PluginLaw` checks its torque: each
+    ``None`` or three real numbers per axis; anything else is the law's failure (``law_error``),
+    never a crash of the client (the bound goes into the COMMAND payload, (3,) per field)."""
+    for field in ("bound", "breached"):
+        value = getattr(out, field)
+        if value is None or (isinstance(value, np.ndarray) and value.shape == (3,)):
+            continue  # the built-in laws' (no cost per step)
+        try:
+            given = np.asarray(value, dtype=float)
+        except (ValueError, TypeError) as exc:
+            raise LawFailure("law_error", f"{name} returned a {field} that is no array: {exc}") from None
+        if given.shape != (3,):
+            raise LawFailure("law_error", f"{name} returned a {field} of shape {given.shape}, not (3,)")
+    return out
 
 
 def law_budget_ns(args: argparse.Namespace, period_ns: int) -> int:
@@ -226,8 +256,14 @@ class ControllerClient(PeriodicReceiver):
                 ("breached", 3),
                 ("compute_ns", 1),
                 ("reply_ns", 1),
+                ("transit_ns", 1),
+                ("wake_ns", 1),
+                ("turnaround_ns", 1),
             ],
         )
+        # the stamps of the pending state (Endpoint.receive_all): its header's send time, its
+        # kernel arrival and its read, CLOCK_REALTIME ns; the loop's breakdown per hop
+        self.pending_stamps = (0, 0, 0)
         self.silent = False
         self.resets = 0
         self.last_values: np.ndarray | None = None
@@ -249,10 +285,12 @@ class ControllerClient(PeriodicReceiver):
             if StepOrder.supersedes(message, self.pending):
                 self.link.discard("stale")  # a newer state is here: the older one is not used
                 self.pending = message
+                self.pending_stamps = (message.send_time_ns, self.endpoint.arrival_ns, self.endpoint.read_ns)
             else:
                 self.link.discard("duplicate" if message.step == self.pending.step else "out_of_order")
             return
         self.pending = message
+        self.pending_stamps = (message.send_time_ns, self.endpoint.arrival_ns, self.endpoint.read_ns)
 
     def reset(self) -> None:
         self.control.reset()
@@ -262,7 +300,8 @@ class ControllerClient(PeriodicReceiver):
         self.resets += 1
         self.node.event("plant_reset", 0.0)
 
-    def process(self, message: Message) -> None:
+    def process(self, message: Message, stamps: tuple[int, int, int] = (0, 0, 0)) -> None:
+        """Control one state; ``stamps`` are its header's send time, kernel arrival and read (ns)."""
         step = message.step
         order = self.order.classify(message)
         if order == "reset":
@@ -312,6 +351,7 @@ class ControllerClient(PeriodicReceiver):
         self.endpoint.send(
             "command", self.bridge, MessageType.COMMAND, step, message.sim_time_ns, values=values
         )
+        sent, (state_sent, arrival, read) = self.endpoint.send_ns, stamps
         self.last_values = values
         breached = np.zeros(3) if out.breached is None else np.asarray(out.breached, float)
         self.records.append(
@@ -326,6 +366,9 @@ class ControllerClient(PeriodicReceiver):
             breached,
             computed - start,
             time.monotonic_ns() - self.last_arrival_ns,
+            arrival - state_sent,  # the state's transit: the plant's send to the kernel's arrival
+            read - arrival,  # this process's wake-up: the arrival to the read
+            sent - read,  # the read to the command's send (decode, gates, the law, encode)
         )
         self.keep_diagnostics(step, out)
         self.order.use(message)
@@ -385,7 +428,15 @@ class ControllerClient(PeriodicReceiver):
             arrays[f"diagnostic_{name}_step"] = np.asarray(steps, dtype=np.int64)
         return arrays
 
+    def on_interrupt(self, signum, frame) -> None:
+        """SIGINT to this process: a KeyboardInterrupt that ends it, even inside the law (which
+        may raise KeyboardInterrupt of its own: that one is the law's failure)."""
+        self.law.interrupted = True
+        raise KeyboardInterrupt
+
     def main(self) -> int:
+        if threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGINT, self.on_interrupt)
         self.warm_up()
         self.reference.reset()
         self.node.ready(self.endpoint.address)
@@ -397,12 +448,13 @@ class ControllerClient(PeriodicReceiver):
                 self.endpoint.receive_all(self.handle)
             if self.pending is not None:
                 message, self.pending = self.pending, None
+                stamps = self.pending_stamps
                 last_arrival = time.monotonic()
                 started = True
                 if self.silent:
                     self.silent = False
                     self.node.event("plant_recovered", message.step * self.h)
-                self.process(message)
+                self.process(message, stamps)
                 continue
             silent_for = time.monotonic() - last_arrival
             if started and not self.silent and silent_for > timeout_s:
@@ -425,8 +477,11 @@ class ControllerClient(PeriodicReceiver):
         here fails in the loop too, where it is counted: not here."""
         try:
             self.control.step(0.0, Measurement(np.zeros(3), np.zeros(3)), self.reference.sample(0.0), self.h)
-        except LawFailure:
+        except (LawFailure, SystemExit, GeneratorExit):
             pass
+        except KeyboardInterrupt:
+            if self.law.interrupted:
+                raise
         self.control.reset()
 
     def finish(self) -> None:
