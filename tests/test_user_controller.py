@@ -290,6 +290,40 @@ def test_the_law_watch_counts_every_failure_and_records_one_event_a_second():
     assert verdict(node.events)[0] == FAILED_VERDICT
 
 
+@pytest.mark.parametrize(
+    ("name", "said"),
+    [
+        ("ExitingLaw", "SystemExit: the user's law called exit()"),
+        ("InterruptingLaw", "KeyboardInterrupt"),
+        ("WrongBoundLaw", "returned a bound of shape (2,), not (3,)"),
+    ],
+)
+def test_a_law_that_exits_interrupts_or_returns_a_bad_bound_is_a_law_error(name, said):
+    """Not an Exception (SystemExit, KeyboardInterrupt), or a bound the COMMAND cannot carry:
+    the step's failure (``law_error``, zero torque), and the watch goes on; a SIGINT of the
+    process itself still ends it."""
+    from controller_client.client import LawWatch
+    from hil.config.scenario import build_reference
+
+    scenario = load_scenario("iv_b2_fault_c")
+    stack = build_control(scenario, user_law(name), True)
+    node = _Node()
+    watch = LawWatch(node, name, budget_ns=10**9)
+    reference = build_reference(scenario)
+    zero = Measurement(np.zeros(3), np.zeros(3))
+    for k in range(100):
+        out = watch.step(stack, k * 1e-3, zero, reference.sample(k * 1e-3), 1e-3)
+        assert out.torque.shape == (3,) and np.isfinite(out.torque).all()
+    assert watch.report()["errors"] == 50  # steps 50..99
+    events = [e for e in node.events if e["kind"] == "law_error"]
+    assert len(events) == 1 and said in events[0]["reason"], events
+    assert verdict(node.events)[0] == FAILED_VERDICT
+    if name == "InterruptingLaw":
+        watch.interrupted = True  # the process's own SIGINT (the client's handler sets it)
+        with pytest.raises(KeyboardInterrupt):
+            watch.step(stack, 0.1, zero, reference.sample(0.1), 1e-3)
+
+
 @pytest.mark.bench
 @pytest.mark.parametrize(
     ("name", "kind", "expected"),
@@ -298,6 +332,8 @@ def test_the_law_watch_counts_every_failure_and_records_one_event_a_second():
         # the same path as a raise (LawWatch, tested alone above): its bench run is the slow variant
         pytest.param("NanLaw", "command_nonfinite", "failed", marks=pytest.mark.slow),
         ("SlowLaw", "law_overrun", "degraded"),
+        ("ExitingLaw", "law_error", "failed"),  # a SystemExit in the law: the client goes on
+        pytest.param("WrongBoundLaw", "law_error", "failed", marks=pytest.mark.slow),
     ],
 )
 def test_a_failing_law_in_the_bench_gets_its_event_and_verdict_and_the_client_goes_on(
@@ -327,7 +363,8 @@ def test_a_failing_law_in_the_bench_gets_its_event_and_verdict_and_the_client_go
     if name == "SlowLaw":
         assert law["cpu_us"]["p50"] >= 3000 > law["budget_us"]
     else:
-        assert "ZeroDivisionError" in events[0]["reason"] or "non-finite" in events[0]["reason"]
+        reasons = ("ZeroDivisionError", "non-finite", "SystemExit", "bound of shape (2,)")
+        assert any(reason in events[0]["reason"] for reason in reasons), events[0]
         assert np.abs(np.load(tmp_path / "plant.npz")["applied"][60:]).max() == 0.0  # zero torque
     assert verdict(summary["events"])[0] == expected
     assert summary["verdict"] == expected

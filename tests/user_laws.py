@@ -116,3 +116,29 @@ class BoolTorque(RaisingLaw):
 class ComplexTorque(RaisingLaw):
     def step(self, t, measurement, reference, dt):
         return np.array([1.0 + 2.0j, 0.0, 0.0])
+
+
+class ExitingLaw(RaisingLaw):
+    """Calls ``sys.exit`` (a SystemExit, no Exception): the law's failure, not the client's end."""
+
+    def step(self, t, measurement, reference, dt):
+        if t >= FAIL_AFTER_S:
+            raise SystemExit("the user's law called exit()")
+        return np.zeros(3)
+
+
+class InterruptingLaw(RaisingLaw):
+    """Raises KeyboardInterrupt itself (no SIGINT came): the law's failure."""
+
+    def step(self, t, measurement, reference, dt):
+        if t >= FAIL_AFTER_S:
+            raise KeyboardInterrupt
+        return np.zeros(3)
+
+
+class WrongBoundLaw(RaisingLaw):
+    """Returns a bound of two values per step (the COMMAND payload has three)."""
+
+    def step(self, t, measurement, reference, dt):
+        bound = np.ones(2) if t >= FAIL_AFTER_S else np.ones(3)
+        return ControlOutput(np.zeros(3), bound=bound, breached=np.zeros(3, dtype=bool))
