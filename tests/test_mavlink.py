@@ -18,6 +18,7 @@ import pytest
 
 from hil.bench.launcher import Bench, run_bench
 from hil.bench.options import BenchError, BenchOptions
+from hil.bench.summary import print_summary
 from hil.config.loading import ConfigError
 from hil.config.vehicle import load_vehicle
 from hil.io.protocol import ControlCode
@@ -81,6 +82,12 @@ def test_realtime_end_to_end_with_the_echo_delay_measured(tmp_path):
     assert m["echo_delay"]["changes_seen"] >= 25
     # the echo comes at the stand-in's next 20 ms loop tick and 25 ms stream slot
     assert 0 < m["echo_delay"]["ms"]["p50"] < 100, m["echo_delay"]
+    lines: list[str] = []  # `hil run` prints the block: device, feedback, rates, counts, echo delay
+    print_summary(summary, lines.append)
+    block = "\n".join(line for line in lines if "mavlink:" in line or "commands sent" in line)
+    assert f"mavlink: {m['device']}, command {m['command']}, feedback output_echo" in block, lines
+    assert "vehicle 40 Hz" in block and f"commands sent {m['commands_sent']}," in block
+    assert f"echo delay p50 {m['echo_delay']['ms']['p50']:.1f} ms" in block
 
 
 def _gain(run_dir) -> float:
