@@ -14,12 +14,24 @@ stalls, with nothing of the bench running), so that the figures can be read agai
 
 Targets: lateness p99 <= 100 us and p99.9 <= 500 us; overruns <= 0.1 % of steps;
 loop latency p99 <= 1 ms; lockstep >= 20 x real time. Each is reported met or not, with the figure.
+That is ``--case full`` (about 4 minutes).
+
+``--case schedules`` (the default, about 2 minutes): the real-time loop (demo scenario, 1 kHz, no
+recorder) under each schedule of the controller's and the bridge's waits (:data:`SCHEDULES`), in
+``--rounds`` interleaved rounds of ``--seconds``: the loop latency, its breakdown by part
+(``hil.bench.summary.loop_breakdown``), the share of steps ``k + 1`` that applied the torque of
+``STATE(k)``, and the states discarded as stale; with ``hil host-check`` before and after and the
+load average beside each run, since another process on the machine moves every figure. Targets
+(host fit): loop latency p50 <= 200 us, p99 <= 1 ms; torque of ``STATE(k)`` applied at ``k + 1`` in
+>= 99 % of steps.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -55,13 +67,88 @@ def _host(seconds: float) -> dict:
     }
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser()
-    parser.add_argument("--seconds", type=float, default=60.0)
-    parser.add_argument("--lockstep-seconds", type=float, default=10.0)
-    parser.add_argument("--timer-seconds", type=float, default=10.0)
-    parser.add_argument("--host-seconds", type=float, default=5.0)
-    args = parser.parse_args()
+SCHEDULES = {
+    # the waits of the controller and the bridge, on the CPU they share (the launcher's cpu_plan)
+    "both_expect_400us": {
+        "controller": ["--poll", "expect", "--spin-margin-us", "400"],
+        "bridge": ["--poll", "expect", "--spin-margin-us", "400"],
+    },
+    "controller_spins_bridge_blocks": {"controller": ["--poll", "busy"], "bridge": ["--poll", "block"]},
+    "controller_spins_bridge_expects": {"controller": ["--poll", "busy"], "bridge": ["--poll", "expect"]},
+}
+"""The candidate schedules of ``--case schedules``, beside ``default`` (the launcher's: both
+``--poll expect``, ``--spin-margin-us`` 150)."""
+
+
+def _loop_figures(summary: dict) -> dict:
+    breakdown = summary.get("loop_breakdown") or {}
+    state = summary["links"]["state"]
+    return {
+        "loop_latency_us": summary["loop_latency_us"],
+        "applied_from_previous_state": summary.get("applied_from_previous_state"),
+        "stale_states": (state.get("discarded_by_reason") or {}).get("stale"),
+        "complete_steps": breakdown.get("complete_steps"),
+        "parts_us": breakdown.get("parts_us"),
+        "residual_us": breakdown.get("residual_us"),
+        "lateness_us": summary["lateness_us"],
+        "longest_stall_ms": summary.get("longest_stall_ms"),
+    }
+
+
+def schedules(args: argparse.Namespace) -> dict:
+    """Each schedule of :data:`SCHEDULES` (and the launcher's own default), interleaved."""
+    cases = {"default": {}, **SCHEDULES}
+    runs: dict[str, list] = {name: [] for name in cases}
+    host_before = _host(args.host_seconds)
+    with tempfile.TemporaryDirectory() as tmp:
+        for r in range(args.rounds):
+            for name, extra in cases.items():
+                load = os.getloadavg()[0]
+                options = BenchOptions(
+                    scenario="demo_realtime", duration=args.seconds, out=f"{tmp}/{name}-{r}", record=False,
+                    extra=extra,
+                )  # fmt: skip
+                summary = run_bench(options, log=lambda *_: None)
+                runs[name].append({"load_avg_1min": load, **_loop_figures(summary)})
+    host_after = _host(args.host_seconds)
+    fit = bool(host_before["fit_for_1khz"] and host_after["fit_for_1khz"])
+
+    def best(name: str, key: str) -> float | None:  # the median over rounds of a loop-latency figure
+        values = [
+            run["loop_latency_us"][key] for run in runs[name] if run["loop_latency_us"][key] is not None
+        ]
+        return float(statistics.median(values)) if values else None
+
+    ranking = sorted(cases, key=lambda n: best(n, "p50") or float("inf"))
+    chosen = ranking[0]
+    applied = statistics.median(run["applied_from_previous_state"] or 0.0 for run in runs[chosen])
+    targets = {
+        "host_fit_for_1khz": fit,
+        "loop_latency_p50_le_200us": {
+            "value": best(chosen, "p50"),
+            "met": (best(chosen, "p50") or 1e9) <= 200,
+        },
+        "loop_latency_p99_le_1ms": {
+            "value": best(chosen, "p99"),
+            "met": (best(chosen, "p99") or 1e9) <= 1000,
+        },
+        "applied_from_previous_state_ge_99pct": {"value": applied, "met": applied >= 0.99},
+    }
+    return {
+        "benchmark": "realtime_schedules",
+        "seconds": args.seconds,
+        "rounds": args.rounds,
+        "host_before": host_before,
+        "host_after": host_after,
+        "schedules": {name: {"extra": cases[name], "runs": runs[name]} for name in cases},
+        "ranking_by_loop_latency_p50": {
+            name: {"p50": best(name, "p50"), "p99": best(name, "p99")} for name in ranking
+        },
+        "targets_of_the_best": {"schedule": chosen, **targets},
+    }
+
+
+def full(args: argparse.Namespace) -> dict:
     host_before = _host(args.host_seconds)
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp)
@@ -80,7 +167,8 @@ def main() -> None:
     steady_speed_bare = 1e3 / ls_bare["execution_us"]["p50"]
     lat, loop = rt["lateness_us"], rt["loop_latency_us"]
     keys = ("steps", "overruns", "overrun_fraction", "lateness_us", "execution_us", "loop_latency_us",
-            "torque_age_ms", "longest_stall_ms", "controller_compute_us")  # fmt: skip
+            "torque_age_ms", "longest_stall_ms", "controller_compute_us", "applied_from_previous_state",
+            "loop_breakdown")  # fmt: skip
     targets = {
         "lateness_p99_le_100us": {"value": lat["p99"], "met": lat["p99"] <= 100.0},
         "lateness_p999_le_500us": {"value": lat["p999"], "met": lat["p999"] <= 500.0},
@@ -95,33 +183,43 @@ def main() -> None:
             "lockstep_speed": steady_speed_bare,
         },
     }
-    print(
-        json.dumps(
-            {
-                "benchmark": "realtime_bench",
-                "host_before": host_before,
-                "host_after": _host(args.host_seconds),
-                "timers_plant_alone": timers,
-                "realtime": {k: rt[k] for k in (*keys, "links", "recording")},
-                "realtime_without_recorder": {k: rt_bare[k] for k in keys},
-                "realtime_tracking": {
-                    k: rt["tracking"][k] for k in ("peak_error_after_onset_rad", "time_outside_bound_s")
-                },
-                "lockstep": {
-                    "simulated_s": args.lockstep_seconds,
-                    "wall_s_including_startup": ls["wall_time_s"],
-                    "speed_including_startup": lockstep_speed,
-                    "step_us": ls["execution_us"],
-                    "speed_steady": steady_speed,
-                    "controller_compute_us": ls["controller_compute_us"],
-                    "speed_steady_without_recorder": steady_speed_bare,
-                    "recording_lost": ls["recording"]["lost"],
-                },
-                "targets": targets,
-            },
-            indent=2,
-        )
-    )
+    return {
+        "benchmark": "realtime_bench",
+        "host_before": host_before,
+        "host_after": _host(args.host_seconds),
+        "timers_plant_alone": timers,
+        "realtime": {k: rt[k] for k in (*keys, "links", "recording")},
+        "realtime_without_recorder": {k: rt_bare[k] for k in keys},
+        "realtime_tracking": {
+            k: rt["tracking"][k] for k in ("peak_error_after_onset_rad", "time_outside_bound_s")
+        },
+        "lockstep": {
+            "simulated_s": args.lockstep_seconds,
+            "wall_s_including_startup": ls["wall_time_s"],
+            "speed_including_startup": lockstep_speed,
+            "step_us": ls["execution_us"],
+            "speed_steady": steady_speed,
+            "controller_compute_us": ls["controller_compute_us"],
+            "speed_steady_without_recorder": steady_speed_bare,
+            "recording_lost": ls["recording"]["lost"],
+        },
+        "targets": targets,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--case", choices=("schedules", "full"), default="schedules")
+    parser.add_argument("--seconds", type=float, default=None, help="per run (schedules 5, full 60)")
+    parser.add_argument("--rounds", type=int, default=2, help="schedules: interleaved rounds")
+    parser.add_argument("--lockstep-seconds", type=float, default=10.0)
+    parser.add_argument("--timer-seconds", type=float, default=10.0)
+    parser.add_argument("--host-seconds", type=float, default=None, help="host check (schedules 3, full 5)")
+    args = parser.parse_args()
+    schedule = args.case == "schedules"
+    args.seconds = args.seconds or (5.0 if schedule else 60.0)
+    args.host_seconds = args.host_seconds or (3.0 if schedule else 5.0)
+    print(json.dumps(schedules(args) if schedule else full(args), indent=2))
 
 
 if __name__ == "__main__":

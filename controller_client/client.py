@@ -24,6 +24,7 @@ recorded as events (:mod:`hil.realtime.health`: the overrun degrades the run, th
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 import threading
@@ -333,7 +334,6 @@ class ControllerClient(PeriodicReceiver):
         resets = self.gates.observer_resets(self.control)
         out = self.law.step(self.control, t, measurement, ref, dt)
         computed = time.perf_counter_ns()
-        self.gates.after_step(self.node, self.control, resets, t, step)
         bound = np.full(3, -1.0)
         if out.bound is not None:
             bound = np.asarray(out.bound, float)
@@ -346,12 +346,17 @@ class ControllerClient(PeriodicReceiver):
             bound=bound,
         )
         if not self.gates.command_finite(self.node, values, t, step):
+            self.gates.after_step(self.node, self.control, resets, t, step)
             self.order.use(message)
             return
         self.endpoint.send(
             "command", self.bridge, MessageType.COMMAND, step, message.sim_time_ns, values=values
         )
         sent, (state_sent, arrival, read) = self.endpoint.send_ns, stamps
+        # the bridge shares this CPU in real time (the launcher's cpu_plan): let it take the command
+        # now; this step's logging waits (a yield with nothing else to run returns at once)
+        os.sched_yield()
+        self.gates.after_step(self.node, self.control, resets, t, step)  # SMDO restarts: after the send
         self.last_values = values
         breached = np.zeros(3) if out.breached is None else np.asarray(out.breached, float)
         self.records.append(
