@@ -37,8 +37,11 @@ import sys
 import tempfile
 from pathlib import Path
 
+import numpy as np
+
 from hil.bench.launcher import run_bench
 from hil.bench.options import BenchOptions
+from hil.bench.summary import BREAKDOWN_PARTS
 from host_check.check import host_check
 
 
@@ -73,11 +76,35 @@ SCHEDULES = {
         "controller": ["--poll", "expect", "--spin-margin-us", "400"],
         "bridge": ["--poll", "expect", "--spin-margin-us", "400"],
     },
+    # the bridge sleeps in select and is woken by the command on its own CPU: a woken task is run
+    # at once, where one that polled with sched_yield has pushed its own turn back at each yield
+    "controller_expects_bridge_blocks": {"controller": ["--poll", "expect"], "bridge": ["--poll", "block"]},
     "controller_spins_bridge_blocks": {"controller": ["--poll", "busy"], "bridge": ["--poll", "block"]},
     "controller_spins_bridge_expects": {"controller": ["--poll", "busy"], "bridge": ["--poll", "expect"]},
 }
 """The candidate schedules of ``--case schedules``, beside ``default`` (the launcher's: both
 ``--poll expect``, ``--spin-margin-us`` 150)."""
+
+
+def _parts_p10(run_dir: str) -> dict[str, float]:
+    """The p10 of each part of the loop latency over the complete steps (us): the floor each part
+    has when nothing delays it, which a loaded host moves much less than the p50."""
+    logs = {name: np.load(f"{run_dir}/{name}.npz") for name in ("plant", "controller", "bridge")}
+    n = len(logs["plant"]["step"])
+
+    def by_step(log: str, column: str) -> np.ndarray:
+        if log == "plant":
+            return np.asarray(logs["plant"][column], dtype=float)[:n]
+        values, steps = np.full(n, np.nan), logs[log]["step"].astype(int)
+        inside = steps < n
+        values[steps[inside]] = logs[log][column][inside]
+        return values
+
+    parts = {name: by_step(log, column) for name, log, column in BREAKDOWN_PARTS}
+    complete = np.isfinite(sum(parts.values())) & np.isfinite(logs["plant"]["loop_latency_ns"][:n])
+    if not complete.any():
+        return {}
+    return {name: float(np.percentile(values[complete], 10)) / 1e3 for name, values in parts.items()}
 
 
 def _loop_figures(summary: dict) -> dict:
@@ -89,6 +116,7 @@ def _loop_figures(summary: dict) -> dict:
         "stale_states": (state.get("discarded_by_reason") or {}).get("stale"),
         "complete_steps": breakdown.get("complete_steps"),
         "parts_us": breakdown.get("parts_us"),
+        "parts_p10_us": _parts_p10(summary["run_dir"]),
         "residual_us": breakdown.get("residual_us"),
         "lateness_us": summary["lateness_us"],
         "longest_stall_ms": summary.get("longest_stall_ms"),
