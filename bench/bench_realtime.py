@@ -76,14 +76,15 @@ SCHEDULES = {
         "controller": ["--poll", "expect", "--spin-margin-us", "400"],
         "bridge": ["--poll", "expect", "--spin-margin-us", "400"],
     },
-    # the bridge sleeps in select and is woken by the command on its own CPU: a woken task is run
-    # at once, where one that polled with sched_yield has pushed its own turn back at each yield
-    "controller_expects_bridge_blocks": {"controller": ["--poll", "expect"], "bridge": ["--poll", "block"]},
+    # the launcher's default before: the bridge polls around the command's expected arrival too
+    "both_expect": {"controller": ["--poll", "expect"], "bridge": ["--poll", "expect"]},
     "controller_spins_bridge_blocks": {"controller": ["--poll", "busy"], "bridge": ["--poll", "block"]},
     "controller_spins_bridge_expects": {"controller": ["--poll", "busy"], "bridge": ["--poll", "expect"]},
 }
-"""The candidate schedules of ``--case schedules``, beside ``default`` (the launcher's: both
-``--poll expect``, ``--spin-margin-us`` 150)."""
+"""The candidate schedules of ``--case schedules``, beside ``default`` (the launcher's: the
+controller ``--poll expect`` with ``--spin-margin-us`` 150, the bridge ``--poll block``: it sleeps
+in select and the command wakes it on its own CPU, where one that polled with sched_yield has
+pushed its own turn back at each yield and waits for the controller's logging)."""
 
 
 def _parts_p10(run_dir: str) -> dict[str, float]:
