@@ -84,9 +84,8 @@ def _command(name: str, options: BenchOptions, ports: dict[str, int], out: Path)
 def _node(name: str, options: BenchOptions, ports: dict[str, int], out: Path) -> list[str]:
     """The wiring the plant, the controller and the bridge share: run directory, wait, address, recorder."""
     # real time: the controller polls around the state's expected arrival (from the other CPU);
-    # the bridge sleeps in select: the command wakes it on its own CPU, and a woken task runs at
-    # the controller's yield, where one that polled with sched_yield had pushed its turn back
-    # (bench/bench_realtime.py --case schedules, docs/bench.md)
+    # the bridge sleeps in select, and the command wakes it on its own CPU at the controller's
+    # yield: the schedule measured best (bench/bench_realtime.py --case schedules, docs/bench.md)
     poll = options.poll or (
         "busy" if options.mode == "lockstep" else ("expect" if name == "controller" else "block")
     )
