@@ -25,7 +25,7 @@ import numpy as np
 
 from hil.bench.launcher import run_bench
 from hil.bench.options import BenchOptions, free_ports
-from hil.io.protocol import ControlCode, MessageType, encode
+from hil.io.protocol import FIELDS, ControlCode, MessageType, encode
 
 
 def throughput(rate: float, seconds: float, tmp: Path) -> dict:
@@ -38,7 +38,7 @@ def throughput(rate: float, seconds: float, tmp: Path) -> dict:
     )  # fmt: skip
     proc.stdout.readline()  # READY
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    values = np.zeros((7, 3))
+    values = np.zeros((len(FIELDS[MessageType.STATE]), 3))
     n = int(rate * seconds)
     start = time.perf_counter()
     for k in range(n):

@@ -30,7 +30,7 @@ from array import array
 
 import numpy as np
 
-from hil.config.scenario import build_control, build_reference, cases
+from hil.config.scenario import build_control, build_reference, cases, feed_back
 from hil.core.controllers.base import ControlOutput, ControlStackLike, LawFailure
 from hil.core.plants.base import Measurement
 from hil.core.plausibility import (
@@ -202,6 +202,9 @@ class ControllerClient(PeriodicReceiver):
         self.controller_name = args.controller or controller
         self.observer_enabled = observer if args.smdo is None else args.smdo == "on"
         self.control = build_control(self.scenario, self.controller_name, self.observer_enabled)
+        # under an [actuator] (or --actuation) that is not ideal, the law and the SMDO see the torque
+        # the plant applied (STATE's applied_torque), as in process; else the command, as in process
+        self.sees_applied = self.scenario.actuator.kind != "ideal"
         self.law = LawWatch(node, self.controller_name, law_budget_ns(args, self.period_ns))
         self.diagnostics: dict[str, tuple[list[int], list[np.ndarray]]] = {}
         self.reference = build_reference(self.scenario)
@@ -292,6 +295,8 @@ class ControllerClient(PeriodicReceiver):
             return
         ref = self.reference.sample(t)
         resets = self.gates.observer_resets(self.control)
+        if self.sees_applied:
+            feed_back(self.control, message.field("applied_torque"))
         out = self.law.step(self.control, t, measurement, ref, dt)
         computed = time.perf_counter_ns()
         self.gates.after_step(self.node, self.control, resets, t, step)

@@ -11,15 +11,15 @@ and sends a COMMAND datagram for the same step to the servo bridge.
 
 What it does, as the doc says (section by section):
 
-- Header: 32 bytes, ``<4sBBHIIqq``: magic ``PFHL``, version 1, type, flags, seq, step,
+- Header: 32 bytes, ``<4sBBHIIqq``: magic ``PFHL``, version 2, type, flags, seq, step,
   sim_time_ns, send_time_ns.
 - The datagram byte by byte: with flag bit 0, a uint32 CRC-32 (zlib) of header and payload
   follows the payload; with flag bit 1, the first 16 bytes of HMAC-SHA256 of every byte before
   it end the datagram. Without a key this peer sends flags 1 (CRC); with a key, flags 2 (tag).
 - The key file: 64 hex characters are the key; any other text is a passphrase whose SHA-256 is
   the key; surrounding white space is not part of it.
-- STATE (1) payload: 7 fields of 3 float64 values (attitude, attitude_rate, body_rate,
-  substage_attitude, position, velocity, disturbance); COMMAND (2): 5 fields (torque,
+- STATE (1) payload: 8 fields of 3 float64 values (attitude, attitude_rate, body_rate,
+  substage_attitude, position, velocity, disturbance, applied_torque); COMMAND (2): 5 fields (torque,
   disturbance_estimate, reference, reference_rate, bound); ``bound`` -1 when the law has none.
 - Checks, in order: size, magic, version, type, exact size, tag, CRC, finite values; a CONTROL
   (4) STOP (code 6) ends the run. ``seq`` counts every datagram sent, from 0, never reset.
@@ -42,12 +42,12 @@ import time
 import zlib
 
 HEADER = struct.Struct("<4sBBHIIqq")
-MAGIC, VERSION = b"PFHL", 1
+MAGIC, VERSION = b"PFHL", 2
 STATE, COMMAND, CONTROL = 1, 2, 4
 STOP = 6
 FLAG_CRC, FLAG_AUTH = 0x1, 0x2
 TAG_SIZE = 16
-STATE_FLOATS, COMMAND_FLOATS = 7 * 3, 5 * 3
+STATE_FLOATS, COMMAND_FLOATS = 8 * 3, 5 * 3
 PAYLOAD_SIZE = {STATE: 8 * STATE_FLOATS, COMMAND: 8 * COMMAND_FLOATS, CONTROL: 16}
 
 

@@ -66,8 +66,9 @@ STATE_ROWS = len(FIELDS[MessageType.STATE])
 DISTURBANCE_ROW = INDEX[MessageType.STATE]["disturbance"]
 
 
-def state_payload(plant, tau_d: np.ndarray) -> np.ndarray:
-    """The STATE layout's values (hil.io.protocol.FIELDS) for either plant model."""
+def state_payload(plant, tau_d: np.ndarray, applied: np.ndarray) -> np.ndarray:
+    """The STATE layout's values (hil.io.protocol.FIELDS) for either plant model; ``applied``: the
+    torque the plant's actuation applied over the step that ended at this state."""
     m = plant.measurement()
     if isinstance(plant, NineDofPlant):
         x = plant.state
@@ -84,7 +85,58 @@ def state_payload(plant, tau_d: np.ndarray) -> np.ndarray:
         position=position,
         velocity=velocity,
         disturbance=tau_d,
+        applied_torque=applied,
     )
+
+
+def brake_deflections(plant, actuation: PlantActuation) -> np.ndarray:
+    """The TIMING layout's ``brakes``: left, right and right minus left, held over the coming step.
+
+    The 9-DOF plant's own deflections (trim without brake actuation); the second-order plant's are
+    those of its brake actuation stage (zeros without one)."""
+    if isinstance(plant, NineDofPlant):
+        left, right = plant.brakes
+    elif actuation.kind == "brakes":
+        left, right = actuation.state[0]["brakes"]
+    else:
+        left = right = 0.0
+    return np.array([left, right, right - left])
+
+
+def actuation_report(actuation: PlantActuation, applied: np.ndarray, brakes: np.ndarray, h: float) -> dict:
+    """The actuation of a run: its kind, the peak applied torque, the steps on which it fell short
+    of the delivered torque, and the brakes' travel and fastest rate (from the logged deflections)."""
+    rate = np.abs(np.diff(brakes[:, :2], axis=0)) / h if len(brakes) > 1 else np.zeros((0, 2))
+    return {
+        "kind": actuation.kind,
+        "peak_applied_torque_Nm": float(np.abs(applied).max()) if len(applied) else 0.0,
+        "saturated_steps": int(actuation.state[0]["saturated_steps"]),
+        "brakes_min": float(brakes[:, :2].min()) if len(brakes) else None,
+        "brakes_max": float(brakes[:, :2].max()) if len(brakes) else None,
+        "brake_rate_max_per_s": float(rate.max()) if rate.size else 0.0,
+        "max_deflection": float(actuation.params[0]["max_deflection"]),
+        "deflection_rate_per_s": float(actuation.params[0]["deflection_rate"]),
+    }
+
+
+def warm_actuation(plant, actuation: PlantActuation, h: float) -> dict[str, int]:
+    """Run the actuation stage and the plant's step once, then reset both: numba loads (or, with a
+    cold cache, compiles) their kernels now, before READY, not in the first step. Returns the
+    compiled signatures of each kernel the step calls (none may be 0)."""
+    from hil.core import actuation as stage
+    from hil.core.plants import nine_dof_kernel
+
+    plant.step(actuation.torque(np.zeros(3)), h)
+    plant.reset()
+    actuation.reset()
+    kernels = {}
+    if actuation.kind != "ideal":  # the ideal stage passes the torque through: no kernel
+        kernels["actuation_step"] = stage.actuation_step
+    if isinstance(plant, NineDofPlant):
+        kernels["rk4_step"] = nine_dof_kernel.rk4_step
+        if actuation.kind == "brakes":
+            kernels["brake_effectiveness"] = stage.brake_effectiveness
+    return {name: len(kernel.signatures) for name, kernel in kernels.items()}
 
 
 class PlantGates:
@@ -154,6 +206,8 @@ class PlantServer:
         self.applied = np.zeros((n, 3))
         self.applied_step = np.full(n, -1, dtype=np.int64)
         self.disturbance_log = np.zeros((n, 3))
+        self.brakes_log = np.zeros((n, 3))  # left, right, right - left (brake_deflections)
+        self.last_applied = np.zeros(3)  # the torque the actuation applied over the last step
         self.truth = np.zeros((n, STATE_ROWS, 3))
         out = node.out
         self.rows = row_log(
@@ -164,6 +218,7 @@ class PlantServer:
                 ("applied", 3),
                 ("applied_step", 1),
                 ("disturbance", 3),
+                ("brakes", 3),
                 ("truth", 3 * STATE_ROWS),
                 ("lateness_ns", 1),
                 ("execution_ns", 1),
@@ -237,7 +292,7 @@ class PlantServer:
     # --- one step -----------------------------------------------------------------------------
     def send_state(self, k: int) -> None:
         tau_d = self.disturbance.sample(k * self.h)
-        values = state_payload(self.plant, tau_d)
+        values = state_payload(self.plant, tau_d, self.last_applied)
         self.truth[k % self.R] = values
         self.sent_ns[k % self.R] = time.monotonic_ns()
         self.link.max_step = k  # from now on a DELIVERED for step k may be taken, never before
@@ -276,6 +331,8 @@ class PlantServer:
         tau_d = self.truth[i, DISTURBANCE_ROW]
         torque = self.actuation.torque(torque)
         self.applied[i] = torque
+        self.last_applied = torque
+        self.brakes_log[i] = brake_deflections(self.plant, self.actuation)
         self.applied_step[i] = from_step
         self.disturbance_log[i] = tau_d
         self.failsafe_log[i] = failsafe
@@ -332,6 +389,7 @@ class PlantServer:
             self.applied[i],
             self.applied_step[i],
             self.disturbance_log[i],
+            self.brakes_log[i],
             self.truth[i],
             self.lateness_ns[i],
             self.execution_ns[i],
@@ -350,6 +408,7 @@ class PlantServer:
             MessageType.TIMING,
             timing=np.where(np.isfinite(timing), timing, -1.0),
             counters=(self.overruns, self.missed_frames, 1.0 if self.in_failsafe else 0.0),
+            brakes=self.brakes_log[i],
         )
         self.endpoint.telemetry(MessageType.TIMING, k, int(round(k * self.h * 1e9)), values)
 
@@ -372,6 +431,7 @@ class PlantServer:
         self.k = 0
         self.latest_step = -1
         self.latest_torque = np.zeros(3)
+        self.last_applied = np.zeros(3)
         self.latest_refused = False
         self.gates.stretch_steps = 0
         self.reset_requested = False
@@ -541,6 +601,7 @@ class PlantServer:
                 # stall of the controller or the bridge shows here, not in the loop latency, since
                 # the controller answers only the newest state after it (NaN before the first torque)
                 "torque_age_ms": percentiles(torque_age_ms(applied_step, self.h), ("p50", "p99", "max")),
+                "actuation": actuation_report(self.actuation, rows["applied"], rows["brakes"], self.h),
                 "applied_from_same_step": float(np.mean(applied_step == np.arange(len(applied_step))))
                 if len(applied_step)
                 else None,
@@ -555,6 +616,7 @@ class PlantServer:
             applied=rows["applied"],
             applied_step=applied_step,
             disturbance=rows["disturbance"],
+            brakes=rows["brakes"],
             truth=rows["truth"].reshape(-1, STATE_ROWS, 3),
             lateness_ns=lateness,
             execution_ns=execution,
@@ -563,10 +625,10 @@ class PlantServer:
         )
 
     def main(self) -> int:
-        # load the compiled step (numba's cache: ~0.3 s on the first call) before saying ready, so
-        # that step 0 is not a 300 ms stall that the peers would report as silence
-        self.plant.step(np.zeros(3), self.h)
-        self.plant.reset()
+        # load the compiled step and actuation stage (numba's cache: ~0.3 s on the first call; a
+        # cold cache compiles for seconds) before saying ready, so that step 0 is not a stall that
+        # the peers would report as silence or a missed frame
+        self.node.report["compiled_at_ready"] = warm_actuation(self.plant, self.actuation, self.h)
         self.node.ready(self.endpoint.address)
         try:
             self.wait_for_start()

@@ -71,7 +71,7 @@ def _first_case(name):
 
 
 def _junk(kind: MessageType) -> list[bytes]:
-    good = encode(kind, 1, 1, 1, values=np.zeros((5 if kind != MessageType.STATE else 7, 3)))
+    good = encode(kind, 1, 1, 1, values=np.zeros((len(FIELDS[kind]), 3)))
     nan = bytearray(good)
     nan[40:48] = b"\xff" * 8  # a NaN in the first value
     return [b"", b"garbage", b"XXXX" + good[4:], good[:-3], bytes(nan)]

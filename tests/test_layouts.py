@@ -34,15 +34,17 @@ def test_the_wire_formats_are_the_documented_ones():
                               "sim_time_ns": 16, "send_time_ns": 24}  # fmt: skip
     assert CONTROL_PAYLOAD.format == "<IId"
     assert {k: SIZES[k] for k in MessageType} == {
-        MessageType.STATE: 32 + 7 * 24,
+        MessageType.STATE: 32 + 8 * 24,
         MessageType.COMMAND: 32 + 5 * 24,
         MessageType.DELIVERED: 32 + 5 * 24,
         MessageType.CONTROL: 32 + 16,
-        MessageType.TIMING: 32 + 2 * 24,
+        MessageType.TIMING: 32 + 3 * 24,
     }
     assert FIELDS[MessageType.STATE] == (
         "attitude", "attitude_rate", "body_rate", "substage_attitude", "position", "velocity", "disturbance",
+        "applied_torque",
     )  # fmt: skip
+    assert FIELDS[MessageType.TIMING] == ("timing", "counters", "brakes")
     assert set(LAYOUTS) == set(FIELDS) == set(DTYPES) == set(MessageType) - {MessageType.CONTROL}
 
 
@@ -91,11 +93,11 @@ def test_named_is_a_view_writing_through_to_the_rows():
 def test_payload_needs_every_field_and_no_other():
     three = np.ones(3)
     with pytest.raises(ValueError, match=r"missing \['counters'\]"):
-        payload(MessageType.TIMING, timing=three)
+        payload(MessageType.TIMING, timing=three, brakes=three)
     with pytest.raises(ValueError, match=r"unknown \['counter'\]"):
-        payload(MessageType.TIMING, timing=three, counter=three)
+        payload(MessageType.TIMING, timing=three, counter=three, brakes=three)
     with pytest.raises(ValueError):
-        payload(MessageType.TIMING, timing=three, counters=np.ones(2))  # a field is a 3-vector
+        payload(MessageType.TIMING, timing=three, counters=np.ones(2), brakes=three)  # a field is a 3-vector
 
 
 def test_topics_names_and_the_log_schemas_derive_from_the_layouts():

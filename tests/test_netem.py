@@ -16,7 +16,7 @@ from hil.bench.launcher import run_bench
 from hil.bench.options import BenchError, BenchOptions, free_ports
 from hil.config.scenario import load_scenario
 from hil.core.netem import Impairment, NetemError, parse
-from hil.io.protocol import MessageType, ProtocolError, decode, encode
+from hil.io.protocol import FIELDS, MessageType, ProtocolError, decode, encode
 from hil.sim.simulator import simulate
 from netem_proxy.proxy import NetemProxy
 
@@ -117,7 +117,7 @@ def test_gilbert_elliott_bursts_have_the_expected_mean_length():
 
 def test_corrupted_packets_are_rejected_downstream():
     imp = Impairment(parse("corrupt 100%"), 2)
-    good = encode(MessageType.STATE, 1, 1, 1, values=np.zeros((7, 3)))
+    good = encode(MessageType.STATE, 1, 1, 1, values=np.zeros((len(FIELDS[MessageType.STATE]), 3)))
     for _ in range(500):
         ((_, bad),) = imp.schedule(good, 0.0)
         assert bad != good

@@ -49,13 +49,13 @@ def test_control_round_trips(code):
 
 def test_layout_is_little_endian_and_fixed():
     """What a Simulink UDP Receive block would parse: 32-byte header, float64 LE, CRC-32 LE."""
-    values = np.arange(21, dtype=float).reshape(7, 3)
+    values = np.arange(24, dtype=float).reshape(8, 3)
     data = encode(MessageType.STATE, 1, 2, 3, values=values, send_time_ns=4)
     assert data[:4] == MAGIC
-    assert struct.unpack_from("<BBHIIqq", data, 4) == (1, 1, FLAG_CRC, 1, 2, 3, 4)
-    assert struct.unpack_from("<21d", data, HEADER_SIZE) == tuple(range(21))
-    assert struct.unpack_from("<I", data, HEADER_SIZE + 168)[0] == zlib.crc32(data[: HEADER_SIZE + 168])
-    assert HEADER_SIZE == 32 and SIZES[MessageType.STATE] == 32 + 21 * 8
+    assert struct.unpack_from("<BBHIIqq", data, 4) == (2, 1, FLAG_CRC, 1, 2, 3, 4)
+    assert struct.unpack_from("<24d", data, HEADER_SIZE) == tuple(range(24))
+    assert struct.unpack_from("<I", data, HEADER_SIZE + 192)[0] == zlib.crc32(data[: HEADER_SIZE + 192])
+    assert HEADER_SIZE == 32 and SIZES[MessageType.STATE] == 32 + 24 * 8
     # a sender without a CRC clears the flag and omits it; that is accepted too
     plain = encode(MessageType.STATE, 1, 2, 3, values=values, send_time_ns=4, flags=0)
     assert len(plain) == SIZES[MessageType.STATE] and np.array_equal(decode(plain).values, values)
@@ -122,7 +122,7 @@ def test_malformed_datagrams_are_rejected_with_their_reason_and_counted(kind):
 
 def test_a_valid_datagram_of_the_wrong_type_is_rejected_where_it_is_not_expected():
     stats = LinkStats("plant")
-    data = encode(MessageType.STATE, 1, 1, 1, values=np.zeros((7, 3)))
+    data = encode(MessageType.STATE, 1, 1, 1, values=np.zeros((len(FIELDS[MessageType.STATE]), 3)))
     assert stats.accept(data, {MessageType.DELIVERED, MessageType.CONTROL}) is None
     assert stats.rejected["type"] == 1
 
@@ -130,7 +130,10 @@ def test_a_valid_datagram_of_the_wrong_type_is_rejected_where_it_is_not_expected
 def test_sequence_gaps_count_as_lost():
     stats = LinkStats("x")
     for seq in (0, 1, 2, 5, 6, 9):
-        stats.accept(encode(MessageType.STATE, seq, seq, 0, values=np.zeros((7, 3))), {MessageType.STATE})
+        stats.accept(
+            encode(MessageType.STATE, seq, seq, 0, values=np.zeros((len(FIELDS[MessageType.STATE]), 3))),
+            {MessageType.STATE},
+        )
     assert stats.received == 6 and stats.lost == 4
 
 
@@ -157,7 +160,10 @@ def test_mutated_datagrams_never_decode_to_non_finite_values(kind, position, byt
 
 
 def _at(seq: int, step: int):
-    return decode(encode(MessageType.STATE, seq, step, 0, values=np.zeros((7, 3))), {MessageType.STATE})
+    return decode(
+        encode(MessageType.STATE, seq, step, 0, values=np.zeros((len(FIELDS[MessageType.STATE]), 3))),
+        {MessageType.STATE},
+    )
 
 
 def test_step_order_tells_a_reset_from_reordering_by_the_sequence_number():
@@ -198,7 +204,10 @@ def test_first_contact_reports_each_source_once_and_each_rejection_reason_once()
 
     seen = []
     link = LinkStats("state", on_peer=lambda kind, info: seen.append((kind, info)))
-    good = [encode(MessageType.STATE, i, i, i * 1_000_000, values=np.zeros((7, 3))) for i in range(3)]
+    good = [
+        encode(MessageType.STATE, i, i, i * 1_000_000, values=np.zeros((len(FIELDS[MessageType.STATE]), 3)))
+        for i in range(3)
+    ]
     a, b = ("127.0.0.1", 5000), ("127.0.0.1", 5001)
     assert link.accept(good[0], {MessageType.STATE}, a) is not None
     assert link.accept(good[1], {MessageType.STATE}, a) is not None  # known: no second report

@@ -19,6 +19,7 @@ from hil.io.protocol import (
     FIELDS,
     FLAG_CRC,
     REJECT_REASONS,
+    SIZES,
     ControlCode,
     MessageType,
     ProtocolError,
@@ -52,7 +53,7 @@ def _rows(section: str) -> list[list[str]]:
 
 def test_the_documented_header_offsets_are_where_the_header_is():
     data = encode(MessageType.COMMAND, 70000, 12345, -5, values=np.zeros((5, 3)), send_time_ns=987654321)
-    expected = {"magic": b"PFHL", "version": 1, "type": 2, "flags": FLAG_CRC, "seq": 70000, "step": 12345,
+    expected = {"magic": b"PFHL", "version": 2, "type": 2, "flags": FLAG_CRC, "seq": 70000, "step": 12345,
                 "sim_time_ns": -5, "send_time_ns": 987654321}  # fmt: skip
     rows = _rows("## Header")
     assert [row[2] for row in rows] == list(expected)
@@ -103,9 +104,9 @@ def test_the_command_reports_a_stale_doc_and_writes_it(tmp_path, monkeypatch, ca
     monkeypatch.setattr(protocol_doc, "ROOT", tmp_path)
     assert protocol_doc.main([]) == 0
     doc = tmp_path / "docs" / "protocol.md"
-    doc.write_text(doc.read_text().replace("| 4 | uint8 | version | 1 |", "| 4 | uint8 | version | 2 |"))
+    doc.write_text(doc.read_text().replace("| 4 | uint8 | version | 2 |", "| 4 | uint8 | version | 1 |"))
     assert protocol_doc.main([]) == 1
-    assert "+| 4 | uint8 | version | 1 |" in capsys.readouterr().out
+    assert "+| 4 | uint8 | version | 2 |" in capsys.readouterr().out
     assert protocol_doc.main(["--write"]) == 0 and protocol_doc.main([]) == 0
     assert doc.read_text() == DOC.read_text()
 
@@ -178,14 +179,15 @@ def test_the_checks_run_in_the_documented_order():
     def corrupt(data: bytes, at: int, value: int) -> bytes:
         return data[:at] + bytes([value]) + data[at + 1 :]
 
-    bad_crc = corrupt(good, 200, good[200] ^ 1)  # a wrong CRC under a tag that matches it
-    bad_crc = bad_crc[:204] + hmac.new(KEY, bad_crc[:204], hashlib.sha256).digest()[:16]
+    crc, tag_end = SIZES[MessageType.STATE], SIZES[MessageType.STATE] + 4 + 16 - 1  # first and last byte
+    bad_crc = corrupt(good, crc, good[crc] ^ 1)  # a wrong CRC under a tag that matches it
+    bad_crc = bad_crc[: crc + 4] + hmac.new(KEY, bad_crc[: crc + 4], hashlib.sha256).digest()[:16]
     cases = [  # (reported, also failed, datagram)
         ("magic", "version", corrupt(corrupt(good, 0, 0), 4, 9)),
         ("version", "type", corrupt(corrupt(good, 4, 9), 5, 77)),
         ("type", "size", corrupt(good, 5, 77)[:-1]),  # the exact size needs a known type
-        ("unauthenticated", "checksum", corrupt(_datagram(MessageType.STATE, 1), 200, 0)),
-        ("checksum", "auth", corrupt(bad_crc, 219, bad_crc[219] ^ 1)),
+        ("unauthenticated", "checksum", corrupt(_datagram(MessageType.STATE, 1), crc, 0)),
+        ("checksum", "auth", corrupt(bad_crc, tag_end, bad_crc[tag_end] ^ 1)),
         ("checksum", "nonfinite", _nonfinite(corrupt_crc=True)),
         ("auth", "nonfinite", _nonfinite(corrupt_crc=False, wrong_key=True)),
     ]
@@ -193,7 +195,7 @@ def test_the_checks_run_in_the_documented_order():
         assert listed.index(reported) < len(listed) - 1 - listed[::-1].index(also), (reported, also)
         assert _reason(data) == reported, (reported, also)
     assert _reason(bad_crc) == "checksum"  # the tag is right: the CRC is what is wrong
-    assert _reason(corrupt(good, 219, good[219] ^ 1)) == "auth"  # the CRC is right, the tag is not
+    assert _reason(corrupt(good, tag_end, good[tag_end] ^ 1)) == "auth"  # the CRC is right, the tag is not
     assert _reason(_datagram(MessageType.STATE, 1)[:-1], key=None) == "size"
 
 

@@ -19,7 +19,16 @@ OTHER = b"o" * 32
 
 
 def _state(seq=1, send=1_000_000_000, key=KEY, **kw):
-    return encode(MessageType.STATE, seq, seq, 0, values=np.zeros((7, 3)), send_time_ns=send, key=key, **kw)
+    return encode(
+        MessageType.STATE,
+        seq,
+        seq,
+        0,
+        values=np.zeros((len(FIELDS[MessageType.STATE]), 3)),
+        send_time_ns=send,
+        key=key,
+        **kw,
+    )
 
 
 def test_with_a_key_forged_truncated_replayed_and_late_datagrams_are_rejected():

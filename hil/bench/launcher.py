@@ -27,11 +27,12 @@ from pathlib import Path
 
 from hil.bench.options import LINKS, MODULES, PROCESSES, BenchError, BenchOptions, _default_out, free_ports
 from hil.bench.summary import set_verdict, summarise
+from hil.config.loading import OptionError
 from hil.config.scenario import load_scenario
 from hil.io.protocol import ControlCode, MessageType, encode
 from hil.realtime import health
 from hil.realtime.node import fill_reserved, read_report, reserve_file
-from hil.realtime.options import PROCESS_OPTIONS
+from hil.realtime.options import PROCESS_OPTIONS, actuation_scenario
 
 POLL_S = 0.005
 """How often the launcher polls its children's exit statuses while the run goes on."""
@@ -242,6 +243,10 @@ class Bench:
         scenario = load_scenario(options.scenario)  # config errors surface before anything starts
         if options.duration:
             scenario = scenario.with_duration(options.duration)
+        try:  # the plant and the controller apply --actuation to their scenario the same way
+            scenario = actuation_scenario(scenario, options.actuation)
+        except OptionError as exc:
+            raise BenchError(str(exc)) from None
         self.scenario = scenario
         self.out = Path(options.out) if options.out else _default_out(scenario.scenario.name)
         try:  # a clear error before anything starts, not a traceback from a child

@@ -513,7 +513,7 @@ class ActuationStage:
                 plant.time, plant.state, st["brakes"], m.record[()], m.panels, st["effectiveness"]
             )
         actuation_step(p, st, np.asarray(commanded, float), self.step_s, self.applied)
-        _feed_back(self.control, self.applied)
+        feed_back(self.control, self.applied)
         delivered = self.inner.deliver(t, self.applied)
         if brakes and isinstance(plant, NineDofPlant):
             plant.actuate(st["brakes"], self.applied)
@@ -553,7 +553,7 @@ class PlantActuation:
         return self.applied.copy()
 
 
-def _feed_back(control: ControlStackLike, applied: np.ndarray) -> None:
+def feed_back(control: ControlStackLike, applied: np.ndarray) -> None:
     """The applied torque into the stack's memory of its last torque (what the SMDO (9) uses)."""
     if isinstance(control, CompiledStack):
         control.state[0]["previous_torque"] = applied

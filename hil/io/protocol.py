@@ -31,7 +31,7 @@ from numpy.typing import ArrayLike
 Address = tuple[str, int]  # a sender's (host, port): the endpoints are IPv4
 
 MAGIC = b"PFHL"
-VERSION = 1
+VERSION = 2
 FLAG_CRC = 0x0001  # a CRC-32 (zlib) of the header and payload follows the payload
 FLAG_AUTH = 0x0002  # a truncated HMAC-SHA256 tag of every byte before it ends the datagram
 FLAGS = {
@@ -135,6 +135,8 @@ LAYOUTS: dict[MessageType, Layout] = {
         Field("position", "m", "confluence point, NED"),
         Field("velocity", "m/s", "confluence point, NED"),
         Field("disturbance", "N m", "`tau_d` applied by the plant over this step, ground truth"),
+        Field("applied_torque", "N m", "what the plant's actuation made of the delivered torque over the "
+              "step that ended at this state (brakes: the canopy's moment of the deflections); zeros at step 0"),
     )),
     MessageType.COMMAND: Layout("controller", "bridge", (
         Field("torque", "N m", "commanded torque `tau`"),
@@ -154,6 +156,8 @@ LAYOUTS: dict[MessageType, Layout] = {
         Field("timing", "us", "lateness, execution time of this step, loop latency of the last reply; "
               "-1 if none"),
         Field("counters", "", "overruns so far, missed frames so far, failsafe active (0/1)"),
+        Field("brakes", "", "left and right trailing-edge deflections (0 to 1) held over this step, and "
+              "right minus left; zeros on the second-order plant without brake actuation"),
     )),
 }  # fmt: skip
 # Payload field names of each float64 layout, in wire order; each name is 3 values.

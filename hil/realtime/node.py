@@ -468,12 +468,19 @@ def configure_receiver(endpoint: Endpoint, args) -> None:
 
 
 def node_scenario(args):
-    """The scenario of a process's arguments, with ``--duration``, and its step ``h`` (``--rate``)."""
+    """The scenario of a process's arguments, with ``--duration`` and ``--actuation``, and its step
+    ``h`` (``--rate``)."""
+    from hil.config.loading import OptionError
     from hil.config.scenario import load_scenario
+    from hil.realtime.options import actuation_scenario
 
     scenario = load_scenario(args.scenario)
     if args.duration:
         scenario = scenario.with_duration(args.duration)
+    try:
+        scenario = actuation_scenario(scenario, getattr(args, "actuation", None))
+    except OptionError as exc:
+        raise UsageError(str(exc)) from None
     h = 1.0 / args.rate if args.rate else scenario.scenario.step_s
     if _NODE is not None:
         _NODE.step_s = h

@@ -362,6 +362,34 @@ CONTROLLER = option(
     help="the control law: fpbsmc, smc, bsmc, pbc, a user's package.module:ClassName, a registered name "
     "or the scenario's [controller] name (docs/controllers.md; default: the scenario's first)",
 )
+ACTUATION = option(
+    "--actuation",
+    run=True,
+    choices=("ideal", "limited", "brakes"),
+    help="what the plant makes of the delivered torque (hil/core/actuation.py): ideal, the torque; limited, "
+    "clipped and slewed; brakes, allocated to the parameter set's brakes and made by the canopy. The plant "
+    "applies it and reports the applied torque in each STATE, which the law and the SMDO then use "
+    "(default: the scenario's [actuator] kind)",
+)
+
+
+def actuation_scenario(scenario: Any, kind: str | None) -> Any:
+    """``scenario`` under ``--actuation kind`` (unchanged for ``None``); :class:`OptionError` when the
+    actuation needs a brake chain that the scenario's parameter set does not have."""
+    if kind is None:
+        return scenario
+    from hil.config.loading import OptionError
+    from hil.config.parameters import load_parameter_set
+
+    if kind != "ideal" and load_parameter_set(scenario.plant.parameter_set).brakes is None:
+        raise OptionError(
+            "--actuation",
+            f"{kind!r} needs a [brakes] chain in parameter set {scenario.plant.parameter_set!r} "
+            f"(scenario {scenario.scenario.name}), which has none",
+        )
+    return scenario.with_actuation(kind)
+
+
 SMDO = option(
     "--smdo",
     run=True,
@@ -502,6 +530,7 @@ PLANT = (
     TIME_SCALE,
     DURATION,
     option("--plant-model", run=True, choices=PLANT_MODELS, help="override the scenario's plant"),
+    ACTUATION,
     bind("plant"),
     peer("--controller", "controller", "states"),
     option(
@@ -562,6 +591,7 @@ CONTROLLER_CLIENT = (
     DURATION,
     CONTROLLER,
     SMDO,
+    ACTUATION,
     LAW_BUDGET,
     bind("controller"),
     peer("--bridge", "bridge", "commands"),

@@ -39,6 +39,8 @@ from numba import njit
 
 from hil.config.scenario import ActuationStage, RunBlocks, Scenario, build_run
 from hil.core.controllers.base import LawFailure
+from hil.core.actuation import BRAKES
+from hil.core.plants.nine_dof import NineDofPlant
 from hil.core.plants.second_order import SecondOrderPlant
 
 
@@ -65,6 +67,9 @@ class SimulationResult:
     bias: np.ndarray  # T'_e per axis
     # the torque the [actuator] applied (hil.core.actuation; what the law and SMDO see); None: the command
     applied_torque: np.ndarray | None = None
+    # (steps, 3) the brake deflections held over each step: left, right (0 to 1) and right - left; the
+    # 9-DOF plant's own (trim without brake actuation), a second-order plant's brake stage's, else zeros
+    brakes: np.ndarray | None = None
 
     @property
     def applied(self) -> np.ndarray:
@@ -90,6 +95,7 @@ def simulate_blocks(blocks: RunBlocks, steps: int, dt: float, scenario_name: str
         ).split()
     }
     applied_torque = np.zeros(shape)
+    brakes = np.zeros(shape)
     law_bound = np.full(steps, np.nan)
     breached = np.zeros(shape, dtype=bool)
     time = np.arange(steps) * dt
@@ -104,6 +110,7 @@ def simulate_blocks(blocks: RunBlocks, steps: int, dt: float, scenario_name: str
             raise LawFailure(exc.kind, f"at t = {t:.4g} s (step {k}): {exc}") from exc
         delivered = actuator.deliver(t, command.torque)
         applied = _applied(actuator, command.torque)
+        brakes[k] = _brakes(actuator, plant)
         tau_d = disturbance.sample(t)
         efficiency, bias = schedule.at(t)
         out["attitude"][k] = measurement.attitude
@@ -134,6 +141,7 @@ def simulate_blocks(blocks: RunBlocks, steps: int, dt: float, scenario_name: str
         law_bound=law_bound,
         breached=breached,
         applied_torque=applied_torque,
+        brakes=brakes,
         **out,
     )
 
@@ -144,6 +152,19 @@ def _applied(actuator: object, command: np.ndarray) -> np.ndarray:
         if isinstance(block, ActuationStage):
             return block.applied
     return command
+
+
+def _brakes(actuator: object, plant: object) -> tuple[float, float, float]:
+    """The deflections held over this step (left, right, right - left): the plant server's
+    ``brake_deflections``, from the in-process blocks."""
+    if isinstance(plant, NineDofPlant):
+        left, right = plant.brakes
+        return left, right, right - left
+    for block in (actuator, getattr(actuator, "actuator", None)):
+        if isinstance(block, ActuationStage) and block.params[0]["kind"] == BRAKES:
+            left, right = block.state[0]["brakes"]
+            return left, right, right - left
+    return 0.0, 0.0, 0.0
 
 
 @njit(cache=True)
