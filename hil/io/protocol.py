@@ -136,7 +136,8 @@ LAYOUTS: dict[MessageType, Layout] = {
         Field("velocity", "m/s", "confluence point, NED"),
         Field("disturbance", "N m", "`tau_d` applied by the plant over this step, ground truth"),
         Field("applied_torque", "N m", "what the plant's actuation made of the delivered torque over the "
-              "step that ended at this state (brakes: the canopy's moment of the deflections); zeros at step 0"),
+              "step that ended at this state (brakes: the canopy's moment of the deflections); "
+              "zeros at step 0"),
     )),
     MessageType.COMMAND: Layout("controller", "bridge", (
         Field("torque", "N m", "commanded torque `tau`"),

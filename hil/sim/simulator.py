@@ -38,8 +38,8 @@ import numpy as np
 from numba import njit
 
 from hil.config.scenario import ActuationStage, RunBlocks, Scenario, build_run
-from hil.core.controllers.base import LawFailure
 from hil.core.actuation import BRAKES
+from hil.core.controllers.base import LawFailure
 from hil.core.plants.nine_dof import NineDofPlant
 from hil.core.plants.second_order import SecondOrderPlant
 
