@@ -54,7 +54,12 @@ def test_lockstep_with_brakes_equals_the_in_process_simulator_bit_for_bit(tmp_pa
     out = tmp_path / "run"
     summary = run_bench(
         BenchOptions(
-            scenario=str(path), duration=duration, mode="lockstep", actuation="brakes", out=str(out), record=False
+            scenario=str(path),
+            duration=duration,
+            mode="lockstep",
+            actuation="brakes",
+            out=str(out),
+            record=False,
         ),
         log=lambda *_: None,
     )

@@ -18,6 +18,7 @@ timelines are kept, ``sim_time`` (the step's simulation time, the one the bluepr
 - ``/faults/{axis}/eta`` and ``/faults/{axis}/bias`` (DELIVERED), in separate plots: ``eta`` is
   in [0, 1], the bias tens of thousands of N m;
 - ``/timing`` (lateness, execution, loop latency; us), ``/links/{link}`` (transit; us);
+- ``/brakes`` (TIMING: the left and right brake deflections, 0 to 1, and right minus left);
 - ``/world/parafoil``, ``/world/substage`` (3-D poses at ``pose_hz``, whatever the plot rate);
 - ``/events``: a text log of the fault segments and the processes' events, at their sim time.
 
@@ -104,6 +105,7 @@ def blueprint(axes: tuple[str, ...] = ("yaw",), transient_s: float = TRANSIENT_S
                 *(rrb.TimeSeriesView(origin=f"/faults/{a}/bias", name=f"bias T'_e ({a}, N m)") for a in axes),
                 rrb.TimeSeriesView(origin="/links", name="link transit (us)"),
                 rrb.TimeSeriesView(origin="/timing", name="step timing (us)"),
+                rrb.TimeSeriesView(origin="/brakes", name="brake deflections (0 to 1)"),
                 rrb.TextLogView(origin="/events", name="events"),
             ),
             column_shares=[3, 2],
@@ -165,6 +167,8 @@ def mcap_blueprint(axis: str = "yaw") -> rrb.Blueprint:
                 plot("/bridge/delivered", "Delivered", "bias T'_e (N m)", "bias"),
                 plot("/plant/timing", "Timing", "step timing (us): x lateness, y execution, z loop latency",
                      "timing", parts="xyz"),
+                plot("/plant/timing", "Timing", "brake deflections: x left, y right, z right - left",
+                     "brakes", parts="xyz"),
             ),
         ),
         rrb.TimePanel(timeline="message_log_time"),
@@ -395,6 +399,8 @@ class RerunLogger:
                        recording=self.stream)  # fmt: skip
         rr.log("/timing", rr.SeriesLines(names=["lateness", "execution", "loop latency"]), static=True,
                recording=self.stream)  # fmt: skip
+        rr.log("/brakes", rr.SeriesLines(names=["left", "right", "right - left"]), static=True,
+               recording=self.stream)  # fmt: skip
         for link in LINKS:
             rr.log(f"/links/{link}", rr.SeriesLines(names=[link]), static=True, recording=self.stream)
 
@@ -418,6 +424,7 @@ class RerunLogger:
         fields = named(kind, values)
         if kind == MessageType.TIMING:
             self._add("/timing", t, log_ns, [v if v >= 0 else np.nan for v in fields["timing"]])
+            self._add("/brakes", t, log_ns, fields["brakes"])
             return
         self._add(f"/links/{kind.name.lower()}", t, log_ns, ((log_ns - send_ns) / 1e3,))
         if kind == MessageType.STATE:
