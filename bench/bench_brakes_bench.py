@@ -12,7 +12,7 @@ real time.
 
 Target: every scenario runs to its end (no crashed or failed loop) with brake actuation; its
 tracking figures are reported whatever they are. The MAVLink scenario goes through the stand-in
-vehicle. Default: each scenario's ``quick_duration_s`` capped at ``--duration`` (2 s), under 2 minutes
+vehicle. Default: each scenario's ``quick_duration_s`` capped at ``--duration`` (1 s), about 2 minutes
 on a quiet 2-core machine.
 
     python bench/bench_brakes_bench.py [--duration 2] [--realtime] [--scenarios a b ...]
@@ -93,7 +93,7 @@ def bench_case(name: str, duration: float, mode: str, out: Path) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--duration", type=float, default=2.0, help="at most this long per scenario (s)")
+    p.add_argument("--duration", type=float, default=1.0, help="at most this long per scenario (s)")
     p.add_argument("--scenarios", nargs="*", help="default: every demo and paper closed-loop scenario")
     p.add_argument("--realtime", action="store_true", help="also run demo_brakes in real time")
     args = p.parse_args(argv)

@@ -413,6 +413,9 @@ def summarise(
         "controller": controller,
         "smdo": observer,
         "servo_backend": bridge.get("backend"),
+        "actuation": plant.get(
+            "actuation"
+        ),  # the plant's: kind, peak applied torque, brakes' travel and rate
         "steps": steps,
         "overruns": plant.get("overruns"),
         "overrun_fraction": (plant.get("overruns", 0) / steps) if steps else None,
