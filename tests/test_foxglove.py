@@ -46,7 +46,7 @@ def _state(step: int) -> np.ndarray:
     return payload(
         MessageType.STATE, attitude=[0.02, -0.01, 0.3 + step * 1e-3], attitude_rate=0.0, body_rate=0.0,
         substage_attitude=[0.0, 0.0, 0.25], position=[100.0, 50.0, -800.0], velocity=[10.0, 0.0, 3.0],
-        disturbance=0.0,
+        disturbance=0.0, applied_torque=0.0,
     )  # fmt: skip
 
 

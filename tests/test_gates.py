@@ -321,6 +321,7 @@ def _state_values(attitude, rate) -> np.ndarray:
         position=zero,
         velocity=zero,
         disturbance=zero,
+        applied_torque=zero,
     )
 
 
