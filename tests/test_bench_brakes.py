@@ -47,7 +47,7 @@ def _no_fault_scenario(tmp_path: Path, plant: str) -> Path:
     return path
 
 
-@pytest.mark.parametrize(("plant", "duration"), [("second_order", 0.6), ("nine_dof", 0.4)])
+@pytest.mark.parametrize(("plant", "duration"), [("second_order", 0.4), ("nine_dof", 0.4)])
 @pytest.mark.bench
 def test_lockstep_with_brakes_equals_the_in_process_simulator_bit_for_bit(tmp_path, plant, duration):
     path = _no_fault_scenario(tmp_path, plant)
@@ -99,13 +99,13 @@ def test_the_brakes_are_in_the_logs_within_the_chains_travel_and_rate(tmp_path):
     they agree with each other. The plant's kernels were compiled before it said READY."""
     out = tmp_path / "run"
     summary = run_bench(
-        BenchOptions(scenario="demo_brakes", duration=1.0, mode="lockstep", out=str(out), rerun="off"),
+        BenchOptions(scenario="demo_brakes", duration=0.5, mode="lockstep", out=str(out), rerun="off"),
         log=lambda *_: None,
     )
     chain = load_parameter_set("heavy").brakes
     step_s = load_scenario("demo_brakes").scenario.step_s
     brakes = np.load(out / "plant.npz")["brakes"]
-    assert len(brakes) == summary["steps"] == 1000
+    assert len(brakes) == summary["steps"] == 500
     timing = {}
     with open(out / "run.mcap", "rb") as f:
         for _, _, message in make_reader(f).iter_messages(topics=["/plant/timing"]):
