@@ -96,10 +96,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--duration", type=float, default=1.0, help="at most this long per scenario (s)")
     p.add_argument("--scenarios", nargs="*", help="default: every demo and paper closed-loop scenario")
     p.add_argument("--realtime", action="store_true", help="also run demo_brakes in real time")
+    p.add_argument("--out", help="keep each run's directory under this one (default: a temporary one)")
     args = p.parse_args(argv)
     names = args.scenarios or paper_and_demo_scenarios()
     runs = []
-    with tempfile.TemporaryDirectory(prefix="bench-brakes-") as tmp:
+    with tempfile.TemporaryDirectory(prefix="bench-brakes-") as scratch:
+        tmp = args.out or scratch
         for name in names:
             runs.append(bench_case(name, args.duration, "lockstep", Path(tmp) / name))
             print(json.dumps(runs[-1]), file=sys.stderr)
