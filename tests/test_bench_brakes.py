@@ -81,10 +81,9 @@ def test_lockstep_with_brakes_equals_the_in_process_simulator_bit_for_bit(tmp_pa
     assert not logged["truth"][0, APPLIED].any()
 
 
-def test_the_in_process_law_sees_the_applied_torque_not_the_command():
-    """The counterpart the bench test holds to: in process, under brakes, the SMDO's estimate differs
-    from the one it makes when fed the command (the ideal actuation's feed), so feeding the applied
-    torque on the bench is what makes the two equal."""
+def test_the_in_process_results_carry_the_deflections_and_the_applied_torque():
+    """In process, under brakes, the applied torque (what the law and the SMDO see) is not the
+    command, and the results hold the deflections of every step, the third column right minus left."""
     scenario = load_scenario("demo_brakes").with_duration(0.3)
     brakes = simulate(scenario, "fpbsmc", True)
     assert np.abs(brakes.applied - brakes.commanded_torque).max() > 1.0
