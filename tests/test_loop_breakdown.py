@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from hil.bench.summary import BREAKDOWN_PARTS, loop_breakdown, print_summary
-from hil.io.protocol import MessageType, decode
+from hil.io.protocol import LAYOUTS, MessageType, decode
 from hil.realtime.transport import Endpoint
 
 
@@ -36,7 +36,14 @@ def test_the_endpoint_stamps_the_kernel_arrival_and_the_read_of_each_datagram():
 
         sent_at = []
         for step in range(3):
-            sender.send("state", receiver.address, MessageType.STATE, step, 0, values=np.zeros((7, 3)))
+            sender.send(
+                "state",
+                receiver.address,
+                MessageType.STATE,
+                step,
+                0,
+                values=np.zeros((len(LAYOUTS[MessageType.STATE].fields), 3)),
+            )
             sent_at.append((sender.send_ns, time.time_ns()))  # the header's stamp; sendto returned
         time.sleep(0.02)
         before_read = time.time_ns()
