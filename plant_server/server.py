@@ -31,6 +31,7 @@ peers to stop and writing the report.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 
@@ -63,7 +64,12 @@ from hil.realtime.timing import percentiles, torque_age_ms, wall_period_ns
 from hil.realtime.transport import parse_address
 
 STATE_ROWS = len(FIELDS[MessageType.STATE])
+STEADY_FROM = 1000
+"""Lockstep's steady state starts at this step: the figures ``lockstep_steady`` exclude start-up
+(the first steps' page faults, caches and the peers' own warm-up)."""
 DISTURBANCE_ROW = INDEX[MessageType.STATE]["disturbance"]
+TIMING_ROW, COUNTERS_ROW = INDEX[MessageType.TIMING]["timing"], INDEX[MessageType.TIMING]["counters"]
+ACCEPTED = frozenset({MessageType.DELIVERED, MessageType.CONTROL})  # what the plant's port takes
 
 
 def state_payload(plant, tau_d: np.ndarray) -> np.ndarray:
@@ -189,10 +195,16 @@ class PlantServer:
         self.gates = PlantGates(self.scenario, args, self.h)
         self.latest_refused = False  # the newest delivered torque was refused: failsafe until the next
         self.failsafe_log = np.zeros(n, dtype=bool)
+        self.timing_values = np.zeros((len(FIELDS[MessageType.TIMING]), 3))  # each step's TIMING, reused
+        self.overrun_stop = False  # --overrun-policy stop reached --max-overruns
+        # lockstep's steady state: each step's wall time (start to start) from STEADY_FROM on
+        self.step_wall_ns = np.full(n, np.nan)
+        self.steady: tuple[int, int] | None = None  # (step, monotonic ns) when STEADY_FROM began
+        self.steady_end: tuple[int, int] | None = None  # (steps done, monotonic ns) at the loop's end
 
     # --- datagrams --------------------------------------------------------------------------
     def handle(self, data: bytes, source) -> None:
-        message = self.link.accept(data, {MessageType.DELIVERED, MessageType.CONTROL}, source)
+        message = self.link.accept(data, ACCEPTED, source)
         if message is None:
             return
         if message.kind == MessageType.CONTROL:
@@ -343,14 +355,16 @@ class PlantServer:
         if self.endpoint.copy_to is None:
             return
         last = self.latest_step
-        loop = self.loop_latency_ns[last % self.R] / 1e3 if last >= 0 else np.nan
         i = k % self.R
-        timing = np.array([self.lateness_ns[i] / 1e3, self.execution_ns[i] / 1e3, loop])
-        values = payload(
-            MessageType.TIMING,
-            timing=np.where(np.isfinite(timing), timing, -1.0),
-            counters=(self.overruns, self.missed_frames, 1.0 if self.in_failsafe else 0.0),
+        # the TIMING layout's rows, written in place (-1 where there is no figure)
+        timing = (
+            self.lateness_ns[i] / 1e3,
+            self.execution_ns[i] / 1e3,
+            self.loop_latency_ns[last % self.R] / 1e3 if last >= 0 else -1.0,
         )
+        values = self.timing_values
+        values[TIMING_ROW] = [v if math.isfinite(v) else -1.0 for v in timing]
+        values[COUNTERS_ROW] = (self.overruns, self.missed_frames, 1.0 if self.in_failsafe else 0.0)
         self.endpoint.telemetry(MessageType.TIMING, k, int(round(k * self.h * 1e9)), values)
 
     def failsafe_torque(self) -> np.ndarray:
@@ -423,8 +437,10 @@ class PlantServer:
                     offset += missed * self.period_ns
                     self.skipped += int(missed)
                 elif self.args.overrun_policy == "stop" and self.overruns >= self.args.max_overruns:
-                    self.node.event("overrun_limit", k * self.h, overruns=self.overruns, step=k)
-                    raise RuntimeError(f"stopped after {self.overruns} overruns at step {k}")
+                    # a clean stop: this step is done and logged; the report says why (exit 3)
+                    self.node.event("overrun_limit", (k + 1) * self.h, overruns=self.overruns, step=k)
+                    self.overrun_stop = True
+                    self.stop_requested = True
             self.k += 1
 
     def run_lockstep(self) -> None:
@@ -433,6 +449,7 @@ class PlantServer:
         resend_ns = int(self.args.resend_s * 1e9)
         dead_ns = int(self.args.peer_dead_s * 1e9)
         self.last_arrival_ns = clock()
+        previous_start = 0
         while self.k < self.steps and not self.stop_requested:
             k = self.k
             while self.paused and self.single_steps == 0 and not self.stop_requested:
@@ -444,6 +461,11 @@ class PlantServer:
                 self.do_reset()
                 continue
             start = clock()
+            if k == STEADY_FROM or (self.steady is None and k > STEADY_FROM):
+                self.steady = (k, start)
+            elif self.steady is not None and previous_start:
+                self.step_wall_ns[k % self.R] = start - previous_start
+            previous_start = start
             self.send_state(k)
             last_send = start
             while self.latest_step < k and not self.stop_requested and not self.reset_requested:
@@ -482,6 +504,8 @@ class PlantServer:
             self.execution_ns[k % self.R] = clock() - start
             self.send_timing(k)
             self.k += 1
+        if self.steady is not None:
+            self.steady_end = (self.k, clock())
 
     def finish(self) -> None:
         """Drain the last replies, tell the peers to stop, write the report."""
@@ -544,6 +568,8 @@ class PlantServer:
                 "applied_from_same_step": float(np.mean(applied_step == np.arange(len(applied_step))))
                 if len(applied_step)
                 else None,
+                "overrun_stop": self.overrun_stop,
+                "lockstep_steady": self.steady_figures(),
                 "links": {
                     "delivered": link_summary(self.link),
                     "state_sent": self.endpoint.sent.get("state", 0),
@@ -562,6 +588,20 @@ class PlantServer:
             failsafe=rows["failsafe"] > 0.5,
         )
 
+    def steady_figures(self) -> dict | None:
+        """Lockstep from step :data:`STEADY_FROM` to the end: simulated seconds per wall second, and
+        each step's wall time (start to start; the last ``R`` steps) p50/p99 in us."""
+        if self.steady is None or self.steady_end is None or self.steady_end[0] <= self.steady[0]:
+            return None
+        steps, wall_ns = self.steady_end[0] - self.steady[0], self.steady_end[1] - self.steady[1]
+        return {
+            "from_step": self.steady[0],
+            "steps": steps,
+            "wall_s": wall_ns / 1e9,
+            "sim_per_wall": steps * self.h / (wall_ns / 1e9) if wall_ns > 0 else None,
+            "step_us": percentiles(self.step_wall_ns / 1e3, ("p50", "p99", "max")),
+        }
+
     def main(self) -> int:
         # load the compiled step (numba's cache: ~0.3 s on the first call) before saying ready, so
         # that step 0 is not a 300 ms stall that the peers would report as silence
@@ -577,7 +617,7 @@ class PlantServer:
         finally:
             self.finish()
             self.endpoint.close()
-        return EXIT_LOOP_FAILED if self.gates.state_failure else EXIT_OK
+        return EXIT_LOOP_FAILED if self.gates.state_failure or self.overrun_stop else EXIT_OK
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

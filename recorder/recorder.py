@@ -53,6 +53,8 @@ from hil.realtime.options import RECORDER, add_options
 from hil.realtime.transport import Endpoint, parse_address
 
 TYPE_OFFSET = HEADER_OFFSETS["type"]  # the header byte that says which link a datagram belongs to
+ACCEPTED = frozenset(DATA_KINDS | {MessageType.CONTROL})  # what the recorder's port takes
+SCHEMA_NAMES = {kind: f"{PACKAGE}.{NAMES[kind]}" for kind in DATA_KINDS}  # each layout's MCAP schema
 
 
 class Recorder:
@@ -137,7 +139,7 @@ class Recorder:
         log_ns = time.time_ns()
         kind = data[TYPE_OFFSET] if len(data) > TYPE_OFFSET else 0
         stats = self.stats.get(kind, self.other) if kind in DATA_KINDS else self.other
-        message = stats.accept(data, DATA_KINDS | {MessageType.CONTROL}, source)
+        message = stats.accept(data, ACCEPTED, source)
         if message is None:
             return
         stats.use(message)  # the recorder keeps every datagram it accepts
@@ -147,7 +149,7 @@ class Recorder:
             return
         proto = to_proto(message.kind, message.seq, message.step, message.sim_time_ns, message.send_time_ns,
                          message.values)  # fmt: skip
-        self.write(TOPICS[message.kind], f"{PACKAGE}.{NAMES[message.kind]}", proto, log_ns,
+        self.write(TOPICS[message.kind], SCHEMA_NAMES[message.kind], proto, log_ns,
                        message.send_time_ns, message.seq)  # fmt: skip
         if message.kind == MessageType.STATE and message.step % self.pose_every == 0:
             for topic, pose in pose_messages(log_ns, message.values, self.offsets):

@@ -84,7 +84,7 @@ def _command(name: str, options: BenchOptions, ports: dict[str, int], out: Path)
 def _node(name: str, options: BenchOptions, ports: dict[str, int], out: Path) -> list[str]:
     """The wiring the plant, the controller and the bridge share: run directory, wait, address, recorder."""
     poll = options.poll or (
-        "busy" if options.mode == "lockstep" else ("block" if name == "plant" else "expect")
+        LOCKSTEP_POLL if options.mode == "lockstep" else ("block" if name == "plant" else "expect")
     )
     words = ["--out", str(out), "--poll", poll, "--bind", _at(ports, name)]
     # CONTROL (stop, pause...): the plant's from the launcher; its peers' from the plant (which passes
@@ -152,16 +152,32 @@ _WIRING = {
 """What the launcher itself gives each process: where it listens and sends, its run directory, its wait."""
 
 
-def cpu_plan(pin: bool) -> dict[str, set[int]]:
-    """Which CPUs each process may run on: the plant alone on the first, the rest on the others.
+LOCKSTEP_PLANS = ("shared", "split")
+"""How lockstep places its processes (measured by bench/bench_loop.py, docs/bench.md): ``shared``
+puts the plant, the controller and the bridge on one CPU (each hop a hand-off on that CPU) and the
+recorder on the others; ``split`` is the real-time plan."""
+LOCKSTEP_PLAN = "shared"
+LOCKSTEP_POLL = "block"
+"""How the lockstep processes wait for a datagram by default (``--poll``; bench/bench_loop.py)."""
 
-    The plant's timer spins; anything sharing its CPU shows up directly as step lateness.
+
+def cpu_plan(pin: bool, mode: str = "realtime", plan: str | None = None) -> dict[str, set[int]]:
+    """Which CPUs each process may run on.
+
+    Real time (and lockstep's ``split`` plan): the plant alone on the first CPU, the rest on the
+    others; the plant's timer spins, and anything sharing its CPU shows up as step lateness.
+    Lockstep (``shared``, the default, :data:`LOCKSTEP_PLAN`): the plant, the controller and the
+    bridge on the first CPU, where only one of them has work at a time and each hop is a hand-off
+    without the wake-up of another CPU; the recorder on the others. A stand-in vehicle and the netem
+    proxies, links of the same chain, go where the bridge goes.
     """
     cpus = sorted(os.sched_getaffinity(0))
     if not pin or len(cpus) < 2:
         return {}
-    rest = set(cpus[1:])
-    return {"plant": {cpus[0]}, "controller": rest, "bridge": rest, "recorder": rest}
+    first, rest = {cpus[0]}, set(cpus[1:])
+    if mode == "lockstep" and (plan or LOCKSTEP_PLAN) == "shared":
+        return {"plant": first, "controller": first, "bridge": first, "recorder": rest}
+    return {"plant": first, "controller": rest, "bridge": rest, "recorder": rest}
 
 
 def _read_report(out: Path, name: str) -> dict:
@@ -296,7 +312,7 @@ class Bench:
             if self.options.record
             else ("bridge", "controller", "plant")
         )
-        plan = cpu_plan(self.options.pin)
+        plan = cpu_plan(self.options.pin, self.options.mode)
         if _stand_in(self.options):
             command = _command("vehicle", self.options, self.ports, self.out)
             self._spawn("vehicle", command, plan.get("bridge"), env)

@@ -10,8 +10,14 @@ The noise is open-loop: ``sample(t)`` gives one step's torque (the scalar loop, 
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+
+AHEAD = 1024
+"""Rows of noise drawn at a time (one per sample interval): a draw per step costs more than the step's
+share of a block."""
 
 
 class WhiteNoiseTorque:
@@ -30,13 +36,22 @@ class WhiteNoiseTorque:
         self._rng = np.random.default_rng(self.seed)
         self._index = -1  # the sample interval of the value held
         self._value = np.zeros(3)
+        self._ahead = np.zeros((0, 3))  # draws made ahead of time, not used yet (in order)
+        self._next = 0  # the first of them not used
 
     def _draw(self, count: int) -> np.ndarray:
-        """The next ``count`` samples, one row each."""
-        return self.std * self._rng.standard_normal((count, 3)) * self.mask
+        """The next ``count`` samples, one row each: the generator's stream drawn a block of
+        :data:`AHEAD` rows at a time (the same numbers, in the same order, as one draw per row)."""
+        if self._next + count > len(self._ahead):
+            rest = self._ahead[self._next :]
+            fresh = self.std * self._rng.standard_normal((max(AHEAD, count), 3)) * self.mask
+            self._ahead, self._next = np.concatenate([rest, fresh]), 0
+        rows = self._ahead[self._next : self._next + count]
+        self._next += count
+        return rows
 
     def sample(self, t: float) -> np.ndarray:
-        index = int(np.floor(t / self.sample_time + 1e-9))
+        index = math.floor(t / self.sample_time + 1e-9)
         if index > self._index:
             self._value = self._draw(index - self._index)[-1]
             self._index = index

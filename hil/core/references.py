@@ -135,15 +135,21 @@ class _CompiledReference:
         for name, value in fields.items():
             self.parameters[name] = value
         self.state = np.zeros(1, REFERENCE_STATE)
-        self._out = np.zeros((3, 3))
 
     def reset(self) -> None:
         self.state[:] = np.zeros(1, REFERENCE_STATE)
 
     def sample(self, t: float) -> ReferenceSample:
-        out = self._out
+        """``x1d`` and its derivatives at ``t``: a sample of its own (three rows of a new array)."""
+        out = np.empty((3, 3))
         _sample_block(self.parameters, self.state, float(t), out)
-        return ReferenceSample(out[0].copy(), out[1].copy(), out[2].copy())
+        return ReferenceSample(out[0], out[1], out[2])
+
+    def sample_into(self, t: float, out: FloatArray) -> FloatArray:
+        """The same values written into the caller's ``out`` (3, 3): rows ``x1d``, ``dx1d/dt``,
+        ``d2x1d/dt2``; no allocation (a loop that samples every step can reuse one buffer)."""
+        _sample_block(self.parameters, self.state, float(t), out)
+        return out
 
 
 class TrackingDifferentiatorStep(_CompiledReference):

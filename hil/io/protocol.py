@@ -18,6 +18,7 @@ from __future__ import annotations
 import enum
 import hashlib
 import hmac
+import math
 import struct
 import time
 import zlib
@@ -27,6 +28,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import ArrayLike
+
+from hil.core.plausibility import all_finite
 
 Address = tuple[str, int]  # a sender's (host, port): the endpoints are IPv4
 
@@ -210,7 +213,8 @@ def named(kind: MessageType, values: np.ndarray) -> np.ndarray:
     """The by-name view of a float layout's ``values``: ``named(kind, values)["attitude"]``.
 
     A 0-d record of :data:`DTYPES` ``[kind]`` sharing the memory of ``values`` (when it is
-    contiguous float64, as decoded and built here): writing a field writes ``values``."""
+    contiguous float64, as decoded and built here): writing a field writes ``values`` (a decoded
+    message's are read-only)."""
     return np.ascontiguousarray(values, dtype=float).reshape(-1).view(DTYPES[kind]).reshape(())
 
 
@@ -367,53 +371,60 @@ def encode(
 
 
 def decode(data: bytes, expect: set[MessageType] | None = None, key: bytes | None = None) -> Message:
-    """Check and decode one datagram, or raise :class:`ProtocolError`.
+    """Check and decode one datagram, or raise :class:`ProtocolError`. A float layout's ``values``
+    are a read-only view of ``data`` (copy what is kept or changed).
 
     The checks run in the order of :data:`CHECKS` (the first that fails names the reason). With a
     ``key``, only datagrams with a valid HMAC tag pass (``unauthenticated``, ``auth``); a CRC, if
     the datagram has one, is checked before the tag, so a wrong CRC is a ``checksum`` reject and a
     wrong key or a tag over the wrong bytes an ``auth`` one.
     """
-    if len(data) < HEADER_SIZE:
-        raise ProtocolError("size", f"{len(data)} bytes, header needs {HEADER_SIZE}")
-    magic, version, kind, flags, seq, step, sim_ns, send_ns = HEADER.unpack_from(data)
+    size = len(data)
+    if size < HEADER_SIZE:
+        raise ProtocolError("size", f"{size} bytes, header needs {HEADER_SIZE}")
+    magic, version, number, flags, seq, step, sim_ns, send_ns = _unpack_header(data)
     if magic != MAGIC:
         raise ProtocolError("magic", repr(magic))
     if version != VERSION:
         raise ProtocolError("version", str(version))
-    try:
-        kind = MessageType(kind)
-    except ValueError:
-        raise ProtocolError("type", str(kind)) from None
+    kind = _TYPES.get(number)  # a dict, not MessageType(number): no enum construction per datagram
+    if kind is None:
+        raise ProtocolError("type", str(number))
     if expect is not None and kind not in expect:
         raise ProtocolError("type", f"{kind.name} not accepted here")
-    crc_end = SIZES[kind] + (CRC.size if flags & FLAG_CRC else 0)
+    crc_end = SIZES[kind] + (4 if flags & FLAG_CRC else 0)
     expected = crc_end + (TAG_SIZE if flags & FLAG_AUTH else 0)
-    if len(data) != expected:
-        raise ProtocolError("size", f"{kind.name} is {expected} bytes, got {len(data)}")
+    if size != expected:
+        raise ProtocolError("size", f"{kind.name} is {expected} bytes, got {size}")
     if key is not None and not flags & FLAG_AUTH:
         raise ProtocolError("unauthenticated", "a key is configured and the datagram has no tag (flag bit 1)")
-    if flags & FLAG_CRC and CRC.unpack_from(data, crc_end - CRC.size)[0] != zlib.crc32(
-        data[: crc_end - CRC.size]
-    ):
+    if flags & FLAG_CRC and _unpack_crc(data, crc_end - 4)[0] != _crc32(memoryview(data)[: crc_end - 4]):
         raise ProtocolError("checksum", "CRC-32 mismatch")
     if key is not None:
         tag = hmac.new(key, data[:crc_end], hashlib.sha256).digest()[:TAG_SIZE]
         if not hmac.compare_digest(tag, data[crc_end:]):
             raise ProtocolError("auth", "HMAC tag mismatch")
-    if kind == MessageType.CONTROL:
+    if kind is MessageType.CONTROL:
         code, _reserved, argument = CONTROL_PAYLOAD.unpack_from(data, HEADER_SIZE)
-        try:
-            code = ControlCode(code)
-        except ValueError:
-            raise ProtocolError("code", str(code)) from None
-        if not np.isfinite(argument):
+        control = _CODES.get(code)
+        if control is None:
+            raise ProtocolError("code", str(code))
+        if not math.isfinite(argument):
             raise ProtocolError("nonfinite", "control argument")
-        return Message(kind, seq, step, sim_ns, send_ns, code=code, argument=argument)
-    values = np.frombuffer(data, dtype="<f8", count=_FLOATS[kind], offset=HEADER_SIZE).reshape(-1, 3)
-    if not np.isfinite(values).all():
+        return Message(kind, seq, step, sim_ns, send_ns, code=control, argument=argument)
+    # the payload's floats, read in place (read-only, no copy: every consumer here reads them, and
+    # copies what it keeps)
+    flat = np.frombuffer(data, dtype="<f8", count=_FLOATS[kind], offset=HEADER_SIZE)
+    if not all_finite(flat):
         raise ProtocolError("nonfinite", kind.name, seq)
-    return Message(kind, seq, step, sim_ns, send_ns, values=values.astype(float))
+    return Message(kind, seq, step, sim_ns, send_ns, values=flat.reshape(-1, 3))
+
+
+_unpack_header = HEADER.unpack_from
+_unpack_crc = CRC.unpack_from
+_crc32 = zlib.crc32
+_TYPES: dict[int, MessageType] = {int(kind): kind for kind in MessageType}
+_CODES: dict[int, ControlCode] = {int(code): code for code in ControlCode}
 
 
 # Every check a received datagram goes through, in the order they run: the first that fails names
@@ -586,6 +597,10 @@ class SequenceWindow:
             self.newest, self.mask, self.noted, self.source = seq, _MASK, set(), source
             return
         d = seq_distance(seq, self.newest)
+        if d == 1 and not self.noted:  # the next number, nothing held: the common case, at once
+            self.mask = ((self.mask << 1) | 1) & _MASK
+            self.newest, self.source = seq, source
+            return
         if d <= 0:
             self._arrived(-d)
             return

@@ -129,10 +129,10 @@ SCHEMAS = {
 def to_proto(kind: MessageType, seq: int, step: int, sim_ns: int, send_ns: int, values: np.ndarray):
     """A decoded wire message (``values`` in the rows of ``FIELDS[kind]``) as its protobuf message."""
     msg = CLASSES[NAMES[kind]](seq=seq, step=step, sim_time_ns=sim_ns, send_time_ns=send_ns)
-    fields = named(kind, values)
-    for name in FIELDS[kind]:
+    rows = np.asarray(values, dtype=float).reshape(len(FIELDS[kind]), 3).tolist()  # one conversion
+    for name, (x, y, z) in zip(FIELDS[kind], rows, strict=True):
         vec = getattr(msg, name)
-        vec.x, vec.y, vec.z = fields[name].tolist()
+        vec.x, vec.y, vec.z = x, y, z
     return msg
 
 

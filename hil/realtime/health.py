@@ -54,6 +54,7 @@ FAILED: dict[str, str] = {
     "peer_locked_out": "a peer's datagrams were refused for longer than the peer timeout",
     "failsafe_limit": "the loop was held in failsafe for longer than the failsafe limit",
     "process_died": "a bench process died",
+    "overrun_limit": "the plant overran its deadline --max-overruns times (--overrun-policy stop)",
     "peer_lost": "a peer stayed silent until the process gave up on it (--peer-dead-s, --exit-after-s)",
 }
 """Event kinds that make a run ``failed``, with the reason the verdict gives."""
@@ -61,7 +62,6 @@ FAILED: dict[str, str] = {
 DEGRADED: dict[str, str] = {
     "watchdog": "the plant's watchdog applied the failsafe",
     "missed_frame": "a lockstep step had no delivered torque (failsafe for that step)",
-    "overrun_limit": "the plant overran its deadline too often",
     "torque_rejected": "the plant refused a delivered torque (non-finite or beyond the actuator's limit)",
     "measurement_rejected": "the controller refused an implausible measurement",
     "observer_reset": "the disturbance observer was reset (its state would have gone non-finite)",

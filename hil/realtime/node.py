@@ -15,6 +15,7 @@ import json
 import logging
 import os
 import queue
+import resource
 import signal
 import sys
 import threading
@@ -28,7 +29,7 @@ import numpy as np
 
 from hil.io.protocol import LinkStats
 from hil.realtime import health
-from hil.realtime.transport import Endpoint, parse_address
+from hil.realtime.transport import SPIN_S, Endpoint, parse_address
 
 BLOCK_ROWS = 1024
 """Rows per block of a :class:`RowLog`: the real-time path fills a block in memory; the writer
@@ -89,6 +90,12 @@ class RowLog:
         self.path = Path(path)
         self.names = names
         self.width = sum(w for _, w in names)
+        edges = np.cumsum([0] + [w for _, w in names])
+        # each name's columns: an index for a width of 1 (a scalar goes in as it is), else a slice
+        self._columns = [
+            int(a) if b - a == 1 else slice(int(a), int(b))
+            for a, b in zip(edges[:-1], edges[1:], strict=True)
+        ]
         self.on_error = on_error
         self.limit_rows = max(BLOCK_ROWS, int(memory_limit_mb * 1e6 / (8 * self.width)))
         self.rows = 0  # appended
@@ -113,17 +120,19 @@ class RowLog:
 
     # --- the real-time side -------------------------------------------------------------------
     def append(self, *parts) -> None:
-        """One row (its parts in the order of ``names``): a copy into memory, nothing else."""
+        """One row (its parts in the order of ``names``): a copy into memory, nothing else. Each
+        part is written into its columns by index (a scalar, a vector, or an array of that many
+        values); a part of the wrong size, or a part too many or too few, raises ``ValueError``."""
         if self.dropping:
             self.rows += 1
             self.rows_dropped += 1
             return
-        col = 0
         row = self.block[self.fill]
-        for part in parts:
-            values = np.ravel(np.asarray(part, dtype="<f8"))
-            row[col : col + values.size] = values
-            col += values.size
+        for columns, part in zip(self._columns, parts, strict=True):
+            try:
+                row[columns] = part
+            except ValueError:  # an array of another shape (a (7, 3) block): its values in order
+                row[columns] = np.ravel(part)
         self.fill += 1
         self.rows += 1
         if self.fill == BLOCK_ROWS:
@@ -233,6 +242,12 @@ def rss_mb() -> float:
         return pages * os.sysconf("SC_PAGE_SIZE") / 1e6
     except (OSError, ValueError, IndexError):
         return float("nan")
+
+
+def cpu_s() -> float:
+    """CPU time (user and system) this process has used so far, in seconds."""
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return usage.ru_utime + usage.ru_stime
 
 
 def link_summary(receiver: LinkStats | None) -> dict:
@@ -384,6 +399,7 @@ class Node:
             self.report["ok"] = code == health.EXIT_OK
             self.report["exit_code"] = code
             self.report["rss_mb_at_end"] = rss_mb()
+            self.report["cpu_s"] = cpu_s()
             self.report["events"] = self.events
             if self.row_logs:
                 self.report["row_logs"] = {name: log.status() for name, log in self.row_logs.items()}
@@ -445,6 +461,7 @@ def node_endpoint(args, name: str, node: Node, **kw) -> Endpoint:
         name,
         warn=node.log.warning,
         busy_poll=getattr(args, "poll", "block") == "busy",
+        spin_s=SPIN_S if getattr(args, "poll", "block") == "spin" else 0.0,
         key=read_key(args.key_file) if args.key_file else None,
         **kw,
     )

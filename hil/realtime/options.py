@@ -335,7 +335,8 @@ SMDO_SETTINGS = ("on", "off")
 BACKENDS = ("scenario", "bldc", "ideal", "mavlink")
 POLL_HELP = {
     "block": "sleep in select",
-    "busy": "poll with sched_yield (lockstep speed)",
+    "busy": "poll with sched_yield",
+    "spin": "poll for 50 us, then sleep in select",
     "expect": "sleep until --spin-margin-us before the next periodic datagram is due, then poll (real time)",
 }
 
@@ -546,7 +547,7 @@ PLANT = (
         help="lockstep: stop after this long without a torque (s)",
     ),
     option("--autostart", action="store_true", help="start without waiting for a START datagram"),
-    *node_options(("block", "busy")),
+    *node_options(("block", "busy", "spin")),
 )
 LAW_BUDGET = option(
     "--law-budget-us",
@@ -567,7 +568,7 @@ CONTROLLER_CLIENT = (
     peer("--bridge", "bridge", "commands"),
     PEER_TIMEOUT,
     EXIT_AFTER,
-    *node_options(("block", "busy", "expect")),
+    *node_options(("block", "busy", "spin", "expect")),
 )
 BRIDGE = (
     SCENARIO,
@@ -617,7 +618,7 @@ BRIDGE = (
     TORQUE_LIMIT,
     PEER_TIMEOUT,
     EXIT_AFTER,
-    *node_options(("block", "busy", "expect")),
+    *node_options(("block", "busy", "spin", "expect")),
 )
 RECORDER = (
     SCENARIO,

@@ -42,6 +42,9 @@ if TYPE_CHECKING:
     import argparse
 
 STRATEGIES = ("hybrid", "sleep", "spin")
+SPIN_S = 50e-6
+"""``--poll spin``: how long a receive polls before it sleeps in ``select`` (the ring of three
+processes in bench/bench_loop.py measures the hand-off this saves and the CPU it steals)."""
 RECEIVE_BUDGET = 64  # datagrams one receive_all reads at most (about 0.1-0.5 ms of decoding)
 FINAL_BUDGET = 4  # ... the last look at the socket once a deadline has come
 RATE_TABLE_SIZE = 1024  # sources whose token buckets are kept
@@ -95,6 +98,7 @@ class Endpoint:
         warn: Callable[[str], object] = print,
         busy_poll: bool = False,
         key: bytes | None = None,
+        spin_s: float = 0.0,
         rate_limit_pps: float = 20000.0,
     ) -> None:
         self.name = name
@@ -113,6 +117,8 @@ class Endpoint:
         # busy_poll: wait for datagrams by polling with sched_yield instead of sleeping in select.
         # Costs a core while waiting, saves the wake-up of a halted vCPU (lockstep speed).
         self.busy_poll = busy_poll
+        # spin_s (``--poll spin``): poll without yielding for at most this long, then sleep in select
+        self.spin_s = spin_s
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 21)
         self.sock.bind(bind)
@@ -231,11 +237,14 @@ class Endpoint:
         return reads
 
     def wait_readable(self, timeout_s: float) -> bool:
+        """Whether a datagram is readable within ``timeout_s``: sleeping in ``select`` (``block``),
+        polling with ``sched_yield`` (``busy``), or polling for at most ``spin_s`` and then sleeping
+        (``spin``)."""
         if timeout_s <= 0:
             return False
+        sock = [self.sock]
         if self.busy_poll:
             end = time.monotonic() + timeout_s
-            sock = [self.sock]
             while True:
                 readable, _, _ = select.select(sock, [], [], 0)
                 if readable:
@@ -243,7 +252,20 @@ class Endpoint:
                 if time.monotonic() > end:
                     return False
                 os.sched_yield()
-        readable, _, _ = select.select([self.sock], [], [], timeout_s)
+        if self.spin_s > 0:
+            start = time.monotonic()
+            spin_end = start + min(self.spin_s, timeout_s)
+            while True:
+                readable, _, _ = select.select(sock, [], [], 0)
+                if readable:
+                    return True
+                now = time.monotonic()
+                if now > spin_end:
+                    break
+            timeout_s -= now - start
+            if timeout_s <= 0:
+                return False
+        readable, _, _ = select.select(sock, [], [], timeout_s)
         return bool(readable)
 
     def wait_expected(self, expected_ns: int, margin_ns: int, timeout_s: float) -> bool:
