@@ -129,10 +129,9 @@ class RowLog:
             return
         row = self.block[self.fill]
         for columns, part in zip(self._columns, parts, strict=True):
-            try:
-                row[columns] = part
-            except ValueError:  # an array of another shape (a (7, 3) block): its values in order
-                row[columns] = np.ravel(part)
+            if getattr(part, "ndim", 0) > 1:  # a block (7, 3): its values in order
+                part = part.reshape(-1)
+            row[columns] = part
         self.fill += 1
         self.rows += 1
         if self.fill == BLOCK_ROWS:
