@@ -130,3 +130,20 @@ def test_a_reference_sampled_into_a_buffer_equals_its_own_sample(make):
         assert b.sample_into(t, out) is out
         assert np.array_equal(out, np.array([sample.attitude, sample.rate, sample.acceleration]))
     assert not np.shares_memory(a.sample(0.3).attitude, a.sample(0.301).attitude)  # a sample is its own
+
+
+def test_lockstep_gives_the_recorder_on_its_own_cpus_normal_priority(monkeypatch, tmp_path):
+    from hil.bench.launcher import _command
+    from hil.bench.options import BenchOptions
+
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1})
+    ports = {
+        name: 40000 + i for i, name in enumerate(("plant", "controller", "bridge", "recorder", "launcher"))
+    }
+
+    def nice(mode: str) -> list[str]:
+        words = _command("recorder", BenchOptions(mode=mode, out=str(tmp_path)), ports, tmp_path)
+        return words[words.index("--nice") : words.index("--nice") + 2] if "--nice" in words else []
+
+    assert nice("lockstep") == ["--nice", "0"]
+    assert nice("realtime") == []  # the default, 10: in real time it shares a CPU with the loop

@@ -120,6 +120,10 @@ def _bridge(options: BenchOptions, ports: dict[str, int], out: Path) -> list[str
 def _recorder(options: BenchOptions, ports: dict[str, int], out: Path) -> list[str]:
     mcap = options.mcap or str(run_mcap(out))
     words = ["--out", str(out), "--bind", _at(ports, "recorder"), "--mcap", mcap, "--run-dir", str(out)]
+    plan = cpu_plan(options.pin, options.mode)
+    if options.mode == "lockstep" and plan and plan["recorder"].isdisjoint(plan["plant"] | plan["bridge"]):
+        # lockstep, on CPUs of its own (cpu_plan): a lower priority would only lose it to other work
+        words += ["--nice", "0"]
     return [*words, "--control-from", _at(ports, "launcher")]
 
 
