@@ -203,6 +203,7 @@ class Recorder:
                 "lost": {NAMES[k].lower(): s.lost for k, s in self.stats.items()},
                 "rejected": {NAMES[k].lower(): sum(s.rejected.values()) for k, s in self.stats.items()}
                 | {"other": sum(self.other.rejected.values())},
+                "rejected_by_reason": self.rejected_by_reason(),
                 "rerun_scalars": self.viewer.logged_scalars,
                 "foxglove": self.live.url if self.live is not None else None,
                 "foxglove_messages": dict(self.live.counts) if self.live is not None else None,
@@ -211,6 +212,11 @@ class Recorder:
         )
         if self.log.error:
             self.node.log.error("%s", self.log.error)
+
+    def rejected_by_reason(self) -> dict[str, dict[str, int]]:
+        """Each link's rejections by reason (the reasons with none left out), and the others'."""
+        links = [(NAMES[k].lower(), s) for k, s in self.stats.items()] + [("other", self.other)]
+        return {name: {r: n for r, n in stats.rejected.items() if n} for name, stats in links}
 
     def main(self) -> int:
         def on_signal(signum, frame):

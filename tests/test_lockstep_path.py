@@ -4,8 +4,8 @@
   and blocks; real time keeps the plant alone on its CPU;
 - ``--poll spin`` polls a bounded time, then sleeps: a datagram that arrives during the spin or
   after it is seen, a silent socket times out;
-- the decoded payload is a read-only view, and every non-finite value in every position is still
-  refused;
+- the decoded payload is a writable copy of its own (not a view of the datagram), and every
+  non-finite value in every position is still refused;
 - the row log writes each part into its columns, and refuses a part of the wrong size;
 - the noise drawn a block at a time is the stream drawn one row per sample interval;
 - a reference sampled into the caller's buffer equals its own sample.
@@ -66,13 +66,14 @@ def test_spin_then_block_sees_a_datagram_during_and_after_the_spin_and_times_out
 
 
 @pytest.mark.parametrize("kind", [MessageType.STATE, MessageType.DELIVERED, MessageType.TIMING])
-def test_every_nonfinite_value_in_every_position_is_refused_and_values_are_read_only(kind):
+def test_every_nonfinite_value_in_every_position_is_refused_and_values_are_a_copy(kind):
     rows = len(FIELDS[kind])
     good = np.arange(rows * 3, dtype=float).reshape(rows, 3) * 1e300  # huge but finite: taken
-    message = decode(encode(kind, 1, 2, 3, values=good))
-    assert np.array_equal(message.values, good) and not message.values.flags.writeable
-    with pytest.raises(ValueError):
-        message.values[0, 0] = 1.0  # the datagram's bytes, not a copy anyone may change
+    data = encode(kind, 1, 2, 3, values=good)
+    message = decode(data)
+    assert np.array_equal(message.values, good) and message.values.flags.writeable
+    message.values[0, 0] = 1.0  # the message's own memory: the datagram is untouched
+    assert np.array_equal(decode(data).values, good)
     for i in range(rows * 3):
         for bad in (np.nan, np.inf, -np.inf):
             values = good.copy()

@@ -123,15 +123,6 @@ def delivered_torque_limit(command_limit_Nm: float, largest_bias_Nm: float) -> f
 
 
 @njit(cache=True)
-def all_finite(values: FloatArray) -> bool:
-    """Every value of a flat array is finite (the protocol's ``nonfinite`` check of a payload)."""
-    for v in values:
-        if not math.isfinite(v):
-            return False
-    return True
-
-
-@njit(cache=True)
 def torque_code(torque: FloatArray, limit: float) -> int:
     """0: finite and within ``limit`` on every axis; 1: not finite; 2: beyond the limit."""
     beyond = False

@@ -29,8 +29,6 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike
 
-from hil.core.plausibility import all_finite
-
 Address = tuple[str, int]  # a sender's (host, port): the endpoints are IPv4
 
 MAGIC = b"PFHL"
@@ -213,8 +211,7 @@ def named(kind: MessageType, values: np.ndarray) -> np.ndarray:
     """The by-name view of a float layout's ``values``: ``named(kind, values)["attitude"]``.
 
     A 0-d record of :data:`DTYPES` ``[kind]`` sharing the memory of ``values`` (when it is
-    contiguous float64, as decoded and built here): writing a field writes ``values`` (a decoded
-    message's are read-only)."""
+    contiguous float64, as decoded and built here): writing a field writes ``values``."""
     return np.ascontiguousarray(values, dtype=float).reshape(-1).view(DTYPES[kind]).reshape(())
 
 
@@ -371,8 +368,7 @@ def encode(
 
 
 def decode(data: bytes, expect: set[MessageType] | None = None, key: bytes | None = None) -> Message:
-    """Check and decode one datagram, or raise :class:`ProtocolError`. A float layout's ``values``
-    are a read-only view of ``data`` (copy what is kept or changed).
+    """Check and decode one datagram, or raise :class:`ProtocolError`.
 
     The checks run in the order of :data:`CHECKS` (the first that fails names the reason). With a
     ``key``, only datagrams with a valid HMAC tag pass (``unauthenticated``, ``auth``); a CRC, if
@@ -412,12 +408,11 @@ def decode(data: bytes, expect: set[MessageType] | None = None, key: bytes | Non
         if not math.isfinite(argument):
             raise ProtocolError("nonfinite", "control argument")
         return Message(kind, seq, step, sim_ns, send_ns, code=control, argument=argument)
-    # the payload's floats, read in place (read-only, no copy: every consumer here reads them, and
-    # copies what it keeps)
     flat = np.frombuffer(data, dtype="<f8", count=_FLOATS[kind], offset=HEADER_SIZE)
-    if not all_finite(flat):
+    if not np.isfinite(flat).all():
         raise ProtocolError("nonfinite", kind.name, seq)
-    return Message(kind, seq, step, sim_ns, send_ns, values=flat.reshape(-1, 3))
+    # a writable copy of its own (the compiled kernels downstream are typed for writable arrays)
+    return Message(kind, seq, step, sim_ns, send_ns, values=flat.reshape(-1, 3).copy())
 
 
 _unpack_header = HEADER.unpack_from
