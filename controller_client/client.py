@@ -24,6 +24,7 @@ recorded as events (:mod:`hil.realtime.health`: the overrun degrades the run, th
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import signal
 import sys
@@ -33,7 +34,8 @@ from array import array
 
 import numpy as np
 
-from hil.config.scenario import build_control, build_reference, cases, feed_back
+from hil.config.scenario import build_actuation, build_control, build_reference, cases, feed_back
+from hil.core.actuation import applied_reach
 from hil.core.controllers.base import ControlOutput, ControlStackLike, LawFailure
 from hil.core.plants.base import Measurement
 from hil.core.plausibility import (
@@ -236,6 +238,8 @@ class ControllerClient(PeriodicReceiver):
         # under an [actuator] (or --actuation) that is not ideal, the law and the SMDO see the torque
         # the plant applied (STATE's applied_torque), as in process; else the command, as in process
         self.sees_applied = self.scenario.actuator.kind != "ideal"
+        # ... and no more than an honest plant can apply: a STATE claiming more is implausible
+        self.applied_reach = applied_reach(build_actuation(self.scenario)) if self.sees_applied else math.inf
         self.law = LawWatch(node, self.controller_name, law_budget_ns(args, self.period_ns))
         self.diagnostics: dict[str, tuple[list[int], list[np.ndarray]]] = {}
         self.reference = build_reference(self.scenario)
@@ -385,13 +389,17 @@ class ControllerClient(PeriodicReceiver):
 
     def within_envelope(self, message: Message) -> bool:
         """The gate's first half, on arrival: a STATE outside the physical envelope (non-finite, an
-        attitude or rate no body reaches) is rejected as ``implausible`` before it can supersede a
-        real state waiting to be used; it is never answered and moves no window."""
+        attitude or rate no body reaches; under an actuation that is not ideal, an applied torque
+        beyond what it can apply, :func:`hil.core.actuation.applied_reach`) is rejected as
+        ``implausible`` before it can supersede a real state waiting to be used; it is never
+        answered and moves no window."""
         if message.kind != MessageType.STATE:
             return True
         reason = self.gates.measurement.envelope_problem(
             message.field("attitude"), message.field("attitude_rate")
         )
+        if reason is None and np.abs(message.field("applied_torque")).max() > self.applied_reach:
+            reason = "applied_torque_bound"  # the law and the SMDO would take it as applied
         if reason is None:
             return True
         self.link.refuse(message, "implausible", reason)

@@ -30,7 +30,7 @@ from hil.core.plausibility import (
     state_violation,
     torque_violation,
 )
-from hil.io.protocol import ControlCode, MessageType, decode, encode, payload
+from hil.io.protocol import INDEX, ControlCode, MessageType, decode, encode, payload
 from hil.realtime.health import EXIT_LOOP_FAILED, EXIT_OK
 from hil.sim.simulator import simulate
 
@@ -478,3 +478,53 @@ def test_the_bridge_counts_controller_silence_and_clipped_commands(tmp_path):
     assert report["failsafe_s"] == pytest.approx(0.4) and report["failsafe_longest_s"] == pytest.approx(0.4)
     assert report["commands_clipped"] == 1
     assert np.isfinite(delivered).all() and np.abs(delivered).max() <= 4e5
+
+
+@pytest.mark.bench
+def test_a_forged_applied_torque_beyond_the_actuations_reach_is_refused(tmp_path):
+    """Under brakes the law and the SMDO take STATE's applied_torque as what the plant applied. A
+    finite forgery (1e6 or 1e12 N m of yaw, where the heavy canopy's brakes make 9.2e3) used to
+    drive D_hat to 1e11 N m unseen; it is refused on arrival (``implausible``, never answered),
+    while an applied torque the brakes can make is used."""
+    from hil.config.scenario import build_actuation, load_scenario
+    from hil.core.actuation import applied_reach
+
+    reach = applied_reach(build_actuation(load_scenario("demo_brakes")))
+    assert 9.2e3 < reach < 1e6
+    peer = _socket()
+    me = f"127.0.0.1:{peer.getsockname()[1]}"
+    proc, controller = _spawn(
+        "controller_client.client",
+        ["--scenario", "demo_brakes", "--bridge", me, "--out", str(tmp_path), "--poll", "block"],
+    )
+    forged = {100: 1e12, 150: 1e6, 200: -1e12}
+    estimates = []
+    try:
+        for k in range(300):
+            values = _state_values(np.zeros(3), np.zeros(3))
+            applied = np.array([0.0, 0.0, forged.get(k, 5e3)])
+            values[INDEX[MessageType.STATE]["applied_torque"]] = applied
+            sent = encode(MessageType.STATE, k + 1, k, int(k * 1e6), values=values)
+            reply = None
+            for _ in range(1 if k in forged else 3):  # a datagram lost on a loaded machine: resend
+                peer.sendto(sent, controller)
+                try:
+                    reply = decode(peer.recv(4096), {MessageType.COMMAND})
+                    break
+                except TimeoutError:
+                    continue
+            if k in forged:
+                assert reply is None, k  # never answered
+            else:
+                assert reply is not None and reply.step == k
+                estimates.append(reply.field("disturbance_estimate"))
+        peer.sendto(encode(MessageType.CONTROL, 301, 0, 0, code=ControlCode.STOP), controller)
+    finally:
+        peer.close()
+    assert _finish(proc) == EXIT_OK
+    assert np.abs(np.array(estimates)).max() < 1e6  # the forgeries never reached the SMDO
+    report = json.loads((tmp_path / "controller.json").read_text())
+    reasons = {r: n for r, n in report["links"]["state"]["rejected_by_reason"].items() if n}
+    assert reasons == {"implausible": 3}
+    kinds = [(e["kind"], e.get("reason")) for e in report["events"] if e["kind"] == "measurement_rejected"]
+    assert kinds == [("measurement_rejected", "applied_torque_bound")]  # 3 in 0.1 s: one event

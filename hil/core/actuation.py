@@ -350,6 +350,26 @@ def actuation_parameters(
     return rec
 
 
+REACH_MARGIN = 10.0
+"""How far beyond its trim envelope an honest plant's applied torque may go (:func:`applied_reach`):
+the brakes' moments scale with the dynamic pressure, and 10 times the trim's is 3.2 times the trim
+glide's speed, a dive no canopy flies."""
+
+
+def applied_reach(params: np.ndarray) -> float:
+    """The largest torque per axis (N m) an honest plant can report as applied under the
+    ``ACTUATION`` record ``params``: ``limited``: its torque limit; ``brakes``: both brakes' trim
+    effectiveness at full deflection, times :data:`REACH_MARGIN`; ``ideal``: no bound (``inf``).
+    A STATE claiming more is implausible (the controller's gate, docs/integrity.md)."""
+    p = params[0]
+    if p["kind"] == LIMITED:
+        return float(p["torque_limit"])
+    if p["kind"] == BRAKES:
+        per_axis = np.abs(p["trim_effectiveness"]).sum(axis=1) * p["max_deflection"]
+        return float(REACH_MARGIN * per_axis.max())
+    return math.inf
+
+
 def initial_actuation_state(params: np.ndarray) -> np.ndarray:
     """The ``ACTUATION_STATE`` (one-element array) at trim."""
     state = np.zeros(1, ACTUATION_STATE)
