@@ -131,10 +131,12 @@ def _cmd_compare(args: argparse.Namespace) -> int:
         print(f"  {law}: {held} of {len(claims)} of the paper's claims about FPBSMC hold in its place")
     print(f"{summary['wall_time_s']:.0f} s; report: {out / 'compare.md'}   summary: {out / 'compare.json'}")
     for r in summary["lost_runs"]:  # a diverged run of a compared law is the loop's failure, as in hil sim
-        at = r["diverged_at_s"]
-        when = f"at {at:.4g} s" if at is not None else "(a non-finite value)"
+        at, failure = r["diverged_at_s"], r.get("law_failure")
+        when = f"diverged at {at:.4g} s" if at is not None else "diverged (a non-finite value)"
+        if failure:
+            when = f"failed ({failure['kind']}): {failure['message']}"
         label = f"{r['controller']}{' + SMDO' if r['smdo'] else ''} on {r['scenario']}"
-        print(f"hil compare: {label} diverged {when}: its error metrics are inf", file=sys.stderr)
+        print(f"hil compare: {label} {when}: its error metrics are inf", file=sys.stderr)
     return EXIT_LOOP_FAILED if summary["lost_runs"] else 0
 
 

@@ -28,8 +28,9 @@ from pathlib import Path
 from hil.config.controllers import ControllerTable, anchored, resolve_controller
 from hil.config.loading import ConfigError, read_toml, validate
 from hil.config.scenario import Scenario, load_scenario
+from hil.core.controllers.base import LawFailure
 from hil.io.provenance import git_revision
-from hil.sim.metrics import compute_metrics
+from hil.sim.metrics import compute_metrics, failed_run_metrics
 from hil.sim.simulator import SimulationResult, simulate
 from hil.studies.claims import evaluate_claims
 from hil.studies.paper import format_value
@@ -115,11 +116,22 @@ def _run_scenario(
     duration: float | None,
     table: ControllerTable | None,
 ):
-    """Every case of one scenario (in a worker process): results, metrics, seconds."""
+    """Every case of one scenario (in a worker process): results, metrics, seconds. A case whose law
+    failed (raised, or a non-finite torque: :class:`LawFailure`) has no result and the metrics of a
+    lost run (:func:`failed_run_metrics`); the other cases go on."""
     scenario = _prepare(name, quick, duration, table)
     started = time.perf_counter()
-    results = [simulate(scenario, c, o) for c, o in plan(scenario, controller, against)]
-    return name, results, [compute_metrics(scenario, r) for r in results], time.perf_counter() - started
+    results: list[SimulationResult] = []
+    metrics: list[dict] = []
+    for c, o in plan(scenario, controller, against):
+        try:
+            result = simulate(scenario, c, o)
+        except LawFailure as exc:
+            metrics.append(failed_run_metrics(scenario, c, o, exc.kind, str(exc)))
+            continue
+        results.append(result)
+        metrics.append(compute_metrics(scenario, result))
+    return name, results, metrics, time.perf_counter() - started
 
 
 def _in_fpbsmc_place(runs: list[dict], law: str) -> list[dict]:
@@ -210,6 +222,7 @@ def lost_runs(runs: list[dict], laws: tuple[str, ...]) -> list[dict]:
             "controller": r["controller"],
             "smdo": r["smdo"],
             "diverged_at_s": r.get("diverged_at_s"),
+            "law_failure": r.get("law_failure"),  # the law raised or went non-finite: no result
         }
         for r in runs
         if r["controller"] in laws and not r.get("finite", True)
@@ -260,7 +273,13 @@ def render(summary: dict, figures: dict[str, str]) -> str:
         lines.append(
             f"**Lost run:** `{r['controller']}` on {r['scenario']} "
             f"{'with' if r['smdo'] else 'without'} the SMDO "
-            + (f"diverged at {at:.4g} s" if at is not None else "went non-finite")
+            + (
+                f"failed ({r['law_failure']['kind']}: {r['law_failure']['message']})"
+                if r.get("law_failure")
+                else f"diverged at {at:.4g} s"
+                if at is not None
+                else "went non-finite"
+            )
             + " (its error metrics are inf; `hil compare` exits 3)."
         )
     lines += [
