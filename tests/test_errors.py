@@ -95,6 +95,8 @@ def _files(d: Path) -> dict[str, Path]:
     (d / "a_file").write_text("x")
     put("actuator_brakes_limit.toml", GOOD + '[actuator]\nkind = "brakes"\ntorque_limit_Nm = 1e4\n')
     put("actuator_ideal_rate.toml", GOOD + "[actuator]\ntorque_rate_Nm_s = 1e4\n")
+    put("actuator_limited_limit.toml", GOOD + '[actuator]\nkind = "limited"\ntorque_limit_Nm = 5e3\n')
+    put("map_no_axis.toml", '[claim_map]\nname = "m"\ntitle = "m"\n')
     claim_map = '[claim_map]\nname = "m"\ntitle = "m"\n'
     for name, setting, values in CLAIM_MAP_AXES:
         put(name, claim_map + f'[[axis]]\nsetting = "{setting}"\nvalues = {values}\n')
@@ -423,7 +425,17 @@ CASES = [
             "'ideal'",
         ],
     ),
+    (
+        "run --actuation brakes over a limited scenario's limit",
+        ["run", "--scenario", "{actuator_limited_limit.toml}", "--actuation", "brakes", "--out", "{tmp}/run"],
+        ["--actuation", "torque_limit_Nm", "'brakes' does not use"],
+    ),
     # claim-map axes
+    (
+        "claim-map without an axis",
+        ["claim-map", "{map_no_axis.toml}", "--out", "{tmp}/m"],
+        ["map_no_axis.toml", "axis", "at least one [[axis]]"],
+    ),
     (
         "claim-map inertia_scale 0",
         ["claim-map", "{map_inertia_zero.toml}", "--out", "{tmp}/m"],

@@ -376,7 +376,8 @@ ACTUATION = option(
 
 def actuation_scenario(scenario: Any, kind: str | None) -> Any:
     """``scenario`` under ``--actuation kind`` (unchanged for ``None``); :class:`OptionError` when the
-    actuation needs a brake chain that the scenario's parameter set does not have."""
+    actuation needs a brake chain that the scenario's parameter set does not have, or when the
+    scenario's ``[actuator]`` sets limits that ``kind`` does not use."""
     if kind is None:
         return scenario
     from hil.config.loading import OptionError
@@ -387,6 +388,17 @@ def actuation_scenario(scenario: Any, kind: str | None) -> Any:
             "--actuation",
             f"{kind!r} needs a [brakes] chain in parameter set {scenario.plant.parameter_set!r} "
             f"(scenario {scenario.scenario.name}), which has none",
+        )
+    unused = [
+        name
+        for name in ("torque_limit_Nm", "torque_rate_Nm_s")
+        if kind != "limited" and getattr(scenario.actuator, name) is not None
+    ]
+    if unused:  # the scenario's own limits would be dropped without a word
+        raise OptionError(
+            "--actuation",
+            f"{kind!r}: scenario {scenario.scenario.name}'s [actuator] sets {', '.join(unused)}, which "
+            f"{kind!r} does not use (use --actuation limited, or remove them)",
         )
     return scenario.with_actuation(kind)
 

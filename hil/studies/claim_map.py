@@ -96,6 +96,8 @@ class ClaimMapSpec:
     axis: Annotated[list[Axis], Len(1, 4)] = field(default_factory=list)
 
     def __post_init__(self) -> None:
+        if not self.axis:  # a default is not validated: Len(1, 4) alone lets a file without one through
+            raise FieldError("axis", "a claim map needs at least one [[axis]] (a setting and its values)")
         seen: list[str] = []
         for i, axis in enumerate(self.axis):
             if axis.setting in seen:
