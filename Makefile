@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: run test lint bench paper paper-quick campaign clean
+.PHONY: run test test-loaded lint bench paper paper-quick campaign clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -26,6 +26,12 @@ paper-quick: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
+
+# The suite on a machine with no idle CPU: one busy-loop process per CPU of the affinity set,
+# started by the test session before the first test and stopped after the last, on a failure or
+# Ctrl-C too (tests/conftest.py, --load-cpus). No test may fail here that passes on a quiet machine.
+test-loaded: $(STAMP)
+	$(BIN)/python -m pytest -q --load-cpus all
 
 # What tests/test_lint.py checks, alone: ruff, the format, mypy.
 lint: $(STAMP)
