@@ -15,6 +15,7 @@ import time
 
 import numpy as np
 import pytest
+from host_load import ATTEMPTS, stall_named, stalled
 
 from hil.bench.launcher import Bench, run_bench
 from hil.bench.options import BenchError, BenchOptions
@@ -296,6 +297,32 @@ def test_the_controller_sees_a_plant_reset_whose_step_0_was_lost(tmp_path):
     assert [e["kind"] for e in report["events"]].count("plant_reset") == 1
 
 
+def _paced_run(out, scale):
+    """A real-time run at ``scale``; per step made, its deadline on the wall clock less ``k``
+    wall periods (ns): the plant's send time of its state (the MCAP's publish_time) less its
+    own lateness."""
+    from mcap.reader import make_reader
+
+    bench = Bench(
+        BenchOptions(scenario="iv_b2_fault_c", duration=0.4, time_scale=scale, out=str(out), rerun="off")
+    )
+    bench.start()
+    bench.control(ControlCode.START)
+    bench.wait()
+    summary = bench.collect()
+    with open(bench.mcap_path, "rb") as f:
+        sent = {}
+        for _, _, m in make_reader(f).iter_messages(topics=["/plant/state"]):
+            proto = CLASSES["State"]()
+            proto.ParseFromString(m.data)
+            sent[proto.step] = m.publish_time
+    rows = np.load(out / "plant.npz")
+    lateness = dict(zip(rows["step"].astype(int).ravel(), rows["lateness_ns"].ravel(), strict=True))
+    period_ns = 1e6 / scale
+    start = np.array([sent[k] - lateness[k] - k * period_ns for k in sorted(sent)])
+    return bench, summary, start
+
+
 @pytest.mark.parametrize("scale", [0.5, 2.0])
 @pytest.mark.bench
 def test_time_scale_paces_the_loop_in_wall_time(tmp_path, scale):
@@ -303,38 +330,36 @@ def test_time_scale_paces_the_loop_in_wall_time(tmp_path, scale):
     plant's send time of each state (the MCAP's publish_time), less that step's own lateness, is
     its deadline, and those deadlines lie ``k`` wall periods after the first. A late wake-up is
     taken out by its lateness, so this holds on a loaded machine too (a plain spacing of send
-    times does not: a catch-up burst after a stall packs late steps together). The plant makes
-    every step, and the summary names the scale. (The recorder's receive times would not do: it
-    runs at idle priority and reads in bursts.)"""
-    from mcap.reader import make_reader
+    times does not: a catch-up burst after a stall packs late steps together). The summary names
+    the scale. (The recorder's receive times would not do: it runs at idle priority and reads in
+    bursts.)
 
-    bench = Bench(
-        BenchOptions(
-            scenario="iv_b2_fault_c", duration=0.4, time_scale=scale, out=str(tmp_path / "run"), rerun="off"
+    The plant makes every step, unless the host stalled the run: then the plant runs open loop
+    through its catch-up burst and may leave its envelope, which ends the run (a loaded host did so
+    at step 131 of 400 after a stall of 49 ms of simulated time, at scale 2). So the pacing is
+    checked on the steps of every attempt; a run cut short must name the host's stall in its
+    verdict; the full length is asked of the first of up to three runs that did not stall, and
+    the test skips, with the figures, if all three stalled."""
+    stalls = []
+    for attempt in range(ATTEMPTS):
+        bench, summary, start = _paced_run(tmp_path / f"run{attempt}", scale)
+        assert bench.failure is None
+        assert summary["time_scale"] == scale and summary["rate_hz"] == 1000.0
+        spread_us = np.abs(start - np.median(start)) / 1e3
+        period_us = 1e3 / scale
+        assert start.size > 0 and np.median(spread_us) < 0.05 * period_us, (
+            np.median(spread_us),
+            np.percentile(spread_us, 90),
         )
+        assert summary["tracking"]["finite"]
+        if summary["steps"] == 400:
+            return
+        # cut short: only a stall of the host may do that, and the verdict says so
+        assert stalled(summary) and stall_named(summary), (summary["steps"], summary["verdict_reasons"])
+        stalls.append((summary["steps"], round(summary["longest_stall_ms"], 1)))
+    pytest.skip(
+        f"the host stalled all {ATTEMPTS} runs and cut them short (steps made, longest stall ms: {stalls})"
     )
-    bench.start()
-    bench.control(ControlCode.START)
-    bench.wait()
-    summary = bench.collect()
-    assert bench.failure is None
-    assert summary["time_scale"] == scale and summary["rate_hz"] == 1000.0
-    assert summary["steps"] == 400
-    with open(bench.mcap_path, "rb") as f:
-        sent = {}
-        for _, _, m in make_reader(f).iter_messages(topics=["/plant/state"]):
-            proto = CLASSES["State"]()
-            proto.ParseFromString(m.data)
-            sent[proto.step] = m.publish_time
-    rows = np.load(tmp_path / "run" / "plant.npz")
-    lateness = dict(zip(rows["step"].astype(int).ravel(), rows["lateness_ns"].ravel(), strict=True))
-    steps = np.array(sorted(sent))
-    period_ns = 1e6 / scale
-    # the deadline of step k, on the wall clock, less k periods: the same for every step
-    start = np.array([sent[k] - lateness[k] - k * period_ns for k in steps])
-    spread_us = np.abs(start - np.median(start)) / 1e3
-    assert np.median(spread_us) < 0.05 * period_ns / 1e3, (np.median(spread_us), np.percentile(spread_us, 90))
-    assert summary["tracking"]["finite"]
 
 
 @pytest.mark.parametrize(
