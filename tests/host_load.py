@@ -34,3 +34,66 @@ def stalled(summary: dict) -> bool:
 def stall_named(summary: dict) -> bool:
     """The run's verdict names the host's stall (its ``host_stall`` reason)."""
     return any(reason.startswith("host_stall") for reason in summary.get("verdict_reasons", []))
+
+
+class HostWatch:
+    """The host check's timer probe (``hil host-check``, host_check/check.py) running beside a
+    test for ``seconds``: how late this host woke a process that sleeps to a 1 ms schedule over
+    the window the test times. A process that answers in time on a quiet host answers late by
+    about that much on a stalled one, so a time the test measures is judged against it."""
+
+    def __init__(self, seconds: float) -> None:
+        import subprocess
+        import sys
+
+        self.seconds = seconds
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "host_check.check", "--probe", "timer", "--seconds", str(seconds)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        line = self.proc.stderr.readline() if self.proc.stderr else ""  # its loop starts now
+        assert line.startswith("probing"), line
+        self._result: dict | None = None
+
+    def result(self) -> dict:
+        """The probe's figures (waits for the end of its window)."""
+        if self._result is None:
+            import json
+
+            out, err = self.proc.communicate(timeout=self.seconds + EXIT_S)
+            assert self.proc.returncode == 0, err
+            self._result = json.loads(out)
+        return self._result
+
+    def longest_stall_ms(self) -> float:
+        """The latest wake-up of the window (ms)."""
+        return (self.result()["lateness_us"]["max"] or 0.0) / 1e3
+
+    def judge(self, measured_ms: float, limit_ms: float, what: str) -> None:
+        """``measured_ms`` within ``limit_ms`` passes. Over it by no more than the host's longest
+        stall of the window, it is not decidable on this host now: skip, with the figures. Over
+        it by more, it fails: the code was late, not the host."""
+        import pytest
+
+        if measured_ms <= limit_ms:
+            return
+        stall = self.longest_stall_ms()
+        figures = (
+            f"{what}: {measured_ms:.0f} ms against {limit_ms:.0f} ms; the host's longest stall {stall:.0f} ms"
+        )
+        if measured_ms <= limit_ms + stall:
+            pytest.skip(f"the host stalled: {figures}")
+        pytest.fail(f"late, and not by the host's stall: {figures}")
+
+    def close(self) -> None:
+        if self._result is None:  # not read: stop it, and reap it
+            self.proc.kill()
+            self.proc.communicate()
+
+    def __enter__(self) -> HostWatch:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -218,7 +218,9 @@ def test_pause_single_step_resume_and_reset(tmp_path):
     with open(bench.mcap_path, "rb") as f:
         during = 0
         for _, _, message in make_reader(f).iter_messages(topics=["/plant/state"]):
-            if paused_from <= message.log_time <= paused_to:
+            # the plant's send time, not the recorder's receive time: the recorder runs at idle
+            # priority, and on a loaded host it reads states sent before the pause after it
+            if paused_from <= message.publish_time <= paused_to:
                 during += 1
     assert during == 3  # one state per single step, nothing else while paused
     kinds = {(e["process"], e["kind"]) for e in summary["events"]}

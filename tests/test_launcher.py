@@ -19,6 +19,7 @@ import sys
 import time
 
 import pytest
+from host_load import EXIT_S, READY_S
 
 from hil.bench.launcher import RunFailed, _first_dead, run_bench
 from hil.bench.options import BenchOptions
@@ -54,7 +55,7 @@ def test_a_killed_plant_is_named_and_the_others_reports_are_kept(tmp_path):
     proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         plant_pid = None
-        while plant_pid is None and time.monotonic() - started < 90 and proc.poll() is None:
+        while plant_pid is None and time.monotonic() - started < READY_S and proc.poll() is None:
             time.sleep(0.05)
             if (run / "plant.log").exists() and (run / ".plant.rows").exists():
                 rows = (run / ".plant.rows").stat().st_size
@@ -62,7 +63,9 @@ def test_a_killed_plant_is_named_and_the_others_reports_are_kept(tmp_path):
                     plant_pid = _pid_of("plant_server.server", run)
         assert plant_pid is not None, "the run did not start"
         os.kill(plant_pid, signal.SIGKILL)
-        out, err = proc.communicate(timeout=60)
+        killed = time.monotonic()
+        out, err = proc.communicate(timeout=2 * EXIT_S)
+        exited_s = time.monotonic() - killed
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -83,7 +86,9 @@ def test_a_killed_plant_is_named_and_the_others_reports_are_kept(tmp_path):
     assert ("controller", "plant_silent") in kinds and ("bridge", "controller_silent") in kinds
     assert summary["processes"]["plant"]["exit_code"] == -9
     assert not list(run.glob(".*.reserve"))  # the dead plant's reserved report space is cleaned up
-    assert time.monotonic() - started < 60
+    # it did not hang: it gave the others their grace and stopped them (from the kill: a slow
+    # start on a loaded host is not the launcher's)
+    assert exited_s < EXIT_S, exited_s
 
 
 def _pid_of(module: str, run) -> int | None:
@@ -112,7 +117,7 @@ def test_run_bench_raises_with_the_summary_and_exit_code_4(tmp_path):
     import threading
 
     def killer():
-        deadline = time.monotonic() + 90
+        deadline = time.monotonic() + READY_S
         while time.monotonic() < deadline:
             pid = _pid_of("controller_client.client", tmp_path / "run")
             if pid and (tmp_path / "run" / "plant.log").exists() and "line" in bench_started:

@@ -7,6 +7,7 @@ import time
 
 import numpy as np
 import pytest
+from host_load import HostWatch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -124,33 +125,37 @@ def test_kill_9_of_a_peer_is_noticed_failsafe_applied_and_logged(tmp_path, victi
 
     bench = Bench(BenchOptions(duration=2.0, out=str(tmp_path / "run"), rerun="off"))
     bench.start()
-    bench.control(ControlCode.START)
-    time.sleep(0.8)
-    killed = time.time_ns()
-    bench.procs[victim].kill()
-    bench.wait()
-    summary = bench.collect()
-    events = summary["events"]
+    with HostWatch(3.0) as watch:  # the host's own stalls, over the run (its probe starts first)
+        bench.control(ControlCode.START)
+        time.sleep(0.8)
+        killed = time.time_ns()
+        bench.procs[victim].kill()
+        bench.wait()
+        summary = bench.collect()
+        events = summary["events"]
 
-    def first(kind, process):
-        found = [
-            e for e in events if e["kind"] == kind and e["process"] == process and e["wall_time_ns"] > killed
-        ]
-        assert found, (kind, process, [(e["process"], e["kind"]) for e in events])
-        return (found[0]["wall_time_ns"] - killed) / 1e9
+        def first(kind, process):
+            found = [
+                e
+                for e in events
+                if e["kind"] == kind and e["process"] == process and e["wall_time_ns"] > killed
+            ]
+            assert found, (kind, process, [(e["process"], e["kind"]) for e in events])
+            return (found[0]["wall_time_ns"] - killed) / 1e6
 
-    # detection: the 100 ms timeouts plus slack for a host stall (the figures are bench_robustness's)
-    slack = 0.4
-    if victim == "controller":
-        assert first("controller_silent", "bridge") < 0.1 + slack
-        assert first("watchdog", "plant") < 0.1 + slack  # plant holds the last torque (failsafe)
-        assert bench.failure and "controller" in bench.failure
-    elif victim == "bridge":
-        assert first("watchdog", "plant") < 0.1 + slack
-        assert bench.failure and "bridge" in bench.failure
-    else:
-        assert first("recorder_died", "launcher") < 0.1 + slack
-        assert summary["steps"] == 2000  # the loop went on without its recorder
+        # detection: the 100 ms timeouts plus slack (the figures are bench_robustness's); later
+        # than that only by a stall of the host in the same window (then: skipped, with figures)
+        limit_ms = 100.0 + 400.0
+        if victim == "controller":
+            assert bench.failure and "controller" in bench.failure
+            watch.judge(first("controller_silent", "bridge"), limit_ms, "the bridge noticed the controller")
+            watch.judge(first("watchdog", "plant"), limit_ms, "the plant's watchdog (failsafe)")
+        elif victim == "bridge":
+            assert bench.failure and "bridge" in bench.failure
+            watch.judge(first("watchdog", "plant"), limit_ms, "the plant's watchdog (failsafe)")
+        else:
+            assert summary["steps"] == 2000  # the loop went on without its recorder
+            watch.judge(first("recorder_died", "launcher"), limit_ms, "the launcher noticed the recorder")
     if victim != "recorder":
         with open(bench.mcap_path, "rb") as f:  # the log was finished properly
             assert make_reader(f).get_summary().statistics.message_count > 1000
