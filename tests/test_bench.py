@@ -15,7 +15,7 @@ import time
 
 import numpy as np
 import pytest
-from host_load import ATTEMPTS, stall_named, stalled
+from host_load import ATTEMPTS, EXIT_S, stall_named, stalled
 
 from hil.bench.launcher import Bench, run_bench
 from hil.bench.options import BenchError, BenchOptions
@@ -290,7 +290,7 @@ def test_the_controller_sees_a_plant_reset_whose_step_0_was_lost(tmp_path):
             send(601 + k, k)
             assert command_step() == k
         sock.sendto(encode(MessageType.CONTROL, 0, 0, 0, code=ControlCode.STOP), controller)
-        assert proc.wait(timeout=10) == 0
+        assert proc.wait(timeout=EXIT_S) == 0
     finally:
         if proc.poll() is None:
             proc.kill()

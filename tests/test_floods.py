@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from host_load import EXIT_S
 
 from hil.io.protocol import FIELDS, ControlCode, MessageType, decode, encode
 from hil.realtime.transport import BURST, RATE_TABLE_SIZE, STRANGER_BURST, Endpoint
@@ -146,11 +147,11 @@ def test_junk_from_20000_source_ports_costs_the_plant_no_memory(tmp_path):
         controller = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         controller.sendto(encode(MessageType.CONTROL, 0, 0, 0, code=ControlCode.STOP), plant)
         controller.close()
-        assert proc.wait(timeout=30) == 0
+        assert proc.wait(timeout=EXIT_S) == 0
     finally:
         if proc.poll() is None:
             proc.kill()
-            proc.wait(5)
+            proc.wait(EXIT_S)
         sink.close()
     assert sent >= 19000
     assert grown < 2.0, f"the plant grew by {grown:.1f} MB"
@@ -195,7 +196,7 @@ def test_valid_looking_datagrams_at_maximum_rate_never_take_a_deadline(tmp_path)
     finally:
         if proc.poll() is None:
             proc.kill()
-            proc.wait(5)
+            proc.wait(EXIT_S)
         sink.close()
     rows = np.load(tmp_path / "plant.npz")
     lateness = rows["lateness_ns"]

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
+from host_load import EXIT_S
 from mcap.reader import make_reader
 
 from hil.bench.options import free_ports
@@ -72,12 +73,14 @@ def test_live_foxglove_view_and_mcap_have_the_frames_with_a_z_up_root(tmp_path):
             tmp_path / "recorder.stderr"
         ).read_text()
         sender.sendto(encode(MessageType.STATE, 0, 0, 0, values=_state(0)), ("127.0.0.1", udp_port))
-        with connect(f"ws://127.0.0.1:{ws_port}", subprotocols=["foxglove.sdk.v1"], open_timeout=20) as ws:
+        with connect(
+            f"ws://127.0.0.1:{ws_port}", subprotocols=["foxglove.sdk.v1"], open_timeout=EXIT_S
+        ) as ws:
             channels: dict[int, str] = {}
-            deadline = time.monotonic() + 20
-            while not {"/tf", "/plant/state"} <= set(channels.values()):
+            deadline = time.monotonic() + EXIT_S
+            while not {"/tf", "/plant/state", "/parafoil/pose"} <= set(channels.values()):
                 assert time.monotonic() < deadline, channels
-                message = ws.recv(timeout=10)
+                message = ws.recv(timeout=EXIT_S)
                 if isinstance(message, str) and json.loads(message).get("op") == "advertise":
                     channels.update({c["id"]: c["topic"] for c in json.loads(message)["channels"]})
                 elif isinstance(message, str) and json.loads(message).get("op") == "serverInfo":
@@ -96,7 +99,7 @@ def test_live_foxglove_view_and_mcap_have_the_frames_with_a_z_up_root(tmp_path):
                 sender.sendto(
                     encode(MessageType.STATE, k, 20 * k, 0, values=_state(20 * k)), ("127.0.0.1", udp_port)
                 )
-            deadline = time.monotonic() + 20
+            deadline = time.monotonic() + EXIT_S
 
             def got_last() -> bool:  # the state of step 220, the last sent, has arrived
                 states = received.get("/plant/state", [])
@@ -104,14 +107,14 @@ def test_live_foxglove_view_and_mcap_have_the_frames_with_a_z_up_root(tmp_path):
                     from_proto(MessageType.STATE, CLASSES["State"].FromString(states[-1])), _state(220)
                 )
 
-            while not got_last() or len(received.get("/tf", [])) < 30:
+            while not got_last() or len(received.get("/tf", [])) < 30 or "/parafoil/pose" not in received:
                 assert time.monotonic() < deadline, {t: len(v) for t, v in received.items()}
-                message = ws.recv(timeout=10)
+                message = ws.recv(timeout=EXIT_S)
                 if isinstance(message, bytes) and message[0] == 1:  # message data: op, subscription, time
                     subscription, _log_time = struct.unpack_from("<IQ", message, 1)
                     received.setdefault(topic_of[subscription], []).append(message[13:])
         sender.sendto(encode(MessageType.CONTROL, 99, 0, 0, code=ControlCode.STOP), ("127.0.0.1", udp_port))
-        assert recorder.wait(30) == 0
+        assert recorder.wait(EXIT_S) == 0
     finally:
         sender.close()
         if recorder.poll() is None:

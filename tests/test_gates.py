@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from host_load import EXIT_S
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -189,7 +190,7 @@ def _socket() -> socket.socket:
 
 def _finish(proc: subprocess.Popen) -> int:
     try:
-        return proc.wait(timeout=30)
+        return proc.wait(timeout=EXIT_S)
     finally:
         if proc.poll() is None:
             proc.kill()

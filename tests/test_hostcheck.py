@@ -16,6 +16,7 @@ import time
 
 import numpy as np
 import pytest
+from host_load import EXIT_S
 
 from hil.cli import main
 from hil.realtime.timing import STALL_MS, percentiles
@@ -35,7 +36,7 @@ def test_a_spin_probe_sees_the_time_it_was_stopped():
         os.kill(proc.pid, signal.SIGSTOP)
         time.sleep(0.15)
         os.kill(proc.pid, signal.SIGCONT)
-        out, _ = proc.communicate(timeout=30)
+        out, _ = proc.communicate(timeout=EXIT_S)
     finally:
         proc.kill()
     result = json.loads(out)

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from host_load import HostWatch
+from host_load import EXIT_S, HostWatch
 
 from hil.bench.launcher import Bench, run_bench
 from hil.bench.options import BenchError, BenchOptions
@@ -308,7 +308,7 @@ def test_kill_9_of_the_bridge_returns_the_servos_to_the_pilot_by_the_vehicle_its
         with HostWatch(5.0) as watch:  # the host's stalls over the override time
             bridge.kill()
             killed = time.monotonic()
-            bridge.wait(10)
+            bridge.wait(EXIT_S)
             while _outputs(client) != (1600, 1600, 1600) and time.monotonic() - killed < 6.0:
                 time.sleep(0.01)
             back_s = time.monotonic() - killed
@@ -330,7 +330,7 @@ def test_do_set_servo_outputs_hold_after_kill_9_and_trim_on_sigterm(tmp_path):
         bridge = _bridge_process(vehicle.device, vehicle_path, tmp_path / "b")
         time.sleep(0.8)
         bridge.kill()
-        bridge.wait(10)
+        bridge.wait(EXIT_S)
         time.sleep(0.2)
         held = _outputs(client)
         assert held != (1500, 1500, 1500)
@@ -340,7 +340,7 @@ def test_do_set_servo_outputs_hold_after_kill_9_and_trim_on_sigterm(tmp_path):
         time.sleep(0.8)
         assert _outputs(client) != (1500, 1500, 1500)
         bridge.send_signal(signal.SIGTERM)
-        bridge.wait(10)
+        bridge.wait(EXIT_S)
         assert _outputs(client) == (1500, 1500, 1500)
         client.close()
     finally:

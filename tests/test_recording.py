@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import rerun.chunk as rrc
+from host_load import EXIT_S
 from mcap.reader import make_reader
 
 from hil.bench.launcher import Bench, run_bench
@@ -79,7 +80,7 @@ def live_run(tmp_path_factory):
     )
     time.sleep(1.0)
     receiver.send_signal(signal.SIGINT)
-    receiver.wait(30)
+    receiver.wait(EXIT_S)
     return {
         "summary": summary,
         "out": out,
@@ -281,9 +282,9 @@ def test_serve_web_keeps_serving_the_replay_after_it_ends(live_run, tmp_path):
     finally:
         if client is not None:
             client.send_signal(signal.SIGINT)
-            client.wait(20)
+            client.wait(EXIT_S)
         proc.send_signal(signal.SIGINT)
-        proc.wait(30)
+        proc.wait(EXIT_S)
     assert proc.returncode == 0
     time.sleep(0.5)
     assert not _listening(parsed.port) and not _listening(grpc_port)  # Ctrl-C stopped the servers
@@ -435,7 +436,7 @@ def test_a_served_web_viewer_dies_with_the_command_that_started_it(tmp_path):
         served = int(line)
         os.kill(served, 0)  # it runs
         owner.send_signal(signal.SIGKILL)
-        owner.wait(10)
+        owner.wait(EXIT_S)
         deadline = time.monotonic() + 10
         while time.monotonic() < deadline:
             try:

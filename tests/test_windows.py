@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from host_load import EXIT_S
 
 from hil.io.protocol import (
     FIELDS,
@@ -185,7 +186,7 @@ def _stop(
     finally:
         if proc.poll() is None:
             proc.kill()
-            proc.wait(5)
+            proc.wait(EXIT_S)
 
 
 def _report(path: Path, name: str) -> dict:
