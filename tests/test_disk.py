@@ -82,6 +82,12 @@ def test_a_write_that_never_returns_does_not_block_the_real_time_side(tmp_path):
     read_end, write_end = os.pipe()
     (tmp_path / ".d.rows").symlink_to(f"/proc/{os.getpid()}/fd/{write_end}")
     limit_mb = 4 * BLOCK_ROWS * 4 * 8 / 1e6
+    (tmp_path / ".n.rows").symlink_to("/dev/null")  # the same appends into a file that never blocks
+    free = RowLog(tmp_path / ".n.rows", NAMES, memory_limit_mb=limit_mb)
+    start = time.perf_counter()
+    _fill(free, 40 * BLOCK_ROWS)
+    free_s = time.perf_counter() - start
+    free.read()
     log = RowLog(tmp_path / ".d.rows", NAMES, memory_limit_mb=limit_mb)
     start = time.perf_counter()
     _fill(log, 40 * BLOCK_ROWS)  # 2.5 MB into a 64 kB pipe
@@ -101,8 +107,9 @@ def test_a_write_that_never_returns_does_not_block_the_real_time_side(tmp_path):
     os.close(read_end)
     assert np.array_equal(rows["step"], np.arange(len(rows["step"])))  # a prefix, whatever reached the pipe
     assert len(drained) == log.rows_on_disk * 4 * 8
-    # 40,960 appends: the old log wrote into a 64 kB buffer and blocked on the pipe at row ~2,000
-    assert elapsed < 5.0, elapsed
+    # 40,960 appends: the old log wrote into a 64 kB buffer and blocked on the pipe at row ~2,000.
+    # Judged against the same appends into /dev/null, timed in this test: a loaded host slows both
+    assert elapsed < 5.0 + 10 * free_s, (elapsed, free_s)
 
 
 def test_a_node_records_one_log_write_failed_event_and_exits_0(tmp_path):

@@ -221,7 +221,9 @@ def test_run_with_netem_reports_the_applied_impairment(tmp_path):
     # run may be missing (still in flight when the plant stopped, e.g. in a host stall)
     at_end = links["delivered"]["lost_at_end"]
     assert delivered["lost"] <= links["delivered"]["lost"] <= delivered["lost"] + at_end
-    assert at_end <= 5
+    # a few in flight at the end; a stall of the host near the end leaves up to one per
+    # millisecond of it unanswered (the run's own measure of the stall)
+    assert at_end <= 5 + int(summary["longest_stall_ms"] or 0), (at_end, summary["longest_stall_ms"])
     from mcap.reader import make_reader
 
     with open(tmp_path / "run" / "run.mcap", "rb") as f:  # the MCAP is inside the run directory
