@@ -30,6 +30,17 @@ def rss_mb(pid: int) -> float:
     raise AssertionError(f"no VmRSS for {pid}")
 
 
+def kernel_drops(port: int) -> int:
+    """The datagrams the kernel dropped at the 127.0.0.1 UDP socket on ``port`` because it was full
+    (the ``drops`` column of /proc/net/udp)."""
+    local = f"0100007F:{port:04X}"
+    for line in Path("/proc/net/udp").read_text().splitlines()[1:]:
+        fields = line.split()
+        if fields[1] == local:
+            return int(fields[-1])
+    raise AssertionError(f"no UDP socket on 127.0.0.1:{port}")
+
+
 def junk_from_ports(target: tuple[str, int], ports: range, batch: int = 500) -> int:
     """One junk datagram from each port of ``ports`` (bound on 127.0.0.1; ports in use are skipped),
     ``batch`` sockets open at a time. Returns how many were sent."""
@@ -144,6 +155,7 @@ def test_junk_from_20000_source_ports_costs_the_plant_no_memory(tmp_path):
         sent = junk_from_ports(plant, range(20000, 40000))
         time.sleep(0.5)
         grown = rss_mb(proc.pid) - before
+        dropped = kernel_drops(plant[1])  # before the socket closes with the plant
         controller = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         controller.sendto(encode(MessageType.CONTROL, 0, 0, 0, code=ControlCode.STOP), plant)
         controller.close()
@@ -154,10 +166,16 @@ def test_junk_from_20000_source_ports_costs_the_plant_no_memory(tmp_path):
             proc.wait(EXIT_S)
         sink.close()
     assert sent >= 19000
-    assert grown < 2.0, f"the plant grew by {grown:.1f} MB"
     report = json.loads((tmp_path / "plant.json").read_text())
     link = report["links"]["delivered"]
-    assert link["rejected"] + report["rate_limited"] >= sent * 0.99  # the kernel may drop a few
+    # every datagram is accounted for: read and counted by the plant, or dropped by the kernel
+    # when the plant's socket was full (a loaded host reads it late; /proc/net/udp counts those)
+    read = link["rejected"] + report["rate_limited"]
+    assert read + dropped >= sent, (read, dropped, sent)
+    assert grown < 2.0, f"the plant grew by {grown:.1f} MB"
+    # 10,000 sources read would have grown the old table by 3.4 MB, over the 2 MB: still decisive
+    if read < sent / 2:
+        pytest.skip(f"the host let the plant read {read} of {sent} datagrams (the kernel dropped {dropped})")
 
 
 @pytest.mark.bench
