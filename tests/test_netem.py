@@ -5,11 +5,11 @@ deterministic lockstep delay equal to the in-process actuation delay."""
 from __future__ import annotations
 
 import socket
-import time
 from dataclasses import replace
 
 import numpy as np
 import pytest
+from host_load import EXIT_S
 from scipy import stats
 
 from hil.bench.launcher import run_bench
@@ -126,29 +126,31 @@ def test_corrupted_packets_are_rejected_downstream():
 
 
 def test_zero_impairment_through_a_real_proxy_keeps_order_and_loses_nothing():
+    """2000 datagrams in windows of 100: each window is sent at once, then read back before the
+    next, so the proxy's socket never holds more than a window (a loaded host that reads it late
+    cannot overflow it: a loss here is the proxy's)."""
     receiver = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    receiver.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)  # read only at the end
+    receiver.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
     receiver.bind(("127.0.0.1", 0))
-    receiver.settimeout(2.0)
+    receiver.settimeout(EXIT_S)
     proxy = NetemProxy(("127.0.0.1", free_ports(1)[0]), receiver.getsockname(), parse(""))
     import threading
 
-    thread = threading.Thread(target=proxy.run, args=(4.0,), daemon=True)
+    thread = threading.Thread(target=proxy.run, args=(10 * EXIT_S,), daemon=True)  # stopped below
     thread.start()
     sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    n = 2000
-    for k in range(n):
-        sender.sendto(k.to_bytes(4, "little"), proxy.address)
-        if k % 100 == 0:
-            time.sleep(0.002)
+    n, window = 2000, 100
     got = []
     try:
-        while len(got) < n:
-            got.append(int.from_bytes(receiver.recv(64), "little"))
+        for first in range(0, n, window):
+            for k in range(first, first + window):
+                sender.sendto(k.to_bytes(4, "little"), proxy.address)
+            while len(got) < first + window:
+                got.append(int.from_bytes(receiver.recv(64), "little"))
     except TimeoutError:
         pass
     proxy.stop = True
-    thread.join(5)
+    thread.join(EXIT_S)
     assert got == list(range(n))
     assert proxy.impair["forward"].stats.lost == 0 and proxy.impair["forward"].stats.reordered == 0
 
