@@ -216,7 +216,10 @@ def test_run_with_netem_reports_the_applied_impairment(tmp_path):
     assert state["packets"] == summary["links"]["state"]["sent"] and state["lost"] == 0
     assert 2.9 < state["delay_ms"]["mean"] < 3.1
     delivered = summary["netem"]["delivered"]["report"]["forward"]
-    assert 0.05 < delivered["lost"] / delivered["packets"] < 0.15
+    # 10 % loss, within 4 sigma of the packets the proxy saw: a loaded host that starves the loop
+    # leaves fewer of them (a run answered 86 steps of 1500, and lost 14), not a wider loss
+    n = delivered["packets"]
+    assert n > 0 and abs(delivered["lost"] / n - 0.1) < 4 * np.sqrt(0.1 * 0.9 / n), (delivered["lost"], n)
     links = summary["links"]
     assert links["delivered"]["sent"] == links["delivered"]["received"] + links["delivered"]["lost"]
     # every datagram the proxy dropped is counted lost; beyond those, only the last few of the
