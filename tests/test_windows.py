@@ -182,7 +182,7 @@ def _stop(
     """Stop a process; ``code``: the exit it must give (3 when it recorded a failing event)."""
     sock.sendto(encode(MessageType.CONTROL, 0, 0, 0, code=ControlCode.STOP, key=key), address)
     try:
-        assert proc.wait(timeout=15) == code
+        assert proc.wait(timeout=EXIT_S) == code
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -313,13 +313,15 @@ def test_a_delivered_stamped_an_hour_ahead_does_not_make_the_real_ones_replays(t
     )  # fmt: skip
     hour = 3600 * 10**9
     seq = 0
+    answered: set[int] = set()
     try:
-        for _ in range(80):
+        while 79 not in answered:  # a state sent again (the plant's resend when the answer is late
+            # on a loaded host) is answered again: a duplicate, which the plant discards
             state = decode(sock.recvfrom(4096)[0], {MessageType.STATE}, key)
             k = state.step
             values = _values(MessageType.DELIVERED)
             values[0] = k + 1.0
-            if k in (20, 40):
+            if k in (20, 40) and k not in answered:
                 ahead = _values(MessageType.DELIVERED, 7e5)
                 step = k - 5 if k == 20 else k
                 stamp = time.time_ns() + hour
@@ -333,7 +335,8 @@ def test_a_delivered_stamped_an_hour_ahead_does_not_make_the_real_ones_replays(t
                 encode(MessageType.DELIVERED, seq, k, state.sim_time_ns, values=values, key=key), plant
             )
             seq += 1
-        assert proc.wait(timeout=15) == 0
+            answered.add(k)
+        assert proc.wait(timeout=EXIT_S) == 0
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -375,7 +378,7 @@ def test_a_spoofer_never_wins_the_race_for_a_step_whose_state_was_not_sent(tmp_p
             sock.sendto(encode(MessageType.DELIVERED, k, k, state.sim_time_ns, values=values), plant)
             if k == 29:
                 break
-        assert proc.wait(timeout=15) == 0
+        assert proc.wait(timeout=EXIT_S) == 0
     finally:
         if proc.poll() is None:
             proc.kill()
