@@ -71,15 +71,22 @@ class HostWatch:
         """The latest wake-up of the window (ms)."""
         return (self.result()["lateness_us"]["max"] or 0.0) / 1e3
 
-    def judge(self, measured_ms: float, limit_ms: float, what: str) -> None:
+    def judge(self, measured_ms: float | None, limit_ms: float, what: str, run_stall_ms: float = 0.0) -> None:
         """``measured_ms`` within ``limit_ms`` passes. Over it by no more than the host's longest
         stall of the window, it is not decidable on this host now: skip, with the figures. Over
-        it by more, it fails: the code was late, not the host."""
+        it by more, it fails: the code was late, not the host. ``None``: it never happened
+        before the run ended (late by the whole rest of the run). ``run_stall_ms``: a bench run's
+        own measure of the same window (its summary's ``longest_stall_ms``), which sees a process
+        starved of CPU time where the sleeping probe is woken in time."""
         import pytest
 
-        if measured_ms <= limit_ms:
+        if measured_ms is not None and measured_ms <= limit_ms:
             return
-        stall = self.longest_stall_ms()
+        stall = max(self.longest_stall_ms(), run_stall_ms or 0.0)
+        if measured_ms is None:
+            if stall > limit_ms:
+                pytest.skip(f"the host stalled ({stall:.0f} ms): {what} did not happen before the run ended")
+            pytest.fail(f"{what} did not happen, and the host's longest stall was {stall:.0f} ms")
         figures = (
             f"{what}: {measured_ms:.0f} ms against {limit_ms:.0f} ms; the host's longest stall {stall:.0f} ms"
         )

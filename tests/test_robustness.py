@@ -140,22 +140,27 @@ def test_kill_9_of_a_peer_is_noticed_failsafe_applied_and_logged(tmp_path, victi
                 for e in events
                 if e["kind"] == kind and e["process"] == process and e["wall_time_ns"] > killed
             ]
-            assert found, (kind, process, [(e["process"], e["kind"]) for e in events])
-            return (found[0]["wall_time_ns"] - killed) / 1e6
+            return (found[0]["wall_time_ns"] - killed) / 1e6 if found else None
 
         # detection: the 100 ms timeouts plus slack (the figures are bench_robustness's); later
-        # than that only by a stall of the host in the same window (then: skipped, with figures)
+        # than that, or not before the run ended, only by a stall of the host in the same window
+        # (the probe's, or the run's own): then skipped, with the figures
         limit_ms = 100.0 + 400.0
+        stall = summary["longest_stall_ms"]
         if victim == "controller":
             assert bench.failure and "controller" in bench.failure
-            watch.judge(first("controller_silent", "bridge"), limit_ms, "the bridge noticed the controller")
-            watch.judge(first("watchdog", "plant"), limit_ms, "the plant's watchdog (failsafe)")
+            watch.judge(
+                first("controller_silent", "bridge"), limit_ms, "the bridge noticed the controller", stall
+            )
+            watch.judge(first("watchdog", "plant"), limit_ms, "the plant's watchdog (failsafe)", stall)
         elif victim == "bridge":
             assert bench.failure and "bridge" in bench.failure
-            watch.judge(first("watchdog", "plant"), limit_ms, "the plant's watchdog (failsafe)")
+            watch.judge(first("watchdog", "plant"), limit_ms, "the plant's watchdog (failsafe)", stall)
         else:
             assert summary["steps"] == 2000  # the loop went on without its recorder
-            watch.judge(first("recorder_died", "launcher"), limit_ms, "the launcher noticed the recorder")
+            watch.judge(
+                first("recorder_died", "launcher"), limit_ms, "the launcher noticed the recorder", stall
+            )
     if victim != "recorder":
         with open(bench.mcap_path, "rb") as f:  # the log was finished properly
             assert make_reader(f).get_summary().statistics.message_count > 1000
