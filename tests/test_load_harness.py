@@ -65,3 +65,32 @@ def test_the_load_count_is_checked():
     for bad in ("x", "-1", str(4 * cpus + 1)):
         with pytest.raises(pytest.UsageError, match="--load-cpus"):
             _load_count(bad)
+
+
+def test_the_watch_passes_skips_or_fails_by_the_hosts_stall():
+    """HostWatch.judge: in time passes; late by no more than the host's stall skips; late by more,
+    or never, on a host that did not stall that long, fails."""
+    from host_load import HostWatch
+
+    watch = HostWatch.__new__(HostWatch)  # its figures given, not measured
+    watch._result = {"lateness_us": {"max": 50_000.0}}  # the host stalled a sleeper 50 ms
+    watch.judge(90.0, 100.0, "in time")
+    with pytest.raises(pytest.skip.Exception, match="the host stalled"):
+        watch.judge(140.0, 100.0, "late by 40 ms")
+    with pytest.raises(pytest.fail.Exception, match="not by the host's stall"):
+        watch.judge(200.0, 100.0, "late by 100 ms")
+    with pytest.raises(pytest.skip.Exception):
+        watch.judge(200.0, 100.0, "late by 100 ms, the run stalled 150 ms", run_stall_ms=150.0)
+    with pytest.raises(pytest.skip.Exception):
+        watch.judge(None, 10.0, "never, within a stall longer than its limit")
+    with pytest.raises(pytest.fail.Exception, match="did not happen"):
+        watch.judge(None, 100.0, "never")
+
+
+def test_the_watch_runs_the_host_checks_timer_probe():
+    from host_load import HostWatch
+
+    with HostWatch(0.3) as watch:
+        result = watch.result()
+    assert result["period_us"] == 1000.0 and result["wake_ups"] == 300
+    assert watch.longest_stall_ms() == result["lateness_us"]["max"] / 1e3 >= 0.0
