@@ -5,11 +5,11 @@ deterministic lockstep delay equal to the in-process actuation delay."""
 from __future__ import annotations
 
 import socket
-import time
 from dataclasses import replace
 
 import numpy as np
 import pytest
+from host_load import EXIT_S
 from scipy import stats
 
 from hil.bench.launcher import run_bench
@@ -126,29 +126,31 @@ def test_corrupted_packets_are_rejected_downstream():
 
 
 def test_zero_impairment_through_a_real_proxy_keeps_order_and_loses_nothing():
+    """2000 datagrams in windows of 100: each window is sent at once, then read back before the
+    next, so the proxy's socket never holds more than a window (a loaded host that reads it late
+    cannot overflow it: a loss here is the proxy's)."""
     receiver = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    receiver.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)  # read only at the end
+    receiver.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
     receiver.bind(("127.0.0.1", 0))
-    receiver.settimeout(2.0)
+    receiver.settimeout(EXIT_S)
     proxy = NetemProxy(("127.0.0.1", free_ports(1)[0]), receiver.getsockname(), parse(""))
     import threading
 
-    thread = threading.Thread(target=proxy.run, args=(4.0,), daemon=True)
+    thread = threading.Thread(target=proxy.run, args=(10 * EXIT_S,), daemon=True)  # stopped below
     thread.start()
     sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    n = 2000
-    for k in range(n):
-        sender.sendto(k.to_bytes(4, "little"), proxy.address)
-        if k % 100 == 0:
-            time.sleep(0.002)
+    n, window = 2000, 100
     got = []
     try:
-        while len(got) < n:
-            got.append(int.from_bytes(receiver.recv(64), "little"))
+        for first in range(0, n, window):
+            for k in range(first, first + window):
+                sender.sendto(k.to_bytes(4, "little"), proxy.address)
+            while len(got) < first + window:
+                got.append(int.from_bytes(receiver.recv(64), "little"))
     except TimeoutError:
         pass
     proxy.stop = True
-    thread.join(5)
+    thread.join(EXIT_S)
     assert got == list(range(n))
     assert proxy.impair["forward"].stats.lost == 0 and proxy.impair["forward"].stats.reordered == 0
 
@@ -214,14 +216,19 @@ def test_run_with_netem_reports_the_applied_impairment(tmp_path):
     assert state["packets"] == summary["links"]["state"]["sent"] and state["lost"] == 0
     assert 2.9 < state["delay_ms"]["mean"] < 3.1
     delivered = summary["netem"]["delivered"]["report"]["forward"]
-    assert 0.05 < delivered["lost"] / delivered["packets"] < 0.15
+    # 10 % loss, within 4 sigma of the packets the proxy saw: a loaded host that starves the loop
+    # leaves fewer of them (a run answered 86 steps of 1500, and lost 14), not a wider loss
+    n = delivered["packets"]
+    assert n > 0 and abs(delivered["lost"] / n - 0.1) < 4 * np.sqrt(0.1 * 0.9 / n), (delivered["lost"], n)
     links = summary["links"]
     assert links["delivered"]["sent"] == links["delivered"]["received"] + links["delivered"]["lost"]
     # every datagram the proxy dropped is counted lost; beyond those, only the last few of the
     # run may be missing (still in flight when the plant stopped, e.g. in a host stall)
     at_end = links["delivered"]["lost_at_end"]
     assert delivered["lost"] <= links["delivered"]["lost"] <= delivered["lost"] + at_end
-    assert at_end <= 5
+    # a few in flight at the end; a stall of the host near the end leaves up to one per
+    # millisecond of it unanswered (the run's own measure of the stall)
+    assert at_end <= 5 + int(summary["longest_stall_ms"] or 0), (at_end, summary["longest_stall_ms"])
     from mcap.reader import make_reader
 
     with open(tmp_path / "run" / "run.mcap", "rb") as f:  # the MCAP is inside the run directory
