@@ -480,7 +480,8 @@ class ControllerClient(PeriodicReceiver):
                 self.node.event(
                     "plant_silent", max(self.order.last_step, 0) * self.h, silent_ms=silent_for * 1e3
                 )
-            if silent_for > self.args.exit_after_s:  # give up: a clean stop, a failed loop
+            # give up: a clean stop, a failed loop (before the first state, the others may still start)
+            if silent_for > (self.args.exit_after_s if started else self.args.start_timeout_s):
                 self.node.event(
                     "peer_lost", max(self.order.last_step, 0) * self.h, silent_s=silent_for,
                     reason="no state from the plant",

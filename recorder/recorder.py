@@ -232,15 +232,14 @@ class Recorder:
         if self.live is not None:
             self.node.log.info("foxglove live view on %s (layout %s)", self.live.url, LAYOUT)
         last_flush = last_data = time.monotonic()
+        limit = self.args.start_timeout_s  # before the first datagram the others may still start
         try:
             while not self.stop:
                 if self.endpoint.wait_readable(0.02):
                     self.endpoint.receive_all(self.handle)
-                    last_data = time.monotonic()
-                elif time.monotonic() - last_data > self.args.exit_after_s:
-                    self.node.log.warning(
-                        "no telemetry for %.0f s: finishing the file", self.args.exit_after_s
-                    )
+                    last_data, limit = time.monotonic(), self.args.exit_after_s
+                elif time.monotonic() - last_data > limit:
+                    self.node.log.warning("no telemetry for %.0f s: finishing the file", limit)
                     break
                 if time.monotonic() - last_flush > self.args.flush_s:
                     self.viewer.flush()

@@ -262,7 +262,8 @@ class ServoBridge(PeriodicReceiver):
                 )
                 if hasattr(self.actuator, "neutral"):  # a real vehicle's servos go to neutral
                     self.actuator.neutral(max(self.order.last_step, 0) * self.h)
-            if quiet > self.args.exit_after_s:  # give up: a clean stop, a failed loop
+            # give up: a clean stop, a failed loop (before the first command, the others may still start)
+            if quiet > (self.args.exit_after_s if started else self.args.start_timeout_s):
                 self.node.event(
                     "peer_lost", max(self.order.last_step, 0) * self.h, silent_s=quiet,
                     reason="no command from the controller",

@@ -11,6 +11,7 @@ import os
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -529,3 +530,24 @@ def test_a_forged_applied_torque_beyond_the_actuations_reach_is_refused(tmp_path
     assert reasons == {"implausible": 3}
     kinds = [(e["kind"], e.get("reason")) for e in report["events"] if e["kind"] == "measurement_rejected"]
     assert kinds == [("measurement_rejected", "applied_torque_bound")]  # 3 in 0.1 s: one event
+
+
+@pytest.mark.bench
+def test_a_peer_waits_for_its_first_datagram_longer_than_for_a_silent_one(tmp_path):
+    """A controller that is ready before the plant (a 9-DOF plant compiling on a loaded host took
+    60 s) waits --start-timeout-s for its first state, not --exit-after-s: it used to give up 30 s
+    after its own READY while the launcher still waited for the plant. Alive after 4 exit-after
+    periods (a busy host only delays an exit), then it gives up by itself: peer_lost, exit 3."""
+    proc, _ = _spawn(
+        "controller_client.client",
+        ["--scenario", "demo_realtime", "--bridge", "127.0.0.1:9", "--out", str(tmp_path), "--poll", "block",
+         "--exit-after-s", "0.25", "--start-timeout-s", "2"],
+    )  # fmt: skip
+    time.sleep(1.0)
+    alive = proc.poll() is None
+    code = _finish(proc)
+    assert alive
+    assert code == EXIT_LOOP_FAILED
+    report = json.loads((tmp_path / "controller.json").read_text())
+    lost = [e for e in report["events"] if e["kind"] == "peer_lost"]
+    assert len(lost) == 1 and lost[0]["silent_s"] >= 2.0

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from hil.realtime.options import PROCESS_OPTIONS, WATCHDOG, Option, option, output_dir
-from hil.realtime.timing import PEER_TIMEOUT_MS, check_time_scale
+from hil.realtime.timing import PEER_TIMEOUT_MS, READY_TIMEOUT_S, check_time_scale
 
 PROCESSES = ("plant", "controller", "bridge")
 MODULES = {
@@ -127,7 +127,7 @@ class BenchOptions(_RunOptions):
     :data:`RUN_OPTIONS`: the names and defaults of the command line), and the settings below,
     which only code sets."""
 
-    ready_timeout_s: float = 120.0
+    ready_timeout_s: float = READY_TIMEOUT_S  # every process READY by then (< the peers' START_TIMEOUT_S)
     # block | busy | expect; default: busy in lockstep; in real time the plant blocks (its timer
     # decides) and the controller and bridge expect the next periodic datagram
     poll: str | None = None

@@ -21,7 +21,7 @@ from typing import Any, NoReturn
 from hil.config.limits import MAX_DURATION_S, MAX_RATE_HZ
 from hil.config.loading import output_problem
 from hil.core.controllers import CONTROLLERS
-from hil.realtime.timing import PEER_TIMEOUT_MS, time_scale
+from hil.realtime.timing import PEER_TIMEOUT_MS, START_TIMEOUT_S, time_scale
 from hil.realtime.transport import STRATEGIES
 
 HOST = "127.0.0.1"
@@ -434,6 +434,12 @@ PEER_TIMEOUT = option(
 EXIT_AFTER = option(
     "--exit-after-s", type=POSITIVE, default=30.0, help="give up after this long without the peer (s)"
 )
+START_TIMEOUT = option(
+    "--start-timeout-s",
+    type=POSITIVE,
+    default=START_TIMEOUT_S,
+    help="give up after this long without a first datagram (s): the others may still be starting",
+)
 VEHICLE = option(
     "--vehicle",
     run=True,
@@ -610,6 +616,7 @@ CONTROLLER_CLIENT = (
     peer("--bridge", "bridge", "commands"),
     PEER_TIMEOUT,
     EXIT_AFTER,
+    START_TIMEOUT,
     *node_options(("block", "busy", "spin", "expect")),
 )
 BRIDGE = (
@@ -660,6 +667,7 @@ BRIDGE = (
     TORQUE_LIMIT,
     PEER_TIMEOUT,
     EXIT_AFTER,
+    START_TIMEOUT,
     *node_options(("block", "busy", "spin", "expect")),
 )
 RECORDER = (
@@ -707,6 +715,7 @@ RECORDER = (
     ),
     option("--flush-s", type=POSITIVE, default=0.1, help="Rerun batch interval (s)"),
     option("--exit-after-s", type=POSITIVE, default=60.0, help="finish after this long without data (s)"),
+    START_TIMEOUT,
     option("--run-dir", type=output_dir, help="run directory whose reports give the events at the end"),
     *node_options(("block",), recorder=False),
 )

@@ -32,6 +32,15 @@ PEER_TIMEOUT_MS = 100.0
 MIN_TIMEOUT_STEPS = 5  # a silence timeout must span this many wall periods, or every stall fires it
 
 
+READY_TIMEOUT_S = 120.0
+"""How long ``hil run`` waits for every process to say READY before it gives up: a 9-DOF plant
+compiling on a loaded host has taken 60 s."""
+START_TIMEOUT_S = READY_TIMEOUT_S + 30.0
+"""How long a peer waits for its first datagram before it gives up (``--start-timeout-s``): longer
+than the launcher's READY wait, since a peer that is ready first waits for the slowest to start.
+After the first datagram, ``--exit-after-s`` counts."""
+
+
 MAX_TIME_SCALE = 20.0
 """The fastest time scale: at 1 kHz a step then lasts 50 us of wall time, about a UDP round trip
 here. Faster, the loop cannot answer and only stale states arrive; lockstep runs as fast as the
