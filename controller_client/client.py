@@ -36,7 +36,14 @@ import numpy as np
 
 from hil.config.scenario import build_actuation, build_control, build_reference, cases, feed_back
 from hil.core.actuation import applied_reach
-from hil.core.controllers.base import ControlOutput, ControlStackLike, LawFailure
+from hil.core.controllers.base import (
+    ControlOutput,
+    ControlStackLike,
+    LawFailure,
+    checked_output,
+    law_exit,
+    on_sigint,
+)
 from hil.core.plants.base import Measurement
 from hil.core.plausibility import (
     EventThrottle,
@@ -143,7 +150,6 @@ class LawWatch:
         self.cpu_ns = array("q")  # per step, 8 bytes each
         self.wall_ns = array("q")
         self.blocked = 0  # of the overruns: steps in which the law blocked (wall time, not CPU)
-        self.interrupted = False  # SIGINT came to this process (see step)
 
     def _count(self, kind: str, t: float, **detail) -> None:
         self.counts[kind] += 1
@@ -172,8 +178,8 @@ class LawWatch:
             out = ControlOutput(np.zeros(3))
         except (SystemExit, KeyboardInterrupt, GeneratorExit) as exc:
             # the law's own (a SystemExit, an exit() in it): never an end of the client. A Ctrl-C
-            # of the process itself (interrupted, set by the handler of SIGINT) still ends it.
-            if isinstance(exc, KeyboardInterrupt) and self.interrupted:
+            # of the process itself (SIGINT, noted by on_sigint) still ends it.
+            if not law_exit(exc):
                 raise
             self._count("law_error", t, reason=f"{self.name} raised {type(exc).__name__}: {exc}")
             out = ControlOutput(np.zeros(3))
@@ -200,23 +206,6 @@ class LawWatch:
             "errors": self.counts["law_error"],
             "nonfinite": self.counts["command_nonfinite"],
         }
-
-
-def checked_output(out: ControlOutput, name: str) -> ControlOutput:
-    """The law's bound and breached flags checked as :class:`PluginLaw` checks its torque: each
-    ``None`` or three real numbers per axis; anything else is the law's failure (``law_error``),
-    never a crash of the client (the bound goes into the COMMAND payload, (3,) per field)."""
-    for field in ("bound", "breached"):
-        value = getattr(out, field)
-        if value is None or (isinstance(value, np.ndarray) and value.shape == (3,)):
-            continue  # the built-in laws' (no cost per step)
-        try:
-            given = np.asarray(value, dtype=float)
-        except (ValueError, TypeError) as exc:
-            raise LawFailure("law_error", f"{name} returned a {field} that is no array: {exc}") from None
-        if given.shape != (3,):
-            raise LawFailure("law_error", f"{name} returned a {field} of shape {given.shape}, not (3,)")
-    return out
 
 
 def law_budget_ns(args: argparse.Namespace, period_ns: int) -> int:
@@ -446,15 +435,10 @@ class ControllerClient(PeriodicReceiver):
             arrays[f"diagnostic_{name}_step"] = np.asarray(steps, dtype=np.int64)
         return arrays
 
-    def on_interrupt(self, signum, frame) -> None:
-        """SIGINT to this process: a KeyboardInterrupt that ends it, even inside the law (which
-        may raise KeyboardInterrupt of its own: that one is the law's failure)."""
-        self.law.interrupted = True
-        raise KeyboardInterrupt
-
     def main(self) -> int:
         if threading.current_thread() is threading.main_thread():
-            signal.signal(signal.SIGINT, self.on_interrupt)
+            # SIGINT ends the client, even inside the law; the law's own KeyboardInterrupt is its failure
+            signal.signal(signal.SIGINT, on_sigint)
         self.warm_up()
         self.reference.reset()
         self.node.ready(self.endpoint.address)
@@ -496,10 +480,10 @@ class ControllerClient(PeriodicReceiver):
         here fails in the loop too, where it is counted: not here."""
         try:
             self.control.step(0.0, Measurement(np.zeros(3), np.zeros(3)), self.reference.sample(0.0), self.h)
-        except (LawFailure, SystemExit, GeneratorExit):
+        except LawFailure:
             pass
-        except KeyboardInterrupt:
-            if self.law.interrupted:
+        except (SystemExit, KeyboardInterrupt, GeneratorExit) as exc:
+            if not law_exit(exc):
                 raise
         self.control.reset()
 

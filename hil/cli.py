@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import threading
 from pathlib import Path
 
 from hil.config.loading import ConfigError, OptionError
@@ -674,6 +675,12 @@ def _version() -> str:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     prog = f"hil {argv[0]}" if argv and not argv[0].startswith("-") else "hil"
+    import signal
+
+    from hil.core.controllers.base import on_sigint
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, on_sigint)  # a Ctrl-C, told from a user's law's own KeyboardInterrupt
     try:
         if argv and argv[0] in PASS_THROUGH:
             import importlib
@@ -689,6 +696,9 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, OptionError) as exc:  # one line, exit 2 (health.EXIT_USAGE), nothing started
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # a Ctrl-C: one line, the shell's code for SIGINT
+        print(f"{prog}: interrupted", file=sys.stderr)
+        return 130
     except BrokenPipeError:  # `hil scenarios | head`: the reader left; no traceback (Python docs' recipe)
         import os
 

@@ -319,9 +319,14 @@ def test_a_law_that_exits_interrupts_or_returns_a_bad_bound_is_a_law_error(name,
     assert len(events) == 1 and said in events[0]["reason"], events
     assert verdict(node.events)[0] == FAILED_VERDICT
     if name == "InterruptingLaw":
-        watch.interrupted = True  # the process's own SIGINT (the client's handler sets it)
-        with pytest.raises(KeyboardInterrupt):
-            watch.step(stack, 0.1, zero, reference.sample(0.1), 1e-3)
+        from hil.core.controllers.base import Interrupts
+
+        Interrupts.seen = True  # the process's own SIGINT (on_sigint, the handler, sets it)
+        try:
+            with pytest.raises(KeyboardInterrupt):
+                watch.step(stack, 0.1, zero, reference.sample(0.1), 1e-3)
+        finally:
+            Interrupts.seen = False
 
 
 @pytest.mark.bench
@@ -653,3 +658,23 @@ def test_a_law_that_blocks_is_its_own_overrun_not_the_hosts_stall():
         assert report["cpu_us"]["p50"] < 1000  # the CPU budget alone would never have seen it
     overrun = [e for e in node.events if e["kind"] == "law_overrun"]
     assert not overrun  # the compiled law, last: none
+
+
+@pytest.mark.parametrize(
+    ("name", "code", "said"),
+    [
+        ("ExitingLaw", 3, "raised SystemExit: the user's law called exit()"),
+        ("InterruptingLaw", 3, "raised KeyboardInterrupt"),
+        ("WrongBoundLaw", 3, "returned a bound of shape (2,), not (3,)"),
+        ("ExitingAtBuild", 2, "building and resetting the law raised SystemExit"),
+        ("InterruptingAtReset", 2, "raised KeyboardInterrupt in reset"),
+    ],
+)
+def test_hil_sim_takes_a_laws_exit_interrupt_or_wrong_bound_as_its_failure(capsys, name, code, said):
+    """In process as on the bench: an exit() in a law used to end `hil sim` silently with exit 0,
+    its own KeyboardInterrupt with a traceback, and a (2,) bound went through. Now each is the law's
+    failure: one line, exit 3 (in the run) or 2 (building or resetting it)."""
+    argv = ["sim", "iv_b2_fault_c", "--controller", user_law(name), "--smdo", "off", "--duration", "0.1"]
+    assert cli.main(argv) == code
+    err = capsys.readouterr().err.strip()
+    assert said in err and "Traceback" not in err and len(err.splitlines()) == 1, err

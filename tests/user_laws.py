@@ -142,3 +142,17 @@ class WrongBoundLaw(RaisingLaw):
     def step(self, t, measurement, reference, dt):
         bound = np.ones(2) if t >= FAIL_AFTER_S else np.ones(3)
         return ControlOutput(np.zeros(3), bound=bound, breached=np.zeros(3, dtype=bool))
+
+
+class ExitingAtBuild(RaisingLaw):
+    """Calls ``sys.exit`` in its constructor: a law that cannot be built (exit 2), not a silent end."""
+
+    def __init__(self, setup):
+        raise SystemExit(0)
+
+
+class InterruptingAtReset(RaisingLaw):
+    """Raises KeyboardInterrupt itself in reset: a law that cannot be reset (exit 2)."""
+
+    def reset(self):
+        raise KeyboardInterrupt

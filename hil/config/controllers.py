@@ -41,7 +41,7 @@ from pydantic import ConfigDict
 
 from hil.config.loading import ConfigError, validate
 from hil.core.controllers import CONTROLLERS
-from hil.core.controllers.base import ControllerSetup, PluginLaw, UserController
+from hil.core.controllers.base import ControllerSetup, PluginLaw, UserController, law_exit
 
 BUILTIN_CONTROLLERS = tuple(CONTROLLERS)
 ENTRY_POINT_GROUP = "parafoil_hil.controllers"
@@ -192,7 +192,9 @@ def _tried(choice: ControllerChoice, origin: str, where: str) -> ControllerChoic
     try:
         law = choice.build(TRIAL_SETUP)
         law.reset()
-    except Exception as exc:  # the user's code: any exception means the law cannot run
+    except BaseException as exc:  # the user's code: any exception (or its exit()) means it cannot run
+        if not isinstance(exc, Exception) and not law_exit(exc):
+            raise  # a Ctrl-C
         raise ConfigError(
             origin, where, f"{choice.name}: building and resetting the law raised {type(exc).__name__}: {exc}"
         ) from None

@@ -105,12 +105,52 @@ class LawFailure(RuntimeError):
         return (LawFailure, (self.kind, str(self)))
 
 
+class Interrupts:
+    """Whether this process was sent SIGINT (a Ctrl-C): set by :func:`on_sigint`, the handler the
+    command line and the controller client install. A KeyboardInterrupt that a user's law raises
+    itself is then told from a Ctrl-C: the first is the law's failure, the second ends the process."""
+
+    seen = False
+
+
+def on_sigint(signum: int, frame: object) -> None:
+    """SIGINT's handler: note it (:class:`Interrupts`), then interrupt as Python's default does."""
+    Interrupts.seen = True
+    raise KeyboardInterrupt
+
+
+def law_exit(exc: BaseException) -> bool:
+    """A ``BaseException`` out of a user's code that is the law's failure, not the process's end:
+    SystemExit (an ``exit()`` in the law), GeneratorExit, or a KeyboardInterrupt no SIGINT sent."""
+    if isinstance(exc, KeyboardInterrupt):
+        return not Interrupts.seen
+    return isinstance(exc, SystemExit | GeneratorExit)
+
+
+def checked_output(out: ControlOutput, name: str) -> ControlOutput:
+    """The law's bound and breached flags checked as :class:`PluginLaw` checks its torque: each
+    ``None`` or three real numbers per axis; anything else is the law's failure (``law_error``),
+    never a crash (the bound goes into the COMMAND payload, (3,) per field)."""
+    for name_of in ("bound", "breached"):
+        value = getattr(out, name_of)
+        if value is None or (isinstance(value, np.ndarray) and value.shape == (3,)):
+            continue  # the built-in laws' (no cost per step)
+        try:
+            given = np.asarray(value, dtype=float)
+        except (ValueError, TypeError) as exc:
+            raise LawFailure("law_error", f"{name} returned a {name_of} that is no array: {exc}") from None
+        if given.shape != (3,):
+            raise LawFailure("law_error", f"{name} returned a {name_of} of shape {given.shape}, not (3,)")
+    return out
+
+
 class PluginLaw:
     """A :class:`UserController` as a :class:`Controller`: the stack's law for a user's class.
 
     ``dt`` is the time since the law's previous evaluation (``setup.step_s`` after a reset), so a
-    gap of ``n`` steps gives ``n h``. A law that raises, or returns anything but a finite (3,)
-    torque, becomes a :class:`LawFailure` naming the law: never a torque on the plant.
+    gap of ``n`` steps gives ``n h``. A law that raises (an ``exit()`` or its own KeyboardInterrupt
+    included, :func:`law_exit`), or returns anything but a finite (3,) torque and a (3,) bound,
+    becomes a :class:`LawFailure` naming the law: never a torque on the plant.
     """
 
     def __init__(self, name: str, law: UserController, setup: ControllerSetup) -> None:
@@ -122,7 +162,12 @@ class PluginLaw:
 
     def reset(self) -> None:
         self._last_t = None
-        self.user_law.reset()
+        try:
+            self.user_law.reset()
+        except BaseException as exc:
+            if not law_exit(exc):
+                raise
+            raise LawFailure("law_error", f"{self.name} raised {type(exc).__name__} in reset: {exc}") from exc
 
     def compute(self, t: float, measurement: Measurement, reference: ReferenceSample) -> ControlOutput:
         dt = self.setup.step_s if self._last_t is None else t - self._last_t
@@ -135,7 +180,11 @@ class PluginLaw:
             out = self.user_law.step(t, seen, wanted, dt)
         except Exception as exc:  # the user's code: any exception is the law's failure
             raise LawFailure("law_error", f"{self.name} raised {type(exc).__name__}: {exc}") from exc
-        output = out if isinstance(out, ControlOutput) else ControlOutput(out)
+        except BaseException as exc:  # an exit() in the law, its own KeyboardInterrupt: its failure too
+            if not law_exit(exc):
+                raise
+            raise LawFailure("law_error", f"{self.name} raised {type(exc).__name__}: {exc}") from exc
+        output = checked_output(out if isinstance(out, ControlOutput) else ControlOutput(out), self.name)
         try:
             given = np.asarray(output.torque)
         except (ValueError, TypeError) as exc:  # a ragged sequence is no array
