@@ -66,7 +66,13 @@ class NetemProxy:
         reverse: NetemSpec | None = None,
         seed: int = 1,
         schedule: ReleaseSchedule | None = None,
+        accept_from: set[tuple[str, int]] | None = None,
     ) -> None:
+        # the link's senders (``--accept-from``; None: anyone): a datagram from another source is
+        # counted (``foreign``) and dropped, so that the proxy neither relays a flood to the
+        # receiver from an address the receiver trusts, nor sends the replies to whoever wrote last
+        self.accept_from = accept_from
+        self.foreign = 0
         self.front = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.front.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 21)
         self.front.bind(listen)
@@ -125,9 +131,15 @@ class NetemProxy:
             self.tokens -= 1.0
             self.reads += 1
             if forward:
+                if self.accept_from is not None and source not in self.accept_from:
+                    self.foreign += 1
+                    continue
                 self.client = source
                 target, out = self.forward, self.back
             elif self.client is None:
+                continue
+            elif source != self.forward:  # the back socket hears only from the link's receiver
+                self.foreign += 1
                 continue
             else:
                 target, out = self.client, self.front
@@ -236,6 +248,7 @@ class NetemProxy:
             "forward": {"spec": self.impair["forward"].spec.text, **self.impair["forward"].stats.as_dict()},
             "reverse": {"spec": self.impair["reverse"].spec.text, **self.impair["reverse"].stats.as_dict()},
             "release": self.release_report(),
+            "foreign": self.foreign,  # datagrams from a source that is not the link's: dropped
         }
 
     def save_records(self, path: Path) -> None:
@@ -264,6 +277,14 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--reverse", default="", help="spec for the replies (default: none)")
     parser.add_argument(
+        "--accept-from",
+        action="append",
+        type=checks.peer_address,
+        metavar="HOST:PORT",
+        help="relay only datagrams from this sender (repeatable; default: from anyone); the others "
+        "are counted (foreign) and dropped",
+    )
+    parser.add_argument(
         "--seed", type=checks.NON_NEGATIVE_INT, default=1, help="seed of the impairment's draws"
     )
     parser.add_argument("--duration", type=checks.POSITIVE, help="stop after this long (s)")
@@ -286,6 +307,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         spec, reverse = parse(" ".join(args.spec)), parse(args.reverse)
         listen, forward = parse_address(args.listen), parse_address(args.forward)
+        accept_from = {parse_address(a) for a in args.accept_from} if args.accept_from else None
     except ValueError as exc:
         print(f"hil netem: {exc}", file=sys.stderr)
         return 2
@@ -299,7 +321,9 @@ def main(argv: list[str] | None = None) -> int:
             "hil netem: 'steps N' is a lockstep delay applied by `hil run`, not by the proxy", file=sys.stderr
         )
         return 2
-    proxy = NetemProxy(listen, forward, spec, reverse, seed=args.seed, schedule=schedule)
+    proxy = NetemProxy(
+        listen, forward, spec, reverse, seed=args.seed, schedule=schedule, accept_from=accept_from
+    )
     try:
         refused = proxy.waiter.apply()
     except OSError as exc:

@@ -234,3 +234,42 @@ def test_run_with_netem_reports_the_applied_impairment(tmp_path):
     with open(tmp_path / "run" / "run.mcap", "rb") as f:  # the MCAP is inside the run directory
         events = [m for _, c, m in make_reader(f).iter_messages(topics=["/events"])]
     assert len(events) >= 5  # three fault segments and two netem reports
+
+
+def test_the_proxy_relays_only_its_links_sender_and_replies_go_only_to_it():
+    """With --accept-from (hil run gives each proxy its link's sender), a stranger's datagrams are
+    counted (foreign) and dropped: the proxy relayed a flood to the receiver from the one address
+    it trusts, and the last writer became the one the replies went to. The receiver's own replies
+    still reach the sender; a forged reply to the proxy's back socket is dropped."""
+    import threading
+
+    receiver, sender, stranger = (socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(3))
+    for s in (receiver, sender, stranger):
+        s.bind(("127.0.0.1", 0))
+        s.settimeout(EXIT_S)
+    proxy = NetemProxy(
+        ("127.0.0.1", free_ports(1)[0]), receiver.getsockname(), parse(""),
+        accept_from={sender.getsockname()},
+    )  # fmt: skip
+    thread = threading.Thread(target=proxy.run, args=(10 * EXIT_S,), daemon=True)  # stopped below
+    thread.start()
+    try:
+        sender.sendto(b"real-0", proxy.address)
+        data, back = receiver.recvfrom(64)  # back: the proxy's back socket
+        assert data == b"real-0"
+        for k in range(50):
+            stranger.sendto(b"junk", proxy.address)
+        stranger.sendto(b"forged reply", back)  # to the back socket, as if the receiver replied
+        sender.sendto(b"real-1", proxy.address)
+        assert receiver.recv(64) == b"real-1"  # the junk before it never came through
+        receiver.sendto(b"reply", back)
+        assert sender.recv(64) == b"reply"  # the reply goes to the sender, not to the stranger
+        stranger.settimeout(0.2)
+        with pytest.raises(TimeoutError):
+            stranger.recv(64)
+    finally:
+        proxy.stop = True
+        thread.join(EXIT_S)
+        for s in (receiver, sender, stranger):
+            s.close()
+    assert proxy.foreign == 51 and proxy.report()["foreign"] == 51

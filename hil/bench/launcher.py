@@ -335,7 +335,7 @@ class Bench:
             self._spawn("vehicle", command, plan.get("bridge"), env)
         for i, link in enumerate(self.proxied):
             name = f"netem-{link}"
-            receiver = LINKS[link][1]
+            sender, receiver = LINKS[link]
             command = [
                 sys.executable,
                 "-m",
@@ -344,6 +344,8 @@ class Bench:
                 f"127.0.0.1:{self.ports[name]}",
                 "--forward",
                 f"127.0.0.1:{self.ports[receiver]}",
+                "--accept-from",  # the link's sender only: no flood relayed, no replies hijacked
+                f"127.0.0.1:{self.ports[sender]}",
                 "--seed",
                 str(self.options.netem_seed + 10 * i),
                 "--report",
