@@ -518,3 +518,16 @@ def test_each_process_receives_the_values_of_the_run_options_it_has(tmp_path, ch
                 if name in ("plant", "recorder")
                 else ["127.0.0.1:41001", "127.0.0.1:41006"]
             )
+
+
+@pytest.mark.bench
+def test_the_summary_counts_time_in_the_runs_own_steps(tmp_path):
+    """At --rate 500 a 1 s run is 500 steps of 2 ms: the summary's times (duration, time outside
+    the bound, failsafe) used the scenario's 1 ms step and said 0.5 s."""
+    summary = run_bench(
+        BenchOptions(duration=1.0, mode="lockstep", rate=500.0, out=str(tmp_path), record=False),
+        log=lambda *_: None,
+    )
+    assert summary["steps"] == 500 and summary["rate_hz"] == 500.0
+    assert summary["tracking"]["duration_s"] == pytest.approx(1.0)
+    assert summary["loop"]["failsafe_limit_s"] > 0

@@ -8,6 +8,7 @@ not the controller, explains the time outside the bound, and gives the run's ver
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -39,9 +40,11 @@ def _by_step(steps: np.ndarray, values: np.ndarray, n: int, fill: float = np.nan
 
 
 def tracking_result(
-    scenario: Scenario, out: Path, controller: str, observer: bool, plant_model: str
+    scenario: Scenario, out: Path, controller: str, observer: bool, plant_model: str, h: float | None = None
 ) -> SimulationResult | None:
-    """Rebuild a :class:`SimulationResult` from the run's logged arrays (ground truth from the plant)."""
+    """Rebuild a :class:`SimulationResult` from the run's logged arrays (ground truth from the plant);
+    ``h``: the run's step (``--rate``; default the scenario's). The reference is the scenario's, as
+    the controller built it, sampled at the run's steps."""
     try:
         plant = np.load(out / "plant.npz")
         ctrl = np.load(out / "controller.npz")
@@ -50,7 +53,7 @@ def tracking_result(
     n = len(plant["step"])
     if n == 0:
         return None
-    h = scenario.scenario.step_s
+    h = scenario.scenario.step_s if h is None else h
     time_s = np.arange(n) * h
     truth = plant["truth"]  # (steps, STATE rows, 3): each step's STATE payload
     attitude, rate = truth[:, STATE_ROW["attitude"]], truth[:, STATE_ROW["attitude_rate"]]
@@ -496,22 +499,18 @@ def summarise(
     model = plant.get("plant_model") or options.plant_model or scenario.plant.model
     events = [dict(e, process=name) for name in PROCESSES for e in reports[name].get("events", [])]
     events += launcher_events or []
-    loop, failsafe = loop_integrity(out, plant, events, scenario.scenario.step_s)
-    result = tracking_result(scenario, out, controller, observer, model)
+    # the run's step: --rate's, which the plant reports, else the scenario's
+    h = 1.0 / plant["rate_hz"] if plant.get("rate_hz") else scenario.scenario.step_s
+    loop, failsafe = loop_integrity(out, plant, events, h)
+    result = tracking_result(scenario, out, controller, observer, model, h)
     tracking = None
     if result is not None:
-        short = scenario.with_duration(len(result.time) * scenario.scenario.step_s)
+        short = scenario.with_duration(len(result.time) * h)
+        short = replace(short, scenario=replace(short.scenario, step_s=h))  # the metrics count steps of h
         tracking = compute_metrics(short, result)
         outside = _count_failsafe_as_outside(tracking, outside_bound(short, result), failsafe, short)
         if plant.get("mode") == "realtime":
-            tracking.update(
-                stall_attribution(
-                    outside,
-                    out,
-                    scenario.scenario.step_s,
-                    plant.get("time_scale") or 1.0,
-                )
-            )
+            tracking.update(stall_attribution(outside, out, h, plant.get("time_scale") or 1.0))
     steps = plant.get("steps", 0)
     summary = {
         "scenario": scenario.scenario.name,
