@@ -73,12 +73,24 @@ class ReleaseSchedule:
 def parse_schedule(text: str) -> ReleaseSchedule:
     """``WAIT[,spin=US|busy][,slack=NS][,fifo=PRIORITY]``, e.g. ``timerfd,spin=50,fifo=10``: what is
     not given is off (no spin, the kernel's slack, a normal task). Errors are one line."""
-    words = [w.strip() for w in text.split(",") if w.strip()]
+    words = [w.strip() for w in text.split(",")]
+    if "" in words:
+        raise ValueError(f"release schedule {text!r}: an empty item (two commas, or one at an end)")
     if not words or words[0] not in ("select", "timerfd"):
         raise ValueError(f"release schedule {text!r}: the first word must be select or timerfd")
     values: dict = {"wait": words[0], "spin_s": 0.0, "priority": None}
+    given: dict[str, str] = {}
     for word in words[1:]:
         key, _, value = word.partition("=")
+        setting = "spin" if key == "busy" else key  # busy and spin=US set the same thing
+        if setting in given:  # the last would win without a word
+            raise ValueError(f"release schedule {text!r}: {word!r} after {given[setting]!r}: give it once")
+        given[setting] = word
+        if key in ("spin", "slack", "fifo"):
+            try:
+                float(value)
+            except ValueError:
+                raise ValueError(f"release schedule {text!r}: {word!r}: {value!r} is not a number") from None
         try:
             if key == "busy" and not value:
                 values["spin_s"] = math.inf

@@ -404,6 +404,21 @@ CASES = [
         ["netem", "--listen", "127.0.0.1:0", "--forward", "127.0.0.1:9", "--seed", "-1"],
         ["--seed"],
     ),
+    (
+        "netem --release repeated",
+        ["netem", "--listen", "127.0.0.1:0", "--forward", "127.0.0.1:9", "--release", "select,busy,spin=50"],
+        ["--release", "'spin=50' after 'busy'", "give it once"],
+    ),
+    (
+        "netem --release empty item",
+        ["netem", "--listen", "127.0.0.1:0", "--forward", "127.0.0.1:9", "--release", "timerfd,,"],
+        ["--release", "an empty item"],
+    ),
+    (
+        "netem --release spin=abc",
+        ["netem", "--listen", "127.0.0.1:0", "--forward", "127.0.0.1:9", "--release", "timerfd,spin=abc"],
+        ["--release", "'abc' is not a number"],
+    ),
     # [actuator] fields the kind does not use
     (
         "actuator torque_limit_Nm with brakes",
