@@ -41,7 +41,6 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.bench import launcher
 from hil.bench.launcher import run_bench
 from hil.bench.options import BenchOptions
 
@@ -66,9 +65,9 @@ def load() -> float:
 def one_run(schedule: str, workload: str, seconds: float, out: Path) -> dict:
     plan, poll = SCHEDULES[schedule]
     model, record = WORKLOADS[workload]
-    launcher.LOCKSTEP_PLAN = plan  # read by cpu_plan when the processes start
     options = BenchOptions(
         mode="lockstep",
+        lockstep_schedule=plan,  # hil run --lockstep-schedule (cpu_plan)
         duration=seconds,
         rerun="off",
         out=str(out),
@@ -110,7 +109,6 @@ def recorded_vs_sent(summary: dict) -> dict:
 def cpu_per_step(seconds: float, out: Path) -> dict:
     """CPU time per lockstep step of each process (the default schedule, demo without recorder):
     the difference of two runs' CPU time (getrusage at exit) over the difference of their steps."""
-    launcher.LOCKSTEP_PLAN = "shared"
     runs = []
     for i, duration in enumerate((1.0, 1.0 + seconds)):
         d = out / f"cpu{i}"
@@ -227,18 +225,14 @@ def main() -> None:
         "two_cpus_block": ring(two, "block"),
     }
     runs: dict[str, dict[str, list[dict]]] = {w: {s: [] for s in args.schedules} for w in args.workloads}
-    default = launcher.LOCKSTEP_PLAN
-    try:
-        with tempfile.TemporaryDirectory() as tmp:
-            for r in range(args.repeats):
-                for workload in args.workloads:
-                    for schedule in args.schedules:
-                        out = Path(tmp) / f"{workload}-{schedule}-{r}"
-                        runs[workload][schedule].append(one_run(schedule, workload, args.seconds, out))
-            if args.cpu:
-                result["cpu_per_step"] = cpu_per_step(args.seconds, Path(tmp))
-    finally:
-        launcher.LOCKSTEP_PLAN = default
+    with tempfile.TemporaryDirectory() as tmp:
+        for r in range(args.repeats):
+            for workload in args.workloads:
+                for schedule in args.schedules:
+                    out = Path(tmp) / f"{workload}-{schedule}-{r}"
+                    runs[workload][schedule].append(one_run(schedule, workload, args.seconds, out))
+        if args.cpu:
+            result["cpu_per_step"] = cpu_per_step(args.seconds, Path(tmp))
     result["lockstep"] = {w: {s: summarise(v) for s, v in by.items()} for w, by in runs.items()}
     result["best"] = {
         w: max(by, key=lambda s: result["lockstep"][w][s]["sim_per_wall"] or 0.0) for w, by in runs.items()

@@ -148,3 +148,24 @@ def test_lockstep_gives_the_recorder_on_its_own_cpus_normal_priority(monkeypatch
 
     assert nice("lockstep") == ["--nice", "0"]
     assert nice("realtime") == []  # the default, 10: in real time it shares a CPU with the loop
+
+
+def test_the_lockstep_schedule_option_places_and_waits_as_it_says(monkeypatch, tmp_path):
+    """hil run --lockstep-schedule: shared (the default) blocks on one CPU; split polls with
+    sched_yield on the real-time plan, where the recorder shares the others' CPU (no --nice 0)."""
+    from hil.bench.launcher import _command
+    from hil.bench.options import BenchOptions
+
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1})
+    ports = {
+        name: 40000 + i for i, name in enumerate(("plant", "controller", "bridge", "recorder", "launcher"))
+    }
+
+    def words(name: str, schedule: str) -> list[str]:
+        options = BenchOptions(mode="lockstep", lockstep_schedule=schedule, out=str(tmp_path))
+        return _command(name, options, ports, tmp_path)
+
+    for name in ("plant", "controller", "bridge"):
+        assert words(name, "shared")[words(name, "shared").index("--poll") + 1] == "block"
+        assert words(name, "split")[words(name, "split").index("--poll") + 1] == "busy"
+    assert "--nice" in words("recorder", "shared") and "--nice" not in words("recorder", "split")

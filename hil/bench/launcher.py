@@ -87,8 +87,9 @@ def _node(name: str, options: BenchOptions, ports: dict[str, int], out: Path) ->
     # real time: the controller polls around the state's expected arrival (from the other CPU);
     # the bridge sleeps in select, and the command wakes it on its own CPU at the controller's
     # yield: the schedule measured best (bench/bench_realtime.py --case schedules, docs/bench.md)
+    lockstep = LOCKSTEP_POLL if options.lockstep_schedule == "shared" else "busy"
     poll = options.poll or (
-        LOCKSTEP_POLL if options.mode == "lockstep" else ("expect" if name == "controller" else "block")
+        lockstep if options.mode == "lockstep" else ("expect" if name == "controller" else "block")
     )
     words = ["--out", str(out), "--poll", poll, "--bind", _at(ports, name)]
     # CONTROL (stop, pause...): the plant's from the launcher; its peers' from the plant (which passes
@@ -124,7 +125,7 @@ def _bridge(options: BenchOptions, ports: dict[str, int], out: Path) -> list[str
 def _recorder(options: BenchOptions, ports: dict[str, int], out: Path) -> list[str]:
     mcap = options.mcap or str(run_mcap(out))
     words = ["--out", str(out), "--bind", _at(ports, "recorder"), "--mcap", mcap, "--run-dir", str(out)]
-    plan = cpu_plan(options.pin, options.mode)
+    plan = cpu_plan(options.pin, options.mode, options.lockstep_schedule)
     if options.mode == "lockstep" and plan and plan["recorder"].isdisjoint(plan["plant"] | plan["bridge"]):
         # lockstep, on CPUs of its own (cpu_plan): a lower priority would only lose it to other work
         words += ["--nice", "0"]
@@ -329,7 +330,7 @@ class Bench:
             if self.options.record
             else ("bridge", "controller", "plant")
         )
-        plan = cpu_plan(self.options.pin, self.options.mode)
+        plan = cpu_plan(self.options.pin, self.options.mode, self.options.lockstep_schedule)
         if _stand_in(self.options):
             command = _command("vehicle", self.options, self.ports, self.out)
             self._spawn("vehicle", command, plan.get("bridge"), env)

@@ -71,6 +71,14 @@ LAUNCHER_OPTIONS = (
         default=True,
         help="mavlink backend: start `hil fake-vehicle` as the vehicle (default on)",
     ),
+    option(
+        "--lockstep-schedule",
+        choices=("shared", "split"),
+        default="shared",
+        help="lockstep: shared = plant, controller and bridge on one CPU with blocking receives (robust "
+        "under load); split = the plant alone on one CPU, the others polling on the rest (faster on an "
+        "idle machine without the recorder, far slower under load; docs/bench.md)",
+    ),
 )
 """``hil run``'s own options: what it does itself, not what it hands to a process."""
 
