@@ -78,13 +78,15 @@ SCHEDULES = {
     },
     # the launcher's default before: the bridge polls around the command's expected arrival too
     "both_expect": {"controller": ["--poll", "expect"], "bridge": ["--poll", "expect"]},
-    "controller_spins_bridge_blocks": {"controller": ["--poll", "busy"], "bridge": ["--poll", "block"]},
+    # the launcher's default before this one: the controller sleeps until 150 us before the state
+    "controller_expects_bridge_blocks": {"controller": ["--poll", "expect"], "bridge": ["--poll", "block"]},
     "controller_spins_bridge_expects": {"controller": ["--poll", "busy"], "bridge": ["--poll", "expect"]},
 }
 """The candidate schedules of ``--case schedules``, beside ``default`` (the launcher's: the
-controller ``--poll expect`` with ``--spin-margin-us`` 150, the bridge ``--poll block``: it sleeps
-in select and the command wakes it on its own CPU, where one that polled with sched_yield has
-pushed its own turn back at each yield and waits for the controller's logging)."""
+controller ``--poll busy``, polling with sched_yield so that it is hot when the state comes from the
+other CPU; the bridge ``--poll block``: it sleeps in select and the command wakes it on its own CPU,
+where one that polled with sched_yield has pushed its own turn back at each yield and waits for the
+controller's logging)."""
 
 
 def _parts_p10(run_dir: str) -> dict[str, float]:

@@ -84,12 +84,14 @@ def _command(name: str, options: BenchOptions, ports: dict[str, int], out: Path)
 
 def _node(name: str, options: BenchOptions, ports: dict[str, int], out: Path) -> list[str]:
     """The wiring the plant, the controller and the bridge share: run directory, wait, address, recorder."""
-    # real time: the controller polls around the state's expected arrival (from the other CPU);
-    # the bridge sleeps in select, and the command wakes it on its own CPU at the controller's
-    # yield: the schedule measured best (bench/bench_realtime.py --case schedules, docs/bench.md)
+    # real time: the controller polls (with sched_yield) for the state from the other CPU, so it
+    # is hot when it comes; the bridge sleeps in select, and the command wakes it on its own CPU at
+    # the controller's yield: the schedule measured best (bench/bench_realtime.py, docs/bench.md)
     lockstep = LOCKSTEP_POLL if options.lockstep_schedule == "shared" else "busy"
     poll = options.poll or (
-        lockstep if options.mode == "lockstep" else ("expect" if name == "controller" else "block")
+        lockstep
+        if options.mode == "lockstep"
+        else (REALTIME_CONTROLLER_POLL if name == "controller" else "block")
     )
     words = ["--out", str(out), "--poll", poll, "--bind", _at(ports, name)]
     # CONTROL (stop, pause...): the plant's from the launcher; its peers' from the plant (which passes
@@ -167,6 +169,9 @@ puts the plant, the controller and the bridge on one CPU (each hop a hand-off on
 recorder on the others; ``split`` is the real-time plan."""
 LOCKSTEP_PLAN = "shared"
 LOCKSTEP_POLL = "block"
+REALTIME_CONTROLLER_POLL = "busy"
+"""How the controller waits for a state in real time by default: polling keeps its CPU hot (loop
+latency p50 231 us against 411 us for ``expect``, on an idle host; bench/bench_realtime.py)."""
 """How the lockstep processes wait for a datagram by default (``--poll``; bench/bench_loop.py)."""
 
 
