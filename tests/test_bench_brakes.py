@@ -22,6 +22,7 @@ from mcap.reader import make_reader
 
 from hil.bench.launcher import RunRefused, run_bench
 from hil.bench.options import BenchOptions
+from hil.bench.summary import print_summary
 from hil.config.parameters import load_parameter_set
 from hil.config.scenario import SCENARIO_DIR, load_scenario
 from hil.io.protocol import INDEX, MessageType
@@ -127,6 +128,12 @@ def test_the_brakes_are_in_the_logs_within_the_chains_travel_and_rate(tmp_path):
     compiled = report["compiled_at_ready"]
     assert set(compiled) == {"actuation_step", "brake_effectiveness", "rk4_step"}
     assert min(compiled.values()) >= 1, compiled  # each kernel of the step had a signature at READY
+    lines: list[str] = []  # the printed summary names the actuation and how often it saturated
+    print_summary(summary, lines.append)
+    said = [line for line in lines if line.strip().startswith("actuation: brakes")]
+    assert (
+        len(said) == 1 and f"saturated on {summary['actuation']['saturated_steps']} of 500 steps" in said[0]
+    )
 
 
 def _no_brakes_parameter_set(tmp_path: Path) -> Path:

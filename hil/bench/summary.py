@@ -626,6 +626,13 @@ def print_summary(summary: dict[str, Any], log: Callable[[str], object] = print)
             f"RMS after Tf {g('rms_error_after_tf_rad')}, outside bound {g('time_outside_bound_s')} s"
             + after_stall
         )
+    actuation = summary.get("actuation") or {}
+    if actuation.get("kind") not in (None, "ideal"):  # what the plant could apply of the command
+        peak, saturated = actuation.get("peak_applied_torque_Nm", 0.0), actuation.get("saturated_steps", 0)
+        log(
+            f"  actuation: {actuation['kind']}, peak applied torque {peak:.3g} N m, "
+            f"saturated on {saturated} of {summary.get('steps', 0)} steps"
+        )
     stall = summary.get("longest_stall_ms")
     if stall is not None and stall >= STALL_MS:
         log(
