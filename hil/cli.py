@@ -41,6 +41,9 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     scenario = _with_duration(load_scenario(args.scenario), args.duration)
     if args.seed is not None:
         scenario = scenario.with_seed(args.seed)
+    from hil.realtime.options import actuation_scenario
+
+    scenario = actuation_scenario(scenario, args.actuation)  # as hil run --actuation does
     every = cases(scenario)
     if args.controller is not None:  # the scenario's cases of that law; any other law in their place
         resolve_controller(args.controller, scenario.controller)
@@ -455,6 +458,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--smdo", choices=SMDO_SETTINGS, help="only the cases with (on) or without (off) the SMDO")
     p.add_argument("--duration", type=checks.SECONDS, help="override the duration (s)")
     p.add_argument("--seed", type=checks.NON_NEGATIVE_INT, help="override the noise seed")
+    p.add_argument(
+        "--actuation",
+        choices=ACTUATION_ORDER,
+        help="what the command becomes before the plant (default: the scenario's [actuator]), as "
+        "`hil run --actuation`",
+    )
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
     p.set_defaults(func=_cmd_sim)
 

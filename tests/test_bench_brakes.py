@@ -180,3 +180,14 @@ def test_hil_run_actuation_errors_are_one_line_exit_2(tmp_path):
         assert proc.returncode == 2, (what, proc.stderr)
         assert len(proc.stderr.strip().splitlines()) == 1 and "--actuation" in proc.stderr, proc.stderr
         assert not (tmp_path / what / "plant.json").exists()
+
+
+def test_hil_sim_takes_actuation_as_hil_run_does(capsys):
+    """`hil sim --actuation brakes` runs the scenario under the brakes (the metrics say so and the
+    applied torque stays within what the brakes make), as `hil run --actuation brakes` does."""
+    from hil import cli
+
+    argv = ["sim", "demo_realtime", "--actuation", "brakes", "--duration", "0.3", "--smdo", "on", "--json"]
+    assert cli.main(argv) == 0
+    (metrics,) = json.loads(capsys.readouterr().out)
+    assert metrics["actuation"] == "brakes" and 0 < metrics["peak_applied_torque_Nm"] < 1e4
