@@ -257,7 +257,7 @@ def test_the_proxy_relays_only_its_links_sender_and_replies_go_only_to_it():
         sender.sendto(b"real-0", proxy.address)
         data, back = receiver.recvfrom(64)  # back: the proxy's back socket
         assert data == b"real-0"
-        for k in range(50):
+        for _ in range(50):
             stranger.sendto(b"junk", proxy.address)
         stranger.sendto(b"forged reply", back)  # to the back socket, as if the receiver replied
         sender.sendto(b"real-1", proxy.address)

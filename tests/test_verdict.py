@@ -374,13 +374,14 @@ def test_a_plant_gone_non_finite_fails_the_run_with_exit_3(tmp_path):
 def test_a_process_that_gives_up_on_a_silent_peer_stops_cleanly_with_a_failed_loop(
     tmp_path, module, peer_option, reason
 ):
-    """A bridge (or a controller) whose peer never speaks gives up after --exit-after-s: it used to
-    raise (a traceback, exit 1, the launcher then called it dead, and its link counters were lost).
-    Now it records ``peer_lost``, writes its whole report and exits 3."""
+    """A bridge (or a controller) whose peer never speaks gives up after --start-timeout-s (the
+    wait for a first datagram; --exit-after-s counts after it): it used to raise (a traceback, exit
+    1, the launcher then called it dead, and its link counters were lost). Now it records
+    ``peer_lost``, writes its whole report and exits 3."""
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
     done = subprocess.run(
         [sys.executable, "-m", module, "--scenario", "demo_realtime", "--bind", "127.0.0.1:0",
-         peer_option, "127.0.0.1:9", "--exit-after-s", "1", "--out", str(tmp_path)],
+         peer_option, "127.0.0.1:9", "--exit-after-s", "1", "--start-timeout-s", "1", "--out", str(tmp_path)],
         capture_output=True, text=True, timeout=60, env=env,
     )  # fmt: skip
     assert done.returncode == health.EXIT_LOOP_FAILED, done.stderr[-2000:]
