@@ -34,6 +34,14 @@ def test_the_endpoint_stamps_the_kernel_arrival_and_the_read_of_each_datagram():
             message = decode(data)
             seen.append((message.step, message.send_time_ns, receiver.arrival_ns, receiver.read_ns))
 
+        # the first socket to ask for timestamps turns them on in the kernel by deferred work:
+        # until then a datagram gets no stamp when queued, and recvmsg stamps it when read. A
+        # datagram sent and read first, and a pause, let that happen (a process's endpoint exists
+        # long before its run starts).
+        payload_rows = np.zeros((len(LAYOUTS[MessageType.STATE].fields), 3))
+        sender.send("state", receiver.address, MessageType.STATE, 99, 0, values=payload_rows)
+        time.sleep(0.05)
+        receiver.receive_all(lambda data, source: None)
         sent_at = []
         for step in range(3):
             sender.send(

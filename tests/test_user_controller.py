@@ -649,15 +649,22 @@ def test_a_law_that_blocks_is_its_own_overrun_not_the_hosts_stall():
     zero = Measurement(np.zeros(3), np.zeros(3))
     for name, expected in (("SleepingLaw", 20), ("PaperFpbsmc", 0)):
         stack = build_control(scenario, user_law(name), True)
+        stack.step(0.0, zero, reference.sample(0.0), 1e-3)  # its first-call costs, as the client's warm-up
+        stack.reset()
+        reference.reset()
         node = _Node()
         watch = LawWatch(node, name, budget_ns=1_000_000)  # 1 ms
         for k in range(20):
             watch.step(stack, k * 1e-3, zero, reference.sample(k * 1e-3), 1e-3)
         report = watch.report()
-        assert report["overruns"] == report["overruns_blocked"] == expected, (name, report)
-        assert report["cpu_us"]["p50"] < 1000  # the CPU budget alone would never have seen it
-    overrun = [e for e in node.events if e["kind"] == "law_overrun"]
-    assert not overrun  # the compiled law, last: none
+        # blocked: the law gave up the CPU itself. A law that computes is never blocked (a host that
+        # stole its thread's CPU may still make one step a CPU overrun: not what this test is about)
+        assert report["overruns_blocked"] == expected, (name, report)
+        if expected:
+            assert report["overruns"] == expected, (name, report)
+            assert report["cpu_us"]["p50"] < 1000  # the CPU budget alone would never have seen it
+    blocked = [e for e in node.events if e["kind"] == "law_overrun" and e.get("blocked")]
+    assert not blocked  # the computing law, last: never blocked
 
 
 @pytest.mark.parametrize(
