@@ -40,7 +40,6 @@ from hil.core.controllers.base import (
     ControlOutput,
     ControlStackLike,
     LawFailure,
-    checked_output,
     law_exit,
     on_sigint,
 )
@@ -170,7 +169,7 @@ class LawWatch:
         switches = _voluntary_switches()
         wall, cpu = time.perf_counter_ns(), time.thread_time_ns()
         try:
-            out = checked_output(control.step(t, measurement, reference, dt), self.name)
+            out = control.step(t, measurement, reference, dt)  # a user's law: checked by PluginLaw
         except LawFailure as exc:
             if isinstance(exc.__cause__, Terminated):  # SIGTERM came while the law ran: not its fault
                 raise exc.__cause__ from None

@@ -56,21 +56,13 @@ MetricName = Literal[
 METRIC_NAMES: tuple[MetricName, ...] = get_args(MetricName)
 # the error metrics a diverged or non-finite run gets as inf, whatever its sums say: its attitude
 # is lost from ``diverged_at_s`` on, and a NaN compares as neither large nor small
-LOST_RUN_METRICS: tuple[MetricName, ...] = (
-    "peak_error_rad",
-    "peak_error_after_onset_rad",
-    "peak_error_after_tf_rad",
-    "rms_error_after_tf_rad",
-    "rms_error_after_onset_rad",
-    "final_error_rad",
-    "settling_time_s",
-    "settling_after_onset_s",
-    "time_outside_bound_s",
-    "time_outside_bound_after_tf_s",
-    "disturbance_estimate_rms_error",
-    "disturbance_estimate_relative_error",
-    "fault_estimate_relative_error",
-)
+LOST_RUN_METRICS: tuple[MetricName, ...] = tuple(
+    name
+    for name in METRIC_NAMES
+    if name
+    not in ("breach_steps", "funnel_resets", "first_breach_s", "peak_torque_Nm", "peak_applied_torque_Nm",
+            "diverged_at_s", "finite")
+)  # fmt: skip
 
 # what the accumulator needs to know of a run
 METRIC_CONFIG = np.dtype(
