@@ -340,32 +340,32 @@ def encode(
     """
     if key is not None:
         flags = FLAG_AUTH
-    header = HEADER.pack(
+    header = _pack_header(
         MAGIC,
         VERSION,
-        int(kind),
+        kind,
         flags,
         seq & 0xFFFFFFFF,
         step & 0xFFFFFFFF,
         sim_time_ns,
         now_ns() if send_time_ns is None else send_time_ns,
     )
-    if kind == MessageType.CONTROL:
+    if kind is MessageType.CONTROL:
         assert code is not None, "a CONTROL datagram needs a code"
-        body = header + CONTROL_PAYLOAD.pack(int(code), 0, argument)
+        body = header + CONTROL_PAYLOAD.pack(code, 0, argument)
     else:
-        try:
-            flat = np.ascontiguousarray(values, dtype="<f8").reshape(-1)
+        try:  # C order: its bytes are the rows in order, whatever its shape ((n_fields, 3) or flat)
+            flat = np.ascontiguousarray(values, dtype=_F8)
         except TypeError:  # a record (named()): its floats, if it is one of this layout
             if getattr(values, "dtype", None) != DTYPES[kind]:
                 got = getattr(values, "dtype", type(values))
                 raise ValueError(f"{kind.name} needs a record of {DTYPES[kind]}, got {got}") from None
             flat = np.ascontiguousarray(values).reshape(-1).view("<f8")
-        if flat.size != 3 * len(FIELDS[kind]):
-            raise ValueError(f"{kind.name} needs {3 * len(FIELDS[kind])} values, got {flat.size}")
+        if flat.size != _FLOATS[kind]:
+            raise ValueError(f"{kind.name} needs {_FLOATS[kind]} values, got {flat.size}")
         body = header + flat.tobytes()
     if flags & FLAG_CRC:
-        body += CRC.pack(zlib.crc32(body))
+        body += _pack_crc(_crc32(body))
     if flags & FLAG_AUTH:
         assert key is not None, "FLAG_AUTH needs a key"
         body += hmac.new(key, body, hashlib.sha256).digest()[:TAG_SIZE]
@@ -399,7 +399,7 @@ def decode(data: bytes, expect: set[MessageType] | None = None, key: bytes | Non
         raise ProtocolError("size", f"{kind.name} is {expected} bytes, got {size}")
     if key is not None and not flags & FLAG_AUTH:
         raise ProtocolError("unauthenticated", "a key is configured and the datagram has no tag (flag bit 1)")
-    if flags & FLAG_CRC and _unpack_crc(data, crc_end - 4)[0] != _crc32(memoryview(data)[: crc_end - 4]):
+    if flags & FLAG_CRC and _unpack_crc(data, crc_end - 4)[0] != _crc32(data[: crc_end - 4]):
         raise ProtocolError("checksum", "CRC-32 mismatch")
     if key is not None:
         tag = hmac.new(key, data[:crc_end], hashlib.sha256).digest()[:TAG_SIZE]
@@ -413,16 +413,31 @@ def decode(data: bytes, expect: set[MessageType] | None = None, key: bytes | Non
         if not math.isfinite(argument):
             raise ProtocolError("nonfinite", "control argument")
         return Message(kind, seq, step, sim_ns, send_ns, code=control, argument=argument)
-    flat = np.frombuffer(data, dtype="<f8", count=_FLOATS[kind], offset=HEADER_SIZE)
-    if not np.isfinite(flat).all():
+    if not finite(_PAYLOAD_FLOATS[kind](data, HEADER_SIZE)):
         raise ProtocolError("nonfinite", kind.name, seq)
-    # a writable copy of its own (the compiled kernels downstream are typed for writable arrays)
-    return Message(kind, seq, step, sim_ns, send_ns, values=flat.reshape(-1, 3).copy())
+    # writable values of their own, over a copy of the datagram (the compiled kernels downstream
+    # are typed for writable arrays): one allocation, no numpy temporaries
+    values = np.ndarray(_SHAPES[kind], _F8, bytearray(data), HEADER_SIZE)
+    return Message(kind, seq, step, sim_ns, send_ns, values=values)
 
 
+def finite(values: tuple[float, ...]) -> bool:
+    """Whether every value is finite. Their sum is finite when they all are (a NaN or an infinity
+    makes any sum of floats NaN or infinite), so one sum decides the common case; only a sum that
+    overflowed from finite values needs the look at each."""
+    return _isfinite(sum(values)) or all(map(_isfinite, values))
+
+
+_pack_header = HEADER.pack
 _unpack_header = HEADER.unpack_from
+_pack_crc = CRC.pack
 _unpack_crc = CRC.unpack_from
 _crc32 = zlib.crc32
+_isfinite = math.isfinite
+_F8 = np.dtype("<f8")
+# each float layout's payload as one struct (its floats in wire order) and its (n_fields, 3) shape
+_PAYLOAD_FLOATS = {kind: struct.Struct(f"<{n}d").unpack_from for kind, n in _FLOATS.items()}
+_SHAPES = {kind: (n // 3, 3) for kind, n in _FLOATS.items()}
 _TYPES: dict[int, MessageType] = {int(kind): kind for kind in MessageType}
 _CODES: dict[int, ControlCode] = {int(code): code for code in ControlCode}
 
