@@ -350,7 +350,7 @@ def encode(
         sim_time_ns,
         now_ns() if send_time_ns is None else send_time_ns,
     )
-    if kind is MessageType.CONTROL:
+    if kind == _CONTROL:
         assert code is not None, "a CONTROL datagram needs a code"
         body = header + CONTROL_PAYLOAD.pack(code, 0, argument)
     else:
@@ -405,7 +405,7 @@ def decode(data: bytes, expect: set[MessageType] | None = None, key: bytes | Non
         tag = hmac.new(key, data[:crc_end], hashlib.sha256).digest()[:TAG_SIZE]
         if not hmac.compare_digest(tag, data[crc_end:]):
             raise ProtocolError("auth", "HMAC tag mismatch")
-    if kind is MessageType.CONTROL:
+    if kind is _CONTROL:
         code, _reserved, argument = CONTROL_PAYLOAD.unpack_from(data, HEADER_SIZE)
         control = _CODES.get(code)
         if control is None:
@@ -439,6 +439,7 @@ _F8 = np.dtype("<f8")
 _PAYLOAD_FLOATS = {kind: struct.Struct(f"<{n}d").unpack_from for kind, n in _FLOATS.items()}
 _SHAPES = {kind: (n // 3, 3) for kind, n in _FLOATS.items()}
 _TYPES: dict[int, MessageType] = {int(kind): kind for kind in MessageType}
+_CONTROL = MessageType.CONTROL
 _CODES: dict[int, ControlCode] = {int(code): code for code in ControlCode}
 
 
@@ -775,8 +776,8 @@ class LinkStats:
                 self._sequence.note(exc.seq)  # a damaged datagram moves nothing
             self._reject(exc.reason, str(exc), source, len(data))
             return None
-        now = time.monotonic_ns()
-        control = message.kind == MessageType.CONTROL
+        now = time.monotonic_ns() if self.key is not None else 0  # the replay window's clock
+        control = message.kind is _CONTROL
         reason, resync_time, resync_seq = self._check(message, source, control, now)
         if reason is not None:
             if reason in ("unsent_step", "future") and not control:
@@ -793,7 +794,7 @@ class LinkStats:
         if resync_time:
             self._time_resyncs += 1
             self._resynchronised(source, "time", message)
-        if source is not None:
+        if source is not None and source not in self.peers:
             self._first_contact(source, message, len(data))
         if control:
             self.control += 1

@@ -43,11 +43,13 @@ if TYPE_CHECKING:
     import argparse
 
 STRATEGIES = ("hybrid", "sleep", "spin")
+_CONTROL = MessageType.CONTROL
 # SO_TIMESTAMPNS (Linux socket(7)): the kernel stamps each datagram, CLOCK_REALTIME, when it reaches
 # the socket's queue; the stamp comes with recvmsg as an SCM_TIMESTAMPNS control message
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
 TIMESPEC = struct.Struct("@qq")  # struct timespec of a 64-bit Linux: seconds, nanoseconds
 CONTROL_SPACE = socket.CMSG_SPACE(TIMESPEC.size)
+_TIMESPEC_SIZE, _SOL_SOCKET = TIMESPEC.size, socket.SOL_SOCKET
 SPIN_S = 50e-6
 """``--poll spin``: how long a receive polls before it sleeps in ``select`` (the ring of three
 processes in bench/bench_loop.py measures the hand-off this saves and the CPU it steals)."""
@@ -199,16 +201,18 @@ class Endpoint:
         sim_time_ns: int,
         **payload: Any,
     ) -> int:
-        seq = self._seq.get(link, 0)
-        self._seq[link] = seq + 1
+        seqs = self._seq
+        seq = seqs.get(link, 0)
+        seqs[link] = seq + 1
         self.send_ns = sent = time.time_ns()
         data = encode(kind, seq, step, sim_time_ns, key=self.key, send_time_ns=sent, **payload)
         try:
             self.sock.sendto(data, address)
-            self.sent[link] = self.sent.get(link, 0) + 1
+            sent_on = self.sent
+            sent_on[link] = sent_on.get(link, 0) + 1
         except OSError:
             pass  # a full buffer or an unreachable peer must not stop the loop
-        if self.copy_to is not None and kind != MessageType.CONTROL:
+        if self.copy_to is not None and kind != _CONTROL:
             self.copy(data)
         return seq
 
@@ -243,7 +247,8 @@ class Endpoint:
         to the arrival is the hop's transit, the arrival to the read this process's wake-up."""
         count = reads = 0
         clock, wall = time.monotonic_ns, time.time_ns
-        recvmsg, unpack = self.sock.recvmsg, TIMESPEC.unpack
+        recvmsg, unpack = self.sock.recvmsg, TIMESPEC.unpack_from
+        peers, allowed = self.peers, self._allowed  # a peer passes at once (see _allowed)
         while count < budget and reads < 8 * budget:  # a rate-limited read costs about a tenth
             if until_ns is not None and reads and clock() >= until_ns:
                 break
@@ -255,12 +260,12 @@ class Endpoint:
                 return reads  # e.g. ICMP port unreachable surfaced on Linux
             read = wall()
             reads += 1
-            if self._allowed(source):
+            if source in peers or allowed(source):
                 count += 1
                 arrival = read
                 for level, kind, stamp in ancillary:
-                    if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(stamp) >= TIMESPEC.size:
-                        seconds, nanoseconds = unpack(stamp[: TIMESPEC.size])
+                    if level == _SOL_SOCKET and kind == SO_TIMESTAMPNS and len(stamp) >= _TIMESPEC_SIZE:
+                        seconds, nanoseconds = unpack(stamp)
                         arrival = seconds * 1_000_000_000 + nanoseconds
                 self.arrival_ns, self.read_ns = arrival, read
                 handle(data, source)
