@@ -23,6 +23,7 @@ from hil.io.protocol import (
     ProtocolError,
     decode,
     encode,
+    finite,
 )
 
 FLOAT_KINDS = [MessageType.STATE, MessageType.COMMAND, MessageType.DELIVERED]
@@ -157,6 +158,48 @@ def test_mutated_datagrams_never_decode_to_non_finite_values(kind, position, byt
     except ProtocolError:
         return
     assert np.isfinite(message.values).all()
+
+
+@pytest.mark.parametrize("kind", FLOAT_KINDS + [MessageType.TIMING])
+def test_every_non_finite_value_anywhere_is_rejected_and_large_finite_ones_are_not(kind):
+    """decode's finite check is one sum of the payload's floats (finite when they all are), with a
+    look at each value when the sum is not: NaN, +inf and -inf at every position are rejected, and
+    finite values whose sum overflows (1e308 each) or cancels (inf - inf is NaN) decide right."""
+    n = 3 * len(FIELDS[kind])
+    for position in range(n):
+        for bad in (float("nan"), float("inf"), float("-inf")):
+            values = np.ones(n)
+            values[position] = bad
+            with pytest.raises(ProtocolError) as caught:
+                decode(encode(kind, 1, 1, 1, values=values))
+            assert caught.value.reason == "nonfinite"
+    huge = np.full(n, 1e308)  # their sum overflows to +inf: the look at each value accepts them
+    assert sum(huge.tolist()) == float("inf") and np.array_equal(
+        decode(encode(kind, 1, 1, 1, values=huge)).values.ravel(), huge
+    )
+    mixed = np.full(n, 1e308)
+    mixed[-1] = -np.inf  # the sum passes through +inf then meets -inf: NaN, rejected
+    with pytest.raises(ProtocolError, match="nonfinite"):
+        decode(encode(kind, 1, 1, 1, values=mixed))
+    assert finite((1.0, -1.0)) and not finite((float("inf"), float("-inf"))) and finite(())
+
+
+def test_decoded_values_are_writable_arrays_of_their_own_typed_as_the_kernels_expect():
+    """The values of a decoded datagram: float64 (n_fields, 3), C-contiguous, aligned and writable,
+    over memory of their own (two decodes of one datagram share nothing), bit for bit the payload;
+    numba types them as it types a fresh ``np.zeros`` (no second compilation downstream)."""
+    import numba
+
+    kind = MessageType.STATE
+    values = np.random.default_rng(3).normal(size=(len(FIELDS[kind]), 3))
+    data = encode(kind, 1, 1, 1, values=values)
+    first, second = decode(data).values, decode(data).values
+    assert first.dtype == np.float64 and first.shape == values.shape
+    assert first.flags.c_contiguous and first.flags.aligned and first.flags.writeable
+    assert first.tobytes() == data[HEADER_SIZE : HEADER_SIZE + values.size * 8]
+    assert numba.typeof(first) == numba.typeof(np.zeros(values.shape))
+    first[0, 0] = 1e9
+    assert second[0, 0] == values[0, 0] and decode(data).values[0, 0] == values[0, 0]
 
 
 def _at(seq: int, step: int):
