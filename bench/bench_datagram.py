@@ -11,7 +11,7 @@ The per-datagram path every process shares (``hil.io.protocol``, ``hil.realtime.
 - ``receive``: a datagram already waiting: ``wait_readable`` then ``receive_all`` handing it to a
   handler that accepts it (the lockstep receive of ``--poll block``);
 - ``round``: a send and that receive, one after the other (one hop's CPU at both ends);
-- ``append``: ``RowLog.append`` of a plant row (9 parts, 87 columns).
+- ``append``: ``RowLog.append`` of a plant row (9 parts, 38 columns).
 
 Each figure is CPU time (this thread's clock), the least over ``--repeats`` rounds of ``--count``
 calls: the machine may be shared (the load average is printed beside them), and CPU time counts
