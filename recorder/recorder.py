@@ -1,9 +1,10 @@
 """The recorder: receives every process's telemetry over UDP and writes one MCAP per run, live to Rerun.
 
 The bench processes send a copy of each datagram they send (and the plant a TIMING datagram per
-step) to the recorder's port without blocking (``--recorder HOST:PORT``). The recorder decodes
-them with the same checks as every other receiver and writes them to the MCAP file
-(:class:`hil.io.mcap_log.McapLog`):
+step) to the recorder's port without blocking (``--recorder HOST:PORT``), many copies to one
+datagram (a batch, :mod:`hil.io.copies`); a single datagram is taken too. The recorder splits each
+batch into its datagrams, decodes each with the same checks as every other receiver and writes
+them to the MCAP file (:class:`hil.io.mcap_log.McapLog`):
 
 - protobuf encoding (schemas from :mod:`hil.io.telemetry`), with Foxglove poses;
 - ``log_time`` is the receive time and ``publish_time`` the header's send time, both ns since the
@@ -33,6 +34,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 from hil.config.scenario import cases, load_scenario
+from hil.io.copies import BATCH_REJECTS, MalformedBatch, is_batch, split
 from hil.io.foxglove_live import LAYOUT, FoxgloveLive
 from hil.io.keys import read_key
 from hil.io.mcap_log import DATA_KINDS, McapLog, body_offsets
@@ -82,6 +84,8 @@ class Recorder:
         configure_receiver(self.endpoint, args)
         self.stats = {kind: self.endpoint.link(NAMES[kind].lower()) for kind in DATA_KINDS}
         self.other = self.endpoint.link("other")
+        self.batches = {"received": 0, "datagrams": 0}  # batches split, and the datagrams they held
+        self.batches_rejected = dict.fromkeys(BATCH_REJECTS, 0)  # dropped whole, by reason
         self.stop = False
         self.offsets = body_offsets(self.scenario)
         rrd = Path(args.rrd) if args.rrd else self.path.with_suffix(".rrd")
@@ -136,6 +140,23 @@ class Recorder:
             self.viewer.event("fault_segment", "scenario", segment.start_s, asdict(segment), now)
 
     def handle(self, data: bytes, source) -> None:
+        """One datagram from the socket: a batch is split and each of its datagrams recorded as
+        if it had come alone; a batch whose framing does not hold is counted and dropped whole."""
+        if not is_batch(data):
+            self.record(data, source)
+            return
+        try:
+            datagrams = split(data)
+        except MalformedBatch as exc:
+            self.batches_rejected[exc.reason] += 1
+            return
+        self.batches["received"] += 1
+        self.batches["datagrams"] += len(datagrams)
+        for datagram in datagrams:
+            self.record(datagram, source)
+
+    def record(self, data: bytes, source) -> None:
+        """One datagram: checked (LinkStats.accept), then written to the MCAP and to the viewers."""
         log_ns = time.time_ns()
         kind = data[TYPE_OFFSET] if len(data) > TYPE_OFFSET else 0
         stats = self.stats.get(kind, self.other) if kind in DATA_KINDS else self.other
@@ -204,6 +225,7 @@ class Recorder:
                 "rejected": {NAMES[k].lower(): sum(s.rejected.values()) for k, s in self.stats.items()}
                 | {"other": sum(self.other.rejected.values())},
                 "rejected_by_reason": self.rejected_by_reason(),
+                "batches": self.batches | {"rejected": dict(self.batches_rejected)},
                 "rerun_scalars": self.viewer.logged_scalars,
                 "foxglove": self.live.url if self.live is not None else None,
                 "foxglove_messages": dict(self.live.counts) if self.live is not None else None,

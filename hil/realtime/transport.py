@@ -37,6 +37,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from hil.io.copies import CopyBatch
 from hil.io.protocol import LOCKOUT_NS, Address, LinkStats, MessageType, encode
 
 if TYPE_CHECKING:
@@ -146,6 +147,7 @@ class Endpoint:
         self.stats: dict[str, LinkStats] = {}
         self.sent: dict[str, int] = {}
         self.copy_to: tuple[str, int] | None = None  # the recorder: gets a copy of every datagram
+        self.copies = CopyBatch()  # the copies not yet sent to the recorder (see copy)
         self._seq: dict[str, int] = {}
         self.on_peer: Callable[[str, dict], None] | None = None  # first contact of a source (LinkStats)
 
@@ -213,9 +215,28 @@ class Endpoint:
         return seq
 
     def copy(self, data: bytes) -> None:
-        """Send ``data`` to the recorder; never blocks, never raises. A copy the socket cannot take
-        is dropped: the recorder's counts against each link's ``sent`` show the loss."""
+        """Queue ``data`` for the recorder, in a batch (:class:`hil.io.copies.CopyBatch`) that goes
+        out as one datagram when the next copy would not fit, when its oldest copy is
+        :data:`hil.io.copies.BATCH_AGE_NS` old, or at :meth:`flush` (:meth:`close` calls it). Never
+        blocks, never raises: a batch the socket cannot take is dropped, and the recorder's counts
+        against each link's ``sent`` show the loss."""
         assert self.copy_to is not None, "copy() is called only with a recorder (copy_to) set"
+        copies = self.copies
+        if not copies.fits(len(data)):
+            self.flush()
+            if not copies.fits(len(data)):  # larger than any batch: on its own, as it is
+                self._send_copy(data)
+                return
+        if copies.add(data, time.monotonic_ns()):
+            self.flush()
+
+    def flush(self) -> None:
+        """Send the recorder the copies waiting in the batch, if any."""
+        if self.copies.count and self.copy_to is not None:
+            self._send_copy(self.copies.take())
+
+    def _send_copy(self, data: bytes | memoryview) -> None:
+        assert self.copy_to is not None
         try:
             self.sock.sendto(data, self.copy_to)
         except OSError:
@@ -341,6 +362,8 @@ class Endpoint:
         self.receive_all(handle, budget=FINAL_BUDGET)
 
     def close(self) -> None:
+        """Send the copies still waiting for the recorder (:meth:`flush`), then close the socket."""
+        self.flush()
         self.sock.close()
 
 

@@ -1,0 +1,148 @@
+"""What the recorder's copies cost the loop: CPU per lockstep step of each process, recorder on
+against off. Prints JSON.
+
+With the recorder on, each process sends the recorder a copy of every datagram it sends, and the
+plant a TIMING per step (:mod:`hil.io.copies`: the copies go out in batches). This runs the demo
+(9-DOF, BLDC servos) in lockstep, ``--lockstep-schedule shared`` with blocking receives (the loop
+on one CPU, the recorder on the other), with and without the recorder, interleaved. The CPU time
+per step of a process is the difference of two runs' CPU time (1 s and ``1 + --seconds`` s
+simulated) over the difference of their steps, so start-up cancels. Per tree it prints:
+
+- ``cpu_us``: plant, controller, bridge (and the recorder) CPU us per step, recorder on and off,
+  and ``copies_us``: on minus off, the copies' cost to each process;
+- ``sim_per_wall``: the plant's steady state (from step 1000), recorder on and off;
+- ``recorded``: each link's messages in the MCAP against its ``sent`` (every message recorded?),
+  and the recorder's batches.
+
+``--baseline DIR`` measures a second checkout too (for example one without batches), each round
+interleaved with this one so the host's noise falls on both alike. The load average is printed
+beside every figure: the machine may be shared.
+
+    python bench/bench_copies.py                        # about 1 min
+    python bench/bench_copies.py --baseline ../main --repeats 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+PROCESSES = ("plant", "controller", "bridge", "recorder")
+
+
+def load() -> float:
+    return os.getloadavg()[0]
+
+
+def one(record: bool, duration: float, out: Path) -> dict:
+    """One lockstep run of the demo in this interpreter's tree: steps, CPU seconds, steady state."""
+    from hil.bench.launcher import run_bench
+    from hil.bench.options import BenchOptions
+
+    options = BenchOptions(mode="lockstep", lockstep_schedule="shared", poll="block", duration=duration,
+                           rerun="off", out=str(out), record=record)  # fmt: skip
+    before = load()
+    s = run_bench(options, log=lambda *_: None)
+    reports = {}
+    for name in PROCESSES:
+        path = out / f"{name}.json"
+        reports[name] = json.loads(path.read_text()) if path.exists() else {}
+    row = {
+        "steps": s.get("steps"),
+        "cpu_s": {n: r.get("cpu_s") for n, r in reports.items() if r.get("cpu_s") is not None},
+        "sim_per_wall": (reports["plant"].get("lockstep_steady") or {}).get("sim_per_wall"),
+        "load": round((before + load()) / 2, 2),
+    }
+    if record:
+        messages = s.get("recording", {}).get("messages", {})
+        links = s.get("links", {})
+        topics = {"state": "/plant/state", "command": "/controller/command", "delivered": "/bridge/delivered"}
+        row["recorded"] = {
+            link: {"sent": links.get(link, {}).get("sent"), "recorded": messages.get(t)}
+            for link, t in topics.items()
+        } | {"timing": {"steps": s.get("steps"), "recorded": messages.get("/plant/timing")}}
+        row["batches"] = reports["recorder"].get("batches")
+    return row
+
+
+def run_in(tree: Path, record: bool, duration: float, out: Path) -> dict:
+    """:func:`one` in a child interpreter whose ``hil`` (and processes) come from ``tree``."""
+    env = dict(os.environ, PYTHONPATH=str(tree))
+    args = [sys.executable, __file__, "--one", "--record", "on" if record else "off",
+            "--duration", str(duration), "--out", str(out)]  # fmt: skip
+    done = subprocess.run(args, env=env, capture_output=True, text=True, timeout=600, cwd=tree)
+    if done.returncode != 0:
+        raise RuntimeError(f"{tree}: {done.stderr.strip().splitlines()[-1:] or done.returncode}")
+    return json.loads(done.stdout)
+
+
+def per_step(short: dict, long: dict) -> dict:
+    steps = long["steps"] - short["steps"]
+    return {
+        n: round((long["cpu_s"][n] - short["cpu_s"][n]) / steps * 1e6, 1)
+        for n in long["cpu_s"]
+        if n in short["cpu_s"]
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=5.0, help="simulated seconds beyond the first")
+    parser.add_argument("--repeats", type=int, default=1)
+    parser.add_argument("--baseline", type=Path, help="a second checkout to measure, interleaved")
+    parser.add_argument("--one", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--record", choices=("on", "off"), help=argparse.SUPPRESS)
+    parser.add_argument("--duration", type=float, help=argparse.SUPPRESS)
+    parser.add_argument("--out", type=Path, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.one:
+        print(json.dumps(one(args.record == "on", args.duration, args.out)))
+        return
+    trees = {"this": ROOT} | ({"baseline": args.baseline.resolve()} if args.baseline else {})
+    rows: dict[str, list[dict]] = {name: [] for name in trees}
+    with tempfile.TemporaryDirectory() as tmp:
+        for r in range(args.repeats):
+            for name, tree in trees.items():
+                runs = {}
+                for record in (True, False):
+                    for duration in (1.0, 1.0 + args.seconds):
+                        out = Path(tmp) / f"{name}-{r}-{record}-{duration}"
+                        runs[record, duration] = run_in(tree, record, duration, out)
+                on = per_step(runs[True, 1.0], runs[True, 1.0 + args.seconds])
+                off = per_step(runs[False, 1.0], runs[False, 1.0 + args.seconds])
+                long_on, long_off = runs[True, 1.0 + args.seconds], runs[False, 1.0 + args.seconds]
+                rows[name].append(
+                    {
+                        "cpu_us": {"recorder_on": on, "recorder_off": off},
+                        "copies_us": {n: round(on[n] - off[n], 1) for n in off if n in on},
+                        "sim_per_wall": {"recorder_on": long_on["sim_per_wall"],
+                                         "recorder_off": long_off["sim_per_wall"]},
+                        "recorded": long_on.get("recorded"),
+                        "batches": long_on.get("batches"),
+                        "load": round(float(np.mean([run["load"] for run in runs.values()])), 2),
+                    }
+                )  # fmt: skip
+    result = {
+        "seconds": args.seconds,
+        "repeats": args.repeats,
+        "trees": {n: str(t) for n, t in trees.items()},
+    }
+    for name, runs_of_tree in rows.items():
+        copies = {
+            n: float(np.median([row["copies_us"][n] for row in runs_of_tree]))
+            for n in runs_of_tree[0]["copies_us"]
+        }
+        result[name] = {"copies_us_median": copies, "runs": runs_of_tree}  # fmt: skip
+    print(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,260 @@
+"""The recorder's copies, batched: a batch splits into exactly the datagrams sent, in order; an
+endpoint sends one when it is full, when its oldest copy is old, and when it closes; a real
+recorder records each datagram of a batch as it would a single one, and drops a malformed batch
+whole, counted by reason; a real lockstep run records every datagram through batches."""
+
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from host_load import EXIT_S
+from mcap.reader import make_reader
+
+from hil.bench.launcher import run_bench
+from hil.bench.options import BenchOptions, free_ports
+from hil.io.copies import (
+    BATCH_AGE_NS,
+    BATCH_BYTES,
+    BATCH_HEADER,
+    BATCH_MAGIC,
+    BATCH_REJECTS,
+    BATCH_VERSION,
+    LENGTH,
+    CopyBatch,
+    MalformedBatch,
+    split,
+)
+from hil.io.protocol import ControlCode, MessageType, encode, payload
+from hil.io.telemetry import CLASSES, from_proto
+from hil.realtime.transport import Endpoint
+
+LOOPBACK = ("127.0.0.1", 0)
+SENT_NS = time.time_ns()  # the send time of the test's datagrams (one each, so they can be compared)
+
+
+def _state(step: int) -> np.ndarray:
+    return payload(MessageType.STATE, attitude=[0.01 * step, 0.0, 0.3], attitude_rate=0.0, body_rate=0.0,
+                   substage_attitude=0.0, position=[0.0, 0.0, -800.0], velocity=0.0, disturbance=0.0,
+                   applied_torque=0.0)  # fmt: skip
+
+
+def _datagram(seq: int) -> bytes:
+    return encode(
+        MessageType.STATE, seq, seq, seq * 1_000_000, values=_state(seq), send_time_ns=SENT_NS + seq
+    )
+
+
+def _batch(datagrams: list[bytes], count: int | None = None, version: int = BATCH_VERSION) -> bytes:
+    body = b"".join(LENGTH.pack(len(d)) + d for d in datagrams)
+    return BATCH_HEADER.pack(BATCH_MAGIC, version, 0, len(datagrams) if count is None else count) + body
+
+
+def _receive(sock: socket.socket, timeout_s: float = 0.2) -> list[bytes]:
+    """Every datagram waiting on ``sock`` (waiting up to ``timeout_s`` for each)."""
+    sock.settimeout(timeout_s)
+    out = []
+    while True:
+        try:
+            out.append(sock.recv(1 << 16))
+        except TimeoutError:
+            return out
+
+
+def test_a_batch_splits_into_the_datagrams_added_in_order():
+    batch = CopyBatch()
+    sent = []
+    seq = 0
+    while batch.fits(len(_datagram(seq))):
+        assert not batch.add(_datagram(seq), now_ns=0)  # none is old
+        sent.append(_datagram(seq))
+        seq += 1
+    data = bytes(batch.take())
+    assert (
+        len(data) <= BATCH_BYTES < len(data) + LENGTH.size + len(_datagram(seq))
+    )  # full: one more would not fit
+    assert split(data) == sent and batch.count == 0
+    assert split(bytes(batch.take())) == []  # empty after take
+    assert batch.add(b"x", now_ns=10) is False and batch.add(b"y", now_ns=10 + BATCH_AGE_NS) is True
+
+
+@pytest.mark.parametrize(
+    ("data", "reason"),
+    [
+        (b"PFHB\x01\x00", "batch_size"),
+        (_batch([_datagram(0)], version=7), "batch_version"),
+        (_batch([_datagram(0), _datagram(1)])[:-5], "batch_framing"),  # truncated: a length runs past the end
+        (_batch([_datagram(0)]) + b"\x01", "batch_framing"),  # a length cut short
+        (_batch([_datagram(0)], count=2), "batch_framing"),
+        (_batch([_datagram(0), _datagram(1)], count=1), "batch_framing"),
+    ],
+)
+def test_a_malformed_batch_gives_none_of_its_datagrams(data, reason):
+    with pytest.raises(MalformedBatch) as caught:
+        split(data)
+    assert caught.value.reason == reason and reason in BATCH_REJECTS
+
+
+def test_copies_leave_in_batches_when_full_when_old_and_at_close():
+    """Real sockets: what reaches the recorder's socket, split, is byte for byte what the
+    endpoint sent its peer, in order; each batch is one datagram of at most BATCH_BYTES; the
+    last, partial one leaves at close."""
+    recorder = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    peer = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    recorder.bind(LOOPBACK), peer.bind(LOOPBACK)
+    sender = Endpoint(LOOPBACK, "test")
+    sender.copy_to = recorder.getsockname()
+    sender.copies = CopyBatch(max_age_ns=10**12)  # by size and at close only (a busy host is slow)
+    try:
+        n = 100
+        for k in range(n):
+            sender.send("state", peer.getsockname(), MessageType.STATE, k, k * 1_000_000, values=_state(k))
+        sender.send("control", peer.getsockname(), MessageType.CONTROL, 0, 0, code=ControlCode.STOP)
+        sent = _receive(peer)
+        assert len(sent) == n + 1
+        before_close = _receive(recorder)
+        # far fewer datagrams than copies (about 16 STATE a batch), each a full batch by size
+        assert 0 < len(before_close) <= n // 10 and all(len(b) <= BATCH_BYTES for b in before_close)
+        sender.close()
+        batches = before_close + _receive(recorder)
+        assert len(batches) == len(before_close) + 1  # the rest, at close
+        copies = [d for b in batches for d in split(b)]
+        assert copies == sent[:n]  # every copy once, in order; CONTROL is never copied
+    finally:
+        sender.close()
+        recorder.close()
+        peer.close()
+
+
+def test_a_copy_waits_at_most_the_age_bound_behind_the_next():
+    """The age bound: a copy added when the oldest in the batch is BATCH_AGE_NS old sends the
+    batch at once, without waiting for it to fill or for close."""
+    recorder = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    recorder.bind(LOOPBACK)
+    sender = Endpoint(LOOPBACK, "test")
+    sender.copy_to = recorder.getsockname()
+    try:
+        sender.copy(_datagram(0))
+        assert _receive(recorder, 0.02) == []  # young: it waits
+        time.sleep(BATCH_AGE_NS / 1e9 * 1.2)
+        sender.copy(_datagram(1))
+        (batch,) = _receive(recorder)
+        assert split(batch) == [_datagram(0), _datagram(1)]
+        assert sender.copies.count == 0
+        sender.flush()  # nothing waiting: nothing sent
+        assert _receive(recorder, 0.02) == []
+    finally:
+        sender.close()
+        recorder.close()
+
+
+def test_a_full_batch_passes_whole_through_the_recorders_endpoint():
+    """BATCH_BYTES fits one read of Endpoint.receive_all (the recorder's): a full batch arrives
+    whole, not cut."""
+    receiver = Endpoint(LOOPBACK, "recorder", rate_limit_pps=1e6)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        batch = CopyBatch()
+        filler = b"\x00" * 200
+        while batch.fits(len(filler)):
+            batch.add(filler, 0)
+        rest = batch.limit - batch.size - LENGTH.size
+        batch.add(b"\x01" * rest, 0)
+        data = bytes(batch.take())
+        assert len(data) == BATCH_BYTES
+        sock.sendto(data, receiver.address)
+        got: list[bytes] = []
+        deadline = time.monotonic() + EXIT_S
+        while not got and time.monotonic() < deadline:
+            receiver.wait_readable(0.1)
+            receiver.receive_all(lambda d, _source: got.append(d))
+        assert got == [data] and split(got[0])[-1] == b"\x01" * rest
+    finally:
+        receiver.close()
+        sock.close()
+
+
+@pytest.mark.bench
+@pytest.mark.timeout(120)
+def test_a_real_recorder_records_batches_and_drops_malformed_ones_whole(tmp_path):
+    """Good batches and single datagrams are recorded alike; each malformed batch is counted by its
+    reason and none of its datagrams reaches the MCAP; a bad datagram inside a good batch is
+    rejected alone, by the same checks as a single one."""
+    (port,) = free_ports(1)
+    mcap = tmp_path / "run.mcap"
+    recorder = subprocess.Popen(
+        [sys.executable, "-m", "recorder.recorder", "--bind", f"127.0.0.1:{port}", "--mcap", str(mcap),
+         "--rerun", "off", "--exit-after-s", "20", "--no-idle", "--nice", "0", "--out", str(tmp_path)],
+        stdout=subprocess.PIPE, stderr=open(tmp_path / "recorder.stderr", "w"), text=True,
+    )  # fmt: skip
+    sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    address = ("127.0.0.1", port)
+    corrupted = bytearray(_datagram(12))  # a value changed on the way: its CRC-32 no longer matches
+    corrupted[40:48] = np.float64(np.nan).tobytes()
+    damaged = bytearray(_datagram(13))
+    damaged[0:4] = b"XXXX"
+    sends = [
+        _batch([_datagram(k) for k in range(0, 10)]),  # recorded: steps 0-9
+        _datagram(10),  # a single datagram, as a process that does not batch sends it: step 10
+        _batch([_datagram(11), bytes(corrupted), bytes(damaged), _datagram(14)]),  # 11 and 14
+        _batch([_datagram(k) for k in range(20, 25)])[:-7],  # truncated: none of 20-24
+        _batch([_datagram(k) for k in range(25, 28)], count=4),  # a wrong count: none of 25-27
+        _batch([_datagram(28)], version=9),  # none
+        b"PFHB",  # too short
+        _batch([_datagram(k) for k in range(30, 33)]),  # recorded: 30-32
+    ]
+    try:
+        assert recorder.stdout.readline().startswith("READY recorder"), (
+            tmp_path / "recorder.stderr"
+        ).read_text()
+        for data in sends:
+            sender.sendto(data, address)
+            time.sleep(0.01)
+        sender.sendto(encode(MessageType.CONTROL, 99, 0, 0, code=ControlCode.STOP), address)
+        assert recorder.wait(EXIT_S) == 0, (tmp_path / "recorder.stderr").read_text()
+    finally:
+        sender.close()
+        if recorder.poll() is None:
+            recorder.kill()
+            recorder.wait()
+    report = json.loads((tmp_path / "recorder.json").read_text())
+    assert report["batches"] == {
+        "received": 3,
+        "datagrams": 17,  # 10 + 4 + 3: a single datagram is not a batch
+        "rejected": {"batch_size": 1, "batch_version": 1, "batch_framing": 2},
+    }
+    assert report["rejected_by_reason"]["state"] == {"checksum": 1, "magic": 1}  # the type byte says STATE
+    assert report["received"]["state"] == 16
+    steps = {}
+    with open(mcap, "rb") as f:
+        for _, _, message in make_reader(f).iter_messages(topics=["/plant/state"]):
+            proto = CLASSES["State"].FromString(message.data)
+            steps[proto.step] = from_proto(MessageType.STATE, proto)
+    assert sorted(steps) == [*range(0, 12), 14, 30, 31, 32]
+    assert all(np.array_equal(values, _state(k)) for k, values in steps.items())  # value for value
+
+
+@pytest.mark.bench
+def test_a_lockstep_run_records_every_datagram_through_batches(tmp_path):
+    """A real lockstep run with the recorder: every datagram each link sent, and every step's
+    TIMING, is in the MCAP, carried by far fewer batches than datagrams (the last ones at close)."""
+    out = tmp_path / "run"
+    summary = run_bench(
+        BenchOptions(duration=0.5, mode="lockstep", out=str(out), rerun="off"), log=lambda *_: None
+    )
+    links, messages = summary["links"], summary["recording"]["messages"]
+    assert messages["/plant/state"] == links["state"]["sent"] == summary["steps"] == 500
+    assert messages["/controller/command"] == links["command"]["sent"]
+    assert messages["/bridge/delivered"] == links["delivered"]["sent"]
+    assert messages["/plant/timing"] == summary["steps"]
+    batches = json.loads((out / "recorder.json").read_text())["batches"]
+    data = sum(
+        messages[t] for t in ("/plant/state", "/controller/command", "/bridge/delivered", "/plant/timing")
+    )
+    assert batches["datagrams"] == data and batches["received"] < data / 10
+    assert not any(batches["rejected"].values())
