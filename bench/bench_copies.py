@@ -27,9 +27,11 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import socket
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -84,6 +86,58 @@ def run_in(tree: Path, record: bool, duration: float, out: Path) -> dict:
     return json.loads(done.stdout)
 
 
+def send_cost(rounds: int = 7, sends: int = 4000) -> dict:
+    """CPU us of one ``Endpoint.send`` of a STATE (thread CPU clock), interleaved over ``rounds``:
+    without a recorder, with each copy sent alone (a batch due at once: the cost before batches),
+    and batched. A child process drains the recorder's socket, as the recorder does."""
+    from hil.io.copies import BATCH_AGE_NS
+    from hil.io.protocol import FIELDS, MessageType
+    from hil.realtime.transport import Endpoint
+
+    values = np.zeros((len(FIELDS[MessageType.STATE]), 3))
+    sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sink.bind(("127.0.0.1", 0))
+    peer = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    peer.bind(("127.0.0.1", 0))
+    pid = os.fork()
+    if pid == 0:  # the drain: read everything, stop at the empty datagram
+        try:
+            while sink.recv(1 << 16):
+                pass
+        finally:
+            os._exit(0)
+    endpoint = Endpoint(("127.0.0.1", 0), "bench")
+    cases = {  # each a batch's age bound, or None: no recorder
+        "no_recorder": None,
+        "each_copy_alone": 0,  # due as soon as it holds one copy
+        "batched": BATCH_AGE_NS,
+    }
+    times: dict[str, list[float]] = {name: [] for name in cases}
+    try:
+        for _ in range(rounds):
+            for name, age_ns in cases.items():
+                endpoint.copy_to = None if age_ns is None else sink.getsockname()
+                endpoint.copies.max_age_ns = age_ns or 0
+                start = time.thread_time()
+                for k in range(sends):
+                    endpoint.send("state", peer.getsockname(), MessageType.STATE, k, k, values=values)
+                endpoint.flush()
+                times[name].append((time.thread_time() - start) / sends * 1e6)
+    finally:
+        sink.sendto(b"", sink.getsockname())
+        os.waitpid(pid, 0)
+        endpoint.close(), sink.close(), peer.close()
+    out = {name: round(float(np.median(t)), 2) for name, t in times.items()}
+    return {
+        "send_us": out,
+        "copy_us": {
+            "each_copy_alone": round(out["each_copy_alone"] - out["no_recorder"], 2),
+            "batched": round(out["batched"] - out["no_recorder"], 2),
+        },
+        "load": round(load(), 2),
+    }
+
+
 def per_step(short: dict, long: dict) -> dict:
     steps = long["steps"] - short["steps"]
     return {
@@ -98,6 +152,7 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=5.0, help="simulated seconds beyond the first")
     parser.add_argument("--repeats", type=int, default=1)
     parser.add_argument("--baseline", type=Path, help="a second checkout to measure, interleaved")
+    parser.add_argument("--send-only", action="store_true", help="only the CPU cost of one send (seconds)")
     parser.add_argument("--one", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--record", choices=("on", "off"), help=argparse.SUPPRESS)
     parser.add_argument("--duration", type=float, help=argparse.SUPPRESS)
@@ -105,6 +160,9 @@ def main() -> None:
     args = parser.parse_args()
     if args.one:
         print(json.dumps(one(args.record == "on", args.duration, args.out)))
+        return
+    if args.send_only:
+        print(json.dumps({"send": send_cost()}, indent=2))
         return
     trees = {"this": ROOT} | ({"baseline": args.baseline.resolve()} if args.baseline else {})
     rows: dict[str, list[dict]] = {name: [] for name in trees}

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import socket
+import struct
 import subprocess
 import sys
 import time
@@ -66,21 +67,41 @@ def _receive(sock: socket.socket, timeout_s: float = 0.2) -> list[bytes]:
             return out
 
 
-def test_a_batch_splits_into_the_datagrams_added_in_order():
-    batch = CopyBatch()
-    sent = []
-    seq = 0
-    while batch.fits(len(_datagram(seq))):
-        assert not batch.add(_datagram(seq), now_ns=0)  # none is old
-        sent.append(_datagram(seq))
-        seq += 1
-    data = bytes(batch.take())
-    assert (
-        len(data) <= BATCH_BYTES < len(data) + LENGTH.size + len(_datagram(seq))
-    )  # full: one more would not fit
-    assert split(data) == sent and batch.count == 0
-    assert split(bytes(batch.take())) == []  # empty after take
-    assert batch.add(b"x", now_ns=10) is False and batch.add(b"y", now_ns=10 + BATCH_AGE_NS) is True
+def test_a_batch_goes_out_when_the_next_datagram_would_not_fit():
+    batches: list[bytes] = []
+    batch = CopyBatch(lambda data: batches.append(bytes(data)))
+    added = []
+    while not batches:
+        added.append(_datagram(len(added)))
+        batch.add(added[-1], now_ns=0)  # none is old
+    (full,) = batches
+    assert len(full) <= BATCH_BYTES < len(full) + LENGTH.size + len(added[-1])  # one more would not fit
+    assert split(full) == added[:-1]  # in the order added
+    assert batch.count == 1  # the one that did not fit starts the next batch
+    batch.flush()
+    assert split(batches[1]) == added[-1:] and batch.count == 0
+    batch.flush()  # nothing waiting: nothing sent
+    assert len(batches) == 2
+
+
+def test_a_batch_goes_out_when_its_oldest_datagram_is_old():
+    batches: list[bytes] = []
+    batch = CopyBatch(lambda data: batches.append(bytes(data)))
+    batch.add(b"x", now_ns=10)
+    batch.add(b"y", now_ns=10 + BATCH_AGE_NS - 1)
+    assert batches == []
+    batch.add(b"z", now_ns=10 + BATCH_AGE_NS)
+    assert [split(b) for b in batches] == [[b"x", b"y", b"z"]]
+    batch.add(b"w", now_ns=10 + 2 * BATCH_AGE_NS - 1)  # a new batch: its own oldest counts
+    assert len(batches) == 1 and batch.count == 1
+
+
+def test_a_datagram_too_large_for_a_batch_goes_alone_after_the_waiting_ones():
+    sent: list[bytes] = []
+    batch = CopyBatch(lambda data: sent.append(bytes(data)), limit=64)
+    batch.add(b"a" * 10, now_ns=0)
+    batch.add(b"b" * 100, now_ns=0)
+    assert split(sent[0]) == [b"a" * 10] and sent[1] == b"b" * 100 and batch.count == 0
 
 
 @pytest.mark.parametrize(
@@ -109,7 +130,7 @@ def test_copies_leave_in_batches_when_full_when_old_and_at_close():
     recorder.bind(LOOPBACK), peer.bind(LOOPBACK)
     sender = Endpoint(LOOPBACK, "test")
     sender.copy_to = recorder.getsockname()
-    sender.copies = CopyBatch(max_age_ns=10**12)  # by size and at close only (a busy host is slow)
+    sender.copies.max_age_ns = 10**12  # by size and at close only (a busy host is slow)
     try:
         n = 100
         for k in range(n):
@@ -159,13 +180,15 @@ def test_a_full_batch_passes_whole_through_the_recorders_endpoint():
     receiver = Endpoint(LOOPBACK, "recorder", rate_limit_pps=1e6)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
-        batch = CopyBatch()
+        sent: list[bytes] = []
+        batch = CopyBatch(lambda data: sent.append(bytes(data)))
         filler = b"\x00" * 200
-        while batch.fits(len(filler)):
+        while len(batch.buffer) + LENGTH.size + len(filler) <= BATCH_BYTES:
             batch.add(filler, 0)
-        rest = batch.limit - batch.size - LENGTH.size
+        rest = BATCH_BYTES - len(batch.buffer) - LENGTH.size
         batch.add(b"\x01" * rest, 0)
-        data = bytes(batch.take())
+        batch.flush()
+        (data,) = sent
         assert len(data) == BATCH_BYTES
         sock.sendto(data, receiver.address)
         got: list[bytes] = []
@@ -242,7 +265,7 @@ def test_a_real_recorder_records_batches_and_drops_malformed_ones_whole(tmp_path
 @pytest.mark.bench
 def test_a_lockstep_run_records_every_datagram_through_batches(tmp_path):
     """A real lockstep run with the recorder: every datagram each link sent, and every step's
-    TIMING, is in the MCAP, carried by far fewer batches than datagrams (the last ones at close)."""
+    TIMING, is in the MCAP, carried by batches (the last ones sent at close)."""
     out = tmp_path / "run"
     summary = run_bench(
         BenchOptions(duration=0.5, mode="lockstep", out=str(out), rerun="off"), log=lambda *_: None
@@ -256,5 +279,25 @@ def test_a_lockstep_run_records_every_datagram_through_batches(tmp_path):
     data = sum(
         messages[t] for t in ("/plant/state", "/controller/command", "/bridge/delivered", "/plant/timing")
     )
-    assert batches["datagrams"] == data and batches["received"] < data / 10
+    # a batch goes by age only when a copy is added to it, so each holds two copies at least, however
+    # slow the host, but the last of each of the three processes (sent at close)
+    assert batches["datagrams"] == data and batches["received"] <= data // 2 + 3
     assert not any(batches["rejected"].values())
+
+
+def test_the_documented_batch_header_is_where_a_batch_has_it():
+    """docs/protocol.md's batch table (generated by hil.io.protocol_doc) against a real batch."""
+    from hil.io.protocol_doc import ROOT, TYPES
+
+    sent: list[bytes] = []
+    batch = CopyBatch(lambda data: sent.append(bytes(data)))
+    for k in range(3):
+        batch.add(_datagram(k), 0)
+    batch.flush()
+    section = (ROOT / "docs" / "protocol.md").read_text().split("## Batches to the recorder", 1)[1]
+    rows = [line.strip("|").split("|") for line in section.splitlines() if line.startswith("| ")][1:5]
+    codes = {name: code for code, name in TYPES.items()}
+    fields = {}
+    for offset, kind, name, _ in (map(str.strip, row) for row in rows):
+        (fields[name],) = struct.unpack_from("<" + codes[kind], sent[0], int(offset))
+    assert fields == {"magic": BATCH_MAGIC, "version": BATCH_VERSION, "reserved": 0, "count": 3}

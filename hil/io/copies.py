@@ -19,6 +19,7 @@ a whole before any of its datagrams is looked at, and counted by its reason
 from __future__ import annotations
 
 import struct
+from collections.abc import Callable
 
 from hil.io.protocol import Slot
 
@@ -90,39 +91,49 @@ def split(data: bytes) -> list[bytes]:
 
 
 class CopyBatch:
-    """The datagrams waiting to go to the recorder as one batch, in a preallocated buffer.
+    """The datagrams waiting to go to the recorder as one batch, and when it goes.
 
-    :meth:`add` appends one and says whether the batch is due (its oldest is ``max_age_ns`` old);
-    :meth:`fits` whether one more of ``size`` bytes fits; :meth:`take` the batch's bytes, and
-    empties it. The endpoint (:meth:`hil.realtime.transport.Endpoint.copy`) sends them."""
+    :meth:`add` appends a datagram; the batch goes to ``send`` (the endpoint's, which never
+    raises) first if the datagram would not fit in ``limit`` bytes, and after it once the oldest
+    datagram in the batch is ``max_age_ns`` old. :meth:`flush` sends what is waiting. A datagram
+    too large for any batch goes to ``send`` on its own, as it is (the recorder takes both)."""
 
-    def __init__(self, limit: int = BATCH_BYTES, max_age_ns: int = BATCH_AGE_NS) -> None:
-        if limit < BATCH_HEADER.size + LENGTH.size + 1:
-            raise ValueError(f"a batch of {limit} bytes cannot hold a datagram")
-        self.limit, self.max_age_ns = limit, max_age_ns
-        self.buffer = bytearray(limit)
-        self.size = BATCH_HEADER.size
+    def __init__(
+        self,
+        send: Callable[[bytes | bytearray], None],
+        limit: int = BATCH_BYTES,
+        max_age_ns: int = BATCH_AGE_NS,
+    ) -> None:
+        self.send, self.limit, self.max_age_ns = send, limit, max_age_ns
+        self.buffer = bytearray(BATCH_HEADER.size)  # the header, written when the batch is sent
         self.count = 0
         self.oldest_ns = 0  # monotonic ns: when the first datagram of the batch was added
 
-    def fits(self, size: int) -> bool:
-        return self.size + LENGTH.size + size <= self.limit
-
-    def add(self, data: bytes, now_ns: int) -> bool:
-        """Append ``data`` (it :meth:`fits`); True when the batch is due, by age."""
+    def add(self, data: bytes, now_ns: int) -> None:
+        """Append ``data``, added at ``now_ns`` (monotonic), sending the batch when it is due."""
+        buffer = self.buffer
+        if len(buffer) + LENGTH.size + len(data) > self.limit:
+            if self.count:
+                self.flush()
+                buffer = self.buffer
+            if len(buffer) + LENGTH.size + len(data) > self.limit:  # larger than any batch
+                self.send(data)
+                return
         if not self.count:
             self.oldest_ns = now_ns
-        start = self.size + LENGTH.size
-        end = start + len(data)
-        LENGTH.pack_into(self.buffer, self.size, len(data))
-        self.buffer[start:end] = data
-        self.size = end
+        buffer += _pack_length(len(data))
+        buffer += data
         self.count += 1
-        return now_ns - self.oldest_ns >= self.max_age_ns
+        if now_ns - self.oldest_ns >= self.max_age_ns:
+            self.flush()
 
-    def take(self) -> memoryview:
-        """The batch as it goes on the wire (valid until the next :meth:`add`); the batch is empty after."""
-        BATCH_HEADER.pack_into(self.buffer, 0, BATCH_MAGIC, BATCH_VERSION, 0, self.count)
-        data = memoryview(self.buffer)[: self.size]
-        self.size, self.count = BATCH_HEADER.size, 0
-        return data
+    def flush(self) -> None:
+        """Send the batch, if it holds any datagram, and start an empty one."""
+        if self.count:
+            data = self.buffer
+            BATCH_HEADER.pack_into(data, 0, BATCH_MAGIC, BATCH_VERSION, 0, self.count)
+            self.buffer, self.count = bytearray(BATCH_HEADER.size), 0
+            self.send(data)
+
+
+_pack_length = LENGTH.pack

@@ -159,6 +159,27 @@ def counters() -> str:
     return "\n".join(lines)
 
 
+def batch() -> str:
+    """The recorder's batch (:mod:`hil.io.copies`): its header, the datagrams after it, its rejects."""
+    from hil.io.copies import BATCH_AGE_NS, BATCH_BYTES, BATCH_FIELDS, BATCH_HEADER, BATCH_REJECTS, LENGTH
+
+    lines = [f"{BATCH_HEADER.size} bytes, little endian, `struct` format `{BATCH_HEADER.format}`:", ""]
+    lines += _slots(BATCH_FIELDS, 0)
+    lines += [
+        "",
+        f"Then `count` times: a {TYPES[LENGTH.format[-1]]} length `n`, then `n` bytes, one datagram exactly "
+        f"as it would be sent alone (header, payload, CRC or tag). A batch is at most {BATCH_BYTES} bytes; "
+        f"a sender sends it when the next copy would not fit, when its oldest copy is "
+        f"{BATCH_AGE_NS / 1e6:g} ms old, and when it closes.",
+        "",
+        "A batch whose framing does not hold is dropped whole, none of its datagrams looked at, and "
+        "counted in the recorder's report (`batches.rejected`) by reason:",
+    ]
+    lines += [f"- `{reason}`: {meaning};" for reason, meaning in BATCH_REJECTS.items()]
+    lines[-1] = lines[-1][:-1] + "."
+    return "\n".join(lines)
+
+
 def topics() -> str:
     from hil.io.telemetry import LOG_TOPICS
 
@@ -173,10 +194,11 @@ SECTIONS: dict[str, Callable[[], str]] = {
     "checks": checks,
     "discards": discards,
     "counters": counters,
+    "batch": batch,
     "topics": topics,
 }
 DOCS = {
-    "docs/protocol.md": ("header", "payloads", "datagrams", "checks", "discards", "counters"),
+    "docs/protocol.md": ("header", "payloads", "datagrams", "checks", "discards", "counters", "batch"),
     "docs/recording.md": ("topics",),
 }
 

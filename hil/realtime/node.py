@@ -303,6 +303,7 @@ class Node:
         self.report: dict = {"name": name, "pid": os.getpid()}
         self.events: list[dict] = []
         self.row_logs: dict[str, RowLog] = {}
+        self.endpoints: list[Endpoint] = []  # node_endpoint's: their recorder copies are flushed at the end
         self.step_s = 0.0  # the process's step (set by node_scenario): a row's step to sim time
         self.write_errors: list[str] = []
         _NODE = self
@@ -391,6 +392,8 @@ class Node:
             self.log.error("failed:\n%s", traceback.format_exc())
             code = health.EXIT_CRASH
         finally:
+            for endpoint in self.endpoints:  # the copies still batched for the recorder, even after a crash
+                endpoint.flush()
             failed = [e["kind"] for e in self.events if health.classify(e["kind"]) == health.FAILED_VERDICT]
             if code == health.EXIT_OK and failed:
                 code = health.EXIT_LOOP_FAILED
@@ -468,6 +471,7 @@ def node_endpoint(args, name: str, node: Node, **kw) -> Endpoint:
         endpoint.copy_to = parse_address(args.recorder)
     configure_receiver(endpoint, args)
     endpoint.on_peer = lambda kind, info: node.event(kind, info.pop("sim_time_s"), **info)
+    node.endpoints.append(endpoint)
     return endpoint
 
 

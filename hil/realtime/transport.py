@@ -147,7 +147,7 @@ class Endpoint:
         self.stats: dict[str, LinkStats] = {}
         self.sent: dict[str, int] = {}
         self.copy_to: tuple[str, int] | None = None  # the recorder: gets a copy of every datagram
-        self.copies = CopyBatch()  # the copies not yet sent to the recorder (see copy)
+        self.copies = CopyBatch(self._send_copy)  # the copies not yet sent to the recorder (see copy)
         self._seq: dict[str, int] = {}
         self.on_peer: Callable[[str, dict], None] | None = None  # first contact of a source (LinkStats)
 
@@ -221,22 +221,16 @@ class Endpoint:
         blocks, never raises: a batch the socket cannot take is dropped, and the recorder's counts
         against each link's ``sent`` show the loss."""
         assert self.copy_to is not None, "copy() is called only with a recorder (copy_to) set"
-        copies = self.copies
-        if not copies.fits(len(data)):
-            self.flush()
-            if not copies.fits(len(data)):  # larger than any batch: on its own, as it is
-                self._send_copy(data)
-                return
-        if copies.add(data, time.monotonic_ns()):
-            self.flush()
+        self.copies.add(data, time.monotonic_ns())
 
     def flush(self) -> None:
         """Send the recorder the copies waiting in the batch, if any."""
-        if self.copies.count and self.copy_to is not None:
-            self._send_copy(self.copies.take())
+        self.copies.flush()
 
-    def _send_copy(self, data: bytes | memoryview) -> None:
-        assert self.copy_to is not None
+    def _send_copy(self, data: bytes | bytearray) -> None:
+        """One datagram to the recorder (a batch, or a copy too large for one); never raises."""
+        if self.copy_to is None:
+            return
         try:
             self.sock.sendto(data, self.copy_to)
         except OSError:
