@@ -138,6 +138,75 @@ def send_cost(rounds: int = 7, sends: int = 4000) -> dict:
     }
 
 
+def recorder_capacity(rate: float, seconds: float) -> dict:
+    """A real recorder (``python -m recorder.recorder``, MCAP, no Rerun) fed ``rate`` datagrams per
+    wall second for ``seconds``, in the lockstep mix (STATE, TIMING, COMMAND, DELIVERED per step)
+    and in batches: how many it recorded, and its CPU us per datagram. A 1 kHz loop at 10 x real
+    time sends 40,000 a second."""
+    from hil.bench.options import free_ports
+    from hil.io.copies import CopyBatch
+    from hil.io.protocol import FIELDS, ControlCode, MessageType, encode
+
+    steps = int(rate * seconds / 4)
+    rng = np.random.default_rng(0)
+    batches: list[tuple[int, bytes]] = []  # (the step after which it goes, batch)
+    senders = {"plant": (MessageType.STATE, MessageType.TIMING), "controller": (MessageType.COMMAND,),
+               "bridge": (MessageType.DELIVERED,)}  # fmt: skip
+    for kinds in senders.values():
+        step = [0]
+
+        def send(data: bytes | bytearray, step: list[int] = step) -> None:
+            batches.append((step[0], bytes(data)))
+
+        batch = CopyBatch(send, max_age_ns=1 << 62)
+        for k in range(steps):
+            step[0] = k
+            for kind in kinds:
+                values = rng.normal(size=(len(FIELDS[kind]), 3))
+                batch.add(encode(kind, k, k, k * 1_000_000, values=values), 0)
+        batch.flush()
+    batches.sort(key=lambda b: b[0])
+    socks = {name: socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for name in ("sender", "control")}
+    (port,) = free_ports(1)
+    with tempfile.TemporaryDirectory() as tmp:
+        command = [sys.executable, "-m", "recorder.recorder", "--bind", f"127.0.0.1:{port}", "--mcap",
+                   f"{tmp}/r.mcap", "--rerun", "off", "--no-idle", "--nice", "0", "--out", tmp]  # fmt: skip
+        recorder = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+        try:
+            assert recorder.stdout is not None and recorder.stdout.readline().startswith("READY")
+            start = time.monotonic()
+            step_s = seconds / steps
+            for due, data in batches:
+                wait = start + due * step_s - time.monotonic()
+                if wait > 0:
+                    time.sleep(wait)
+                socks["sender"].sendto(data, ("127.0.0.1", port))
+            sent_s = time.monotonic() - start
+            time.sleep(0.5)
+            socks["control"].sendto(
+                encode(MessageType.CONTROL, 0, 0, 0, code=ControlCode.STOP), ("127.0.0.1", port)
+            )
+            recorder.wait(120)
+        finally:
+            if recorder.poll() is None:
+                recorder.kill()
+                recorder.wait()
+            for sock in socks.values():
+                sock.close()
+        report = json.loads(Path(tmp, "recorder.json").read_text())
+    datagrams = 4 * steps
+    recorded = sum(v for t, v in report["messages"].items() if t.count("/") == 2 and not t.endswith("/pose"))
+    return {
+        "rate_per_s": rate,
+        "sent_in_s": round(sent_s, 2),
+        "datagrams": datagrams,
+        "recorded": recorded,
+        "all_recorded": recorded == datagrams,
+        "recorder_cpu_s": round(report["cpu_s"], 2),  # start-up (about 1 s) included
+        "load": round(load(), 2),
+    }
+
+
 def per_step(short: dict, long: dict) -> dict:
     steps = long["steps"] - short["steps"]
     return {
@@ -153,6 +222,9 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=1)
     parser.add_argument("--baseline", type=Path, help="a second checkout to measure, interleaved")
     parser.add_argument("--send-only", action="store_true", help="only the CPU cost of one send (seconds)")
+    parser.add_argument("--capacity-only", action="store_true", help="only the recorder's capacity (seconds)")
+    rates_help = "datagrams a second fed to a real recorder (1 kHz lockstep at 2 x and 10 x)"
+    parser.add_argument("--recorder-rates", type=float, nargs="+", default=[8000.0, 40000.0], help=rates_help)
     parser.add_argument("--one", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--record", choices=("on", "off"), help=argparse.SUPPRESS)
     parser.add_argument("--duration", type=float, help=argparse.SUPPRESS)
@@ -163,6 +235,12 @@ def main() -> None:
         return
     if args.send_only:
         print(json.dumps({"send": send_cost()}, indent=2))
+        return
+    if args.capacity_only:
+        rows = [recorder_capacity(r, 2.0) for r in args.recorder_rates]
+        a, b = rows[0], rows[-1]  # the CPU of one more datagram recorded: start-up cancels
+        marginal = (b["recorder_cpu_s"] - a["recorder_cpu_s"]) / max(1, b["recorded"] - a["recorded"]) * 1e6
+        print(json.dumps({"recorder": {"runs": rows, "cpu_us_per_datagram": round(marginal, 1)}}, indent=2))
         return
     trees = {"this": ROOT} | ({"baseline": args.baseline.resolve()} if args.baseline else {})
     rows: dict[str, list[dict]] = {name: [] for name in trees}
