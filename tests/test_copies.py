@@ -301,3 +301,29 @@ def test_the_documented_batch_header_is_where_a_batch_has_it():
     for offset, kind, name, _ in (map(str.strip, row) for row in rows):
         (fields[name],) = struct.unpack_from("<" + codes[kind], sent[0], int(offset))
     assert fields == {"magic": BATCH_MAGIC, "version": BATCH_VERSION, "reserved": 0, "count": 3}
+
+
+def test_a_process_that_fails_still_sends_its_waiting_copies(tmp_path):
+    """Node.run_guarded flushes the batches of its endpoints at any end: here a loop that raises
+    before it closes its endpoint."""
+    from hil.realtime.node import Node
+
+    recorder = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    recorder.bind(LOOPBACK)
+    node = Node("test", str(tmp_path))
+    endpoint = Endpoint(LOOPBACK, "test")
+    endpoint.copy_to = recorder.getsockname()
+    node.endpoints.append(endpoint)  # as node_endpoint does
+
+    def main() -> int:
+        endpoint.copy(_datagram(0))
+        endpoint.copy(_datagram(1))
+        raise RuntimeError("the loop failed")
+
+    try:
+        assert node.run_guarded(main) == 1  # EXIT_CRASH
+        (batch,) = _receive(recorder)
+        assert split(batch) == [_datagram(0), _datagram(1)]
+    finally:
+        endpoint.close()
+        recorder.close()
