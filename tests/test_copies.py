@@ -1,7 +1,8 @@
 """The recorder's copies, batched: a batch splits into exactly the datagrams sent, in order; an
 endpoint sends one when it is full, when its oldest copy is old, and when it closes; a real
 recorder records each datagram of a batch as it would a single one, and drops a malformed batch
-whole, counted by reason; a real lockstep run records every datagram through batches."""
+whole, counted by reason; a real lockstep run records every datagram through batches; the
+recorder's protobuf messages (to_proto) are the ones built field by field."""
 
 from __future__ import annotations
 
@@ -31,8 +32,8 @@ from hil.io.copies import (
     MalformedBatch,
     split,
 )
-from hil.io.protocol import ControlCode, MessageType, encode, payload
-from hil.io.telemetry import CLASSES, from_proto
+from hil.io.protocol import FIELDS, ControlCode, MessageType, encode, payload
+from hil.io.telemetry import CLASSES, NAMES, from_proto, to_proto
 from hil.realtime.transport import Endpoint
 
 LOOPBACK = ("127.0.0.1", 0)
@@ -327,3 +328,34 @@ def test_a_process_that_fails_still_sends_its_waiting_copies(tmp_path):
     finally:
         endpoint.close()
         recorder.close()
+
+
+def _proto_field_by_field(kind: MessageType, seq: int, step: int, sim_ns: int, send_ns: int, values):
+    """The protobuf message built attribute by attribute: what to_proto's wire buffer must equal."""
+    msg = CLASSES[NAMES[kind]](seq=seq, step=step, sim_time_ns=sim_ns, send_time_ns=send_ns)
+    for name, (x, y, z) in zip(
+        FIELDS[kind], np.asarray(values, dtype=float).reshape(-1, 3).tolist(), strict=True
+    ):
+        vec = getattr(msg, name)
+        vec.x, vec.y, vec.z = x, y, z
+    return msg
+
+
+@pytest.mark.parametrize("kind", list(FIELDS))
+def test_the_recorders_protobuf_messages_are_the_field_by_field_ones(kind):
+    """to_proto (the vectors parsed from one preallocated wire buffer) against the message built
+    field by field: equal messages, equal bytes, for random values, zeros, -0.0, the extremes."""
+    rng = np.random.default_rng(int(kind))
+    rows = len(FIELDS[kind])
+    cases = [rng.normal(size=(rows, 3)) * 10.0 ** rng.integers(-300, 300) for _ in range(200)]
+    cases += [np.zeros((rows, 3)), np.full((rows, 3), -0.0), np.full((rows, 3), 5e-324),
+              np.full((rows, 3), -1.7976931348623157e308)]  # fmt: skip
+    for case in cases[:50]:
+        case[rng.integers(0, rows), rng.integers(0, 3)] = 0.0
+        case[rng.integers(0, rows), rng.integers(0, 3)] = -0.0
+    for i, values in enumerate(cases):
+        header = (i * 7919 % 2**32, i, (-1) ** i * i * 10**9, SENT_NS + i)
+        fast, reference = to_proto(kind, *header, values), _proto_field_by_field(kind, *header, values)
+        assert fast == reference
+        assert fast.SerializeToString() == reference.SerializeToString()
+        assert np.array_equal(from_proto(kind, fast), values)

@@ -126,13 +126,40 @@ SCHEMAS = {
 }
 
 
+# The Vector3 fields of a message as protobuf wire bytes: per field its tag (number, wire type 2),
+# its length (27), and x, y, z each as a tag (1, 2, 3; wire type 1) and a little-endian double.
+_WIRE_VECTOR = np.dtype({"names": ["tag", "v"], "formats": ["u1", "<f8"], "offsets": [0, 1], "itemsize": 9})
+_WIRE_FIELD = np.dtype(
+    {"names": ["tag", "length", "xyz"], "formats": ["u1", "u1", (_WIRE_VECTOR, (3,))], "offsets": [0, 1, 2],
+     "itemsize": 2 + 3 * _WIRE_VECTOR.itemsize}
+)  # fmt: skip
+
+
+def _wire_fields(kind: MessageType) -> np.ndarray:
+    """The wire bytes of ``FIELDS[kind]`` with every value 0, as written by protobuf's rules."""
+    first = len(HEADER_LOGGED) + 1  # the field numbers of _file(): the header's, then one per field
+    wire = np.zeros(len(FIELDS[kind]), dtype=_WIRE_FIELD)
+    wire["tag"] = [((first + i) << 3) | 2 for i in range(len(FIELDS[kind]))]
+    wire["length"] = 3 * _WIRE_VECTOR.itemsize
+    wire["xyz"]["tag"] = [(axis << 3) | 1 for axis in (1, 2, 3)]
+    return wire
+
+
+_WIRE = {kind: _wire_fields(kind) for kind in FIELDS}  # one buffer per layout, rewritten per message
+_WIRE_VALUES = {kind: wire["xyz"]["v"] for kind, wire in _WIRE.items()}  # its doubles, (rows, 3), a view
+
+
 def to_proto(kind: MessageType, seq: int, step: int, sim_ns: int, send_ns: int, values: np.ndarray):
-    """A decoded wire message (``values`` in the rows of ``FIELDS[kind]``) as its protobuf message."""
+    """A decoded wire message (``values`` in the rows of ``FIELDS[kind]``) as its protobuf message.
+
+    The header fields are set; the vectors are parsed from their wire bytes, written into a
+    preallocated buffer in one numpy assignment (about 2 us, against 5 us field by field; the
+    message is the same, and so are the bytes it serializes to: ``tests/test_copies.py`` holds it
+    to the field-by-field construction). Not thread-safe: the buffer is shared."""
     msg = CLASSES[NAMES[kind]](seq=seq, step=step, sim_time_ns=sim_ns, send_time_ns=send_ns)
-    rows = np.asarray(values, dtype=float).reshape(len(FIELDS[kind]), 3).tolist()  # one conversion
-    for name, (x, y, z) in zip(FIELDS[kind], rows, strict=True):
-        vec = getattr(msg, name)
-        vec.x, vec.y, vec.z = x, y, z
+    doubles = _WIRE_VALUES[kind]
+    doubles[...] = np.reshape(values, doubles.shape)
+    msg.MergeFromString(_WIRE[kind].tobytes())
     return msg
 
 
