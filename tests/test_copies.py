@@ -359,3 +359,25 @@ def test_the_recorders_protobuf_messages_are_the_field_by_field_ones(kind):
         assert fast == reference
         assert fast.SerializeToString() == reference.SerializeToString()
         assert np.array_equal(from_proto(kind, fast), values)
+
+
+def test_split_of_damaged_batches_returns_their_exact_framing_or_rejects_them():
+    """2,000 batches cut short, lengthened, or with bytes changed: split either rejects one with a
+    MalformedBatch reason, or returns datagrams that frame every byte after the header exactly."""
+    rng = np.random.default_rng(7)
+    good = _batch([_datagram(k) for k in range(12)])
+    for _ in range(2000):
+        data = bytearray(good[: rng.integers(0, len(good) + 1)]) + bytes(
+            rng.integers(0, 256, rng.integers(0, 3))
+        )
+        for at in rng.integers(0, len(data), rng.integers(0, 4)) if len(data) else ():
+            data[at] = rng.integers(0, 256)
+        data[:4] = BATCH_MAGIC[: len(data)]
+        try:
+            datagrams = split(bytes(data))
+        except MalformedBatch as exc:
+            assert exc.reason in BATCH_REJECTS
+            continue
+        (count,) = struct.unpack_from("<H", data, 6)
+        assert len(datagrams) == count
+        assert b"".join(LENGTH.pack(len(d)) + d for d in datagrams) == bytes(data[BATCH_HEADER.size :])
