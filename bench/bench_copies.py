@@ -14,11 +14,18 @@ simulated) over the difference of their steps, so start-up cancels. Per tree it 
 - ``recorded``: each link's messages in the MCAP against its ``sent`` (every message recorded?),
   and the recorder's batches.
 
+Then, on this tree alone:
+
+- ``send``: the CPU us of one ``Endpoint.send`` of a STATE without a recorder, with each copy
+  sent alone (the cost before batches), and batched; ``copy_us`` the copy's share;
+- ``recorder``: a real recorder fed 8,000 and 40,000 datagrams a wall second (a 1 kHz lockstep
+  loop at 2 x and 10 x real time) in batches: all recorded?, and its CPU us per datagram.
+
 ``--baseline DIR`` measures a second checkout too (for example one without batches), each round
 interleaved with this one so the host's noise falls on both alike. The load average is printed
 beside every figure: the machine may be shared.
 
-    python bench/bench_copies.py                        # about 1 min
+    python bench/bench_copies.py                        # about 2 min
     python bench/bench_copies.py --baseline ../main --repeats 2
 """
 
@@ -277,7 +284,19 @@ def main() -> None:
             for n in runs_of_tree[0]["copies_us"]
         }
         result[name] = {"copies_us_median": copies, "runs": runs_of_tree}  # fmt: skip
+    result["send"] = child(["--send-only"])["send"]  # this tree's
+    result["recorder"] = child(["--capacity-only", "--recorder-rates", *map(str, args.recorder_rates)])[
+        "recorder"
+    ]
     print(json.dumps(result, indent=2))
+
+
+def child(words: list[str]) -> dict:
+    """This script's JSON, run again with ``words`` on this tree."""
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    done = subprocess.run([sys.executable, __file__, *words], env=env, capture_output=True, text=True,
+                          timeout=600, check=True)  # fmt: skip
+    return json.loads(done.stdout)
 
 
 if __name__ == "__main__":
