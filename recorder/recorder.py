@@ -28,6 +28,7 @@ import argparse
 import json
 import os
 import signal
+import socket
 import sys
 import time
 from dataclasses import asdict
@@ -57,6 +58,10 @@ from hil.realtime.transport import Endpoint, parse_address
 TYPE_OFFSET = HEADER_OFFSETS["type"]  # the header byte that says which link a datagram belongs to
 ACCEPTED = frozenset(DATA_KINDS | {MessageType.CONTROL})  # what the recorder's port takes
 SCHEMA_NAMES = {kind: f"{PACKAGE}.{NAMES[kind]}" for kind in DATA_KINDS}  # each layout's MCAP schema
+# The recorder's socket buffer: what it holds while the recorder is not scheduled. Linux gives
+# twice what is asked, up to twice net.core.rmem_max (4 MB here: 8 MB, about 1,000 batches, 0.4 s
+# of a 1 kHz lockstep loop at 10 x real time; the other endpoints keep 2 MB, doubled to 4)
+RECEIVE_BUFFER = 1 << 22
 
 
 class Recorder:
@@ -81,6 +86,7 @@ class Recorder:
             key=read_key(args.key_file) if args.key_file else None,
             rate_limit_pps=1e6,
         )
+        self.endpoint.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER)
         configure_receiver(self.endpoint, args)
         self.stats = {kind: self.endpoint.link(NAMES[kind].lower()) for kind in DATA_KINDS}
         self.other = self.endpoint.link("other")
@@ -245,7 +251,9 @@ class Recorder:
             self.stop = True
 
         if self.args.nice:
-            os.nice(self.args.nice)  # the loop comes first; the 2 MB socket buffer absorbs the lag
+            os.nice(
+                self.args.nice
+            )  # the loop comes first; the socket buffer (RECEIVE_BUFFER) absorbs the lag
         signal.signal(signal.SIGTERM, on_signal)
         signal.signal(signal.SIGINT, on_signal)
         self.header()

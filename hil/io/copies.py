@@ -36,7 +36,7 @@ LENGTH = struct.Struct("<H")  # the length of each datagram, before its bytes
 BATCH_BYTES = 4096
 """The largest batch, in bytes: what one ``recvmsg`` of the recorder's endpoint reads
 (:meth:`hil.realtime.transport.Endpoint.receive_all`), far under the loopback datagram limit and
-the recorder's 2 MB socket buffer. About 12 steps of the plant (STATE and TIMING), 25 of the
+the recorder's 8 MB socket buffer. About 12 steps of the plant (STATE and TIMING), 25 of the
 controller or the bridge."""
 BATCH_AGE_NS = 5_000_000
 """A batch is sent when its oldest copy is this old (monotonic clock, checked as each copy is
