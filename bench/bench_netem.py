@@ -51,6 +51,21 @@ SCHEDULES = (
     "timerfd,spin=0,fifo=10",
     "timerfd,spin=50,fifo=10",  # the proxy's default
 )
+SWEEP = (
+    "timerfd,spin=50,fifo=10",
+    "timerfd,spin=100,fifo=10",
+    "timerfd,spin=150,fifo=10",
+    "timerfd,spin=200,fifo=10",
+    "timerfd,spin=300,fifo=10",
+    "timerfd,spin=500,fifo=10",
+    "timerfd,busy",  # a normal task: busy polling as SCHED_FIFO would starve its CPU's other tasks
+)
+"""``--case release-sweep``: the spin before each release, then busy polling."""
+PLACEMENTS = ("loop-same-cpu", "loop-other-cpu", "busy-poll-same-cpu")
+"""``--case release-sweep``'s placements of the proxy against a loop stand-in (:func:`_loop`):
+a lockstep hand-off chain on the proxy's CPU (``hil run --mode lockstep``'s shared plan puts the
+proxies there, with the bridge) or on the other CPU, and a busy-polling task on the proxy's CPU
+(the real-time plan's controller, which polls by default, beside the proxies on CPU 1)."""
 KEYS = ("p50", "p90", "p99", "p999", "max")
 HEADER = struct.Struct("<Iq")  # sequence number, send time (monotonic ns)
 
@@ -71,7 +86,8 @@ def _receive(port_queue, n: int, path: str, cpus: set[int]) -> None:
     sock.settimeout(30.0)  # the proxy's start-up (its imports) on a loaded host
     latency = np.full(n, np.nan)
     copies = np.zeros(n, dtype=int)
-    while True:
+    distinct = 0
+    while distinct < n:  # then stop at once: the proxy's CPU share is not diluted by a tail
         try:
             data = sock.recv(64)
         except TimeoutError:
@@ -81,6 +97,7 @@ def _receive(port_queue, n: int, path: str, cpus: set[int]) -> None:
         k, sent = HEADER.unpack(data)
         if 0 <= k < n:
             latency[k] = (time.monotonic_ns() - sent) / 1e3
+            distinct += copies[k] == 0
             copies[k] += 1
             sock.settimeout(2.0)
     np.savez(path, latency=latency, copies=copies)
@@ -95,6 +112,50 @@ def _flood(port: int, seconds: float, cpus: set[int]) -> None:
     while time.monotonic() < end:
         for _ in range(100):
             sock.sendto(payload, ("127.0.0.1", port))
+
+
+def _loop(kind: str, seconds: float, cpus: set[int]) -> None:
+    """A stand-in for the control loop on ``cpus`` for ``seconds``: ``lockstep``, two processes
+    handing one datagram back and forth on loopback as fast as they can (blocking reads: each hop
+    a wake-up, as the plant, controller and bridge hand off a lockstep step), or ``busy``, one
+    process polling a non-blocking socket (the real-time controller's default)."""
+    os.sched_setaffinity(0, cpus)
+    end = time.monotonic() + seconds
+    a = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    a.bind(("127.0.0.1", 0))
+    if kind == "busy":
+        a.setblocking(False)
+        while time.monotonic() < end:
+            try:
+                a.recv(64)
+            except BlockingIOError:
+                pass
+        return
+    b = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    b.bind(("127.0.0.1", 0))
+    a.settimeout(1.0)
+    b.settimeout(1.0)
+    if os.fork() == 0:  # the peer: echo until the datagrams stop
+        try:
+            while True:
+                b.sendto(b.recv(64), a.getsockname())
+        except OSError:
+            os._exit(0)
+    a.sendto(b"step", b.getsockname())
+    while time.monotonic() < end:
+        a.sendto(a.recv(64), b.getsockname())
+    os.wait()
+
+
+def _cpu_ns(pid: int) -> int:
+    """The time the process's threads have run on a CPU (ns; ``/proc/PID/task/*/schedstat``)."""
+    total = 0
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            total += int((task / "schedstat").read_text().split()[0])
+        except (OSError, ValueError, IndexError):
+            pass
+    return total
 
 
 def _proxy(schedule: str, spec: str, forward_port: int, tmp: Path, name: str, cpus: set[int]):
@@ -128,9 +189,17 @@ def _proxy(schedule: str, spec: str, forward_port: int, tmp: Path, name: str, cp
 def leg(name: str, schedule: str | None, args, tmp: Path, variant: str = "") -> dict:
     """One sender, one receiver, and a proxy with ``schedule`` (``None``: direct) for ``args.seconds``,
     on the receiver's CPUs. ``variant``: ``unpinned`` (the proxy on any CPU), ``flood`` (a second
-    process floods it)."""
+    process floods it), or one of :data:`PLACEMENTS` (a loop stand-in beside it or on the sender's
+    CPU). The proxy's CPU share is its CPU time over the stream's wall time, from the first
+    datagram sent to the last one's release time."""
     flood, unpinned = variant == "flood", variant == "unpinned"
     sender_cpus, other_cpus = _cpus()
+    loop = None
+    if variant in PLACEMENTS:
+        kind = "busy" if variant.startswith("busy") else "lockstep"
+        cpus = sender_cpus if variant.endswith("other-cpu") else other_cpus
+        loop = multiprocessing.Process(target=_loop, args=(kind, args.seconds + 3.0, cpus))
+        loop.start()
     n = int(args.rate * args.seconds)
     queue: multiprocessing.Queue = multiprocessing.Queue()
     result = tmp / f"{name}.npz"
@@ -148,13 +217,22 @@ def leg(name: str, schedule: str | None, args, tmp: Path, variant: str = "") -> 
     load = os.getloadavg()[0]
     os.sched_setaffinity(0, sender_cpus)
     sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    cpu_at_start = _cpu_ns(proc.pid) if proc is not None else 0
     start = time.monotonic()
     for k in range(n):  # paced by sleeping to an absolute schedule: a 1 kHz offer, not a spinning CPU
         remaining = start + k / args.rate - time.monotonic()
         if remaining > 0:
             time.sleep(remaining)
         sender.sendto(HEADER.pack(k, time.monotonic_ns()), ("127.0.0.1", port))
+    stream_s = time.monotonic() - start
+    if proc is not None:  # until the last release is due
+        time.sleep(parse(args.spec).delay_s)
+        stream_s = time.monotonic() - start
+        stream_cpu_s = (_cpu_ns(proc.pid) - cpu_at_start) / 1e9
     os.sched_setaffinity(0, sender_cpus | other_cpus)
+    if loop is not None:
+        loop.kill()
+        loop.join(10)
     if flooder is not None:
         flooder.join(30)
     receiver.join(60)
@@ -174,7 +252,8 @@ def leg(name: str, schedule: str | None, args, tmp: Path, variant: str = "") -> 
             "release_error_us": percentiles(records[:, 2], KEYS),
             "late_over_200us": report["release"]["late_over_200us"],
             "released": report["release"]["released"],
-            "proxy_cpu_fraction": report["release"]["cpu_fraction"],
+            "proxy_cpu_fraction": stream_cpu_s / stream_s,
+            "proxy_cpu_fraction_whole_run": report["release"]["cpu_fraction"],
             "proxy_cpu_us_per_datagram": report["release"]["cpu_s"] * 1e6 / max(1, forward["packets"]),
             "limit_drops": forward["limit_drops"],
             "released_before_time": int(np.count_nonzero(records[:, 2] < 0)),
@@ -225,6 +304,86 @@ def _median(legs: list[dict], path: tuple[str, str]) -> float | None:
     return float(np.median(values)) if values else None
 
 
+def _host(h: dict) -> dict:
+    return {
+        "longest_stall_ms": h["longest_stall_ms"],
+        "timer_lateness_us": h["timer"]["lateness_us"],
+        "lost_fraction": {cpu: s["lost_fraction"] for cpu, s in h["spin"].items()},
+        "fit_for_1khz": h["fit_for_1khz"],
+    }
+
+
+def _figures(runs: list[dict]) -> dict:
+    """One setting's rounds: each round's p50/p99/p99.9 release error, CPU share and load average,
+    and the median and spread (lowest, highest) of each."""
+    rounds = [
+        {
+            "p50_us": r["release_error_us"]["p50"],
+            "p99_us": r["release_error_us"]["p99"],
+            "p999_us": r["release_error_us"]["p999"],
+            "cpu_fraction": r["proxy_cpu_fraction"],
+            "load_average": r["load_average"],
+            "late_over_200us": r["late_over_200us"],
+            "released_before_time": r["released_before_time"],
+        }
+        for r in runs
+    ]
+    out: dict = {"rounds": rounds}
+    for key in ("p50_us", "p99_us", "p999_us", "cpu_fraction", "load_average"):
+        values = [r[key] for r in rounds if r[key] is not None]
+        out[key] = (
+            {"median": float(np.median(values)), "low": min(values), "high": max(values)} if values else None
+        )
+    return out
+
+
+def release_sweep(args) -> dict:
+    """``--case release-sweep``: :data:`SWEEP` and the :data:`PLACEMENTS` of ``--placement``
+    schedules, interleaved in ``--rounds`` rounds; the cheapest schedule whose median p99 meets
+    200 us at a CPU share of at most ``--cpu-budget``."""
+    host_before = host_check(args.host_seconds)
+    placed = [(s, v) for s in args.placement for v in PLACEMENTS]
+    legs: dict[str, list[dict]] = {s: [] for s in args.schedules}
+    legs |= {f"{s} ({v})": [] for s, v in placed}
+    with tempfile.TemporaryDirectory() as tmp_name:
+        tmp = Path(tmp_name)
+        for r in range(args.rounds):
+            for i, schedule in enumerate(args.schedules):
+                legs[schedule].append(leg(f"s{i}-{r}", schedule, args, tmp))
+            for i, (schedule, variant) in enumerate(placed):
+                legs[f"{schedule} ({variant})"].append(leg(f"p{i}-{r}", schedule, args, tmp, variant))
+    host_after = host_check(args.host_seconds)
+    table = {name: _figures(runs) for name, runs in legs.items()}
+    meets = [
+        name
+        for name in args.schedules
+        if table[name]["p99_us"]["median"] <= 200.0
+        and table[name]["cpu_fraction"]["median"] <= args.cpu_budget
+    ]
+    pick = min(meets, key=lambda name: table[name]["cpu_fraction"]["median"]) if meets else None
+    return {
+        "benchmark": "netem_release_sweep",
+        "date_utc": time.strftime("%Y-%m-%d %H:%M", time.gmtime()),
+        "rate_pps": args.rate,
+        "spec": args.spec,
+        "seconds_per_leg": args.seconds,
+        "rounds": args.rounds,
+        "cpu_budget": args.cpu_budget,
+        "host_before": _host(host_before),
+        "host_after": _host(host_after),
+        "summary": table,
+        "cheapest_meeting_200us": pick,
+        "default": args.default,
+        "targets": {
+            "release_error_p99_le_200us": {
+                "schedule": args.default,
+                "value_us": table.get(args.default, {}).get("p99_us", {}).get("median"),
+                "met": args.default in meets,
+            }
+        },
+    }
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rate", type=float, default=1000.0, help="datagrams per second (1000)")
@@ -232,11 +391,36 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--rounds", type=int, default=2, help="interleaved rounds (2)")
     parser.add_argument("--spec", default="delay 20ms", help="the proxy's netem spec ('delay 20ms')")
     parser.add_argument(
-        "--schedules", nargs="*", default=list(SCHEDULES), help="release schedules to compare"
+        "--case",
+        choices=("schedules", "release-sweep"),
+        default="schedules",
+        help="schedules: the release schedules, unpinned and a flood (default); release-sweep: the "
+        "spin before each release and busy polling, the proxy beside a loop stand-in or not",
+    )
+    parser.add_argument(
+        "--schedules", nargs="*", help="release schedules to compare (default: the case's list)"
+    )
+    parser.add_argument(
+        "--placement",
+        nargs="*",
+        help=f"release-sweep: schedules run in each placement of {', '.join(PLACEMENTS)} "
+        "(default: the default schedule)",
+    )
+    parser.add_argument(
+        "--cpu-budget",
+        type=float,
+        default=0.20,
+        help="release-sweep: the most CPU share a pick may take (0.20)",
     )
     parser.add_argument("--default", default=DEFAULT_RELEASE, help="the schedule for the flood leg")
     parser.add_argument("--host-seconds", type=float, default=2.0, help="host check before and after (2 s)")
     args = parser.parse_args(argv)
+    if args.case == "release-sweep":
+        args.schedules = args.schedules or list(SWEEP)
+        args.placement = [args.default] if args.placement is None else args.placement
+        print(json.dumps(release_sweep(args), indent=2))
+        return
+    args.schedules = args.schedules or list(SCHEDULES)
     host_before = host_check(args.host_seconds)
     variants = {f"{args.default} ({v})": v for v in ("unpinned",)}
     legs: dict[str, list[dict]] = {name: [] for name in ["direct", *args.schedules, *variants, "flood"]}
@@ -266,14 +450,6 @@ def main(argv: list[str] | None = None) -> None:
     )
     default_p99 = table.get(args.default, {}).get("release_error_p99_us_median")
 
-    def host(h: dict) -> dict:
-        return {
-            "longest_stall_ms": h["longest_stall_ms"],
-            "timer_lateness_us": h["timer"]["lateness_us"],
-            "lost_fraction": {cpu: s["lost_fraction"] for cpu, s in h["spin"].items()},
-            "fit_for_1khz": h["fit_for_1khz"],
-        }
-
     print(
         json.dumps(
             {
@@ -282,8 +458,8 @@ def main(argv: list[str] | None = None) -> None:
                 "spec": args.spec,
                 "seconds_per_leg": args.seconds,
                 "rounds": args.rounds,
-                "host_before": host(host_before),
-                "host_after": host(host_after),
+                "host_before": _host(host_before),
+                "host_after": _host(host_after),
                 "proxy_work_per_datagram": work,
                 "summary": table,
                 "legs": legs,
