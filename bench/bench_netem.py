@@ -194,12 +194,6 @@ def leg(name: str, schedule: str | None, args, tmp: Path, variant: str = "") -> 
     datagram sent to the last one's release time."""
     flood, unpinned = variant == "flood", variant == "unpinned"
     sender_cpus, other_cpus = _cpus()
-    loop = None
-    if variant in PLACEMENTS:
-        kind = "busy" if variant.startswith("busy") else "lockstep"
-        cpus = sender_cpus if variant.endswith("other-cpu") else other_cpus
-        loop = multiprocessing.Process(target=_loop, args=(kind, args.seconds + 3.0, cpus))
-        loop.start()
     n = int(args.rate * args.seconds)
     queue: multiprocessing.Queue = multiprocessing.Queue()
     result = tmp / f"{name}.npz"
@@ -210,6 +204,13 @@ def leg(name: str, schedule: str | None, args, tmp: Path, variant: str = "") -> 
     if schedule is not None:
         proxy_cpus = sender_cpus | other_cpus if unpinned else other_cpus
         proc, port = _proxy(schedule, args.spec, port, tmp, name, proxy_cpus)
+    loop = None
+    if variant in PLACEMENTS:  # once the proxy is up: its start-up does not compete with the loop
+        kind = "busy" if variant.startswith("busy") else "lockstep"
+        cpus = sender_cpus if variant.endswith("other-cpu") else other_cpus
+        loop = multiprocessing.Process(target=_loop, args=(kind, args.seconds + 3.0, cpus))
+        loop.start()
+        time.sleep(0.05)  # running
     flooder = None
     if flood:
         flooder = multiprocessing.Process(target=_flood, args=(port, args.seconds, sender_cpus))

@@ -265,3 +265,54 @@ def test_a_refused_real_time_priority_is_reported_and_not_fatal(monkeypatch):
         waiter.close()
     assert reason is not None and "SCHED_FIFO 10 refused" in reason and "CAP_SYS_NICE" in reason
     assert proxy_module.DEFAULT_RELEASE == DEFAULT_RELEASE
+
+
+def test_the_release_sweep_benchmark_measures_each_setting_and_picks_by_its_figures():
+    """bench/bench_netem.py --case release-sweep, short: two schedules and one placement of a loop
+    stand-in, one round. Each leg releases every datagram once and never early; its CPU share is
+    a share of the stream's wall time; the pick is the cheapest schedule that meets 200 us within
+    the CPU budget, or none when none does."""
+    import argparse
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "bench_netem", Path(__file__).resolve().parents[1] / "bench" / "bench_netem.py"
+    )
+    assert spec is not None and spec.loader is not None
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    schedules = [DEFAULT_RELEASE, "timerfd,spin=0"]
+    args = argparse.Namespace(
+        rate=1000.0,
+        seconds=0.4,
+        rounds=1,
+        spec="delay 5ms",
+        schedules=schedules,
+        placement=[DEFAULT_RELEASE],
+        default=DEFAULT_RELEASE,
+        cpu_budget=0.20,
+        host_seconds=0.2,
+    )
+    out = bench.release_sweep(args)
+    summary = out["summary"]
+    assert set(summary) == {*schedules, *(f"{DEFAULT_RELEASE} ({v})" for v in bench.PLACEMENTS)}
+    for name, figures in summary.items():
+        (leg,) = figures["rounds"]
+        assert leg["released_before_time"] == 0, name
+        assert 0 <= leg["p50_us"] <= leg["p99_us"] <= leg["p999_us"], name
+        assert 0.0 < leg["cpu_fraction"] < 1.1, name  # a single-threaded proxy: at most its CPU
+        assert figures["p99_us"]["median"] == leg["p99_us"]
+    meets = [
+        s
+        for s in schedules
+        if summary[s]["p99_us"]["median"] <= 200.0 and summary[s]["cpu_fraction"]["median"] <= 0.20
+    ]
+    pick = out["cheapest_meeting_200us"]
+    if meets:
+        assert pick in meets
+        assert all(
+            summary[pick]["cpu_fraction"]["median"] <= summary[s]["cpu_fraction"]["median"] for s in meets
+        )
+    else:
+        assert pick is None
+    assert out["targets"]["release_error_p99_le_200us"]["met"] == (DEFAULT_RELEASE in meets)
