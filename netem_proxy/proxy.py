@@ -46,7 +46,8 @@ RECORDS = 200_000
 are only counted (and the worst error kept)."""
 DEFAULT_RELEASE = "timerfd,spin=50,fifo=10"
 """The release schedule by default: of the schedules bench/bench_netem.py compares, the lowest
-median and, within the noise, the lowest p99 (docs/latency.md)."""
+median and, within the noise, the lowest p99; a longer spin (``--case release-sweep``: 100 to
+500 us) lowers the median but not the p99, at about 7 % of a CPU per 100 us (docs/latency.md)."""
 LATE_US = 200.0
 """A release error over this is counted as late in the report (the target at 1 kHz)."""
 
