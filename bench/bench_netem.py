@@ -17,8 +17,9 @@ runs before and after; the load average is printed beside each leg. Target: rele
 
 ``python bench/bench_netem.py`` takes about 2 min (``--seconds 2 --rounds 2``).
 
-``--case release-sweep`` (about 2.5 min, ``--rounds 3``): the spin before each release
-(:data:`SWEEP`: 50 to 500 us as SCHED_FIFO 10, and busy polling), then the ``--placement``
+``--case release-sweep --rounds 3`` (about 2.5 min; 1.5 min with the default 2 rounds): the
+spin before each release (:data:`SWEEP`: 50 to 500 us as SCHED_FIFO 10, and busy polling), then
+the ``--placement``
 schedules beside a loop stand-in (:data:`PLACEMENTS`), interleaved; per setting each round's
 p50/p99/p99.9 release error, the proxy's CPU share over the stream and the load average, with
 their median and spread; ``cheapest_meeting_200us``: the schedule with the least CPU whose median
