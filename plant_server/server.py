@@ -34,12 +34,13 @@ import argparse
 import math
 import sys
 import time
+from typing import Any
 
 import numpy as np
 
 from hil.config.scenario import PlantActuation, build_disturbance, build_plant
 from hil.core.plants.nine_dof import NineDofPlant
-from hil.core.plants.nine_dof_kernel import ATTITUDE_B, ATTITUDE_P, POSITION, RATE_B, RATE_P, VELOCITY, part
+from hil.core.plants.nine_dof_kernel import ATTITUDE_B, ATTITUDE_P, RATE_B, RATE_P, VELOCITY
 from hil.core.plausibility import (
     ENVELOPE,
     EventThrottle,
@@ -48,7 +49,7 @@ from hil.core.plausibility import (
     state_violation,
     torque_violation,
 )
-from hil.io.protocol import FIELDS, INDEX, ControlCode, Message, MessageType, payload
+from hil.io.protocol import FIELDS, INDEX, ControlCode, Message, MessageType
 from hil.realtime.health import EXIT_LOOP_FAILED, EXIT_OK
 from hil.realtime.node import (
     Node,
@@ -68,36 +69,30 @@ STEADY_FROM = 1000
 """Lockstep's steady state starts at this step: the figures ``lockstep_steady`` exclude start-up
 (the first steps' page faults, caches and the peers' own warm-up)."""
 DISTURBANCE_ROW = INDEX[MessageType.STATE]["disturbance"]
+APPLIED_ROW = INDEX[MessageType.STATE]["applied_torque"]
+DELIVERED_ROW = INDEX[MessageType.DELIVERED]["delivered"]
+LIMITS = np.array([ENVELOPE.attitude_rad, ENVELOPE.rate_rad_s, ENVELOPE.speed_m_s])
+"""The envelope's limits as the plants' compiled check takes them (``Plant.advance_checked``)."""
 TIMING_ROW, COUNTERS_ROW = INDEX[MessageType.TIMING]["timing"], INDEX[MessageType.TIMING]["counters"]
 BRAKES_ROW = INDEX[MessageType.TIMING]["brakes"]
 ACCEPTED = frozenset({MessageType.DELIVERED, MessageType.CONTROL})  # what the plant's port takes
 
 
-def state_payload(plant, tau_d: np.ndarray, applied: np.ndarray) -> np.ndarray:
-    """The STATE layout's values (hil.io.protocol.FIELDS) for either plant model; ``applied``: the
-    torque the plant's actuation applied over the step that ended at this state."""
-    m = plant.measurement()
-    if isinstance(plant, NineDofPlant):
-        x = plant.state
-        body_rate, substage_attitude = part(x, RATE_P), part(x, ATTITUDE_B)
-        position, velocity = part(x, POSITION), part(x, VELOCITY)
-    else:
-        body_rate, substage_attitude, position, velocity = plant.state[3:6], 0.0, 0.0, 0.0
-    return payload(
-        MessageType.STATE,
-        attitude=m.attitude,
-        attitude_rate=m.attitude_rate,
-        body_rate=body_rate,
-        substage_attitude=substage_attitude,
-        position=position,
-        velocity=velocity,
-        disturbance=tau_d,
-        applied_torque=applied,
-    )
+def state_payload(plant, tau_d: np.ndarray, applied: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """The STATE layout's values (hil.io.protocol.FIELDS) for either plant model, into ``out``
+    ((rows, 3), or a new array): the plant's :data:`~hil.core.plants.base.REPORT` rows (one compiled
+    call, ``Plant.report``), then ``tau_d`` and ``applied``, the torque the plant's actuation applied
+    over the step that ended at this state."""
+    values = np.empty((STATE_ROWS, 3)) if out is None else out
+    plant.report(values)
+    values[DISTURBANCE_ROW] = tau_d
+    values[APPLIED_ROW] = applied
+    return values
 
 
-def brake_deflections(plant, actuation: PlantActuation) -> np.ndarray:
-    """The TIMING layout's ``brakes``: left, right and right minus left, held over the coming step.
+def brake_deflections(plant, actuation: PlantActuation, out: np.ndarray) -> None:
+    """The TIMING layout's ``brakes`` into ``out``: left, right and right minus left, held over the
+    coming step.
 
     The 9-DOF plant's own deflections (trim without brake actuation); the second-order plant's are
     those of its brake actuation stage (zeros without one)."""
@@ -107,7 +102,7 @@ def brake_deflections(plant, actuation: PlantActuation) -> np.ndarray:
         left, right = actuation.state[0]["brakes"]
     else:
         left = right = 0.0
-    return np.array([left, right, right - left])
+    out[0], out[1], out[2] = left, right, right - left
 
 
 def actuation_report(actuation: PlantActuation, applied: np.ndarray, brakes: np.ndarray, h: float) -> dict:
@@ -127,22 +122,27 @@ def actuation_report(actuation: PlantActuation, applied: np.ndarray, brakes: np.
 
 
 def warm_actuation(plant, actuation: PlantActuation, h: float) -> dict[str, int]:
-    """Run the actuation stage and the plant's step once, then reset both: numba loads (or, with a
-    cold cache, compiles) their kernels now, before READY, not in the first step. Returns the
-    compiled signatures of each kernel the step calls (none may be 0)."""
+    """Run one step as the loop does (the STATE payload, the actuation stage, the plant's checked
+    step, on arrays of the loop's own types), then reset the plant and the stage: numba loads (or,
+    with a cold cache, compiles) their kernels now, before READY, not in the first step. Returns
+    the compiled signatures of each kernel the step calls (none may be 0)."""
     from hil.core import actuation as stage
-    from hil.core.plants import nine_dof_kernel
+    from hil.core.plants import nine_dof_kernel, second_order
 
-    plant.step(actuation.torque(np.zeros(3)), h)
+    truth = np.zeros((2, STATE_ROWS, 3))  # as PlantServer.truth: the payload is written in place
+    state_payload(plant, np.zeros(3), np.zeros(3), truth[0])
+    torque = actuation.torque(np.zeros(3))
+    plant.advance_checked(torque, truth[0, DISTURBANCE_ROW], h, LIMITS)
     plant.reset()
     actuation.reset()
-    kernels = {}
+    kernels: dict[str, Any] = {}
     if actuation.kind != "ideal":  # the ideal stage passes the torque through: no kernel
         kernels["actuation_step"] = stage.actuation_step
-    if isinstance(plant, NineDofPlant):
-        kernels["rk4_step"] = nine_dof_kernel.rk4_step
-        if actuation.kind == "brakes":
-            kernels["brake_effectiveness"] = stage.brake_effectiveness
+    model = nine_dof_kernel if isinstance(plant, NineDofPlant) else second_order
+    kernels["report_into"] = model.report_into
+    kernels["advance_checked"] = model.advance_checked
+    if isinstance(plant, NineDofPlant) and actuation.kind == "brakes":
+        kernels["brake_effectiveness"] = stage.brake_effectiveness
     return {name: len(kernel.signatures) for name, kernel in kernels.items()}
 
 
@@ -213,7 +213,6 @@ class PlantServer:
         self.loop_latency_ns = np.full(n, np.nan)
         self.applied = np.zeros((n, 3))
         self.applied_step = np.full(n, -1, dtype=np.int64)
-        self.disturbance_log = np.zeros((n, 3))
         self.brakes_log = np.zeros((n, 3))  # left, right, right - left (brake_deflections)
         self.last_applied = np.zeros(3)  # the torque the actuation applied over the last step
         self.truth = np.zeros((n, STATE_ROWS, 3))
@@ -268,34 +267,39 @@ class PlantServer:
 
     # --- datagrams --------------------------------------------------------------------------
     def handle(self, data: bytes, source) -> None:
-        message = self.link.accept(data, ACCEPTED, source)
+        link = self.link
+        message = link.accept(data, ACCEPTED, source)
         if message is None:
             return
         if message.kind == MessageType.CONTROL:
             self.control(message)
             return
         now = time.monotonic_ns()
-        if message.step >= self.k + 1 or message.step >= self.steps:
-            self.link.discard("out_of_order")  # a reply from before a reset (max_step bounds the rest)
+        step = message.step
+        if step >= self.k + 1 or step >= self.steps:
+            link.discard("out_of_order")  # a reply from before a reset (max_step bounds the rest)
             return
-        if message.step <= self.latest_step:
-            self.link.discard("duplicate" if message.step == self.latest_step else "out_of_order")
+        if step <= self.latest_step:
+            link.discard("duplicate" if step == self.latest_step else "out_of_order")
             return
-        self.link.use(message)
-        if self.refuse_torque(message):
+        link.use(message)
+        delivered = message.values[DELIVERED_ROW]  # type: ignore[index]  # a DELIVERED has values
+        if self.refuse_torque(message, delivered):
             return
-        self.latest_step = message.step
-        self.latest_torque = message.field("delivered").copy()
+        self.latest_step = step
+        self.latest_torque = delivered.copy()  # the message's values are not ours to keep
         self.last_arrival_ns = now
-        latency = now - self.sent_ns[message.step % self.R]
-        self.loop_latency_ns[message.step % self.R] = latency
+        i = step % self.R
+        latency = now - self.sent_ns[i]
+        self.loop_latency_ns[i] = latency
         endpoint = self.endpoint
+        read_ns, arrival_ns = endpoint.read_ns, endpoint.arrival_ns
         self.replies.append(
-            message.step,
+            step,
             latency,
-            endpoint.arrival_ns - message.send_time_ns,
-            endpoint.read_ns - endpoint.arrival_ns,
-            endpoint.read_ns - self.sent_wall_ns[message.step % self.R],
+            arrival_ns - message.send_time_ns,
+            read_ns - arrival_ns,
+            read_ns - self.sent_wall_ns[i],
         )
         if self.in_failsafe:
             self.in_failsafe = False
@@ -319,20 +323,23 @@ class PlantServer:
 
     # --- one step -----------------------------------------------------------------------------
     def send_state(self, k: int) -> None:
-        tau_d = self.disturbance.sample(k * self.h)
-        values = state_payload(self.plant, tau_d, self.last_applied)
-        self.truth[k % self.R] = values
-        self.sent_ns[k % self.R] = time.monotonic_ns()
+        """STATE(k): the payload written straight into the ring's ``truth`` row of step ``k``."""
+        i = k % self.R
+        values = state_payload(
+            self.plant, self.disturbance.sample(k * self.h), self.last_applied, self.truth[i]
+        )
+        self.sent_ns[i] = time.monotonic_ns()
         self.link.max_step = k  # from now on a DELIVERED for step k may be taken, never before
-        self.endpoint.send(
+        endpoint = self.endpoint
+        endpoint.send(
             "state", self.controller, MessageType.STATE, k, int(round(k * self.h * 1e9)), values=values
         )
-        self.sent_wall_ns[k % self.R] = self.endpoint.send_ns
+        self.sent_wall_ns[i] = endpoint.send_ns
 
-    def refuse_torque(self, message: Message) -> bool:
-        """The delivered-torque gate: a refused torque still answers its step (the failsafe is
-        applied for it) but never reaches the plant."""
-        reason = torque_violation(message.field("delivered"), self.gates.torque_limit)
+    def refuse_torque(self, message: Message, delivered: np.ndarray) -> bool:
+        """The delivered-torque gate on the message's ``delivered`` field: a refused torque still
+        answers its step (the failsafe is applied for it) but never reaches the plant."""
+        reason = torque_violation(delivered, self.gates.torque_limit)
         self.latest_refused = reason is not None
         if reason is None:
             return False
@@ -356,14 +363,16 @@ class PlantServer:
         return self.latest_torque, False
 
     def advance(self, k: int, torque: np.ndarray, from_step: int, failsafe: bool = False) -> None:
+        """Step ``k``: the actuation of ``torque``, the step under it and ``tau_d`` (the STATE's), and
+        the envelope check of the new state, the last two in one compiled call
+        (``Plant.advance_checked``); a state outside the envelope goes to :meth:`check_state`."""
         i = k % self.R
         tau_d = self.truth[i, DISTURBANCE_ROW]
         torque = self.actuation.torque(torque)
         self.applied[i] = torque
         self.last_applied = torque
-        self.brakes_log[i] = brake_deflections(self.plant, self.actuation)
+        brake_deflections(self.plant, self.actuation, self.brakes_log[i])
         self.applied_step[i] = from_step
-        self.disturbance_log[i] = tau_d
         self.failsafe_log[i] = failsafe
         if self.gates.failsafe_step(failsafe):
             self.node.event(
@@ -373,11 +382,13 @@ class PlantServer:
                 stretch_ms=self.gates.stretch_steps * self.h * 1e3,
                 limit_ms=self.args.failsafe_limit_ms,
             )
-        self.plant.step(torque + tau_d, self.h)
-        self.check_state(k)
+        if self.plant.advance_checked(torque, tau_d, self.h, LIMITS):
+            self.check_state(k)
 
     def check_state(self, k: int) -> None:
-        """The plant's own state after the step: non-finite or out of the envelope stops the run."""
+        """The plant's own state after the step: non-finite or out of the envelope stops the run
+        (the event says what and by how much). ``advance`` calls it when its compiled check (the
+        same :func:`~hil.core.plausibility.state_code`) found the state outside the envelope."""
         x = self.plant.state
         velocity = None
         if isinstance(self.plant, NineDofPlant):
@@ -417,7 +428,7 @@ class PlantServer:
             k,
             self.applied[i],
             self.applied_step[i],
-            self.disturbance_log[i],
+            self.truth[i, DISTURBANCE_ROW],
             self.brakes_log[i],
             self.truth[i],
             self.lateness_ns[i],
@@ -525,6 +536,8 @@ class PlantServer:
         timeout_ns = int(self.args.lockstep_timeout_s * 1e9)
         resend_ns = int(self.args.resend_s * 1e9)
         dead_ns = int(self.args.peer_dead_s * 1e9)
+        wait_s = min(resend_ns, timeout_ns) / 1e9 / 4  # a wait for the reply: a quarter of the shorter
+        endpoint, handle, R = self.endpoint, self.handle, self.R
         self.last_arrival_ns = clock()
         previous_start = 0
         while self.k < self.steps and not self.stop_requested:
@@ -541,7 +554,7 @@ class PlantServer:
             if k == STEADY_FROM or (self.steady is None and k > STEADY_FROM):
                 self.steady = (k, start)
             elif self.steady is not None and previous_start:
-                self.step_wall_ns[k % self.R] = start - previous_start
+                self.step_wall_ns[k % R] = start - previous_start
             previous_start = start
             self.send_state(k)
             last_send = start
@@ -550,18 +563,18 @@ class PlantServer:
                 if now - start > timeout_ns:
                     break
                 if now - last_send > resend_ns:
-                    self.endpoint.send(
+                    endpoint.send(
                         "state",
                         self.controller,
                         MessageType.STATE,
                         k,
                         int(round(k * self.h * 1e9)),
-                        values=self.truth[k % self.R],
+                        values=self.truth[k % R],
                     )
                     self.resent += 1
                     last_send = now
-                if self.endpoint.wait_readable(min(resend_ns, timeout_ns) / 1e9 / 4):
-                    self.endpoint.receive_all(self.handle)
+                if endpoint.wait_readable(wait_s):
+                    endpoint.receive_all(handle)
             if self.reset_requested or self.stop_requested:
                 continue
             if self.latest_step == k:
@@ -578,7 +591,7 @@ class PlantServer:
                     self.stop_requested = True
                     break
                 self.advance(k, self.failsafe_torque(), -1, True)
-            self.execution_ns[k % self.R] = clock() - start
+            self.execution_ns[k % R] = clock() - start
             self.send_timing(k)
             self.k += 1
         if self.steady is not None:

@@ -126,7 +126,7 @@ def test_the_brakes_are_in_the_logs_within_the_chains_travel_and_rate(tmp_path):
     assert report["actuation"]["kind"] == "brakes"
     assert report["actuation"]["brake_rate_max_per_s"] == pytest.approx(rate.max())
     compiled = report["compiled_at_ready"]
-    assert set(compiled) == {"actuation_step", "brake_effectiveness", "rk4_step"}
+    assert set(compiled) == {"actuation_step", "brake_effectiveness", "report_into", "advance_checked"}
     assert min(compiled.values()) >= 1, compiled  # each kernel of the step had a signature at READY
     lines: list[str] = []  # the printed summary names the actuation and how often it saturated
     print_summary(summary, lines.append)

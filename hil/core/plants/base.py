@@ -12,6 +12,10 @@ from typing import Protocol
 
 import numpy as np
 
+REPORT = ("attitude", "attitude_rate", "body_rate", "substage_attitude", "position", "velocity")
+"""What a plant reports of its state, in this order (``Plant.report``): the first rows of the STATE
+layout (:data:`hil.io.protocol.FIELDS`), the plant server's ground truth of each step."""
+
 
 @dataclass(frozen=True)
 class Measurement:
@@ -38,3 +42,10 @@ class Plant(Protocol):
 
     def measurement(self) -> Measurement:
         """The current measurement."""
+
+    def report(self, out: np.ndarray) -> None:
+        """The :data:`REPORT` rows of the current state into ``out`` rows 0-5 (one compiled call)."""
+
+    def advance_checked(self, torque: np.ndarray, tau_d: np.ndarray, dt: float, limits: np.ndarray) -> int:
+        """``step(torque + tau_d, dt)`` in place, then the envelope code of the new state
+        (:func:`hil.core.plausibility.state_code`; ``limits``: attitude, rate, speed)."""

@@ -334,6 +334,7 @@ class NineDofPlant:
         self._tau = np.zeros(3)
         self.brakes = model.brakes.copy()
         self._brake_torque = np.zeros(3)
+        self._workspace = kernel.rk4_workspace()  # advance_checked's scratch
 
     def reset(self) -> None:
         self.state = self._initial.copy()
@@ -357,3 +358,22 @@ class NineDofPlant:
     def measurement(self) -> Measurement:
         attitude = part(self.state, ATTITUDE_P)
         return Measurement(attitude.copy(), euler_rate_vector(attitude, part(self.state, RATE_P)))
+
+    def report(self, out: np.ndarray) -> None:
+        """The plant's rows of the STATE layout into ``out`` rows 0-5 (:data:`~hil.core.plants.base.REPORT`):
+        the measurement, the parafoil's body rates, the substage's attitude, position and velocity."""
+        kernel.report_into(self.state, out)
+
+    def advance_checked(self, torque: np.ndarray, tau_d: np.ndarray, dt: float, limits: np.ndarray) -> int:
+        """``step(torque + tau_d, dt)`` and the envelope check of the new state in one compiled call
+        (the state is stepped in place, without a heap allocation): the code of
+        :func:`hil.core.plausibility.state_code` of both bodies' attitudes and rates and the velocity
+        against ``limits`` (attitude, rate, speed). Float64 arrays of 3 only."""
+        m3, a, v = self._workspace
+        record, panels = self.model._arrays()
+        code: int = kernel.advance_checked(
+            self.time, self.state, dt, torque, tau_d, self._brake_torque, self.brakes,
+            record, panels, self._tau, m3, a, v, limits,
+        )  # fmt: skip
+        self.time += dt
+        return code

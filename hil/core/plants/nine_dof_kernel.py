@@ -55,6 +55,8 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
+from hil.core.plausibility import state_code
+
 FloatArray = NDArray[np.float64]
 Vec3 = tuple[float, float, float]
 Vector = Vec3 | FloatArray  # a 3-vector: the kernels pass tuples, the batch simulator array rows
@@ -589,3 +591,54 @@ def run_steps(
         x = rk4_step(t, x, dt, tau, brakes, model, panels)
         t += dt
     return x
+
+
+@njit(cache=True)
+def report_into(x: FloatArray, out: FloatArray) -> None:
+    """The plant's rows of the STATE layout (:data:`hil.core.plants.base.REPORT`) of state ``x``
+    into ``out`` rows 0-5: the parafoil's Euler attitude and its rate (:func:`euler_rates`, the
+    measurement of :class:`~hil.core.plants.nine_dof.NineDofPlant`), the parafoil's body rates, the
+    substage's attitude, the position and the velocity of the confluence point."""
+    for j in range(3):
+        out[0, j] = x[ATTITUDE_P + j]
+        out[2, j] = x[RATE_P + j]
+        out[3, j] = x[ATTITUDE_B + j]
+        out[4, j] = x[POSITION + j]
+        out[5, j] = x[VELOCITY + j]
+    a, w = ATTITUDE_P, RATE_P
+    out[1, 0], out[1, 1], out[1, 2] = euler_rates(x[a], x[a + 1], x[w], x[w + 1], x[w + 2])
+
+
+@njit(cache=True)
+def advance_checked(
+    t: float,
+    x: FloatArray,
+    dt: float,
+    torque: FloatArray,
+    tau_d: FloatArray,
+    brake_torque: FloatArray,
+    brakes: FloatArray,
+    model: RecordArray,
+    panels: RecordArray,
+    tau: FloatArray,
+    workspace: FloatArray,
+    a: FloatArray,
+    v: FloatArray,
+    limits: FloatArray,
+) -> int:
+    """One RK4 step in place on ``x`` under ``(torque + tau_d) - brake_torque`` (the arithmetic of
+    ``NineDofPlant.step(torque + tau_d, dt)``), then the envelope check of the new state:
+    :func:`hil.core.plausibility.state_code` of both bodies' attitudes and rates and the velocity,
+    against ``limits`` (attitude, rate, speed). ``tau`` (3) is scratch; ``workspace``, ``a``, ``v``:
+    :func:`rk4_workspace`."""
+    for i in range(3):
+        tau[i] = (torque[i] + tau_d[i]) - brake_torque[i]
+    rk4_into(t, x, dt, tau, brakes, model, panels, workspace, a, v)
+    return state_code(
+        x[ATTITUDE_P : ATTITUDE_B + 3],
+        x[RATE_P : RATE_B + 3],
+        x[VELOCITY : VELOCITY + 3],
+        limits[0],
+        limits[1],
+        limits[2],
+    )

@@ -13,6 +13,11 @@ from numba import njit
 from numpy.typing import NDArray
 
 from hil.core.plants.base import Measurement
+from hil.core.plausibility import state_code
+
+NO_VELOCITY = np.zeros(3)
+"""The second-order model has no velocity: the envelope check's speed is that of zeros (as
+:func:`hil.core.plausibility.state_violation` without one)."""
 
 
 @njit(cache=True, inline="always")
@@ -64,6 +69,43 @@ def rk4_step(
         x[i] = x[i] + sixth * (k[0, i] + 2.0 * k[1, i] + 2.0 * k[2, i] + k[3, i])
 
 
+@njit(cache=True)
+def report_into(x: NDArray[np.float64], out: NDArray[np.float64]) -> None:
+    """The plant's rows of the STATE layout (:data:`hil.core.plants.base.REPORT`) of ``x`` into
+    ``out`` rows 0-5: attitude, its rate, the body rate (the same as the rate in (3)), and zeros for
+    the substage's attitude, the position and the velocity, which this model does not have."""
+    for j in range(3):
+        out[0, j] = x[j]
+        out[1, j] = x[3 + j]
+        out[2, j] = x[3 + j]
+        out[3, j] = 0.0
+        out[4, j] = 0.0
+        out[5, j] = 0.0
+
+
+@njit(cache=True)
+def advance_checked(
+    x: NDArray[np.float64],
+    torque: NDArray[np.float64],
+    tau_d: NDArray[np.float64],
+    dt: float,
+    inertia: NDArray[np.float64],
+    inverse: NDArray[np.float64],
+    k: NDArray[np.float64],
+    xs: NDArray[np.float64],
+    tau: NDArray[np.float64],
+    limits: NDArray[np.float64],
+) -> int:
+    """:func:`rk4_step` in place on ``x`` under ``torque + tau_d`` (the arithmetic of
+    ``SecondOrderPlant.step(torque + tau_d, dt)``), then the envelope check of the new state
+    (:func:`hil.core.plausibility.state_code` against ``limits``: attitude, rate, speed). ``tau``
+    (3) is scratch."""
+    for i in range(3):
+        tau[i] = torque[i] + tau_d[i]
+    rk4_step(x, tau, dt, inertia, inverse, k, xs)
+    return state_code(x[:3], x[3:6], NO_VELOCITY, limits[0], limits[1], limits[2])
+
+
 class SecondOrderPlant:
     """The model (3) as a plant block. ``torque`` is everything acting on the parafoil: delivered
     actuator torque ``tau_c`` plus the disturbance ``tau_d``. State ``[Theta (3), w (3)]``."""
@@ -86,6 +128,7 @@ class SecondOrderPlant:
         self.state = self._initial.copy()
         self._k = np.empty((4, 6))
         self._xs = np.empty(6)
+        self._tau = np.empty(3)
 
     def reset(self) -> None:
         self.state = self._initial.copy()
@@ -106,3 +149,25 @@ class SecondOrderPlant:
 
     def measurement(self) -> Measurement:
         return Measurement(self.state[:3].copy(), self.state[3:].copy())
+
+    def report(self, out: np.ndarray) -> None:
+        """The plant's rows of the STATE layout into ``out`` rows 0-5 (:data:`.base.REPORT`)."""
+        report_into(self.state, out)
+
+    def advance_checked(self, torque: np.ndarray, tau_d: np.ndarray, dt: float, limits: np.ndarray) -> int:
+        """``step(torque + tau_d, dt)`` and the envelope check of the new state in one compiled call
+        (the state is stepped in place): :func:`hil.core.plausibility.state_code` against ``limits``
+        (attitude, rate, speed). Float64 arrays of 3 only."""
+        code: int = advance_checked(
+            self.state,
+            torque,
+            tau_d,
+            dt,
+            self.inertia,
+            self.inverse_inertia,
+            self._k,
+            self._xs,
+            self._tau,
+            limits,
+        )
+        return code
