@@ -328,15 +328,17 @@ import os
 if os.environ.get("HIL_TEST_NAN_AT"):
     from hil.core.plants.nine_dof import NineDofPlant
 
-    _step, _calls, _at = NineDofPlant.step, [0], int(os.environ["HIL_TEST_NAN_AT"])
+    # the plant server's step (the step and its envelope check in one call): from the 600th
+    # on, the state it steps is NaN, so the state it checks is too
+    _advance, _calls, _at = NineDofPlant.advance_checked, [0], int(os.environ["HIL_TEST_NAN_AT"])
 
-    def step(self, torque, dt):
-        _step(self, torque, dt)
+    def advance_checked(self, torque, tau_d, dt, limits):
         _calls[0] += 1
         if _calls[0] >= _at:
             self.state = self.state * float("nan")
+        return _advance(self, torque, tau_d, dt, limits)
 
-    NineDofPlant.step = step
+    NineDofPlant.advance_checked = advance_checked
 """
 
 
