@@ -64,8 +64,7 @@ def bridge(case: str, out: str, sink: socket.socket) -> ServoBridge:
     plant = f"127.0.0.1:{sink.getsockname()[1]}"
     args = parser.parse_args([*CASES[case], "--bind", "127.0.0.1:0", "--plant", plant, "--out", out])
     b = ServoBridge(args, Node("bridge", out))
-    b.local_actuator.deliver(0.0, np.zeros(3))  # compile, as main() does before READY
-    b.local_actuator.reset()
+    b.warm()  # compile, as main() does before READY
     return b
 
 

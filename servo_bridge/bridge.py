@@ -24,9 +24,9 @@ from dataclasses import replace
 import numpy as np
 
 from hil.config.scenario import build_actuator
-from hil.core.bldc import ServoActuator, ServoConfig
+from hil.core.bldc import ActuatorPeriod, ServoConfig
 from hil.core.plausibility import command_limit
-from hil.io.protocol import ControlCode, Message, MessageType, StepOrder, payload
+from hil.io.protocol import INDEX, ControlCode, Message, MessageType, StepOrder, decode, encode, payload
 from hil.realtime.node import (
     Node,
     link_summary,
@@ -121,6 +121,21 @@ class ServoBridge(PeriodicReceiver):
         # each command with its stamps (Endpoint.receive_all): its header's send time, its kernel
         # arrival and its read, CLOCK_REALTIME ns; the loop's breakdown per hop
         self.queue: list[tuple[Message, tuple[int, int, int]]] = []
+        # the DELIVERED payload, made once: each command's outputs are written into its rows (views)
+        self.values = payload(
+            MessageType.DELIVERED, delivered=0.0, servo_torque=0.0, efficiency=1.0, bias=0.0, servo_angle=0.0
+        )
+        rows = INDEX[MessageType.DELIVERED]
+        self.delivered, self.servo_torque, self.efficiency, self.bias, self.angles = (
+            self.values[rows[name]]
+            for name in ("delivered", "servo_torque", "efficiency", "bias", "servo_angle")
+        )
+        if args.backend == "mavlink":
+            self.period = self.vehicle_period
+        else:  # the servos and the fault model here, in one compiled call per command
+            self.period = ActuatorPeriod(
+                self.actuator, self.servo_torque, self.delivered, self.efficiency, self.bias, self.angles
+            ).run
         self.last_values: np.ndarray | None = None
         self.clipped = 0
         self.silences = SilenceLog()
@@ -179,44 +194,22 @@ class ServoBridge(PeriodicReceiver):
                 self.link.discard("out_of_order")
             return
         periods = 1 if self.order.last_step < 0 else step - self.order.last_step
-        t = step * self.h
         command = self.bounded(message.field("torque"))
-        if isinstance(self.actuator, ServoActuator):
-            self.actuator.dt = self.h
-            if periods > 1:
-                self.actuator.bank.hold((periods - 1) * self.h)  # the gap, on the commands held
-        delivered = self.actuator.deliver(t, command)
-        efficiency, bias = self.actuator.schedule.at(t)
-        if hasattr(self.actuator, "servo_angles"):  # MAVLink: servo outputs reported in us
-            servo_torque, angles = self.actuator.last_servo_torque, self.actuator.servo_angles.copy()
-        elif isinstance(self.actuator, ServoActuator):
-            servo_torque = self.actuator.last_servo_torque
-            angles = self.actuator.bank.angles.copy()
-            if self.actuator.physical:
-                efficiency, bias = self.actuator.bank.motor_efficiency.copy(), np.zeros(3)
-        else:
-            servo_torque, angles = command, np.zeros(3)
-        values = payload(
-            MessageType.DELIVERED,
-            delivered=delivered,
-            servo_torque=servo_torque,
-            efficiency=efficiency,
-            bias=bias,
-            servo_angle=angles,
-        )
+        self.period(step * self.h, self.h, periods, command)
+        values = self.values
         self.endpoint.send(
             "delivered", self.plant, MessageType.DELIVERED, step, message.sim_time_ns, values=values
         )
         sent, (command_sent, arrival, read) = self.endpoint.send_ns, stamps
-        self.last_values = values
+        self.last_values = values  # the next command overwrites it: a duplicate before then gets it
         self.records.append(
             step,
             command,
-            servo_torque,
-            delivered,
-            efficiency,
-            bias,
-            angles,
+            self.servo_torque,
+            self.delivered,
+            self.efficiency,
+            self.bias,
+            self.angles,
             time.monotonic_ns() - start,
             arrival - command_sent,  # the command's transit: the controller's send to the arrival
             read - arrival,  # this process's wake-up
@@ -224,19 +217,47 @@ class ServoBridge(PeriodicReceiver):
         )
         self.order.use(message)
 
+    def vehicle_period(self, t: float, dt: float, periods: int, command: np.ndarray) -> None:
+        """A vehicle's servos over MAVLink (their outputs reported in us), then the local fault model
+        (6): the outputs into the DELIVERED rows, as :class:`hil.core.bldc.ActuatorPeriod` writes
+        them for the local servos. The vehicle's servos run in real time, so a gap is not replayed."""
+        self.delivered[:] = self.actuator.deliver(t, command)
+        self.efficiency[:], self.bias[:] = self.actuator.schedule.at(t)
+        self.servo_torque[:] = self.actuator.last_servo_torque
+        self.angles[:] = self.actuator.servo_angles
+
     def bounded(self, torque: np.ndarray) -> np.ndarray:
-        """The commanded torque clipped to the limit (each clip counted): the servos never see more."""
-        command = np.clip(torque, -self.torque_limit, self.torque_limit)
+        """The commanded torque clipped to the limit (each clip counted): the servos never see more.
+
+        A torque inside the limit on every axis (the common case: three comparisons of Python
+        floats) is the command as it is; any other takes ``np.clip``, which returns the same values
+        for the first case, so both give the same command."""
+        x, y, z = torque.tolist()
+        limit = self.torque_limit
+        if -limit <= x <= limit and -limit <= y <= limit and -limit <= z <= limit:
+            return torque
+        command = np.clip(torque, -limit, limit)
         if not np.array_equal(command, torque):
             self.clipped += 1
         return command
 
-    def main(self) -> int:
-        # Compile (or load) the compiled kernels of the fault model and the servos before saying
-        # ready: a first call costs about 0.3 s, which would age the first torques. Over MAVLink only
-        # the local fault model runs here; the vehicle gets nothing before the run.
-        self.local_actuator.deliver(0.0, np.zeros(3))
+    def warm(self) -> None:
+        """Compile (or load) the kernels of the fault model and the servos before saying ready: a
+        first call costs about 0.3 s, which would age the first torques. They are warmed on a
+        torque as :func:`hil.io.protocol.decode` gives it and on one as ``np.clip`` makes it (the
+        two kinds of command :meth:`bounded` returns), then reset. Over MAVLink only the local
+        fault model runs here; the vehicle gets nothing before the run."""
+        zeros = np.zeros((len(INDEX[MessageType.COMMAND]), 3))
+        decoded = decode(encode(MessageType.COMMAND, 0, 0, 0, values=zeros)).field("torque")
+        for command in (decoded, np.zeros(3)):
+            if self.args.backend == "mavlink":
+                self.local_actuator.deliver(0.0, command)
+            else:
+                self.period(0.0, self.h, 2, command)  # two periods: the gap's hold too
         self.local_actuator.reset()
+
+    def main(self) -> int:
+        self.warm()
         self.node.ready(self.endpoint.address)
         last = time.monotonic()
         started, silent, last_silent_step = False, False, -1

@@ -44,7 +44,7 @@ from numba import njit
 from numpy.typing import NDArray
 from pydantic import ConfigDict
 
-from hil.core.faults import FaultyActuator
+from hil.core.faults import FaultyActuator, faulty_delivery
 
 FloatArray = NDArray[np.float64]
 RecordArray = NDArray[np.void]  # records of a structured dtype; one of them is an ``np.record``
@@ -310,6 +310,60 @@ def servo_hold(channels: RecordArray, states: RecordArray, dt: float) -> None:
             state.angle = servo_period(c, state, state.command, dt)
 
 
+@njit(cache=True)
+def actuator_period(
+    channels: RecordArray,
+    states: RecordArray,
+    segments: RecordArray,
+    axes_mask: FloatArray,
+    line: RecordArray,
+    buffer: FloatArray,
+    physical: bool,
+    t: float,
+    dt: float,
+    periods: int,
+    command: FloatArray,
+    servo_torque: FloatArray,
+    delivered: FloatArray,
+    efficiency: FloatArray,
+    bias: FloatArray,
+    angle: FloatArray,
+) -> None:
+    """One command through the whole actuator block, as the servo bridge runs it, each output into
+    its array: what :class:`ServoActuator` (or a :class:`hil.core.faults.FaultyActuator` alone)
+    does in :meth:`~ServoActuator.deliver`, with the gap before it and what the bridge reports.
+
+    - the servos of ``channels`` (none: the ideal actuator, ``servo_torque = command``, angles 0):
+      a gap of ``periods > 1`` command periods first lets ``(periods - 1) dt`` pass on the commands
+      held (:func:`servo_hold`), then one period ``dt`` on ``command`` (:func:`servo_delivery`);
+      ``angle`` gets the output angles;
+    - the fault model (6) behind the actuation delay (:func:`hil.core.faults.faulty_delivery`, the
+      delay line ``line[0]`` with ``buffer``): ``delivered = eta(t) tau_servo + T'_e(t)``, with
+      ``eta`` and ``T'_e`` of the schedule ``segments`` on ``axes_mask`` into ``efficiency`` and
+      ``bias`` (:func:`hil.core.faults.fault_at`);
+    - ``physical`` (``fault_source = "physical"``): no schedule and no delay, ``delivered`` is the
+      servo torque, ``efficiency`` the measured ``T_er / T_ed`` (7) of the period, ``bias`` 0.
+    """
+    servos = channels.shape[0]
+    if servos:
+        if periods > 1:
+            servo_hold(channels, states, (periods - 1) * dt)
+        servo_delivery(channels, states, command, dt, servo_torque)
+        for axis in range(servos):
+            angle[axis] = states[axis].angle
+    else:
+        for axis in range(3):
+            servo_torque[axis] = command[axis]
+            angle[axis] = 0.0
+    if physical:
+        for axis in range(servos):
+            delivered[axis] = servo_torque[axis]
+            efficiency[axis] = states[axis].motor_efficiency
+            bias[axis] = 0.0
+    else:
+        faulty_delivery(segments, axes_mask, line[0], buffer, t, servo_torque, efficiency, bias, delivered)
+
+
 class ServoBank:
     """Three servo channels (roll, pitch, yaw), each with its own config and state.
 
@@ -381,3 +435,41 @@ class ServoActuator:
         if self.physical:
             return servo
         return self.faulty.deliver(t, servo)
+
+
+class ActuatorPeriod:
+    """An actuator block (a :class:`ServoActuator`, or a :class:`hil.core.faults.FaultyActuator`
+    alone) run one command period at a time by the compiled :func:`actuator_period`, its outputs
+    written into the arrays given here (the servo bridge gives the rows of its DELIVERED payload,
+    so nothing is allocated per command).
+
+    The actuator's records are looked up on every call: its ``reset`` replaces them. The result is
+    the same, bit for bit, as the block's own steps (``tests/test_bldc.py`` holds them equal):
+    ``bank.hold`` over the gap, ``deliver``, ``schedule.at`` for ``eta`` and ``T'_e``, the angles.
+    """
+
+    def __init__(
+        self,
+        actuator: ServoActuator | FaultyActuator,
+        servo_torque: FloatArray,
+        delivered: FloatArray,
+        efficiency: FloatArray,
+        bias: FloatArray,
+        angle: FloatArray,
+    ) -> None:
+        self.actuator = actuator
+        self.outputs = (servo_torque, delivered, efficiency, bias, angle)
+        self.no_servos = (np.zeros(0, SERVO_CHANNEL), initial_servo_state(0))
+
+    def run(self, t: float, dt: float, periods: int, command: FloatArray) -> None:
+        """The command ``command`` at ``t`` after ``periods`` periods of ``dt`` since the last one."""
+        a = self.actuator
+        if isinstance(a, ServoActuator):
+            channels, states, faulty, physical = a.bank.channels, a.bank.states, a.faulty, a.physical
+        else:
+            (channels, states), faulty, physical = self.no_servos, a, False
+        schedule = faulty.schedule
+        actuator_period(
+            channels, states, schedule.table, schedule.mask, faulty.line, faulty.buffer, physical,
+            t, dt, periods, command, *self.outputs,
+        )  # fmt: skip
