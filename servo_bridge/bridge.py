@@ -40,6 +40,9 @@ from hil.realtime.options import BRIDGE, add_options
 from hil.realtime.timing import percentiles, wall_period_ns
 from hil.realtime.transport import PeriodicArrival, PeriodicReceiver, parse_address
 
+RECEIVED = {MessageType.COMMAND, MessageType.CONTROL}  # what the bridge takes on its socket
+TORQUE = INDEX[MessageType.COMMAND]["torque"]  # the commanded torque's row of a COMMAND's values
+
 
 class SilenceLog:
     """The stretches the controller was silent (longer than the peer timeout), in simulated time:
@@ -158,7 +161,7 @@ class ServoBridge(PeriodicReceiver):
         )
 
     def handle(self, data: bytes, source) -> None:
-        message = self.link.accept(data, {MessageType.COMMAND, MessageType.CONTROL}, source)
+        message = self.link.accept(data, RECEIVED, source)
         if message is None:
             return
         if message.kind == MessageType.CONTROL:
@@ -194,7 +197,7 @@ class ServoBridge(PeriodicReceiver):
                 self.link.discard("out_of_order")
             return
         periods = 1 if self.order.last_step < 0 else step - self.order.last_step
-        command = self.bounded(message.field("torque"))
+        command = self.bounded(message.values[TORQUE])  # type: ignore[index]  # a COMMAND has values
         self.period(step * self.h, self.h, periods, command)
         values = self.values
         self.endpoint.send(
