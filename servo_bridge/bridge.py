@@ -197,7 +197,7 @@ class ServoBridge(PeriodicReceiver):
                 self.link.discard("out_of_order")
             return
         periods = 1 if self.order.last_step < 0 else step - self.order.last_step
-        command = self.bounded(message.values[TORQUE])  # type: ignore[index]  # a COMMAND has values
+        command = self.bounded(message.values[TORQUE])  # a COMMAND always has its values
         self.period(step * self.h, self.h, periods, command)
         values = self.values
         self.endpoint.send(
