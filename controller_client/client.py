@@ -48,11 +48,12 @@ from hil.core.plausibility import (
     EventThrottle,
     MeasurementGate,
     MeasurementLimits,
+    all_finite,
     command_limit,
     delivered_torque_limit,
 )
 from hil.core.references import ReferenceSample
-from hil.io.protocol import FIELDS, ControlCode, Message, MessageType, StepOrder, payload
+from hil.io.protocol import FIELDS, INDEX, ControlCode, Message, MessageType, StepOrder, decode, encode
 from hil.realtime.health import EXIT_LOOP_FAILED, EXIT_OK
 from hil.realtime.node import (
     Node,
@@ -67,6 +68,17 @@ from hil.realtime.node import (
 from hil.realtime.options import CONTROLLER_CLIENT, add_options
 from hil.realtime.timing import percentiles, wall_period_ns
 from hil.realtime.transport import PeriodicArrival, PeriodicReceiver, parse_address
+
+STATE_ROWS = tuple(INDEX[MessageType.STATE][name] for name in ("attitude", "attitude_rate", "applied_torque"))
+"""The rows of a STATE's ``values`` the envelope checks on arrival: attitude, rate, applied torque."""
+COMMAND_ROWS = tuple(
+    INDEX[MessageType.COMMAND][name]
+    for name in ("torque", "disturbance_estimate", "reference", "reference_rate", "bound")
+)
+"""The rows of a COMMAND's ``values``: torque, ``D_hat``, reference, its rate, the bound."""
+assert sorted(COMMAND_ROWS) == list(range(len(FIELDS[MessageType.COMMAND])))  # every row, once
+NO_BREACH = np.zeros(3)  # the row of a law without a funnel
+NO_BREACH.flags.writeable = False
 
 
 class ControllerGates:
@@ -102,7 +114,7 @@ class ControllerGates:
 
     def command_finite(self, node: Node, values: np.ndarray, t: float, step: int) -> bool:
         """A command with a non-finite value is not sent (``command_nonfinite``; exit code 3)."""
-        if np.isfinite(values).all():
+        if all_finite(values):
             return True
         self.nonfinite_commands += 1
         if self.nonfinite.record(t):
@@ -331,17 +343,15 @@ class ControllerClient(PeriodicReceiver):
             feed_back(self.control, message.field("applied_torque"))
         out = self.law.step(self.control, t, measurement, ref, dt)
         computed = time.perf_counter_ns()
-        bound = np.full(3, -1.0)
-        if out.bound is not None:
-            bound = np.asarray(out.bound, float)
-        values = payload(
-            MessageType.COMMAND,
-            torque=out.torque,
-            disturbance_estimate=out.disturbance_estimate,
-            reference=ref.attitude,
-            reference_rate=ref.rate,
-            bound=bound,
-        )
+        # the COMMAND's values, row by row (COMMAND_ROWS); the bound -1 for a law without one
+        values = np.empty((len(COMMAND_ROWS), 3))
+        torque_row, estimate_row, reference_row, reference_rate_row, bound_row = COMMAND_ROWS
+        values[torque_row] = out.torque
+        values[estimate_row] = out.disturbance_estimate
+        values[reference_row] = ref.attitude
+        values[reference_rate_row] = ref.rate
+        values[bound_row] = -1.0 if out.bound is None else out.bound
+        bound = values[bound_row]
         if not self.gates.command_finite(self.node, values, t, step):
             self.gates.after_step(self.node, self.control, resets, t, step)
             self.order.use(message)
@@ -355,7 +365,7 @@ class ControllerClient(PeriodicReceiver):
         os.sched_yield()
         self.gates.after_step(self.node, self.control, resets, t, step)  # SMDO restarts: after the send
         self.last_values = values
-        breached = np.zeros(3) if out.breached is None else np.asarray(out.breached, float)
+        breached = NO_BREACH if out.breached is None else out.breached  # the row log takes it as 0 / 1
         self.records.append(
             step,
             measurement.attitude,
@@ -383,11 +393,9 @@ class ControllerClient(PeriodicReceiver):
         answered and moves no window."""
         if message.kind != MessageType.STATE:
             return True
-        reason = self.gates.measurement.envelope_problem(
-            message.field("attitude"), message.field("attitude_rate")
-        )
-        if reason is None and np.abs(message.field("applied_torque")).max() > self.applied_reach:
-            reason = "applied_torque_bound"  # the law and the SMDO would take it as applied
+        # the attitude and rate bounds, then the applied torque: the law and the SMDO would take
+        # it as applied (one compiled call on the state's values)
+        reason = self.gates.measurement.state_problem(message.values, STATE_ROWS, self.applied_reach)
         if reason is None:
             return True
         self.link.refuse(message, "implausible", reason)
@@ -419,10 +427,14 @@ class ControllerClient(PeriodicReceiver):
     def keep_diagnostics(self, step: int, out: ControlOutput) -> None:
         """The law's diagnostics of this step (``ControlOutput.diagnostics``), for the controller's
         log: ``diagnostic_NAME`` (steps, n) and ``diagnostic_NAME_step`` in ``controller.npz``."""
+        diagnostics = self.diagnostics
         for name, value in out.diagnostics.items():
-            steps, values = self.diagnostics.setdefault(name, ([], []))
-            steps.append(step)
-            values.append(np.asarray(value, dtype=float).ravel())
+            kept = diagnostics.get(name)
+            if kept is None:
+                kept = diagnostics[name] = ([], [])
+            kept[0].append(step)
+            value = np.asarray(value, dtype=float)
+            kept[1].append(value if value.ndim == 1 else value.ravel())
 
     def diagnostic_arrays(self) -> dict[str, np.ndarray]:
         arrays = {}
@@ -475,8 +487,16 @@ class ControllerClient(PeriodicReceiver):
         return EXIT_LOOP_FAILED if self.gates.nonfinite_commands else EXIT_OK
 
     def warm_up(self) -> None:
-        """The control stack's first-call costs, paid before the loop (then reset). A law that fails
-        here fails in the loop too, where it is counted: not here."""
+        """The first-call costs, paid before the loop (then reset): the gates' compiled checks on a
+        decoded STATE (the arrays the loop gets), the control stack. A law that fails here fails in
+        the loop too, where it is counted: not here."""
+        state = decode(
+            encode(MessageType.STATE, 0, 0, 0, values=np.zeros((len(FIELDS[MessageType.STATE]), 3)))
+        )
+        self.gates.measurement.state_problem(state.values, STATE_ROWS, self.applied_reach)
+        self.gates.measurement.check(0.0, state.field("attitude").copy(), state.field("attitude_rate").copy())
+        self.gates.measurement.reset()
+        all_finite(np.zeros((len(COMMAND_ROWS), 3)))
         try:
             self.control.step(0.0, Measurement(np.zeros(3), np.zeros(3)), self.reference.sample(0.0), self.h)
         except LawFailure:

@@ -173,8 +173,11 @@ ATTITUDE_FACTOR = 2.0
 FLOOR = 1e-9  # rounding: a jump this small is always allowed
 
 
-MEASUREMENT_VIOLATIONS = (None, "nonfinite", "attitude_bound", "rate_bound", "rate_jump", "attitude_jump")
-"""What :func:`measurement_code` returns, by index."""
+MEASUREMENT_VIOLATIONS = (
+    None, "nonfinite", "attitude_bound", "rate_bound", "rate_jump", "attitude_jump", "applied_torque_bound",
+)  # fmt: skip
+"""What :func:`measurement_code` (the first six) and :func:`state_envelope_code` return, by index."""
+APPLIED_TORQUE_BOUND = 6
 
 
 @njit(cache=True)
@@ -232,21 +235,18 @@ class MeasurementGate:
     def check(self, t: float, attitude: ArrayLike, rate: ArrayLike) -> str | None:
         """``None`` (accepted, and now the reference) or the reason: ``nonfinite``,
         ``attitude_bound``, ``rate_bound``, ``rate_jump``, ``attitude_jump``."""
-        att, w = np.asarray(attitude, np.float64), np.asarray(rate, np.float64)
-        limits, envelope = self.limits, self.limits.envelope
-        code = measurement_code(
-            att,
-            w,
+        envelope = self.limits.envelope
+        code = accept_measurement(
+            np.asarray(attitude, np.float64),
+            np.asarray(rate, np.float64),
             self._last_attitude,
             self._last_rate,
             t - self.last_time if self.started else 0.0,
             envelope.attitude_rad,
             envelope.rate_rad_s,
-            limits.acceleration_rad_s2,
+            self.limits.acceleration_rad_s2,
         )
         if code == 0:
-            self._last_attitude[:] = att
-            self._last_rate[:] = w
             self.last_time, self.started = t, True
         return MEASUREMENT_VIOLATIONS[code]
 
@@ -259,6 +259,74 @@ class MeasurementGate:
             att, w, att, w, 0.0, envelope.attitude_rad, envelope.rate_rad_s, self.limits.acceleration_rad_s2
         )
         return MEASUREMENT_VIOLATIONS[code]
+
+    def state_problem(
+        self, values: FloatArray, rows: tuple[int, int, int], applied_reach: float
+    ) -> str | None:
+        """:meth:`envelope_problem` of a STATE's ``values`` (rows ``rows``: attitude, rate, applied
+        torque), then its applied torque against ``applied_reach`` (``applied_torque_bound``): one
+        compiled call (:func:`state_envelope_code`)."""
+        envelope = self.limits.envelope
+        code = state_envelope_code(
+            values, rows[0], rows[1], rows[2], envelope.attitude_rad, envelope.rate_rad_s, applied_reach
+        )
+        return MEASUREMENT_VIOLATIONS[code]
+
+
+@njit(cache=True)
+def accept_measurement(
+    attitude: FloatArray,
+    rate: FloatArray,
+    last_attitude: FloatArray,
+    last_rate: FloatArray,
+    dt: float,
+    attitude_limit: float,
+    rate_limit: float,
+    acceleration: float,
+) -> int:
+    """:func:`measurement_code`; an accepted measurement (0) is copied into ``last_attitude`` and
+    ``last_rate``, the reference of the next jump check."""
+    code = measurement_code(
+        attitude, rate, last_attitude, last_rate, dt, attitude_limit, rate_limit, acceleration
+    )
+    if code == 0:
+        for i in range(3):
+            last_attitude[i] = attitude[i]
+            last_rate[i] = rate[i]
+    return code
+
+
+@njit(cache=True)
+def state_envelope_code(
+    values: FloatArray,
+    attitude_row: int,
+    rate_row: int,
+    applied_row: int,
+    attitude_limit: float,
+    rate_limit: float,
+    applied_reach: float,
+) -> int:
+    """The index in :data:`MEASUREMENT_VIOLATIONS` of what is wrong with one STATE's ``values``
+    on arrival: the bounds of :func:`measurement_code` on its attitude and rate rows (no jump),
+    then ``applied_torque_bound``, an applied torque beyond ``applied_reach`` on some axis (one
+    that is not within it, NaN too: decoding refuses a NaN before this)."""
+    attitude, rate = values[attitude_row], values[rate_row]
+    code = measurement_code(attitude, rate, attitude, rate, 0.0, attitude_limit, rate_limit, 0.0)
+    if code != 0:
+        return code
+    for i in range(3):
+        if not abs(values[applied_row, i]) <= applied_reach:
+            return APPLIED_TORQUE_BOUND
+    return 0
+
+
+@njit(cache=True)
+def all_finite(values: FloatArray) -> bool:
+    """Every value of ``values`` (any shape) finite: ``np.isfinite(values).all()`` in one call."""
+    for x in values.flat:
+        if not math.isfinite(x):
+            return False
+    return True
 
 
 class EventThrottle:

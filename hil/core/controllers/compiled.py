@@ -460,12 +460,27 @@ def _stack_step(
     params: RecordArray,
     state: RecordArray,
     output: RecordArray,
+    rows: FloatArray,
 ) -> bool:
-    """:func:`control_step` (or :func:`hold_output`) on a block's one-element records."""
+    """:func:`control_step` (or :func:`hold_output`) on a block's one-element records; the output
+    record copied into the rows of ``rows`` (6, 3), in :data:`OUTPUT_ROWS` order (``breached`` as
+    0 or 1)."""
     ok = control_step(t, att, rate, ref_att, ref_rate, ref_acc, dt, params[0], state[0], output[0])
     if not ok:
         hold_output(params[0], state[0], output[0])
+    o = output[0]
+    for i in range(3):
+        rows[0, i] = o.torque[i]
+        rows[1, i] = o.disturbance_estimate[i]
+        rows[2, i] = o.bound[i]
+        rows[3, i] = o.breached[i]
+        rows[4, i] = o.epsilon[i]
+        rows[5, i] = o.surface[i]
     return ok
+
+
+OUTPUT_ROWS = ("torque", "disturbance_estimate", "bound", "breached", "epsilon", "surface")
+"""The rows :func:`_stack_step` copies the ``CONTROL_OUTPUT`` record into, by field."""
 
 
 def control_parameters(
@@ -553,7 +568,7 @@ class _ObserverView:
     def resets(self) -> int:
         """How often the SMDO was restarted since the stack's last reset (its state would have
         gone non-finite)."""
-        return int(self._stack.state[0]["observer_resets"])
+        return int(self._stack._resets[0])
 
 
 class CompiledStack:
@@ -586,13 +601,14 @@ class CompiledStack:
         self.inverse = self.params["inverse_inertia"][0]
         self.mask = self.params["output_mask"][0]
         self._out = np.zeros(1, CONTROL_OUTPUT)
-        assert CONTROL_OUTPUT.names is not None  # a structured dtype has field names
-        self._fields = {name: self._out[name][0] for name in CONTROL_OUTPUT.names}  # views, read each step
         self._funnel = controller in ("fpbsmc", "pbc")
-        self.reset()
+        self.state = initial_control_state(self.params)
+        self._resets = self.state["observer_resets"]  # a view: the state is reset in place
+        self.rejected_measurements = 0
 
     def reset(self) -> None:
-        self.state = initial_control_state(self.params)
+        """Back to the state after construction, in place (views of the state stay valid)."""
+        self.state[...] = initial_control_state(self.params)
         self.rejected_measurements = 0
 
     @property
@@ -602,7 +618,9 @@ class CompiledStack:
     def step(
         self, t: float, measurement: Measurement, reference: ReferenceSample, dt: float
     ) -> ControlOutput:
-        out = self._out
+        """One step; the output's arrays are new each step (rows of one new array), never the
+        stack's own."""
+        rows = np.empty((6, 3))
         ok = _stack_step(
             float(t),
             np.asarray(measurement.attitude, float),
@@ -613,19 +631,15 @@ class CompiledStack:
             float(dt),
             self.params,
             self.state,
-            out,
+            self._out,
+            rows,
         )
-        o = self._fields
+        torque, estimate, bound, breached, epsilon, surface = rows
         if not ok:
             self.rejected_measurements += 1
-            return ControlOutput(
-                o["torque"].copy(), o["disturbance_estimate"].copy(), diagnostics={"rejected": np.ones(1)}
-            )
-        funnel = self._funnel
+            return ControlOutput(torque, estimate, diagnostics={"rejected": np.ones(1)})
+        if not self._funnel:
+            return ControlOutput(torque, estimate, diagnostics={"epsilon": epsilon, "surface": surface})
         return ControlOutput(
-            torque=o["torque"].copy(),
-            disturbance_estimate=o["disturbance_estimate"].copy(),
-            bound=o["bound"].copy() if funnel else None,
-            breached=o["breached"] > 0 if funnel else None,
-            diagnostics={"epsilon": o["epsilon"].copy(), "surface": o["surface"].copy()},
+            torque, estimate, bound, breached > 0, diagnostics={"epsilon": epsilon, "surface": surface}
         )
