@@ -31,6 +31,7 @@ import sys
 import threading
 import time
 from array import array
+from resource import RUSAGE_THREAD, getrusage
 
 import numpy as np
 
@@ -136,9 +137,7 @@ class ControllerGates:
 
 def _voluntary_switches() -> int:
     """This thread's voluntary context switches so far (it blocked: a sleep, a lock, I/O)."""
-    import resource
-
-    return resource.getrusage(resource.RUSAGE_THREAD).ru_nvcsw
+    return getrusage(RUSAGE_THREAD).ru_nvcsw
 
 
 class LawWatch:
@@ -334,13 +333,15 @@ class ControllerClient(PeriodicReceiver):
             self.node.log.info("gap of %d steps before step %d", step - self.order.last_step - 1, step)
         t = step * self.h
         start = time.perf_counter_ns()
-        measurement = Measurement(message.field("attitude").copy(), message.field("attitude_rate").copy())
+        attitude_row, rate_row, applied_row = STATE_ROWS
+        state = message.values
+        measurement = Measurement(state[attitude_row].copy(), state[rate_row].copy())
         if not self.plausible(message, t, measurement):
             return
         ref = self.reference.sample(t)
         resets = self.gates.observer_resets(self.control)
         if self.sees_applied:
-            feed_back(self.control, message.field("applied_torque"))
+            feed_back(self.control, state[applied_row])
         out = self.law.step(self.control, t, measurement, ref, dt)
         computed = time.perf_counter_ns()
         # the COMMAND's values, row by row (COMMAND_ROWS); the bound -1 for a law without one
