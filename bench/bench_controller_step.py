@@ -2,7 +2,8 @@
 
 A real :class:`controller_client.client.ControllerClient` (its real endpoint on 127.0.0.1, its row
 logs in a temporary directory) is fed real STATE datagrams (``encode``) of a closed loop: the states
-of a second-order plant under the client's own commands, read back from a real socket. Each step
+of a double integrator under the client's own commands (read back from a real socket), its
+acceleration clipped to what the measurement gate accepts, so every step runs the law. Each step
 is the client's work on one state: ``handle`` (decode, the link's checks, the envelope) and
 ``process`` (the gate, the reference, the law, the COMMAND's encode and send, the row logs).
 Timed with this thread's CPU clock, so the host taking the CPU away is not counted; the load
@@ -45,7 +46,7 @@ def _client(out: str, law: str, smdo: str, bridge: str, actuation: str | None) -
 
 
 def run(law: str, smdo: str, steps: int, actuation: str | None = None, profile: bool = False) -> dict:
-    """``steps`` steps of the client on a plant ``ddx = torque / I`` (every axis), per step CPU us."""
+    """``steps`` steps of the client on a plant ``ddx = torque / I`` (clipped): CPU us per step."""
     sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sink.bind(("127.0.0.1", 0))
     sink.setblocking(False)
