@@ -17,6 +17,11 @@ The schedules (``--poll`` and where the processes run, :func:`hil.bench.launcher
   polling with ``sched_yield``: the lockstep default before this benchmark;
 - ``split_block``: the real-time plan with blocking receives.
 
+Each schedule runs twice per round: with the CPUs held out of their idle halt (``hil run
+--cpu-latency hold``, the default; :mod:`hil.realtime.cpu_latency`) and without (``off``, named
+``SCHEDULE@idle``): on this kind of VM a halted vCPU is slow to wake, and every hop to the other
+CPU pays it. The ring is measured both ways too.
+
 Each figure is the plant's steady state (``lockstep_steady``: from step 1000 to the end):
 simulated seconds per wall second and each step's wall time p50/p99. Beside them: the recorder's
 message counts against each link's ``sent`` (every message recorded?), a bare ring of three
@@ -43,6 +48,7 @@ import numpy as np
 
 from hil.bench.launcher import run_bench
 from hil.bench.options import BenchOptions
+from hil.realtime.cpu_latency import CpuLatency
 
 SCHEDULES = {  # name: (cpu plan, --poll)
     "shared_block": ("shared", "block"),
@@ -58,11 +64,20 @@ WORKLOADS = {  # name: (plant model or None for the scenario's, recorder)
 }
 
 
+CPU_LATENCY = ("hold", "off")  # hil run --cpu-latency (hil.realtime.cpu_latency)
+
+
+def case_name(schedule: str, cpu_latency: str) -> str:
+    """A schedule's name in the results: ``SCHEDULE`` with the CPUs held awake (hil run's default),
+    ``SCHEDULE@idle`` with them left to halt when idle."""
+    return schedule if cpu_latency == "hold" else f"{schedule}@idle"
+
+
 def load() -> float:
     return os.getloadavg()[0]
 
 
-def one_run(schedule: str, workload: str, seconds: float, out: Path) -> dict:
+def one_run(schedule: str, workload: str, seconds: float, out: Path, cpu_latency: str = "hold") -> dict:
     plan, poll = SCHEDULES[schedule]
     model, record = WORKLOADS[workload]
     options = BenchOptions(
@@ -74,6 +89,7 @@ def one_run(schedule: str, workload: str, seconds: float, out: Path) -> dict:
         record=record,
         poll=poll,
         plant_model=model,
+        cpu_latency=cpu_latency,  # hil run --cpu-latency
     )
     before = load()
     s = run_bench(options, log=lambda *_: None)
@@ -214,23 +230,37 @@ def main() -> None:
     parser.add_argument("--schedules", nargs="+", default=list(SCHEDULES), choices=list(SCHEDULES))
     parser.add_argument("--workloads", nargs="+", default=list(WORKLOADS), choices=list(WORKLOADS))
     parser.add_argument("--cpu", action="store_true", help="also the CPU time per step of each process")
+    parser.add_argument(
+        "--cpu-latency",
+        nargs="+",
+        default=list(CPU_LATENCY),
+        choices=list(CPU_LATENCY),
+        help="hil run --cpu-latency of each run: hold (the CPUs kept out of their idle halt), off; "
+        "a schedule run with off is named SCHEDULE@idle (default: both, interleaved)",
+    )
     args = parser.parse_args()
     cpus = sorted(os.sched_getaffinity(0))
     one, two = [{cpus[0]}], [{cpus[0]}, {cpus[-1]}]
     result: dict = {"cpus": len(cpus), "seconds": args.seconds, "repeats": args.repeats}
-    result["ring"] = {
-        "one_cpu_block": ring(one, "block"),
-        "one_cpu_busy": ring(one, "busy"),
-        "one_cpu_spin": ring(one, "spin"),
-        "two_cpus_block": ring(two, "block"),
-    }
-    runs: dict[str, dict[str, list[dict]]] = {w: {s: [] for s in args.schedules} for w in args.workloads}
+    result["ring"] = {}
+    for mode in args.cpu_latency:
+        with CpuLatency(mode) as held:
+            result["ring"][mode] = {
+                "one_cpu_block": ring(one, "block"),
+                "one_cpu_busy": ring(one, "busy"),
+                "one_cpu_spin": ring(one, "spin"),
+                "two_cpus_block": ring(two, "block"),
+                "cpu_latency": held,
+            }
+    cases = [(s, mode) for s in args.schedules for mode in args.cpu_latency]
+    runs: dict[str, dict[str, list[dict]]] = {w: {case_name(*c): [] for c in cases} for w in args.workloads}
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(args.repeats):
             for workload in args.workloads:
-                for schedule in args.schedules:
-                    out = Path(tmp) / f"{workload}-{schedule}-{r}"
-                    runs[workload][schedule].append(one_run(schedule, workload, args.seconds, out))
+                for schedule, mode in cases:
+                    name = case_name(schedule, mode)
+                    out = Path(tmp) / f"{workload}-{name}-{r}"
+                    runs[workload][name].append(one_run(schedule, workload, args.seconds, out, mode))
         if args.cpu:
             result["cpu_per_step"] = cpu_per_step(args.seconds, Path(tmp))
     result["lockstep"] = {w: {s: summarise(v) for s, v in by.items()} for w, by in runs.items()}

@@ -44,6 +44,7 @@ import numpy as np
 
 from hil.bench.options import free_ports
 from hil.core.netem import parse
+from hil.realtime.cpu_latency import CpuLatency
 from hil.realtime.timing import percentiles
 from host_check.check import host_check
 from netem_proxy.proxy import DEFAULT_RELEASE, NetemProxy
@@ -346,26 +347,35 @@ def _figures(runs: list[dict]) -> dict:
     return out
 
 
+def _case(schedule: str, cpu_latency: str) -> str:
+    """A swept schedule's name: as it is with the CPUs held out of their idle halt (``hold``, as
+    ``hil run`` runs the proxy by default), ``SCHEDULE@idle`` with them left to halt."""
+    return schedule if cpu_latency == "hold" else f"{schedule}@idle"
+
+
 def release_sweep(args) -> dict:
     """``--case release-sweep``: :data:`SWEEP` and the :data:`PLACEMENTS` of ``--placement``
     schedules, interleaved in ``--rounds`` rounds; the cheapest schedule whose median p99 meets
     200 us at a CPU share of at most ``--cpu-budget``."""
     host_before = host_check(args.host_seconds)
     placed = [(s, v) for s in args.placement for v in PLACEMENTS]
-    legs: dict[str, list[dict]] = {s: [] for s in args.schedules}
+    swept = [(s, mode) for s in args.schedules for mode in args.cpu_latency]
+    legs: dict[str, list[dict]] = {_case(s, mode): [] for s, mode in swept}
     legs |= {f"{s} ({v})": [] for s, v in placed}
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
         for r in range(args.rounds):
-            for i, schedule in enumerate(args.schedules):
-                legs[schedule].append(leg(f"s{i}-{r}", schedule, args, tmp))
-            for i, (schedule, variant) in enumerate(placed):
-                legs[f"{schedule} ({variant})"].append(leg(f"p{i}-{r}", schedule, args, tmp, variant))
+            for i, (schedule, mode) in enumerate(swept):
+                with CpuLatency(mode):  # as hil run --cpu-latency holds it for a run
+                    legs[_case(schedule, mode)].append(leg(f"s{i}-{r}", schedule, args, tmp))
+            with CpuLatency(args.cpu_latency[0]):
+                for i, (schedule, variant) in enumerate(placed):
+                    legs[f"{schedule} ({variant})"].append(leg(f"p{i}-{r}", schedule, args, tmp, variant))
     host_after = host_check(args.host_seconds)
     table = {name: _figures(runs) for name, runs in legs.items()}
     meets = [
         name
-        for name in args.schedules
+        for name in (_case(s, mode) for s, mode in swept)
         if table[name]["p99_us"]["median"] <= 200.0
         and table[name]["cpu_fraction"]["median"] <= args.cpu_budget
     ]
@@ -382,6 +392,7 @@ def release_sweep(args) -> dict:
         "host_after": _host(host_after),
         "summary": table,
         "cheapest_meeting_200us": pick,
+        "cpu_latency": args.cpu_latency,
         "default": args.default,
         "targets": {
             "release_error_p99_le_200us": {
@@ -422,6 +433,14 @@ def main(argv: list[str] | None = None) -> None:
         help="release-sweep: the most CPU share a pick may take (0.20)",
     )
     parser.add_argument("--default", default=DEFAULT_RELEASE, help="the schedule for the flood leg")
+    parser.add_argument(
+        "--cpu-latency",
+        nargs="+",
+        choices=("hold", "off"),
+        default=["hold", "off"],
+        help="release-sweep: each schedule with the CPUs held out of their idle halt (hold, as hil run "
+        "does) and without (off: named SCHEDULE@idle); the placements with the first (default: both)",
+    )
     parser.add_argument("--host-seconds", type=float, default=2.0, help="host check before and after (2 s)")
     args = parser.parse_args(argv)
     if args.case == "release-sweep":

@@ -89,6 +89,12 @@ where one that polled with sched_yield has pushed its own turn back at each yiel
 controller's logging)."""
 
 
+CASE_OPTIONS = {"default@idle": {"cpu_latency": "off"}}
+"""``hil run`` options of a case beside its processes' own: ``default@idle`` is the default with the
+CPUs left to halt when idle (``--cpu-latency off``; every other case holds them awake, as ``hil run``
+does by default: :mod:`hil.realtime.cpu_latency`)."""
+
+
 def _parts_p10(run_dir: str) -> dict[str, float]:
     """The p10 of each part of the loop latency over the complete steps (us): the floor each part
     has when nothing delays it, which a loaded host moves much less than the p50."""
@@ -128,7 +134,7 @@ def _loop_figures(summary: dict) -> dict:
 
 def schedules(args: argparse.Namespace) -> dict:
     """Each schedule of :data:`SCHEDULES` (and the launcher's own default), interleaved."""
-    cases = {"default": {}, **SCHEDULES}
+    cases = {"default": {}, "default@idle": {}, **SCHEDULES}
     runs: dict[str, list] = {name: [] for name in cases}
     host_before = _host(args.host_seconds)
     with tempfile.TemporaryDirectory() as tmp:
@@ -137,7 +143,7 @@ def schedules(args: argparse.Namespace) -> dict:
                 load = os.getloadavg()[0]
                 options = BenchOptions(
                     scenario="demo_realtime", duration=args.seconds, out=f"{tmp}/{name}-{r}", record=False,
-                    extra=extra,
+                    extra=extra, **CASE_OPTIONS.get(name, {}),
                 )  # fmt: skip
                 summary = run_bench(options, log=lambda *_: None)
                 runs[name].append({"load_avg_1min": load, **_loop_figures(summary)})

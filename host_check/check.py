@@ -27,6 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
+from hil.realtime.cpu_latency import CpuLatency
+from hil.realtime.cpu_latency import describe as describe_cpu_latency
 from hil.realtime.timing import STALL_MS, percentiles
 
 TOP = 10  # the longest gaps listed
@@ -115,8 +117,16 @@ def _result(proc: subprocess.Popen, timeout_s: float) -> dict:
     return json.loads(out)
 
 
-def host_check(seconds: float = 5.0, cpus: list[int] | None = None) -> dict:
-    """Spin probes on ``cpus`` (default: every CPU this process may use) at once, then the timer probe."""
+def host_check(seconds: float = 5.0, cpus: list[int] | None = None, cpu_latency: str = "hold") -> dict:
+    """Spin probes on ``cpus`` (default: every CPU this process may use) at once, then the timer probe.
+
+    ``cpu_latency``: as ``hil run --cpu-latency`` (default ``hold``: the CPUs kept out of their idle
+    halt while the probes run, as during a run), so the figures describe the host a run sees."""
+    with CpuLatency(cpu_latency) as held:
+        return {**_probes(seconds, cpus), "cpu_latency": held}
+
+
+def _probes(seconds: float, cpus: list[int] | None) -> dict:
     cpus = sorted(os.sched_getaffinity(0)) if cpus is None else list(cpus)
     # CLK_TCK: steal is counted in clock ticks
     tick_s = 1.0 / os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 0.01
@@ -145,6 +155,8 @@ def host_check(seconds: float = 5.0, cpus: list[int] | None = None) -> dict:
 def describe(result: dict) -> str:
     """A few lines for a person: per CPU, the timer, the verdict."""
     lines = [f"host check: {result['seconds']:g} s on CPUs {result['cpus']}"]
+    if result.get("cpu_latency"):
+        lines.append(f"  {describe_cpu_latency(result['cpu_latency'])}")
     for cpu, s in result["spin"].items():
         lines.append(
             f"  CPU {cpu}: {s['gaps_over_1ms']} stalls over 1 ms, {s['gaps_over_10ms']} over 10 ms, "
@@ -175,6 +187,13 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--seconds", type=float, default=5.0, help="length of each probe (default 5 s)")
     p.add_argument("--json", action="store_true", help="print the figures as JSON")
+    p.add_argument(
+        "--cpu-latency",
+        choices=("hold", "off"),
+        default="hold",
+        help="hold = the CPUs kept out of their idle halt while probing, as `hil run` does "
+        "(default); off = not",
+    )
     p.add_argument("--probe", choices=("spin", "timer"), help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if not 0.05 <= args.seconds <= 600:
@@ -185,7 +204,7 @@ def main(argv: list[str] | None = None) -> int:
         result = spin_probe(args.seconds) if args.probe == "spin" else timer_probe(args.seconds)
         print(json.dumps(result))
         return 0
-    result = host_check(args.seconds)
+    result = host_check(args.seconds, cpu_latency=args.cpu_latency)
     print(json.dumps(result, indent=2) if args.json else describe(result))
     return 0
 

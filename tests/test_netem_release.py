@@ -282,7 +282,9 @@ def test_the_release_sweep_benchmark_measures_each_setting_and_picks_by_its_figu
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
     schedules = [DEFAULT_RELEASE, "timerfd,spin=0"]
+    swept = [DEFAULT_RELEASE, f"{DEFAULT_RELEASE}@idle", "timerfd,spin=0", "timerfd,spin=0@idle"]
     args = argparse.Namespace(
+        cpu_latency=["hold", "off"],
         rate=1000.0,
         seconds=0.4,
         rounds=1,
@@ -295,7 +297,7 @@ def test_the_release_sweep_benchmark_measures_each_setting_and_picks_by_its_figu
     )
     out = bench.release_sweep(args)
     summary = out["summary"]
-    assert set(summary) == {*schedules, *(f"{DEFAULT_RELEASE} ({v})" for v in bench.PLACEMENTS)}
+    assert set(summary) == {*swept, *(f"{DEFAULT_RELEASE} ({v})" for v in bench.PLACEMENTS)}
     for name, figures in summary.items():
         (leg,) = figures["rounds"]
         assert leg["released_before_time"] == 0, name
@@ -304,7 +306,7 @@ def test_the_release_sweep_benchmark_measures_each_setting_and_picks_by_its_figu
         assert figures["p99_us"]["median"] == leg["p99_us"]
     meets = [
         s
-        for s in schedules
+        for s in swept
         if summary[s]["p99_us"]["median"] <= 200.0 and summary[s]["cpu_fraction"]["median"] <= 0.20
     ]
     pick = out["cheapest_meeting_200us"]

@@ -31,6 +31,7 @@ from hil.config.loading import OptionError
 from hil.config.scenario import load_scenario
 from hil.io.protocol import ControlCode, MessageType, encode
 from hil.realtime import health
+from hil.realtime.cpu_latency import CpuLatency
 from hil.realtime.node import fill_reserved, read_report, reserve_file
 from hil.realtime.options import PROCESS_OPTIONS, actuation_scenario
 
@@ -318,6 +319,8 @@ class Bench:
         self.launcher.bind(("127.0.0.1", 0))
         self.ports["launcher"] = self.launcher.getsockname()[1]
         self.started = time.monotonic()
+        self.cpu_latency = CpuLatency(options.cpu_latency)
+        self.cpu_status: dict = self.cpu_latency.status
         self.key = None
         if options.key_file:
             from hil.io.keys import read_key
@@ -329,6 +332,9 @@ class Bench:
 
     def start(self) -> None:
         self.out.mkdir(parents=True, exist_ok=True)
+        # the CPUs kept out of their idle halt from before the first process until the last has
+        # stopped (collect, kill): no hop waits for a halted vCPU (hil.realtime.cpu_latency)
+        self.cpu_status = self.cpu_latency.__enter__()
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         names = (
             ("recorder", "bridge", "controller", "plant")
@@ -422,6 +428,7 @@ class Bench:
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait(5)
+        self.cpu_latency.release()
 
     def stop_proxies(self) -> dict:
         reports = {}
@@ -448,11 +455,13 @@ class Bench:
             except subprocess.TimeoutExpired:
                 vehicle.kill()
         _stop(self, [name for name in PROCESSES if name in self.procs])
+        self.cpu_latency.release()  # the loop has stopped; the recorder's drain needs no wake-ups
         reports = {name: _read_report(self.out, name) for name in PROCESSES}
         for name in PROCESSES:
             reports[name]["exit_code"] = self.procs[name].returncode if name in self.procs else None
         summary = summarise(self.scenario, self.options, reports, self.out, self.launcher_events)
         summary["wall_time_s"] = time.monotonic() - self.started
+        summary["cpu_latency"] = self.cpu_status
         vehicle_report = read_report(self.out / "vehicle.json")
         if vehicle_report is not None:
             summary["vehicle"] = vehicle_report

@@ -79,6 +79,14 @@ LAUNCHER_OPTIONS = (
         "under load); split = the plant alone on one CPU, the others polling on the rest (faster on an "
         "idle machine without the recorder, far slower under load; docs/bench.md)",
     ),
+    option(
+        "--cpu-latency",
+        choices=("hold", "off"),
+        default="hold",
+        help="hold = keep the CPUs out of their idle halt for the run (a 0 us request on "
+        "/dev/cpu_dma_latency: no hop waits for a halted CPU to wake; idle CPUs poll, and it needs "
+        "root); off = leave them (docs/bench.md)",
+    ),
 )
 """``hil run``'s own options: what it does itself, not what it hands to a process."""
 

@@ -18,6 +18,7 @@ from hil.bench.options import PROCESSES, BenchOptions
 from hil.config.scenario import Scenario, build_fault_schedule, build_reference, cases
 from hil.io.protocol import INDEX, MessageType
 from hil.realtime import health
+from hil.realtime.cpu_latency import describe as describe_cpu_latency
 from hil.realtime.timing import STALL_MS, percentiles, torque_age_ms
 from hil.sim.metrics import compute_metrics, outside_bound
 from hil.sim.simulator import SimulationResult, model_mismatch_disturbance
@@ -594,6 +595,8 @@ def print_summary(summary: dict[str, Any], log: Callable[[str], object] = print)
         f"{summary['overruns']} overruns, {summary.get('skipped_periods') or 0} skipped periods, "
         f"{summary['missed_frames']} missed frames"
     )
+    if summary.get("cpu_latency"):
+        log(f"  {describe_cpu_latency(summary['cpu_latency'])}")
     log(f"  lateness (us):       {pct(summary['lateness_us'])}")
     log(f"  execution (us):      {pct(summary['execution_us'])}")
     log(f"  loop latency (us):   {pct(summary['loop_latency_us'])}")
