@@ -522,6 +522,7 @@ class ControllerClient(PeriodicReceiver):
                 "steps_controlled": int(len(arrays["step"])),
                 "resets": self.resets,
                 "rate_limited": self.endpoint.rate_limited,
+                "truncated": self.endpoint.truncated,
                 "rejected_measurements": int(self.control.rejected_measurements) + self.gates.rejected.count,
                 **self.gates.report(),
                 "compute_us": percentiles(compute, ("p50", "p99", "max")),  # the control step alone

@@ -641,6 +641,7 @@ class PlantServer:
                 "steps_planned": int(self.steps),
                 "overruns": int(self.overruns),
                 "rate_limited": self.endpoint.rate_limited,
+                "truncated": self.endpoint.truncated,
                 "skipped_periods": int(self.skipped),
                 "overrun_policy": self.args.overrun_policy,
                 "timer": self.args.timer,

@@ -90,7 +90,8 @@ class Recorder:
         configure_receiver(self.endpoint, args)
         self.stats = {kind: self.endpoint.link(NAMES[kind].lower()) for kind in DATA_KINDS}
         self.other = self.endpoint.link("other")
-        self.batches = {"received": 0, "datagrams": 0}  # batches split, and the datagrams they held
+        # batches split, the datagrams they held, and those a stranger's rate limit left unread
+        self.batches = {"received": 0, "datagrams": 0, "rate_limited": 0}
         self.batches_rejected = dict.fromkeys(BATCH_REJECTS, 0)  # dropped whole, by reason
         self.stop = False
         self.offsets = body_offsets(self.scenario)
@@ -158,7 +159,13 @@ class Recorder:
             return
         self.batches["received"] += 1
         self.batches["datagrams"] += len(datagrams)
-        for datagram in datagrams:
+        allow = self.endpoint.allow
+        for i, datagram in enumerate(datagrams):
+            # the read paid for the first; each further datagram costs a stranger a token, as it
+            # would alone (a peer is never limited): a batch multiplies no flood
+            if i and not allow(source):
+                self.batches["rate_limited"] += len(datagrams) - i
+                return
             self.record(datagram, source)
 
     def record(self, data: bytes, source) -> None:
@@ -232,6 +239,8 @@ class Recorder:
                 | {"other": sum(self.other.rejected.values())},
                 "rejected_by_reason": self.rejected_by_reason(),
                 "batches": self.batches | {"rejected": dict(self.batches_rejected)},
+                "rate_limited": self.endpoint.rate_limited,
+                "truncated": self.endpoint.truncated,
                 "rerun_scalars": self.viewer.logged_scalars,
                 "foxglove": self.live.url if self.live is not None else None,
                 "foxglove_messages": dict(self.live.counts) if self.live is not None else None,

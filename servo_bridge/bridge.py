@@ -319,6 +319,7 @@ class ServoBridge(PeriodicReceiver):
                 "failsafe_s": self.silences.total_s,
                 "failsafe_longest_s": self.silences.longest_s,
                 "rate_limited": self.endpoint.rate_limited,
+                "truncated": self.endpoint.truncated,
                 "reply_us": percentiles(arrays["reply_ns"] * 1e-3, ("p50", "p99", "max")),
                 "servo_angle_abs_max_rad": percentiles(np.abs(angles).max(axis=1), ("p50", "max")),
                 "links": {

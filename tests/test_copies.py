@@ -32,7 +32,7 @@ from hil.io.copies import (
     MalformedBatch,
     split,
 )
-from hil.io.protocol import FIELDS, ControlCode, MessageType, encode, payload
+from hil.io.protocol import FIELDS, HEADER_SIZE, ControlCode, MessageType, encode, payload
 from hil.io.telemetry import CLASSES, NAMES, from_proto, to_proto
 from hil.realtime.transport import Endpoint
 
@@ -88,21 +88,22 @@ def test_a_batch_goes_out_when_the_next_datagram_would_not_fit():
 def test_a_batch_goes_out_when_its_oldest_datagram_is_old():
     batches: list[bytes] = []
     batch = CopyBatch(lambda data: batches.append(bytes(data)))
-    batch.add(b"x", now_ns=10)
-    batch.add(b"y", now_ns=10 + BATCH_AGE_NS - 1)
+    x, y, z, w = (letter * HEADER_SIZE for letter in (b"x", b"y", b"z", b"w"))  # datagram-sized
+    batch.add(x, now_ns=10)
+    batch.add(y, now_ns=10 + BATCH_AGE_NS - 1)
     assert batches == []
-    batch.add(b"z", now_ns=10 + BATCH_AGE_NS)
-    assert [split(b) for b in batches] == [[b"x", b"y", b"z"]]
-    batch.add(b"w", now_ns=10 + 2 * BATCH_AGE_NS - 1)  # a new batch: its own oldest counts
+    batch.add(z, now_ns=10 + BATCH_AGE_NS)
+    assert [split(b) for b in batches] == [[x, y, z]]
+    batch.add(w, now_ns=10 + 2 * BATCH_AGE_NS - 1)  # a new batch: its own oldest counts
     assert len(batches) == 1 and batch.count == 1
 
 
 def test_a_datagram_too_large_for_a_batch_goes_alone_after_the_waiting_ones():
     sent: list[bytes] = []
     batch = CopyBatch(lambda data: sent.append(bytes(data)), limit=64)
-    batch.add(b"a" * 10, now_ns=0)
+    batch.add(b"a" * 40, now_ns=0)
     batch.add(b"b" * 100, now_ns=0)
-    assert split(sent[0]) == [b"a" * 10] and sent[1] == b"b" * 100 and batch.count == 0
+    assert split(sent[0]) == [b"a" * 40] and sent[1] == b"b" * 100 and batch.count == 0
 
 
 @pytest.mark.parametrize(
@@ -251,6 +252,7 @@ def test_a_real_recorder_records_batches_and_drops_malformed_ones_whole(tmp_path
         "received": 3,
         "datagrams": 17,  # 10 + 4 + 3: a single datagram is not a batch
         "rejected": {"batch_size": 1, "batch_version": 1, "batch_framing": 2},
+        "rate_limited": 0,  # the sender's datagrams were used: a peer, never limited
     }
     assert report["rejected_by_reason"]["state"] == {"checksum": 1, "magic": 1}  # the type byte says STATE
     assert report["received"]["state"] == 16
@@ -381,3 +383,70 @@ def test_split_of_damaged_batches_returns_their_exact_framing_or_rejects_them():
         (count,) = struct.unpack_from("<H", data, 6)
         assert len(datagrams) == count
         assert b"".join(LENGTH.pack(len(d)) + d for d in datagrams) == bytes(data[BATCH_HEADER.size :])
+
+
+@pytest.mark.bench
+@pytest.mark.timeout(120)
+def test_a_strangers_batches_cost_it_a_token_per_datagram_and_zero_length_entries_are_no_datagrams(
+    tmp_path,
+):
+    """A stranger's junk in batches of 100 is charged as 100 datagrams would be: past the rate
+    limit's burst the rest of a batch is counted unread (``batches.rate_limited``), and every junk
+    datagram is accounted for: decoded and rejected, unread in a batch, or in a batch the socket's
+    limit refused whole. A batch of zero-length entries (no datagram is shorter than its header)
+    is malformed as a whole: nothing of it is decoded."""
+    (port,) = free_ports(1)
+    recorder = subprocess.Popen(
+        [sys.executable, "-m", "recorder.recorder", "--bind", f"127.0.0.1:{port}", "--mcap",
+         str(tmp_path / "run.mcap"), "--rerun", "off", "--exit-after-s", "1", "--no-idle", "--nice", "0",
+         "--out", str(tmp_path), "--control-from", "127.0.0.1:1"],
+        stdout=subprocess.PIPE, stderr=open(tmp_path / "recorder.stderr", "w"), text=True,
+    )  # fmt: skip
+    stranger = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    stranger.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 22)
+    junk = b"JUNK" + bytes(HEADER_SIZE - 4)  # a datagram's length, and no datagram of the protocol
+    batches, per_batch = 60, 100
+    empty = BATCH_HEADER.pack(BATCH_MAGIC, BATCH_VERSION, 0, 1000) + bytes(2 * 1000)
+    try:
+        assert recorder.stdout.readline().startswith("READY recorder"), (
+            tmp_path / "recorder.stderr"
+        ).read_text()
+        stranger.sendto(empty, ("127.0.0.1", port))
+        for _ in range(batches):  # 6,000 junk datagrams at once: three times the burst of 2,000
+            stranger.sendto(_batch([junk] * per_batch), ("127.0.0.1", port))
+        recorder.wait(EXIT_S)  # 1 s after the last datagram: everything read first
+    finally:
+        stranger.close()
+        if recorder.poll() is None:
+            recorder.kill()
+            recorder.wait()
+    report = json.loads((tmp_path / "recorder.json").read_text())
+    refused_batches = report["rate_limited"]  # whole batches the socket's limit did not read
+    decoded = report["rejected"]["other"]
+    unread = report["batches"]["rate_limited"]
+    assert report["batches"]["rejected"]["batch_framing"] == 1  # the zero-length entries
+    assert report["batches"]["received"] + refused_batches == batches
+    assert decoded + unread + per_batch * refused_batches == batches * per_batch
+    assert unread + per_batch * refused_batches > 0  # the limit held
+    assert decoded <= 2000 + 20000 * 5  # the burst, and at most 5 s of the rate
+
+
+def test_a_datagram_longer_than_a_read_is_dropped_unseen_and_counted():
+    """A batch is at most 4096 bytes, what one read takes: a longer datagram (a batch framed to 4096
+    bytes with more after it, say) would be cut to its first 4096 bytes and could pass as whole.
+    The endpoint drops it unseen and counts it (``truncated``); the next datagram is read as usual."""
+    receiver = Endpoint(("127.0.0.1", 0), "recorder")
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        framed = _batch([b"S" * 100] * 40)  # 8 + 40 * 102 = 4088 bytes: a whole batch
+        sock.sendto(framed + bytes(500), receiver.address)
+        sock.sendto(framed, receiver.address)
+        got: list[bytes] = []
+        deadline = time.monotonic() + EXIT_S
+        while not got and time.monotonic() < deadline:
+            receiver.wait_readable(0.1)
+            receiver.receive_all(lambda d, _source: got.append(d))
+        assert got == [framed] and receiver.truncated == 1
+    finally:
+        receiver.close()
+        sock.close()

@@ -123,6 +123,11 @@ DEGRADED_CASES = {
         _with(recording={"write_error": "x.mcap: No space left on device", "exit_code": 1}),
         "recorder: x.mcap: No space left on device",
     ),
+    "the recorder lost copies": (
+        _with(recording={"missing": {"state": 1740, "command": 0, "delivered": 660}, "exit_code": 0}),
+        "recording_incomplete: the MCAP lacks datagrams that their senders sent (the recorder lost "
+        "copies) (lacks 1740 state, 660 delivered)",
+    ),
     "the summary could not be written": (
         _with(write_errors=["cannot write s.json: No space left on device"]),
         "cannot write s.json",
@@ -141,6 +146,16 @@ def test_each_reason_for_a_degraded_verdict(case):
     verdict, reasons = judge(summary)
     assert verdict == "degraded", reasons
     assert len(reasons) == 1 and text in reasons[0], reasons
+
+
+def test_what_the_mcap_lacks_is_each_links_sent_minus_its_recorded_messages():
+    from hil.bench.summary import recording_missing
+
+    links = {"state": {"sent": 3000}, "command": {"sent": 1120}, "delivered": {"sent": 0}}
+    messages = {"/plant/state": 1257, "/controller/command": 1121, "/plant/timing": 3000}
+    # a duplicate recorded twice never makes a negative; a sender without a report is not judged
+    assert recording_missing(links, messages) == {"state": 1743, "command": 0}
+    assert judge(_with(recording={"missing": {"state": 0, "command": 0}, "exit_code": 0})) == ("healthy", [])
 
 
 def test_below_the_stall_line_and_informational_events_leave_a_run_healthy():

@@ -26,7 +26,7 @@ import time
 from pathlib import Path
 
 from hil.bench.options import LINKS, MODULES, PROCESSES, BenchError, BenchOptions, _default_out, free_ports
-from hil.bench.summary import set_verdict, summarise
+from hil.bench.summary import recording_missing, set_verdict, summarise
 from hil.config.loading import OptionError
 from hil.config.scenario import load_scenario
 from hil.io.protocol import ControlCode, MessageType, encode
@@ -487,6 +487,7 @@ class Bench:
                 "write_error": recorder.get("write_error"),
                 "exit_code": recorder.get("exit_code"),
                 "error": recorder.get("error"),
+                "missing": recording_missing(summary.get("links") or {}, recorder.get("messages") or {}),
             }
             set_verdict(summary)
             self._save(summary)

@@ -394,6 +394,11 @@ def _process_findings(summary: dict[str, Any], died: set[str]) -> list[tuple[str
         elif p.get("error") and "no report" in str(p.get("error")):
             found.append((health.DEGRADED_VERDICT, f"{name}: {p['error']}"))
     rec = summary.get("recording") or {}
+    missing = {link: n for link, n in (rec.get("missing") or {}).items() if n}
+    if missing:
+        lacks = ", ".join(f"{n} {link}" for link, n in missing.items())
+        text = health.DEGRADED["recording_incomplete"]
+        found.append((health.DEGRADED_VERDICT, f"recording_incomplete: {text} (lacks {lacks})"))
     if rec.get("write_error"):
         text = health.DEGRADED["log_write_failed"]
         found.append((health.DEGRADED_VERDICT, f"log_write_failed: {text} (recorder: {rec['write_error']})"))
@@ -406,6 +411,26 @@ def _process_findings(summary: dict[str, Any], died: set[str]) -> list[tuple[str
             )
         )
     return found
+
+
+RECORDED_TOPICS = {
+    "state": "/plant/state",
+    "command": "/controller/command",
+    "delivered": "/bridge/delivered",
+}
+"""Each link's topic in the MCAP: the recorder gets a copy of every datagram the link's sender sends."""
+
+
+def recording_missing(links: dict[str, Any], messages: dict[str, int]) -> dict[str, int]:
+    """Per link, the datagrams its sender sent (``links[link]["sent"]``) that are not in the MCAP
+    (the recorder's ``messages`` per topic): 0 when every one was recorded. A sender that wrote no
+    report (killed) has no ``sent``: its link is not judged."""
+    out = {}
+    for link, topic in RECORDED_TOPICS.items():
+        sent = (links.get(link) or {}).get("sent")
+        if sent:
+            out[link] = max(0, int(sent) - int(messages.get(topic, 0)))
+    return out
 
 
 def judge(summary: dict[str, Any]) -> tuple[str, list[str]]:

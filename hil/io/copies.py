@@ -21,7 +21,7 @@ from __future__ import annotations
 import struct
 from collections.abc import Callable
 
-from hil.io.protocol import Slot
+from hil.io.protocol import HEADER_SIZE, Slot
 
 BATCH_MAGIC = b"PFHB"  # not the datagrams' PFHL: the recorder tells a batch from a datagram by it
 BATCH_VERSION = 1
@@ -45,7 +45,8 @@ BATCH_REJECTS = {
     "batch_size": "shorter than the 8-byte batch header",
     "batch_version": "not this batch version",
     "batch_framing": "the lengths do not cut the rest into exactly `count` datagrams (one runs past "
-    "the end, bytes are left over, or there are more or fewer)",
+    "the end, one is shorter than a datagram's 32-byte header, bytes are left over, or there are more "
+    "or fewer)",
 }
 
 
@@ -81,6 +82,8 @@ def split(data: bytes) -> list[bytes]:
             raise MalformedBatch("batch_framing", f"a length cut at byte {offset} of {size}")
         (length,) = unpack(data, offset)
         offset += LENGTH.size
+        if length < HEADER_SIZE:  # no datagram is shorter than its header: a count stays <= 120
+            raise MalformedBatch("batch_framing", f"a {length}-byte datagram at byte {offset}")
         if offset + length > size:
             raise MalformedBatch("batch_framing", f"a {length}-byte datagram at byte {offset} of {size}")
         out.append(bytes(view[offset : offset + length]))

@@ -47,6 +47,7 @@ STRATEGIES = ("hybrid", "sleep", "spin")
 _CONTROL = MessageType.CONTROL
 # SO_TIMESTAMPNS (Linux socket(7)): the kernel stamps each datagram, CLOCK_REALTIME, when it reaches
 # the socket's queue; the stamp comes with recvmsg as an SCM_TIMESTAMPNS control message
+MSG_TRUNC = socket.MSG_TRUNC
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
 TIMESPEC = struct.Struct("@qq")  # struct timespec of a 64-bit Linux: seconds, nanoseconds
 CONTROL_SPACE = socket.CMSG_SPACE(TIMESPEC.size)
@@ -118,6 +119,7 @@ class Endpoint:
         # source: (tokens, time), least recently seen first; at most RATE_TABLE_SIZE
         self._buckets: OrderedDict[tuple[str, int], tuple[float, float]] = OrderedDict()
         self.rate_limited = 0
+        self.truncated = 0  # datagrams longer than a read (4096 bytes): dropped unseen, counted
         self.control_from: frozenset[Address] | None = None  # who may send CONTROL (LinkStats)
         self.lockout_ns = LOCKOUT_NS  # the peer timeout: refused this long is a lock-out (LinkStats)
         # sources whose datagrams were used (LinkStats.use): never rate-limited; at most 8 (MAX_CANDIDATES)
@@ -165,10 +167,26 @@ class Endpoint:
             )
         return self.stats[name]
 
+    def allow(self, source: tuple[str, int]) -> bool:
+        """Charge ``source`` for one more datagram, as a read is charged (:meth:`_allowed`), without
+        counting a refusal here: the recorder charges each datagram of a batch after the first and
+        counts what it leaves unread itself, so a batch costs a stranger as many tokens as its
+        datagrams would alone."""
+        return self._charge(source)
+
     def _allowed(self, source: tuple[str, int]) -> bool:
         """The cheap gate before decoding: a peer (a source whose datagrams were used) always
         passes; any other source spends a token of its own bucket and one of the bucket all such
         sources share, so a flood from many ports is also read and counted cheaply."""
+        if source in self.peers:
+            return True
+        if self._charge(source):
+            return True
+        self.rate_limited += 1
+        return False
+
+    def _charge(self, source: tuple[str, int]) -> bool:
+        """Spend a token of ``source``'s bucket and of the strangers' shared one (a peer: none)."""
         if source in self.peers:
             return True
         now = time.monotonic()
@@ -176,7 +194,6 @@ class Endpoint:
         tokens = min(STRANGER_BURST, tokens + (now - last) * STRANGER_PPS)
         if tokens < 1.0:
             self._strangers = (tokens, now)
-            self.rate_limited += 1
             return False
         self._strangers = (tokens - 1.0, now)
         buckets = self._buckets
@@ -189,7 +206,6 @@ class Endpoint:
             tokens = min(BURST, entry[0] + (now - entry[1]) * self.rate_limit_pps)
         if tokens < 1.0:
             buckets[source] = (tokens, now)
-            self.rate_limited += 1
             return False
         buckets[source] = (tokens - 1.0, now)
         return True
@@ -268,13 +284,16 @@ class Endpoint:
             if until_ns is not None and reads and clock() >= until_ns:
                 break
             try:
-                data, ancillary, _, source = recvmsg(4096, CONTROL_SPACE)
+                data, ancillary, msg_flags, source = recvmsg(4096, CONTROL_SPACE)
             except (BlockingIOError, InterruptedError):
                 return reads
             except OSError:
                 return reads  # e.g. ICMP port unreachable surfaced on Linux
             read = wall()
             reads += 1
+            if msg_flags & MSG_TRUNC:  # longer than any datagram of the protocol: never seen whole
+                self.truncated += 1
+                continue
             if source in peers or allowed(source):
                 count += 1
                 arrival = read
