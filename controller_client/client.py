@@ -9,9 +9,9 @@ Across a gap of ``n`` steps the SMDO integrates over ``n h``, so the controller 
 
 **Gates** (:mod:`hil.core.plausibility`, ``docs/integrity.md``): a measurement that is not finite,
 outside the envelope or a jump no body can make since the last accepted one is rejected before the
-SMDO sees it (counted; ``measurement_rejected`` events, at most one per simulated second); the
-controller then sends its last command again for that step, so the bridge keeps getting finite
-commands. A restarted SMDO (its state would have gone non-finite) records ``observer_reset``. A
+SMDO sees it (counted; ``measurement_rejected`` events, at most one per simulated second) and not
+answered (a reply would carry a step the plant may never have sent); the bridge keeps its last
+finite command. A restarted SMDO (its state would have gone non-finite) records ``observer_reset``. A
 law that returns a non-finite torque records ``command_nonfinite``: nothing is sent for that step,
 and the process exits with code 3 at the end.
 The law runs under a deadline (:class:`LawWatch`): its CPU time per step is timed against

@@ -181,7 +181,9 @@ def main(argv: list[str] | None = None) -> int:
 
     ``--probe spin|timer`` runs one probe alone and prints its JSON (the check starts one such
     process per probe)."""
-    p = argparse.ArgumentParser(
+    from hil.realtime.options import Parser  # a usage error in one line, exit 2
+
+    p = Parser(
         prog="hil host-check",
         description="how much this machine stalls a 1 kHz loop, before any bench runs (cyclictest-like)",
     )

@@ -25,7 +25,7 @@ import numpy as np
 
 from hil.config.scenario import build_actuator
 from hil.core.bldc import ActuatorPeriod, ServoConfig
-from hil.core.plausibility import command_limit
+from hil.core.plausibility import EventThrottle, command_limit
 from hil.io.protocol import INDEX, ControlCode, Message, MessageType, StepOrder, decode, encode, payload
 from hil.realtime.node import (
     Node,
@@ -141,6 +141,7 @@ class ServoBridge(PeriodicReceiver):
             ).run
         self.last_values: np.ndarray | None = None
         self.clipped = 0
+        self.clips = EventThrottle(1.0)  # the command_clipped events
         self.silences = SilenceLog()
         self.records = row_log(
             node.out,
@@ -197,7 +198,7 @@ class ServoBridge(PeriodicReceiver):
                 self.link.discard("out_of_order")
             return
         periods = 1 if self.order.last_step < 0 else step - self.order.last_step
-        command = self.bounded(message.values[TORQUE])  # a COMMAND always has its values
+        command = self.bounded(message.values[TORQUE], step)  # a COMMAND always has its values
         self.period(step * self.h, self.h, periods, command)
         values = self.values
         self.endpoint.send(
@@ -229,8 +230,12 @@ class ServoBridge(PeriodicReceiver):
         self.servo_torque[:] = self.actuator.last_servo_torque
         self.angles[:] = self.actuator.servo_angles
 
-    def bounded(self, torque: np.ndarray) -> np.ndarray:
-        """The commanded torque clipped to the limit (each clip counted): the servos never see more.
+    def bounded(self, torque: np.ndarray, step: int) -> np.ndarray:
+        """The commanded torque clipped to the limit (each clip counted, and recorded as a
+        ``command_clipped`` event: the first, then at most one a second): the servos never see more.
+        The control stack already holds a law to the scenario's ``torque_limit_Nm``, so a clip here
+        is the bridge's sanity cap (1e8 N m) or a smaller ``--torque-limit-Nm``: a run the
+        in-process simulator, which has neither, does not reproduce.
 
         A torque inside the limit on every axis (the common case: three comparisons of Python
         floats) is the command as it is; any other takes ``np.clip``, which returns the same values
@@ -242,6 +247,13 @@ class ServoBridge(PeriodicReceiver):
         command = np.clip(torque, -limit, limit)
         if not np.array_equal(command, torque):
             self.clipped += 1
+            t = step * self.h
+            if self.clips.record(t):
+                largest = float(np.max(np.abs(torque)))
+                self.node.event(
+                    "command_clipped", t, step=int(step), limit_Nm=limit, torque_abs_max_Nm=largest,
+                    count=self.clips.count,
+                )  # fmt: skip
         return command
 
     def warm(self) -> None:

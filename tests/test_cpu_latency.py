@@ -72,6 +72,15 @@ def test_a_device_that_cannot_be_opened_is_reported_with_its_reason_and_the_run_
         assert status["held"] is False and str(tmp_path) in status["reason"]
 
 
+def test_a_file_that_is_not_the_device_takes_the_write_but_is_not_called_held(tmp_path):
+    """/dev/null or a plain file would take the 4 bytes and hold nothing: only the kernel's misc
+    device is taken (and its read-back must say 0)."""
+    for impostor in (Path("/dev/null"), tmp_path / "plain"):
+        impostor.touch(exist_ok=True)
+        with CpuLatency("hold", device=impostor) as status:
+            assert status["held"] is False and "not the kernel's PM QoS device" in status["reason"], impostor
+
+
 def test_an_unknown_mode_is_refused():
     with pytest.raises(ValueError, match="one of hold, off"):
         CpuLatency("sometimes")

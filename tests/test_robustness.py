@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import socket
 import time
 
@@ -188,11 +189,19 @@ def test_the_bridge_enforces_its_torque_limit_whatever_the_controller_sends(tmp_
         record=False,
     )
     options.extra = {"bridge": ["--torque-limit-Nm", "1e5"]}
-    run_bench(options, log=lambda *_: None)
+    summary = run_bench(options, log=lambda *_: None)
     controller = np.load(tmp_path / "run" / "controller.npz")
     bridge = np.load(tmp_path / "run" / "bridge.npz")
     assert np.abs(controller["torque"]).max() > 1e6  # FPBSMC asks for millions at the start
     assert np.abs(bridge["commanded"]).max() <= 1e5
+    # the clipped run is not the one `hil sim` gives: said in the events and the verdict
+    clipped = int((np.abs(controller["torque"]) > 1e5).any(axis=1).sum())
+    report = json.loads((tmp_path / "run" / "bridge.json").read_text())
+    assert report["commands_clipped"] == clipped > 0
+    (first, *_) = [e for e in summary["events"] if e["kind"] == "command_clipped"]
+    assert first["limit_Nm"] == 1e5 and first["torque_abs_max_Nm"] > 1e5 and first["count"] == 1
+    assert summary["verdict"] != "healthy"
+    assert any(r.startswith("command_clipped:") for r in summary["verdict_reasons"])
 
 
 @pytest.mark.parametrize(

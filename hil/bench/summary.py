@@ -543,6 +543,8 @@ def summarise(
         "mode": plant.get("mode", options.mode),
         "rate_hz": plant.get("rate_hz"),
         "time_scale": plant.get("time_scale"),
+        # lockstep: simulated seconds per wall second in the steady state (the plant's from step 1000)
+        "lockstep_steady": plant.get("lockstep_steady"),
         "plant_model": plant.get("plant_model"),
         "controller": controller,
         "smdo": observer,
@@ -620,6 +622,12 @@ def print_summary(summary: dict[str, Any], log: Callable[[str], object] = print)
         f"{summary['overruns']} overruns, {summary.get('skipped_periods') or 0} skipped periods, "
         f"{summary['missed_frames']} missed frames"
     )
+    steady = summary.get("lockstep_steady")
+    if steady and steady.get("sim_per_wall"):
+        log(
+            f"  lockstep: {steady['sim_per_wall']:.2f} x real time from step {steady['from_step']} "
+            f"(step p50 {steady['step_us']['p50']:.0f} us, p99 {steady['step_us']['p99']:.0f} us)"
+        )
     if summary.get("cpu_latency"):
         log(f"  {describe_cpu_latency(summary['cpu_latency'])}")
     log(f"  lateness (us):       {pct(summary['lateness_us'])}")

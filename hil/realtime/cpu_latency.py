@@ -22,6 +22,7 @@ the host the runs see. Measured effect: docs/bench.md ("The CPUs' idle states").
 from __future__ import annotations
 
 import os
+import stat
 import struct
 from pathlib import Path
 from typing import Any
@@ -29,13 +30,15 @@ from typing import Any
 DEVICE = Path("/dev/cpu_dma_latency")
 CPUIDLE = Path("/sys/devices/system/cpu/cpuidle/current_driver")
 MODES = ("hold", "off")
+MISC_MAJOR = 10  # the kernel's misc devices, /dev/cpu_dma_latency among them
 LATENCY_US = 0
 """The latency asked for: 0 us, only idle states that wake at once (polling)."""
 
 
 class CpuLatency:
-    """A context manager: ``with CpuLatency("hold") as held:`` holds the request for the block;
-    ``"off"`` holds nothing. :attr:`status` (also what ``__enter__`` returns) is the report's
+    """A context manager: ``with CpuLatency("hold") as held:`` holds the request for the block (on
+    the kernel's device only, read back: ``held`` only when the kernel reports 0 us); ``"off"``
+    holds nothing. :attr:`status` (also what ``__enter__`` returns) is the report's
     ``cpu_latency`` block: ``mode``, ``held``, ``latency_us``, the idle driver, and ``reason``
     when a hold was asked for and could not be taken."""
 
@@ -49,6 +52,10 @@ class CpuLatency:
 
     def __enter__(self) -> dict[str, Any]:
         if self.mode == "hold":
+            problem = not_the_device(self.device)
+            if problem is not None:
+                self.status["reason"] = f"{self.device}: {problem}"
+                return self.status
             try:
                 fd = os.open(self.device, os.O_WRONLY | os.O_CLOEXEC)
             except OSError as exc:
@@ -60,8 +67,13 @@ class CpuLatency:
                 os.close(fd)
                 self.status["reason"] = f"{self.device}: write: {exc.strerror or exc}"
                 return self.status
+            taken = current_request_us(self.device)
+            if taken != LATENCY_US:  # not the kernel's PM QoS device, or another request won
+                os.close(fd)
+                self.status["reason"] = f"{self.device}: the request reads back as {taken}, not {LATENCY_US}"
+                return self.status
             self.fd = fd
-            self.status.update(held=True, latency_us=LATENCY_US)
+            self.status.update(held=True, latency_us=taken)
         return self.status
 
     def __exit__(self, *exc_info: object) -> None:
@@ -72,6 +84,30 @@ class CpuLatency:
         if self.fd is not None:
             os.close(self.fd)
             self.fd = None
+
+
+def not_the_device(device: Path) -> str | None:
+    """Why ``device`` is not the kernel's PM QoS CPU latency device (a misc character device,
+    major 10), or None when it is: a plain file or ``/dev/null`` would take the write and hold
+    nothing."""
+    try:
+        st = os.stat(device)
+    except OSError as exc:
+        return exc.strerror or str(exc)
+    if not stat.S_ISCHR(st.st_mode) or os.major(st.st_rdev) != MISC_MAJOR:
+        return "not the kernel's PM QoS device (a misc character device)"
+    return None
+
+
+def current_request_us(device: Path = DEVICE) -> int | None:
+    """The machine's CPU latency target as the kernel reads it back (the aggregate of every request
+    held: 0 while a 0 us request is), or None when the file gives no 4-byte value (not the device)."""
+    try:
+        with open(device, "rb") as f:
+            data = f.read(4)
+    except OSError:
+        return None
+    return struct.unpack("=i", data)[0] if len(data) == 4 else None
 
 
 def idle_driver() -> str | None:

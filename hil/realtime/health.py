@@ -69,6 +69,7 @@ DEGRADED: dict[str, str] = {
     "vehicle_link_lost": "the servo bridge lost its vehicle (failsafe)",
     "peer_resynchronised": "a receiver re-synchronised its sequence window to a peer",
     "log_write_failed": "a log could not be written (the loop went on)",
+    "command_clipped": "the servo bridge clipped commands beyond its limit (cap or --torque-limit-Nm)",
     "recording_incomplete": "the MCAP lacks datagrams that their senders sent (the recorder lost copies)",
     "law_overrun": "the control law took longer than its step budget",
     "host_stall": "the host stalled the loop",
