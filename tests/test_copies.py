@@ -57,6 +57,17 @@ def _batch(datagrams: list[bytes], count: int | None = None, version: int = BATC
     return BATCH_HEADER.pack(BATCH_MAGIC, version, 0, len(datagrams) if count is None else count) + body
 
 
+def _first_received(receiver: Endpoint) -> list[bytes]:
+    """What ``receiver.receive_all`` hands over in the first read that hands over anything (waiting
+    up to EXIT_S for it)."""
+    got: list[bytes] = []
+    deadline = time.monotonic() + EXIT_S
+    while not got and time.monotonic() < deadline:
+        receiver.wait_readable(0.1)
+        receiver.receive_all(lambda d, _source: got.append(d))
+    return got
+
+
 def _receive(sock: socket.socket, timeout_s: float = 0.2) -> list[bytes]:
     """Every datagram waiting on ``sock`` (waiting up to ``timeout_s`` for each)."""
     sock.settimeout(timeout_s)
@@ -193,11 +204,7 @@ def test_a_full_batch_passes_whole_through_the_recorders_endpoint():
         (data,) = sent
         assert len(data) == BATCH_BYTES
         sock.sendto(data, receiver.address)
-        got: list[bytes] = []
-        deadline = time.monotonic() + EXIT_S
-        while not got and time.monotonic() < deadline:
-            receiver.wait_readable(0.1)
-            receiver.receive_all(lambda d, _source: got.append(d))
+        got = _first_received(receiver)
         assert got == [data] and split(got[0])[-1] == b"\x01" * rest
     finally:
         receiver.close()
@@ -441,11 +448,7 @@ def test_a_datagram_longer_than_a_read_is_dropped_unseen_and_counted():
         framed = _batch([b"S" * 100] * 40)  # 8 + 40 * 102 = 4088 bytes: a whole batch
         sock.sendto(framed + bytes(500), receiver.address)
         sock.sendto(framed, receiver.address)
-        got: list[bytes] = []
-        deadline = time.monotonic() + EXIT_S
-        while not got and time.monotonic() < deadline:
-            receiver.wait_readable(0.1)
-            receiver.receive_all(lambda d, _source: got.append(d))
+        got = _first_received(receiver)
         assert got == [framed] and receiver.truncated == 1
     finally:
         receiver.close()

@@ -320,7 +320,6 @@ class Bench:
         self.ports["launcher"] = self.launcher.getsockname()[1]
         self.started = time.monotonic()
         self.cpu_latency = CpuLatency(options.cpu_latency)
-        self.cpu_status: dict = self.cpu_latency.status
         self.key = None
         if options.key_file:
             from hil.io.keys import read_key
@@ -334,7 +333,7 @@ class Bench:
         self.out.mkdir(parents=True, exist_ok=True)
         # the CPUs kept out of their idle halt from before the first process until the last has
         # stopped (collect, kill): no hop waits for a halted vCPU (hil.realtime.cpu_latency)
-        self.cpu_status = self.cpu_latency.__enter__()
+        self.cpu_latency.hold()
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         names = (
             ("recorder", "bridge", "controller", "plant")
@@ -461,7 +460,7 @@ class Bench:
             reports[name]["exit_code"] = self.procs[name].returncode if name in self.procs else None
         summary = summarise(self.scenario, self.options, reports, self.out, self.launcher_events)
         summary["wall_time_s"] = time.monotonic() - self.started
-        summary["cpu_latency"] = self.cpu_status
+        summary["cpu_latency"] = self.cpu_latency.status
         vehicle_report = read_report(self.out / "vehicle.json")
         if vehicle_report is not None:
             summary["vehicle"] = vehicle_report

@@ -51,7 +51,11 @@ class CpuLatency:
         self.status: dict[str, Any] = {"mode": mode, "held": False, "idle_driver": idle_driver()}
 
     def __enter__(self) -> dict[str, Any]:
-        if self.mode == "hold":
+        return self.hold()
+
+    def hold(self) -> dict[str, Any]:
+        """Take the request (``"hold"``; ``"off"`` takes nothing) until :meth:`release`; the status."""
+        if self.mode == "hold" and self.fd is None:
             problem = not_the_device(self.device)
             if problem is not None:
                 self.status["reason"] = f"{self.device}: {problem}"

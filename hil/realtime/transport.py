@@ -178,8 +178,6 @@ class Endpoint:
         """The cheap gate before decoding: a peer (a source whose datagrams were used) always
         passes; any other source spends a token of its own bucket and one of the bucket all such
         sources share, so a flood from many ports is also read and counted cheaply."""
-        if source in self.peers:
-            return True
         if self._charge(source):
             return True
         self.rate_limited += 1
